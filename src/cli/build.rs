@@ -1,0 +1,98 @@
+use std::path::PathBuf;
+
+use crate::build::{self, BuildOptions, MosaicSpec};
+use crate::error::{Error, Result};
+use crate::mosaic::Resampling;
+use crate::store::TileFormat;
+
+/// `skyfix build`
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Gallery database (created when absent; an existing one is extended).
+    #[arg(long)]
+    db: PathBuf,
+    /// A mosaic and its epoch label, PATH@EPOCH (repeat for more mosaics or epochs).
+    #[arg(long = "mosaic", required = true, value_name = "PATH@EPOCH")]
+    mosaics: Vec<String>,
+    /// Web Mercator zoom level whose resolution the tiles use (default 20).
+    #[arg(long)]
+    zoom: Option<u8>,
+    /// Grid spacing in true ground metres (default 20).
+    #[arg(long)]
+    spacing_m: Option<f64>,
+    /// Tile side in pixels of the zoom's resolution at scale 1 (default 768).
+    #[arg(long)]
+    tile_px: Option<u32>,
+    /// Comma-separated scales; a tile of scale s covers tile-px*s pixels.
+    #[arg(long, value_delimiter = ',', default_value = "0.75,1,1.25")]
+    scales: Vec<f64>,
+    /// Stored tile side in pixels (default 256).
+    #[arg(long)]
+    out_px: Option<u32>,
+    /// Stored tile encoding (default jpeg).
+    #[arg(long, value_enum)]
+    format: Option<TileFormat>,
+    /// GDAL resampling used to cut tiles (default cubic).
+    #[arg(long, value_enum)]
+    resampling: Option<Resampling>,
+    /// Skip tiles with more than this share of no-data pixels.
+    #[arg(long, default_value_t = 0.3)]
+    max_nodata: f64,
+    /// A colour that also counts as no-data, R,G,B (e.g. 255,255,255 for white collars).
+    #[arg(long, value_name = "R,G,B")]
+    fill_rgb: Option<String>,
+    /// Cells committed per transaction.
+    #[arg(long, default_value_t = 64, hide = true)]
+    batch: usize,
+    /// No progress bar.
+    #[arg(long, short)]
+    quiet: bool,
+    /// Print a JSON summary.
+    #[arg(long)]
+    json: bool,
+}
+
+fn parse_rgb(s: &str) -> Result<[u8; 3]> {
+    let parts: Vec<_> = s.split(',').map(|p| p.trim().parse::<u8>()).collect();
+    match parts.as_slice() {
+        [Ok(r), Ok(g), Ok(b)] => Ok([*r, *g, *b]),
+        _ => Err(Error::invalid("fill-rgb", s, "expected R,G,B with values 0..=255")),
+    }
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let mosaics = a
+        .mosaics
+        .iter()
+        .map(|m| MosaicSpec::parse(m))
+        .collect::<Result<Vec<_>>>()?;
+    let mut o = BuildOptions::new(&a.db, mosaics);
+    o.zoom = a.zoom;
+    o.spacing_m = a.spacing_m;
+    o.tile_px = a.tile_px;
+    o.scales = a.scales;
+    o.out_px = a.out_px;
+    o.format = a.format;
+    o.resampling = a.resampling;
+    o.max_nodata = a.max_nodata;
+    o.fill_rgb = a.fill_rgb.as_deref().map(parse_rgb).transpose()?;
+    o.batch = a.batch;
+    let pb = super::progress_bar(a.quiet, "build");
+    let report = build::build(&o, &pb)?;
+    if a.json {
+        super::print_json(&report)?;
+    } else if !a.quiet {
+        println!(
+            "{}: {} tiles written, {} skipped (no-data), {} already present, {:.1} s",
+            report.db, report.written, report.skipped, report.existing, report.seconds
+        );
+        println!("{:<12} {:>6} {:>8} {:>8} {:>9}", "epoch", "scale", "written", "skipped", "existing");
+        for r in &report.per_scale {
+            println!(
+                "{:<12} {:>6} {:>8} {:>8} {:>9}",
+                r.epoch, r.scale, r.written, r.skipped, r.existing
+            );
+        }
+    }
+    Ok(())
+}

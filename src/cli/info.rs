@@ -1,0 +1,55 @@
+use std::path::PathBuf;
+
+use crate::error::Result;
+use crate::store::Store;
+
+/// `skyfix info`
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Gallery database.
+    #[arg(long)]
+    db: PathBuf,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let store = Store::open_read(&a.db)?;
+    let s = store.summary()?;
+    if a.json {
+        return super::print_json(&s);
+    }
+    println!("gallery   {}", s.db);
+    println!("schema    {}", s.schema_version);
+    if let Some(p) = &s.params {
+        println!(
+            "zoom      {} (spacing {} m, tile {} px, stored {} px {}, {} resampling)",
+            p.zoom,
+            p.spacing_m,
+            p.tile_px,
+            p.out_px,
+            p.format.name(),
+            p.resampling.gdal_name()
+        );
+    }
+    let scales: Vec<String> = s.scales.iter().map(|x| x.to_string()).collect();
+    println!("scales    {}", scales.join(", "));
+    println!("tiles     {}", s.tiles);
+    if let Some(b) = s.footprint_bbox {
+        println!(
+            "bbox      lat {:.7} .. {:.7}, lon {:.7} .. {:.7}",
+            b.min_lat, b.max_lat, b.min_lon, b.max_lon
+        );
+    }
+    for e in &s.epochs {
+        println!("epoch {}: {} tiles, {} skipped", e.epoch, e.tiles, e.skipped);
+        for m in &e.mosaics {
+            println!("  mosaic {} ({}, {}x{})", m.path, m.srs, m.width, m.height);
+        }
+        for sc in &e.scales {
+            println!("  scale {:<6} {:>8} tiles {:>8} skipped", sc.scale, sc.tiles, sc.skipped);
+        }
+    }
+    Ok(())
+}

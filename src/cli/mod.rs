@@ -1,0 +1,69 @@
+//! Command-line interface: one file per subcommand. Each returns the library's errors; the
+//! binary turns them into one `error: ...` line and an exit code.
+
+mod build;
+mod info;
+mod tile;
+mod tiles;
+
+use std::io::IsTerminal;
+
+use clap::{Parser, Subcommand};
+
+use crate::error::Result;
+
+/// GNSS-free UAV positioning against satellite tile galleries.
+#[derive(Debug, Parser)]
+#[command(name = "skyfix", version, about, propagate_version = true)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Cut multi-scale, multi-epoch tiles from mosaics into a gallery database.
+    Build(build::Args),
+    /// Show what a gallery holds: epochs, scales, zoom, tile counts, bounding box.
+    Info(info::Args),
+    /// List tiles, one line each (one JSON object per line with --json).
+    Tiles(tiles::Args),
+    /// Write one tile's image to a file.
+    Tile(tile::Args),
+}
+
+/// Runs the parsed command.
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Build(a) => build::run(a),
+        Command::Info(a) => info::run(a),
+        Command::Tiles(a) => tiles::run(a),
+        Command::Tile(a) => tile::run(a),
+    }
+}
+
+/// A progress bar on stderr when it is a terminal and not `quiet`, hidden otherwise.
+pub fn progress_bar(quiet: bool, what: &str) -> indicatif::ProgressBar {
+    if quiet || !std::io::stderr().is_terminal() {
+        return indicatif::ProgressBar::hidden();
+    }
+    let pb = indicatif::ProgressBar::new(0);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{msg:>8} [{bar:40}] {pos}/{len} {per_sec} eta {eta}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    pb.set_message(what.to_string());
+    pb
+}
+
+/// Prints one value as a JSON line on stdout.
+pub fn print_json<T: serde::Serialize>(v: &T) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    serde_json::to_writer(&mut out, v).map_err(std::io::Error::other)?;
+    writeln!(out)?;
+    Ok(())
+}

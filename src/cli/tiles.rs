@@ -1,0 +1,69 @@
+use std::io::Write;
+use std::path::PathBuf;
+
+use crate::error::Result;
+use crate::store::{Store, TileFilter};
+
+/// `skyfix tiles`
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Gallery database.
+    #[arg(long)]
+    db: PathBuf,
+    /// Only this epoch.
+    #[arg(long)]
+    epoch: Option<String>,
+    /// Only this scale.
+    #[arg(long)]
+    scale: Option<f64>,
+    /// One JSON object per line.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let store = Store::open_read(&a.db)?;
+    let filter = TileFilter {
+        epoch: a.epoch,
+        scale: a.scale,
+    };
+    let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+    if !a.json {
+        writeln!(
+            out,
+            "{:>8} {:<10} {:>5} {:>12} {:>13} {:>8} {:>4} {:>17}",
+            "id", "epoch", "scale", "lat", "lon", "width_m", "px", "z/x/y"
+        )?;
+    }
+    let res = store.for_each_tile(&filter, |t| {
+        if a.json {
+            serde_json::to_writer(&mut out, &t).map_err(std::io::Error::other)?;
+            writeln!(out)?;
+        } else {
+            writeln!(
+                out,
+                "{:>8} {:<10} {:>5} {:>12.7} {:>13.7} {:>8.2} {:>4} {:>17}",
+                t.id,
+                t.epoch,
+                t.scale,
+                t.lat,
+                t.lon,
+                t.width_m,
+                t.px,
+                format!("{}/{}/{}", t.z, t.x, t.y)
+            )?;
+        }
+        Ok(())
+    });
+    match res {
+        // A closed pipe (`| head`) is a normal end for a listing.
+        Err(crate::Error::Io(e)) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        r => {
+            r?;
+            match out.flush() {
+                Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+                r => Ok(r?),
+            }
+        }
+    }
+}

@@ -1,0 +1,175 @@
+//! Where tiles go: a grid of centres with a fixed spacing in true ground metres.
+//!
+//! Row `r` lies `r * spacing` metres north (south when negative) of the gallery's origin along
+//! its meridian (a WGS84 geodesic); along each row, centres are `spacing` metres apart on the
+//! parallel: `lon = lon0 + col * spacing / m_per_deg_lon(lat)`. The origin is fixed when the
+//! gallery is created, so every epoch and every later build shares the same centres.
+
+use crate::geo::{self, BBox};
+
+/// The grid of a gallery.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Grid {
+    pub origin_lat: f64,
+    pub origin_lon: f64,
+    pub spacing_m: f64,
+}
+
+/// One grid centre.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Cell {
+    pub row: i64,
+    pub col: i64,
+    pub lat: f64,
+    pub lon: f64,
+}
+
+impl Grid {
+    /// Latitude of row `row`.
+    pub fn row_lat(&self, row: i64) -> f64 {
+        let bearing = if row >= 0 { 0.0 } else { 180.0 };
+        geo::destination(
+            self.origin_lat,
+            self.origin_lon,
+            bearing,
+            row.unsigned_abs() as f64 * self.spacing_m,
+        )
+        .0
+    }
+
+    /// Centre of cell (row, col).
+    pub fn centre(&self, row: i64, col: i64) -> (f64, f64) {
+        let lat = self.row_lat(row);
+        (lat, self.col_lon(lat, col))
+    }
+
+    fn col_lon(&self, lat: f64, col: i64) -> f64 {
+        self.origin_lon + col as f64 * self.spacing_m / geo::metres_per_deg_lon(lat)
+    }
+
+    /// Every cell whose centre lies inside `bbox`, in row then column order.
+    pub fn cells_in(&self, bbox: &BBox) -> Vec<Cell> {
+        let mid = (bbox.min_lat + bbox.max_lat) / 2.0;
+        let per_row = self.spacing_m / geo::metres_per_deg_lat(mid);
+        let r0 = ((bbox.min_lat - self.origin_lat) / per_row).floor() as i64 - 2;
+        let r1 = ((bbox.max_lat - self.origin_lat) / per_row).ceil() as i64 + 2;
+        let mut out = Vec::new();
+        for row in r0..=r1 {
+            let lat = self.row_lat(row);
+            if lat < bbox.min_lat || lat > bbox.max_lat {
+                continue;
+            }
+            let per_col = self.spacing_m / geo::metres_per_deg_lon(lat);
+            let c0 = ((bbox.min_lon - self.origin_lon) / per_col).floor() as i64 - 1;
+            let c1 = ((bbox.max_lon - self.origin_lon) / per_col).ceil() as i64 + 1;
+            for col in c0..=c1 {
+                let lon = self.col_lon(lat, col);
+                if bbox.contains(lat, lon) {
+                    out.push(Cell { row, col, lat, lon });
+                }
+            }
+        }
+        out
+    }
+}
+
+/// The ground square of a tile of `scale` centred at (lat, lon): it covers
+/// `tile_px * scale` pixels of the zoom's resolution, north-up.
+#[derive(Debug, Clone, Copy)]
+pub struct Footprint {
+    /// Web Mercator bounds [min_x, min_y, max_x, max_y].
+    pub merc: [f64; 4],
+    /// True ground width in metres (`tile_px * scale * ground_res(lat, zoom)`).
+    pub width_m: f64,
+    /// WGS84 bounds.
+    pub bbox: BBox,
+}
+
+/// Footprint of a tile centred at (lat, lon).
+pub fn footprint(lat: f64, lon: f64, zoom: u8, tile_px: u32, scale: f64) -> Footprint {
+    let side_px = f64::from(tile_px) * scale;
+    let half = side_px * geo::mercator_res(zoom) / 2.0;
+    let (x, y) = geo::to_mercator(lat, lon);
+    let merc = [x - half, y - half, x + half, y + half];
+    let (min_lat, min_lon) = geo::from_mercator(merc[0], merc[1]);
+    let (max_lat, max_lon) = geo::from_mercator(merc[2], merc[3]);
+    Footprint {
+        merc,
+        width_m: side_px * geo::ground_res(lat, zoom),
+        bbox: BBox {
+            min_lat,
+            min_lon,
+            max_lat,
+            max_lon,
+        },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn neighbours_are_spacing_apart() {
+        let g = Grid {
+            origin_lat: 46.76,
+            origin_lon: -92.12,
+            spacing_m: 20.0,
+        };
+        for (r, c) in [(0, 0), (5, -3), (-7, 11), (300, 40)] {
+            let (la, lo) = g.centre(r, c);
+            let (la2, lo2) = g.centre(r, c + 1);
+            let (la3, lo3) = g.centre(r + 1, c);
+            assert!((geo::distance_m(la, lo, la2, lo2) - 20.0).abs() < 1e-3);
+            // Rows are on one meridian only at col 0; elsewhere the north step is still 20 m.
+            assert!((geo::distance_m(la, lo, la3, lo).abs() - 20.0).abs() < 1e-6);
+            assert!((la3 - la) > 0.0 && (lo3 - lo).abs() < 1e-6 * 20.0);
+        }
+    }
+
+    #[test]
+    fn cells_cover_bbox_exactly() {
+        let g = Grid {
+            origin_lat: 46.0,
+            origin_lon: -92.0,
+            spacing_m: 25.0,
+        };
+        let bbox = BBox {
+            min_lat: 46.001,
+            min_lon: -91.999,
+            max_lat: 46.004,
+            max_lon: -91.995,
+        };
+        let cells = g.cells_in(&bbox);
+        assert!(!cells.is_empty());
+        for c in &cells {
+            assert!(bbox.contains(c.lat, c.lon));
+            assert_eq!(g.centre(c.row, c.col), (c.lat, c.lon));
+        }
+        // Each neighbour just outside the list is outside the bbox.
+        let set: std::collections::HashSet<_> = cells.iter().map(|c| (c.row, c.col)).collect();
+        for c in &cells {
+            for (dr, dc) in [(1, 0), (-1, 0), (0, 1), (0, -1)] {
+                let k = (c.row + dr, c.col + dc);
+                if !set.contains(&k) {
+                    let (la, lo) = g.centre(k.0, k.1);
+                    assert!(!bbox.contains(la, lo), "{k:?} inside but missing");
+                }
+            }
+        }
+        // 0.003 deg lat ~ 333 m -> 13 or 14 rows; 0.004 deg lon ~ 309 m -> 12 or 13 columns.
+        let rows: std::collections::HashSet<_> = cells.iter().map(|c| c.row).collect();
+        assert!((13..=14).contains(&rows.len()), "{}", rows.len());
+    }
+
+    #[test]
+    fn footprint_width_is_ground_metres() {
+        let f = footprint(46.7657, -92.1137, 20, 768, 1.0);
+        let expect = 768.0 * 156543.03392804097 * 46.7657f64.to_radians().cos() / 2f64.powi(20);
+        assert!((f.width_m - expect).abs() < 1e-9);
+        // The geodesic width across the middle agrees to well under 1%.
+        let mid = (f.bbox.min_lat + f.bbox.max_lat) / 2.0;
+        let d = geo::distance_m(mid, f.bbox.min_lon, mid, f.bbox.max_lon);
+        assert!((d - f.width_m).abs() / f.width_m < 0.005, "{d} vs {}", f.width_m);
+    }
+}

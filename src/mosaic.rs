@@ -1,0 +1,396 @@
+//! Mosaics: GDAL datasets of georeferenced imagery, their footprints, and warped window reads.
+//!
+//! All reprojection and resampling is GDAL's: a tile is cut with `GDALWarp` (the library form
+//! of `gdalwarp`) into an in-memory dataset in EPSG:3857 with the tile's exact Mercator bounds
+//! and output size, so a tile equals `gdalwarp -t_srs EPSG:3857 -te ... -ts N N -r cubic
+//! -dstalpha` of the same square. Sources are read block by block by GDAL, so memory does not
+//! grow with the mosaic's size.
+
+use std::cell::RefCell;
+use std::collections::HashMap;
+use std::ffi::{c_char, c_int, CString};
+use std::path::{Path, PathBuf};
+use std::ptr::null_mut;
+use std::sync::Once;
+
+use gdal::raster::{ColorInterpretation, GdalDataType, ResampleAlg};
+use gdal::spatial_ref::{AxisMappingStrategy, CoordTransform, SpatialRef};
+use gdal::Dataset;
+
+use crate::error::{Error, Result};
+use crate::geo::{self, BBox};
+
+static INIT: Once = Once::new();
+
+/// One-time GDAL set-up: silence GDAL's own stderr printing (errors reach the user through
+/// our messages) and bound GDAL's block cache so memory stays flat on huge mosaics.
+pub fn init_gdal() {
+    INIT.call_once(|| {
+        gdal::config::set_error_handler(|_, _, _| {});
+        if std::env::var_os("GDAL_CACHEMAX").is_none() {
+            let _ = gdal::config::set_config_option("GDAL_CACHEMAX", "256");
+        }
+    });
+}
+
+/// What skyfix needs to know about one mosaic file.
+#[derive(Debug, Clone)]
+pub struct MosaicInfo {
+    pub path: PathBuf,
+    pub width: usize,
+    pub height: usize,
+    pub bands: usize,
+    /// Source CRS as WKT.
+    pub srs_wkt: String,
+    /// Short CRS name for reports (e.g. `EPSG:32615`).
+    pub srs_name: String,
+    /// Footprint of the raster's extent in WGS84 degrees.
+    pub bbox: BBox,
+    /// 1-based source band numbers used as R, G, B (the same band thrice for grey).
+    pub rgb_bands: [usize; 3],
+    /// Approximate share of valid (non-nodata) pixels, from a decimated read of the mask.
+    pub valid_fraction: f64,
+}
+
+fn gdal_msg(e: impl std::fmt::Display) -> String {
+    e.to_string()
+}
+
+/// Opens and validates a mosaic: readable, georeferenced, 8-bit, not entirely no-data.
+pub fn inspect(path: &Path, fill_rgb: Option<[u8; 3]>) -> Result<MosaicInfo> {
+    init_gdal();
+    if !path.exists() {
+        return Err(Error::mosaic(path, "no such file"));
+    }
+    let ds = Dataset::open(path)
+        .map_err(|e| Error::mosaic(path, format!("GDAL cannot open it ({})", gdal_msg(e))))?;
+    let (width, height) = ds.raster_size();
+    let bands = ds.raster_count();
+    if bands == 0 || width == 0 || height == 0 {
+        return Err(Error::mosaic(path, "has no raster bands"));
+    }
+    let srs_wkt = ds.projection();
+    let gt = ds.geo_transform().ok();
+    let has_georef = gt
+        .map(|g| g != [0.0, 1.0, 0.0, 0.0, 0.0, 1.0])
+        .unwrap_or(false);
+    if srs_wkt.trim().is_empty() || !has_georef {
+        return Err(Error::mosaic(
+            path,
+            "has no georeferencing (no CRS or geotransform); assign one with gdal_translate -a_srs/-a_ullr or gdal_edit.py",
+        ));
+    }
+    let gt = gt.unwrap();
+    let mut interps = Vec::with_capacity(bands);
+    for i in 1..=bands {
+        let b = ds.rasterband(i)?;
+        if b.band_type() != GdalDataType::UInt8 {
+            return Err(Error::mosaic(
+                path,
+                format!(
+                    "band {i} is {:?}, not 8-bit; convert with gdal_translate -ot Byte -scale",
+                    b.band_type()
+                ),
+            ));
+        }
+        if b.color_interpretation() == ColorInterpretation::PaletteIndex {
+            return Err(Error::mosaic(
+                path,
+                "is palette-coloured; expand it with gdal_translate -expand rgb",
+            ));
+        }
+        interps.push(b.color_interpretation());
+    }
+    let rgb_bands = pick_rgb(&interps);
+
+    let src = SpatialRef::from_wkt(&srs_wkt)
+        .map_err(|e| Error::mosaic(path, format!("unusable CRS ({})", gdal_msg(e))))?;
+    let srs_name = match (src.auth_name(), src.auth_code()) {
+        (Some(a), Ok(c)) => format!("{a}:{c}"),
+        _ => src.name().unwrap_or_else(|| "unknown".into()),
+    };
+    let mut src_t = src.clone();
+    src_t.set_axis_mapping_strategy(AxisMappingStrategy::TraditionalGisOrder);
+    let mut wgs = SpatialRef::from_epsg(4326)?;
+    wgs.set_axis_mapping_strategy(AxisMappingStrategy::TraditionalGisOrder);
+    let ct = CoordTransform::new(&src_t, &wgs)
+        .map_err(|e| Error::mosaic(path, format!("cannot transform its CRS to WGS84 ({e})")))?;
+    let xs = [gt[0], gt[0] + gt[1] * width as f64 + gt[2] * height as f64];
+    let ys = [gt[3], gt[3] + gt[4] * width as f64 + gt[5] * height as f64];
+    let bounds = [
+        xs[0].min(xs[1]),
+        ys[0].min(ys[1]),
+        xs[0].max(xs[1]),
+        ys[0].max(ys[1]),
+    ];
+    let b = ct
+        .transform_bounds(&bounds, 21)
+        .map_err(|e| Error::mosaic(path, format!("extent cannot be placed on Earth ({e})")))?;
+    let bbox = BBox {
+        min_lon: b[0].max(-180.0),
+        min_lat: b[1].max(-geo::MAX_LAT),
+        max_lon: b[2].min(180.0),
+        max_lat: b[3].min(geo::MAX_LAT),
+    };
+    if !(bbox.min_lat < bbox.max_lat && bbox.min_lon < bbox.max_lon) {
+        return Err(Error::mosaic(
+            path,
+            "covers nothing inside Web Mercator's range (|lat| <= 85.05)",
+        ));
+    }
+    let valid_fraction = valid_fraction(&ds, &rgb_bands, fill_rgb)?;
+    if valid_fraction == 0.0 {
+        return Err(Error::mosaic(path, "covers nothing: every pixel is no-data"));
+    }
+    Ok(MosaicInfo {
+        // Stored absolute so exports and rebuilds find it from any working directory.
+        path: std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf()),
+        width,
+        height,
+        bands,
+        srs_wkt,
+        srs_name,
+        bbox,
+        rgb_bands,
+        valid_fraction,
+    })
+}
+
+/// R, G, B bands by colour interpretation, else the first three, else the grey band thrice.
+fn pick_rgb(interps: &[ColorInterpretation]) -> [usize; 3] {
+    let find = |c: ColorInterpretation| interps.iter().position(|i| *i == c).map(|p| p + 1);
+    if let (Some(r), Some(g), Some(b)) = (
+        find(ColorInterpretation::RedBand),
+        find(ColorInterpretation::GreenBand),
+        find(ColorInterpretation::BlueBand),
+    ) {
+        return [r, g, b];
+    }
+    let colour: Vec<usize> = interps
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| **c != ColorInterpretation::AlphaBand)
+        .map(|(i, _)| i + 1)
+        .collect();
+    match colour.len() {
+        0 => [1, 1, 1],
+        1 | 2 => [colour[0]; 3],
+        _ => [colour[0], colour[1], colour[2]],
+    }
+}
+
+/// Share of valid pixels in a decimated (<= 256 px) read of the mask and colour bands.
+fn valid_fraction(ds: &Dataset, rgb: &[usize; 3], fill: Option<[u8; 3]>) -> Result<f64> {
+    let (w, h) = ds.raster_size();
+    let scale = (256.0 / w.max(h) as f64).min(1.0);
+    let (ow, oh) = (
+        ((w as f64 * scale).round() as usize).max(1),
+        ((h as f64 * scale).round() as usize).max(1),
+    );
+    let band = ds.rasterband(rgb[0])?;
+    let mask = band.open_mask_band()?;
+    let m = mask.read_as::<u8>((0, 0), (w, h), (ow, oh), Some(ResampleAlg::NearestNeighbour))?;
+    let mut colour = Vec::new();
+    if fill.is_some() {
+        for &bi in rgb {
+            let b = ds.rasterband(bi)?;
+            colour.push(
+                b.read_as::<u8>((0, 0), (w, h), (ow, oh), Some(ResampleAlg::NearestNeighbour))?
+                    .data()
+                    .to_vec(),
+            );
+        }
+    }
+    let md = m.data();
+    let mut valid = 0usize;
+    for i in 0..md.len() {
+        let mut ok = md[i] > 0;
+        if let (true, Some(f)) = (ok, fill) {
+            ok = !(colour[0][i] == f[0] && colour[1][i] == f[1] && colour[2][i] == f[2]);
+        }
+        valid += ok as usize;
+    }
+    Ok(valid as f64 / md.len() as f64)
+}
+
+/// GDAL resampling for tile cutting.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Resampling {
+    Nearest,
+    Bilinear,
+    Cubic,
+    Lanczos,
+    Average,
+}
+
+impl Resampling {
+    pub fn gdal_name(self) -> &'static str {
+        match self {
+            Resampling::Nearest => "near",
+            Resampling::Bilinear => "bilinear",
+            Resampling::Cubic => "cubic",
+            Resampling::Lanczos => "lanczos",
+            Resampling::Average => "average",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        [
+            Resampling::Nearest,
+            Resampling::Bilinear,
+            Resampling::Cubic,
+            Resampling::Lanczos,
+            Resampling::Average,
+        ]
+        .into_iter()
+        .find(|r| r.gdal_name() == s || format!("{r:?}").eq_ignore_ascii_case(s))
+    }
+}
+
+/// A north-up RGB window cut from one or more mosaics, with its validity mask.
+pub struct Window {
+    pub size: usize,
+    /// `size*size*3` bytes, row-major RGB.
+    pub rgb: Vec<u8>,
+    /// `size*size` flags: the pixel came from valid source data.
+    pub valid: Vec<bool>,
+}
+
+impl Window {
+    /// Share of pixels that are no-data.
+    pub fn nodata_fraction(&self) -> f64 {
+        let bad = self.valid.iter().filter(|v| !**v).count();
+        bad as f64 / self.valid.len() as f64
+    }
+}
+
+thread_local! {
+    /// Each worker thread keeps its own GDAL handles: GDAL datasets are not shareable
+    /// between threads, but opening once per thread keeps the block cache useful.
+    static OPEN: RefCell<HashMap<PathBuf, Dataset>> = RefCell::new(HashMap::new());
+}
+
+/// Drops this thread's cached GDAL handles.
+pub fn close_thread_datasets() {
+    OPEN.with(|o| o.borrow_mut().clear());
+}
+
+/// Cuts the Web Mercator square `merc` = [min_x, min_y, max_x, max_y] from `sources` (later
+/// sources drawn over earlier ones) into `size` x `size` pixels with `resampling`.
+/// `rgb_bands` picks the colour bands; `fill_rgb` marks a colour as no-data.
+pub fn warp_window(
+    sources: &[PathBuf],
+    merc: [f64; 4],
+    size: usize,
+    resampling: Resampling,
+    rgb_bands: [usize; 3],
+    fill_rgb: Option<[u8; 3]>,
+) -> Result<Window> {
+    init_gdal();
+    OPEN.with(|open| {
+        let mut open = open.borrow_mut();
+        for p in sources {
+            if !open.contains_key(p) {
+                let ds = Dataset::open(p).map_err(|e| Error::mosaic(p, gdal_msg(e)))?;
+                open.insert(p.clone(), ds);
+            }
+        }
+        let mut handles: Vec<gdal_sys::GDALDatasetH> =
+            sources.iter().map(|p| open[p].c_dataset()).collect();
+        let args = [
+            "-of".to_string(),
+            "MEM".into(),
+            "-t_srs".into(),
+            "EPSG:3857".into(),
+            "-te".into(),
+            format!("{:.6}", merc[0]),
+            format!("{:.6}", merc[1]),
+            format!("{:.6}", merc[2]),
+            format!("{:.6}", merc[3]),
+            "-ts".into(),
+            size.to_string(),
+            size.to_string(),
+            "-r".into(),
+            resampling.gdal_name().into(),
+            "-dstalpha".into(),
+        ];
+        let out = gdal_warp(&mut handles, &args).map_err(|why| Error::mosaic(&sources[0], why))?;
+        let n = out.raster_count();
+        let alpha = out.rasterband(n)?.read_as::<u8>((0, 0), (size, size), (size, size), None)?;
+        let mut chans = Vec::with_capacity(3);
+        for &b in &rgb_bands {
+            chans.push(
+                out.rasterband(b)?
+                    .read_as::<u8>((0, 0), (size, size), (size, size), None)?,
+            );
+        }
+        let npx = size * size;
+        let mut rgb = vec![0u8; npx * 3];
+        let mut valid = vec![false; npx];
+        let (r, g, b, a) = (chans[0].data(), chans[1].data(), chans[2].data(), alpha.data());
+        for i in 0..npx {
+            rgb[3 * i] = r[i];
+            rgb[3 * i + 1] = g[i];
+            rgb[3 * i + 2] = b[i];
+            let mut ok = a[i] >= 128;
+            if let Some(f) = fill_rgb {
+                ok &= !(r[i] == f[0] && g[i] == f[1] && b[i] == f[2]);
+            }
+            valid[i] = ok;
+        }
+        Ok(Window { size, rgb, valid })
+    })
+}
+
+/// Runs `GDALWarp` (gdalwarp as a library call) on open datasets with gdalwarp's arguments.
+fn gdal_warp(
+    sources: &mut [gdal_sys::GDALDatasetH],
+    args: &[String],
+) -> std::result::Result<Dataset, String> {
+    let cargs: Vec<CString> = args
+        .iter()
+        .map(|a| CString::new(a.as_str()).expect("no NUL in warp args"))
+        .collect();
+    let mut argv: Vec<*mut c_char> = cargs
+        .iter()
+        .map(|a| a.as_ptr() as *mut c_char)
+        .chain(std::iter::once(null_mut()))
+        .collect();
+    // SAFETY: argv is a NULL-terminated array of valid C strings that outlive the call;
+    // the source handles are open datasets owned by this thread; the returned handle is
+    // owned by the Dataset wrapper, which closes it.
+    unsafe {
+        let opts = gdal_sys::GDALWarpAppOptionsNew(argv.as_mut_ptr(), null_mut());
+        if opts.is_null() {
+            return Err(last_cpl_error("invalid warp options"));
+        }
+        let empty = CString::new("").unwrap();
+        let mut usage: c_int = 0;
+        let h = gdal_sys::GDALWarp(
+            empty.as_ptr(),
+            null_mut(),
+            sources.len() as c_int,
+            sources.as_mut_ptr(),
+            opts,
+            &mut usage,
+        );
+        gdal_sys::GDALWarpAppOptionsFree(opts);
+        if h.is_null() {
+            return Err(last_cpl_error("warp failed"));
+        }
+        Ok(Dataset::from_c_dataset(h))
+    }
+}
+
+fn last_cpl_error(default: &str) -> String {
+    // SAFETY: CPLGetLastErrorMsg returns a pointer to a thread-local, NUL-terminated buffer.
+    let msg = unsafe { std::ffi::CStr::from_ptr(gdal_sys::CPLGetLastErrorMsg()) }
+        .to_string_lossy()
+        .into_owned();
+    if msg.is_empty() {
+        default.to_string()
+    } else {
+        msg
+    }
+}
