@@ -46,7 +46,11 @@ impl MosaicSpec {
             }
         };
         if epoch.trim().is_empty() {
-            return Err(Error::invalid("mosaic", s, "epoch label is empty (use PATH@EPOCH)"));
+            return Err(Error::invalid(
+                "mosaic",
+                s,
+                "epoch label is empty (use PATH@EPOCH)",
+            ));
         }
         Ok(MosaicSpec {
             path: PathBuf::from(path),
@@ -124,7 +128,11 @@ pub struct BuildReport {
 
 fn validate(o: &BuildOptions) -> Result<()> {
     if o.mosaics.is_empty() {
-        return Err(Error::invalid("mosaic", "", "at least one --mosaic is needed"));
+        return Err(Error::invalid(
+            "mosaic",
+            "",
+            "at least one --mosaic is needed",
+        ));
     }
     if let Some(z) = o.zoom {
         if z > geo::MAX_ZOOM {
@@ -155,7 +163,11 @@ fn validate(o: &BuildOptions) -> Result<()> {
         }
     }
     if !(0.0..=1.0).contains(&o.max_nodata) {
-        return Err(Error::invalid("max-nodata", o.max_nodata, "must be within 0..=1"));
+        return Err(Error::invalid(
+            "max-nodata",
+            o.max_nodata,
+            "must be within 0..=1",
+        ));
     }
     if o.batch == 0 {
         return Err(Error::invalid("batch", 0, "must be > 0"));
@@ -174,7 +186,9 @@ fn resolve_params(
         let clash = |flag: &str, have: String, want: String| {
             Error::gallery(
                 db,
-                format!("was built with --{flag} {have}; this build asks for {want} (use a new --db)"),
+                format!(
+                    "was built with --{flag} {have}; this build asks for {want} (use a new --db)"
+                ),
             )
         };
         if let Some(z) = o.zoom.filter(|&z| z != p.zoom) {
@@ -276,7 +290,11 @@ pub fn build(o: &BuildOptions, progress: &indicatif::ProgressBar) -> Result<Buil
     let plans: Vec<EpochPlan> = by_epoch
         .into_iter()
         .map(|(label, mosaics)| {
-            let bbox = mosaics.iter().map(|m| m.bbox).reduce(|a, b| a.union(&b)).unwrap();
+            let bbox = mosaics
+                .iter()
+                .map(|m| m.bbox)
+                .reduce(|a, b| a.union(&b))
+                .unwrap();
             EpochPlan {
                 label,
                 mosaics,
@@ -427,7 +445,10 @@ fn register(
     let mut epoch_ids = Vec::new();
     let mut mosaic_ids = Vec::new();
     for p in plans {
-        tx.execute("INSERT OR IGNORE INTO epochs(label) VALUES (?1)", [&p.label])?;
+        tx.execute(
+            "INSERT OR IGNORE INTO epochs(label) VALUES (?1)",
+            [&p.label],
+        )?;
         let eid: i64 = tx.query_row("SELECT id FROM epochs WHERE label = ?1", [&p.label], |r| {
             r.get(0)
         })?;

@@ -36,7 +36,10 @@ pub fn ground_res(lat: f64, zoom: u8) -> f64 {
 /// (lat, lon) in degrees -> Web Mercator (x, y) in metres.
 pub fn to_mercator(lat: f64, lon: f64) -> (f64, f64) {
     let x = EARTH_RADIUS_M * lon.to_radians();
-    let y = EARTH_RADIUS_M * (std::f64::consts::FRAC_PI_4 + lat.to_radians() / 2.0).tan().ln();
+    let y = EARTH_RADIUS_M
+        * (std::f64::consts::FRAC_PI_4 + lat.to_radians() / 2.0)
+            .tan()
+            .ln();
     (x, y)
 }
 
@@ -203,7 +206,10 @@ mod tests {
             inv.transform_coords(&mut xs, &mut ys, &mut []).unwrap();
             let d = distance_m(ys[0], xs[0], ys[1], xs[1]) / n;
             let r = ground_res(lat, z);
-            assert!((d - r).abs() / r < 0.005, "{lat}: geodesic {d} vs formula {r}");
+            assert!(
+                (d - r).abs() / r < 0.005,
+                "{lat}: geodesic {d} vs formula {r}"
+            );
         }
         assert!((ground_res(0.0, 20) - 0.149291).abs() < 1e-5);
     }

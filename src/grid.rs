@@ -170,6 +170,10 @@ mod tests {
         // The geodesic width across the middle agrees to well under 1%.
         let mid = (f.bbox.min_lat + f.bbox.max_lat) / 2.0;
         let d = geo::distance_m(mid, f.bbox.min_lon, mid, f.bbox.max_lon);
-        assert!((d - f.width_m).abs() / f.width_m < 0.005, "{d} vs {}", f.width_m);
+        assert!(
+            (d - f.width_m).abs() / f.width_m < 0.005,
+            "{d} vs {}",
+            f.width_m
+        );
     }
 }

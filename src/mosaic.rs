@@ -140,7 +140,10 @@ pub fn inspect(path: &Path, fill_rgb: Option<[u8; 3]>) -> Result<MosaicInfo> {
     }
     let valid_fraction = valid_fraction(&ds, &rgb_bands, fill_rgb)?;
     if valid_fraction == 0.0 {
-        return Err(Error::mosaic(path, "covers nothing: every pixel is no-data"));
+        return Err(Error::mosaic(
+            path,
+            "covers nothing: every pixel is no-data",
+        ));
     }
     Ok(MosaicInfo {
         // Stored absolute so exports and rebuilds find it from any working directory.
@@ -189,15 +192,25 @@ fn valid_fraction(ds: &Dataset, rgb: &[usize; 3], fill: Option<[u8; 3]>) -> Resu
     );
     let band = ds.rasterband(rgb[0])?;
     let mask = band.open_mask_band()?;
-    let m = mask.read_as::<u8>((0, 0), (w, h), (ow, oh), Some(ResampleAlg::NearestNeighbour))?;
+    let m = mask.read_as::<u8>(
+        (0, 0),
+        (w, h),
+        (ow, oh),
+        Some(ResampleAlg::NearestNeighbour),
+    )?;
     let mut colour = Vec::new();
     if fill.is_some() {
         for &bi in rgb {
             let b = ds.rasterband(bi)?;
             colour.push(
-                b.read_as::<u8>((0, 0), (w, h), (ow, oh), Some(ResampleAlg::NearestNeighbour))?
-                    .data()
-                    .to_vec(),
+                b.read_as::<u8>(
+                    (0, 0),
+                    (w, h),
+                    (ow, oh),
+                    Some(ResampleAlg::NearestNeighbour),
+                )?
+                .data()
+                .to_vec(),
             );
         }
     }
@@ -317,18 +330,27 @@ pub fn warp_window(
         ];
         let out = gdal_warp(&mut handles, &args).map_err(|why| Error::mosaic(&sources[0], why))?;
         let n = out.raster_count();
-        let alpha = out.rasterband(n)?.read_as::<u8>((0, 0), (size, size), (size, size), None)?;
+        let alpha = out
+            .rasterband(n)?
+            .read_as::<u8>((0, 0), (size, size), (size, size), None)?;
         let mut chans = Vec::with_capacity(3);
         for &b in &rgb_bands {
-            chans.push(
-                out.rasterband(b)?
-                    .read_as::<u8>((0, 0), (size, size), (size, size), None)?,
-            );
+            chans.push(out.rasterband(b)?.read_as::<u8>(
+                (0, 0),
+                (size, size),
+                (size, size),
+                None,
+            )?);
         }
         let npx = size * size;
         let mut rgb = vec![0u8; npx * 3];
         let mut valid = vec![false; npx];
-        let (r, g, b, a) = (chans[0].data(), chans[1].data(), chans[2].data(), alpha.data());
+        let (r, g, b, a) = (
+            chans[0].data(),
+            chans[1].data(),
+            chans[2].data(),
+            alpha.data(),
+        );
         for i in 0..npx {
             rgb[3 * i] = r[i];
             rgb[3 * i + 1] = g[i];

@@ -56,7 +56,11 @@ fn parse_rgb(s: &str) -> Result<[u8; 3]> {
     let parts: Vec<_> = s.split(',').map(|p| p.trim().parse::<u8>()).collect();
     match parts.as_slice() {
         [Ok(r), Ok(g), Ok(b)] => Ok([*r, *g, *b]),
-        _ => Err(Error::invalid("fill-rgb", s, "expected R,G,B with values 0..=255")),
+        _ => Err(Error::invalid(
+            "fill-rgb",
+            s,
+            "expected R,G,B with values 0..=255",
+        )),
     }
 }
 
@@ -86,7 +90,10 @@ pub fn run(a: Args) -> Result<()> {
             "{}: {} tiles written, {} skipped (no-data), {} already present, {:.1} s",
             report.db, report.written, report.skipped, report.existing, report.seconds
         );
-        println!("{:<12} {:>6} {:>8} {:>8} {:>9}", "epoch", "scale", "written", "skipped", "existing");
+        println!(
+            "{:<12} {:>6} {:>8} {:>8} {:>9}",
+            "epoch", "scale", "written", "skipped", "existing"
+        );
         for r in &report.per_scale {
             println!(
                 "{:<12} {:>6} {:>8} {:>8} {:>9}",

@@ -43,12 +43,18 @@ pub fn run(a: Args) -> Result<()> {
         );
     }
     for e in &s.epochs {
-        println!("epoch {}: {} tiles, {} skipped", e.epoch, e.tiles, e.skipped);
+        println!(
+            "epoch {}: {} tiles, {} skipped",
+            e.epoch, e.tiles, e.skipped
+        );
         for m in &e.mosaics {
             println!("  mosaic {} ({}, {}x{})", m.path, m.srs, m.width, m.height);
         }
         for sc in &e.scales {
-            println!("  scale {:<6} {:>8} tiles {:>8} skipped", sc.scale, sc.tiles, sc.skipped);
+            println!(
+                "  scale {:<6} {:>8} tiles {:>8} skipped",
+                sc.scale, sc.tiles, sc.skipped
+            );
         }
     }
     Ok(())

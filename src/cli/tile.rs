@@ -26,9 +26,10 @@ pub fn run(a: Args) -> Result<()> {
         path: a.output.clone(),
         why: "unknown image extension (use .png, .jpg or .webp)".into(),
     })?;
-    img.save_with_format(&a.output, fmt).map_err(|e| Error::Output {
-        path: a.output.clone(),
-        why: e.to_string(),
-    })?;
+    img.save_with_format(&a.output, fmt)
+        .map_err(|e| Error::Output {
+            path: a.output.clone(),
+            why: e.to_string(),
+        })?;
     Ok(())
 }

@@ -85,8 +85,8 @@ impl GalleryParams {
             ("out_px", self.out_px.to_string()),
             ("format", self.format.name().to_string()),
             ("resampling", self.resampling.gdal_name().to_string()),
-            ("origin_lat", format!("{:.12}", self.origin_lat)),
-            ("origin_lon", format!("{:.12}", self.origin_lon)),
+            ("origin_lat", self.origin_lat.to_string()),
+            ("origin_lon", self.origin_lon.to_string()),
         ]
     }
 }
@@ -153,7 +153,10 @@ impl Store {
     /// Opens an existing gallery for reading.
     pub fn open_read(path: &Path) -> Result<Store> {
         match probe(path)? {
-            Probe::New => Err(not_skyfix(path, "no such gallery (build one with skyfix build)")),
+            Probe::New => Err(not_skyfix(
+                path,
+                "no such gallery (build one with skyfix build)",
+            )),
             Probe::Skyfix(v) if v < schema_version() => {
                 // An older schema: open writable once to migrate it.
                 Store::open_write(path)
@@ -201,7 +204,9 @@ impl Store {
         let get = |k: &str| -> Result<Option<String>> {
             Ok(self
                 .conn
-                .query_row("SELECT value FROM gallery WHERE key = ?1", [k], |r| r.get(0))
+                .query_row("SELECT value FROM gallery WHERE key = ?1", [k], |r| {
+                    r.get(0)
+                })
                 .optional()?)
         };
         let Some(zoom) = get("zoom")? else {
@@ -403,7 +408,9 @@ impl Store {
                 Ok((r.get(0)?, r.get(1)?))
             })
             .optional()?
-            .ok_or_else(|| Error::NotFound(format!("no tile with id {id} in {}", self.path.display())))
+            .ok_or_else(|| {
+                Error::NotFound(format!("no tile with id {id} in {}", self.path.display()))
+            })
     }
 }
 

@@ -1,0 +1,455 @@
+//! `skyfix build`, `info`, `tiles`, `tile` on the real mosaics of `../shared/data`.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use gdal::spatial_ref::{AxisMappingStrategy, CoordTransform, SpatialRef};
+use gdal::Dataset;
+use serde_json::Value;
+
+use crate::util::{self, correlation, Env};
+
+fn naip_args(db: &str, extra: &[&'static str]) -> Vec<String> {
+    let mut v: Vec<String> = [
+        "build",
+        "--db",
+        db,
+        "--mosaic",
+        &format!("{}@2009", util::naip(2009)),
+        "--mosaic",
+        &format!("{}@2020", util::naip(2020)),
+        "--zoom",
+        "15",
+        "--tile-px",
+        "256",
+        "--out-px",
+        "128",
+        "--quiet",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    v.extend(extra.iter().map(|s| s.to_string()));
+    v
+}
+
+fn run_args(env: &Env, args: &[String]) -> String {
+    let a: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
+    env.ok(&a)
+}
+
+/// Everything that identifies a tile, and a digest of its image.
+fn tile_set(db: &std::path::Path) -> TileSet {
+    let c = rusqlite::Connection::open_with_flags(db, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
+        .unwrap();
+    let mut st = c
+        .prepare(
+            "SELECT e.label, t.scale, t.row, t.col, t.lat, t.lon, t.image
+             FROM tiles t JOIN epochs e ON e.id = t.epoch_id",
+        )
+        .unwrap();
+    st.query_map([], |r| {
+        let img: Vec<u8> = r.get(6)?;
+        let mut h: u64 = 0xcbf29ce484222325;
+        for b in img {
+            h = (h ^ b as u64).wrapping_mul(0x100000001b3);
+        }
+        Ok((
+            (
+                r.get::<_, String>(0)?,
+                r.get::<_, f64>(1)?.to_bits(),
+                r.get(2)?,
+                r.get(3)?,
+            ),
+            (r.get(4)?, r.get(5)?, h),
+        ))
+    })
+    .unwrap()
+    .map(|r| r.unwrap())
+    .collect()
+}
+
+type TileSet = BTreeMap<(String, u64, i64, i64), (f64, f64, u64)>;
+
+/// Asserts two tile sets are equal, reporting the first difference instead of both sets.
+fn same_tiles(a: &TileSet, b: &TileSet, what: &str) {
+    if a == b {
+        return;
+    }
+    let first = a
+        .iter()
+        .find(|(k, v)| b.get(*k) != Some(*v))
+        .map(|(k, v)| format!("{k:?}: {v:?} vs {:?}", b.get(k)))
+        .or_else(|| {
+            b.keys()
+                .find(|k| !a.contains_key(*k))
+                .map(|k| format!("{k:?} missing"))
+        });
+    panic!(
+        "{what}: {} vs {} tiles, first difference {first:?}",
+        a.len(),
+        b.len()
+    );
+}
+
+fn integrity_ok(db: &std::path::Path) {
+    let c = rusqlite::Connection::open(db).unwrap();
+    let s: String = c
+        .query_row("PRAGMA integrity_check", [], |r| r.get(0))
+        .unwrap();
+    assert_eq!(s, "ok");
+    let (t, r): (i64, i64) = c
+        .query_row(
+            "SELECT (SELECT count(*) FROM tiles), (SELECT count(*) FROM tiles_rtree)",
+            [],
+            |r| Ok((r.get(0)?, r.get(1)?)),
+        )
+        .unwrap();
+    assert_eq!(t, r, "every tile has its R*Tree entry");
+}
+
+#[test]
+fn naip_two_epochs_grid_and_inspection() {
+    let env = Env::new();
+    let db = env.path("nd.sqlite");
+    let dbs = db.to_str().unwrap();
+    let out = run_args(
+        &env,
+        &naip_args(dbs, &["--spacing-m", "400", "--scales", "0.75,1", "--json"]),
+    );
+    let report: Value = serde_json::from_str(out.trim()).unwrap();
+    assert!(report["written"].as_u64().unwrap() > 100);
+    assert_eq!(report["per_scale"].as_array().unwrap().len(), 4);
+
+    let info: Value =
+        serde_json::from_str(env.ok(&["info", "--db", dbs, "--json"]).trim()).unwrap();
+    assert_eq!(info["zoom"], 15);
+    assert_eq!(info["tiles"], report["written"]);
+    let epochs: Vec<&str> = info["epochs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["epoch"].as_str().unwrap())
+        .collect();
+    assert_eq!(epochs, ["2009", "2020"]);
+    assert_eq!(info["scales"], serde_json::json!([0.75, 1.0]));
+    let bb = &info["footprint_bbox"];
+    assert!(bb["min_lat"].as_f64().unwrap() > 46.9 && bb["max_lat"].as_f64().unwrap() < 47.1);
+
+    let tiles = env.json_lines(&["tiles", "--db", dbs, "--json"]);
+    assert_eq!(tiles.len() as u64, report["written"].as_u64().unwrap());
+    for t in &tiles {
+        for f in ["id", "epoch", "scale", "lat", "lon", "width_m", "px"] {
+            assert!(!t[f].is_null(), "field {f} missing in {t}");
+        }
+        assert_eq!(t["px"], 128);
+        // width_m = tile_px * scale * 156543.03392804097 * cos(lat) / 2^15
+        let lat = t["lat"].as_f64().unwrap();
+        let w = 256.0 * t["scale"].as_f64().unwrap() * 156543.03392804097 * lat.to_radians().cos()
+            / 32768.0;
+        assert!((t["width_m"].as_f64().unwrap() - w).abs() < 1e-6);
+    }
+    // Centres: grid neighbours are exactly 400 true metres apart, along the row (east) and
+    // between rows (north), measured with GeographicLib geodesics.
+    let by_key: BTreeMap<(String, i64, i64), (f64, f64)> = tiles
+        .iter()
+        .filter(|t| t["scale"] == 1.0)
+        .map(|t| {
+            (
+                (
+                    t["epoch"].as_str().unwrap().to_string(),
+                    t["row"].as_i64().unwrap(),
+                    t["col"].as_i64().unwrap(),
+                ),
+                (t["lat"].as_f64().unwrap(), t["lon"].as_f64().unwrap()),
+            )
+        })
+        .collect();
+    let mut checked = 0;
+    for ((e, r, c), (lat, lon)) in &by_key {
+        if let Some((lat2, lon2)) = by_key.get(&(e.clone(), *r, c + 1)) {
+            let d = skyfix::geo::distance_m(*lat, *lon, *lat2, *lon2);
+            assert!((d - 400.0).abs() < 0.01, "east neighbour {d} m");
+            assert!((lat - lat2).abs() < 1e-12);
+            checked += 1;
+        }
+        if let Some((lat2, _)) = by_key.get(&(e.clone(), r + 1, *c)) {
+            let d = skyfix::geo::distance_m(*lat, *lon, *lat2, *lon);
+            assert!((d - 400.0).abs() < 0.01, "north neighbour {d} m");
+        }
+    }
+    assert!(checked > 20);
+    // Both epochs share the same centres.
+    for ((e, r, c), p) in &by_key {
+        if e == "2009" {
+            if let Some(q) = by_key.get(&("2020".to_string(), *r, *c)) {
+                assert_eq!(p, q);
+            }
+        }
+    }
+    // A tile's image comes out as a PNG of the stored size.
+    let id = tiles[3]["id"].as_i64().unwrap().to_string();
+    let png = env.path("t.png");
+    env.ok(&[
+        "tile",
+        "--db",
+        dbs,
+        "--id",
+        &id,
+        "-o",
+        png.to_str().unwrap(),
+    ]);
+    let img = image::open(&png).unwrap();
+    assert_eq!((img.width(), img.height()), (128, 128));
+    integrity_ok(&db);
+}
+
+/// Mercator bounds of a tile computed here with GDAL's own EPSG:4326 -> EPSG:3857.
+fn gdal_bounds(lat: f64, lon: f64, width_m: f64) -> [f64; 4] {
+    let mut a = SpatialRef::from_epsg(4326).unwrap();
+    a.set_axis_mapping_strategy(AxisMappingStrategy::TraditionalGisOrder);
+    let b = SpatialRef::from_epsg(3857).unwrap();
+    let t = CoordTransform::new(&a, &b).unwrap();
+    let (mut x, mut y) = ([lon], [lat]);
+    t.transform_coords(&mut x, &mut y, &mut []).unwrap();
+    // Mercator metres are ground metres / cos(lat).
+    let half = width_m / lat.to_radians().cos() / 2.0;
+    [x[0] - half, y[0] - half, x[0] + half, y[0] + half]
+}
+
+/// Reads bands 1..=3 of a raster as interleaved RGB.
+fn read_rgb(path: &std::path::Path) -> Vec<u8> {
+    let ds = Dataset::open(path).unwrap();
+    let (w, h) = ds.raster_size();
+    let bands: Vec<Vec<u8>> = (1..=3)
+        .map(|i| {
+            ds.rasterband(i)
+                .unwrap()
+                .read_as::<u8>((0, 0), (w, h), (w, h), None)
+                .unwrap()
+                .data()
+                .to_vec()
+        })
+        .collect();
+    (0..w * h)
+        .flat_map(|i| [bands[0][i], bands[1][i], bands[2][i]])
+        .collect()
+}
+
+/// Each checked tile correlates highly with `gdalwarp` run by hand on the same square.
+fn assert_matches_gdalwarp(env: &Env, db: &str, mosaic: &str, picks: &[usize]) {
+    let tiles = env.json_lines(&["tiles", "--db", db, "--json"]);
+    assert!(!tiles.is_empty());
+    for &i in picks {
+        let t = &tiles[i % tiles.len()];
+        let (lat, lon) = (t["lat"].as_f64().unwrap(), t["lon"].as_f64().unwrap());
+        let b = gdal_bounds(lat, lon, t["width_m"].as_f64().unwrap());
+        let px = t["px"].as_u64().unwrap().to_string();
+        let ours = env.path("ours.png");
+        let theirs = env.path("theirs.tif");
+        let _ = std::fs::remove_file(&theirs);
+        env.ok(&[
+            "tile",
+            "--db",
+            db,
+            "--id",
+            &t["id"].to_string(),
+            "-o",
+            ours.to_str().unwrap(),
+        ]);
+        let st = std::process::Command::new("gdalwarp")
+            .args(["-q", "-t_srs", "EPSG:3857", "-te"])
+            .args(b.iter().map(|v| format!("{v:.6}")))
+            .args([
+                "-ts",
+                &px,
+                &px,
+                "-r",
+                "cubic",
+                mosaic,
+                theirs.to_str().unwrap(),
+            ])
+            .status()
+            .expect("gdalwarp runs");
+        assert!(st.success());
+        let a = image::open(&ours).unwrap().to_rgb8().into_raw();
+        let g = read_rgb(&theirs);
+        let r = correlation(&a, &g);
+        assert!(r > 0.98, "tile {} vs gdalwarp: correlation {r}", t["id"]);
+    }
+}
+
+#[test]
+fn tiles_match_gdalwarp_crops() {
+    let env = Env::new();
+    let db = env.path("nd.sqlite");
+    let dbs = db.to_str().unwrap();
+    env.ok(&[
+        "build",
+        "--db",
+        dbs,
+        "--mosaic",
+        &format!("{}@2020", util::naip(2020)),
+        "--zoom",
+        "15",
+        "--tile-px",
+        "256",
+        "--spacing-m",
+        "600",
+        "--scales",
+        "0.75,1.25",
+        "--quiet",
+    ]);
+    assert_matches_gdalwarp(&env, dbs, &util::naip(2020), &[0, 7, 19, 33, 51]);
+
+    // The Brighton orthophoto: UTM, an RGBA footprint with white collars.
+    let db2 = env.path("bb.sqlite");
+    let dbs2 = db2.to_str().unwrap();
+    let out = env.ok(&[
+        "build",
+        "--db",
+        dbs2,
+        "--mosaic",
+        &format!("{}@2016", util::brighton_ortho()),
+        "--tile-px",
+        "256",
+        "--spacing-m",
+        "10",
+        "--scales",
+        "1",
+        "--fill-rgb",
+        "255,255,255",
+        "--json",
+    ]);
+    let rep: Value = serde_json::from_str(out.trim()).unwrap();
+    assert!(rep["written"].as_u64().unwrap() > 30, "{rep}");
+    // The rotated footprint leaves cells at the edges with too much white/alpha: skipped.
+    assert!(rep["skipped"].as_u64().unwrap() > 10, "{rep}");
+    for t in env.json_lines(&["tiles", "--db", dbs2, "--json"]) {
+        assert!(t["nodata"].as_f64().unwrap() <= 0.3);
+    }
+    assert_matches_gdalwarp(&env, dbs2, &util::brighton_ortho(), &[0, 5, 11, 17, 23]);
+}
+
+#[test]
+fn rerun_adds_nothing_and_new_epoch_adds_only_itself() {
+    let env = Env::new();
+    let db = env.path("g.sqlite");
+    let dbs = db.to_str().unwrap();
+    let base = [
+        "build",
+        "--db",
+        dbs,
+        "--zoom",
+        "15",
+        "--tile-px",
+        "256",
+        "--out-px",
+        "64",
+        "--spacing-m",
+        "500",
+        "--quiet",
+        "--json",
+        "--mosaic",
+    ];
+    let with = |m: String| -> Value {
+        let mut a: Vec<String> = base.iter().map(|s| s.to_string()).collect();
+        a.push(m);
+        serde_json::from_str(run_args(&env, &a).trim()).unwrap()
+    };
+    let first = with(format!("{}@2009", util::naip(2009)));
+    let n2009 = first["written"].as_u64().unwrap();
+    assert!(n2009 > 0);
+    let before = tile_set(&db);
+    let again = with(format!("{}@2009", util::naip(2009)));
+    assert_eq!(again["written"], 0);
+    assert_eq!(again["skipped"], 0);
+    assert_eq!(
+        again["existing"].as_u64().unwrap(),
+        n2009 + first["skipped"].as_u64().unwrap()
+    );
+    same_tiles(&tile_set(&db), &before, "rerun");
+
+    let add = with(format!("{}@2020", util::naip(2020)));
+    assert!(add["per_scale"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|r| r["epoch"] == "2020" && r["existing"] == 0));
+    let after = tile_set(&db);
+    let old: BTreeMap<_, _> = after
+        .iter()
+        .filter(|(k, _)| k.0 == "2009")
+        .map(|(k, v)| (k.clone(), *v))
+        .collect();
+    same_tiles(&old, &before, "2009 tiles untouched");
+    assert_eq!(after.len() as u64, n2009 + add["written"].as_u64().unwrap());
+
+    // Parameters that disagree with the gallery are refused, the DB unchanged.
+    let state = util::db_state(&db);
+    let out = env.fails(&[
+        "build",
+        "--db",
+        dbs,
+        "--zoom",
+        "16",
+        "--mosaic",
+        &format!("{}@2020", util::naip(2020)),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--zoom 15") && err.contains(dbs), "{err}");
+    assert_eq!(util::db_state(&db), state);
+}
+
+#[test]
+fn killed_build_resumes_to_the_same_tiles() {
+    let env = Env::new();
+    let reference = env.path("ref.sqlite");
+    let resumed = env.path("resumed.sqlite");
+    let extra = ["--spacing-m", "150", "--scales", "1", "--batch", "8"];
+    run_args(&env, &naip_args(reference.to_str().unwrap(), &extra));
+    let expect = tile_set(&reference);
+    assert!(expect.len() > 500);
+
+    let args = naip_args(resumed.to_str().unwrap(), &extra);
+    let mut kills = 0;
+    for round in 0..3 {
+        let mut child = env
+            .cmd(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>())
+            .spawn()
+            .unwrap();
+        let goal = 100 * (round + 1);
+        let t0 = Instant::now();
+        loop {
+            std::thread::sleep(Duration::from_millis(20));
+            if let Some(st) = child.try_wait().unwrap() {
+                assert!(st.success());
+                break;
+            }
+            let n: i64 = rusqlite::Connection::open_with_flags(
+                &resumed,
+                rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY,
+            )
+            .and_then(|c| c.query_row("SELECT count(*) FROM tiles", [], |r| r.get(0)))
+            .unwrap_or(0);
+            if n >= goal as i64 || t0.elapsed() > Duration::from_secs(120) {
+                child.kill().unwrap(); // SIGKILL
+                child.wait().unwrap();
+                kills += 1;
+                break;
+            }
+        }
+    }
+    assert!(kills >= 1, "the build was never interrupted");
+    let partial = tile_set(&resumed);
+    assert!(partial.len() < expect.len(), "killed before the end");
+    let out = run_args(&env, &{
+        let mut a = args.clone();
+        a.push("--json".into());
+        a
+    });
+    let rep: Value = serde_json::from_str(out.trim()).unwrap();
+    assert!(rep["existing"].as_u64().unwrap() > 0);
+    same_tiles(&tile_set(&resumed), &expect, "resumed build");
+    integrity_ok(&resumed);
+}

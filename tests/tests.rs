@@ -1,0 +1,6 @@
+//! Integration tests: each reads like a user session at a terminal.
+
+mod util;
+
+mod build;
+mod errors;
