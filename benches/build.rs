@@ -109,7 +109,16 @@ fn main() {
         .query_row("SELECT count(*) FROM tiles", [], |r| r.get(0))
         .unwrap();
     let skyfix_rate = tiles as f64 / secs;
-    println!("skyfix build: {tiles} tiles (768 px x 0.75/1/1.25 -> 256 px) in {secs:.1} s = {skyfix_rate:.1} tiles/s, peak RSS {rss:.0} MiB");
+    // Source pixels each tile covers: (768 * scale)^2.
+    let src_px: f64 = conn
+        .query_row(
+            "SELECT sum((768.0 * scale) * (768.0 * scale)) FROM tiles",
+            [],
+            |r| r.get(0),
+        )
+        .unwrap();
+    let skyfix_mpx = src_px / secs / 1e6;
+    println!("skyfix build: {tiles} tiles (768 px x 0.75/1/1.25 -> 256 px) in {secs:.1} s = {skyfix_rate:.1} tiles/s, {skyfix_mpx:.1} source Mpx/s, peak RSS {rss:.0} MiB");
 
     // gdal2tiles.py --xyz at the same zoom: 256 px tiles straight from the mosaic.
     let out = dir.path().join("xyz");
@@ -130,7 +139,8 @@ fn main() {
     ]));
     let g_tiles = walk_count(&out);
     let g_rate = g_tiles as f64 / g_secs;
-    println!("gdal2tiles.py --xyz -z {ZOOM} --processes {procs}: {g_tiles} tiles in {g_secs:.1} s = {g_rate:.1} tiles/s (peak RSS of the largest child so far {g_rss:.0} MiB)");
+    let g_mpx = g_tiles as f64 * 65536.0 / g_secs / 1e6;
+    println!("gdal2tiles.py --xyz -z {ZOOM} --processes {procs}: {g_tiles} tiles in {g_secs:.1} s = {g_rate:.1} tiles/s, {g_mpx:.1} source Mpx/s (peak RSS of the largest child so far {g_rss:.0} MiB)");
 
     // gdalwarp, one crop per tile, for a sample of skyfix's own squares.
     let mut st = conn
@@ -169,8 +179,9 @@ fn main() {
     let w_rate = squares.len() as f64 / t0.elapsed().as_secs_f64();
     println!("gdalwarp crops (one process per tile, sequential): {w_rate:.1} tiles/s");
     println!(
-        "ratio: skyfix / gdal2tiles = {:.2}x tiles/s; skyfix / gdalwarp crops = {:.1}x",
+        "ratio: skyfix / gdal2tiles = {:.2}x tiles/s, {:.2}x source Mpx/s; skyfix / gdalwarp crops = {:.1}x tiles/s",
         skyfix_rate / g_rate,
+        skyfix_mpx / g_mpx,
         skyfix_rate / w_rate
     );
 }

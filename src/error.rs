@@ -26,6 +26,9 @@ pub enum Error {
     /// An image file could not be read or decoded.
     #[error("image {}: {why}", path.display())]
     Image { path: PathBuf, why: String },
+    /// An embedding model (manifest, ONNX file, runtime) could not be used.
+    #[error("model {}: {why}", path.display())]
+    Model { path: PathBuf, why: String },
     /// A requested record does not exist.
     #[error("{0}")]
     NotFound(String),

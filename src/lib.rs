@@ -7,6 +7,7 @@
 
 pub mod build;
 pub mod cli;
+pub mod embed;
 pub mod error;
 pub mod geo;
 pub mod grid;

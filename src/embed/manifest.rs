@@ -1,0 +1,192 @@
+//! Model manifests: a small TOML file that makes any ONNX image embedder usable.
+//!
+//! ```toml
+//! id = "denseuav-vits-512"        # stored with every embedding
+//! model = "denseuav.onnx"         # relative to the manifest's folder, or absolute
+//! input = "image"                 # optional: the first input by default
+//! input_size = 224                # square input side
+//! channel_order = "rgb"           # or "bgr"
+//! mean = [0.485, 0.456, 0.406]    # per channel, on 0..1 values
+//! std = [0.229, 0.224, 0.225]
+//! output = "features"             # a graph output or any intermediate tensor
+//! pooling = "cls"                 # cls | mean | gem | none (output already [B, D])
+//! dim = 512
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// Text of the shipped default manifest (`models/dinov2-vits14.toml`).
+pub const DEFAULT_MANIFEST: &str = include_str!("../../models/dinov2-vits14.toml");
+
+/// How a token sequence `[B, T, D]` becomes one vector `[B, D]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Pooling {
+    /// Token 0 (the class token).
+    Cls,
+    /// Mean of the patch tokens (1..T).
+    Mean,
+    /// Generalised mean, p = 3, of the patch tokens clamped at 1e-6:
+    /// `(1/n * sum max(x,1e-6)^3)^(1/3)`.
+    Gem,
+    /// The output is already `[B, D]`.
+    None,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ChannelOrder {
+    Rgb,
+    Bgr,
+}
+
+/// A parsed manifest with its model path resolved.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    pub id: String,
+    pub model: PathBuf,
+    #[serde(default)]
+    pub input: Option<String>,
+    pub input_size: u32,
+    #[serde(default = "rgb")]
+    pub channel_order: ChannelOrder,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+    pub output: String,
+    pub pooling: Pooling,
+    pub dim: usize,
+}
+
+fn rgb() -> ChannelOrder {
+    ChannelOrder::Rgb
+}
+
+impl Manifest {
+    /// Parses manifest text; a relative `model` is taken relative to `base`.
+    pub fn parse(text: &str, base: &Path, origin: &Path) -> Result<Manifest> {
+        let mut m: Manifest = toml::from_str(text).map_err(|e| Error::Model {
+            path: origin.to_path_buf(),
+            why: format!("bad manifest: {}", e.message()),
+        })?;
+        if m.model.is_relative() {
+            m.model = base.join(&m.model);
+        }
+        let bad = |why: String| Error::Model {
+            path: origin.to_path_buf(),
+            why,
+        };
+        if m.id.trim().is_empty() {
+            return Err(bad("empty model id".into()));
+        }
+        if !(16..=2048).contains(&m.input_size) {
+            return Err(bad(format!(
+                "input_size {} outside 16..=2048",
+                m.input_size
+            )));
+        }
+        if m.dim == 0 || m.dim > 65536 {
+            return Err(bad(format!("dim {} outside 1..=65536", m.dim)));
+        }
+        if m.std.iter().any(|s| *s <= 0.0) {
+            return Err(bad("std values must be > 0".into()));
+        }
+        Ok(m)
+    }
+
+    /// Reads a manifest file.
+    pub fn load(path: &Path) -> Result<Manifest> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::Model {
+            path: path.to_path_buf(),
+            why: format!("cannot read manifest: {e}"),
+        })?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        Manifest::parse(&text, base, path)
+    }
+
+    /// The shipped default manifest, its model looked up in the model folders.
+    pub fn default_model() -> Result<Manifest> {
+        let dir = model_dir();
+        Manifest::parse(DEFAULT_MANIFEST, &dir, &dir.join("dinov2-vits14.toml"))
+    }
+
+    /// `--model` value: a manifest path, or `default`.
+    pub fn from_arg(arg: Option<&Path>) -> Result<Manifest> {
+        match arg {
+            None => Manifest::default_model(),
+            Some(p) if p.as_os_str() == "default" => Manifest::default_model(),
+            Some(p) => Manifest::load(p),
+        }
+    }
+
+    /// Manifest text with the model path made absolute, as stored in a gallery.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("manifest serialises")
+    }
+}
+
+/// Where models and the ONNX Runtime library live: `$SKYFIX_MODELS`, else the source tree's
+/// `models/` (filled by `scripts/setup.sh`), else `models/` next to the executable.
+pub fn model_dir() -> PathBuf {
+    if let Some(d) = std::env::var_os("SKYFIX_MODELS") {
+        return PathBuf::from(d);
+    }
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    if src.is_dir() {
+        return src;
+    }
+    std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(|p| p.join("models")))
+        .unwrap_or(src)
+}
+
+/// The ONNX Runtime shared library: `$ORT_DYLIB_PATH`, else `<model_dir>/lib/libonnxruntime.so`.
+pub fn ort_library() -> PathBuf {
+    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH") {
+        return PathBuf::from(p);
+    }
+    model_dir().join("lib").join("libonnxruntime.so")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_manifest_parses() {
+        let m = Manifest::default_model().unwrap();
+        assert_eq!(m.dim, 384);
+        assert_eq!(m.pooling, Pooling::Cls);
+        assert!(m.model.ends_with("vit_s_focus.onnx"));
+        let again = Manifest::parse(&m.to_toml(), Path::new("/elsewhere"), Path::new("x")).unwrap();
+        assert_eq!(
+            again.model, m.model,
+            "stored manifests keep absolute model paths"
+        );
+    }
+
+    #[test]
+    fn bad_manifests_are_refused() {
+        let base = Path::new(".");
+        for (text, needle) in [
+            ("id = 'x'", "missing field"),
+            (
+                "id='x'\nmodel='m.onnx'\ninput_size=224\nmean=[0,0,0]\nstd=[1,0,1]\noutput='o'\npooling='cls'\ndim=3",
+                "std",
+            ),
+            (
+                "id='x'\nmodel='m.onnx'\ninput_size=224\nmean=[0,0,0]\nstd=[1,1,1]\noutput='o'\npooling='max'\ndim=3",
+                "pooling",
+            ),
+        ] {
+            let e = Manifest::parse(text, base, Path::new("bad.toml")).unwrap_err();
+            assert!(e.to_string().contains(needle), "{e}");
+            assert!(e.to_string().contains("bad.toml"), "{e}");
+        }
+    }
+}
