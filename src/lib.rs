@@ -11,6 +11,7 @@ pub mod embed;
 pub mod error;
 pub mod geo;
 pub mod grid;
+pub mod index;
 pub mod mosaic;
 pub mod store;
 

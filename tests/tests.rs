@@ -3,4 +3,5 @@
 mod util;
 
 mod build;
+mod embed;
 mod errors;

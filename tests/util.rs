@@ -110,14 +110,15 @@ pub fn fingerprint(p: &Path) -> Option<u64> {
     Some(h)
 }
 
-/// Fingerprints of a DB and its WAL/SHM side files.
+/// Fingerprints of a DB and of its write-ahead log. An empty WAL holds nothing (SQLite
+/// leaves one behind after a read-only connection), so it counts as no WAL.
 pub fn db_state(db: &Path) -> Vec<Option<u64>> {
-    ["", "-wal"]
-        .iter()
-        .map(|s| {
-            let mut p = db.as_os_str().to_owned();
-            p.push(s);
-            fingerprint(Path::new(&p))
-        })
-        .collect()
+    let mut wal = db.as_os_str().to_owned();
+    wal.push("-wal");
+    let wal = Path::new(&wal);
+    let wal_state = match std::fs::metadata(wal) {
+        Ok(m) if m.len() > 0 => fingerprint(wal),
+        _ => None,
+    };
+    vec![fingerprint(db), wal_state]
 }

@@ -41,6 +41,9 @@ pub struct Args {
     /// A colour that also counts as no-data, R,G,B (e.g. 255,255,255 for white collars).
     #[arg(long, value_name = "R,G,B")]
     fill_rgb: Option<String>,
+    /// Also embed the tiles with this model manifest (`default` for the shipped model).
+    #[arg(long)]
+    model: Option<PathBuf>,
     /// Cells committed per transaction.
     #[arg(long, default_value_t = 64, hide = true)]
     batch: usize,
@@ -81,10 +84,33 @@ pub fn run(a: Args) -> Result<()> {
     o.max_nodata = a.max_nodata;
     o.fill_rgb = a.fill_rgb.as_deref().map(parse_rgb).transpose()?;
     o.batch = a.batch;
+    // Load the model first, so a bad manifest fails before any tile is cut.
+    let manifest = a
+        .model
+        .as_deref()
+        .map(|m| crate::embed::Manifest::from_arg(Some(m)))
+        .transpose()?;
+    if let Some(m) = &manifest {
+        m.check_file()?;
+        crate::embed::init_runtime()?;
+    }
     let pb = super::progress_bar(a.quiet, "build");
     let report = build::build(&o, &pb)?;
+    let embedded = match manifest {
+        Some(m) => Some(crate::embed::gallery::embed_gallery(
+            &a.db,
+            m,
+            16,
+            &super::progress_bar(a.quiet, "embed"),
+        )?),
+        None => None,
+    };
     if a.json {
-        super::print_json(&report)?;
+        let mut v = serde_json::to_value(&report).map_err(std::io::Error::other)?;
+        if let Some(e) = &embedded {
+            v["embed"] = serde_json::to_value(e).map_err(std::io::Error::other)?;
+        }
+        super::print_json(&v)?;
     } else if !a.quiet {
         println!(
             "{}: {} tiles written, {} skipped (no-data), {} already present, {:.1} s",
@@ -99,6 +125,9 @@ pub fn run(a: Args) -> Result<()> {
                 "{:<12} {:>6} {:>8} {:>8} {:>9}",
                 r.epoch, r.scale, r.written, r.skipped, r.existing
             );
+        }
+        if let Some(e) = &embedded {
+            super::embed::report(e, false, false)?;
         }
     }
     Ok(())

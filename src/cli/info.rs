@@ -42,6 +42,16 @@ pub fn run(a: Args) -> Result<()> {
             b.min_lat, b.max_lat, b.min_lon, b.max_lon
         );
     }
+    for m in &s.models {
+        println!(
+            "model     {} (dim {}, {} of {} tiles embedded, sha256 {})",
+            m.id,
+            m.dim,
+            m.embedded,
+            s.tiles,
+            &m.file_sha256[..12.min(m.file_sha256.len())]
+        );
+    }
     for e in &s.epochs {
         println!(
             "epoch {}: {} tiles, {} skipped",

@@ -2,7 +2,10 @@
 //! binary turns them into one `error: ...` line and an exit code.
 
 mod build;
+mod embed;
 mod info;
+mod near;
+pub mod search;
 mod tile;
 mod tiles;
 
@@ -30,6 +33,12 @@ pub enum Command {
     Tiles(tiles::Args),
     /// Write one tile's image to a file.
     Tile(tile::Args),
+    /// Compute the embeddings a gallery is missing (resumable).
+    Embed(embed::Args),
+    /// Nearest-feature lookup: the tiles most similar to an image or a tile.
+    Search(search::Args),
+    /// Nearest-coordinate lookup: the tiles nearest to a position.
+    Near(near::Args),
 }
 
 /// Runs the parsed command.
@@ -39,6 +48,9 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Info(a) => info::run(a),
         Command::Tiles(a) => tiles::run(a),
         Command::Tile(a) => tile::run(a),
+        Command::Embed(a) => embed::run(a),
+        Command::Search(a) => search::run(a),
+        Command::Near(a) => near::run(a),
     }
 }
 

@@ -123,6 +123,18 @@ impl Manifest {
         }
     }
 
+    /// Fails unless the model file exists (checked before long work starts).
+    pub fn check_file(&self) -> Result<()> {
+        if self.model.is_file() {
+            Ok(())
+        } else {
+            Err(Error::Model {
+                path: self.model.clone(),
+                why: "no such model file (run scripts/setup.sh for the default model)".into(),
+            })
+        }
+    }
+
     /// Manifest text with the model path made absolute, as stored in a gallery.
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("manifest serialises")
@@ -181,7 +193,7 @@ mod tests {
             ),
             (
                 "id='x'\nmodel='m.onnx'\ninput_size=224\nmean=[0,0,0]\nstd=[1,1,1]\noutput='o'\npooling='max'\ndim=3",
-                "pooling",
+                "unknown variant `max`",
             ),
         ] {
             let e = Manifest::parse(text, base, Path::new("bad.toml")).unwrap_err();

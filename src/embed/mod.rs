@@ -4,6 +4,7 @@
 //! normalised per channel `(v - mean) / std` and laid out NCHW. The model output is pooled
 //! ([`Pooling`]) to one vector and L2-normalised, so cosine similarity is a dot product.
 
+pub mod gallery;
 pub mod manifest;
 pub mod onnx;
 
@@ -311,4 +312,65 @@ mod tests {
         let v = vec![1.5f32, -0.25, 3.0e-8];
         assert_eq!(from_blob(&to_blob(&v)), v);
     }
+}
+
+/// The embedder for queries against a gallery: the model the gallery was embedded with
+/// (`model_id` picks one when it holds several), loaded from its recorded manifest or from
+/// `manifest` when given. A model whose id, dim or file differs from the gallery's is refused.
+pub fn query_embedder(
+    store: &crate::store::Store,
+    model_id: Option<&str>,
+    manifest: Option<&Path>,
+) -> Result<(crate::store::vectors::ModelRow, Embedder)> {
+    let given = match manifest {
+        Some(p) => Some(Manifest::from_arg(Some(p))?),
+        None => None,
+    };
+    let row = store.query_model(model_id.or(given.as_ref().map(|m| m.id.as_str())))?;
+    let m = match given {
+        Some(m) => m,
+        None => Manifest::parse(&row.manifest, Path::new("/"), &store.path)?,
+    };
+    if m.dim != row.dim {
+        return Err(model_err(
+            &m,
+            format!(
+                "has dim {}, the gallery's model {} has dim {}",
+                m.dim, row.id, row.dim
+            ),
+        ));
+    }
+    let e = Embedder::new(m, 0)?;
+    if e.file_sha256 != row.file_sha256 {
+        return Err(model_err(
+            &e.manifest,
+            format!(
+                "is not the file the gallery was embedded with (sha256 {} vs {})",
+                &e.file_sha256[..12],
+                &row.file_sha256[..12]
+            ),
+        ));
+    }
+    Ok((row, e))
+}
+
+/// Opens an image file (any format the `image` crate reads), refusing empty images.
+pub fn open_image(path: &Path) -> Result<image::DynamicImage> {
+    let img = image::ImageReader::open(path)
+        .map_err(|e| Error::image(path, format!("cannot read: {e}")))?
+        .with_guessed_format()
+        .map_err(|e| Error::image(path, format!("cannot read: {e}")))?
+        .decode()
+        .map_err(|e| Error::image(path, format!("cannot decode: {e}")))?;
+    if img.width() == 0 || img.height() == 0 {
+        return Err(Error::image(path, "has no pixels"));
+    }
+    Ok(img)
+}
+
+/// The centred largest square of an image.
+pub fn centre_square(img: &RgbImage) -> RgbImage {
+    let s = img.width().min(img.height());
+    let (x, y) = ((img.width() - s) / 2, (img.height() - s) / 2);
+    image::imageops::crop_imm(img, x, y, s, s).to_image()
 }

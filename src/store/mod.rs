@@ -1,6 +1,7 @@
 //! The gallery database: schema (from `migrations/`), the checks that a file is a skyfix
 //! gallery, and the short queries the commands need. Writes go through [`writer`].
 
+pub mod vectors;
 pub mod writer;
 
 use std::path::{Path, PathBuf};
@@ -17,10 +18,16 @@ use crate::mosaic::Resampling;
 pub const APPLICATION_ID: i32 = 0x534B_5946;
 
 /// Schema migrations, applied in order; `PRAGMA user_version` records how many ran.
-pub const MIGRATIONS: &[(&str, &str)] = &[(
-    "0001_gallery",
-    include_str!("../../migrations/0001_gallery.sql"),
-)];
+pub const MIGRATIONS: &[(&str, &str)] = &[
+    (
+        "0001_gallery",
+        include_str!("../../migrations/0001_gallery.sql"),
+    ),
+    (
+        "0002_embeddings",
+        include_str!("../../migrations/0002_embeddings.sql"),
+    ),
+];
 
 /// Latest schema version this build knows.
 pub fn schema_version() -> i32 {
@@ -342,7 +349,9 @@ impl Store {
             .collect();
         scales.sort_by(f64::total_cmp);
         scales.dedup();
+        let models = self.models()?;
         Ok(Summary {
+            models,
             db: self.path.display().to_string(),
             schema_version: schema_version(),
             zoom: params.map(|p| p.zoom),
@@ -480,4 +489,6 @@ pub struct Summary {
     pub centres_bbox: Option<BBox>,
     /// Bounding box of tile footprints.
     pub footprint_bbox: Option<BBox>,
+    /// Embedding models and how many tiles each has embedded.
+    pub models: Vec<vectors::ModelRow>,
 }

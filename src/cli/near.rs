@@ -1,0 +1,62 @@
+use std::path::PathBuf;
+
+use crate::error::{Error, Result};
+use crate::store::Store;
+
+/// `skyfix near`
+#[derive(Debug, clap::Args)]
+#[command(group(clap::ArgGroup::new("how").required(true).args(["k", "radius_m"])))]
+pub struct Args {
+    /// Gallery database.
+    #[arg(long)]
+    db: PathBuf,
+    #[arg(long, allow_hyphen_values = true)]
+    lat: f64,
+    #[arg(long, allow_hyphen_values = true)]
+    lon: f64,
+    /// The k nearest tile centres.
+    #[arg(long)]
+    k: Option<usize>,
+    /// Every tile centre within this many metres.
+    #[arg(long)]
+    radius_m: Option<f64>,
+    /// One JSON object per tile.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    if !(-90.0..=90.0).contains(&a.lat) || !(-180.0..=180.0).contains(&a.lon) {
+        return Err(Error::invalid(
+            "lat,lon",
+            format!("{},{}", a.lat, a.lon),
+            "not a position",
+        ));
+    }
+    let store = Store::open_read(&a.db)?;
+    let tiles = match (a.k, a.radius_m) {
+        (Some(k), r) => match r {
+            Some(r) => store.near(a.lat, a.lon, r, Some(k))?,
+            None => store.nearest(a.lat, a.lon, k)?,
+        },
+        (None, Some(r)) => store.near(a.lat, a.lon, r, None)?,
+        (None, None) => unreachable!("clap requires --k or --radius-m"),
+    };
+    if !a.json {
+        println!(
+            "{:>8} {:>12} {:>13} {:<10} {:>5} {:>10}",
+            "id", "lat", "lon", "epoch", "scale", "distance_m"
+        );
+    }
+    for t in &tiles {
+        if a.json {
+            super::print_json(t)?;
+        } else {
+            println!(
+                "{:>8} {:>12.7} {:>13.7} {:<10} {:>5} {:>10.2}",
+                t.id, t.lat, t.lon, t.epoch, t.scale, t.distance_m
+            );
+        }
+    }
+    Ok(())
+}

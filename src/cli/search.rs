@@ -1,0 +1,162 @@
+use std::path::PathBuf;
+
+use serde::Serialize;
+
+use crate::embed::{centre_square, open_image, query_embedder};
+use crate::error::{Error, Result};
+use crate::index::{Filter, Region, VectorIndex};
+use crate::store::Store;
+
+/// `skyfix search`
+#[derive(Debug, clap::Args)]
+#[command(group(clap::ArgGroup::new("query").required(true).args(["image", "tile"])))]
+pub struct Args {
+    /// Gallery database.
+    #[arg(long)]
+    db: PathBuf,
+    /// Query image (its centred square is embedded).
+    #[arg(long)]
+    image: Option<PathBuf>,
+    /// Query with a gallery tile's own vector.
+    #[arg(long)]
+    tile: Option<i64>,
+    /// Number of results.
+    #[arg(long, default_value_t = 10)]
+    k: usize,
+    /// Only tiles within --radius-m of LAT,LON.
+    #[arg(long, value_name = "LAT,LON", requires = "radius_m")]
+    near: Option<String>,
+    /// Radius in metres for --near.
+    #[arg(long, requires = "near")]
+    radius_m: Option<f64>,
+    /// Only tiles inside W,S,E,N (degrees).
+    #[arg(long, value_name = "W,S,E,N", conflicts_with = "near")]
+    bbox: Option<String>,
+    /// Only these epochs (repeatable).
+    #[arg(long)]
+    epoch: Vec<String>,
+    /// Only these scales (repeatable).
+    #[arg(long)]
+    scale: Vec<f64>,
+    /// Model id, when the gallery holds several.
+    #[arg(long)]
+    model_id: Option<String>,
+    /// Manifest to load the gallery's model from (when its file moved).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// One JSON object per hit.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Serialize)]
+struct Row<'a> {
+    rank: usize,
+    id: i64,
+    lat: f64,
+    lon: f64,
+    epoch: &'a str,
+    scale: f64,
+    score: f32,
+}
+
+/// Parses `LAT,LON`.
+pub fn parse_latlon(s: &str) -> Result<(f64, f64)> {
+    let v: Vec<f64> = s.split(',').filter_map(|p| p.trim().parse().ok()).collect();
+    match v.as_slice() {
+        [lat, lon] if (-90.0..=90.0).contains(lat) && (-180.0..=180.0).contains(lon) => {
+            Ok((*lat, *lon))
+        }
+        _ => Err(Error::invalid(
+            "LAT,LON",
+            s,
+            "expected two numbers, lat in -90..90, lon in -180..180",
+        )),
+    }
+}
+
+/// Parses `W,S,E,N`.
+pub fn parse_bbox(s: &str) -> Result<crate::geo::BBox> {
+    let v: Vec<f64> = s.split(',').filter_map(|p| p.trim().parse().ok()).collect();
+    match v.as_slice() {
+        [w, so, e, n] if w < e && so < n => Ok(crate::geo::BBox {
+            min_lon: *w,
+            min_lat: *so,
+            max_lon: *e,
+            max_lat: *n,
+        }),
+        _ => Err(Error::invalid(
+            "bbox",
+            s,
+            "expected W,S,E,N with W < E and S < N",
+        )),
+    }
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let store = Store::open_read(&a.db)?;
+    let mut filter = Filter {
+        epochs: a.epoch.clone(),
+        scales: a.scale.clone(),
+        region: None,
+    };
+    if let (Some(n), Some(r)) = (&a.near, a.radius_m) {
+        let (lat, lon) = parse_latlon(n)?;
+        if !(r.is_finite() && r > 0.0) {
+            return Err(Error::invalid("radius-m", r, "must be > 0"));
+        }
+        filter.region = Some(Region::Circle {
+            lat,
+            lon,
+            radius_m: r,
+        });
+    }
+    if let Some(b) = &a.bbox {
+        filter.region = Some(Region::Box(parse_bbox(b)?));
+    }
+    let (q, index) = if let Some(id) = a.tile {
+        let model = store.query_model(a.model_id.as_deref())?;
+        let index = VectorIndex::load(&store, &model)?;
+        let row = index.row_of(id).ok_or_else(|| {
+            Error::NotFound(format!(
+                "tile {id} has no embedding of model {} in {}",
+                model.id,
+                a.db.display()
+            ))
+        })?;
+        (index.vector(row).to_vec(), index)
+    } else {
+        let path = a.image.as_ref().expect("clap requires --image or --tile");
+        let img = open_image(path)?.to_rgb8();
+        let (model, mut emb) = query_embedder(&store, a.model_id.as_deref(), a.model.as_deref())?;
+        let q = emb.embed_images(&[centre_square(&img)])?.remove(0);
+        (q, VectorIndex::load(&store, &model)?)
+    };
+    let hits = index.search(&q, a.k, &filter)?;
+    if !a.json {
+        println!(
+            "{:>4} {:>8} {:>12} {:>13} {:<10} {:>5} {:>8}",
+            "rank", "id", "lat", "lon", "epoch", "scale", "score"
+        );
+    }
+    for (i, h) in hits.iter().enumerate() {
+        let r = Row {
+            rank: i + 1,
+            id: h.id,
+            lat: index.lat[h.row],
+            lon: index.lon[h.row],
+            epoch: &index.epoch[h.row],
+            scale: index.scale[h.row],
+            score: h.score,
+        };
+        if a.json {
+            super::print_json(&r)?;
+        } else {
+            println!(
+                "{:>4} {:>8} {:>12.7} {:>13.7} {:<10} {:>5} {:>8.4}",
+                r.rank, r.id, r.lat, r.lon, r.epoch, r.scale, r.score
+            );
+        }
+    }
+    Ok(())
+}

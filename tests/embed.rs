@@ -1,0 +1,356 @@
+//! Embeddings with the real default model, and the two lookups, through the CLI.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+use crate::util::{self, Env};
+
+/// A small Brighton gallery (one scale, 10 m grid): about 40 tiles.
+fn brighton(env: &Env, name: &str, extra: &[&str]) -> String {
+    let db = env.path(name);
+    let mut a = vec!["build", "--db", db.to_str().unwrap(), "--mosaic"];
+    let m = format!("{}@2016", util::brighton_ortho());
+    a.push(&m);
+    a.extend([
+        "--tile-px",
+        "256",
+        "--spacing-m",
+        "10",
+        "--scales",
+        "1",
+        "--fill-rgb",
+        "255,255,255",
+        "--quiet",
+    ]);
+    a.extend(extra);
+    env.ok(&a);
+    db.display().to_string()
+}
+
+fn count(db: &str, sql: &str) -> i64 {
+    let c = rusqlite::Connection::open_with_flags(db, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
+        .unwrap();
+    c.query_row(sql, [], |r| r.get(0)).unwrap()
+}
+
+#[test]
+fn real_model_embeds_normalised_vectors_and_finds_a_tile_by_its_image() {
+    let env = Env::new();
+    let db = brighton(&env, "g.sqlite", &["--model", "default", "--json"]);
+    let tiles = count(&db, "SELECT count(*) FROM tiles");
+    assert!(tiles > 20);
+    assert_eq!(count(&db, "SELECT count(*) FROM embeddings"), tiles);
+
+    let info: Value =
+        serde_json::from_str(env.ok(&["info", "--db", &db, "--json"]).trim()).unwrap();
+    let m = &info["models"][0];
+    assert_eq!(m["id"], "dinov2-vits14-imgfocus-0.1.1");
+    assert_eq!(m["dim"], 384);
+    assert_eq!(m["embedded"], tiles);
+    assert_eq!(m["file_sha256"].as_str().unwrap().len(), 64);
+
+    // Every stored vector: 384 finite f32, unit length.
+    let c = rusqlite::Connection::open(&db).unwrap();
+    let mut st = c.prepare("SELECT vector FROM embeddings").unwrap();
+    let blobs: Vec<Vec<u8>> = st
+        .query_map([], |r| r.get(0))
+        .unwrap()
+        .map(|r| r.unwrap())
+        .collect();
+    for b in &blobs {
+        assert_eq!(b.len(), 384 * 4);
+        let v: Vec<f32> = b
+            .chunks(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect();
+        let n: f32 = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        assert!((n - 1.0).abs() < 1e-4, "norm {n}");
+    }
+    // Vectors differ between tiles (the model does look at the pixels).
+    assert_ne!(blobs[0], blobs[blobs.len() - 1]);
+
+    // A tile's own image (exported, then embedded as a query) retrieves that tile first.
+    let all = env.json_lines(&["tiles", "--db", &db, "--json"]);
+    for t in [&all[2], &all[all.len() / 2], &all[all.len() - 3]] {
+        let id = t["id"].as_i64().unwrap();
+        let png = env.path(&format!("q{id}.png"));
+        env.ok(&[
+            "tile",
+            "--db",
+            &db,
+            "--id",
+            &id.to_string(),
+            "-o",
+            png.to_str().unwrap(),
+        ]);
+        let hits = env.json_lines(&[
+            "search",
+            "--db",
+            &db,
+            "--image",
+            png.to_str().unwrap(),
+            "--k",
+            "5",
+            "--json",
+        ]);
+        assert_eq!(hits.len(), 5);
+        assert_eq!(hits[0]["id"], id, "tile {id} is its own top-1: {hits:?}");
+        assert!(hits[0]["score"].as_f64().unwrap() > 0.999);
+        for f in ["id", "lat", "lon", "epoch", "scale", "score"] {
+            assert!(!hits[0][f].is_null(), "{f}");
+        }
+        // Scores descend.
+        for w in hits.windows(2) {
+            assert!(w[0]["score"].as_f64() >= w[1]["score"].as_f64());
+        }
+        // --tile uses the stored vector: same top-1, score 1.
+        let by_tile = env.json_lines(&[
+            "search",
+            "--db",
+            &db,
+            "--tile",
+            &id.to_string(),
+            "--k",
+            "3",
+            "--json",
+        ]);
+        assert_eq!(by_tile[0]["id"], id);
+        assert!((by_tile[0]["score"].as_f64().unwrap() - 1.0).abs() < 1e-4);
+    }
+}
+
+#[test]
+fn search_and_near_filters() {
+    let env = Env::new();
+    let db = brighton(&env, "g.sqlite", &["--model", "default"]);
+    let all = env.json_lines(&["tiles", "--db", &db, "--json"]);
+    let c = &all[all.len() / 2];
+    let (lat, lon) = (c["lat"].as_f64().unwrap(), c["lon"].as_f64().unwrap());
+    let near = format!("{lat},{lon}");
+    let id = c["id"].to_string();
+    // Region filter: every hit inside the radius, and the hits are the best of those tiles.
+    let hits = env.json_lines(&[
+        "search",
+        "--db",
+        &db,
+        "--tile",
+        &id,
+        "--k",
+        "100",
+        "--near",
+        &near,
+        "--radius-m",
+        "15",
+        "--json",
+    ]);
+    let inside: Vec<&Value> = all
+        .iter()
+        .filter(|t| {
+            skyfix::geo::distance_m(
+                lat,
+                lon,
+                t["lat"].as_f64().unwrap(),
+                t["lon"].as_f64().unwrap(),
+            ) <= 15.0
+        })
+        .collect();
+    assert_eq!(
+        hits.len(),
+        inside.len(),
+        "k larger than the region returns the whole region"
+    );
+    assert!(hits.len() >= 5);
+    for h in &hits {
+        let d = skyfix::geo::distance_m(
+            lat,
+            lon,
+            h["lat"].as_f64().unwrap(),
+            h["lon"].as_f64().unwrap(),
+        );
+        assert!(d <= 15.0, "{d}");
+    }
+    // Epoch filter on an epoch that does not exist: nothing.
+    let none = env.json_lines(&[
+        "search", "--db", &db, "--tile", &id, "--epoch", "1999", "--json",
+    ]);
+    assert!(none.is_empty());
+
+    // near: k nearest by centre distance, ascending; radius: everything within it.
+    let k3 = env.json_lines(&[
+        "near",
+        "--db",
+        &db,
+        "--lat",
+        &lat.to_string(),
+        "--lon",
+        &lon.to_string(),
+        "--k",
+        "3",
+        "--json",
+    ]);
+    assert_eq!(k3.len(), 3);
+    assert_eq!(k3[0]["id"], c["id"]);
+    assert!(k3[0]["distance_m"].as_f64().unwrap() < 1e-6);
+    let mut by_dist: Vec<f64> = all
+        .iter()
+        .map(|t| {
+            skyfix::geo::distance_m(
+                lat,
+                lon,
+                t["lat"].as_f64().unwrap(),
+                t["lon"].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    by_dist.sort_by(f64::total_cmp);
+    for (h, d) in k3.iter().zip(&by_dist) {
+        assert!((h["distance_m"].as_f64().unwrap() - d).abs() < 1e-6);
+    }
+    let r = env.json_lines(&[
+        "near",
+        "--db",
+        &db,
+        "--lat",
+        &lat.to_string(),
+        "--lon",
+        &lon.to_string(),
+        "--radius-m",
+        "15",
+        "--json",
+    ]);
+    assert_eq!(r.len(), inside.len());
+    // A point far away still finds the k nearest.
+    let far = env.json_lines(&[
+        "near", "--db", &db, "--lat", "46.9", "--lon", "-92.1", "--k", "2", "--json",
+    ]);
+    assert_eq!(far.len(), 2);
+    assert!(far[0]["distance_m"].as_f64().unwrap() > 5000.0);
+}
+
+#[test]
+fn embed_resumes_and_adds_only_what_is_missing() {
+    let env = Env::new();
+    let db = brighton(&env, "g.sqlite", &[]);
+    let tiles = count(&db, "SELECT count(*) FROM tiles");
+    // Kill an embed run after its first committed batch.
+    let mut child = env
+        .cmd(&["embed", "--db", &db, "--batch", "4", "--quiet"])
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    loop {
+        std::thread::sleep(Duration::from_millis(20));
+        if child.try_wait().unwrap().is_some() {
+            panic!("embed finished before it could be interrupted");
+        }
+        let n =
+            rusqlite::Connection::open_with_flags(&db, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
+                .and_then(|c| {
+                    c.query_row("SELECT count(*) FROM embeddings", [], |r| {
+                        r.get::<_, i64>(0)
+                    })
+                })
+                .unwrap_or(0);
+        if n >= 4 || t0.elapsed() > Duration::from_secs(120) {
+            child.kill().unwrap();
+            child.wait().unwrap();
+            break;
+        }
+    }
+    let partial = count(&db, "SELECT count(*) FROM embeddings");
+    assert!(partial > 0 && partial < tiles, "{partial} of {tiles}");
+    let r: Value = serde_json::from_str(env.ok(&["embed", "--db", &db, "--json"]).trim()).unwrap();
+    assert_eq!(r["existing"], partial);
+    assert_eq!(r["embedded"].as_i64().unwrap() + partial, tiles);
+    assert_eq!(count(&db, "SELECT count(*) FROM embeddings"), tiles);
+    // Nothing left: a rerun embeds nothing.
+    let again: Value =
+        serde_json::from_str(env.ok(&["embed", "--db", &db, "--json"]).trim()).unwrap();
+    assert_eq!(again["embedded"], 0);
+}
+
+fn write_manifest(dir: &Path, name: &str, model: &Path, dim: usize) -> String {
+    let p = dir.join(name);
+    let text = skyfix::embed::manifest::DEFAULT_MANIFEST
+        .replace(
+            "model = \"vit_s_focus.onnx\"",
+            &format!("model = {:?}", model.display().to_string()),
+        )
+        .replace("dim = 384", &format!("dim = {dim}"));
+    std::fs::write(&p, text).unwrap();
+    p.display().to_string()
+}
+
+#[test]
+fn model_mismatch_and_missing_embeddings_are_clear_errors() {
+    let env = Env::new();
+    let db = brighton(&env, "g.sqlite", &[]);
+    // A gallery without embeddings cannot be searched.
+    let png = env.path("q.png");
+    env.ok(&[
+        "tile",
+        "--db",
+        &db,
+        "--id",
+        "1",
+        "-o",
+        png.to_str().unwrap(),
+    ]);
+    let out = env.fails(&["search", "--db", &db, "--image", png.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("no embeddings") && err.contains("g.sqlite"),
+        "{err}"
+    );
+
+    env.ok(&["embed", "--db", &db, "--quiet"]);
+    let model = skyfix::embed::manifest::model_dir().join("vit_s_focus.onnx");
+    // Same id, another dim: refused for search and for embed, gallery untouched.
+    let wrong_dim = write_manifest(env.dir.path(), "dim.toml", &model, 512);
+    let state = util::db_state(Path::new(&db));
+    let out = env.fails(&[
+        "search",
+        "--db",
+        &db,
+        "--image",
+        png.to_str().unwrap(),
+        "--model",
+        &wrong_dim,
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("dim 512") && err.contains("384"), "{err}");
+    // Same id, another file (the model with an unknown protobuf field appended: still a
+    // valid ONNX model, but not the file the gallery was embedded with).
+    let mut bytes = std::fs::read(&model).unwrap();
+    bytes.extend_from_slice(&[0xA0, 0x06, 0x01]);
+    let other = env.path("other.onnx");
+    std::fs::write(&other, bytes).unwrap();
+    let other_m = write_manifest(env.dir.path(), "other.toml", &other, 384);
+    let out = env.fails(&["embed", "--db", &db, "--model", &other_m]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("another id"), "{err}");
+    let out = env.fails(&[
+        "search",
+        "--db",
+        &db,
+        "--image",
+        png.to_str().unwrap(),
+        "--model",
+        &other_m,
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("not the file"), "{err}");
+    assert_eq!(util::db_state(Path::new(&db)), state);
+
+    // An unreadable query image and a missing model file name the file.
+    let bad = env.path("bad.jpg");
+    std::fs::write(&bad, b"not a jpeg").unwrap();
+    let out = env.fails(&["search", "--db", &db, "--image", bad.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("bad.jpg"));
+    let gone = write_manifest(env.dir.path(), "gone.toml", &env.path("gone.onnx"), 384);
+    let out = env.fails(&["embed", "--db", &db, "--model", &gone]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("gone.onnx"));
+    assert_eq!(util::db_state(Path::new(&db)), state);
+}
