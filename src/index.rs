@@ -202,30 +202,6 @@ fn score_block(q: &[f32], rows: &[f32], dim: usize, out: &mut [f32]) {
 }
 
 impl VectorIndex {
-    /// An index over given vectors (ids and metadata alongside); used by tests and benches.
-    pub fn from_parts(
-        model: &str,
-        dim: usize,
-        ids: Vec<i64>,
-        lat: Vec<f64>,
-        lon: Vec<f64>,
-        epoch: Vec<String>,
-        scale: Vec<f64>,
-        vectors: Vec<f32>,
-    ) -> Self {
-        assert_eq!(vectors.len(), ids.len() * dim);
-        VectorIndex {
-            model: model.to_string(),
-            dim,
-            ids,
-            lat,
-            lon,
-            epoch,
-            scale,
-            vectors,
-        }
-    }
-
     /// Loads every vector of `model` from the gallery, in tile id order.
     pub fn load(store: &Store, model: &ModelRow) -> Result<VectorIndex> {
         let n = model.embedded as usize;
@@ -432,7 +408,16 @@ mod tests {
         }
         // Ids with gaps, ascending, as in a gallery.
         let ids = (0..n as i64).map(|i| i * 2 + 5).collect();
-        VectorIndex::from_parts("t", dim, ids, lat, lon, ep, sc, v)
+        VectorIndex {
+            model: "t".into(),
+            dim,
+            ids,
+            lat,
+            lon,
+            epoch: ep,
+            scale: sc,
+            vectors: v,
+        }
     }
 
     /// The reference: score every kept row with a plain loop, sort everything.
@@ -528,16 +513,16 @@ mod tests {
     #[test]
     fn ties_break_on_the_lower_id() {
         let v = vec![1.0f32, 0.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.0];
-        let idx = VectorIndex::from_parts(
-            "t",
-            2,
-            vec![3, 8, 9, 12],
-            vec![0.0; 4],
-            vec![0.0; 4],
-            vec!["a".into(); 4],
-            vec![1.0; 4],
-            v,
-        );
+        let idx = VectorIndex {
+            model: "t".into(),
+            dim: 2,
+            ids: vec![3, 8, 9, 12],
+            lat: vec![0.0; 4],
+            lon: vec![0.0; 4],
+            epoch: vec!["a".into(); 4],
+            scale: vec![1.0; 4],
+            vectors: v,
+        };
         let hits = idx.search(&[1.0, 0.0], 2, &Filter::default()).unwrap();
         assert_eq!(hits.iter().map(|h| h.id).collect::<Vec<_>>(), [3, 8]);
         let all = idx.search(&[1.0, 0.0], 10, &Filter::default()).unwrap();

@@ -27,6 +27,8 @@ pub struct EmbedReport {
     /// Tiles that already had a vector for this model.
     pub existing: u64,
     pub seconds: f64,
+    /// Seconds spent loading the model (hashing the file, creating the session).
+    pub load_seconds: f64,
     /// Seconds spent inside the ONNX Runtime session.
     pub inference_seconds: f64,
     pub tiles_per_s: f64,
@@ -73,6 +75,7 @@ pub fn embed_gallery(
     }
     // Load the model before touching the gallery: a bad model leaves it as it was.
     let mut embedder = Embedder::new(manifest, 0)?;
+    let load_seconds = t0.elapsed().as_secs_f64();
     let mut store = Store::open_write(db)?;
     let total: i64 = store
         .conn
@@ -197,6 +200,7 @@ pub fn embed_gallery(
         embedded,
         existing: existing as u64,
         seconds,
+        load_seconds,
         inference_seconds: inference,
         tiles_per_s: if seconds > 0.0 {
             embedded as f64 / seconds

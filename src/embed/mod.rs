@@ -27,9 +27,10 @@ pub fn init_runtime() -> Result<()> {
     ORT_INIT
         .get_or_init(|| {
             if !lib.is_file() {
-                return Err(format!(
+                return Err(
                     "ONNX Runtime library not found (run scripts/setup.sh, or set ORT_DYLIB_PATH)"
-                ));
+                        .to_string(),
+                );
             }
             ort::init_from(lib.display().to_string())
                 .with_name("skyfix")
@@ -74,9 +75,9 @@ impl Embedder {
         let file_sha256 = format!("{:x}", Sha256::digest(&bytes));
         let (outputs, produced) = onnx::tensor_names(&bytes)
             .ok_or_else(|| model_err(&manifest, "is not an ONNX model"))?;
-        let bytes = if outputs.iter().any(|o| *o == manifest.output) {
+        let bytes = if outputs.contains(&manifest.output) {
             bytes
-        } else if produced.iter().any(|o| *o == manifest.output) {
+        } else if produced.contains(&manifest.output) {
             onnx::with_output(&bytes, &manifest.output)
                 .ok_or_else(|| model_err(&manifest, "is not an ONNX model"))?
         } else {
@@ -256,64 +257,6 @@ pub fn from_blob(b: &[u8]) -> Vec<f32> {
         .collect()
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn manifest(pooling: Pooling, dim: usize) -> Manifest {
-        Manifest {
-            id: "t".into(),
-            model: "m.onnx".into(),
-            input: None,
-            input_size: 2,
-            channel_order: ChannelOrder::Rgb,
-            mean: [0.5, 0.5, 0.5],
-            std: [0.25, 0.5, 1.0],
-            output: "o".into(),
-            pooling,
-            dim,
-        }
-    }
-
-    #[test]
-    fn pooling_by_hand() {
-        // One image, 3 tokens of dim 2: cls = (3,4) -> (0.6, 0.8); mean of (1,0),(1,2) = (1,1).
-        let data = [3.0, 4.0, 1.0, 0.0, 1.0, 2.0];
-        let cls = pool(&manifest(Pooling::Cls, 2), &[1, 3, 2], &data, 1).unwrap();
-        assert!((cls[0][0] - 0.6).abs() < 1e-6 && (cls[0][1] - 0.8).abs() < 1e-6);
-        let mean = pool(&manifest(Pooling::Mean, 2), &[1, 3, 2], &data, 1).unwrap();
-        let r = std::f32::consts::FRAC_1_SQRT_2;
-        assert!((mean[0][0] - r).abs() < 1e-6 && (mean[0][1] - r).abs() < 1e-6);
-        // GeM p=3 of (1,1) and (0->1e-6, 2): ((1+1)/2)^(1/3)=1, ((1e-18+8)/2)^(1/3)=1.5874
-        let gem = pool(&manifest(Pooling::Gem, 2), &[1, 3, 2], &data, 1).unwrap();
-        let (a, b) = (1.0f32, 4f32.cbrt());
-        let n = (a * a + b * b).sqrt();
-        assert!((gem[0][0] - a / n).abs() < 1e-5 && (gem[0][1] - b / n).abs() < 1e-5);
-        assert!(pool(&manifest(Pooling::Cls, 3), &[1, 3, 2], &data, 1).is_err());
-        assert!(pool(&manifest(Pooling::None, 2), &[1, 2], &[0.0, 0.0], 1).is_err());
-    }
-
-    #[test]
-    fn preprocess_normalises_per_channel() {
-        let m = manifest(Pooling::Cls, 2);
-        let img = RgbImage::from_pixel(2, 2, image::Rgb([255, 0, 128]));
-        let mut out = vec![0f32; 12];
-        preprocess_into(&m, &img, &mut out);
-        // (1 - 0.5)/0.25 = 2 ; (0 - 0.5)/0.5 = -1 ; (128/255 - 0.5)/1
-        assert!(out[..4].iter().all(|v| (v - 2.0).abs() < 1e-6));
-        assert!(out[4..8].iter().all(|v| (v + 1.0).abs() < 1e-6));
-        assert!(out[8..]
-            .iter()
-            .all(|v| (v - (128.0 / 255.0 - 0.5)).abs() < 1e-6));
-    }
-
-    #[test]
-    fn blobs_round_trip() {
-        let v = vec![1.5f32, -0.25, 3.0e-8];
-        assert_eq!(from_blob(&to_blob(&v)), v);
-    }
-}
-
 /// The embedder for queries against a gallery: the model the gallery was embedded with
 /// (`model_id` picks one when it holds several), loaded from its recorded manifest or from
 /// `manifest` when given. A model whose id, dim or file differs from the gallery's is refused.
@@ -373,4 +316,62 @@ pub fn centre_square(img: &RgbImage) -> RgbImage {
     let s = img.width().min(img.height());
     let (x, y) = ((img.width() - s) / 2, (img.height() - s) / 2);
     image::imageops::crop_imm(img, x, y, s, s).to_image()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn manifest(pooling: Pooling, dim: usize) -> Manifest {
+        Manifest {
+            id: "t".into(),
+            model: "m.onnx".into(),
+            input: None,
+            input_size: 2,
+            channel_order: ChannelOrder::Rgb,
+            mean: [0.5, 0.5, 0.5],
+            std: [0.25, 0.5, 1.0],
+            output: "o".into(),
+            pooling,
+            dim,
+        }
+    }
+
+    #[test]
+    fn pooling_by_hand() {
+        // One image, 3 tokens of dim 2: cls = (3,4) -> (0.6, 0.8); mean of (1,0),(1,2) = (1,1).
+        let data = [3.0, 4.0, 1.0, 0.0, 1.0, 2.0];
+        let cls = pool(&manifest(Pooling::Cls, 2), &[1, 3, 2], &data, 1).unwrap();
+        assert!((cls[0][0] - 0.6).abs() < 1e-6 && (cls[0][1] - 0.8).abs() < 1e-6);
+        let mean = pool(&manifest(Pooling::Mean, 2), &[1, 3, 2], &data, 1).unwrap();
+        let r = std::f32::consts::FRAC_1_SQRT_2;
+        assert!((mean[0][0] - r).abs() < 1e-6 && (mean[0][1] - r).abs() < 1e-6);
+        // GeM p=3 of (1,1) and (0->1e-6, 2): ((1+1)/2)^(1/3)=1, ((1e-18+8)/2)^(1/3)=1.5874
+        let gem = pool(&manifest(Pooling::Gem, 2), &[1, 3, 2], &data, 1).unwrap();
+        let (a, b) = (1.0f32, 4f32.cbrt());
+        let n = (a * a + b * b).sqrt();
+        assert!((gem[0][0] - a / n).abs() < 1e-5 && (gem[0][1] - b / n).abs() < 1e-5);
+        assert!(pool(&manifest(Pooling::Cls, 3), &[1, 3, 2], &data, 1).is_err());
+        assert!(pool(&manifest(Pooling::None, 2), &[1, 2], &[0.0, 0.0], 1).is_err());
+    }
+
+    #[test]
+    fn preprocess_normalises_per_channel() {
+        let m = manifest(Pooling::Cls, 2);
+        let img = RgbImage::from_pixel(2, 2, image::Rgb([255, 0, 128]));
+        let mut out = vec![0f32; 12];
+        preprocess_into(&m, &img, &mut out);
+        // (1 - 0.5)/0.25 = 2 ; (0 - 0.5)/0.5 = -1 ; (128/255 - 0.5)/1
+        assert!(out[..4].iter().all(|v| (v - 2.0).abs() < 1e-6));
+        assert!(out[4..8].iter().all(|v| (v + 1.0).abs() < 1e-6));
+        assert!(out[8..]
+            .iter()
+            .all(|v| (v - (128.0 / 255.0 - 0.5)).abs() < 1e-6));
+    }
+
+    #[test]
+    fn blobs_round_trip() {
+        let v = vec![1.5f32, -0.25, 3.0e-8];
+        assert_eq!(from_blob(&to_blob(&v)), v);
+    }
 }

@@ -1,0 +1,336 @@
+//! Lookup and embedding benchmark, everything measured in one run on this machine:
+//!
+//! 1. memory bandwidth: a parallel streaming read over the vector buffer itself;
+//! 2. exact kNN over N x 384 f32 (default N = 1,000,000; single query, k = 10) against the
+//!    bandwidth bound (bytes scanned / bandwidth);
+//! 3. the same exact search with sqlite-vec (`vec0`, crate 0.1.9) on the same vectors;
+//! 4. nearest-coordinate latency on N tiles (R*Tree in a real skyfix gallery);
+//! 5. embedding throughput of `skyfix embed` against the bare ONNX Runtime session on the
+//!    same batches.
+//!
+//! Run:
+//!
+//!     cargo bench --bench search                  # N = 1,000,000
+//!     SKYFIX_BENCH_N=200000 cargo bench --bench search
+//!
+//! Not a test: it prints a report and asserts nothing about time.
+
+use std::time::Instant;
+
+use rayon::prelude::*;
+use rusqlite::{params, Connection};
+
+use skyfix::embed::{self, Embedder, Manifest};
+use skyfix::index::{Filter, VectorIndex};
+
+const DIM: usize = 384;
+
+fn xorshift(seed: u64) -> impl FnMut() -> f32 {
+    let mut s = seed;
+    move || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+    }
+}
+
+fn best_of<T>(reps: usize, mut f: impl FnMut() -> T) -> (f64, T) {
+    let mut best = f64::INFINITY;
+    let mut out = None;
+    for _ in 0..reps {
+        let t0 = Instant::now();
+        let r = f();
+        best = best.min(t0.elapsed().as_secs_f64());
+        out = Some(r);
+    }
+    (best, out.unwrap())
+}
+
+fn main() {
+    let n: usize = std::env::var("SKYFIX_BENCH_N")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1_000_000);
+    let threads = rayon::current_num_threads();
+    println!("N = {n} vectors x {DIM} f32, {threads} threads");
+
+    // Vectors: random, L2-normalised, generated in parallel.
+    let mut vectors = vec![0f32; n * DIM];
+    vectors
+        .par_chunks_mut(DIM)
+        .enumerate()
+        .for_each(|(i, row)| {
+            let mut r = xorshift(i as u64 * 7919 + 1);
+            row.iter_mut().for_each(|x| *x = r());
+            embed::normalise(row);
+        });
+    let bytes = (n * DIM * 4) as f64;
+
+    // 1. Bandwidth: sum every f32 of the same buffer, in parallel chunks.
+    let (bw_t, s) = best_of(7, || {
+        vectors
+            .par_chunks(1 << 16)
+            .map(|c| {
+                let mut acc = [0f32; 16];
+                for x in c.chunks_exact(16) {
+                    for i in 0..16 {
+                        acc[i] += x[i];
+                    }
+                }
+                acc.iter().sum::<f32>()
+            })
+            .sum::<f32>()
+    });
+    std::hint::black_box(s);
+    let bw = bytes / bw_t;
+    println!(
+        "memory bandwidth (parallel streaming read): {:.2} GB/s",
+        bw / 1e9
+    );
+
+    // 2. skyfix exact kNN.
+    let ids: Vec<i64> = (1..=n as i64).collect();
+    let q: Vec<f32> = vectors[12345 % n * DIM..][..DIM].to_vec();
+    let idx = VectorIndex {
+        model: "bench".into(),
+        dim: DIM,
+        ids,
+        lat: vec![46.0; n],
+        lon: vec![-92.0; n],
+        epoch: vec!["e".into(); n],
+        scale: vec![1.0; n],
+        vectors,
+    };
+    let (knn_t, hits) = best_of(15, || idx.search(&q, 10, &Filter::default()).unwrap());
+    let bound = bytes / bw;
+    println!(
+        "skyfix exact kNN k=10: {:.2} ms (bound {:.2} ms) = {:.2}x the bandwidth bound",
+        knn_t * 1e3,
+        bound * 1e3,
+        knn_t / bound
+    );
+
+    // 3. sqlite-vec on the same vectors.
+    let dir = tempfile::tempdir().unwrap();
+    // SAFETY: registers sqlite-vec's entry point for connections opened afterwards.
+    unsafe {
+        rusqlite::ffi::sqlite3_auto_extension(Some(std::mem::transmute::<
+            *const (),
+            unsafe extern "C" fn(
+                *mut rusqlite::ffi::sqlite3,
+                *mut *mut std::os::raw::c_char,
+                *const rusqlite::ffi::sqlite3_api_routines,
+            ) -> i32,
+        >(
+            sqlite_vec::sqlite3_vec_init as *const ()
+        )));
+    }
+    let mut vdb = Connection::open(dir.path().join("vec.sqlite")).unwrap();
+    vdb.execute_batch(
+        "PRAGMA journal_mode=WAL; CREATE VIRTUAL TABLE v USING vec0(embedding float[384]);",
+    )
+    .unwrap();
+    let t0 = Instant::now();
+    {
+        let tx = vdb.transaction().unwrap();
+        {
+            let mut st = tx
+                .prepare("INSERT INTO v(rowid, embedding) VALUES (?1, ?2)")
+                .unwrap();
+            for (i, row) in idx.vectors.chunks_exact(DIM).enumerate() {
+                st.execute(params![idx.ids[i], embed::to_blob(row)])
+                    .unwrap();
+            }
+        }
+        tx.commit().unwrap();
+    }
+    println!(
+        "sqlite-vec: loaded {n} vectors in {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
+    let qb = embed::to_blob(&q);
+    let (vec_t, vec_ids) = best_of(3, || {
+        let mut st = vdb
+            .prepare_cached(
+                "SELECT rowid FROM v WHERE embedding MATCH ?1 AND k = 10 ORDER BY distance",
+            )
+            .unwrap();
+        st.query_map([&qb], |r| r.get::<_, i64>(0))
+            .unwrap()
+            .map(|r| r.unwrap())
+            .collect::<Vec<_>>()
+    });
+    let ours: Vec<i64> = hits.iter().map(|h| h.id).collect();
+    println!(
+        "sqlite-vec vec0 exact kNN k=10: {:.2} ms; skyfix is {:.1}x faster; same top-10: {}",
+        vec_t * 1e3,
+        vec_t / knn_t,
+        ours == vec_ids
+    );
+    drop(vdb);
+    drop(idx);
+
+    // 4. Nearest-coordinate on N tiles in a real gallery.
+    let gdb = dir.path().join("gallery.sqlite");
+    let store = skyfix::store::Store::open_write(&gdb).unwrap();
+    let side = (n as f64).sqrt().ceil() as usize;
+    let t0 = Instant::now();
+    store
+        .conn
+        .execute_batch(
+            "INSERT INTO epochs(id, label) VALUES (1, 'e');
+             INSERT INTO mosaics(id, epoch_id, path, srs, width, height, min_lat, min_lon, max_lat, max_lon)
+               VALUES (1, 1, 'synthetic', 'EPSG:3857', 1, 1, 0, 0, 0, 0);
+             BEGIN;",
+        )
+        .unwrap();
+    {
+        let mut t = store
+            .conn
+            .prepare(
+                "INSERT INTO tiles (id, epoch_id, scale, row, col, lat, lon, width_m, z, x, y, mosaic_id, px, format, nodata, image)
+                 VALUES (?1, 1, 1.0, ?2, ?3, ?4, ?5, 115.0, 20, 0, 0, 1, 256, 'jpeg', 0, x'00')",
+            )
+            .unwrap();
+        let mut r = store
+            .conn
+            .prepare("INSERT INTO tiles_rtree VALUES (?1, ?2, ?3, ?4, ?5)")
+            .unwrap();
+        // A 20 m grid near 46.8 N, like a zoom-20 gallery.
+        let (dlat, dlon) = (20.0 / 111_180.0, 20.0 / 76_200.0);
+        for i in 0..n {
+            let (row, col) = (i / side, i % side);
+            let (lat, lon) = (46.0 + row as f64 * dlat, -92.0 + col as f64 * dlon);
+            let id = i as i64 + 1;
+            t.execute(params![id, row as i64, col as i64, lat, lon])
+                .unwrap();
+            let (hl, ho) = (57.0 / 111_180.0, 57.0 / 76_200.0);
+            r.execute(params![id, lon - ho, lon + ho, lat - hl, lat + hl])
+                .unwrap();
+        }
+    }
+    store.conn.execute_batch("COMMIT;").unwrap();
+    println!(
+        "gallery of {n} synthetic tiles written in {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
+    let mut rnd = xorshift(42);
+    let span_lat = side as f64 * 20.0 / 111_180.0;
+    let span_lon = side as f64 * 20.0 / 76_200.0;
+    let pts: Vec<(f64, f64)> = (0..2000)
+        .map(|_| {
+            (
+                46.0 + (rnd() as f64 + 0.5) * span_lat,
+                -92.0 + (rnd() as f64 + 0.5) * span_lon,
+            )
+        })
+        .collect();
+    let t0 = Instant::now();
+    for (lat, lon) in &pts {
+        std::hint::black_box(store.nearest(*lat, *lon, 10).unwrap());
+    }
+    let k_lat = t0.elapsed().as_secs_f64() / pts.len() as f64;
+    let t0 = Instant::now();
+    for (lat, lon) in &pts {
+        std::hint::black_box(store.near(*lat, *lon, 200.0, None).unwrap());
+    }
+    let r_lat = t0.elapsed().as_secs_f64() / pts.len() as f64;
+    println!(
+        "nearest-coordinate on {n} tiles: k=10 nearest {:.3} ms, all within 200 m {:.3} ms (mean of {} random points)",
+        k_lat * 1e3,
+        r_lat * 1e3,
+        pts.len()
+    );
+    drop(store);
+
+    // 5. Embedding: bare ONNX Runtime session vs `skyfix embed` on the same tiles.
+    embedding(&dir);
+}
+
+fn embedding(dir: &tempfile::TempDir) {
+    let db = dir.path().join("brighton.sqlite");
+    let ortho = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/data/brighton_beach/ortho/webodm_fixture_orthophoto.tif");
+    let st = std::process::Command::new(env!("CARGO_BIN_EXE_skyfix"))
+        .args(["build", "--db", db.to_str().unwrap(), "--mosaic"])
+        .arg(format!("{}@2016", ortho.display()))
+        .args([
+            "--tile-px",
+            "256",
+            "--spacing-m",
+            "5",
+            "--scales",
+            "1",
+            "--fill-rgb",
+            "255,255,255",
+            "--quiet",
+        ])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let conn = Connection::open(&db).unwrap();
+    let tiles: i64 = conn
+        .query_row("SELECT count(*) FROM tiles", [], |r| r.get(0))
+        .unwrap();
+    let batch = 16usize;
+    // Bare session: the same ONNX bytes, one pre-made batch tensor, run repeatedly.
+    let m = Manifest::default_model().unwrap();
+    let e = Embedder::new(m.clone(), 0).unwrap();
+    let blob: Vec<u8> = conn
+        .query_row("SELECT image FROM tiles LIMIT 1", [], |r| r.get(0))
+        .unwrap();
+    let img = image::load_from_memory(&blob).unwrap().to_rgb8();
+    let per = 3 * 224 * 224;
+    let mut px = vec![0f32; per * batch];
+    for c in px.chunks_mut(per) {
+        e.preprocess_into(&img, c);
+    }
+    let bytes = std::fs::read(&m.model).unwrap();
+    let bytes = skyfix::embed::onnx::with_output(&bytes, &m.output).unwrap();
+    let mut bare = ort::session::Session::builder()
+        .unwrap()
+        .with_intra_threads(std::thread::available_parallelism().unwrap().get())
+        .unwrap()
+        .commit_from_memory(&bytes)
+        .unwrap();
+    let runs = (tiles as usize).div_ceil(batch).clamp(2, 12);
+    let warm = ort::value::Tensor::from_array(([batch as i64, 3, 224, 224], px.clone())).unwrap();
+    bare.run(ort::inputs!["input_image" => warm]).unwrap();
+    let t0 = Instant::now();
+    for _ in 0..runs {
+        let t = ort::value::Tensor::from_array(([batch as i64, 3, 224, 224], px.clone())).unwrap();
+        let out = bare.run(ort::inputs!["input_image" => t]).unwrap();
+        std::hint::black_box(out.len());
+    }
+    let bare_rate = (runs * batch) as f64 / t0.elapsed().as_secs_f64();
+    drop(bare);
+    drop(e);
+    let t0 = Instant::now();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_skyfix"))
+        .args([
+            "embed",
+            "--db",
+            db.to_str().unwrap(),
+            "--batch",
+            &batch.to_string(),
+            "--quiet",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let wall = t0.elapsed().as_secs_f64();
+    let rep: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let load = rep["load_seconds"].as_f64().unwrap();
+    let secs = rep["seconds"].as_f64().unwrap();
+    // Pipeline: read, decode, pre-process, infer, write; model load (hash + session) apart.
+    let pipe_rate = tiles as f64 / (secs - load);
+    let cmd_rate = tiles as f64 / wall;
+    println!(
+        "embedding (batch {batch}, {tiles} tiles): bare ONNX Runtime session {bare_rate:.2} tiles/s; \
+         skyfix embed pipeline {pipe_rate:.2} tiles/s = {:.1}% overhead; whole command incl. \
+         process start and {load:.2} s model load {cmd_rate:.2} tiles/s",
+        (bare_rate / pipe_rate - 1.0) * 100.0
+    );
+}

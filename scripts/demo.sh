@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# The main job on a real example: build an embedded gallery from the Brighton Beach
+# orthophoto in ../shared/data, then look up one of the real drone photos in it.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+cargo build --release --quiet
+SKYFIX=target/release/skyfix
+DATA=../shared/data/brighton_beach
+OUT=${OUT:-target/demo}
+mkdir -p "$OUT"
+DB="$OUT/brighton.sqlite"
+$SKYFIX build --db "$DB" --mosaic "$DATA/ortho/webodm_fixture_orthophoto.tif@2016" \
+    --zoom 20 --tile-px 384 --scales 0.75,1,1.25 --spacing-m 5 --fill-rgb 255,255,255 \
+    --model default
+$SKYFIX info --db "$DB"
+echo
+echo "Tiles most similar to $DATA/drone/DJI_0022.JPG (centred square):"
+$SKYFIX search --db "$DB" --image "$DATA/drone/DJI_0022.JPG" --k 5
