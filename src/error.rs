@@ -29,6 +29,9 @@ pub enum Error {
     /// An embedding model (manifest, ONNX file, runtime) could not be used.
     #[error("model {}: {why}", path.display())]
     Model { path: PathBuf, why: String },
+    /// Some items of a batch failed (each was reported on its own line).
+    #[error("{0}")]
+    Failed(String),
     /// A requested record does not exist.
     #[error("{0}")]
     NotFound(String),

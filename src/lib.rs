@@ -12,6 +12,7 @@ pub mod error;
 pub mod geo;
 pub mod grid;
 pub mod index;
+pub mod localize;
 pub mod mosaic;
 pub mod store;
 

@@ -365,6 +365,90 @@ pub fn warp_window(
     })
 }
 
+/// Warps an in-memory RGB image placed on a plane by `geo_transform` (GDAL's six
+/// coefficients, any rotation) into the north-up square `bounds` of that plane, `size` px.
+/// Used for query photos: their plane is local ground metres around the camera's nadir.
+pub fn warp_image(
+    img: &image::RgbImage,
+    geo_transform: [f64; 6],
+    bounds: [f64; 4],
+    size: usize,
+    resampling: Resampling,
+) -> Result<Window> {
+    init_gdal();
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let drv = gdal::DriverManager::get_driver_by_name("MEM")?;
+    let mut ds = drv.create_with_band_type::<u8, _>("", w, h, 3)?;
+    ds.set_geo_transform(&geo_transform)?;
+    let raw = img.as_raw();
+    for b in 0..3 {
+        let plane: Vec<u8> = raw.iter().skip(b).step_by(3).copied().collect();
+        let mut buf = gdal::raster::Buffer::new((w, h), plane);
+        ds.rasterband(b + 1)?.write((0, 0), (w, h), &mut buf)?;
+    }
+    let args = [
+        "-of".to_string(),
+        "MEM".into(),
+        "-te".into(),
+        format!("{:.9}", bounds[0]),
+        format!("{:.9}", bounds[1]),
+        format!("{:.9}", bounds[2]),
+        format!("{:.9}", bounds[3]),
+        "-ts".into(),
+        size.to_string(),
+        size.to_string(),
+        "-r".into(),
+        resampling.gdal_name().into(),
+        "-dstalpha".into(),
+    ];
+    let mut handles = [ds.c_dataset()];
+    let out = gdal_warp(&mut handles, &args).map_err(|why| Error::Image {
+        path: PathBuf::from("<query>"),
+        why,
+    })?;
+    read_window(&out, size, [1, 2, 3], None)
+}
+
+/// Reads an RGB + alpha warp result into a [`Window`].
+fn read_window(
+    out: &Dataset,
+    size: usize,
+    rgb_bands: [usize; 3],
+    fill_rgb: Option<[u8; 3]>,
+) -> Result<Window> {
+    let n = out.raster_count();
+    let alpha = out
+        .rasterband(n)?
+        .read_as::<u8>((0, 0), (size, size), (size, size), None)?;
+    let mut chans = Vec::with_capacity(3);
+    for &b in &rgb_bands {
+        chans.push(
+            out.rasterband(b)?
+                .read_as::<u8>((0, 0), (size, size), (size, size), None)?,
+        );
+    }
+    let npx = size * size;
+    let mut rgb = vec![0u8; npx * 3];
+    let mut valid = vec![false; npx];
+    let (r, g, b, a) = (
+        chans[0].data(),
+        chans[1].data(),
+        chans[2].data(),
+        alpha.data(),
+    );
+    for i in 0..npx {
+        rgb[3 * i] = r[i];
+        rgb[3 * i + 1] = g[i];
+        rgb[3 * i + 2] = b[i];
+        let mut ok = a[i] >= 128;
+        if let Some(f) = fill_rgb {
+            ok &= !(r[i] == f[0] && g[i] == f[1] && b[i] == f[2]);
+        }
+        valid[i] = ok;
+    }
+    Ok(Window { size, rgb, valid })
+}
+
 /// Runs `GDALWarp` (gdalwarp as a library call) on open datasets with gdalwarp's arguments.
 fn gdal_warp(
     sources: &mut [gdal_sys::GDALDatasetH],

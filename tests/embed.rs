@@ -46,7 +46,7 @@ fn real_model_embeds_normalised_vectors_and_finds_a_tile_by_its_image() {
     let info: Value =
         serde_json::from_str(env.ok(&["info", "--db", &db, "--json"]).trim()).unwrap();
     let m = &info["models"][0];
-    assert_eq!(m["id"], "dinov2-vits14-imgfocus-0.1.1");
+    assert_eq!(m["id"], "dinov2-vits14-mean");
     assert_eq!(m["dim"], 384);
     assert_eq!(m["embedded"], tiles);
     assert_eq!(m["file_sha256"].as_str().unwrap().len(), 64);

@@ -122,3 +122,125 @@ pub fn db_state(db: &Path) -> Vec<Option<u64>> {
     };
     vec![fingerprint(db), wal_state]
 }
+
+/// A gallery built once per test-binary build and shared by the tests that only read it
+/// (nextest runs each test in its own process, so the first one builds it under a file
+/// lock and the others wait). `args` are the build arguments after `--db`.
+pub fn shared_gallery(name: &str, args: &[String]) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("galleries");
+    std::fs::create_dir_all(&dir).unwrap();
+    // Keyed by the binary and the arguments, so a rebuilt skyfix rebuilds the gallery.
+    let exe = std::fs::metadata(env!("CARGO_BIN_EXE_skyfix")).unwrap();
+    let mut key = format!("{:?}{}", exe.modified().ok(), exe.len());
+    key.push_str(&args.join(" "));
+    let mut h: u64 = 0xcbf29ce484222325;
+    for b in key.bytes() {
+        h = (h ^ b as u64).wrapping_mul(0x100000001b3);
+    }
+    let db = dir.join(format!("{name}-{h:016x}.sqlite"));
+    let lock = std::fs::File::create(dir.join(format!("{name}.lock"))).unwrap();
+    // SAFETY: flock on an open file descriptor; released when `lock` is dropped.
+    unsafe { libc::flock(std::os::fd::AsRawFd::as_raw_fd(&lock), libc::LOCK_EX) };
+    if !db.exists() {
+        let tmp = dir.join(format!("{name}-{h:016x}.building.sqlite"));
+        for suffix in ["", "-wal", "-shm"] {
+            let _ = std::fs::remove_file(format!("{}{suffix}", tmp.display()));
+        }
+        let mut a: Vec<String> = vec!["build".into(), "--db".into(), tmp.display().to_string()];
+        a.extend(args.iter().cloned());
+        let out = Command::new(env!("CARGO_BIN_EXE_skyfix"))
+            .args(&a)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "shared gallery: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        std::fs::rename(&tmp, &db).unwrap();
+    }
+    drop(lock);
+    db
+}
+
+/// The shared Brighton gallery: orthophoto, zoom 20, 256 px tiles at 0.75/1/1.25, 5 m
+/// grid, white collars as no-data, embedded with the default model.
+pub fn brighton_gallery() -> PathBuf {
+    let args: Vec<String> = [
+        "--mosaic",
+        &format!("{}@2016", brighton_ortho()),
+        "--tile-px",
+        "256",
+        "--scales",
+        "0.75,1,1.25",
+        "--spacing-m",
+        "5",
+        "--fill-rgb",
+        "255,255,255",
+        "--model",
+        "default",
+        "--quiet",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    shared_gallery("brighton", &args)
+}
+
+/// The Brighton drone photos (DJI_0018..29), in name order.
+pub fn brighton_photos() -> Vec<PathBuf> {
+    (18..=29)
+        .map(|i| data(&format!("brighton_beach/drone/DJI_00{i}.JPG")))
+        .collect()
+}
+
+/// EXIF GPS of a photo as GDAL reads it (`gdalinfo`), independent of skyfix's reader.
+pub fn gdal_gps(photo: &Path) -> (f64, f64) {
+    let out = Command::new("gdalinfo").arg(photo).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    let get = |tag: &str| -> String {
+        text.lines()
+            .find_map(|l| {
+                l.trim()
+                    .strip_prefix(&format!("{tag}="))
+                    .map(|s| s.to_string())
+            })
+            .unwrap_or_else(|| panic!("{tag} missing in {}", photo.display()))
+    };
+    let dms = |tag: &str| -> f64 {
+        let v: Vec<f64> = get(tag)
+            .split(") (")
+            .map(|p| {
+                p.trim_matches(|c| c == '(' || c == ')' || c == ' ')
+                    .parse()
+                    .unwrap()
+            })
+            .collect();
+        v[0] + v[1] / 60.0 + v[2] / 3600.0
+    };
+    let lat = dms("EXIF_GPSLatitude")
+        * if get("EXIF_GPSLatitudeRef") == "S" {
+            -1.0
+        } else {
+            1.0
+        };
+    let lon = dms("EXIF_GPSLongitude")
+        * if get("EXIF_GPSLongitudeRef") == "W" {
+            -1.0
+        } else {
+            1.0
+        };
+    (lat, lon)
+}
+
+/// Median of a list.
+pub fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let n = s.len();
+    if n % 2 == 1 {
+        s[n / 2]
+    } else {
+        (s[n / 2 - 1] + s[n / 2]) / 2.0
+    }
+}

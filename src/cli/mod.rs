@@ -4,10 +4,12 @@
 mod build;
 mod embed;
 mod info;
+mod locate;
 mod near;
 pub mod search;
 mod tile;
 mod tiles;
+mod track;
 
 use std::io::IsTerminal;
 
@@ -39,6 +41,10 @@ pub enum Command {
     Search(search::Args),
     /// Nearest-coordinate lookup: the tiles nearest to a position.
     Near(near::Args),
+    /// Position of UAV photos from the gallery (GNSS-free).
+    Locate(locate::Args),
+    /// Track a flight: fixes in capture order with a motion prior.
+    Track(track::Args),
 }
 
 /// Runs the parsed command.
@@ -51,6 +57,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Embed(a) => embed::run(a),
         Command::Search(a) => search::run(a),
         Command::Near(a) => near::run(a),
+        Command::Locate(a) => locate::run(a),
+        Command::Track(a) => track::run(a),
     }
 }
 

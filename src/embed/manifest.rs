@@ -173,7 +173,7 @@ mod tests {
     fn default_manifest_parses() {
         let m = Manifest::default_model().unwrap();
         assert_eq!(m.dim, 384);
-        assert_eq!(m.pooling, Pooling::Cls);
+        assert_eq!(m.pooling, Pooling::Mean);
         assert!(m.model.ends_with("vit_s_focus.onnx"));
         let again = Manifest::parse(&m.to_toml(), Path::new("/elsewhere"), Path::new("x")).unwrap();
         assert_eq!(

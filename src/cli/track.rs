@@ -1,0 +1,121 @@
+use std::io::Write;
+use std::path::PathBuf;
+
+use serde_json::json;
+
+use super::locate::{csv_row, Format, QueryArgs, CSV_HEADER};
+use crate::error::{Error, Result};
+use crate::localize::track::{self, TrackOptions};
+
+/// `skyfix track`
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// A folder of photos (ordered by EXIF capture time) or a CSV of path[,lat,lon].
+    #[arg(long)]
+    flight: PathBuf,
+    #[command(flatten)]
+    q: QueryArgs,
+    /// Neighbour window around the predicted position, metres.
+    #[arg(long, default_value_t = 60.0)]
+    window_m: f64,
+    /// Acceleration noise of the constant-velocity motion model, m/s^2.
+    #[arg(long, default_value_t = 0.5)]
+    accel: f64,
+    /// Consecutive rejected fixes after which the track is lost.
+    #[arg(long, default_value_t = 2)]
+    max_misses: usize,
+    #[arg(long, value_enum, default_value = "geojson")]
+    format: Format,
+    /// Same as --format json.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let frames = track::read_flight(&a.flight)?;
+    let o = TrackOptions {
+        locate: a.q.options()?,
+        window_m: a.window_m,
+        accel_mps2: a.accel,
+        max_misses: a.max_misses.max(1),
+    };
+    let format = if a.json { Format::Json } else { a.format };
+    let mut loc = a.q.locator()?;
+    let results = track::track(&mut loc, &frames, &o);
+    let mut out = std::io::stdout().lock();
+    let mut failed = 0;
+    let mut fixes = Vec::new();
+    for r in results {
+        match r {
+            Ok(f) => fixes.push(f),
+            Err(e) => {
+                failed += 1;
+                eprintln!("error: {e}");
+            }
+        }
+    }
+    match format {
+        Format::Json => {
+            for f in &fixes {
+                writeln!(
+                    out,
+                    "{}",
+                    serde_json::to_value(f).map_err(std::io::Error::other)?
+                )?;
+            }
+        }
+        Format::Csv | Format::Text => {
+            writeln!(out, "frame,{CSV_HEADER},rejected,lost,truth_error_m")?;
+            for f in &fixes {
+                writeln!(
+                    out,
+                    "{},{},{},{},{}",
+                    f.frame,
+                    csv_row(&f.fix),
+                    f.rejected,
+                    f.lost,
+                    f.truth_error_m
+                        .map(|e| format!("{e:.2}"))
+                        .unwrap_or_default()
+                )?;
+            }
+        }
+        Format::Geojson => {
+            let line: Vec<[f64; 2]> = fixes
+                .iter()
+                .filter(|f| !f.lost)
+                .map(|f| [f.fix.lon, f.fix.lat])
+                .collect();
+            let mut feats = vec![json!({
+                "type": "Feature",
+                "geometry": {"type": "LineString", "coordinates": line},
+                "properties": {"kind": "track", "frames": fixes.len(),
+                               "lost": fixes.iter().filter(|f| f.lost).count()}
+            })];
+            for f in &fixes {
+                feats.push(json!({
+                    "type": "Feature",
+                    "geometry": {"type": "Point", "coordinates": [f.fix.lon, f.fix.lat]},
+                    "properties": {
+                        "kind": "fix", "frame": f.frame, "image": f.fix.image, "time_s": f.time_s,
+                        "error_m": f.fix.error_m, "score": f.fix.score, "strategy": f.fix.strategy,
+                        "heading_deg": f.fix.heading_deg, "lost": f.lost, "rejected": f.rejected,
+                        "truth_error_m": f.truth_error_m,
+                    }
+                }));
+            }
+            writeln!(
+                out,
+                "{}",
+                json!({"type": "FeatureCollection", "features": feats})
+            )?;
+        }
+    }
+    if failed > 0 {
+        return Err(Error::Failed(format!(
+            "{failed} of {} frames could not be located",
+            frames.len()
+        )));
+    }
+    Ok(())
+}

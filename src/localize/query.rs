@@ -1,0 +1,278 @@
+//! Query preparation: from a UAV photo to the north-up square(s) that are compared with the
+//! gallery.
+//!
+//! The photo is placed on a local ground plane centred on its nadir point (the photo centre
+//! for a nadir camera) with GDAL's six-coefficient geotransform: ground sample distance
+//! `gsd = 2 * altitude * tan(hfov / 2) / width_px`, rotated so the photo's top edge faces its
+//! heading `psi` (clockwise from north):
+//! `E = gsd * (col * cos psi - row * sin psi)`, `N = -gsd * (col * sin psi + row * cos psi)`
+//! (plus the offsets that put the centre at 0). GDAL's warper then cuts the north-up square
+//! of the gallery tile's ground width around the centre. The largest square that stays
+//! inside the rotated photo has side `min(w, h) * gsd / (|cos psi| + |sin psi|)`.
+//!
+//! With a footprint, the square is cut at the widest gallery tile width that fits (so query
+//! and tiles cover the same ground) and matched against that scale only. Without a heading,
+//! the photo is tried at `rotations` headings (best score wins); without an altitude and
+//! focal length, the inscribed square is matched against every gallery scale.
+
+use std::path::Path;
+
+use image::RgbImage;
+use serde::Serialize;
+
+use super::photo::{self, PhotoMeta};
+use crate::error::{Error, Result};
+use crate::mosaic::{self, Resampling};
+
+/// Width of the 35 mm frame's equivalent for a 4:3 sensor: 43.27 mm diagonal x 4/5.
+const FRAME_WIDTH_4_3_MM: f64 = 34.62;
+
+/// How to prepare queries.
+#[derive(Debug, Clone)]
+pub struct QueryOptions {
+    /// Headings tried when the photo's is unknown (4 or 8 are typical).
+    pub rotations: usize,
+    /// Horizontal field of view, overriding the one from EXIF.
+    pub hfov_deg: Option<f64>,
+    /// Height above ground, overriding XMP `RelativeAltitude`.
+    pub altitude_m: Option<f64>,
+    /// Heading of the photo's top edge, overriding XMP yaw.
+    pub heading_deg: Option<f64>,
+    /// Use the photo's own yaw (XMP) when present.
+    pub use_heading: bool,
+    /// Use the photo's altitude and focal length when present.
+    pub use_footprint: bool,
+}
+
+impl Default for QueryOptions {
+    fn default() -> Self {
+        QueryOptions {
+            rotations: 4,
+            hfov_deg: None,
+            altitude_m: None,
+            heading_deg: None,
+            use_heading: true,
+            use_footprint: true,
+        }
+    }
+}
+
+/// A gallery scale and its tile ground width.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct GalleryScale {
+    pub scale: f64,
+    pub width_m: f64,
+}
+
+/// One north-up square to embed.
+pub struct Variant {
+    pub image: RgbImage,
+    /// Heading assumed for the photo's top edge.
+    pub heading_deg: f64,
+    /// Gallery scale whose tiles it matches (None: compare with every scale).
+    pub scale: Option<f64>,
+    /// Ground side of the square in metres, when known.
+    pub ground_m: Option<f64>,
+}
+
+/// A prepared query.
+pub struct Prepared {
+    pub meta: PhotoMeta,
+    pub variants: Vec<Variant>,
+    /// Ground sample distance of the photo, m/px, when known.
+    pub gsd_m: Option<f64>,
+    /// The heading came from the photo (or the caller), not from trying rotations.
+    pub heading_known: bool,
+}
+
+/// Horizontal field of view from a 35 mm equivalent focal length (4:3 sensor assumed).
+pub fn hfov_from_35mm(f35: f64) -> f64 {
+    2.0 * (FRAME_WIDTH_4_3_MM / (2.0 * f35)).atan().to_degrees()
+}
+
+/// Prepares the photo at `path` for a gallery with `scales`, squares of `out_px`.
+pub fn prepare(
+    path: &Path,
+    scales: &[GalleryScale],
+    out_px: u32,
+    opts: &QueryOptions,
+) -> Result<Prepared> {
+    let bytes = std::fs::read(path).map_err(|e| Error::image(path, format!("cannot read: {e}")))?;
+    let meta = photo::read_meta(&bytes);
+    let img = image::load_from_memory(&bytes)
+        .map_err(|e| Error::image(path, format!("cannot decode: {e}")))?;
+    if img.width() == 0 || img.height() == 0 {
+        return Err(Error::image(path, "has no pixels"));
+    }
+    let img = photo::apply_orientation(img, meta.orientation).to_rgb8();
+    prepare_image(&img, meta, scales, out_px, opts).map_err(|e| match e {
+        Error::Image { why, .. } => Error::image(path, why),
+        e => e,
+    })
+}
+
+/// [`prepare`] for an already decoded image and its metadata.
+pub fn prepare_image(
+    img: &RgbImage,
+    meta: PhotoMeta,
+    scales: &[GalleryScale],
+    out_px: u32,
+    opts: &QueryOptions,
+) -> Result<Prepared> {
+    let (w, h) = (img.width() as f64, img.height() as f64);
+    let heading = opts
+        .heading_deg
+        .or(if opts.use_heading { meta.yaw_deg } else { None });
+    let altitude = opts.altitude_m.or(if opts.use_footprint {
+        meta.relative_altitude_m
+    } else {
+        None
+    });
+    let hfov = opts.hfov_deg.or(if opts.use_footprint {
+        meta.focal_35mm.map(hfov_from_35mm)
+    } else {
+        None
+    });
+    let gsd = match (altitude, hfov) {
+        (Some(a), Some(f)) if a > 0.0 && f > 0.0 && f < 180.0 => {
+            Some(2.0 * a * (f.to_radians() / 2.0).tan() / w)
+        }
+        _ => None,
+    };
+    let headings: Vec<f64> = match heading {
+        Some(hd) => vec![hd],
+        None => {
+            let n = opts.rotations.max(1);
+            (0..n).map(|i| i as f64 * 360.0 / n as f64).collect()
+        }
+    };
+    let unit = gsd.unwrap_or(1.0);
+    let mut variants = Vec::new();
+    for psi in headings {
+        let (s, c) = psi.to_radians().sin_cos();
+        let side = w.min(h) * unit / (c.abs() + s.abs());
+        let (scale, crop) = match gsd {
+            Some(_) if !scales.is_empty() => {
+                let fits = scales
+                    .iter()
+                    .filter(|g| g.width_m <= side)
+                    .max_by(|a, b| a.width_m.total_cmp(&b.width_m));
+                let pick =
+                    fits.or_else(|| scales.iter().min_by(|a, b| a.width_m.total_cmp(&b.width_m)));
+                let g = pick.expect("scales not empty");
+                (Some(g.scale), g.width_m.min(side))
+            }
+            _ => (None, side),
+        };
+        // Geotransform placing the photo centre at (0, 0), top edge facing psi.
+        let (a, b) = (unit * c, -unit * s); // column step: east, north
+        let (d, e) = (-unit * s, -unit * c); // row step
+        let x0 = -(a * w / 2.0 + d * h / 2.0);
+        let y0 = -(b * w / 2.0 + e * h / 2.0);
+        let gt = [x0, a, d, y0, b, e];
+        let half = crop / 2.0;
+        let win = mosaic::warp_image(
+            img,
+            gt,
+            [-half, -half, half, half],
+            out_px as usize,
+            Resampling::Cubic,
+        )?;
+        variants.push(Variant {
+            image: RgbImage::from_raw(out_px, out_px, win.rgb).expect("size matches"),
+            heading_deg: psi.rem_euclid(360.0),
+            scale,
+            ground_m: gsd.map(|_| crop),
+        });
+    }
+    Ok(Prepared {
+        meta,
+        variants,
+        gsd_m: gsd,
+        heading_known: heading.is_some(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A photo whose top edge faces east (heading 90): its top row must end up on the
+    /// right-hand (east) side of the north-up square.
+    #[test]
+    fn rotation_puts_the_top_edge_where_the_heading_points() {
+        let mut img = RgbImage::from_pixel(200, 200, image::Rgb([0, 0, 0]));
+        for x in 0..200 {
+            for y in 0..20 {
+                img.put_pixel(x, y, image::Rgb([255, 255, 255]));
+            }
+        }
+        let opts = QueryOptions {
+            heading_deg: Some(90.0),
+            ..Default::default()
+        };
+        let p = prepare_image(&img, PhotoMeta::default(), &[], 100, &opts).unwrap();
+        assert_eq!(p.variants.len(), 1);
+        let v = &p.variants[0].image;
+        let mean = |x0: u32, x1: u32, y0: u32, y1: u32| {
+            let mut s = 0u64;
+            let mut n = 0u64;
+            for x in x0..x1 {
+                for y in y0..y1 {
+                    s += v.get_pixel(x, y).0[0] as u64;
+                    n += 1;
+                }
+            }
+            s as f64 / n as f64
+        };
+        assert!(mean(92, 100, 10, 90) > 200.0, "east edge white");
+        assert!(mean(0, 8, 10, 90) < 30.0, "west edge black");
+        assert!(mean(10, 90, 0, 8) < 30.0, "north edge black");
+    }
+
+    #[test]
+    fn footprint_picks_the_widest_scale_that_fits() {
+        // 1000 x 562 px at 40 m with a 81.7 deg field of view: 69.2 m x 38.9 m.
+        let img = RgbImage::from_pixel(1000, 562, image::Rgb([90, 120, 60]));
+        let meta = PhotoMeta {
+            relative_altitude_m: Some(40.0),
+            focal_35mm: Some(20.0),
+            yaw_deg: Some(0.0),
+            orientation: 1,
+            ..Default::default()
+        };
+        let scales = [
+            GalleryScale {
+                scale: 0.75,
+                width_m: 19.6,
+            },
+            GalleryScale {
+                scale: 1.0,
+                width_m: 26.1,
+            },
+            GalleryScale {
+                scale: 1.25,
+                width_m: 32.7,
+            },
+        ];
+        let one = QueryOptions::default();
+        let p = prepare_image(&img, meta.clone(), &scales, 64, &one).unwrap();
+        let gsd = p.gsd_m.unwrap();
+        assert!((gsd * 1000.0 - 69.24).abs() < 0.1, "{}", gsd * 1000.0);
+        assert_eq!(p.variants[0].scale, Some(1.25));
+        assert_eq!(p.variants.len(), 1);
+        // At 45 degrees the inscribed square is 38.9/sqrt(2) = 27.5 m: scale 1 (26.1 m).
+        let m45 = PhotoMeta {
+            yaw_deg: Some(45.0),
+            ..meta
+        };
+        let p = prepare_image(&img, m45, &scales, 64, &one).unwrap();
+        assert_eq!(p.variants[0].scale, Some(1.0));
+        assert_eq!(p.variants[0].ground_m, Some(26.1));
+        // No heading: four rotations.
+        let none = PhotoMeta::default();
+        let p = prepare_image(&img, none, &scales, 64, &QueryOptions::default()).unwrap();
+        assert_eq!(p.variants.len(), 4);
+        assert!(p.variants.iter().all(|v| v.scale.is_none()));
+    }
+}
