@@ -63,16 +63,35 @@ fn make_mosaic(path: &Path, n: usize) {
     }
 }
 
-/// Runs a command, returning (seconds, peak RSS of that child in MiB).
+/// Runs a command, returning (seconds, peak RSS of that process in MiB). The peak is the
+/// child's own `VmHWM` from /proc, polled while it runs (getrusage's RUSAGE_CHILDREN would
+/// also count pages the child shares with this process before exec).
 fn timed(cmd: &mut Command) -> (f64, f64) {
     let t0 = Instant::now();
-    let st = cmd.status().expect("command runs");
+    let mut child = cmd
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .expect("command runs");
+    let status = format!("/proc/{}/status", child.id());
+    let mut peak_kib = 0u64;
+    let st = loop {
+        if let Ok(text) = std::fs::read_to_string(&status) {
+            if let Some(v) = text
+                .lines()
+                .find_map(|l| l.strip_prefix("VmHWM:"))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+            {
+                peak_kib = peak_kib.max(v);
+            }
+        }
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
     let secs = t0.elapsed().as_secs_f64();
     assert!(st.success(), "{cmd:?} failed");
-    // SAFETY: getrusage with a valid out-pointer.
-    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
-    unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut ru) };
-    (secs, ru.ru_maxrss as f64 / 1024.0)
+    (secs, peak_kib as f64 / 1024.0)
 }
 
 fn main() {
@@ -80,6 +99,8 @@ fn main() {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(8000);
+    // This process only writes the mosaic: keep its own GDAL cache small.
+    gdal::config::set_config_option("GDAL_CACHEMAX", "256").unwrap();
     let dir = tempfile::tempdir().unwrap();
     let mosaic = dir.path().join("mosaic.tif");
     let t0 = Instant::now();
@@ -140,7 +161,7 @@ fn main() {
     let g_tiles = walk_count(&out);
     let g_rate = g_tiles as f64 / g_secs;
     let g_mpx = g_tiles as f64 * 65536.0 / g_secs / 1e6;
-    println!("gdal2tiles.py --xyz -z {ZOOM} --processes {procs}: {g_tiles} tiles in {g_secs:.1} s = {g_rate:.1} tiles/s, {g_mpx:.1} source Mpx/s (peak RSS of the largest child so far {g_rss:.0} MiB)");
+    println!("gdal2tiles.py --xyz -z {ZOOM} --processes {procs}: {g_tiles} tiles in {g_secs:.1} s = {g_rate:.1} tiles/s, {g_mpx:.1} source Mpx/s (peak RSS of its main process {g_rss:.0} MiB)");
 
     // gdalwarp, one crop per tile, for a sample of skyfix's own squares.
     let mut st = conn

@@ -11,9 +11,12 @@ OUT=${OUT:-target/demo}
 mkdir -p "$OUT"
 DB="$OUT/brighton.sqlite"
 $SKYFIX build --db "$DB" --mosaic "$DATA/ortho/webodm_fixture_orthophoto.tif@2016" \
-    --zoom 20 --tile-px 384 --scales 0.75,1,1.25 --spacing-m 5 --fill-rgb 255,255,255 \
+    --zoom 20 --tile-px 256 --scales 0.75,1,1.25 --spacing-m 5 --fill-rgb 255,255,255 \
     --model default
 $SKYFIX info --db "$DB"
 echo
-echo "Tiles most similar to $DATA/drone/DJI_0022.JPG (centred square):"
-$SKYFIX search --db "$DB" --image "$DATA/drone/DJI_0022.JPG" --k 5
+echo "Positions of the drone photos from the gallery alone (EXIF GPS ignored):"
+$SKYFIX locate --db "$DB" --no-gps-prior "$DATA"/drone/DJI_00{19..29}.JPG
+echo
+echo "The same photos as a tracked flight (GeoJSON in $OUT/track.geojson)"
+$SKYFIX track --db "$DB" --flight "$DATA/drone" --no-gps-prior > "$OUT/track.geojson"

@@ -329,39 +329,7 @@ pub fn warp_window(
             "-dstalpha".into(),
         ];
         let out = gdal_warp(&mut handles, &args).map_err(|why| Error::mosaic(&sources[0], why))?;
-        let n = out.raster_count();
-        let alpha = out
-            .rasterband(n)?
-            .read_as::<u8>((0, 0), (size, size), (size, size), None)?;
-        let mut chans = Vec::with_capacity(3);
-        for &b in &rgb_bands {
-            chans.push(out.rasterband(b)?.read_as::<u8>(
-                (0, 0),
-                (size, size),
-                (size, size),
-                None,
-            )?);
-        }
-        let npx = size * size;
-        let mut rgb = vec![0u8; npx * 3];
-        let mut valid = vec![false; npx];
-        let (r, g, b, a) = (
-            chans[0].data(),
-            chans[1].data(),
-            chans[2].data(),
-            alpha.data(),
-        );
-        for i in 0..npx {
-            rgb[3 * i] = r[i];
-            rgb[3 * i + 1] = g[i];
-            rgb[3 * i + 2] = b[i];
-            let mut ok = a[i] >= 128;
-            if let Some(f) = fill_rgb {
-                ok &= !(r[i] == f[0] && g[i] == f[1] && b[i] == f[2]);
-            }
-            valid[i] = ok;
-        }
-        Ok(Window { size, rgb, valid })
+        read_window(&out, size, rgb_bands, fill_rgb)
     })
 }
 

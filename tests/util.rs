@@ -142,6 +142,13 @@ pub fn shared_gallery(name: &str, args: &[String]) -> PathBuf {
     // SAFETY: flock on an open file descriptor; released when `lock` is dropped.
     unsafe { libc::flock(std::os::fd::AsRawFd::as_raw_fd(&lock), libc::LOCK_EX) };
     if !db.exists() {
+        // Galleries of older builds are stale now.
+        for e in std::fs::read_dir(&dir).unwrap().flatten() {
+            let f = e.file_name().to_string_lossy().into_owned();
+            if f.starts_with(&format!("{name}-")) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
         let tmp = dir.join(format!("{name}-{h:016x}.building.sqlite"));
         for suffix in ["", "-wal", "-shm"] {
             let _ = std::fs::remove_file(format!("{}{suffix}", tmp.display()));
