@@ -114,19 +114,16 @@ impl Store {
     /// The `k` tiles with centres nearest to (lat, lon), growing the search radius until
     /// `k` are found or the whole gallery is covered.
     pub fn nearest(&self, lat: f64, lon: f64, k: usize) -> Result<Vec<NearTile>> {
-        let total: i64 = self
-            .conn
-            .query_row("SELECT count(*) FROM tiles", [], |r| r.get(0))?;
-        let want = k.min(total as usize);
-        if want == 0 {
+        if k == 0 {
             return Ok(Vec::new());
         }
         let mut r = 50.0;
         loop {
             let hits = near_in(&self.conn, lat, lon, r, None)?;
-            // Every tile within r is found; the k nearest are final once k lie within r.
-            if hits.len() >= want || r > 2.1e7 {
-                return Ok(hits.into_iter().take(want).collect());
+            // Every tile within r is found, so the k nearest are final once k lie within r;
+            // past half the Earth's circumference everything has been seen.
+            if hits.len() >= k || r > 2.1e7 {
+                return Ok(hits.into_iter().take(k).collect());
             }
             r *= 4.0;
         }
