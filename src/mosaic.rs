@@ -311,23 +311,7 @@ pub fn warp_window(
         }
         let mut handles: Vec<gdal_sys::GDALDatasetH> =
             sources.iter().map(|p| open[p].c_dataset()).collect();
-        let args = [
-            "-of".to_string(),
-            "MEM".into(),
-            "-t_srs".into(),
-            "EPSG:3857".into(),
-            "-te".into(),
-            format!("{:.6}", merc[0]),
-            format!("{:.6}", merc[1]),
-            format!("{:.6}", merc[2]),
-            format!("{:.6}", merc[3]),
-            "-ts".into(),
-            size.to_string(),
-            size.to_string(),
-            "-r".into(),
-            resampling.gdal_name().into(),
-            "-dstalpha".into(),
-        ];
+        let args = square_args(Some("EPSG:3857"), merc, size, resampling);
         let out = gdal_warp(&mut handles, &args).map_err(|why| Error::mosaic(&sources[0], why))?;
         read_window(&out, size, rgb_bands, fill_rgb)
     })
@@ -354,27 +338,27 @@ pub fn warp_image(
         let mut buf = gdal::raster::Buffer::new((w, h), plane);
         ds.rasterband(b + 1)?.write((0, 0), (w, h), &mut buf)?;
     }
-    let args = [
-        "-of".to_string(),
-        "MEM".into(),
-        "-te".into(),
-        format!("{:.9}", bounds[0]),
-        format!("{:.9}", bounds[1]),
-        format!("{:.9}", bounds[2]),
-        format!("{:.9}", bounds[3]),
-        "-ts".into(),
-        size.to_string(),
-        size.to_string(),
-        "-r".into(),
-        resampling.gdal_name().into(),
-        "-dstalpha".into(),
-    ];
+    let args = square_args(None, bounds, size, resampling);
     let mut handles = [ds.c_dataset()];
     let out = gdal_warp(&mut handles, &args).map_err(|why| Error::Image {
         path: PathBuf::from("<query>"),
         why,
     })?;
     read_window(&out, size, [1, 2, 3], None)
+}
+
+/// gdalwarp arguments for a `size` x `size` in-memory square over `bounds` (in `t_srs`, or
+/// in the source's own plane when None), with an alpha band marking valid pixels.
+fn square_args(t_srs: Option<&str>, bounds: [f64; 4], size: usize, r: Resampling) -> Vec<String> {
+    let mut a: Vec<String> = vec!["-of".into(), "MEM".into()];
+    if let Some(srs) = t_srs {
+        a.extend(["-t_srs".into(), srs.into()]);
+    }
+    a.push("-te".into());
+    a.extend(bounds.iter().map(|v| format!("{v:.9}")));
+    a.extend(["-ts".into(), size.to_string(), size.to_string()]);
+    a.extend(["-r".into(), r.gdal_name().into(), "-dstalpha".into()]);
+    a
 }
 
 /// Reads an RGB + alpha warp result into a [`Window`].

@@ -159,12 +159,26 @@ pub fn run(a: Args) -> Result<()> {
     let mut out = std::io::stdout().lock();
     let mut failed = 0usize;
     let mut feats = Vec::new();
+    let width = a
+        .images
+        .iter()
+        .map(|p| p.display().to_string().len())
+        .max()
+        .unwrap_or(5)
+        .max(5);
     match format {
         Format::Csv => writeln!(out, "{CSV_HEADER}")?,
         Format::Text => writeln!(
             out,
-            "{:<28} {:>12} {:>13} {:>8} {:>6} {:<16} {:>7}",
-            "image", "lat", "lon", "error_m", "score", "strategy", "heading"
+            "{:<w$} {:>12} {:>13} {:>8} {:>6} {:<16} {:>7}",
+            "image",
+            "lat",
+            "lon",
+            "error_m",
+            "score",
+            "strategy",
+            "heading",
+            w = width
         )?,
         _ => {}
     }
@@ -176,14 +190,15 @@ pub fn run(a: Args) -> Result<()> {
                 Format::Csv => writeln!(out, "{}", csv_row(&f))?,
                 Format::Text => writeln!(
                     out,
-                    "{:<28} {:>12.7} {:>13.7} {:>8.1} {:>6.3} {:<16} {:>7}",
+                    "{:<w$} {:>12.7} {:>13.7} {:>8.1} {:>6.3} {:<16} {:>7}",
                     f.image,
                     f.lat,
                     f.lon,
                     f.error_m,
                     f.score,
                     f.strategy,
-                    f.heading_deg.map(|h| format!("{h:.1}")).unwrap_or_default()
+                    f.heading_deg.map(|h| format!("{h:.1}")).unwrap_or_default(),
+                    w = width
                 )?,
             },
             Err(e) => {
