@@ -134,6 +134,24 @@ fn brighton_photos_without_gps_prior() {
             assert!(!r[f].is_null(), "{f} missing");
         }
     }
+    // Fusion beats the top-1 tile centre (measured: 6.1 m against 8.1 m).
+    let top1: Vec<f64> = run
+        .rows
+        .iter()
+        .zip(&photos)
+        .map(|(r, (_, (lat, lon)))| {
+            let t = &r["top"][0];
+            skyfix::geo::distance_m(
+                *lat,
+                *lon,
+                t["lat"].as_f64().unwrap(),
+                t["lon"].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    let med_top1 = util::median(&top1);
+    eprintln!("brighton, top-1 tile centre: median {med_top1:.1} m");
+    assert!(med < med_top1, "fused {med:.1} m vs top-1 {med_top1:.1} m");
     // Regression floors from the measured run (median 6.1 m, 8 of 11 inside 2 sigma).
     assert!(med < 9.0, "median {med:.1} m");
     assert!(
