@@ -8,10 +8,9 @@
 //!   best score is below `min_score`, fall back to a global search (`global-fallback`).
 //! - `auto`: `neighbor` when there is a prior, else `global`.
 //!
-//! Fusion ([`fuse`]): when the photo's footprint is known, several squares are cut along its
-//! long axis; each square's top-`k` hits vote for the photo centre they imply, and the
-//! densest cluster of votes gives the position and its 1-sigma uncertainty. The candidates
-//! reported in `top` are those of the centre square.
+//! Fusion ([`fuse`]): the top-`k` hits of the best-scoring heading vote for their tile
+//! centres; the densest cluster of votes gives the position and its 1-sigma uncertainty.
+//! The hits are reported in `top`.
 
 pub mod photo;
 pub mod query;
