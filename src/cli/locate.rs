@@ -209,16 +209,26 @@ pub fn run(a: Args) -> Result<()> {
         out.flush()?;
     }
     if format == Format::Geojson {
-        writeln!(
-            out,
-            "{}",
-            json!({"type": "FeatureCollection", "features": feats})
-        )?;
+        write_collection(&mut out, feats)?;
     }
+    all_located(failed, a.images.len(), "images")
+}
+
+/// Writes a GeoJSON FeatureCollection as one line.
+pub fn write_collection(out: &mut impl Write, features: Vec<serde_json::Value>) -> Result<()> {
+    writeln!(
+        out,
+        "{}",
+        json!({"type": "FeatureCollection", "features": features})
+    )?;
+    Ok(())
+}
+
+/// The end of a batch whose failures were reported one by one: an error if any failed.
+pub fn all_located(failed: usize, total: usize, what: &str) -> Result<()> {
     if failed > 0 {
         return Err(Error::Failed(format!(
-            "{failed} of {} images could not be located",
-            a.images.len()
+            "{failed} of {total} {what} could not be located"
         )));
     }
     Ok(())

@@ -3,8 +3,8 @@ use std::path::PathBuf;
 
 use serde_json::json;
 
-use super::locate::{csv_row, Format, QueryArgs, CSV_HEADER};
-use crate::error::{Error, Result};
+use super::locate::{all_located, csv_row, write_collection, Format, QueryArgs, CSV_HEADER};
+use crate::error::Result;
 use crate::localize::track::{self, TrackOptions};
 
 /// `skyfix track`
@@ -104,18 +104,8 @@ pub fn run(a: Args) -> Result<()> {
                     }
                 }));
             }
-            writeln!(
-                out,
-                "{}",
-                json!({"type": "FeatureCollection", "features": feats})
-            )?;
+            write_collection(&mut out, feats)?;
         }
     }
-    if failed > 0 {
-        return Err(Error::Failed(format!(
-            "{failed} of {} frames could not be located",
-            frames.len()
-        )));
-    }
-    Ok(())
+    all_located(failed, frames.len(), "frames")
 }
