@@ -9,6 +9,7 @@ pub mod build;
 pub mod cli;
 pub mod embed;
 pub mod error;
+pub mod eval;
 pub mod geo;
 pub mod grid;
 pub mod index;
