@@ -172,33 +172,16 @@ unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
-/// The dot product the scan uses on this CPU.
-pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+/// The dot-product kernel for this CPU, chosen once per search: AVX2+FMA when present.
+fn kernel() -> fn(&[f32], &[f32]) -> f32 {
     #[cfg(target_arch = "x86_64")]
     {
         if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU supports AVX2 and FMA (checked above).
-            return unsafe { dot_avx2(a, b) };
+            // SAFETY: only returned after the CPU was seen to support AVX2 and FMA.
+            return |a, b| unsafe { dot_avx2(a, b) };
         }
     }
-    dot_lanes(a, b)
-}
-
-/// Scores `rows` (consecutive vectors of `dim`) against `q`, writing into `out`.
-fn score_block(q: &[f32], rows: &[f32], dim: usize, out: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            for (o, r) in out.iter_mut().zip(rows.chunks_exact(dim)) {
-                // SAFETY: AVX2 and FMA are available (checked above).
-                *o = unsafe { dot_avx2(q, r) };
-            }
-            return;
-        }
-    }
-    for (o, r) in out.iter_mut().zip(rows.chunks_exact(dim)) {
-        *o = dot_lanes(q, r);
-    }
+    dot_lanes
 }
 
 impl VectorIndex {
@@ -334,28 +317,19 @@ impl VectorIndex {
         let filtered =
             filter.region.is_some() || !filter.epochs.is_empty() || !filter.scales.is_empty();
         let dim = self.dim;
+        let dot = kernel();
         let heaps: Vec<TopK> = self
             .vectors
             .par_chunks(CHUNK * dim)
             .enumerate()
             .map(|(ci, block)| {
                 let base = ci * CHUNK;
-                let n = block.len() / dim;
                 let mut top = TopK::new(k);
-                let mut scores = vec![0f32; n];
-                if filtered {
-                    for (i, s) in scores.iter_mut().enumerate() {
-                        let row = base + i;
-                        *s = if self.keep(row, filter, bbox.as_ref()) {
-                            dot(q, &block[i * dim..(i + 1) * dim])
-                        } else {
-                            f32::NAN
-                        };
+                for (i, row) in block.chunks_exact(dim).enumerate() {
+                    if filtered && !self.keep(base + i, filter, bbox.as_ref()) {
+                        continue;
                     }
-                } else {
-                    score_block(q, block, dim, &mut scores);
-                }
-                for (i, &s) in scores.iter().enumerate() {
+                    let s = dot(q, row);
                     if s.is_nan() || s < top.floor() {
                         continue;
                     }
