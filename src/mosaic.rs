@@ -182,6 +182,11 @@ fn pick_rgb(interps: &[ColorInterpretation]) -> [usize; 3] {
     }
 }
 
+/// A pixel of the `--fill-rgb` colour counts as no-data.
+fn is_fill(px: [u8; 3], fill: Option<[u8; 3]>) -> bool {
+    fill == Some(px)
+}
+
 /// Share of valid pixels in a decimated (<= 256 px) read of the mask and colour bands.
 fn valid_fraction(ds: &Dataset, rgb: &[usize; 3], fill: Option<[u8; 3]>) -> Result<f64> {
     let (w, h) = ds.raster_size();
@@ -217,10 +222,8 @@ fn valid_fraction(ds: &Dataset, rgb: &[usize; 3], fill: Option<[u8; 3]>) -> Resu
     let md = m.data();
     let mut valid = 0usize;
     for i in 0..md.len() {
-        let mut ok = md[i] > 0;
-        if let (true, Some(f)) = (ok, fill) {
-            ok = !(colour[0][i] == f[0] && colour[1][i] == f[1] && colour[2][i] == f[2]);
-        }
+        let ok = md[i] > 0
+            && (fill.is_none() || !is_fill([colour[0][i], colour[1][i], colour[2][i]], fill));
         valid += ok as usize;
     }
     Ok(valid as f64 / md.len() as f64)
@@ -392,11 +395,7 @@ fn read_window(
         rgb[3 * i] = r[i];
         rgb[3 * i + 1] = g[i];
         rgb[3 * i + 2] = b[i];
-        let mut ok = a[i] >= 128;
-        if let Some(f) = fill_rgb {
-            ok &= !(r[i] == f[0] && g[i] == f[1] && b[i] == f[2]);
-        }
-        valid[i] = ok;
+        valid[i] = a[i] >= 128 && !is_fill([r[i], g[i], b[i]], fill_rgb);
     }
     Ok(Window { size, rgb, valid })
 }
