@@ -129,7 +129,7 @@ pub fn run(a: Args) -> Result<()> {
         let path = a.image.as_ref().expect("clap requires --image or --tile");
         let img = open_image(path)?.to_rgb8();
         let (model, mut emb) = query_embedder(&store, a.model_id.as_deref(), a.model.as_deref())?;
-        let q = emb.embed_images(&[centre_square(&img)])?.remove(0);
+        let q = emb.embed_images(&[&centre_square(&img)])?.remove(0);
         (q, VectorIndex::load(&store, &model)?)
     };
     let hits = index.search(&q, a.k, &filter)?;

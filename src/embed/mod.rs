@@ -145,7 +145,7 @@ impl Embedder {
     }
 
     /// Embeds images (any size; each is resized to the model's input).
-    pub fn embed_images(&mut self, imgs: &[RgbImage]) -> Result<Vec<Vec<f32>>> {
+    pub fn embed_images(&mut self, imgs: &[&RgbImage]) -> Result<Vec<Vec<f32>>> {
         if imgs.is_empty() {
             return Ok(Vec::new());
         }

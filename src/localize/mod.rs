@@ -201,7 +201,7 @@ impl Locator {
         prior: Option<Prior>,
         o: &LocateOptions,
     ) -> Result<Fix> {
-        let imgs: Vec<image::RgbImage> = p.variants.iter().map(|v| v.image.clone()).collect();
+        let imgs: Vec<&image::RgbImage> = p.variants.iter().map(|v| &v.image).collect();
         let vecs = self.embedder.embed_images(&imgs)?;
         let k = o.k.max(1);
         // Top-k of every variant (one per heading tried), optionally inside the prior's circle.
