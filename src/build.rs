@@ -423,7 +423,7 @@ pub fn build(o: &BuildOptions, progress: &indicatif::ProgressBar) -> Result<Buil
     })
 }
 
-fn remove_db(db: &Path) {
+pub fn remove_db(db: &Path) {
     for suffix in ["", "-wal", "-shm", "-journal"] {
         let mut p = db.as_os_str().to_owned();
         p.push(suffix);
@@ -552,6 +552,7 @@ fn cut_cell(
         nodata,
         image,
         bbox: fp.bbox,
+        class: None,
     }))
 }
 

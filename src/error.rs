@@ -29,6 +29,9 @@ pub enum Error {
     /// An embedding model (manifest, ONNX file, runtime) could not be used.
     #[error("model {}: {why}", path.display())]
     Model { path: PathBuf, why: String },
+    /// An input file (query list, dataset layout, positions file, route) is malformed.
+    #[error("{}: {why}", path.display())]
+    Input { path: PathBuf, why: String },
     /// Some items of a batch failed (each was reported on its own line).
     #[error("{0}")]
     Failed(String),
@@ -77,6 +80,13 @@ impl Error {
 
     pub fn image(path: impl Into<PathBuf>, why: impl ToString) -> Self {
         Error::Image {
+            path: path.into(),
+            why: why.to_string(),
+        }
+    }
+
+    pub fn input(path: impl Into<PathBuf>, why: impl ToString) -> Self {
+        Error::Input {
             path: path.into(),
             why: why.to_string(),
         }

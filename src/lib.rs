@@ -7,6 +7,7 @@
 
 pub mod build;
 pub mod cli;
+pub mod denseuav;
 pub mod embed;
 pub mod error;
 pub mod eval;
@@ -15,6 +16,7 @@ pub mod grid;
 pub mod index;
 pub mod localize;
 pub mod mosaic;
+pub mod outfile;
 pub mod store;
 
 pub use error::{Error, Result};

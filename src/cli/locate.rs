@@ -32,18 +32,8 @@ pub struct QueryArgs {
     /// Ignore the photos' EXIF GPS (it is only ever a prior, never the answer).
     #[arg(long)]
     pub no_gps_prior: bool,
-    /// Ignore the photos' yaw: try --rotations headings instead.
-    #[arg(long)]
-    pub no_heading: bool,
-    /// Headings tried when a photo has no yaw.
-    #[arg(long, default_value_t = 4)]
-    pub rotations: usize,
-    /// Camera horizontal field of view in degrees (default: from EXIF focal length).
-    #[arg(long)]
-    pub hfov_deg: Option<f64>,
-    /// Height above ground in metres (default: DJI XMP RelativeAltitude).
-    #[arg(long)]
-    pub altitude_m: Option<f64>,
+    #[command(flatten)]
+    pub prep: PrepArgs,
     /// Candidates fused into the position.
     #[arg(long, default_value_t = 10)]
     pub k: usize,
@@ -56,6 +46,32 @@ pub struct QueryArgs {
     /// Manifest to load the gallery's model from (when its file moved).
     #[arg(long)]
     pub model: Option<PathBuf>,
+}
+
+/// How query photos are prepared (shared by locate, track and eval).
+#[derive(Debug, clap::Args)]
+pub struct PrepArgs {
+    /// Ignore the photos' yaw: try --rotations headings instead.
+    #[arg(long)]
+    pub no_heading: bool,
+    /// Headings tried when a photo has no yaw.
+    #[arg(long, default_value_t = 4)]
+    pub rotations: usize,
+    /// Camera horizontal field of view in degrees (default: from EXIF focal length).
+    #[arg(long)]
+    pub hfov_deg: Option<f64>,
+    /// Height above ground in metres (default: DJI XMP RelativeAltitude).
+    #[arg(long)]
+    pub altitude_m: Option<f64>,
+}
+
+impl PrepArgs {
+    pub fn apply(&self, q: &mut crate::localize::query::QueryOptions) {
+        q.use_heading = !self.no_heading;
+        q.rotations = self.rotations.max(1);
+        q.hfov_deg = self.hfov_deg;
+        q.altitude_m = self.altitude_m;
+    }
 }
 
 impl QueryArgs {
@@ -74,10 +90,7 @@ impl QueryArgs {
             epochs: self.epoch.clone(),
             ..Default::default()
         };
-        o.query.use_heading = !self.no_heading;
-        o.query.rotations = self.rotations.max(1);
-        o.query.hfov_deg = self.hfov_deg;
-        o.query.altitude_m = self.altitude_m;
+        self.prep.apply(&mut o.query);
         Ok(o)
     }
 

@@ -3,6 +3,8 @@
 
 mod build;
 mod embed;
+mod eval;
+mod import;
 mod info;
 mod locate;
 mod near;
@@ -45,6 +47,10 @@ pub enum Command {
     Locate(locate::Args),
     /// Track a flight: fixes in capture order with a motion prior.
     Track(track::Args),
+    /// Measure a gallery + model + strategy on queries with truth (R@K, AP, SDM@K, MA@K).
+    Eval(eval::Args),
+    /// Import a dataset's pre-cut satellite gallery (DenseUAV).
+    Import(import::Args),
 }
 
 /// Runs the parsed command.
@@ -59,6 +65,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Near(a) => near::run(a),
         Command::Locate(a) => locate::run(a),
         Command::Track(a) => track::run(a),
+        Command::Eval(a) => eval::run(a),
+        Command::Import(a) => import::run(a),
     }
 }
 

@@ -145,18 +145,20 @@ impl Locator {
                 "has no embeddings (run skyfix embed)",
             ));
         }
-        let mid = summary
-            .centres_bbox
-            .map(|b| (b.min_lat + b.max_lat) / 2.0)
-            .unwrap_or(0.0);
-        let scales = summary
-            .scales
-            .iter()
-            .map(|&s| GalleryScale {
-                scale: s,
-                width_m: f64::from(params.tile_px) * s * geo::ground_res(mid, params.zoom),
-            })
-            .collect();
+        // Each scale's mean tile ground width, as stored (imported galleries have no
+        // single tile_px behind their widths).
+        let mut st = store
+            .conn
+            .prepare("SELECT scale, avg(width_m) FROM tiles GROUP BY scale ORDER BY scale")?;
+        let scales = st
+            .query_map([], |r| {
+                Ok(GalleryScale {
+                    scale: r.get(0)?,
+                    width_m: r.get(1)?,
+                })
+            })?
+            .collect::<rusqlite::Result<Vec<_>>>()?;
+        drop(st);
         Ok(Locator {
             embedder,
             index,
@@ -201,9 +203,24 @@ impl Locator {
         prior: Option<Prior>,
         o: &LocateOptions,
     ) -> Result<Fix> {
+        Ok(self.locate_ranked(name, p, prior, o, 0)?.0)
+    }
+
+    /// [`Self::locate_prepared`], also returning the ranking of the winning heading to at
+    /// least `depth` tiles (for evaluation). The fix is the same whatever `depth` is.
+    pub fn locate_ranked(
+        &mut self,
+        name: &str,
+        p: &Prepared,
+        prior: Option<Prior>,
+        o: &LocateOptions,
+        depth: usize,
+    ) -> Result<(Fix, Vec<Hit>)> {
         let imgs: Vec<&image::RgbImage> = p.variants.iter().map(|v| &v.image).collect();
         let vecs = self.embedder.embed_images(&imgs)?;
         let k = o.k.max(1);
+        // Beyond the k fused, more hits let the fusion see rival places.
+        let pool = k * RIVAL_POOL;
         // Top-k of every variant (one per heading tried), optionally inside the prior's circle.
         let search = |region: Option<Region>| -> Result<Vec<Vec<Hit>>> {
             p.variants
@@ -215,8 +232,7 @@ impl Locator {
                         epochs: o.epochs.clone(),
                         scales: v.scale.into_iter().collect(),
                     };
-                    // Beyond the k fused, more hits let the fusion see rival places.
-                    self.index.search(q, k * RIVAL_POOL, &f)
+                    self.index.search(q, pool.max(depth), &f)
                 })
                 .collect()
         };
@@ -267,8 +283,15 @@ impl Locator {
                     .map(|gs| gs.width_m)
                     .fold(f64::INFINITY, f64::min)
             });
-        let fused = fuse(&self.index, hits, k, width, self.params.spacing_m, o.tau);
-        Ok(Fix {
+        let fused = fuse(
+            &self.index,
+            &hits[..hits.len().min(pool)],
+            k,
+            width,
+            self.params.spacing_m,
+            o.tau,
+        );
+        let fix = Fix {
             image: name.to_string(),
             lat: fused.lat,
             lon: fused.lon,
@@ -305,7 +328,8 @@ impl Locator {
                     score: h.score,
                 })
                 .collect(),
-        })
+        };
+        Ok((fix, hits.clone()))
     }
 }
 

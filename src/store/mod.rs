@@ -27,6 +27,10 @@ pub const MIGRATIONS: &[(&str, &str)] = &[
         "0002_embeddings",
         include_str!("../../migrations/0002_embeddings.sql"),
     ),
+    (
+        "0003_classes",
+        include_str!("../../migrations/0003_classes.sql"),
+    ),
 ];
 
 /// Latest schema version this build knows.

@@ -25,6 +25,8 @@ pub struct NewTile {
     pub nodata: f64,
     pub image: Vec<u8>,
     pub bbox: BBox,
+    /// Class label (DenseUAV sampling point), None for tiles cut from mosaics.
+    pub class: Option<String>,
 }
 
 /// One outcome of cutting a grid cell.
@@ -48,8 +50,8 @@ pub fn write_batch(conn: &mut Connection, batch: &[Record]) -> Result<()> {
     {
         let mut tile = tx.prepare_cached(
             "INSERT OR IGNORE INTO tiles (epoch_id, scale, row, col, lat, lon, width_m, z, x, y,
-                                          mosaic_id, px, format, nodata, image)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15)",
+                                          mosaic_id, px, format, nodata, image, class)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16)",
         )?;
         let mut rtree = tx.prepare_cached(
             "INSERT INTO tiles_rtree (id, min_lon, max_lon, min_lat, max_lat)
@@ -77,7 +79,8 @@ pub fn write_batch(conn: &mut Connection, batch: &[Record]) -> Result<()> {
                         t.px,
                         t.format,
                         t.nodata,
-                        t.image
+                        t.image,
+                        t.class
                     ])?;
                     if n == 1 {
                         let id = tx.last_insert_rowid();

@@ -1,0 +1,173 @@
+use std::path::PathBuf;
+
+use super::locate::{all_located, PrepArgs};
+use crate::error::{Error, Result};
+use crate::eval::run::{AtK, EvalOptions, EvalReport};
+use crate::eval::{plot, queries, report, run};
+use crate::localize::{LocateOptions, Locator, Strategy};
+use crate::outfile::write_atomic;
+use crate::store::Store;
+
+/// `skyfix eval`
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Gallery database (embedded).
+    #[arg(long)]
+    db: PathBuf,
+    /// Queries with truth: a CSV path,lat,lon[,class], a folder of photos with EXIF GPS, or
+    /// denseuav:DIR (a DenseUAV dataset root).
+    #[arg(long, value_name = "SPEC")]
+    queries: String,
+    /// global (rank the whole gallery) or neighbor (only tiles within --radius-m of the truth).
+    #[arg(long, value_enum, default_value = "global")]
+    strategy: Strategy,
+    /// Results kept per query; SDM@K curve up to this K.
+    #[arg(long, default_value_t = 100)]
+    k: usize,
+    /// A tile within this distance of the truth is a hit (default: the grid spacing). Unused
+    /// when gallery and queries carry classes (DenseUAV): then a hit is the same class.
+    #[arg(long)]
+    hit_m: Option<f64>,
+    /// Scale s of the metre SDM variant (SDM-m), per metre.
+    #[arg(long, default_value_t = 0.05)]
+    sdm_m_scale: f64,
+    /// Radius of the neighbour search around the truth, metres.
+    #[arg(long, default_value_t = 200.0)]
+    radius_m: f64,
+    /// Candidates fused into the position estimate (as locate --k).
+    #[arg(long, default_value_t = 10)]
+    fuse_k: usize,
+    #[command(flatten)]
+    prep: PrepArgs,
+    /// Only tiles of these epochs (repeatable).
+    #[arg(long)]
+    epoch: Vec<String>,
+    /// Manifest to load the gallery's model from (when its file moved).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Write the report as JSON (aggregates and per-query rows) to this file, `-` for stdout.
+    #[arg(long, value_name = "OUT.json")]
+    json: Option<PathBuf>,
+    /// Write a Markdown report.
+    #[arg(long, value_name = "OUT.md")]
+    report: Option<PathBuf>,
+    /// Draw PNG plots (SDM@K curve, error CDF, truth vs estimate map) into this folder.
+    #[arg(long, value_name = "DIR")]
+    plots: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+fn line(name: &str, a: &AtK) -> String {
+    a.0.iter()
+        .map(|(k, v)| format!("{name}@{k} {:.2}%", v * 100.0))
+        .collect::<Vec<_>>()
+        .join("  ")
+}
+
+fn summary(r: &EvalReport) {
+    println!(
+        "{} queries ({} located) against {} tiles, {}",
+        r.queries,
+        r.evaluated,
+        r.gallery_tiles,
+        match r.hit.threshold_m {
+            Some(t) => format!("hit = tile within {t} m"),
+            None => "hit = same class".into(),
+        }
+    );
+    println!("{}  AP {:.2}%", line("R", &r.recall), r.ap * 100.0);
+    println!("{}", line("SDM", &r.sdm));
+    println!("{}  (s = {}/m)", line("SDM-m", &r.sdm_m), r.sdm_m_scale);
+    println!("{}  (top-1 tile)", line("MA", &r.ma));
+    for (name, s) in [("top-1 error", r.top1_error_m), ("fused error", r.error_m)] {
+        if let Some(s) = s {
+            println!(
+                "{name}: median {:.1} m, mean {:.1} m, p90 {:.1} m",
+                s.median, s.mean, s.p90
+            );
+        }
+    }
+    println!("{:.0} ms per query", r.ms_per_query);
+}
+
+pub fn run(a: Args) -> Result<()> {
+    if !matches!(a.strategy, Strategy::Global | Strategy::Neighbor) {
+        return Err(Error::invalid(
+            "strategy",
+            "auto",
+            "eval runs global or neighbor",
+        ));
+    }
+    if a.fuse_k == 0 {
+        return Err(Error::invalid("fuse-k", 0, "must be > 0"));
+    }
+    if !(a.radius_m.is_finite() && a.radius_m > 0.0) {
+        return Err(Error::invalid("radius-m", a.radius_m, "must be > 0"));
+    }
+    let qs = queries::load(&a.queries)?;
+    let store = Store::open_read(&a.db)?;
+    let mut loc = Locator::open(&store, a.model.as_deref())?;
+    let mut locate = LocateOptions {
+        k: a.fuse_k,
+        epochs: a.epoch.clone(),
+        ..Default::default()
+    };
+    a.prep.apply(&mut locate.query);
+    let o = EvalOptions {
+        strategy: a.strategy,
+        depth: a.k,
+        hit_m: a.hit_m,
+        sdm_m_scale: a.sdm_m_scale,
+        radius_m: a.radius_m,
+        locate,
+    };
+    let pb = super::progress_bar(a.quiet, "eval");
+    let r = run::evaluate(&mut loc, &store, &qs, &o, &pb)?;
+    for f in &r.failed {
+        eprintln!("error: {}", f.error);
+    }
+    let mut plots = Vec::new();
+    if let Some(dir) = &a.plots {
+        if r.rows.is_empty() {
+            eprintln!("warning: no query was located: no plots drawn");
+        } else {
+            let centres: Vec<(f64, f64)> = loc
+                .index
+                .lat
+                .iter()
+                .zip(&loc.index.lon)
+                .map(|(a, b)| (*a, *b))
+                .collect();
+            let footprint = store.summary()?.footprint_bbox;
+            plots = plot::all(&r, &centres, footprint, dir)?;
+        }
+    }
+    if let Some(md) = &a.report {
+        let base = md.parent().map(|p| p.to_path_buf()).unwrap_or_default();
+        let rel: Vec<String> = plots
+            .iter()
+            .map(|p| {
+                let abs = std::path::absolute(p).unwrap_or(p.clone());
+                let b = std::path::absolute(&base).unwrap_or(base.clone());
+                abs.strip_prefix(&b)
+                    .map(|x| x.display().to_string())
+                    .unwrap_or_else(|_| abs.display().to_string())
+            })
+            .collect();
+        write_atomic(md, report::markdown(&r, &rel).as_bytes())?;
+    }
+    let json = serde_json::to_string(&r).map_err(std::io::Error::other)?;
+    match a.json.as_deref() {
+        Some(p) if p.as_os_str() == "-" => println!("{json}"),
+        Some(p) => {
+            write_atomic(p, json.as_bytes())?;
+            if !a.quiet {
+                summary(&r);
+            }
+        }
+        None => summary(&r),
+    }
+    all_located(r.failed.len(), r.queries, "queries")
+}

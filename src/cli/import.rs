@@ -1,0 +1,108 @@
+use std::path::PathBuf;
+
+use crate::denseuav::{self, ImportOptions};
+use crate::error::{Error, Result};
+use crate::store::TileFormat;
+
+/// `skyfix import`
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    #[command(subcommand)]
+    what: What,
+}
+
+#[derive(Debug, clap::Subcommand)]
+enum What {
+    /// A DenseUAV dataset's test gallery (test/gallery_satellite) with Dense_GPS_ALL.txt.
+    Denseuav(DenseArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct DenseArgs {
+    /// Dataset root (holds Dense_GPS_ALL.txt and test/).
+    #[arg(long)]
+    root: PathBuf,
+    /// Gallery database (created when absent; a rerun adds what is missing).
+    #[arg(long)]
+    db: PathBuf,
+    /// Also embed the tiles with this model manifest (`default` for the shipped model).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Zoom whose resolution the satellite images have (DenseUAV: level 20).
+    #[arg(long, default_value_t = 20)]
+    zoom: u8,
+    /// Stored tile side in pixels.
+    #[arg(long, default_value_t = 256)]
+    out_px: u32,
+    /// Stored tile encoding.
+    #[arg(long, value_enum, default_value = "jpeg")]
+    format: TileFormat,
+    /// Epoch labels of the current and of the `_old` images, CURRENT,OLD.
+    #[arg(long, default_value = "current,old")]
+    epochs: String,
+    /// No progress bar.
+    #[arg(long, short)]
+    quiet: bool,
+    /// Print a JSON summary.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let What::Denseuav(a) = a.what;
+    let (epoch, old_epoch) = a
+        .epochs
+        .split_once(',')
+        .map(|(x, y)| (x.trim().to_string(), y.trim().to_string()))
+        .ok_or_else(|| Error::invalid("epochs", &a.epochs, "expected CURRENT,OLD"))?;
+    let manifest = a
+        .model
+        .as_deref()
+        .map(|m| crate::embed::Manifest::from_arg(Some(m)))
+        .transpose()?;
+    if let Some(m) = &manifest {
+        m.check_file()?;
+        crate::embed::init_runtime()?;
+    }
+    let o = ImportOptions {
+        root: a.root,
+        db: a.db.clone(),
+        zoom: a.zoom,
+        out_px: a.out_px,
+        format: a.format,
+        epoch,
+        old_epoch,
+    };
+    let r = denseuav::import(&o, &super::progress_bar(a.quiet, "import"))?;
+    let embedded = match manifest {
+        Some(m) => Some(crate::embed::gallery::embed_gallery(
+            &a.db,
+            m,
+            16,
+            &super::progress_bar(a.quiet, "embed"),
+        )?),
+        None => None,
+    };
+    if a.json {
+        let mut v = serde_json::to_value(&r).map_err(std::io::Error::other)?;
+        if let Some(e) = &embedded {
+            v["embed"] = serde_json::to_value(e).map_err(std::io::Error::other)?;
+        }
+        super::print_json(&v)?;
+    } else if !a.quiet {
+        println!(
+            "{}: {} classes, {} tiles written, {} already present, spacing {:.1} m, {:.1} s",
+            r.db, r.classes, r.written, r.existing, r.spacing_m, r.seconds
+        );
+        if r.inherited_positions > 0 {
+            println!(
+                "{} images took the position of another image of their class",
+                r.inherited_positions
+            );
+        }
+        if let Some(e) = &embedded {
+            super::embed::report(e, false, false)?;
+        }
+    }
+    Ok(())
+}

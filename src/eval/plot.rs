@@ -1,0 +1,274 @@
+//! PNG plots of an evaluation (plotters, drawn into a buffer and encoded by `image`):
+//! the SDM@K curve, the error CDFs, and a map of truth vs estimate over the gallery.
+//!
+//! Labels need a TrueType font: `SKYFIX_FONT`, else DejaVu Sans or Liberation Sans from the
+//! usual system folders (Debian: `fonts-dejavu-core`).
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use plotters::prelude::*;
+
+use super::run::EvalReport;
+use crate::error::{Error, Result};
+use crate::geo::{self, BBox};
+
+const W: u32 = 900;
+const H: u32 = 640;
+const FONT_PATHS: &[&str] = &[
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+    "/usr/share/fonts/liberation/LiberationSans-Regular.ttf",
+];
+
+/// Registers the label font once; an error says where one was looked for.
+fn font() -> Result<()> {
+    static FONT: OnceLock<std::result::Result<(), String>> = OnceLock::new();
+    FONT.get_or_init(|| {
+        let candidates: Vec<PathBuf> = std::env::var_os("SKYFIX_FONT")
+            .map(PathBuf::from)
+            .into_iter()
+            .chain(FONT_PATHS.iter().map(PathBuf::from))
+            .collect();
+        for p in &candidates {
+            if let Ok(bytes) = std::fs::read(p) {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
+                    return Ok(());
+                }
+            }
+        }
+        Err("no TrueType font for plot labels: install fonts-dejavu-core or set SKYFIX_FONT".into())
+    })
+    .clone()
+    .map_err(|why| Error::Output {
+        path: PathBuf::from("--plots"),
+        why,
+    })
+}
+
+/// Draws into an RGB buffer with `draw`, then writes it as PNG at `path`.
+fn png(
+    path: &Path,
+    draw: impl FnOnce(
+        &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+    ) -> std::result::Result<(), Box<dyn std::error::Error>>,
+) -> Result<()> {
+    font()?;
+    let out = |why: String| Error::Output {
+        path: path.to_path_buf(),
+        why,
+    };
+    let mut buf = vec![0u8; (W * H * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (W, H)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| out(e.to_string()))?;
+        draw(&root).map_err(|e| out(e.to_string()))?;
+        root.present().map_err(|e| out(e.to_string()))?;
+    }
+    image::save_buffer_with_format(
+        path,
+        &buf,
+        W,
+        H,
+        image::ColorType::Rgb8,
+        image::ImageFormat::Png,
+    )
+    .map_err(|e| out(format!("cannot write: {e}")))
+}
+
+/// The SDM@K curve, K = 1..=depth.
+pub fn sdm_curve(r: &EvalReport, path: &Path) -> Result<()> {
+    png(path, |root| {
+        let n = r.sdm_curve.len().max(2) as f64;
+        let mut c = ChartBuilder::on(root)
+            .caption(
+                format!("SDM@K ({} queries, {})", r.evaluated, r.model),
+                ("sans-serif", 22),
+            )
+            .margin(16)
+            .x_label_area_size(44)
+            .y_label_area_size(56)
+            .build_cartesian_2d(1f64..n, 0f64..1f64)?;
+        c.configure_mesh()
+            .x_desc("K")
+            .y_desc("SDM@K")
+            .label_style(("sans-serif", 15))
+            .draw()?;
+        c.draw_series(LineSeries::new(
+            r.sdm_curve
+                .iter()
+                .enumerate()
+                .map(|(i, v)| ((i + 1) as f64, *v)),
+            BLUE.stroke_width(2),
+        ))?;
+        Ok(())
+    })
+}
+
+/// Cumulative share of queries within an error, for the top-1 tile and the fused estimate.
+pub fn error_cdf(r: &EvalReport, path: &Path) -> Result<()> {
+    let mut top1: Vec<f64> = r.rows.iter().map(|x| x.top1_error_m).collect();
+    let mut fused: Vec<f64> = r.rows.iter().map(|x| x.error_m).collect();
+    top1.sort_by(f64::total_cmp);
+    fused.sort_by(f64::total_cmp);
+    let max = top1
+        .iter()
+        .chain(&fused)
+        .copied()
+        .fold(10.0, f64::max)
+        .min(1000.0);
+    png(path, |root| {
+        let mut c = ChartBuilder::on(root)
+            .caption("Position error", ("sans-serif", 22))
+            .margin(16)
+            .x_label_area_size(44)
+            .y_label_area_size(56)
+            .build_cartesian_2d(0f64..max, 0f64..1f64)?;
+        c.configure_mesh()
+            .x_desc("error (m)")
+            .y_desc("share of queries")
+            .label_style(("sans-serif", 15))
+            .draw()?;
+        for (v, colour, name) in [(&top1, RED, "top-1 tile"), (&fused, BLUE, "fused")] {
+            let n = v.len() as f64;
+            let mut pts = vec![(0.0, 0.0)];
+            for (i, e) in v.iter().enumerate() {
+                pts.push((*e, i as f64 / n));
+                pts.push((*e, (i + 1) as f64 / n));
+            }
+            pts.push((max, 1.0));
+            c.draw_series(LineSeries::new(pts, colour.stroke_width(2)))?
+                .label(name)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+        }
+        c.configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .label_font(("sans-serif", 15))
+            .border_style(BLACK)
+            .background_style(WHITE.mix(0.9))
+            .draw()?;
+        Ok(())
+    })
+}
+
+/// Truth (green) vs fused estimate (red) per query, over the gallery's tile centres (grey)
+/// and footprint, in metres east/north of the footprint's centre.
+pub fn map(
+    r: &EvalReport,
+    centres: &[(f64, f64)],
+    footprint: Option<BBox>,
+    path: &Path,
+) -> Result<()> {
+    let bb = footprint.unwrap_or(BBox {
+        min_lat: r
+            .rows
+            .iter()
+            .map(|x| x.truth.lat)
+            .fold(f64::INFINITY, f64::min),
+        max_lat: r
+            .rows
+            .iter()
+            .map(|x| x.truth.lat)
+            .fold(f64::NEG_INFINITY, f64::max),
+        min_lon: r
+            .rows
+            .iter()
+            .map(|x| x.truth.lon)
+            .fold(f64::INFINITY, f64::min),
+        max_lon: r
+            .rows
+            .iter()
+            .map(|x| x.truth.lon)
+            .fold(f64::NEG_INFINITY, f64::max),
+    });
+    let (lat0, lon0) = (
+        (bb.min_lat + bb.max_lat) / 2.0,
+        (bb.min_lon + bb.max_lon) / 2.0,
+    );
+    let (my, mx) = (geo::metres_per_deg_lat(lat0), geo::metres_per_deg_lon(lat0));
+    let xy = move |lat: f64, lon: f64| ((lon - lon0) * mx, (lat - lat0) * my);
+    let mut pts: Vec<(f64, f64)> = Vec::new();
+    let corners = [xy(bb.min_lat, bb.min_lon), xy(bb.max_lat, bb.max_lon)];
+    pts.extend(corners);
+    for row in &r.rows {
+        pts.push(xy(row.truth.lat, row.truth.lon));
+        pts.push(xy(row.fused.lat, row.fused.lon));
+    }
+    let (mut x0, mut x1, mut y0, mut y1) = pts.iter().fold(
+        (
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        ),
+        |a, p| (a.0.min(p.0), a.1.max(p.0), a.2.min(p.1), a.3.max(p.1)),
+    );
+    // Equal metres per pixel on both axes, with a margin.
+    let span = ((x1 - x0) / f64::from(W - 80)).max((y1 - y0) / f64::from(H - 100)) * 1.05;
+    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    x0 = cx - span * f64::from(W - 80) / 2.0;
+    x1 = cx + span * f64::from(W - 80) / 2.0;
+    y0 = cy - span * f64::from(H - 100) / 2.0;
+    y1 = cy + span * f64::from(H - 100) / 2.0;
+    let step = (centres.len() / 20000).max(1);
+    png(path, |root| {
+        let mut c = ChartBuilder::on(root)
+            .caption("Truth (green) vs estimate (red)", ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(56)
+            .build_cartesian_2d(x0..x1, y0..y1)?;
+        c.configure_mesh()
+            .x_desc("east (m)")
+            .y_desc("north (m)")
+            .label_style(("sans-serif", 14))
+            .disable_mesh()
+            .draw()?;
+        c.draw_series(std::iter::once(Rectangle::new(
+            [corners[0], corners[1]],
+            RGBColor(120, 120, 120).stroke_width(1),
+        )))?;
+        c.draw_series(
+            centres
+                .iter()
+                .step_by(step)
+                .map(|&(lat, lon)| Circle::new(xy(lat, lon), 1, RGBColor(190, 190, 190).filled())),
+        )?;
+        for row in &r.rows {
+            let t = xy(row.truth.lat, row.truth.lon);
+            let e = xy(row.fused.lat, row.fused.lon);
+            c.draw_series(std::iter::once(PathElement::new(
+                vec![t, e],
+                BLACK.mix(0.6),
+            )))?;
+            c.draw_series(std::iter::once(Circle::new(t, 5, GREEN.filled())))?;
+            c.draw_series(std::iter::once(Cross::new(e, 5, RED.stroke_width(2))))?;
+        }
+        Ok(())
+    })
+}
+
+/// Draws every plot into `dir` (created when absent); returns the file names.
+pub fn all(
+    r: &EvalReport,
+    centres: &[(f64, f64)],
+    footprint: Option<BBox>,
+    dir: &Path,
+) -> Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::Output {
+        path: dir.to_path_buf(),
+        why: format!("cannot create: {e}"),
+    })?;
+    let files = [
+        dir.join("sdm_curve.png"),
+        dir.join("error_cdf.png"),
+        dir.join("map.png"),
+    ];
+    sdm_curve(r, &files[0])?;
+    error_cdf(r, &files[1])?;
+    map(r, centres, footprint, &files[2])?;
+    Ok(files.to_vec())
+}

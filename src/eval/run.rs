@@ -1,0 +1,438 @@
+//! `skyfix eval`: every query of a set is located against the gallery exactly as `locate`
+//! would, and its ranking and fused fix are scored.
+//!
+//! - Ranking: the gallery ranked for the query's winning heading (the whole gallery, or the
+//!   circle around the truth for `neighbor`), so AP sees every true match as in the
+//!   University-1652/DenseUAV code; rows keep the first `depth` results.
+//! - A result is a hit when it has the query's class (both sides carry classes, as DenseUAV),
+//!   else when its tile centre is within `hit_m` metres of the truth.
+//! - `neighbor` simulates DenseUAV's Neighbor-Search: only tiles within `radius_m` of the true
+//!   position are ranked (a prior as good as the radius).
+//! - Aggregates are means over the located queries; MA@K and the error statistics use the
+//!   top-1 tile centre and the fused estimate respectively (see [`super`]).
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use serde::ser::SerializeMap;
+use serde::{Serialize, Serializer};
+
+use super::queries::Query;
+use super::{average_precision, ma_at, recall_at, sdm_at, sdm_m_at, Ranked};
+use crate::error::{Error, Result};
+use crate::geo;
+use crate::localize::{LocateOptions, Locator, Prior, Strategy};
+use crate::store::Store;
+
+/// K values reported for Recall@K, SDM@K and MA@K (metres).
+pub const RECALL_K: [usize; 3] = [1, 5, 10];
+pub const SDM_K: [usize; 4] = [1, 3, 5, 10];
+pub const MA_M: [usize; 4] = [5, 10, 20, 50];
+
+/// Values at K, serialised as a JSON object `{"K": value}` in K order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AtK(pub Vec<(usize, f64)>);
+
+impl AtK {
+    pub fn get(&self, k: usize) -> Option<f64> {
+        self.0.iter().find(|(kk, _)| *kk == k).map(|(_, v)| *v)
+    }
+}
+
+impl Serialize for AtK {
+    fn serialize<S: Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        let mut m = s.serialize_map(Some(self.0.len()))?;
+        for (k, v) in &self.0 {
+            m.serialize_entry(&k.to_string(), v)?;
+        }
+        m.end()
+    }
+}
+
+/// How the hits of a ranking are decided.
+#[derive(Debug, Clone, Serialize)]
+pub struct HitRule {
+    /// `class` or `distance`.
+    pub by: &'static str,
+    /// The distance threshold, metres (distance rule only).
+    pub threshold_m: Option<f64>,
+}
+
+/// Options of an evaluation.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    /// `Global` or `Neighbor`.
+    pub strategy: Strategy,
+    /// Results kept per query, and the longest SDM@K curve.
+    pub depth: usize,
+    /// Distance within which a tile counts as a hit (default: the gallery's grid spacing).
+    pub hit_m: Option<f64>,
+    /// Scale `s` of the metre SDM variant, per metre.
+    pub sdm_m_scale: f64,
+    /// Radius of the simulated Neighbor-Search prior, metres.
+    pub radius_m: f64,
+    pub locate: LocateOptions,
+}
+
+/// One ranked result of a query.
+#[derive(Debug, Clone, Serialize)]
+pub struct RankedTile {
+    pub id: i64,
+    pub lat: f64,
+    pub lon: f64,
+    pub score: f32,
+    pub epoch: String,
+    pub scale: f64,
+    pub class: Option<String>,
+    pub hit: bool,
+    pub distance_m: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Truth {
+    pub lat: f64,
+    pub lon: f64,
+    pub class: Option<String>,
+}
+
+/// The localizer's fused estimate for a query.
+#[derive(Debug, Clone, Serialize)]
+pub struct Estimate {
+    pub lat: f64,
+    pub lon: f64,
+    /// The localizer's own 1-sigma uncertainty, metres.
+    pub sigma_m: f64,
+    pub strategy: String,
+    pub heading_deg: Option<f64>,
+    pub score: f32,
+}
+
+/// One query's results.
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    pub query: String,
+    pub truth: Truth,
+    /// The first `depth` results, best first.
+    pub top: Vec<RankedTile>,
+    /// True matches in the whole ranking.
+    pub hits: usize,
+    pub fused: Estimate,
+    /// Distance from the truth to the fused estimate, metres.
+    pub error_m: f64,
+    /// Distance from the truth to the top-1 tile centre, metres.
+    pub top1_error_m: f64,
+    pub recall: AtK,
+    pub ap: f64,
+    pub sdm: AtK,
+    pub sdm_m: AtK,
+    /// Time to prepare, embed, rank and fuse, milliseconds.
+    pub ms: f64,
+}
+
+/// Median, mean and 90th percentile (linear interpolation between order statistics).
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct Stats {
+    pub median: f64,
+    pub mean: f64,
+    pub p90: f64,
+}
+
+impl Stats {
+    pub fn of(v: &[f64]) -> Option<Stats> {
+        if v.is_empty() {
+            return None;
+        }
+        let mut s = v.to_vec();
+        s.sort_by(f64::total_cmp);
+        Some(Stats {
+            median: percentile(&s, 0.5),
+            mean: s.iter().sum::<f64>() / s.len() as f64,
+            p90: percentile(&s, 0.9),
+        })
+    }
+}
+
+/// The `q` quantile of sorted values, interpolating linearly (numpy's default).
+pub fn percentile(sorted: &[f64], q: f64) -> f64 {
+    let pos = (sorted.len() - 1) as f64 * q;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct FailedQuery {
+    pub query: String,
+    pub error: String,
+}
+
+/// What `skyfix eval --json` writes.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    pub db: String,
+    pub model: String,
+    pub strategy: Strategy,
+    pub queries: usize,
+    pub evaluated: usize,
+    pub failed: Vec<FailedQuery>,
+    pub gallery_tiles: usize,
+    pub depth: usize,
+    pub hit: HitRule,
+    pub recall: AtK,
+    /// Mean average precision.
+    pub ap: f64,
+    /// DenseUAV's SDM@K (degrees, s = 5000).
+    pub sdm: AtK,
+    /// SDM@K for K = 1..=depth.
+    pub sdm_curve: Vec<f64>,
+    /// The metre variant, with its scale.
+    pub sdm_m_scale: f64,
+    pub sdm_m: AtK,
+    /// MA@K: share of top-1 tile centres within K metres.
+    pub ma: AtK,
+    /// The same for the fused estimate.
+    pub ma_fused: AtK,
+    pub top1_error_m: Option<Stats>,
+    /// Error of the fused estimate.
+    pub error_m: Option<Stats>,
+    pub ms_per_query: f64,
+    pub rows: Vec<Row>,
+}
+
+fn mean(v: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    if n == 0 {
+        0.0
+    } else {
+        s / n as f64
+    }
+}
+
+/// Aggregates of `rows`: recall, AP, SDM, SDM-m, MA and the error statistics. Shared by the
+/// evaluation and anyone recomputing a report's aggregates from its rows.
+pub fn aggregate(rows: &[Row], depth: usize, curve: &[Vec<f64>]) -> Aggregates {
+    let at = |ks: &[usize], f: &dyn Fn(&Row, usize) -> f64| {
+        AtK(ks
+            .iter()
+            .map(|&k| (k, mean(rows.iter().map(|r| f(r, k)))))
+            .collect())
+    };
+    let top1: Vec<f64> = rows.iter().map(|r| r.top1_error_m).collect();
+    let fused: Vec<f64> = rows.iter().map(|r| r.error_m).collect();
+    Aggregates {
+        recall: at(&RECALL_K, &|r, k| r.recall.get(k).unwrap_or(0.0)),
+        ap: mean(rows.iter().map(|r| r.ap)),
+        sdm: at(&SDM_K, &|r, k| r.sdm.get(k).unwrap_or(0.0)),
+        sdm_m: at(&SDM_K, &|r, k| r.sdm_m.get(k).unwrap_or(0.0)),
+        sdm_curve: (0..depth)
+            .map(|i| mean(curve.iter().map(|c| c.get(i).copied().unwrap_or(0.0))))
+            .collect(),
+        ma: AtK(MA_M.iter().map(|&m| (m, ma_at(&top1, m as f64))).collect()),
+        ma_fused: AtK(MA_M.iter().map(|&m| (m, ma_at(&fused, m as f64))).collect()),
+        top1_error_m: Stats::of(&top1),
+        error_m: Stats::of(&fused),
+    }
+}
+
+/// The aggregate part of a report.
+#[derive(Debug, Clone)]
+pub struct Aggregates {
+    pub recall: AtK,
+    pub ap: f64,
+    pub sdm: AtK,
+    pub sdm_m: AtK,
+    pub sdm_curve: Vec<f64>,
+    pub ma: AtK,
+    pub ma_fused: AtK,
+    pub top1_error_m: Option<Stats>,
+    pub error_m: Option<Stats>,
+}
+
+/// Tile classes of the gallery (DenseUAV imports), by tile id.
+fn tile_classes(store: &Store) -> Result<HashMap<i64, String>> {
+    let mut st = store
+        .conn
+        .prepare("SELECT id, class FROM tiles WHERE class IS NOT NULL")?;
+    let rows = st.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?;
+    Ok(rows.collect::<rusqlite::Result<_>>()?)
+}
+
+/// Evaluates `queries` against the gallery behind `loc`.
+pub fn evaluate(
+    loc: &mut Locator,
+    store: &Store,
+    queries: &[Query],
+    o: &EvalOptions,
+    progress: &indicatif::ProgressBar,
+) -> Result<EvalReport> {
+    if o.depth == 0 {
+        return Err(Error::invalid("k", 0, "must be > 0"));
+    }
+    if !matches!(o.strategy, Strategy::Global | Strategy::Neighbor) {
+        return Err(Error::invalid(
+            "strategy",
+            "auto",
+            "eval runs global or neighbor",
+        ));
+    }
+    if !(o.sdm_m_scale.is_finite() && o.sdm_m_scale > 0.0) {
+        return Err(Error::invalid("sdm-m-scale", o.sdm_m_scale, "must be > 0"));
+    }
+    let classes = tile_classes(store)?;
+    let by_class = !classes.is_empty() && queries.iter().all(|q| q.class.is_some());
+    let hit_m = o.hit_m.unwrap_or(loc.params.spacing_m);
+    if !(hit_m.is_finite() && hit_m > 0.0) {
+        return Err(Error::invalid("hit-m", hit_m, "must be > 0"));
+    }
+    let hit = HitRule {
+        by: if by_class { "class" } else { "distance" },
+        threshold_m: (!by_class).then_some(hit_m),
+    };
+    let mut lo = o.locate.clone();
+    lo.strategy = o.strategy;
+    lo.gps_prior = false;
+    lo.near = None;
+    let full = loc.index.len();
+    let mut rows = Vec::new();
+    let mut curves = Vec::new();
+    let mut failed = Vec::new();
+    progress.set_length(queries.len() as u64);
+    for q in queries {
+        let name = q.path.display().to_string();
+        let t = Instant::now();
+        let prior = (o.strategy == Strategy::Neighbor).then_some(Prior {
+            lat: q.lat,
+            lon: q.lon,
+            radius_m: o.radius_m,
+            source: "truth",
+        });
+        let located = loc
+            .prepare(&q.path, &lo.query)
+            .and_then(|p| loc.locate_ranked(&name, &p, prior, &lo, full));
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        progress.inc(1);
+        let (fix, hits) = match located {
+            Ok(v) => v,
+            Err(e) => {
+                failed.push(FailedQuery {
+                    query: name,
+                    error: e.to_string(),
+                });
+                continue;
+            }
+        };
+        let ranked: Vec<RankedTile> = hits
+            .iter()
+            .map(|h| {
+                let (lat, lon) = (loc.index.lat[h.row], loc.index.lon[h.row]);
+                let class = classes.get(&h.id).cloned();
+                let distance_m = geo::distance_m(q.lat, q.lon, lat, lon);
+                RankedTile {
+                    id: h.id,
+                    lat,
+                    lon,
+                    score: h.score,
+                    epoch: loc.index.epoch[h.row].clone(),
+                    scale: loc.index.scale[h.row],
+                    hit: if by_class {
+                        class.is_some() && class == q.class
+                    } else {
+                        distance_m <= hit_m
+                    },
+                    class,
+                    distance_m,
+                }
+            })
+            .collect();
+        let list: Vec<Ranked> = ranked
+            .iter()
+            .map(|r| Ranked {
+                hit: r.hit,
+                lat: r.lat,
+                lon: r.lon,
+            })
+            .collect();
+        let at =
+            |ks: &[usize], f: &dyn Fn(usize) -> f64| AtK(ks.iter().map(|&k| (k, f(k))).collect());
+        curves.push(
+            (1..=o.depth)
+                .map(|k| sdm_at(&list, q.lat, q.lon, k))
+                .collect::<Vec<_>>(),
+        );
+        rows.push(Row {
+            query: name,
+            truth: Truth {
+                lat: q.lat,
+                lon: q.lon,
+                class: q.class.clone(),
+            },
+            hits: ranked.iter().filter(|r| r.hit).count(),
+            top1_error_m: ranked[0].distance_m,
+            error_m: geo::distance_m(q.lat, q.lon, fix.lat, fix.lon),
+            fused: Estimate {
+                lat: fix.lat,
+                lon: fix.lon,
+                sigma_m: fix.error_m,
+                strategy: fix.strategy,
+                heading_deg: fix.heading_deg,
+                score: fix.score,
+            },
+            recall: at(&RECALL_K, &|k| recall_at(&list, k)),
+            ap: average_precision(&list),
+            sdm: at(&SDM_K, &|k| sdm_at(&list, q.lat, q.lon, k)),
+            sdm_m: at(&SDM_K, &|k| sdm_m_at(&list, q.lat, q.lon, k, o.sdm_m_scale)),
+            ms,
+            top: ranked.into_iter().take(o.depth).collect(),
+        });
+    }
+    progress.finish_and_clear();
+    let a = aggregate(&rows, o.depth, &curves);
+    Ok(EvalReport {
+        db: store.path.display().to_string(),
+        model: loc.index.model.clone(),
+        strategy: o.strategy,
+        queries: queries.len(),
+        evaluated: rows.len(),
+        failed,
+        gallery_tiles: full,
+        depth: o.depth,
+        hit,
+        recall: a.recall,
+        ap: a.ap,
+        sdm: a.sdm,
+        sdm_curve: a.sdm_curve,
+        sdm_m_scale: o.sdm_m_scale,
+        sdm_m: a.sdm_m,
+        ma: a.ma,
+        ma_fused: a.ma_fused,
+        top1_error_m: a.top1_error_m,
+        error_m: a.error_m,
+        ms_per_query: mean(rows.iter().map(|r| r.ms)),
+        rows,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_interpolate() {
+        let s = [1.0, 2.0, 3.0, 4.0];
+        assert_eq!(percentile(&s, 0.5), 2.5);
+        assert!((percentile(&s, 0.9) - 3.7).abs() < 1e-12);
+        assert_eq!(percentile(&[5.0], 0.9), 5.0);
+        let st = Stats::of(&[4.0, 1.0, 3.0, 2.0, 10.0]).unwrap();
+        assert_eq!((st.median, st.mean), (3.0, 4.0));
+        assert!((st.p90 - 7.6).abs() < 1e-12);
+        assert!(Stats::of(&[]).is_none());
+    }
+
+    #[test]
+    fn at_k_serialises_in_k_order() {
+        let a = AtK(vec![(1, 0.5), (5, 0.75), (10, 1.0)]);
+        assert_eq!(
+            serde_json::to_string(&a).unwrap(),
+            r#"{"1":0.5,"5":0.75,"10":1.0}"#
+        );
+    }
+}
