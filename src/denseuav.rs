@@ -349,6 +349,38 @@ fn cut(img: &SatImage, o: &ImportOptions, epoch_id: i64, mosaic_id: i64) -> Resu
     }))
 }
 
+/// Refuses a gallery built from mosaics, or imported with other parameters.
+fn check_existing(store: &Store, o: &ImportOptions) -> Result<()> {
+    let source: Option<String> = store
+        .conn
+        .query_row(
+            "SELECT value FROM gallery WHERE key = ?1",
+            [SOURCE_KEY],
+            |r| r.get(0),
+        )
+        .ok();
+    if let Some(p) = store.params()? {
+        if source.as_deref() != Some(SOURCE) {
+            return Err(Error::gallery(
+                &store.path,
+                "was built from mosaics; import DenseUAV into a new database",
+            ));
+        }
+        if p.zoom != o.zoom || p.out_px != o.out_px || p.format != o.format {
+            return Err(Error::gallery(
+                &store.path,
+                format!(
+                    "was imported with zoom {}, out-px {}, format {}: give the same values",
+                    p.zoom,
+                    p.out_px,
+                    p.format.name()
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Imports the dataset's test gallery into `o.db` (created when absent; a rerun adds only
 /// what is missing, so an interrupted import resumes).
 pub fn import(o: &ImportOptions, progress: &indicatif::ProgressBar) -> Result<ImportReport> {
@@ -382,35 +414,11 @@ pub fn import(o: &ImportOptions, progress: &indicatif::ProgressBar) -> Result<Im
     let spacing_m = median_spacing(&points);
     let classes: HashSet<&str> = images.iter().map(|i| i.class.as_str()).collect();
     let existed = Store::check(&o.db)?;
+    if existed {
+        check_existing(&Store::open_read(&o.db)?, o)?;
+    }
     let mut store = Store::open_write(&o.db)?;
     let result = (|| {
-        let source: Option<String> = store
-            .conn
-            .query_row(
-                "SELECT value FROM gallery WHERE key = ?1",
-                [SOURCE_KEY],
-                |r| r.get(0),
-            )
-            .ok();
-        if let Some(p) = store.params()? {
-            if source.as_deref() != Some(SOURCE) {
-                return Err(Error::gallery(
-                    &store.path,
-                    "was built from mosaics; import DenseUAV into a new database",
-                ));
-            }
-            if p.zoom != o.zoom || p.out_px != o.out_px || p.format != o.format {
-                return Err(Error::gallery(
-                    &store.path,
-                    format!(
-                        "was imported with zoom {}, out-px {}, format {}: give the same values",
-                        p.zoom,
-                        p.out_px,
-                        p.format.name()
-                    ),
-                ));
-            }
-        }
         let mut sizes: Vec<f64> = Vec::new();
         for img in images.iter().filter(|i| !i.old).take(64) {
             let (w, h) = image::image_dimensions(&img.path).unwrap_or((0, 0));

@@ -1,39 +1,11 @@
 //! `skyfix locate` and `skyfix track` on real photos (Brighton) and on cross-epoch NAIP
 //! queries, with regression floors measured on this data (see README).
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::path::Path;
 
 use serde_json::Value;
 
 use crate::util::{self, Env};
-
-/// Photos whose EXIF GPS lies on valid orthophoto pixels (asked of GDAL itself).
-fn photos_in_footprint() -> Vec<(PathBuf, (f64, f64))> {
-    let ortho = util::brighton_ortho();
-    util::brighton_photos()
-        .into_iter()
-        .filter_map(|p| {
-            let (lat, lon) = util::gdal_gps(&p);
-            let out = Command::new("gdallocationinfo")
-                .args([
-                    "-wgs84",
-                    "-valonly",
-                    &ortho,
-                    &lon.to_string(),
-                    &lat.to_string(),
-                ])
-                .output()
-                .unwrap();
-            let v: Vec<u32> = String::from_utf8_lossy(&out.stdout)
-                .lines()
-                .filter_map(|l| l.trim().parse().ok())
-                .collect();
-            let valid = v.len() == 4 && v[3] > 0 && !(v[0] == 255 && v[1] == 255 && v[2] == 255);
-            valid.then_some((p, (lat, lon)))
-        })
-        .collect()
-}
 
 struct Run {
     errors: Vec<f64>,
@@ -42,7 +14,7 @@ struct Run {
 }
 
 fn locate_all(env: &Env, db: &Path, extra: &[&str]) -> Run {
-    let photos = photos_in_footprint();
+    let photos = util::photos_in_footprint();
     let mut args = vec![
         "locate".to_string(),
         "--db".into(),
@@ -82,7 +54,7 @@ fn share_within(v: &[f64], m: f64) -> f64 {
 fn brighton_photos_without_gps_prior() {
     let env = Env::new();
     let db = util::brighton_gallery();
-    let photos = photos_in_footprint();
+    let photos = util::photos_in_footprint();
     assert_eq!(
         photos.len(),
         11,
@@ -324,7 +296,7 @@ fn track_brighton_flight_in_capture_order() {
     // A folder of the photos in the footprint, named so that name order != capture order.
     let dir = env.path("flight");
     std::fs::create_dir(&dir).unwrap();
-    let photos = photos_in_footprint();
+    let photos = util::photos_in_footprint();
     for (i, (p, _)) in photos.iter().enumerate() {
         std::fs::copy(
             p,

@@ -5,4 +5,5 @@ mod util;
 mod build;
 mod embed;
 mod errors;
+mod eval;
 mod locate;

@@ -251,3 +251,30 @@ pub fn median(v: &[f64]) -> f64 {
         (s[n / 2 - 1] + s[n / 2]) / 2.0
     }
 }
+
+/// Photos whose EXIF GPS lies on valid orthophoto pixels (asked of GDAL itself).
+pub fn photos_in_footprint() -> Vec<(PathBuf, (f64, f64))> {
+    let ortho = brighton_ortho();
+    brighton_photos()
+        .into_iter()
+        .filter_map(|p| {
+            let (lat, lon) = gdal_gps(&p);
+            let out = Command::new("gdallocationinfo")
+                .args([
+                    "-wgs84",
+                    "-valonly",
+                    &ortho,
+                    &lon.to_string(),
+                    &lat.to_string(),
+                ])
+                .output()
+                .unwrap();
+            let v: Vec<u32> = String::from_utf8_lossy(&out.stdout)
+                .lines()
+                .filter_map(|l| l.trim().parse().ok())
+                .collect();
+            let valid = v.len() == 4 && v[3] > 0 && !(v[0] == 255 && v[1] == 255 && v[2] == 255);
+            valid.then_some((p, (lat, lon)))
+        })
+        .collect()
+}
