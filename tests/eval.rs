@@ -271,8 +271,9 @@ fn denseuav_tree(env: &Env) -> (PathBuf, usize) {
     let mut st = conn
         .prepare("SELECT row, col, scale, lat, lon, image FROM tiles ORDER BY row, col, scale")
         .unwrap();
-    let mut cells: std::collections::BTreeMap<(i64, i64), Vec<(f64, f64, f64, Vec<u8>)>> =
-        Default::default();
+    // (row, col) -> [(scale, lat, lon, image)]
+    type Tile = (f64, f64, f64, Vec<u8>);
+    let mut cells: std::collections::BTreeMap<(i64, i64), Vec<Tile>> = Default::default();
     for r in st
         .query_map([], |r| {
             Ok((
