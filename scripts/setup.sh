@@ -5,7 +5,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-PKGS=(libgdal-dev gdal-bin pkg-config sqlite3)
+PKGS=(libgdal-dev gdal-bin pkg-config sqlite3 fonts-dejavu-core python3-gdal)
 missing=()
 for p in "${PKGS[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
