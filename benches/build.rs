@@ -1,6 +1,7 @@
 //! Build benchmark: throughput (tiles/s) and peak RSS of `skyfix build` on a large generated
 //! mosaic, against GDAL's own slicers on the same mosaic in the same run:
 //! `gdal2tiles.py --xyz` at the same zoom, and per-tile `gdalwarp` crops of the same squares.
+//! Then `skyfix export` (xyz, mbtiles) of the zoom 16-20 pyramid against `gdal2tiles.py -z 16-20`.
 //!
 //!     cargo bench --bench build                        # 8000 x 8000 px mosaic
 //!     SKYFIX_BENCH_PX=30000 cargo bench --bench build  # the 30000 x 30000 px case
@@ -162,6 +163,51 @@ fn main() {
     let g_rate = g_tiles as f64 / g_secs;
     let g_mpx = g_tiles as f64 * 65536.0 / g_secs / 1e6;
     println!("gdal2tiles.py --xyz -z {ZOOM} --processes {procs}: {g_tiles} tiles in {g_secs:.1} s = {g_rate:.1} tiles/s, {g_mpx:.1} source Mpx/s (peak RSS of its main process {g_rss:.0} MiB)");
+
+    // Export: the z16-20 pyramid, skyfix export xyz / mbtiles vs gdal2tiles.py -z 16-20.
+    let (gp_secs, _) = timed(Command::new("gdal2tiles.py").args([
+        "--xyz",
+        "-q",
+        "-z",
+        "16-20",
+        "-w",
+        "none",
+        "--processes",
+        &procs.to_string(),
+        &m,
+        dir.path().join("g2t_pyramid").to_str().unwrap(),
+    ]));
+    let gp_tiles = walk_count(&dir.path().join("g2t_pyramid"));
+    for fmt in ["xyz", "mbtiles"] {
+        let out = dir.path().join(format!("export.{fmt}"));
+        let (e_secs, e_rss) = timed(Command::new(env!("CARGO_BIN_EXE_skyfix")).args([
+            "export",
+            "--db",
+            db.to_str().unwrap(),
+            "--bbox=-180,-85,180,85",
+            "--format",
+            fmt,
+            "--zoom",
+            "16-20",
+            "-o",
+            out.to_str().unwrap(),
+            "--quiet",
+        ]));
+        let e_tiles = if fmt == "xyz" {
+            walk_count(&out)
+        } else {
+            rusqlite::Connection::open(&out)
+                .unwrap()
+                .query_row("SELECT count(*) FROM tiles", [], |r| r.get::<_, i64>(0))
+                .unwrap() as usize
+        };
+        println!(
+            "skyfix export --format {fmt} --zoom 16-20: {e_tiles} tiles in {e_secs:.1} s = {:.1} tiles/s, peak RSS {e_rss:.0} MiB; gdal2tiles.py -z 16-20: {gp_tiles} tiles in {gp_secs:.1} s = {:.1} tiles/s; ratio {:.2}x",
+            e_tiles as f64 / e_secs,
+            gp_tiles as f64 / gp_secs,
+            (e_tiles as f64 / e_secs) / (gp_tiles as f64 / gp_secs)
+        );
+    }
 
     // gdalwarp, one crop per tile, for a sample of skyfix's own squares.
     let mut st = conn

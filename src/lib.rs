@@ -11,6 +11,7 @@ pub mod denseuav;
 pub mod embed;
 pub mod error;
 pub mod eval;
+pub mod export;
 pub mod geo;
 pub mod grid;
 pub mod index;

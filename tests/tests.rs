@@ -6,4 +6,5 @@ mod build;
 mod embed;
 mod errors;
 mod eval;
+mod export;
 mod locate;

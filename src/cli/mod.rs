@@ -4,6 +4,7 @@
 mod build;
 mod embed;
 mod eval;
+mod export;
 mod import;
 mod info;
 mod locate;
@@ -51,6 +52,8 @@ pub enum Command {
     Eval(eval::Args),
     /// Import a dataset's pre-cut satellite gallery (DenseUAV).
     Import(import::Args),
+    /// Cut what a flight needs out of a gallery: MBTiles, GeoPackage, XYZ, onboard gallery.
+    Export(export::Args),
 }
 
 /// Runs the parsed command.
@@ -67,6 +70,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Track(a) => track::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Import(a) => import::run(a),
+        Command::Export(a) => export::run(a),
     }
 }
 

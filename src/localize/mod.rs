@@ -145,19 +145,31 @@ impl Locator {
                 "has no embeddings (run skyfix embed)",
             ));
         }
-        // Each scale's mean tile ground width, as stored (imported galleries have no
-        // single tile_px behind their widths).
-        let mut st = store
-            .conn
-            .prepare("SELECT scale, avg(width_m) FROM tiles GROUP BY scale ORDER BY scale")?;
+        // Each scale's tile width in pixels of the zoom (the same for every tile of a built
+        // gallery, and per height for an imported one), as ground metres at the gallery's
+        // origin: a gallery and any part exported from it prepare queries identically.
+        let mut st = store.conn.prepare(
+            "SELECT scale, width_m, lat FROM tiles
+             WHERE id IN (SELECT min(id) FROM tiles GROUP BY scale) ORDER BY scale",
+        )?;
         let scales = st
             .query_map([], |r| {
-                Ok(GalleryScale {
-                    scale: r.get(0)?,
-                    width_m: r.get(1)?,
-                })
+                Ok((
+                    r.get::<_, f64>(0)?,
+                    r.get::<_, f64>(1)?,
+                    r.get::<_, f64>(2)?,
+                ))
             })?
-            .collect::<rusqlite::Result<Vec<_>>>()?;
+            .collect::<rusqlite::Result<Vec<_>>>()?
+            .into_iter()
+            .map(|(scale, width_m, lat)| {
+                let px = (width_m / geo::ground_res(lat, params.zoom) * 1e6).round() / 1e6;
+                GalleryScale {
+                    scale,
+                    width_m: px * geo::ground_res(params.origin_lat, params.zoom),
+                }
+            })
+            .collect();
         drop(st);
         Ok(Locator {
             embedder,
