@@ -1,6 +1,6 @@
 use std::path::PathBuf;
 
-use super::locate::{all_located, PrepArgs};
+use super::locate::{all_located, PrepArgs, RefineArgs};
 use crate::error::{Error, Result};
 use crate::eval::run::{AtK, EvalOptions, EvalReport};
 use crate::eval::{plot, queries, report, run};
@@ -39,6 +39,8 @@ pub struct Args {
     fuse_k: usize,
     #[command(flatten)]
     prep: PrepArgs,
+    #[command(flatten)]
+    refine: RefineArgs,
     /// Only tiles of these epochs (repeatable).
     #[arg(long)]
     epoch: Vec<String>,
@@ -81,7 +83,11 @@ fn summary(r: &EvalReport) {
     println!("{}", line("SDM", &r.sdm));
     println!("{}  (s = {}/m)", line("SDM-m", &r.sdm_m), r.sdm_m_scale);
     println!("{}  (top-1 tile)", line("MA", &r.ma));
-    for (name, s) in [("top-1 error", r.top1_error_m), ("fused error", r.error_m)] {
+    for (name, s) in [
+        ("top-1 error", r.top1_error_m),
+        ("retrieval error", r.retrieval_error_m),
+        ("fused error", r.error_m),
+    ] {
         if let Some(s) = s {
             println!(
                 "{name}: median {:.1} m, mean {:.1} m, p90 {:.1} m",
@@ -89,7 +95,20 @@ fn summary(r: &EvalReport) {
             );
         }
     }
-    println!("{:.0} ms per query", r.ms_per_query);
+    if let Some(h) = r.heading_error_deg {
+        println!(
+            "refined {:.0}% of queries; heading error median {:.1} deg, p90 {:.1} deg",
+            r.refined_share * 100.0,
+            h.median,
+            h.p90
+        );
+    } else {
+        println!("refined {:.0}% of queries", r.refined_share * 100.0);
+    }
+    println!(
+        "{:.0} ms per query ({:.0} ms of it refining)",
+        r.ms_per_query, r.refine_ms_per_query
+    );
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -115,6 +134,7 @@ pub fn run(a: Args) -> Result<()> {
         ..Default::default()
     };
     a.prep.apply(&mut locate.query);
+    a.refine.apply(&mut locate.refine);
     let o = EvalOptions {
         strategy: a.strategy,
         depth: a.k,

@@ -34,6 +34,8 @@ pub struct QueryArgs {
     pub no_gps_prior: bool,
     #[command(flatten)]
     pub prep: PrepArgs,
+    #[command(flatten)]
+    pub refine: RefineArgs,
     /// Candidates fused into the position.
     #[arg(long, default_value_t = 10)]
     pub k: usize,
@@ -65,6 +67,28 @@ pub struct PrepArgs {
     pub altitude_m: Option<f64>,
 }
 
+/// Geometric refinement (shared by locate, track and eval).
+#[derive(Debug, clap::Args)]
+pub struct RefineArgs {
+    /// Keep the retrieval fix: no feature matching against the candidates' imagery.
+    #[arg(long)]
+    pub no_refine: bool,
+    /// Retrieval candidates verified by feature matching.
+    #[arg(long, default_value_t = 10)]
+    pub refine_candidates: usize,
+    /// RANSAC inliers a match needs to replace the retrieval fix.
+    #[arg(long, default_value_t = 15)]
+    pub min_inliers: usize,
+}
+
+impl RefineArgs {
+    pub fn apply(&self, r: &mut crate::localize::refine::RefineOptions) {
+        r.enabled = !self.no_refine;
+        r.candidates = self.refine_candidates.max(1);
+        r.min_inliers = self.min_inliers.max(4);
+    }
+}
+
 impl PrepArgs {
     pub fn apply(&self, q: &mut crate::localize::query::QueryOptions) {
         q.use_heading = !self.no_heading;
@@ -91,6 +115,7 @@ impl QueryArgs {
             ..Default::default()
         };
         self.prep.apply(&mut o.query);
+        self.refine.apply(&mut o.refine);
         Ok(o)
     }
 
@@ -131,12 +156,12 @@ fn feature(f: &Fix) -> serde_json::Value {
         "geometry": {"type": "Point", "coordinates": [f.lon, f.lat]},
         "properties": {
             "image": f.image, "error_m": f.error_m, "score": f.score, "strategy": f.strategy,
-            "heading_deg": f.heading_deg, "scale": f.scale,
+            "heading_deg": f.heading_deg, "scale": f.scale, "refined": f.refined,
         }
     })
 }
 
-pub const CSV_HEADER: &str = "image,lat,lon,error_m,score,strategy,heading_deg,scale";
+pub const CSV_HEADER: &str = "image,lat,lon,error_m,score,strategy,heading_deg,scale,refined";
 
 pub fn csv_row(f: &Fix) -> String {
     let q = |s: &str| {
@@ -147,7 +172,7 @@ pub fn csv_row(f: &Fix) -> String {
         }
     };
     format!(
-        "{},{:.8},{:.8},{:.2},{:.5},{},{},{}",
+        "{},{:.8},{:.8},{:.2},{:.5},{},{},{},{}",
         q(&f.image),
         f.lat,
         f.lon,
@@ -155,7 +180,8 @@ pub fn csv_row(f: &Fix) -> String {
         f.score,
         f.strategy,
         f.heading_deg.map(|h| format!("{h:.1}")).unwrap_or_default(),
-        f.scale.map(|s| s.to_string()).unwrap_or_default()
+        f.scale.map(|s| s.to_string()).unwrap_or_default(),
+        f.refined
     )
 }
 

@@ -59,8 +59,22 @@ pub fn markdown(r: &EvalReport, plots: &[String]) -> String {
     at_row(&mut o, "MA (top-1)", &r.ma);
     at_row(&mut o, "MA (fused)", &r.ma_fused);
     stats_row(&mut o, "top-1 error", &r.top1_error_m);
+    stats_row(&mut o, "retrieval error", &r.retrieval_error_m);
     stats_row(&mut o, "fused error", &r.error_m);
-    let _ = writeln!(o, "| time per query | {:.0} ms |", r.ms_per_query);
+    at_row(&mut o, "MA (retrieval)", &r.ma_retrieval);
+    let _ = writeln!(o, "| refined | {} |", pct(r.refined_share));
+    if let Some(h) = &r.heading_error_deg {
+        let _ = writeln!(
+            o,
+            "| heading error median / mean / p90 | {:.1} / {:.1} / {:.1} deg |",
+            h.median, h.mean, h.p90
+        );
+    }
+    let _ = writeln!(
+        o,
+        "| time per query | {:.0} ms ({:.0} ms refining) |",
+        r.ms_per_query, r.refine_ms_per_query
+    );
     for p in plots {
         let _ = writeln!(o, "\n![{p}]({p})");
     }

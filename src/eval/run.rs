@@ -117,8 +117,16 @@ pub struct Row {
     /// True matches in the whole ranking.
     pub hits: usize,
     pub fused: Estimate,
-    /// Distance from the truth to the fused estimate, metres.
+    /// Distance from the truth to the estimate (refined when refinement succeeded), metres.
     pub error_m: f64,
+    /// The estimate came from geometric refinement.
+    pub refined: bool,
+    /// Distance from the truth to the retrieval-only (fused) estimate, metres.
+    pub retrieval_error_m: f64,
+    /// Heading error against the photo's own XMP yaw, degrees (refined fixes with a yaw).
+    pub heading_error_deg: Option<f64>,
+    /// Time spent refining, milliseconds.
+    pub refine_ms: f64,
     /// Distance from the truth to the top-1 tile centre, metres.
     pub top1_error_m: f64,
     pub recall: AtK,
@@ -127,6 +135,11 @@ pub struct Row {
     pub sdm_m: AtK,
     /// Time to prepare, embed, rank and fuse, milliseconds.
     pub ms: f64,
+}
+
+/// Absolute difference of two headings, degrees in 0..=180.
+pub fn angle_between(a: f64, b: f64) -> f64 {
+    (((a - b).rem_euclid(360.0) + 180.0).rem_euclid(360.0) - 180.0).abs()
 }
 
 /// Median, mean and 90th percentile (linear interpolation between order statistics).
@@ -192,8 +205,17 @@ pub struct EvalReport {
     /// The same for the fused estimate.
     pub ma_fused: AtK,
     pub top1_error_m: Option<Stats>,
-    /// Error of the fused estimate.
+    /// Error of the estimate (refined where refinement succeeded).
     pub error_m: Option<Stats>,
+    /// Error of the retrieval-only estimate, for the gain of refinement.
+    pub retrieval_error_m: Option<Stats>,
+    /// Share of queries whose fix was refined.
+    pub refined_share: f64,
+    /// Absolute heading error of refined fixes against the photos' XMP yaw, degrees.
+    pub heading_error_deg: Option<Stats>,
+    /// MA@K of the retrieval-only estimate.
+    pub ma_retrieval: AtK,
+    pub refine_ms_per_query: f64,
     pub ms_per_query: f64,
     pub rows: Vec<Row>,
 }
@@ -218,7 +240,16 @@ pub fn aggregate(rows: &[Row], depth: usize, curve: &[Vec<f64>]) -> Aggregates {
     };
     let top1: Vec<f64> = rows.iter().map(|r| r.top1_error_m).collect();
     let fused: Vec<f64> = rows.iter().map(|r| r.error_m).collect();
+    let retrieval: Vec<f64> = rows.iter().map(|r| r.retrieval_error_m).collect();
+    let heading: Vec<f64> = rows.iter().filter_map(|r| r.heading_error_deg).collect();
     Aggregates {
+        retrieval_error_m: Stats::of(&retrieval),
+        ma_retrieval: AtK(MA_M
+            .iter()
+            .map(|&m| (m, ma_at(&retrieval, m as f64)))
+            .collect()),
+        refined_share: mean(rows.iter().map(|r| if r.refined { 1.0 } else { 0.0 })),
+        heading_error_deg: Stats::of(&heading),
         recall: at(&RECALL_K, &|r, k| r.recall.get(k).unwrap_or(0.0)),
         ap: mean(rows.iter().map(|r| r.ap)),
         sdm: at(&SDM_K, &|r, k| r.sdm.get(k).unwrap_or(0.0)),
@@ -245,6 +276,10 @@ pub struct Aggregates {
     pub ma_fused: AtK,
     pub top1_error_m: Option<Stats>,
     pub error_m: Option<Stats>,
+    pub retrieval_error_m: Option<Stats>,
+    pub ma_retrieval: AtK,
+    pub refined_share: f64,
+    pub heading_error_deg: Option<Stats>,
 }
 
 /// Tile classes of the gallery (DenseUAV imports), by tile id.
@@ -305,12 +340,14 @@ pub fn evaluate(
             radius_m: o.radius_m,
             source: "truth",
         });
-        let located = loc
-            .prepare(&q.path, &lo.query)
-            .and_then(|p| loc.locate_ranked(&name, &p, prior, &lo, full));
+        let located = loc.prepare(&q.path, &lo.query).and_then(|p| {
+            let yaw = p.meta.yaw_deg;
+            loc.locate_ranked(&name, &p, prior, &lo, full)
+                .map(|(f, h)| (f, h, yaw))
+        });
         let ms = t.elapsed().as_secs_f64() * 1e3;
         progress.inc(1);
-        let (fix, hits) = match located {
+        let (fix, hits, yaw) = match located {
             Ok(v) => v,
             Err(e) => {
                 failed.push(FailedQuery {
@@ -368,6 +405,13 @@ pub fn evaluate(
             hits: ranked.iter().filter(|r| r.hit).count(),
             top1_error_m: ranked[0].distance_m,
             error_m: geo::distance_m(q.lat, q.lon, fix.lat, fix.lon),
+            refined: fix.refined,
+            retrieval_error_m: geo::distance_m(q.lat, q.lon, fix.retrieval.lat, fix.retrieval.lon),
+            heading_error_deg: match (fix.refined, fix.heading_deg, yaw) {
+                (true, Some(h), Some(y)) => Some(angle_between(h, y)),
+                _ => None,
+            },
+            refine_ms: fix.refinement.as_ref().map_or(0.0, |a| a.ms),
             fused: Estimate {
                 lat: fix.lat,
                 lon: fix.lon,
@@ -406,6 +450,11 @@ pub fn evaluate(
         ma_fused: a.ma_fused,
         top1_error_m: a.top1_error_m,
         error_m: a.error_m,
+        retrieval_error_m: a.retrieval_error_m,
+        refined_share: a.refined_share,
+        heading_error_deg: a.heading_error_deg,
+        ma_retrieval: a.ma_retrieval,
+        refine_ms_per_query: mean(rows.iter().map(|r| r.refine_ms)),
         ms_per_query: mean(rows.iter().map(|r| r.ms)),
         rows,
     })
@@ -425,6 +474,13 @@ mod tests {
         assert_eq!((st.median, st.mean), (3.0, 4.0));
         assert!((st.p90 - 7.6).abs() < 1e-12);
         assert!(Stats::of(&[]).is_none());
+    }
+
+    #[test]
+    fn heading_differences_wrap() {
+        assert_eq!(angle_between(10.0, 350.0), 20.0);
+        assert_eq!(angle_between(220.0, 40.0), 180.0);
+        assert_eq!(angle_between(-140.0, 42.0), 178.0);
     }
 
     #[test]

@@ -14,6 +14,7 @@
 
 pub mod photo;
 pub mod query;
+pub mod refine;
 pub mod track;
 
 use std::path::Path;
@@ -66,6 +67,8 @@ pub struct LocateOptions {
     /// Restrict to these epochs (empty: all).
     pub epochs: Vec<String>,
     pub query: QueryOptions,
+    /// Geometric verification of the top candidates.
+    pub refine: refine::RefineOptions,
 }
 
 impl Default for LocateOptions {
@@ -80,6 +83,7 @@ impl Default for LocateOptions {
             tau: 0.01,
             epochs: Vec::new(),
             query: QueryOptions::default(),
+            refine: refine::RefineOptions::default(),
         }
     }
 }
@@ -120,6 +124,20 @@ pub struct Fix {
     pub prior: Option<Prior>,
     /// The candidates fused, best first.
     pub top: Vec<Candidate>,
+    /// The position comes from a geometric fit to a candidate's imagery.
+    pub refined: bool,
+    /// The retrieval-only fix (equal to lat/lon/error_m when not refined).
+    pub retrieval: RetrievalFix,
+    /// What the refinement tried and found (absent with --no-refine).
+    pub refinement: Option<refine::Attempt>,
+}
+
+/// The fused retrieval position, before refinement.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct RetrievalFix {
+    pub lat: f64,
+    pub lon: f64,
+    pub error_m: f64,
 }
 
 /// A gallery ready to answer queries: its model, vectors and geometry.
@@ -128,6 +146,12 @@ pub struct Locator {
     pub index: VectorIndex,
     pub params: GalleryParams,
     pub scales: Vec<GalleryScale>,
+    /// The gallery file (stored tiles are read from it when a mosaic is gone).
+    pub db: std::path::PathBuf,
+    /// Each epoch's mosaic files.
+    pub epoch_mosaics: std::collections::HashMap<String, Vec<std::path::PathBuf>>,
+    refiner: Option<refine::Refiner>,
+    tiles: Option<Store>,
 }
 
 impl Locator {
@@ -171,11 +195,27 @@ impl Locator {
             })
             .collect();
         drop(st);
+        let mut epoch_mosaics: std::collections::HashMap<String, Vec<std::path::PathBuf>> =
+            Default::default();
+        for e in &summary.epochs {
+            // Pre-cut imports have no georeferenced mosaics: their stored tiles are used.
+            let paths: Vec<std::path::PathBuf> = e
+                .mosaics
+                .iter()
+                .filter(|m| !m.srs.is_empty())
+                .map(|m| m.path.clone().into())
+                .collect();
+            epoch_mosaics.insert(e.epoch.clone(), paths);
+        }
         Ok(Locator {
             embedder,
             index,
             params,
             scales,
+            db: store.path.clone(),
+            epoch_mosaics,
+            refiner: None,
+            tiles: None,
         })
     }
 
@@ -303,19 +343,34 @@ impl Locator {
             self.params.spacing_m,
             o.tau,
         );
-        let fix = Fix {
-            image: name.to_string(),
+        let attempt = if o.refine.enabled {
+            Some(self.refine(p, &hits[..hits.len().min(o.refine.candidates)], &o.refine)?)
+        } else {
+            None
+        };
+        let refined = attempt.as_ref().and_then(|a| a.result.clone());
+        let retrieval = RetrievalFix {
             lat: fused.lat,
             lon: fused.lon,
             error_m: fused.sigma_m,
+        };
+        let fix = Fix {
+            image: name.to_string(),
+            lat: refined.as_ref().map_or(fused.lat, |r| r.lat),
+            lon: refined.as_ref().map_or(fused.lon, |r| r.lon),
+            error_m: refined.as_ref().map_or(fused.sigma_m, |r| r.sigma_m),
             score: hits[0].score,
             strategy: strategy.to_string(),
-            heading_deg: if p.heading_known || p.variants.len() > 1 {
+            heading_deg: if let Some(r) = &refined {
+                Some(r.heading_deg)
+            } else if p.heading_known || p.variants.len() > 1 {
                 Some(v.heading_deg)
             } else {
                 None
             },
-            heading_source: if p.heading_known {
+            heading_source: if refined.is_some() {
+                "refined"
+            } else if p.heading_known {
                 if o.query.heading_deg.is_some() {
                     "given"
                 } else {
@@ -340,8 +395,54 @@ impl Locator {
                     score: h.score,
                 })
                 .collect(),
+            refined: refined.is_some(),
+            retrieval,
+            refinement: attempt,
         };
         Ok((fix, hits.clone()))
+    }
+
+    /// Geometric verification of `hits` (see [`refine`]).
+    fn refine(
+        &mut self,
+        p: &Prepared,
+        hits: &[Hit],
+        o: &refine::RefineOptions,
+    ) -> Result<refine::Attempt> {
+        let targets: Vec<refine::Target> = hits
+            .iter()
+            .map(|h| refine::Target {
+                id: h.id,
+                lat: self.index.lat[h.row],
+                lon: self.index.lon[h.row],
+                width_m: self
+                    .scales
+                    .iter()
+                    .find(|g| g.scale == self.index.scale[h.row])
+                    .map_or(30.0, |g| g.width_m),
+                epoch: self.index.epoch[h.row].clone(),
+            })
+            .collect();
+        if self.refiner.is_none() {
+            self.refiner = Some(refine::Refiner::new(self.epoch_mosaics.clone())?);
+        }
+        let (db, tiles) = (&self.db, &mut self.tiles);
+        let mut tile_image = |id: i64| -> Result<image::RgbImage> {
+            if tiles.is_none() {
+                *tiles = Some(Store::open_read(db)?);
+            }
+            let (bytes, _) = tiles.as_ref().expect("opened").tile_image(id)?;
+            Ok(image::load_from_memory(&bytes)
+                .map_err(|e| Error::gallery(db, format!("tile {id} cannot be decoded: {e}")))?
+                .to_rgb8())
+        };
+        self.refiner.as_mut().expect("created").refine(
+            p,
+            &targets,
+            self.params.zoom,
+            &mut tile_image,
+            o,
+        )
     }
 }
 

@@ -83,7 +83,14 @@ pub struct Prepared {
     pub gsd_m: Option<f64>,
     /// The heading came from the photo (or the caller), not from trying rotations.
     pub heading_known: bool,
+    /// The photo itself (upright, at most [`PHOTO_MAX_PX`] on its long side) for geometric
+    /// refinement, and its pixels per original pixel.
+    pub photo: RgbImage,
+    pub photo_scale: f64,
 }
+
+/// Long side of the photo kept for refinement.
+pub const PHOTO_MAX_PX: u32 = 1600;
 
 /// Horizontal field of view from a 35 mm equivalent focal length (4:3 sensor assumed).
 pub fn hfov_from_35mm(f35: f64) -> f64 {
@@ -185,11 +192,27 @@ pub fn prepare_image(
             ground_m: gsd.map(|_| crop),
         });
     }
+    let long = img.width().max(img.height());
+    let (photo, photo_scale) = if long > PHOTO_MAX_PX {
+        let f = f64::from(PHOTO_MAX_PX) / f64::from(long);
+        let (pw, ph) = (
+            (w * f).round().max(1.0) as u32,
+            (h * f).round().max(1.0) as u32,
+        );
+        (
+            image::imageops::resize(img, pw, ph, image::imageops::FilterType::Triangle),
+            f,
+        )
+    } else {
+        (img.clone(), 1.0)
+    };
     Ok(Prepared {
         meta,
         variants,
         gsd_m: gsd,
         heading_known: heading.is_some(),
+        photo,
+        photo_scale,
     })
 }
 

@@ -1,0 +1,609 @@
+//! Metric refinement: geometric verification of the retrieval's best candidates.
+//!
+//! For each of the top `candidates` hits (skipping those already inside a window tried), a
+//! north-up window around the tile is cut from its epoch's mosaics at the gallery zoom's
+//! ground resolution or twice the mosaic's, whichever is coarser, `window_factor` tile widths
+//! (and at least 1.3 photo footprints) wide, or the stored tile when the mosaic is gone.
+//! OpenCV's SIFT detects and describes features in the photo (scaled to the same
+//! ground resolution when its footprint is known) and in the window, a brute-force L2
+//! matcher with Lowe's ratio test (0.85) pairs them, and a RANSAC fit maps photo pixels to
+//! window pixels: a similarity (`estimateAffinePartial2D`) for a nadir photo (gimbal pitch
+//! within 15 degrees of -90, or unknown), else a homography (`findHomography`).
+//!
+//! The candidate with the most inliers wins when it has at least `min_inliers` and a
+//! plausible scale (within 1.6x of the expected one when the footprint is known). Its fit
+//! maps the photo's principal point (the centre) to the position, the photo's up direction
+//! to `heading_deg` (clockwise from north), and its scale to the ground sample distance and
+//! footprint. Uncertainty, 1-sigma per axis: `res * (0.5 + 2 * rms / sqrt(inliers))`, with
+//! `rms` the inliers' reprojection residual in window pixels and `res` metres per pixel.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use image::{GrayImage, RgbImage};
+use opencv::core::{self, DMatch, KeyPoint, Mat, Point2f, Ptr, Vector};
+use opencv::prelude::*;
+use serde::Serialize;
+
+use super::query::Prepared;
+use crate::error::{Error, Result};
+use crate::geo;
+use crate::mosaic::{self, Resampling};
+
+/// Lowe's ratio: a match is kept when its distance is below this share of the second best.
+const RATIO: f32 = 0.85;
+/// Windows are sampled at twice the mosaic's resolution (or the gallery zoom's, if coarser):
+/// SIFT's finest octave then sees the mosaic's own detail. On Brighton (0.5 m/px) this
+/// refined 7 of 11 photos against 3 of 11 at the mosaic's resolution and 4 of 11 at 0.4x.
+const SOURCE_OVERSAMPLE: f64 = 0.5;
+
+/// Options of the refinement.
+#[derive(Debug, Clone)]
+pub struct RefineOptions {
+    pub enabled: bool,
+    /// Retrieval candidates verified.
+    pub candidates: usize,
+    /// Fewer RANSAC inliers than this: the retrieval fix stands.
+    pub min_inliers: usize,
+    /// Window side in candidate tile widths.
+    pub window_factor: f64,
+    /// Largest window side in pixels.
+    pub max_window_px: u32,
+}
+
+impl Default for RefineOptions {
+    fn default() -> Self {
+        RefineOptions {
+            enabled: true,
+            candidates: 10,
+            min_inliers: 15,
+            window_factor: 2.5,
+            max_window_px: 1024,
+        }
+    }
+}
+
+/// A candidate to verify: a gallery tile.
+#[derive(Debug, Clone)]
+pub struct Target {
+    pub id: i64,
+    pub lat: f64,
+    pub lon: f64,
+    pub width_m: f64,
+    pub epoch: String,
+}
+
+/// The outcome of a successful refinement.
+#[derive(Debug, Clone, Serialize)]
+pub struct Refinement {
+    pub lat: f64,
+    pub lon: f64,
+    pub heading_deg: f64,
+    /// 1-sigma per axis, metres.
+    pub sigma_m: f64,
+    /// The candidate whose imagery matched.
+    pub tile_id: i64,
+    pub inliers: usize,
+    pub matches: usize,
+    pub rms_px: f64,
+    /// Estimated ground sample distance of the photo, metres per (original) pixel.
+    pub gsd_m: f64,
+    /// Estimated ground width of the photo, metres.
+    pub footprint_m: f64,
+    /// `similarity` or `homography`.
+    pub model: &'static str,
+}
+
+/// What refinement did for one photo (also when it fell back).
+#[derive(Debug, Clone, Serialize)]
+pub struct Attempt {
+    pub windows: usize,
+    /// Best inlier count seen.
+    pub best_inliers: usize,
+    pub ms: f64,
+    pub result: Option<Refinement>,
+}
+
+/// SIFT and a matcher, plus the mosaics of each epoch (opened lazily).
+pub struct Refiner {
+    sift: Ptr<opencv::features2d::SIFT>,
+    matcher: Ptr<opencv::features2d::BFMatcher>,
+    /// Epoch -> its mosaic paths and colour bands; None when a mosaic is missing.
+    mosaics: HashMap<String, Option<Sources>>,
+    epoch_paths: HashMap<String, Vec<PathBuf>>,
+}
+
+fn cv(e: opencv::Error) -> Error {
+    Error::Failed(format!("opencv: {e}"))
+}
+
+fn gray_mat(g: &GrayImage) -> Result<Mat> {
+    let m = Mat::new_rows_cols_with_data(g.height() as i32, g.width() as i32, g.as_raw())
+        .map_err(cv)?;
+    m.try_clone().map_err(cv)
+}
+
+/// An epoch's mosaics, their colour bands and (coarsest) ground resolution, m/px.
+type Sources = (Vec<PathBuf>, [usize; 3], f64);
+
+struct Features {
+    kp: Vector<KeyPoint>,
+    desc: Mat,
+}
+
+impl Refiner {
+    /// `epoch_paths`: each epoch's mosaic files as recorded in the gallery.
+    pub fn new(epoch_paths: HashMap<String, Vec<PathBuf>>) -> Result<Refiner> {
+        Ok(Refiner {
+            sift: opencv::features2d::SIFT::create(2000, 3, 0.02, 10.0, 1.6).map_err(cv)?,
+            matcher: opencv::features2d::BFMatcher::create(core::NORM_L2, false).map_err(cv)?,
+            mosaics: HashMap::new(),
+            epoch_paths,
+        })
+    }
+
+    fn features(&mut self, g: &GrayImage, mask: Option<&GrayImage>) -> Result<Features> {
+        let img = gray_mat(g)?;
+        let mask = match mask {
+            Some(m) => gray_mat(m)?,
+            None => Mat::default(),
+        };
+        let mut kp = Vector::<KeyPoint>::new();
+        let mut desc = Mat::default();
+        self.sift
+            .detect_and_compute(&img, &mask, &mut kp, &mut desc, false)
+            .map_err(cv)?;
+        Ok(Features { kp, desc })
+    }
+
+    /// Photo-to-window point pairs that pass Lowe's ratio test.
+    fn pairs(&self, q: &Features, w: &Features) -> Result<(Vector<Point2f>, Vector<Point2f>)> {
+        let mut knn = Vector::<Vector<DMatch>>::new();
+        self.matcher
+            .knn_train_match(&q.desc, &w.desc, &mut knn, 2, &Mat::default(), false)
+            .map_err(cv)?;
+        let (mut src, mut dst) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
+        for m in knn.iter() {
+            if m.len() < 2 {
+                continue;
+            }
+            let (a, b) = (m.get(0).map_err(cv)?, m.get(1).map_err(cv)?);
+            if a.distance < RATIO * b.distance {
+                src.push(q.kp.get(a.query_idx as usize).map_err(cv)?.pt());
+                dst.push(w.kp.get(a.train_idx as usize).map_err(cv)?.pt());
+            }
+        }
+        Ok((src, dst))
+    }
+
+    /// Detects, describes and matches features of `a` in `b` and fits the transform from
+    /// `a`'s pixels to `b`'s (the steps `refine` runs for each window).
+    pub fn match_images(
+        &mut self,
+        a: &GrayImage,
+        b: &GrayImage,
+        similarity: bool,
+    ) -> Result<Option<Fit>> {
+        let (fa, fb) = (self.features(a, None)?, self.features(b, None)?);
+        if fa.kp.len() < 4 || fb.kp.len() < 4 {
+            return Ok(None);
+        }
+        let (src, dst) = self.pairs(&fa, &fb)?;
+        if src.len() < 4 {
+            return Ok(None);
+        }
+        fit(&src, &dst, similarity)
+    }
+
+    /// The epoch's mosaics if all are still at their paths.
+    fn sources(&mut self, epoch: &str) -> Option<Sources> {
+        if !self.mosaics.contains_key(epoch) {
+            let paths = self.epoch_paths.get(epoch).cloned().unwrap_or_default();
+            let ok = !paths.is_empty() && paths.iter().all(|p| p.exists());
+            let v = if ok {
+                let infos: Option<Vec<mosaic::MosaicInfo>> = paths
+                    .iter()
+                    .map(|p| mosaic::inspect(p, None).ok())
+                    .collect();
+                infos.map(|infos| {
+                    // Ground metres per source pixel across the middle of each footprint.
+                    let res = infos
+                        .iter()
+                        .map(|i| {
+                            let lat = (i.bbox.min_lat + i.bbox.max_lat) / 2.0;
+                            geo::distance_m(lat, i.bbox.min_lon, lat, i.bbox.max_lon)
+                                / i.width as f64
+                        })
+                        .fold(0.0, f64::max);
+                    (paths.clone(), infos[0].rgb_bands, res)
+                })
+            } else {
+                None
+            };
+            self.mosaics.insert(epoch.to_string(), v);
+        }
+        self.mosaics[epoch].clone()
+    }
+
+    /// Verifies `targets` (best first) against the prepared photo.
+    #[allow(clippy::too_many_arguments)]
+    pub fn refine(
+        &mut self,
+        p: &Prepared,
+        targets: &[Target],
+        zoom: u8,
+        tile_image: &mut dyn FnMut(i64) -> Result<RgbImage>,
+        o: &RefineOptions,
+    ) -> Result<Attempt> {
+        let t0 = Instant::now();
+        let lat0 = targets.first().map(|t| t.lat).unwrap_or(0.0);
+        let src_res = targets
+            .first()
+            .and_then(|t| self.sources(&t.epoch))
+            .map_or(0.0, |s| s.2);
+        let res_m = geo::ground_res(lat0, zoom).max(src_res * SOURCE_OVERSAMPLE);
+        // The photo at the window's resolution when its footprint is known.
+        let photo_gsd = p.gsd_m.map(|g| g / p.photo_scale);
+        let f = photo_gsd
+            .map(|g| (g / res_m).min(1.0))
+            .unwrap_or_else(|| 800.0 / f64::from(p.photo.width().max(p.photo.height())).max(800.0));
+        let small = image::imageops::resize(
+            &p.photo,
+            ((f64::from(p.photo.width()) * f).round() as u32).max(8),
+            ((f64::from(p.photo.height()) * f).round() as u32).max(8),
+            image::imageops::FilterType::Triangle,
+        );
+        let sx = f64::from(small.width()) / f64::from(p.photo.width());
+        let gray = image::DynamicImage::ImageRgb8(small).to_luma8();
+        let q = self.features(&gray, None)?;
+        let nadir = p.meta.pitch_deg.is_none_or(|pt| (pt + 90.0).abs() <= 15.0);
+        let footprint_long =
+            photo_gsd.map(|g| g * f64::from(p.photo.width().max(p.photo.height())));
+        let mut tried: Vec<(f64, f64, f64)> = Vec::new();
+        let mut best: Option<(usize, Refinement)> = None;
+        let mut best_inliers = 0;
+        for t in targets.iter().take(o.candidates) {
+            let side_m = (t.width_m * o.window_factor).max(footprint_long.map_or(0.0, |l| 1.3 * l));
+            if tried
+                .iter()
+                .any(|&(la, lo, s)| geo::distance_m(la, lo, t.lat, t.lon) < 0.25 * s.min(side_m))
+            {
+                continue;
+            }
+            tried.push((t.lat, t.lon, side_m));
+            let Some(win) = self.window(t, side_m, zoom, o, tile_image)? else {
+                continue;
+            };
+            let w = self.features(&win.gray, Some(&win.mask))?;
+            if q.kp.len() < 2 || w.kp.len() < 2 {
+                continue;
+            }
+            let (src, dst) = self.pairs(&q, &w)?;
+            if src.len() < o.min_inliers.max(4) {
+                continue;
+            }
+            let Some(fit) = fit(&src, &dst, nadir)? else {
+                continue;
+            };
+            best_inliers = best_inliers.max(fit.inliers);
+            // Scale: window px per small-photo px, as the footprint predicts when known.
+            let plausible = match photo_gsd {
+                Some(g) => {
+                    let expected = g / f / win.res_m;
+                    (expected / 1.6..=expected * 1.6).contains(&fit.scale)
+                }
+                None => (0.05..=20.0).contains(&fit.scale),
+            };
+            if fit.inliers < o.min_inliers || !plausible {
+                continue;
+            }
+            let (cx, cy) = (
+                f64::from(gray.width()) / 2.0,
+                f64::from(gray.height()) / 2.0,
+            );
+            let (u, v) = fit.map(cx, cy);
+            let (u_up, v_up) = fit.map(cx, cy - 10.0);
+            let (mx, my) = (win.merc[0] + u * win.merc_px, win.merc[3] - v * win.merc_px);
+            let (lat, lon) = geo::from_mercator(mx, my);
+            let heading = (u_up - u).atan2(-(v_up - v)).to_degrees().rem_euclid(360.0);
+            let gsd = fit.scale * win.res_m * sx;
+            let r = Refinement {
+                lat,
+                lon,
+                heading_deg: heading,
+                sigma_m: win.res_m * (0.5 + 2.0 * fit.rms_px / (fit.inliers as f64).sqrt()),
+                tile_id: t.id,
+                inliers: fit.inliers,
+                matches: src.len(),
+                rms_px: fit.rms_px,
+                gsd_m: gsd / p.photo_scale,
+                footprint_m: gsd * f64::from(p.photo.width()),
+                model: if nadir { "similarity" } else { "homography" },
+            };
+            if best.as_ref().is_none_or(|(n, _)| fit.inliers > *n) {
+                best = Some((fit.inliers, r));
+            }
+        }
+        Ok(Attempt {
+            windows: tried.len(),
+            best_inliers,
+            ms: t0.elapsed().as_secs_f64() * 1e3,
+            result: best.map(|b| b.1),
+        })
+    }
+
+    /// The north-up window around a candidate, grey with its validity mask.
+    fn window(
+        &mut self,
+        t: &Target,
+        side_m: f64,
+        zoom: u8,
+        o: &RefineOptions,
+        tile_image: &mut dyn FnMut(i64) -> Result<RgbImage>,
+    ) -> Result<Option<Win>> {
+        let scale = 1.0 / t.lat.to_radians().cos();
+        let (x, y) = geo::to_mercator(t.lat, t.lon);
+        match self.sources(&t.epoch) {
+            Some((paths, bands, src_res)) => {
+                // The gallery's resolution, or the mosaic's when it is coarser.
+                let res = geo::ground_res(t.lat, zoom).max(src_res * SOURCE_OVERSAMPLE);
+                let px = ((side_m / res).round() as u32).clamp(64, o.max_window_px);
+                let half = side_m / 2.0 * scale;
+                let merc = [x - half, y - half, x + half, y + half];
+                let w =
+                    mosaic::warp_window(&paths, merc, px as usize, Resampling::Cubic, bands, None)?;
+                let rgb = RgbImage::from_raw(px, px, w.rgb).expect("window size");
+                let mask = GrayImage::from_fn(px, px, |i, j| {
+                    image::Luma([if w.valid[(j * px + i) as usize] {
+                        255
+                    } else {
+                        0
+                    }])
+                });
+                Ok(Some(Win {
+                    gray: image::DynamicImage::ImageRgb8(rgb).to_luma8(),
+                    mask,
+                    merc,
+                    merc_px: 2.0 * half / f64::from(px),
+                    res_m: side_m / f64::from(px),
+                }))
+            }
+            None => {
+                // The mosaic is gone (an onboard gallery): the stored tile, no margin.
+                let img = tile_image(t.id)?;
+                let px = img.width();
+                let half = t.width_m / 2.0 * scale;
+                Ok(Some(Win {
+                    gray: image::DynamicImage::ImageRgb8(img).to_luma8(),
+                    mask: GrayImage::from_pixel(px, px, image::Luma([255])),
+                    merc: [x - half, y - half, x + half, y + half],
+                    merc_px: 2.0 * half / f64::from(px),
+                    res_m: t.width_m / f64::from(px),
+                }))
+            }
+        }
+    }
+}
+
+struct Win {
+    gray: GrayImage,
+    mask: GrayImage,
+    /// min_x, min_y, max_x, max_y (EPSG:3857).
+    merc: [f64; 4],
+    /// Mercator metres per window pixel.
+    merc_px: f64,
+    /// Ground metres per window pixel.
+    res_m: f64,
+}
+
+/// A robust fit from photo pixels to window pixels.
+pub struct Fit {
+    /// Row-major 3x3 (the last row 0 0 1 for a similarity).
+    pub h: [f64; 9],
+    pub inliers: usize,
+    pub rms_px: f64,
+    /// Mean scale (window px per photo px).
+    pub scale: f64,
+}
+
+impl Fit {
+    pub fn map(&self, x: f64, y: f64) -> (f64, f64) {
+        let h = &self.h;
+        let w = h[6] * x + h[7] * y + h[8];
+        (
+            (h[0] * x + h[1] * y + h[2]) / w,
+            (h[3] * x + h[4] * y + h[5]) / w,
+        )
+    }
+}
+
+/// RANSAC similarity (nadir) or homography between matched points; None when it fails.
+pub fn fit(src: &Vector<Point2f>, dst: &Vector<Point2f>, similarity: bool) -> Result<Option<Fit>> {
+    let mut mask = Mat::default();
+    let m = if similarity {
+        opencv::calib3d::estimate_affine_partial_2d(
+            src,
+            dst,
+            &mut mask,
+            opencv::calib3d::RANSAC,
+            3.0,
+            4000,
+            0.995,
+            10,
+        )
+    } else {
+        opencv::calib3d::find_homography_ext(
+            src,
+            dst,
+            opencv::calib3d::RANSAC,
+            3.0,
+            &mut mask,
+            4000,
+            0.995,
+        )
+    }
+    .map_err(cv)?;
+    if m.empty() {
+        return Ok(None);
+    }
+    let at = |r: i32, c: i32| -> Result<f64> { Ok(*m.at_2d::<f64>(r, c).map_err(cv)?) };
+    let h = if similarity {
+        [
+            at(0, 0)?,
+            at(0, 1)?,
+            at(0, 2)?,
+            at(1, 0)?,
+            at(1, 1)?,
+            at(1, 2)?,
+            0.0,
+            0.0,
+            1.0,
+        ]
+    } else {
+        [
+            at(0, 0)?,
+            at(0, 1)?,
+            at(0, 2)?,
+            at(1, 0)?,
+            at(1, 1)?,
+            at(1, 2)?,
+            at(2, 0)?,
+            at(2, 1)?,
+            at(2, 2)?,
+        ]
+    };
+    let mut f = Fit {
+        h,
+        inliers: 0,
+        rms_px: 0.0,
+        scale: ((h[0] * h[4] - h[1] * h[3]).abs()).sqrt(),
+    };
+    let mut sq = 0.0;
+    for i in 0..src.len() {
+        if *mask.at::<u8>(i as i32).map_err(cv)? == 0 {
+            continue;
+        }
+        let (s, d) = (src.get(i).map_err(cv)?, dst.get(i).map_err(cv)?);
+        let (u, v) = f.map(f64::from(s.x), f64::from(s.y));
+        sq += (u - f64::from(d.x)).powi(2) + (v - f64::from(d.y)).powi(2);
+        f.inliers += 1;
+    }
+    if f.inliers == 0 || !f.h.iter().all(|v| v.is_finite()) {
+        return Ok(None);
+    }
+    f.rms_px = (sq / f.inliers as f64).sqrt();
+    Ok(Some(f))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A real aerial image warped by a known rotation, scale and shift: SIFT + matching +
+    /// RANSAC recover the transform to within a pixel and a degree.
+    #[test]
+    fn known_warp_of_a_real_image_is_recovered() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../shared/data/colorado_hro/201404_13SED190110_201404_0x1500m_CL_1.tif");
+        let ds = gdal::Dataset::open(&path).unwrap();
+        let (w, h) = ds.raster_size();
+        let mut grey = vec![0f64; w * h];
+        for b in 1..=3 {
+            let band = ds
+                .rasterband(b)
+                .unwrap()
+                .read_as::<u8>((0, 0), (w, h), (w, h), None)
+                .unwrap();
+            for (g, v) in grey.iter_mut().zip(band.data()) {
+                *g += f64::from(*v) / 3.0;
+            }
+        }
+        let a = GrayImage::from_raw(w as u32, h as u32, grey.iter().map(|v| *v as u8).collect())
+            .unwrap();
+        // 23 degrees counter-clockwise on screen (OpenCV's sense), scale 0.9, shifted.
+        let (angle, scale, shift) = (23.0f64, 0.9, (14.5, -9.25));
+        let centre = Point2f::new(w as f32 / 2.0, h as f32 / 2.0);
+        let mut m = opencv::imgproc::get_rotation_matrix_2d(centre, angle, scale).unwrap();
+        *m.at_2d_mut::<f64>(0, 2).unwrap() += shift.0;
+        *m.at_2d_mut::<f64>(1, 2).unwrap() += shift.1;
+        let src = gray_mat(&a).unwrap();
+        let mut dst = Mat::default();
+        opencv::imgproc::warp_affine(
+            &src,
+            &mut dst,
+            &m,
+            core::Size::new(w as i32, h as i32),
+            opencv::imgproc::INTER_CUBIC,
+            core::BORDER_CONSTANT,
+            core::Scalar::default(),
+        )
+        .unwrap();
+        let b =
+            GrayImage::from_raw(w as u32, h as u32, dst.data_bytes().unwrap().to_vec()).unwrap();
+        let mut r = Refiner::new(HashMap::new()).unwrap();
+        let f = r.match_images(&a, &b, true).unwrap().expect("a fit");
+        assert!(f.inliers >= 50, "{} inliers", f.inliers);
+        let m = |r: i32, c: i32| *m.at_2d::<f64>(r, c).unwrap();
+        for (x, y) in [
+            (50.0, 40.0),
+            (w as f64 / 2.0, h as f64 / 2.0),
+            (300.0, 200.0),
+        ] {
+            let (u, v) = f.map(x, y);
+            let (wu, wv) = (
+                m(0, 0) * x + m(0, 1) * y + m(0, 2),
+                m(1, 0) * x + m(1, 1) * y + m(1, 2),
+            );
+            assert!(
+                (u - wu).hypot(v - wv) < 1.0,
+                "({x},{y}) -> ({u},{v}) vs ({wu},{wv})"
+            );
+        }
+        let got = f.h[1].atan2(f.h[0]).to_degrees();
+        assert!((got - angle).abs() < 1.0, "angle {got}");
+        assert!((f.scale - scale).abs() < 0.01, "scale {}", f.scale);
+    }
+
+    /// Points moved by a known similarity are recovered to well within a pixel and a degree.
+    #[test]
+    fn fit_recovers_a_known_similarity() {
+        let (theta, s, tx, ty) = (37f64.to_radians(), 1.3, 40.0, -12.0);
+        let (mut src, mut dst) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
+        let mut seed = 11u64;
+        let mut rnd = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for i in 0..200 {
+            let (x, y) = (rnd() * 400.0, rnd() * 300.0);
+            let (mut u, mut v) = (
+                s * (theta.cos() * x - theta.sin() * y) + tx,
+                s * (theta.sin() * x + theta.cos() * y) + ty,
+            );
+            if i % 5 == 0 {
+                u = rnd() * 500.0; // 20% outliers
+                v = rnd() * 500.0;
+            }
+            src.push(Point2f::new(x as f32, y as f32));
+            dst.push(Point2f::new(u as f32, v as f32));
+        }
+        let f = fit(&src, &dst, true).unwrap().unwrap();
+        assert!(f.inliers >= 155 && f.inliers <= 165, "{}", f.inliers);
+        assert!((f.scale - s).abs() < 1e-3);
+        let angle = f.h[3].atan2(f.h[0]);
+        assert!((angle - theta).abs().to_degrees() < 0.05);
+        let (u, v) = f.map(100.0, 100.0);
+        let (wu, wv) = (
+            s * (theta.cos() * 100.0 - theta.sin() * 100.0) + tx,
+            s * (theta.sin() * 100.0 + theta.cos() * 100.0) + ty,
+        );
+        assert!((u - wu).abs() < 0.05 && (v - wv).abs() < 0.05);
+        // And a homography fit of the same points agrees.
+        let h = fit(&src, &dst, false).unwrap().unwrap();
+        let (hu, hv) = h.map(100.0, 100.0);
+        assert!((hu - wu).abs() < 0.1 && (hv - wv).abs() < 0.1);
+    }
+}
