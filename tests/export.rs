@@ -580,6 +580,11 @@ fn export_bad_input_leaves_nothing_behind() {
     env.ok(&[
         "export", "--db", &ms, WORLD, "--format", "gallery", "-o", "g.sqlite", "-q",
     ]);
+    // Without its mosaic, refinement matches against the stored tiles instead.
+    let photo = util::brighton_photos()[7].display().to_string();
+    let fix = &env.json_lines(&["locate", "--db", &ms, "--no-gps-prior", "--json", &photo])[0];
+    assert!(fix["refinement"]["windows"].as_u64().unwrap() >= 1, "{fix}");
+    eprintln!("stored-tile refinement: {}", fix["refinement"]);
     // Nothing half-written: no temporary files, no outputs of failed runs.
     let left: Vec<String> = std::fs::read_dir(env.dir.path())
         .unwrap()

@@ -60,7 +60,8 @@ fn brighton_photos_without_gps_prior() {
         11,
         "the data README: 11 of 12 photos lie in the footprint"
     );
-    let run = locate_all(&env, &db, &["--no-gps-prior"]);
+    // Retrieval alone (the refined fixes are checked below).
+    let run = locate_all(&env, &db, &["--no-gps-prior", "--no-refine"]);
     let med = util::median(&run.errors);
     // Random guess: the mean distance from the truth to a gallery tile centre.
     let tiles = env.json_lines(&["tiles", "--db", db.to_str().unwrap(), "--json"]);
@@ -92,6 +93,8 @@ fn brighton_photos_without_gps_prior() {
     for r in &run.rows {
         assert_eq!(r["strategy"], "global");
         assert_eq!(r["heading_source"], "xmp");
+        assert_eq!(r["refined"], false);
+        assert!(r["refinement"].is_null(), "--no-refine tries nothing");
         assert_eq!(r["top"].as_array().unwrap().len(), 10);
         for f in [
             "image",
@@ -141,6 +144,50 @@ fn brighton_photos_without_gps_prior() {
         inside * 2 > run.errors.len(),
         "{inside} of {} inside 2 sigma",
         run.errors.len()
+    );
+
+    // With refinement (the default): SIFT + RANSAC against the candidates' imagery.
+    let refined = locate_all(&env, &db, &["--no-gps-prior"]);
+    let rmed = util::median(&refined.errors);
+    let n_ref = refined.rows.iter().filter(|r| r["refined"] == true).count();
+    let mut heading_err = Vec::new();
+    let mut heading_err_axis = Vec::new();
+    for ((r, plain), (photo, _)) in refined.rows.iter().zip(&run.rows).zip(&photos) {
+        // The retrieval part is unchanged by refinement.
+        assert_eq!(r["retrieval"]["lat"], plain["lat"]);
+        assert_eq!(r["retrieval"]["lon"], plain["lon"]);
+        if r["refined"] == true {
+            assert_eq!(r["heading_source"], "refined");
+            let yaw = skyfix::localize::photo::read_meta(&std::fs::read(photo).unwrap())
+                .yaw_deg
+                .unwrap();
+            let e = skyfix::eval::run::angle_between(r["heading_deg"].as_f64().unwrap(), yaw);
+            heading_err.push(e);
+            heading_err_axis.push(e.min(180.0 - e));
+            assert!(r["refinement"]["result"]["inliers"].as_u64().unwrap() >= 15);
+        } else {
+            // The fallback: the retrieval fix, said so.
+            assert_eq!(r["lat"], r["retrieval"]["lat"]);
+            assert!(r["refinement"]["result"].is_null());
+        }
+    }
+    eprintln!(
+        "brighton refined: {n_ref} of {} refined; errors {:?}; median {rmed:.1} m (retrieval {med:.1} m); within 5/10 m {:.2}/{:.2}; heading error vs XMP yaw {:?} (modulo 180: median {:.1} deg)",
+        refined.errors.len(),
+        refined.errors.iter().map(|e| (e * 10.0).round() / 10.0).collect::<Vec<_>>(),
+        share_within(&refined.errors, 5.0),
+        share_within(&refined.errors, 10.0),
+        heading_err.iter().map(|e| e.round()).collect::<Vec<_>>(),
+        util::median(&heading_err_axis),
+    );
+    // Regression floors from the measured run (7 of 11 refined, median 2.2 m; the refined
+    // headings are within 5 degrees of the XMP yaw or of its opposite, see README).
+    assert!(n_ref >= 6, "{n_ref} refined");
+    assert!(rmed < 4.0, "refined median {rmed:.1} m");
+    assert!(share_within(&refined.errors, 10.0) >= 0.6);
+    assert!(
+        heading_err_axis.iter().all(|e| *e < 10.0),
+        "{heading_err_axis:?}"
     );
 }
 
@@ -246,9 +293,9 @@ fn locate_formats_and_bad_images() {
     let mut lines = csv.lines();
     assert_eq!(
         lines.next().unwrap(),
-        "image,lat,lon,error_m,score,strategy,heading_deg,scale"
+        "image,lat,lon,error_m,score,strategy,heading_deg,scale,refined"
     );
-    assert_eq!(lines.next().unwrap().split(',').count(), 8);
+    assert_eq!(lines.next().unwrap().split(',').count(), 9);
 
     // A gallery without embeddings: a clear error.
     let bare = env.path("bare.sqlite");
@@ -540,6 +587,26 @@ fn naip_cross_epoch_queries() {
     }
     let r1 = hits as f64 / n as f64;
     let med = util::median(&errors);
+    let retrieval: Vec<f64> = rows
+        .iter()
+        .zip(&truth)
+        .map(|(r, (lat, lon))| {
+            skyfix::geo::distance_m(
+                *lat,
+                *lon,
+                r["retrieval"]["lat"].as_f64().unwrap(),
+                r["retrieval"]["lon"].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    let n_ref = rows.iter().filter(|r| r["refined"] == true).count();
+    let within = |v: &[f64]| v.iter().filter(|e| **e <= 200.0).count() as f64 / n as f64;
+    eprintln!(
+        "naip refinement: {n_ref} of {n} refined; median error {med:.0} m refined vs {:.0} m retrieval only; within 200 m {:.2} vs {:.2}",
+        util::median(&retrieval),
+        within(&errors),
+        within(&retrieval)
+    );
     eprintln!(
         "naip 2020 vs 2009 gallery ({} tiles): R@1 {r1:.2} (hit = top-1 within 200 m), median error {med:.0} m, random guess {:.0} m",
         tiles.len(),
