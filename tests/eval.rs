@@ -165,7 +165,7 @@ fn brighton_eval_is_consistent_and_matches_locate() {
     ]);
     // Without --json -, the human summary goes to stdout.
     assert!(
-        out.contains("R@1 ") && out.contains("fused error: median"),
+        out.contains("R@1 ") && out.contains("fix error: median"),
         "{out}"
     );
     let r = read_json(&env.path("e.json"));

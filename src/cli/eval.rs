@@ -86,7 +86,7 @@ fn summary(r: &EvalReport) {
     for (name, s) in [
         ("top-1 error", r.top1_error_m),
         ("retrieval error", r.retrieval_error_m),
-        ("fused error", r.error_m),
+        ("fix error", r.error_m),
     ] {
         if let Some(s) = s {
             println!(

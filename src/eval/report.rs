@@ -57,10 +57,10 @@ pub fn markdown(r: &EvalReport, plots: &[String]) -> String {
     at_row(&mut o, "SDM", &r.sdm);
     at_row(&mut o, "SDM-m", &r.sdm_m);
     at_row(&mut o, "MA (top-1)", &r.ma);
-    at_row(&mut o, "MA (fused)", &r.ma_fused);
+    at_row(&mut o, "MA (fix)", &r.ma_fused);
     stats_row(&mut o, "top-1 error", &r.top1_error_m);
     stats_row(&mut o, "retrieval error", &r.retrieval_error_m);
-    stats_row(&mut o, "fused error", &r.error_m);
+    stats_row(&mut o, "fix error", &r.error_m);
     at_row(&mut o, "MA (retrieval)", &r.ma_retrieval);
     let _ = writeln!(o, "| refined | {} |", pct(r.refined_share));
     if let Some(h) = &r.heading_error_deg {
