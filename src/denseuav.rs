@@ -147,7 +147,7 @@ fn class_dirs(dir: &Path) -> Result<Vec<(String, PathBuf)>> {
 }
 
 /// Files of `dir` with one of `exts` (case-insensitive), sorted.
-fn files_with(dir: &Path, exts: &[&str]) -> Result<Vec<PathBuf>> {
+pub(crate) fn files_with(dir: &Path, exts: &[&str]) -> Result<Vec<PathBuf>> {
     let rd = std::fs::read_dir(dir).map_err(|e| Error::input(dir, format!("cannot list: {e}")))?;
     let mut v: Vec<PathBuf> = rd
         .flatten()

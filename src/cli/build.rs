@@ -96,21 +96,9 @@ pub fn run(a: Args) -> Result<()> {
     }
     let pb = super::progress_bar(a.quiet, "build");
     let report = build::build(&o, &pb)?;
-    let embedded = match manifest {
-        Some(m) => Some(crate::embed::gallery::embed_gallery(
-            &a.db,
-            m,
-            16,
-            &super::progress_bar(a.quiet, "embed"),
-        )?),
-        None => None,
-    };
+    let embedded = super::embed::after(&a.db, manifest, a.quiet)?;
     if a.json {
-        let mut v = serde_json::to_value(&report).map_err(std::io::Error::other)?;
-        if let Some(e) = &embedded {
-            v["embed"] = serde_json::to_value(e).map_err(std::io::Error::other)?;
-        }
-        super::print_json(&v)?;
+        super::embed::print_with(&report, &embedded)?;
     } else if !a.quiet {
         println!(
             "{}: {} tiles written, {} skipped (no-data), {} already present, {:.1} s",

@@ -43,3 +43,23 @@ pub fn report(r: &gallery::EmbedReport, json: bool, quiet: bool) -> Result<()> {
         Ok(())
     }
 }
+
+/// Embeds a gallery just built or imported, when a model was asked for.
+pub fn after(
+    db: &std::path::Path,
+    manifest: Option<Manifest>,
+    quiet: bool,
+) -> Result<Option<gallery::EmbedReport>> {
+    manifest
+        .map(|m| gallery::embed_gallery(db, m, 16, &super::progress_bar(quiet, "embed")))
+        .transpose()
+}
+
+/// Prints `report` as one JSON line, with the embedding report under `embed`.
+pub fn print_with(report: &impl serde::Serialize, e: &Option<gallery::EmbedReport>) -> Result<()> {
+    let mut v = serde_json::to_value(report).map_err(std::io::Error::other)?;
+    if let Some(e) = e {
+        v["embed"] = serde_json::to_value(e).map_err(std::io::Error::other)?;
+    }
+    super::print_json(&v)
+}

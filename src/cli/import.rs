@@ -74,21 +74,9 @@ pub fn run(a: Args) -> Result<()> {
         old_epoch,
     };
     let r = denseuav::import(&o, &super::progress_bar(a.quiet, "import"))?;
-    let embedded = match manifest {
-        Some(m) => Some(crate::embed::gallery::embed_gallery(
-            &a.db,
-            m,
-            16,
-            &super::progress_bar(a.quiet, "embed"),
-        )?),
-        None => None,
-    };
+    let embedded = super::embed::after(&a.db, manifest, a.quiet)?;
     if a.json {
-        let mut v = serde_json::to_value(&r).map_err(std::io::Error::other)?;
-        if let Some(e) = &embedded {
-            v["embed"] = serde_json::to_value(e).map_err(std::io::Error::other)?;
-        }
-        super::print_json(&v)?;
+        super::embed::print_with(&r, &embedded)?;
     } else if !a.quiet {
         println!(
             "{}: {} classes, {} tiles written, {} already present, spacing {:.1} m, {:.1} s",

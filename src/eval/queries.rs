@@ -99,22 +99,7 @@ fn from_csv(path: &Path) -> Result<Vec<Query>> {
 }
 
 fn from_folder(dir: &Path) -> Result<Vec<Query>> {
-    let rd = std::fs::read_dir(dir).map_err(|e| Error::input(dir, format!("cannot list: {e}")))?;
-    let mut photos: Vec<PathBuf> = rd
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| {
-            p.is_file()
-                && p.extension()
-                    .map(|e| {
-                        ["jpg", "jpeg", "tif", "tiff", "png"]
-                            .iter()
-                            .any(|x| e.eq_ignore_ascii_case(x))
-                    })
-                    .unwrap_or(false)
-        })
-        .collect();
-    photos.sort();
+    let photos = crate::denseuav::files_with(dir, &["jpg", "jpeg", "tif", "tiff", "png"])?;
     let mut out = Vec::new();
     for p in photos {
         let bytes = std::fs::read(&p).map_err(|e| Error::image(&p, format!("cannot read: {e}")))?;
