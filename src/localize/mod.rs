@@ -11,6 +11,10 @@
 //! Fusion ([`fuse`]): the top-`k` hits of the best-scoring heading vote for their tile
 //! centres; the densest cluster of votes gives the position and its 1-sigma uncertainty.
 //! The hits are reported in `top`.
+//!
+//! Refinement ([`refine`], on unless `--no-refine`): the top candidates' imagery is matched
+//! against the photo (SIFT, RANSAC); a verified fit replaces the fused position, heading and
+//! uncertainty (`refined: true`), the fused one stays in `retrieval`.
 
 pub mod photo;
 pub mod query;
