@@ -20,3 +20,13 @@ $SKYFIX locate --db "$DB" --no-gps-prior "$DATA"/drone/DJI_00{19..29}.JPG
 echo
 echo "The same photos as a tracked flight (GeoJSON in $OUT/track.geojson)"
 $SKYFIX track --db "$DB" --flight "$DATA/drone" --no-gps-prior > "$OUT/track.geojson"
+echo
+echo "Evaluation against the photos' EXIF GPS (report, JSON and plots in $OUT/eval):"
+mkdir -p "$OUT/eval"
+$SKYFIX eval --db "$DB" --queries "$DATA/drone" --json "$OUT/eval/eval.json" \
+    --report "$OUT/eval/report.md" --plots "$OUT/eval"
+echo
+echo "Map tiles for a flight planner and an onboard gallery of the same area:"
+$SKYFIX export --db "$DB" --bbox=-180,-85,180,85 --format mbtiles --zoom 16-20 \
+    -o "$OUT/brighton.mbtiles" --force
+$SKYFIX export --db "$DB" --bbox=-180,-85,180,85 --format gallery -o "$OUT/flight.sqlite" --force
