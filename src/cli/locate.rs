@@ -209,7 +209,7 @@ pub fn run(a: Args) -> Result<()> {
         Format::Csv => writeln!(out, "{CSV_HEADER}")?,
         Format::Text => writeln!(
             out,
-            "{:<w$} {:>12} {:>13} {:>8} {:>6} {:<16} {:>7}",
+            "{:<w$} {:>12} {:>13} {:>8} {:>6} {:<16} {:>7} {:<9}",
             "image",
             "lat",
             "lon",
@@ -217,6 +217,7 @@ pub fn run(a: Args) -> Result<()> {
             "score",
             "strategy",
             "heading",
+            "fix",
             w = width
         )?,
         _ => {}
@@ -229,7 +230,7 @@ pub fn run(a: Args) -> Result<()> {
                 Format::Csv => writeln!(out, "{}", csv_row(&f))?,
                 Format::Text => writeln!(
                     out,
-                    "{:<w$} {:>12.7} {:>13.7} {:>8.1} {:>6.3} {:<16} {:>7}",
+                    "{:<w$} {:>12.7} {:>13.7} {:>8.1} {:>6.3} {:<16} {:>7} {:<9}",
                     f.image,
                     f.lat,
                     f.lon,
@@ -237,6 +238,7 @@ pub fn run(a: Args) -> Result<()> {
                     f.score,
                     f.strategy,
                     f.heading_deg.map(|h| format!("{h:.1}")).unwrap_or_default(),
+                    if f.refined { "refined" } else { "retrieval" },
                     w = width
                 )?,
             },
