@@ -85,15 +85,7 @@ pub fn run(a: Args) -> Result<()> {
     o.fill_rgb = a.fill_rgb.as_deref().map(parse_rgb).transpose()?;
     o.batch = a.batch;
     // Load the model first, so a bad manifest fails before any tile is cut.
-    let manifest = a
-        .model
-        .as_deref()
-        .map(|m| crate::embed::Manifest::from_arg(Some(m)))
-        .transpose()?;
-    if let Some(m) = &manifest {
-        m.check_file()?;
-        crate::embed::init_runtime()?;
-    }
+    let manifest = super::embed::manifest_for(a.model.as_deref())?;
     let pb = super::progress_bar(a.quiet, "build");
     let report = build::build(&o, &pb)?;
     let embedded = super::embed::after(&a.db, manifest, a.quiet)?;

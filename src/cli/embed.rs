@@ -44,6 +44,17 @@ pub fn report(r: &gallery::EmbedReport, json: bool, quiet: bool) -> Result<()> {
     }
 }
 
+/// The manifest of `--model` for a build or import that embeds afterwards, loaded and
+/// checked (with the runtime) before any tile is written, so a bad model fails first.
+pub fn manifest_for(model: Option<&std::path::Path>) -> Result<Option<Manifest>> {
+    let manifest = model.map(|m| Manifest::from_arg(Some(m))).transpose()?;
+    if let Some(m) = &manifest {
+        m.check_file()?;
+        crate::embed::init_runtime()?;
+    }
+    Ok(manifest)
+}
+
 /// Embeds a gallery just built or imported, when a model was asked for.
 pub fn after(
     db: &std::path::Path,

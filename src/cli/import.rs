@@ -55,15 +55,7 @@ pub fn run(a: Args) -> Result<()> {
         .split_once(',')
         .map(|(x, y)| (x.trim().to_string(), y.trim().to_string()))
         .ok_or_else(|| Error::invalid("epochs", &a.epochs, "expected CURRENT,OLD"))?;
-    let manifest = a
-        .model
-        .as_deref()
-        .map(|m| crate::embed::Manifest::from_arg(Some(m)))
-        .transpose()?;
-    if let Some(m) = &manifest {
-        m.check_file()?;
-        crate::embed::init_runtime()?;
-    }
+    let manifest = super::embed::manifest_for(a.model.as_deref())?;
     let o = ImportOptions {
         root: a.root,
         db: a.db.clone(),
