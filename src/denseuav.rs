@@ -129,6 +129,8 @@ pub struct SatImage {
     pub pos: Position,
     /// The position came from another image of the class.
     pub inherited: bool,
+    /// Width and height in pixels (read from the file's header).
+    pub dims: (u32, u32),
 }
 
 /// Class folders under `dir`, sorted by name.
@@ -180,7 +182,7 @@ fn rel(root: &Path, p: &Path) -> String {
         .replace('\\', "/")
 }
 
-/// Every satellite image of the test gallery with its position.
+/// Every satellite image of the test gallery with its position and pixel size.
 pub fn gallery_images(root: &Path, pos: &Positions) -> Result<Vec<SatImage>> {
     let mut out = Vec::new();
     for (ci, (class, dir)) in class_dirs(&root.join(GALLERY_DIR))?.into_iter().enumerate() {
@@ -210,7 +212,10 @@ pub fn gallery_images(root: &Path, pos: &Positions) -> Result<Vec<SatImage>> {
                     true,
                 ),
             };
+            let dims = image::image_dimensions(&f)
+                .map_err(|e| Error::image(&f, format!("cannot read: {e}")))?;
             out.push(SatImage {
+                dims,
                 path: f,
                 class: class.clone(),
                 class_idx: ci as i64,
@@ -404,10 +409,6 @@ pub fn import(o: &ImportOptions, progress: &indicatif::ProgressBar) -> Result<Im
     // Everything is read and checked before the database is touched.
     let pos = Positions::load(&o.root.join(POSITIONS_FILE))?;
     let images = gallery_images(&o.root, &pos)?;
-    for img in &images {
-        image::image_dimensions(&img.path)
-            .map_err(|e| Error::image(&img.path, format!("cannot read: {e}")))?;
-    }
     let mut points: Vec<(f64, f64)> = images.iter().map(|i| (i.pos.lat, i.pos.lon)).collect();
     points.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
     points.dedup();
@@ -421,7 +422,7 @@ pub fn import(o: &ImportOptions, progress: &indicatif::ProgressBar) -> Result<Im
     let result = (|| {
         let mut sizes: Vec<f64> = Vec::new();
         for img in images.iter().filter(|i| !i.old).take(64) {
-            let (w, h) = image::image_dimensions(&img.path).unwrap_or((0, 0));
+            let (w, h) = img.dims;
             sizes.push(f64::from(w.min(h)) * 100.0 / f64::from(img.height_m));
         }
         sizes.sort_by(f64::total_cmp);
@@ -455,7 +456,7 @@ pub fn import(o: &ImportOptions, progress: &indicatif::ProgressBar) -> Result<Im
         for img in &images {
             let path = std::path::absolute(&img.path)?.display().to_string();
             let eid = epoch_ids[usize::from(img.old)];
-            let (w, h) = image::image_dimensions(&img.path).unwrap_or((0, 0));
+            let (w, h) = img.dims;
             tx.execute(
                 "INSERT OR IGNORE INTO mosaics(epoch_id, path, srs, width, height, min_lat, min_lon, max_lat, max_lon)
                  VALUES (?1, ?2, '', ?3, ?4, ?5, ?6, ?5, ?6)",
