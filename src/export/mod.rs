@@ -250,10 +250,8 @@ pub fn export(o: &ExportOptions, progress: &indicatif::ProgressBar) -> Result<Ex
         e_lon.min(o.area.bbox.max_lon),
         n_lat.min(o.area.bbox.max_lat),
     ];
-    if pyramid::tiles_at(&sources, &o.area, zmax).is_empty()
-        || bounds[0] >= bounds[2]
-        || bounds[1] >= bounds[3]
-    {
+    let levels = pyramid::levels(&sources, &o.area, zmin, zmax);
+    if levels[0].1.is_empty() || bounds[0] >= bounds[2] || bounds[1] >= bounds[3] {
         return Err(Error::invalid(
             "area",
             format!(
@@ -271,16 +269,7 @@ pub fn export(o: &ExportOptions, progress: &indicatif::ProgressBar) -> Result<Ex
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| "skyfix".into());
     let build = |sink: &mut dyn Sink| {
-        pyramid::build(
-            &sources,
-            &o.area,
-            zmin,
-            zmax,
-            o.tile_format,
-            resampling,
-            sink,
-            progress,
-        )
+        pyramid::build(&sources, &levels, o.tile_format, resampling, sink, progress)
     };
     let counts = match o.format {
         Format::Mbtiles => {

@@ -253,28 +253,32 @@ fn decode(bytes: &[u8]) -> Result<RgbaImage> {
 /// Tiles written per zoom, highest zoom first.
 pub type Counts = Vec<(u8, u64)>;
 
-/// Writes the pyramid `zmin..=zmax` into `sink`.
-#[allow(clippy::too_many_arguments)]
+/// The tiles of each zoom `zmax` down to `zmin` (highest first), as [`tiles_at`].
+pub type Levels = Vec<(u8, Vec<(u32, u32)>)>;
+
+pub fn levels(sources: &[Source], area: &Area, zmin: u8, zmax: u8) -> Levels {
+    (zmin..=zmax)
+        .rev()
+        .map(|z| (z, tiles_at(sources, area, z)))
+        .collect()
+}
+
+/// Writes the pyramid of `levels` (from [`levels`]) into `sink`.
 pub fn build(
     sources: &[Source],
-    area: &Area,
-    zmin: u8,
-    zmax: u8,
+    levels: &Levels,
     format: TileFormat,
     resampling: Resampling,
     sink: &mut dyn Sink,
     progress: &indicatif::ProgressBar,
 ) -> Result<Counts> {
-    let levels: Vec<(u8, Vec<(u32, u32)>)> = (zmin..=zmax)
-        .rev()
-        .map(|z| (z, tiles_at(sources, area, z)))
-        .collect();
+    let zmax = levels.first().map_or(0, |l| l.0);
     progress.set_length(levels.iter().map(|l| l.1.len() as u64).sum());
     let mut counts = Vec::new();
     let enc = |img: &RgbaImage| {
         encode(img, format).map_err(|e| Error::Failed(format!("cannot encode a tile: {e}")))
     };
-    for (z, tiles) in &levels {
+    for (z, tiles) in levels {
         let z = *z;
         let mut n = 0u64;
         for chunk in tiles.chunks(CHUNK) {
