@@ -20,8 +20,12 @@ use std::time::Instant;
 use rayon::prelude::*;
 use rusqlite::{params, Connection};
 
-use skyfix::embed::{self, Embedder, Manifest};
-use skyfix::index::{Filter, VectorIndex};
+use skyfix::embed::{Embedder, Manifest};
+use skyfix::geo::BBox;
+use skyfix::index::{Filter, TileMeta, VectorIndex};
+use skyfix::store::embeddings::to_blob;
+use skyfix::store::writer::{GalleryWriter, NewEpoch, NewMosaic, NewTile, Record};
+use skyfix::store::{GalleryParams, TileFormat};
 
 const DIM: usize = 384;
 
@@ -63,7 +67,7 @@ fn main() {
         .for_each(|(i, row)| {
             let mut r = xorshift(i as u64 * 7919 + 1);
             row.iter_mut().for_each(|x| *x = r());
-            embed::normalise(row);
+            skyfix::embed::normalise(row);
         });
     let bytes = (n * DIM * 4) as f64;
 
@@ -92,16 +96,17 @@ fn main() {
     // 2. skyfix exact kNN.
     let ids: Vec<i64> = (1..=n as i64).collect();
     let q: Vec<f32> = vectors[12345 % n * DIM..][..DIM].to_vec();
-    let idx = VectorIndex {
-        model: "bench".into(),
-        dim: DIM,
-        ids,
-        lat: vec![46.0; n],
-        lon: vec![-92.0; n],
-        epoch: vec!["e".into(); n],
-        scale: vec![1.0; n],
-        vectors,
-    };
+    let mut idx = VectorIndex::new("bench", DIM);
+    for (id, v) in ids.iter().zip(vectors.chunks_exact(DIM)) {
+        let t = TileMeta {
+            id: *id,
+            lat: 46.0,
+            lon: -92.0,
+            epoch: "e",
+            scale: 1.0,
+        };
+        idx.push(t, v);
+    }
     let (knn_t, hits) = best_of(15, || idx.search(&q, 10, &Filter::default()).unwrap());
     let bound = bytes / bw;
     println!(
@@ -138,9 +143,8 @@ fn main() {
             let mut st = tx
                 .prepare("INSERT INTO v(rowid, embedding) VALUES (?1, ?2)")
                 .unwrap();
-            for (i, row) in idx.vectors.chunks_exact(DIM).enumerate() {
-                st.execute(params![idx.ids[i], embed::to_blob(row)])
-                    .unwrap();
+            for (id, row) in ids.iter().zip(vectors.chunks_exact(DIM)) {
+                st.execute(params![id, to_blob(row)]).unwrap();
             }
         }
         tx.commit().unwrap();
@@ -149,7 +153,7 @@ fn main() {
         "sqlite-vec: loaded {n} vectors in {:.1} s",
         t0.elapsed().as_secs_f64()
     );
-    let qb = embed::to_blob(&q);
+    let qb = to_blob(&q);
     let (vec_t, vec_ids) = best_of(3, || {
         let mut st = vdb
             .prepare_cached(
@@ -170,47 +174,75 @@ fn main() {
     );
     drop(vdb);
     drop(idx);
+    drop(vectors);
 
     // 4. Nearest-coordinate on N tiles in a real gallery.
     let gdb = dir.path().join("gallery.sqlite");
-    let store = skyfix::store::Store::open_write(&gdb).unwrap();
     let side = (n as f64).sqrt().ceil() as usize;
     let t0 = Instant::now();
-    store
-        .conn
-        .execute_batch(
-            "INSERT INTO epochs(id, label) VALUES (1, 'e');
-             INSERT INTO mosaics(id, epoch_id, path, srs, width, height, min_lat, min_lon, max_lat, max_lon)
-               VALUES (1, 1, 'synthetic', 'EPSG:3857', 1, 1, 0, 0, 0, 0);
-             BEGIN;",
-        )
-        .unwrap();
-    {
-        let mut t = store
-            .conn
-            .prepare(
-                "INSERT INTO tiles (id, epoch_id, scale, row, col, lat, lon, width_m, z, x, y, mosaic_id, px, format, nodata, image)
-                 VALUES (?1, 1, 1.0, ?2, ?3, ?4, ?5, 115.0, 20, 0, 0, 1, 256, 'jpeg', 0, x'00')",
-            )
-            .unwrap();
-        let mut r = store
-            .conn
-            .prepare("INSERT INTO tiles_rtree VALUES (?1, ?2, ?3, ?4, ?5)")
-            .unwrap();
-        // A 20 m grid near 46.8 N, like a zoom-20 gallery.
-        let (dlat, dlon) = (20.0 / 111_180.0, 20.0 / 76_200.0);
-        for i in 0..n {
-            let (row, col) = (i / side, i % side);
-            let (lat, lon) = (46.0 + row as f64 * dlat, -92.0 + col as f64 * dlon);
-            let id = i as i64 + 1;
-            t.execute(params![id, row as i64, col as i64, lat, lon])
-                .unwrap();
-            let (hl, ho) = (57.0 / 111_180.0, 57.0 / 76_200.0);
-            r.execute(params![id, lon - ho, lon + ho, lat - hl, lat + hl])
-                .unwrap();
-        }
+    let params = GalleryParams {
+        zoom: 20,
+        spacing_m: 20.0,
+        tile_px: 768,
+        out_px: 256,
+        format: TileFormat::Jpeg,
+        resampling: skyfix::mosaic::Resampling::Cubic,
+        origin_lat: 46.0,
+        origin_lon: -92.0,
+    };
+    let epoch = NewEpoch {
+        label: "e".into(),
+        mosaics: vec![NewMosaic {
+            path: "synthetic".into(),
+            srs: "EPSG:3857".into(),
+            width: 1,
+            height: 1,
+            bbox: BBox {
+                min_lat: 0.0,
+                min_lon: 0.0,
+                max_lat: 0.0,
+                max_lon: 0.0,
+            },
+        }],
+    };
+    let (mut writer, ids) = GalleryWriter::open(&gdb, &params, None, &[epoch]).unwrap();
+    // A 20 m grid near 46.8 N, like a zoom-20 gallery.
+    let (dlat, dlon) = (20.0 / 111_180.0, 20.0 / 76_200.0);
+    let (hl, ho) = (57.0 / 111_180.0, 57.0 / 76_200.0);
+    let tile = |i: usize| {
+        let (row, col) = (i / side, i % side);
+        let (lat, lon) = (46.0 + row as f64 * dlat, -92.0 + col as f64 * dlon);
+        Record::Tile(NewTile {
+            epoch_id: ids.epoch_ids[0],
+            scale: 1.0,
+            row: row as i64,
+            col: col as i64,
+            lat,
+            lon,
+            width_m: 115.0,
+            z: 20,
+            x: 0,
+            y: 0,
+            mosaic_id: ids.mosaic_ids[0][0],
+            px: 256,
+            format: TileFormat::Jpeg,
+            nodata: 0.0,
+            image: vec![0],
+            bbox: BBox {
+                min_lat: lat - hl,
+                min_lon: lon - ho,
+                max_lat: lat + hl,
+                max_lon: lon + ho,
+            },
+            class: None,
+        })
+    };
+    for start in (0..n).step_by(50_000) {
+        let batch: Vec<Record> = (start..(start + 50_000).min(n)).map(tile).collect();
+        writer.write_batch(&batch).unwrap();
     }
-    store.conn.execute_batch("COMMIT;").unwrap();
+    writer.finish();
+    let store = skyfix::store::Store::open_read(&gdb).unwrap();
     println!(
         "gallery of {n} synthetic tiles written in {:.1} s",
         t0.elapsed().as_secs_f64()

@@ -5,4 +5,6 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 cargo fmt --all -- --check
 cargo clippy --all-targets -- -D warnings
+# The library builds without the command line (clap, indicatif, signal-hook).
+cargo clippy --lib --no-default-features -- -D warnings
 cargo nextest run --no-fail-fast

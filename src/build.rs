@@ -6,20 +6,22 @@
 //! in the gallery (as tiles, or as skipped cells) are not cut again, so a rerun adds nothing
 //! and a killed build resumes where its last commit ended.
 
-use std::collections::{BTreeMap, HashSet};
-use std::io::Cursor;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use rayon::prelude::*;
-use rusqlite::params;
 use serde::Serialize;
 
 use crate::error::{Error, Result};
 use crate::geo::{self, BBox};
 use crate::grid;
+use crate::imagery::encode_tile;
+use crate::interrupt;
 use crate::mosaic::{self, MosaicInfo, Resampling};
-use crate::store::writer::{self, NewTile, Record};
+use crate::progress::Progress;
+use crate::store::params::{check_out_px, check_spacing, check_tile_px, check_zoom};
+use crate::store::writer::{GalleryWriter, NewEpoch, NewMosaic, NewTile, Record};
 use crate::store::{GalleryParams, Store, TileFormat};
 
 /// Default scales: DenseUAV's small/middle/big crops (640/768/896 px of 768).
@@ -134,16 +136,8 @@ fn validate(o: &BuildOptions) -> Result<()> {
             "at least one --mosaic is needed",
         ));
     }
-    if let Some(z) = o.zoom {
-        if z > geo::MAX_ZOOM {
-            return Err(Error::invalid("zoom", z, "must be within 0..=24"));
-        }
-    }
-    if let Some(s) = o.spacing_m {
-        if !(s.is_finite() && s > 0.0) {
-            return Err(Error::invalid("spacing-m", s, "must be > 0"));
-        }
-    }
+    o.zoom.map(check_zoom).transpose()?;
+    o.spacing_m.map(check_spacing).transpose()?;
     if o.scales.is_empty() {
         return Err(Error::invalid("scales", "", "at least one scale is needed"));
     }
@@ -152,16 +146,8 @@ fn validate(o: &BuildOptions) -> Result<()> {
             return Err(Error::invalid("scale", s, "must be > 0"));
         }
     }
-    if let Some(t) = o.tile_px {
-        if t == 0 || t > 16384 {
-            return Err(Error::invalid("tile-px", t, "must be within 1..=16384"));
-        }
-    }
-    if let Some(t) = o.out_px {
-        if !(8..=4096).contains(&t) {
-            return Err(Error::invalid("out-px", t, "must be within 8..=4096"));
-        }
-    }
+    o.tile_px.map(check_tile_px).transpose()?;
+    o.out_px.map(check_out_px).transpose()?;
     if !(0.0..=1.0).contains(&o.max_nodata) {
         return Err(Error::invalid(
             "max-nodata",
@@ -204,7 +190,7 @@ fn resolve_params(
             return Err(clash("out-px", p.out_px.to_string(), t.to_string()));
         }
         if let Some(f) = o.format.filter(|&f| f != p.format) {
-            return Err(clash("format", p.format.name().into(), f.name().into()));
+            return Err(clash("format", p.format.to_string(), f.to_string()));
         }
         if let Some(r) = o.resampling.filter(|&r| r != p.resampling) {
             return Err(clash(
@@ -247,11 +233,9 @@ struct Task {
     cell: grid::Cell,
 }
 
-/// Runs a build. `progress` is advanced once per cell; pass a hidden bar to stay quiet.
-pub fn build(o: &BuildOptions, progress: &indicatif::ProgressBar) -> Result<BuildReport> {
-    let t0 = Instant::now();
-    validate(o)?;
-    // 1. Mosaics, before anything is written.
+/// Inspects every mosaic (before anything is written) and groups them by epoch; mosaics of
+/// one epoch must have the same bands.
+fn plan_epochs(o: &BuildOptions) -> Result<(Vec<MosaicInfo>, Vec<EpochPlan>)> {
     let mut infos = Vec::with_capacity(o.mosaics.len());
     for m in &o.mosaics {
         infos.push(mosaic::inspect(&m.path, o.fill_rgb)?);
@@ -278,23 +262,14 @@ pub fn build(o: &BuildOptions, progress: &indicatif::ProgressBar) -> Result<Buil
         }
         list.push(info.clone());
     }
-    // 2. The database, still read-only.
-    let exists = Store::check(&o.db)?;
-    let existing_params = if exists {
-        Store::open_read(&o.db)?.params()?
-    } else {
-        None
-    };
-    let params = resolve_params(o, existing_params, &infos, &o.db)?;
-    let grid = params.grid();
-    let plans: Vec<EpochPlan> = by_epoch
+    let plans = by_epoch
         .into_iter()
         .map(|(label, mosaics)| {
             let bbox = mosaics
                 .iter()
                 .map(|m| m.bbox)
                 .reduce(|a, b| a.union(&b))
-                .unwrap();
+                .expect("an epoch has a mosaic");
             EpochPlan {
                 label,
                 mosaics,
@@ -302,47 +277,70 @@ pub fn build(o: &BuildOptions, progress: &indicatif::ProgressBar) -> Result<Buil
             }
         })
         .collect();
-    let mut cells_per_epoch = Vec::with_capacity(plans.len());
-    for p in &plans {
-        let cells = grid.cells_in(&p.bbox);
-        if cells.is_empty() {
-            return Err(Error::mosaic(
-                &p.mosaics[0].path,
-                format!(
-                    "covers nothing: no grid centre ({} m spacing) falls inside it",
-                    params.spacing_m
-                ),
-            ));
-        }
-        cells_per_epoch.push(cells);
-    }
+    Ok((infos, plans))
+}
 
-    // 3. Now write: schema, parameters, epochs and mosaics, in one transaction.
-    let created = !exists;
-    let mut store = Store::open_write(&o.db)?;
-    let (epoch_ids, mosaic_ids) = match register(&mut store, &params, &plans) {
-        Ok(v) => v,
-        Err(e) => {
-            drop(store);
-            if created {
-                remove_db(&o.db);
+/// The grid cells of each epoch; an epoch whose mosaics hold no grid centre is an error.
+fn plan_cells(plans: &[EpochPlan], params: &GalleryParams) -> Result<Vec<Vec<grid::Cell>>> {
+    let grid = params.grid();
+    plans
+        .iter()
+        .map(|p| {
+            let cells = grid.cells_in(&p.bbox);
+            if cells.is_empty() {
+                return Err(Error::mosaic(
+                    &p.mosaics[0].path,
+                    format!(
+                        "covers nothing: no grid centre ({} m spacing) falls inside it",
+                        params.spacing_m
+                    ),
+                ));
             }
-            return Err(e);
-        }
-    };
+            Ok(cells)
+        })
+        .collect()
+}
 
-    // 4. Cells still to cut.
-    let mut reports: Vec<ScaleReport> = Vec::new();
+/// The epochs and mosaics as the gallery records them.
+fn new_epochs(plans: &[EpochPlan]) -> Vec<NewEpoch> {
+    plans
+        .iter()
+        .map(|p| NewEpoch {
+            label: p.label.clone(),
+            mosaics: p
+                .mosaics
+                .iter()
+                .map(|m| NewMosaic {
+                    path: m.path.display().to_string(),
+                    srs: m.srs_name.clone(),
+                    width: m.width as u64,
+                    height: m.height as u64,
+                    bbox: m.bbox,
+                })
+                .collect(),
+        })
+        .collect()
+}
+
+/// The cells still to cut (in epoch, scale, grid order) and a report per (epoch, scale).
+fn pending(
+    writer: &GalleryWriter,
+    o: &BuildOptions,
+    plans: &[EpochPlan],
+    cells: &[Vec<grid::Cell>],
+    epoch_ids: &[i64],
+) -> Result<(Vec<Task>, Vec<ScaleReport>)> {
+    let mut reports = Vec::new();
     let mut tasks = Vec::new();
     for (ei, p) in plans.iter().enumerate() {
-        let done = done_cells(&store, epoch_ids[ei])?;
+        let done = writer.done_cells(epoch_ids[ei])?;
         for (si, &scale) in o.scales.iter().enumerate() {
             let mut rep = ScaleReport {
                 epoch: p.label.clone(),
                 scale,
                 ..Default::default()
             };
-            for &cell in &cells_per_epoch[ei] {
+            for &cell in &cells[ei] {
                 if done.contains(&(scale.to_bits(), cell.row, cell.col)) {
                     rep.existing += 1;
                 } else {
@@ -356,59 +354,48 @@ pub fn build(o: &BuildOptions, progress: &indicatif::ProgressBar) -> Result<Buil
             reports.push(rep);
         }
     }
-    progress.set_length(tasks.len() as u64);
+    Ok((tasks, reports))
+}
 
-    // 5. Cut in parallel, write from one thread.
-    let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<Record>>(2);
-    let mut conn = store.conn;
-    let writer = std::thread::spawn(move || -> Result<()> {
-        for batch in rx {
-            writer::write_batch(&mut conn, &batch)?;
-        }
-        conn.pragma_update(None, "wal_checkpoint", "TRUNCATE").ok();
-        Ok(())
-    });
+/// Runs a build. `progress` advances once per cell.
+pub fn build(o: &BuildOptions, progress: &dyn Progress) -> Result<BuildReport> {
+    let t0 = Instant::now();
+    validate(o)?;
+    let (infos, plans) = plan_epochs(o)?;
+    // The database, still read-only.
+    let existing_params = if Store::check(&o.db)? {
+        Store::open_read(&o.db)?.params()?
+    } else {
+        None
+    };
+    let params = resolve_params(o, existing_params, &infos, &o.db)?;
+    let cells = plan_cells(&plans, &params)?;
+    // Now write: schema, parameters, epochs and mosaics, in one transaction.
+    let (writer, ids) = GalleryWriter::open(&o.db, &params, None, &new_epochs(&plans))?;
+    let (tasks, mut reports) = pending(&writer, o, &plans, &cells, &ids.epoch_ids)?;
+    progress.start(tasks.len() as u64);
     let cut = |t: &Task| -> Result<Record> {
         let p = &plans[t.epoch];
-        cut_cell(t, p, &params, o, epoch_ids[t.epoch], &mosaic_ids[t.epoch])
+        cut_cell(
+            t,
+            p,
+            &params,
+            o,
+            ids.epoch_ids[t.epoch],
+            &ids.mosaic_ids[t.epoch],
+        )
     };
-    let mut failure = None;
-    for chunk in tasks.chunks(o.batch) {
-        let records: Result<Vec<Record>> = chunk
-            .par_iter()
-            .map(|t| {
-                let r = cut(t);
-                progress.inc(1);
-                r
-            })
-            .collect();
-        match records {
-            Ok(recs) => {
-                for (t, r) in chunk.iter().zip(&recs) {
-                    let rep = &mut reports[t.epoch * o.scales.len() + t.scale_idx];
-                    match r {
-                        Record::Tile(_) => rep.written += 1,
-                        Record::Skipped { .. } => rep.skipped += 1,
-                    }
-                }
-                if tx.send(recs).is_err() {
-                    break; // the writer failed; its error is reported below
-                }
-            }
-            Err(e) => {
-                failure = Some(e);
-                break;
-            }
+    let counted = |t: &Task, r: &Record, reports: &mut Vec<ScaleReport>| {
+        let rep = &mut reports[t.epoch * o.scales.len() + t.scale_idx];
+        match r {
+            Record::Tile(_) => rep.written += 1,
+            Record::Skipped { .. } => rep.skipped += 1,
         }
-    }
-    drop(tx);
-    rayon::broadcast(|_| mosaic::close_thread_datasets());
-    let wrote = writer.join().expect("writer thread panicked");
-    if let Some(e) = failure {
-        return Err(e);
-    }
-    wrote?;
-    progress.finish_and_clear();
+    };
+    cut_and_write(writer, &tasks, o.batch, &cut, progress, |t, r| {
+        counted(t, r, &mut reports)
+    })?;
+    progress.finish();
     Ok(BuildReport {
         db: o.db.display().to_string(),
         zoom: params.zoom,
@@ -423,74 +410,61 @@ pub fn build(o: &BuildOptions, progress: &indicatif::ProgressBar) -> Result<Buil
     })
 }
 
-pub fn remove_db(db: &Path) {
-    for suffix in ["", "-wal", "-shm", "-journal"] {
-        let mut p = db.as_os_str().to_owned();
-        p.push(suffix);
-        let _ = std::fs::remove_file(PathBuf::from(p));
-    }
-}
-
-/// Records parameters (new gallery), epochs and mosaics; returns their ids.
-fn register(
-    store: &mut Store,
-    params: &GalleryParams,
-    plans: &[EpochPlan],
-) -> Result<(Vec<i64>, Vec<Vec<i64>>)> {
-    let tx = store.conn.transaction()?;
-    let has: i64 = tx.query_row("SELECT count(*) FROM gallery", [], |r| r.get(0))?;
-    if has == 0 {
-        Store::set_params(&tx, params)?;
-    }
-    let mut epoch_ids = Vec::new();
-    let mut mosaic_ids = Vec::new();
-    for p in plans {
-        tx.execute(
-            "INSERT OR IGNORE INTO epochs(label) VALUES (?1)",
-            [&p.label],
-        )?;
-        let eid: i64 = tx.query_row("SELECT id FROM epochs WHERE label = ?1", [&p.label], |r| {
-            r.get(0)
-        })?;
-        let mut ids = Vec::new();
-        for m in &p.mosaics {
-            let path = m.path.display().to_string();
-            tx.execute(
-                "INSERT OR IGNORE INTO mosaics(epoch_id, path, srs, width, height, min_lat, min_lon, max_lat, max_lon)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
-                params![
-                    eid, path, m.srs_name, m.width as i64, m.height as i64,
-                    m.bbox.min_lat, m.bbox.min_lon, m.bbox.max_lat, m.bbox.max_lon
-                ],
-            )?;
-            ids.push(tx.query_row(
-                "SELECT id FROM mosaics WHERE epoch_id = ?1 AND path = ?2",
-                params![eid, path],
-                |r| r.get(0),
-            )?);
+/// Cuts `tasks` in parallel chunks of `batch` (in order) and commits each chunk from one
+/// writer thread; `counted` sees every record before it is sent. An interruption stops at
+/// the next chunk boundary, after everything sent so far is committed.
+fn cut_and_write(
+    mut writer: GalleryWriter,
+    tasks: &[Task],
+    batch: usize,
+    cut: &(dyn Fn(&Task) -> Result<Record> + Sync),
+    progress: &dyn Progress,
+    mut counted: impl FnMut(&Task, &Record),
+) -> Result<()> {
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<Record>>(2);
+    let thread = std::thread::spawn(move || -> Result<()> {
+        for batch in rx {
+            writer.write_batch(&batch)?;
         }
-        epoch_ids.push(eid);
-        mosaic_ids.push(ids);
-    }
-    tx.commit()?;
-    Ok((epoch_ids, mosaic_ids))
-}
-
-/// (scale bits, row, col) of every cell of an epoch already handled.
-fn done_cells(store: &Store, epoch_id: i64) -> Result<HashSet<(u64, i64, i64)>> {
-    let mut set = HashSet::new();
-    for table in ["tiles", "skipped"] {
-        let mut st = store.conn.prepare(&format!(
-            "SELECT scale, row, col FROM {table} WHERE epoch_id = ?1"
-        ))?;
-        let rows = st.query_map([epoch_id], |r| {
-            Ok((r.get::<_, f64>(0)?.to_bits(), r.get(1)?, r.get(2)?))
-        })?;
-        for r in rows {
-            set.insert(r?);
+        writer.finish();
+        Ok(())
+    });
+    let mut failure = None;
+    for chunk in tasks.chunks(batch) {
+        if let Err(e) = interrupt::check() {
+            failure = Some(e);
+            break;
+        }
+        let records: Result<Vec<Record>> = chunk
+            .par_iter()
+            .map(|t| {
+                let r = cut(t);
+                progress.advance(1);
+                r
+            })
+            .collect();
+        match records {
+            Ok(recs) => {
+                for (t, r) in chunk.iter().zip(&recs) {
+                    counted(t, r);
+                }
+                if tx.send(recs).is_err() {
+                    break; // the writer failed; its error is reported below
+                }
+            }
+            Err(e) => {
+                failure = Some(e);
+                break;
+            }
         }
     }
-    Ok(set)
+    drop(tx);
+    rayon::broadcast(|_| mosaic::close_thread_datasets());
+    let wrote = thread.join().expect("writer thread panicked");
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    wrote
 }
 
 fn cut_cell(
@@ -532,7 +506,7 @@ fn cut_cell(
     if nodata > o.max_nodata {
         return Ok(skipped(nodata));
     }
-    let image = encode(&win.rgb, win.size as u32, params.format)
+    let image = encode_tile(&win.rgb, win.size as u32, params.format)
         .map_err(|e| Error::mosaic(&sources[0], format!("cannot encode tile: {e}")))?;
     let (x, y) = geo::tile_xyz(t.cell.lat, t.cell.lon, params.zoom);
     Ok(Record::Tile(NewTile {
@@ -548,35 +522,10 @@ fn cut_cell(
         y,
         mosaic_id: ids[0],
         px: params.out_px,
-        format: params.format.name(),
+        format: params.format,
         nodata,
         image,
         bbox: fp.bbox,
         class: None,
     }))
-}
-
-/// Encodes RGB pixels (JPEG at quality 90, PNG, or lossless WebP).
-pub fn encode(rgb: &[u8], size: u32, format: TileFormat) -> image::ImageResult<Vec<u8>> {
-    use image::codecs::{jpeg::JpegEncoder, png::PngEncoder, webp::WebPEncoder};
-    use image::{ExtendedColorType, ImageEncoder};
-    let mut buf = Cursor::new(Vec::new());
-    match format {
-        TileFormat::Jpeg => JpegEncoder::new_with_quality(&mut buf, 90).write_image(
-            rgb,
-            size,
-            size,
-            ExtendedColorType::Rgb8,
-        )?,
-        TileFormat::Png => {
-            PngEncoder::new(&mut buf).write_image(rgb, size, size, ExtendedColorType::Rgb8)?
-        }
-        TileFormat::Webp => WebPEncoder::new_lossless(&mut buf).write_image(
-            rgb,
-            size,
-            size,
-            ExtendedColorType::Rgb8,
-        )?,
-    }
-    Ok(buf.into_inner())
 }

@@ -21,24 +21,23 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use rayon::prelude::*;
-use rusqlite::params;
 use serde::Serialize;
 
-use crate::build::encode;
 use crate::error::{Error, Result};
-use crate::eval::queries::Query;
 use crate::geo::{self, BBox};
+use crate::imagery::{centre_square, encode_tile, files_with, open_image, Query};
+use crate::interrupt;
 use crate::mosaic::Resampling;
-use crate::store::writer::{write_batch, NewTile, Record};
+use crate::progress::Progress;
+use crate::store::writer::{GalleryWriter, NewEpoch, NewMosaic, NewTile, Record};
 use crate::store::{GalleryParams, Store, TileFormat};
 
 /// The positions file at the dataset root.
 pub const POSITIONS_FILE: &str = "Dense_GPS_ALL.txt";
 const GALLERY_DIR: &str = "test/gallery_satellite";
 const QUERY_DIR: &str = "test/query_drone";
-/// `gallery` key marking a gallery imported from DenseUAV.
-const SOURCE_KEY: &str = "source";
-const SOURCE: &str = "denseuav";
+/// The `source` a gallery imported from DenseUAV records.
+pub const SOURCE: &str = "denseuav";
 
 /// A position from the positions file.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -145,23 +144,6 @@ fn class_dirs(dir: &Path) -> Result<Vec<(String, PathBuf)>> {
     if v.is_empty() {
         return Err(Error::input(dir, "has no class folders"));
     }
-    Ok(v)
-}
-
-/// Files of `dir` with one of `exts` (case-insensitive), sorted.
-pub(crate) fn files_with(dir: &Path, exts: &[&str]) -> Result<Vec<PathBuf>> {
-    let rd = std::fs::read_dir(dir).map_err(|e| Error::input(dir, format!("cannot list: {e}")))?;
-    let mut v: Vec<PathBuf> = rd
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| {
-            p.is_file()
-                && p.extension()
-                    .map(|e| exts.iter().any(|x| e.eq_ignore_ascii_case(x)))
-                    .unwrap_or(false)
-        })
-        .collect();
-    v.sort();
     Ok(v)
 }
 
@@ -310,8 +292,8 @@ fn median_spacing(points: &[(f64, f64)]) -> f64 {
 }
 
 fn cut(img: &SatImage, o: &ImportOptions, epoch_id: i64, mosaic_id: i64) -> Result<Record> {
-    let rgb = crate::embed::open_image(&img.path)?.to_rgb8();
-    let sq = crate::embed::centre_square(&rgb);
+    let rgb = open_image(&img.path)?.to_rgb8();
+    let sq = centre_square(&rgb);
     let px = sq.width();
     let small = image::imageops::resize(
         &sq,
@@ -319,7 +301,7 @@ fn cut(img: &SatImage, o: &ImportOptions, epoch_id: i64, mosaic_id: i64) -> Resu
         o.out_px,
         image::imageops::FilterType::Lanczos3,
     );
-    let bytes = encode(small.as_raw(), o.out_px, o.format)
+    let bytes = encode_tile(small.as_raw(), o.out_px, o.format)
         .map_err(|e| Error::image(&img.path, format!("cannot encode tile: {e}")))?;
     let width_m = f64::from(px) * geo::ground_res(img.pos.lat, o.zoom);
     let (lat, lon) = (img.pos.lat, img.pos.lon);
@@ -341,7 +323,7 @@ fn cut(img: &SatImage, o: &ImportOptions, epoch_id: i64, mosaic_id: i64) -> Resu
         y,
         mosaic_id,
         px: o.out_px,
-        format: o.format.name(),
+        format: o.format,
         nodata: 0.0,
         image: bytes,
         bbox: BBox {
@@ -356,16 +338,8 @@ fn cut(img: &SatImage, o: &ImportOptions, epoch_id: i64, mosaic_id: i64) -> Resu
 
 /// Refuses a gallery built from mosaics, or imported with other parameters.
 fn check_existing(store: &Store, o: &ImportOptions) -> Result<()> {
-    let source: Option<String> = store
-        .conn
-        .query_row(
-            "SELECT value FROM gallery WHERE key = ?1",
-            [SOURCE_KEY],
-            |r| r.get(0),
-        )
-        .ok();
     if let Some(p) = store.params()? {
-        if source.as_deref() != Some(SOURCE) {
+        if store.source()?.as_deref() != Some(SOURCE) {
             return Err(Error::gallery(
                 &store.path,
                 "was built from mosaics; import DenseUAV into a new database",
@@ -376,9 +350,7 @@ fn check_existing(store: &Store, o: &ImportOptions) -> Result<()> {
                 &store.path,
                 format!(
                     "was imported with zoom {}, out-px {}, format {}: give the same values",
-                    p.zoom,
-                    p.out_px,
-                    p.format.name()
+                    p.zoom, p.out_px, p.format
                 ),
             ));
         }
@@ -386,16 +358,61 @@ fn check_existing(store: &Store, o: &ImportOptions) -> Result<()> {
     Ok(())
 }
 
-/// Imports the dataset's test gallery into `o.db` (created when absent; a rerun adds only
-/// what is missing, so an interrupted import resumes).
-pub fn import(o: &ImportOptions, progress: &indicatif::ProgressBar) -> Result<ImportReport> {
-    let t0 = Instant::now();
-    if !(1..=24).contains(&o.zoom) {
-        return Err(Error::invalid("zoom", o.zoom, "must be 1..=24"));
+/// The parameters of a gallery imported from `images`: the grid spacing is the median
+/// distance between sampling points, the tile size the median crop side at scale 1.
+fn import_params(o: &ImportOptions, images: &[SatImage], points: &[(f64, f64)]) -> GalleryParams {
+    let mut sizes: Vec<f64> = images
+        .iter()
+        .filter(|i| !i.old)
+        .take(64)
+        .map(|img| f64::from(img.dims.0.min(img.dims.1)) * 100.0 / f64::from(img.height_m))
+        .collect();
+    sizes.sort_by(f64::total_cmp);
+    GalleryParams {
+        zoom: o.zoom,
+        spacing_m: median_spacing(points),
+        tile_px: sizes
+            .get(sizes.len() / 2)
+            .copied()
+            .unwrap_or(1.0)
+            .round()
+            .max(1.0) as u32,
+        out_px: o.out_px,
+        format: o.format,
+        resampling: Resampling::Lanczos,
+        origin_lat: points[0].0,
+        origin_lon: points[0].1,
     }
-    if !(16..=4096).contains(&o.out_px) {
-        return Err(Error::invalid("out-px", o.out_px, "must be 16..=4096"));
+}
+
+/// The two epochs (current, old) and each image as a source of its epoch.
+fn import_epochs(o: &ImportOptions, images: &[SatImage]) -> Result<Vec<NewEpoch>> {
+    let mut epochs = [&o.epoch, &o.old_epoch].map(|label| NewEpoch {
+        label: label.clone(),
+        mosaics: Vec::new(),
+    });
+    for img in images {
+        let (w, h) = img.dims;
+        let at = BBox {
+            min_lat: img.pos.lat,
+            max_lat: img.pos.lat,
+            min_lon: img.pos.lon,
+            max_lon: img.pos.lon,
+        };
+        epochs[usize::from(img.old)].mosaics.push(NewMosaic {
+            path: std::path::absolute(&img.path)?.display().to_string(),
+            srs: String::new(),
+            width: u64::from(w),
+            height: u64::from(h),
+            bbox: at,
+        });
     }
+    Ok(epochs.into())
+}
+
+fn check_options(o: &ImportOptions) -> Result<()> {
+    crate::store::params::check_zoom(o.zoom)?;
+    crate::store::params::check_out_px(o.out_px)?;
     if o.epoch.is_empty() || o.old_epoch.is_empty() || o.epoch == o.old_epoch {
         return Err(Error::invalid(
             "epochs",
@@ -406,120 +423,92 @@ pub fn import(o: &ImportOptions, progress: &indicatif::ProgressBar) -> Result<Im
     if !o.root.is_dir() {
         return Err(Error::input(&o.root, "is not a DenseUAV dataset folder"));
     }
+    Ok(())
+}
+
+/// Imports the dataset's test gallery into `o.db` (created when absent; a rerun adds only
+/// what is missing, so an interrupted import resumes).
+pub fn import(o: &ImportOptions, progress: &dyn Progress) -> Result<ImportReport> {
+    let t0 = Instant::now();
+    check_options(o)?;
     // Everything is read and checked before the database is touched.
     let pos = Positions::load(&o.root.join(POSITIONS_FILE))?;
     let images = gallery_images(&o.root, &pos)?;
     let mut points: Vec<(f64, f64)> = images.iter().map(|i| (i.pos.lat, i.pos.lon)).collect();
     points.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
     points.dedup();
-    let spacing_m = median_spacing(&points);
+    let params = import_params(o, &images, &points);
+    params.validate()?;
     let classes: HashSet<&str> = images.iter().map(|i| i.class.as_str()).collect();
-    let existed = Store::check(&o.db)?;
-    if existed {
+    if Store::check(&o.db)? {
         check_existing(&Store::open_read(&o.db)?, o)?;
     }
-    let mut store = Store::open_write(&o.db)?;
-    let result = (|| {
-        let mut sizes: Vec<f64> = Vec::new();
-        for img in images.iter().filter(|i| !i.old).take(64) {
-            let (w, h) = img.dims;
-            sizes.push(f64::from(w.min(h)) * 100.0 / f64::from(img.height_m));
+    let epochs = import_epochs(o, &images)?;
+    let (mut writer, ids) = GalleryWriter::open(&o.db, &params, Some(SOURCE), &epochs)?;
+    let result = write_images(&mut writer, o, &images, &ids, progress);
+    let written = match result {
+        Ok(n) => {
+            writer.finish();
+            n
         }
-        sizes.sort_by(f64::total_cmp);
-        let params = GalleryParams {
-            zoom: o.zoom,
-            spacing_m,
-            tile_px: sizes.get(sizes.len() / 2).copied().unwrap_or(0.0).round() as u32,
-            out_px: o.out_px,
-            format: o.format,
-            resampling: Resampling::Lanczos,
-            origin_lat: points[0].0,
-            origin_lon: points[0].1,
-        };
-        let tx = store.conn.transaction()?;
-        if tx.query_row("SELECT count(*) FROM gallery", [], |r| r.get::<_, i64>(0))? == 0 {
-            Store::set_params(&tx, &params)?;
-            tx.execute(
-                "INSERT INTO gallery(key, value) VALUES (?1, ?2)",
-                params![SOURCE_KEY, SOURCE],
-            )?;
-        }
-        let mut epoch_ids = [0i64; 2];
-        for (i, label) in [&o.epoch, &o.old_epoch].into_iter().enumerate() {
-            tx.execute("INSERT OR IGNORE INTO epochs(label) VALUES (?1)", [label])?;
-            epoch_ids[i] =
-                tx.query_row("SELECT id FROM epochs WHERE label = ?1", [label], |r| {
-                    r.get(0)
-                })?;
-        }
-        let mut mosaic_ids = Vec::with_capacity(images.len());
-        for img in &images {
-            let path = std::path::absolute(&img.path)?.display().to_string();
-            let eid = epoch_ids[usize::from(img.old)];
-            let (w, h) = img.dims;
-            tx.execute(
-                "INSERT OR IGNORE INTO mosaics(epoch_id, path, srs, width, height, min_lat, min_lon, max_lat, max_lon)
-                 VALUES (?1, ?2, '', ?3, ?4, ?5, ?6, ?5, ?6)",
-                params![eid, path, w, h, img.pos.lat, img.pos.lon],
-            )?;
-            mosaic_ids.push(tx.query_row(
-                "SELECT id FROM mosaics WHERE epoch_id = ?1 AND path = ?2",
-                params![eid, path],
-                |r| r.get::<_, i64>(0),
-            )?);
-        }
-        tx.commit()?;
-        let mut done: HashSet<(i64, u64, i64)> = HashSet::new();
-        {
-            let mut st = store
-                .conn
-                .prepare("SELECT epoch_id, scale, row FROM tiles WHERE class IS NOT NULL")?;
-            let rows = st.query_map([], |r| {
-                Ok((
-                    r.get::<_, i64>(0)?,
-                    r.get::<_, f64>(1)?.to_bits(),
-                    r.get(2)?,
-                ))
-            })?;
-            for r in rows {
-                done.insert(r?);
+        Err(e) => {
+            if !matches!(e, Error::Interrupted) {
+                writer.discard();
             }
+            return Err(e);
         }
-        let todo: Vec<(usize, &SatImage)> = images
-            .iter()
-            .enumerate()
-            .filter(|(_, i)| {
-                let s = (f64::from(i.height_m) / 100.0).to_bits();
-                !done.contains(&(epoch_ids[usize::from(i.old)], s, i.class_idx))
-            })
-            .collect();
-        progress.set_length(todo.len() as u64);
-        for chunk in todo.chunks(64) {
-            let batch: Vec<Record> = chunk
-                .par_iter()
-                .map(|(i, img)| cut(img, o, epoch_ids[usize::from(img.old)], mosaic_ids[*i]))
-                .collect::<Result<_>>()?;
-            write_batch(&mut store.conn, &batch)?;
-            progress.inc(chunk.len() as u64);
+    };
+    Ok(ImportReport {
+        db: o.db.display().to_string(),
+        root: o.root.display().to_string(),
+        classes: classes.len(),
+        images: images.len(),
+        written,
+        existing: images.len() - written,
+        inherited_positions: images.iter().filter(|i| i.inherited).count(),
+        spacing_m: params.spacing_m,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// Writes the images not yet in the gallery, 64 per transaction; returns how many.
+fn write_images(
+    writer: &mut GalleryWriter,
+    o: &ImportOptions,
+    images: &[SatImage],
+    ids: &crate::store::writer::Registered,
+    progress: &dyn Progress,
+) -> Result<usize> {
+    let epoch_of = |img: &SatImage| ids.epoch_ids[usize::from(img.old)];
+    let done: Vec<HashSet<(u64, i64, i64)>> = ids
+        .epoch_ids
+        .iter()
+        .map(|&e| writer.done_cells(e))
+        .collect::<Result<_>>()?;
+    // Each image's mosaic id: its index among its epoch's images.
+    let mut nth = [0usize; 2];
+    let mut todo: Vec<(i64, &SatImage)> = Vec::new();
+    for img in images {
+        let e = usize::from(img.old);
+        let mosaic_id = ids.mosaic_ids[e][nth[e]];
+        nth[e] += 1;
+        let s = (f64::from(img.height_m) / 100.0).to_bits();
+        if !done[e].contains(&(s, img.class_idx, 0)) {
+            todo.push((mosaic_id, img));
         }
-        progress.finish_and_clear();
-        Ok(ImportReport {
-            db: o.db.display().to_string(),
-            root: o.root.display().to_string(),
-            classes: classes.len(),
-            images: images.len(),
-            written: todo.len(),
-            existing: images.len() - todo.len(),
-            inherited_positions: images.iter().filter(|i| i.inherited).count(),
-            spacing_m,
-            seconds: t0.elapsed().as_secs_f64(),
-        })
-    })();
-    if result.is_err() && !existed {
-        drop(store);
-        crate::build::remove_db(&o.db);
     }
-    result
+    progress.start(todo.len() as u64);
+    for chunk in todo.chunks(64) {
+        interrupt::check()?;
+        let batch: Vec<Record> = chunk
+            .par_iter()
+            .map(|(mosaic_id, img)| cut(img, o, epoch_of(img), *mosaic_id))
+            .collect::<Result<_>>()?;
+        writer.write_batch(&batch)?;
+        progress.advance(chunk.len() as u64);
+    }
+    progress.finish();
+    Ok(todo.len())
 }
 
 #[cfg(test)]

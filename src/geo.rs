@@ -106,7 +106,54 @@ pub struct BBox {
     pub max_lon: f64,
 }
 
+/// Relative slack added to a radius's bounding box, so that rounding never drops a point
+/// exactly on the circle (callers filter by the exact distance afterwards).
+const RADIUS_BOX_SLACK: f64 = 1.001;
+
+/// The (lat, lon) box holding every point within `radius_m` ground metres of (lat, lon):
+/// `radius / m_per_deg` in each axis (longitude clamped below the poles), with slack.
+pub fn radius_bbox(lat: f64, lon: f64, radius_m: f64) -> BBox {
+    let dlat = radius_m / metres_per_deg_lat(lat) * RADIUS_BOX_SLACK + 1e-9;
+    let dlon = (radius_m / metres_per_deg_lon(lat.clamp(-89.9, 89.9)) * RADIUS_BOX_SLACK)
+        .min(360.0)
+        + 1e-9;
+    BBox {
+        min_lat: lat - dlat,
+        max_lat: lat + dlat,
+        min_lon: lon - dlon,
+        max_lon: lon + dlon,
+    }
+}
+
 impl BBox {
+    /// Parses `W,S,E,N` in degrees (the order of GDAL's `-te` and of GeoJSON bboxes):
+    /// four finite numbers with -180 <= W < E <= 180 and -90 <= S < N <= 90.
+    pub fn parse_wsen(spec: &str) -> crate::Result<BBox> {
+        let bad = |why: &str| crate::Error::invalid("bbox", spec, why);
+        let v: Vec<f64> = spec
+            .split(',')
+            .map(|p| p.trim().parse::<f64>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|_| bad("expected W,S,E,N in degrees"))?;
+        let [w, s, e, n] = v[..] else {
+            return Err(bad("expected W,S,E,N in degrees"));
+        };
+        if !(w < e && s < n && w >= -180.0 && e <= 180.0 && s >= -90.0 && n <= 90.0) {
+            return Err(bad("needs -180 <= W < E <= 180 and -90 <= S < N <= 90"));
+        }
+        Ok(BBox {
+            min_lon: w,
+            min_lat: s,
+            max_lon: e,
+            max_lat: n,
+        })
+    }
+
+    /// `[W, S, E, N]`.
+    pub fn wsen(&self) -> [f64; 4] {
+        [self.min_lon, self.min_lat, self.max_lon, self.max_lat]
+    }
+
     pub fn union(&self, o: &BBox) -> BBox {
         BBox {
             min_lat: self.min_lat.min(o.min_lat),

@@ -13,25 +13,42 @@ use std::collections::BinaryHeap;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::embed::from_blob;
 use crate::error::{Error, Result};
 use crate::geo::{self, BBox};
-use crate::store::vectors::ModelRow;
-use crate::store::Store;
+use crate::store::embeddings::decode_into;
+use crate::store::{ModelRow, Store};
 
 /// Rows per parallel work unit.
 const CHUNK: usize = 8192;
+
+/// Where a row's tile is (what filters and callers need).
+#[derive(Debug, Clone, Copy)]
+struct RowMeta {
+    lat: f64,
+    lon: f64,
+    scale: f64,
+    /// Index into `VectorIndex::epochs`.
+    epoch: u32,
+}
+
+/// The tile of an index row.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct TileMeta<'a> {
+    pub id: i64,
+    pub lat: f64,
+    pub lon: f64,
+    pub epoch: &'a str,
+    pub scale: f64,
+}
 
 /// Gallery vectors of one model, with the tile metadata filters need.
 pub struct VectorIndex {
     pub model: String,
     pub dim: usize,
-    pub ids: Vec<i64>,
-    pub lat: Vec<f64>,
-    pub lon: Vec<f64>,
-    pub epoch: Vec<String>,
-    pub scale: Vec<f64>,
-    pub vectors: Vec<f32>,
+    ids: Vec<i64>,
+    meta: Vec<RowMeta>,
+    epochs: Vec<String>,
+    vectors: Vec<f32>,
 }
 
 /// A region restriction.
@@ -185,46 +202,61 @@ fn kernel() -> fn(&[f32], &[f32]) -> f32 {
 }
 
 impl VectorIndex {
+    /// An empty index of `dim`-dimensional vectors.
+    pub fn new(model: &str, dim: usize) -> VectorIndex {
+        VectorIndex {
+            model: model.to_string(),
+            dim,
+            ids: Vec::new(),
+            meta: Vec::new(),
+            epochs: Vec::new(),
+            vectors: Vec::new(),
+        }
+    }
+
+    /// Appends a row; ids must ascend. `v` must have `dim` values.
+    pub fn push(&mut self, t: TileMeta<'_>, v: &[f32]) {
+        assert_eq!(v.len(), self.dim, "vector of the index's dim");
+        debug_assert!(self.ids.last().is_none_or(|&l| l < t.id), "ids ascend");
+        self.push_meta(t);
+        self.vectors.extend_from_slice(v);
+    }
+
+    fn push_meta(&mut self, t: TileMeta<'_>) {
+        let epoch = match self.epochs.iter().position(|e| e == t.epoch) {
+            Some(i) => i,
+            None => {
+                self.epochs.push(t.epoch.to_string());
+                self.epochs.len() - 1
+            }
+        } as u32;
+        self.ids.push(t.id);
+        self.meta.push(RowMeta {
+            lat: t.lat,
+            lon: t.lon,
+            scale: t.scale,
+            epoch,
+        });
+    }
+
     /// Loads every vector of `model` from the gallery, in tile id order.
     pub fn load(store: &Store, model: &ModelRow) -> Result<VectorIndex> {
-        let n = model.embedded as usize;
-        let dim = model.dim;
-        let mut idx = VectorIndex {
-            model: model.id.clone(),
-            dim,
-            ids: Vec::with_capacity(n),
-            lat: Vec::with_capacity(n),
-            lon: Vec::with_capacity(n),
-            epoch: Vec::with_capacity(n),
-            scale: Vec::with_capacity(n),
-            vectors: Vec::with_capacity(n * dim),
-        };
-        let mut st = store.conn.prepare(
-            "SELECT t.id, t.lat, t.lon, ep.label, t.scale, e.vector
-             FROM embeddings e JOIN tiles t ON t.id = e.tile_id JOIN epochs ep ON ep.id = t.epoch_id
-             WHERE e.model_id = ?1 ORDER BY t.id",
-        )?;
-        let mut rows = st.query([&model.id])?;
-        while let Some(r) = rows.next()? {
-            let blob = r.get_ref(5)?.as_blob().map_err(rusqlite::Error::from)?;
-            if blob.len() != dim * 4 {
-                return Err(Error::gallery(
-                    &store.path,
-                    format!(
-                        "embedding of tile {} has {} bytes, not {}",
-                        r.get::<_, i64>(0)?,
-                        blob.len(),
-                        dim * 4
-                    ),
-                ));
-            }
-            idx.ids.push(r.get(0)?);
-            idx.lat.push(r.get(1)?);
-            idx.lon.push(r.get(2)?);
-            idx.epoch.push(r.get(3)?);
-            idx.scale.push(r.get(4)?);
-            idx.vectors.extend(from_blob(blob));
-        }
+        let mut idx = VectorIndex::new(&model.id, model.dim);
+        let n = model.embedded.max(0) as usize;
+        idx.ids.reserve(n);
+        idx.meta.reserve(n);
+        idx.vectors.reserve(n.saturating_mul(model.dim));
+        store.for_each_vector(model, |v| {
+            idx.push_meta(TileMeta {
+                id: v.id,
+                lat: v.lat,
+                lon: v.lon,
+                epoch: v.epoch,
+                scale: v.scale,
+            });
+            decode_into(v.blob, &mut idx.vectors);
+            Ok(())
+        })?;
         Ok(idx)
     }
 
@@ -241,19 +273,37 @@ impl VectorIndex {
         &self.vectors[row * self.dim..(row + 1) * self.dim]
     }
 
+    /// The tile of row `row`.
+    pub fn hit(&self, row: usize) -> TileMeta<'_> {
+        let m = &self.meta[row];
+        TileMeta {
+            id: self.ids[row],
+            lat: m.lat,
+            lon: m.lon,
+            epoch: &self.epochs[m.epoch as usize],
+            scale: m.scale,
+        }
+    }
+
+    /// Every row's tile, in row order.
+    pub fn tiles(&self) -> impl Iterator<Item = TileMeta<'_>> + '_ {
+        (0..self.len()).map(|r| self.hit(r))
+    }
+
     /// Row of tile `id`.
     pub fn row_of(&self, id: i64) -> Option<usize> {
         self.ids.binary_search(&id).ok()
     }
 
     fn keep(&self, row: usize, f: &Filter, bbox: Option<&BBox>) -> bool {
-        if !f.epochs.is_empty() && !f.epochs.iter().any(|e| *e == self.epoch[row]) {
+        let m = &self.meta[row];
+        if !f.epochs.is_empty() && !f.epochs.iter().any(|e| *e == self.epochs[m.epoch as usize]) {
             return false;
         }
-        if !f.scales.is_empty() && !f.scales.iter().any(|s| (s - self.scale[row]).abs() < 1e-9) {
+        if !f.scales.is_empty() && !f.scales.iter().any(|s| (s - m.scale).abs() < 1e-9) {
             return false;
         }
-        let (lat, lon) = (self.lat[row], self.lon[row]);
+        let (lat, lon) = (m.lat, m.lon);
         if let Some(b) = bbox {
             if !b.contains(lat, lon) {
                 return false;
@@ -302,17 +352,7 @@ impl VectorIndex {
         }
         let bbox = filter.region.map(|r| match r {
             Region::Box(b) => b,
-            Region::Circle { lat, lon, radius_m } => {
-                let dlat = radius_m / geo::metres_per_deg_lat(lat) * 1.001 + 1e-9;
-                let dlon =
-                    radius_m / geo::metres_per_deg_lon(lat.clamp(-89.9, 89.9)) * 1.001 + 1e-9;
-                BBox {
-                    min_lat: lat - dlat,
-                    max_lat: lat + dlat,
-                    min_lon: lon - dlon,
-                    max_lon: lon + dlon,
-                }
-            }
+            Region::Circle { lat, lon, radius_m } => geo::radius_bbox(lat, lon, radius_m),
         });
         let filtered =
             filter.region.is_some() || !filter.epochs.is_empty() || !filter.scales.is_empty();
@@ -367,51 +407,44 @@ mod tests {
             s ^= s << 17;
             (s >> 11) as f64 / (1u64 << 53) as f64
         };
-        let mut v = Vec::with_capacity(n * dim);
-        let (mut lat, mut lon, mut ep, mut sc) = (vec![], vec![], vec![], vec![]);
+        let mut idx = VectorIndex::new("t", dim);
         for i in 0..n {
-            v.extend((0..dim).map(|_| ((next() * 17.0).floor() - 8.0) as f32 / 16.0));
-            lat.push(46.0 + next() * 0.01);
-            lon.push(-92.0 + next() * 0.01);
-            ep.push(if i % 3 == 0 {
-                "2020".into()
-            } else {
-                "2022".into()
-            });
-            sc.push([0.75, 1.0, 1.25][i % 3]);
+            let v: Vec<f32> = (0..dim)
+                .map(|_| ((next() * 17.0).floor() - 8.0) as f32 / 16.0)
+                .collect();
+            let (lat, lon) = (46.0 + next() * 0.01, -92.0 + next() * 0.01);
+            // Ids with gaps, ascending, as in a gallery.
+            let t = TileMeta {
+                id: i as i64 * 2 + 5,
+                lat,
+                lon,
+                epoch: if i % 3 == 0 { "2020" } else { "2022" },
+                scale: [0.75, 1.0, 1.25][i % 3],
+            };
+            idx.push(t, &v);
         }
-        // Ids with gaps, ascending, as in a gallery.
-        let ids = (0..n as i64).map(|i| i * 2 + 5).collect();
-        VectorIndex {
-            model: "t".into(),
-            dim,
-            ids,
-            lat,
-            lon,
-            epoch: ep,
-            scale: sc,
-            vectors: v,
-        }
+        idx
     }
 
     /// The reference: score every kept row with a plain loop, sort everything.
     fn naive(idx: &VectorIndex, q: &[f32], k: usize, f: &Filter) -> Vec<(i64, f32)> {
         let mut all: Vec<(i64, f32)> = (0..idx.len())
             .filter(|&r| {
-                (f.epochs.is_empty() || f.epochs.contains(&idx.epoch[r]))
-                    && (f.scales.is_empty() || f.scales.contains(&idx.scale[r]))
+                let t = idx.hit(r);
+                (f.epochs.is_empty() || f.epochs.iter().any(|e| e == t.epoch))
+                    && (f.scales.is_empty() || f.scales.contains(&t.scale))
                     && match f.region {
                         None => true,
                         Some(Region::Circle { lat, lon, radius_m }) => {
-                            geo::distance_m(lat, lon, idx.lat[r], idx.lon[r]) <= radius_m
+                            geo::distance_m(lat, lon, t.lat, t.lon) <= radius_m
                         }
-                        Some(Region::Box(b)) => b.contains(idx.lat[r], idx.lon[r]),
+                        Some(Region::Box(b)) => b.contains(t.lat, t.lon),
                     }
             })
             .map(|r| {
                 let v = idx.vector(r);
                 let s: f32 = v.iter().zip(q).map(|(a, b)| a * b).sum();
-                (idx.ids[r], s)
+                (idx.hit(r).id, s)
             })
             .collect();
         all.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
@@ -486,17 +519,18 @@ mod tests {
 
     #[test]
     fn ties_break_on_the_lower_id() {
-        let v = vec![1.0f32, 0.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.0];
-        let idx = VectorIndex {
-            model: "t".into(),
-            dim: 2,
-            ids: vec![3, 8, 9, 12],
-            lat: vec![0.0; 4],
-            lon: vec![0.0; 4],
-            epoch: vec!["a".into(); 4],
-            scale: vec![1.0; 4],
-            vectors: v,
-        };
+        let v = [[1.0f32, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 0.0]];
+        let mut idx = VectorIndex::new("t", 2);
+        for (id, v) in [3, 8, 9, 12].into_iter().zip(v) {
+            let t = TileMeta {
+                id,
+                lat: 0.0,
+                lon: 0.0,
+                epoch: "a",
+                scale: 1.0,
+            };
+            idx.push(t, &v);
+        }
         let hits = idx.search(&[1.0, 0.0], 2, &Filter::default()).unwrap();
         assert_eq!(hits.iter().map(|h| h.id).collect::<Vec<_>>(), [3, 8]);
         let all = idx.search(&[1.0, 0.0], 10, &Filter::default()).unwrap();

@@ -2,11 +2,27 @@
 //! of satellite tiles, after DenseUAV ("Vision-Based UAV Self-Positioning in Low-Altitude
 //! Urban Environments").
 //!
-//! Data flows one way through the modules: [`mosaic`] (GDAL reads) -> [`grid`] (where tiles
-//! go) -> [`build`] (cutting) -> [`store`] (SQLite).
+//! The library has no command line in it: the `skyfix` binary (`src/main.rs`, `src/cli/`)
+//! parses flags and prints. Data flows one way through the modules:
+//!
+//! 1. [`geo`] (Web Mercator, ground metres) and [`error`], used by everything below;
+//! 2. [`mosaic`]: GDAL datasets, footprints, warped window reads;
+//! 3. [`grid`]: where tiles go (centres on a metre grid, scales, footprints);
+//! 4. [`imagery`]: image helpers and the query-set type shared by the readers below;
+//! 5. [`store`]: the gallery database (the only module that speaks SQL);
+//! 6. [`build`] (tiles cut from mosaics) and [`denseuav`] (a pre-cut dataset), both writing
+//!    through `store::writer`;
+//! 7. [`embed`]: model manifests, the ONNX Runtime session, gallery embedding;
+//! 8. [`index`]: the in-memory vector matrix and its exact top-k scan;
+//! 9. [`localize`]: query preparation, strategies, fusion, refinement, tracking;
+//! 10. [`eval`]: metrics, query sets, reports and plots;
+//! 11. [`export`]: map tile pyramids (MBTiles, GeoPackage, XYZ) and onboard galleries.
+//!
+//! Beside the flow: [`named`] (closed sets of names shared by flags and JSON), [`progress`]
+//! (progress reporting for long calls), [`interrupt`] (cooperative Ctrl-C) and [`outfile`]
+//! (outputs that appear whole or not at all).
 
 pub mod build;
-pub mod cli;
 pub mod denseuav;
 pub mod embed;
 pub mod error;
@@ -14,10 +30,14 @@ pub mod eval;
 pub mod export;
 pub mod geo;
 pub mod grid;
+pub mod imagery;
 pub mod index;
+pub mod interrupt;
 pub mod localize;
 pub mod mosaic;
+pub mod named;
 pub mod outfile;
+pub mod progress;
 pub mod store;
 
 pub use error::{Error, Result};

@@ -56,33 +56,11 @@ fn gdal_msg(e: impl std::fmt::Display) -> String {
     e.to_string()
 }
 
-/// Opens and validates a mosaic: readable, georeferenced, 8-bit, not entirely no-data.
-pub fn inspect(path: &Path, fill_rgb: Option<[u8; 3]>) -> Result<MosaicInfo> {
-    init_gdal();
-    if !path.exists() {
-        return Err(Error::mosaic(path, "no such file"));
-    }
-    let ds = Dataset::open(path)
-        .map_err(|e| Error::mosaic(path, format!("GDAL cannot open it ({})", gdal_msg(e))))?;
-    let (width, height) = ds.raster_size();
-    let bands = ds.raster_count();
-    if bands == 0 || width == 0 || height == 0 {
-        return Err(Error::mosaic(path, "has no raster bands"));
-    }
-    let srs_wkt = ds.projection();
-    let gt = ds.geo_transform().ok();
-    let has_georef = gt
-        .map(|g| g != [0.0, 1.0, 0.0, 0.0, 0.0, 1.0])
-        .unwrap_or(false);
-    if srs_wkt.trim().is_empty() || !has_georef {
-        return Err(Error::mosaic(
-            path,
-            "has no georeferencing (no CRS or geotransform); assign one with gdal_translate -a_srs/-a_ullr or gdal_edit.py",
-        ));
-    }
-    let gt = gt.unwrap();
-    let mut interps = Vec::with_capacity(bands);
-    for i in 1..=bands {
+/// The colour interpretation of every band; a band that is not 8-bit or is
+/// palette-coloured is an error naming the conversion that fixes it.
+fn band_interps(ds: &Dataset, path: &Path) -> Result<Vec<ColorInterpretation>> {
+    let mut interps = Vec::with_capacity(ds.raster_count());
+    for i in 1..=ds.raster_count() {
         let b = ds.rasterband(i)?;
         if b.band_type() != GdalDataType::UInt8 {
             return Err(Error::mosaic(
@@ -101,9 +79,18 @@ pub fn inspect(path: &Path, fill_rgb: Option<[u8; 3]>) -> Result<MosaicInfo> {
         }
         interps.push(b.color_interpretation());
     }
-    let rgb_bands = pick_rgb(&interps);
+    Ok(interps)
+}
 
-    let src = SpatialRef::from_wkt(&srs_wkt)
+/// The raster's extent in WGS84 degrees (densified edges, clipped to Web Mercator's range),
+/// with the CRS's short name.
+fn extent_wgs84(
+    srs_wkt: &str,
+    gt: [f64; 6],
+    (width, height): (usize, usize),
+    path: &Path,
+) -> Result<(BBox, String)> {
+    let src = SpatialRef::from_wkt(srs_wkt)
         .map_err(|e| Error::mosaic(path, format!("unusable CRS ({})", gdal_msg(e))))?;
     let srs_name = match (src.auth_name(), src.auth_code()) {
         (Some(a), Ok(c)) => format!("{a}:{c}"),
@@ -138,6 +125,35 @@ pub fn inspect(path: &Path, fill_rgb: Option<[u8; 3]>) -> Result<MosaicInfo> {
             "covers nothing inside Web Mercator's range (|lat| <= 85.05)",
         ));
     }
+    Ok((bbox, srs_name))
+}
+
+/// Opens and validates a mosaic: readable, georeferenced, 8-bit, not entirely no-data.
+pub fn inspect(path: &Path, fill_rgb: Option<[u8; 3]>) -> Result<MosaicInfo> {
+    init_gdal();
+    if !path.exists() {
+        return Err(Error::mosaic(path, "no such file"));
+    }
+    let ds = Dataset::open(path)
+        .map_err(|e| Error::mosaic(path, format!("GDAL cannot open it ({})", gdal_msg(e))))?;
+    let (width, height) = ds.raster_size();
+    let bands = ds.raster_count();
+    if bands == 0 || width == 0 || height == 0 {
+        return Err(Error::mosaic(path, "has no raster bands"));
+    }
+    let srs_wkt = ds.projection();
+    let gt = ds
+        .geo_transform()
+        .ok()
+        .filter(|g| *g != [0.0, 1.0, 0.0, 0.0, 0.0, 1.0]);
+    let Some(gt) = gt.filter(|_| !srs_wkt.trim().is_empty()) else {
+        return Err(Error::mosaic(
+            path,
+            "has no georeferencing (no CRS or geotransform); assign one with gdal_translate -a_srs/-a_ullr or gdal_edit.py",
+        ));
+    };
+    let rgb_bands = pick_rgb(&band_interps(&ds, path)?);
+    let (bbox, srs_name) = extent_wgs84(&srs_wkt, gt, (width, height), path)?;
     let valid_fraction = valid_fraction(&ds, &rgb_bands, fill_rgb)?;
     if valid_fraction == 0.0 {
         return Err(Error::mosaic(
@@ -230,8 +246,7 @@ fn valid_fraction(ds: &Dataset, rgb: &[usize; 3], fill: Option<[u8; 3]>) -> Resu
 }
 
 /// GDAL resampling for tile cutting.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
-#[serde(rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Resampling {
     Nearest,
     Bilinear,
@@ -239,6 +254,14 @@ pub enum Resampling {
     Lanczos,
     Average,
 }
+
+crate::named_enum!(Resampling {
+    Nearest => "nearest",
+    Bilinear => "bilinear",
+    Cubic => "cubic",
+    Lanczos => "lanczos",
+    Average => "average",
+});
 
 impl Resampling {
     pub fn gdal_name(self) -> &'static str {
@@ -251,16 +274,13 @@ impl Resampling {
         }
     }
 
+    /// Its GDAL name (as stored in a gallery) or its own name.
     pub fn parse(s: &str) -> Option<Self> {
-        [
-            Resampling::Nearest,
-            Resampling::Bilinear,
-            Resampling::Cubic,
-            Resampling::Lanczos,
-            Resampling::Average,
-        ]
-        .into_iter()
-        .find(|r| r.gdal_name() == s || format!("{r:?}").eq_ignore_ascii_case(s))
+        use crate::named::Named;
+        Self::ALL
+            .iter()
+            .copied()
+            .find(|r| r.gdal_name() == s || r.name().eq_ignore_ascii_case(s))
     }
 }
 

@@ -453,3 +453,93 @@ fn killed_build_resumes_to_the_same_tiles() {
     same_tiles(&tile_set(&resumed), &expect, "resumed build");
     integrity_ok(&resumed);
 }
+
+/// Ctrl-C during a build: it stops at the next batch boundary with exit code 130 and one
+/// `error:` line, what it committed is intact, and a rerun completes to exactly the tiles
+/// of an uninterrupted build. The same for `embed`, whose committed vectors stay.
+#[test]
+fn ctrl_c_stops_build_and_embed_cleanly_and_both_resume() {
+    let env = Env::new();
+    let reference = env.path("ref.sqlite");
+    let db = env.path("g.sqlite");
+    let extra = ["--spacing-m", "200", "--scales", "1", "--batch", "8"];
+    run_args(&env, &naip_args(reference.to_str().unwrap(), &extra));
+    let args = naip_args(db.to_str().unwrap(), &extra);
+    let mut child = env
+        .cmd(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    assert!(
+        util::wait_until(&mut child, || util::count_rows(&db, "tiles") >= 40),
+        "the build ended before it could be interrupted"
+    );
+    util::ctrl_c(&child);
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(130));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(
+        err.lines().filter(|l| l.starts_with("error:")).count(),
+        1,
+        "{err}"
+    );
+    assert!(err.contains("interrupted"), "{err}");
+    integrity_ok(&db);
+    let partial = tile_set(&db);
+    assert!(!partial.is_empty() && partial.len() < tile_set(&reference).len());
+    run_args(&env, &args);
+    same_tiles(
+        &tile_set(&db),
+        &tile_set(&reference),
+        "resumed after Ctrl-C",
+    );
+
+    // Embedding, on a gallery of a few dozen tiles.
+    let small = env.path("small.sqlite");
+    let dbs = small.to_str().unwrap();
+    env.ok(&[
+        "build",
+        "--db",
+        dbs,
+        "--mosaic",
+        &format!("{}@2020", util::naip(2020)),
+        "--zoom",
+        "15",
+        "--tile-px",
+        "256",
+        "--out-px",
+        "64",
+        "--spacing-m",
+        "500",
+        "--scales",
+        "1",
+        "--quiet",
+    ]);
+    let mut child = env
+        .cmd(&["embed", "--db", dbs, "--batch", "2"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    assert!(
+        util::wait_until(&mut child, || util::count_rows(&small, "embeddings") >= 2),
+        "embed ended before it could be interrupted"
+    );
+    util::ctrl_c(&child);
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(130),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let kept = util::count_rows(&small, "embeddings");
+    let total = util::count_rows(&small, "tiles");
+    assert!(
+        kept >= 2 && kept % 2 == 0 && kept < total,
+        "whole batches only: {kept}"
+    );
+    let rep: Value =
+        serde_json::from_str(env.ok(&["embed", "--db", dbs, "--json"]).trim()).unwrap();
+    assert_eq!(rep["existing"].as_i64().unwrap(), kept);
+    assert_eq!(util::count_rows(&small, "embeddings"), total);
+}

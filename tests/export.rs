@@ -594,3 +594,69 @@ fn export_bad_input_leaves_nothing_behind() {
         .collect();
     assert!(left.is_empty(), "{left:?}");
 }
+
+/// Ctrl-C during an export: exit code 130, no output and no temporary files left behind.
+#[test]
+fn ctrl_c_stops_an_export_and_leaves_nothing_behind() {
+    let env = Env::new();
+    let db = env.path("g.sqlite");
+    env.ok(&[
+        "build",
+        "--db",
+        db.to_str().unwrap(),
+        "--mosaic",
+        &format!("{}@2020", util::naip(2020)),
+        "--zoom",
+        "14",
+        "--tile-px",
+        "256",
+        "--out-px",
+        "32",
+        "--spacing-m",
+        "1000",
+        "--quiet",
+    ]);
+    let mut child = env
+        .cmd(&[
+            "export",
+            "--db",
+            db.to_str().unwrap(),
+            WORLD,
+            "--format",
+            "xyz",
+            "--zoom",
+            "12-19",
+            "-o",
+            "out",
+        ])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let files_in_temp = || {
+        std::fs::read_dir(env.dir.path())
+            .unwrap()
+            .flatten()
+            .any(|e| {
+                e.file_name().to_string_lossy().ends_with(".tmp") && e.path().join("19").is_dir()
+            })
+    };
+    assert!(
+        util::wait_until(&mut child, files_in_temp),
+        "the export ended before it could be interrupted"
+    );
+    util::ctrl_c(&child);
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(130),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let left: Vec<String> = std::fs::read_dir(env.dir.path())
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n != "g.sqlite" && !n.starts_with("g.sqlite-"))
+        .collect();
+    assert!(left.is_empty(), "left behind: {left:?}");
+}

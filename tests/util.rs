@@ -278,3 +278,33 @@ pub fn photos_in_footprint() -> Vec<(PathBuf, (f64, f64))> {
         })
         .collect()
 }
+
+/// Sends SIGINT (Ctrl-C) to a child process.
+pub fn ctrl_c(child: &std::process::Child) {
+    // SAFETY: kill(2) on the pid of a child we spawned and have not reaped.
+    let r = unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+    assert_eq!(r, 0, "kill -INT");
+}
+
+/// Polls `ready` every 20 ms (up to 120 s) while `child` runs; true when it became ready
+/// before the child exited.
+pub fn wait_until(child: &mut std::process::Child, mut ready: impl FnMut() -> bool) -> bool {
+    let t0 = std::time::Instant::now();
+    while t0.elapsed() < std::time::Duration::from_secs(120) {
+        if child.try_wait().unwrap().is_some() {
+            return false;
+        }
+        if ready() {
+            return true;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    false
+}
+
+/// Row count of `table` in a gallery (0 while it cannot be read).
+pub fn count_rows(db: &Path, table: &str) -> i64 {
+    rusqlite::Connection::open_with_flags(db, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
+        .and_then(|c| c.query_row(&format!("SELECT count(*) FROM {table}"), [], |r| r.get(0)))
+        .unwrap_or(0)
+}

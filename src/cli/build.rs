@@ -1,9 +1,9 @@
 use std::path::PathBuf;
 
-use crate::build::{self, BuildOptions, MosaicSpec};
-use crate::error::{Error, Result};
-use crate::mosaic::Resampling;
-use crate::store::TileFormat;
+use skyfix::build::{self, BuildOptions, MosaicSpec};
+use skyfix::mosaic::Resampling;
+use skyfix::store::TileFormat;
+use skyfix::{Error, Result};
 
 /// `skyfix build`
 #[derive(Debug, clap::Args)]
@@ -30,10 +30,10 @@ pub struct Args {
     #[arg(long)]
     out_px: Option<u32>,
     /// Stored tile encoding (default jpeg).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = super::named::<TileFormat>())]
     format: Option<TileFormat>,
     /// GDAL resampling used to cut tiles (default cubic).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = super::named::<Resampling>())]
     resampling: Option<Resampling>,
     /// Skip tiles with more than this share of no-data pixels.
     #[arg(long, default_value_t = 0.3)]

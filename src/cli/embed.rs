@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 
-use crate::embed::{gallery, Manifest};
-use crate::error::Result;
+use skyfix::embed::{gallery, Manifest};
+use skyfix::Result;
 
 /// `skyfix embed`
 #[derive(Debug, clap::Args)]
@@ -50,7 +50,7 @@ pub fn manifest_for(model: Option<&std::path::Path>) -> Result<Option<Manifest>>
     let manifest = model.map(|m| Manifest::from_arg(Some(m))).transpose()?;
     if let Some(m) = &manifest {
         m.check_file()?;
-        crate::embed::init_runtime()?;
+        skyfix::embed::init_runtime()?;
     }
     Ok(manifest)
 }

@@ -1,12 +1,13 @@
 use std::path::PathBuf;
 
-use super::locate::{all_located, PrepArgs, RefineArgs};
-use crate::error::{Error, Result};
-use crate::eval::run::{AtK, EvalOptions, EvalReport};
-use crate::eval::{plot, queries, report, run};
-use crate::localize::{LocateOptions, Locator, Strategy};
-use crate::outfile::write_atomic;
-use crate::store::Store;
+use super::common::{PrepArgs, RefineArgs};
+use super::output::all_located;
+use skyfix::eval::run::{AtK, EvalOptions, EvalReport};
+use skyfix::eval::{plot, queries, report, run};
+use skyfix::localize::{LocateOptions, Locator, Strategy};
+use skyfix::outfile::write_atomic;
+use skyfix::store::Store;
+use skyfix::{Error, Result};
 
 /// `skyfix eval`
 #[derive(Debug, clap::Args)]
@@ -19,7 +20,7 @@ pub struct Args {
     #[arg(long, value_name = "SPEC")]
     queries: String,
     /// global (rank the whole gallery) or neighbor (only tiles within --radius-m of the truth).
-    #[arg(long, value_enum, default_value = "global")]
+    #[arg(long, value_parser = super::named::<Strategy>(), default_value = "global")]
     strategy: Strategy,
     /// Results kept per query; SDM@K curve up to this K.
     #[arg(long, default_value_t = 100)]
@@ -153,13 +154,7 @@ pub fn run(a: Args) -> Result<()> {
         if r.rows.is_empty() {
             eprintln!("warning: no query was located: no plots drawn");
         } else {
-            let centres: Vec<(f64, f64)> = loc
-                .index
-                .lat
-                .iter()
-                .zip(&loc.index.lon)
-                .map(|(a, b)| (*a, *b))
-                .collect();
+            let centres: Vec<(f64, f64)> = loc.index.tiles().map(|t| (t.lat, t.lon)).collect();
             let footprint = store.summary()?.footprint_bbox;
             plots = plot::all(&r, &centres, footprint, dir)?;
         }

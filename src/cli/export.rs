@@ -1,9 +1,9 @@
 use std::path::PathBuf;
 
-use crate::error::{Error, Result};
-use crate::export::{self, area::Area, ExportOptions, Format};
-use crate::mosaic::Resampling;
-use crate::store::TileFormat;
+use skyfix::export::{self, area::Area, ExportOptions, Format};
+use skyfix::mosaic::Resampling;
+use skyfix::store::TileFormat;
+use skyfix::{Error, Result};
 
 /// `skyfix export`
 #[derive(Debug, clap::Args)]
@@ -27,7 +27,7 @@ pub struct Args {
     #[arg(long, default_value_t = 300.0)]
     buffer_m: f64,
     /// mbtiles, gpkg, xyz (map tiles of one epoch) or gallery (an onboard skyfix database).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = super::named::<Format>())]
     format: Format,
     /// Epoch whose mosaics are drawn (needed when the gallery has several).
     #[arg(long)]
@@ -36,10 +36,10 @@ pub struct Args {
     #[arg(long, value_name = "MIN-MAX")]
     zoom: Option<String>,
     /// Encoding of the map tiles.
-    #[arg(long, value_enum, default_value = "png")]
+    #[arg(long, value_parser = super::named::<TileFormat>(), default_value = "png")]
     tile_format: TileFormat,
     /// GDAL resampling of the highest zoom (default: the gallery's).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = super::named::<Resampling>())]
     resampling: Option<Resampling>,
     /// MBTiles attribution (default: the mosaic's TIFFTAG_COPYRIGHT, when it has one).
     #[arg(long)]

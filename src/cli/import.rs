@@ -1,8 +1,8 @@
 use std::path::PathBuf;
 
-use crate::denseuav::{self, ImportOptions};
-use crate::error::{Error, Result};
-use crate::store::TileFormat;
+use skyfix::denseuav::{self, ImportOptions};
+use skyfix::store::TileFormat;
+use skyfix::{Error, Result};
 
 /// `skyfix import`
 #[derive(Debug, clap::Args)]
@@ -35,7 +35,7 @@ struct DenseArgs {
     #[arg(long, default_value_t = 256)]
     out_px: u32,
     /// Stored tile encoding.
-    #[arg(long, value_enum, default_value = "jpeg")]
+    #[arg(long, value_parser = super::named::<TileFormat>(), default_value = "jpeg")]
     format: TileFormat,
     /// Epoch labels of the current and of the `_old` images, CURRENT,OLD.
     #[arg(long, default_value = "current,old")]

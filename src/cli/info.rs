@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 
-use crate::error::Result;
-use crate::store::Store;
+use skyfix::store::Store;
+use skyfix::Result;
 
 /// `skyfix info`
 #[derive(Debug, clap::Args)]
@@ -29,7 +29,7 @@ pub fn run(a: Args) -> Result<()> {
             p.spacing_m,
             p.tile_px,
             p.out_px,
-            p.format.name(),
+            p.format,
             p.resampling.gdal_name()
         );
     }

@@ -1,7 +1,8 @@
-//! Command-line interface: one file per subcommand. Each returns the library's errors; the
-//! binary turns them into one `error: ...` line and an exit code.
+//! Command-line interface: one file per subcommand, on top of the library. Each returns the
+//! library's errors; `main` turns them into one `error: ...` line and an exit code.
 
 mod build;
+mod common;
 mod embed;
 mod eval;
 mod export;
@@ -9,16 +10,19 @@ mod import;
 mod info;
 mod locate;
 mod near;
-pub mod search;
+mod output;
+mod search;
 mod tile;
 mod tiles;
 mod track;
 
 use std::io::IsTerminal;
 
+use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Parser, Subcommand};
 
-use crate::error::Result;
+use skyfix::named::Named;
+use skyfix::Result;
 
 /// GNSS-free UAV positioning against satellite tile galleries.
 #[derive(Debug, Parser)]
@@ -58,6 +62,12 @@ pub enum Command {
 
 /// Runs the parsed command.
 pub fn run(cli: Cli) -> Result<()> {
+    if matches!(
+        cli.command,
+        Command::Build(_) | Command::Embed(_) | Command::Import(_) | Command::Export(_)
+    ) {
+        stop_on_ctrl_c();
+    }
     match cli.command {
         Command::Build(a) => build::run(a),
         Command::Info(a) => info::run(a),
@@ -74,10 +84,44 @@ pub fn run(cli: Cli) -> Result<()> {
     }
 }
 
+/// Long writes stop at their next batch boundary on the first Ctrl-C (or SIGTERM), commit
+/// what is done and exit 130; a second one ends the process at once.
+fn stop_on_ctrl_c() {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    let flag = skyfix::interrupt::flag();
+    for sig in [SIGINT, SIGTERM] {
+        // Registration only fails for signals that cannot be caught; these two can.
+        let _ = signal_hook::flag::register_conditional_shutdown(sig, 130, flag.clone());
+        let _ = signal_hook::flag::register(sig, flag.clone());
+    }
+}
+
+/// A clap value parser for a library enum: its names are the possible values.
+pub fn named<T: Named + Clone + Send + Sync>() -> impl TypedValueParser<Value = T> {
+    PossibleValuesParser::new(T::ALL.iter().map(|v| v.name()))
+        .map(|s| T::from_name(&s).expect("one of the possible values"))
+}
+
 /// A progress bar on stderr when it is a terminal and not `quiet`, hidden otherwise.
-pub fn progress_bar(quiet: bool, what: &str) -> indicatif::ProgressBar {
+pub struct Bar(indicatif::ProgressBar);
+
+impl skyfix::progress::Progress for Bar {
+    fn start(&self, total: u64) {
+        self.0.set_length(total);
+    }
+
+    fn advance(&self, n: u64) {
+        self.0.inc(n);
+    }
+
+    fn finish(&self) {
+        self.0.finish_and_clear();
+    }
+}
+
+pub fn progress_bar(quiet: bool, what: &str) -> Bar {
     if quiet || !std::io::stderr().is_terminal() {
-        return indicatif::ProgressBar::hidden();
+        return Bar(indicatif::ProgressBar::hidden());
     }
     let pb = indicatif::ProgressBar::new(0);
     pb.set_style(
@@ -88,7 +132,7 @@ pub fn progress_bar(quiet: bool, what: &str) -> indicatif::ProgressBar {
         .progress_chars("=> "),
     );
     pb.set_message(what.to_string());
-    pb
+    Bar(pb)
 }
 
 /// Prints one value as a JSON line on stdout.

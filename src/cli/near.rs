@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 
-use crate::error::{Error, Result};
-use crate::store::Store;
+use skyfix::store::Store;
+use skyfix::{Error, Result};
 
 /// `skyfix near`
 #[derive(Debug, clap::Args)]

@@ -2,10 +2,12 @@ use std::path::PathBuf;
 
 use serde::Serialize;
 
-use crate::embed::{centre_square, open_image, query_embedder};
-use crate::error::{Error, Result};
-use crate::index::{Filter, Region, VectorIndex};
-use crate::store::Store;
+use super::common::parse_latlon;
+use skyfix::geo::BBox;
+use skyfix::index::{Filter, Region, VectorIndex};
+use skyfix::localize::query::embed_square;
+use skyfix::store::Store;
+use skyfix::{Error, Result};
 
 /// `skyfix search`
 #[derive(Debug, clap::Args)]
@@ -60,39 +62,6 @@ struct Row<'a> {
     score: f32,
 }
 
-/// Parses `LAT,LON`.
-pub fn parse_latlon(s: &str) -> Result<(f64, f64)> {
-    let v: Vec<f64> = s.split(',').filter_map(|p| p.trim().parse().ok()).collect();
-    match v.as_slice() {
-        [lat, lon] if (-90.0..=90.0).contains(lat) && (-180.0..=180.0).contains(lon) => {
-            Ok((*lat, *lon))
-        }
-        _ => Err(Error::invalid(
-            "LAT,LON",
-            s,
-            "expected two numbers, lat in -90..90, lon in -180..180",
-        )),
-    }
-}
-
-/// Parses `W,S,E,N`.
-pub fn parse_bbox(s: &str) -> Result<crate::geo::BBox> {
-    let v: Vec<f64> = s.split(',').filter_map(|p| p.trim().parse().ok()).collect();
-    match v.as_slice() {
-        [w, so, e, n] if w < e && so < n => Ok(crate::geo::BBox {
-            min_lon: *w,
-            min_lat: *so,
-            max_lon: *e,
-            max_lat: *n,
-        }),
-        _ => Err(Error::invalid(
-            "bbox",
-            s,
-            "expected W,S,E,N with W < E and S < N",
-        )),
-    }
-}
-
 pub fn run(a: Args) -> Result<()> {
     let store = Store::open_read(&a.db)?;
     let mut filter = Filter {
@@ -112,7 +81,7 @@ pub fn run(a: Args) -> Result<()> {
         });
     }
     if let Some(b) = &a.bbox {
-        filter.region = Some(Region::Box(parse_bbox(b)?));
+        filter.region = Some(Region::Box(BBox::parse_wsen(b)?));
     }
     let (q, index) = if let Some(id) = a.tile {
         let model = store.query_model(a.model_id.as_deref())?;
@@ -127,9 +96,7 @@ pub fn run(a: Args) -> Result<()> {
         (index.vector(row).to_vec(), index)
     } else {
         let path = a.image.as_ref().expect("clap requires --image or --tile");
-        let img = open_image(path)?.to_rgb8();
-        let (model, mut emb) = query_embedder(&store, a.model_id.as_deref(), a.model.as_deref())?;
-        let q = emb.embed_images(&[&centre_square(&img)])?.remove(0);
+        let (model, q) = embed_square(&store, path, a.model_id.as_deref(), a.model.as_deref())?;
         (q, VectorIndex::load(&store, &model)?)
     };
     let hits = index.search(&q, a.k, &filter)?;
@@ -140,13 +107,14 @@ pub fn run(a: Args) -> Result<()> {
         );
     }
     for (i, h) in hits.iter().enumerate() {
+        let t = index.hit(h.row);
         let r = Row {
             rank: i + 1,
             id: h.id,
-            lat: index.lat[h.row],
-            lon: index.lon[h.row],
-            epoch: &index.epoch[h.row],
-            scale: index.scale[h.row],
+            lat: t.lat,
+            lon: t.lon,
+            epoch: t.epoch,
+            scale: t.scale,
             score: h.score,
         };
         if a.json {

@@ -1,8 +1,8 @@
 use std::io::Write;
 use std::path::PathBuf;
 
-use crate::error::Result;
-use crate::store::{Store, TileFilter};
+use skyfix::store::{Store, TileFilter};
+use skyfix::Result;
 
 /// `skyfix tiles`
 #[derive(Debug, clap::Args)]
@@ -57,7 +57,7 @@ pub fn run(a: Args) -> Result<()> {
     });
     match res {
         // A closed pipe (`| head`) is a normal end for a listing.
-        Err(crate::Error::Io(e)) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        Err(skyfix::Error::Io(e)) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
         r => {
             r?;
             match out.flush() {

@@ -3,9 +3,10 @@ use std::path::PathBuf;
 
 use serde_json::json;
 
-use super::locate::{all_located, csv_row, write_collection, Format, QueryArgs, CSV_HEADER};
-use crate::error::Result;
-use crate::localize::track::{self, TrackOptions};
+use super::common::QueryArgs;
+use super::output::{all_located, csv_row, write_collection, Format, CSV_HEADER};
+use skyfix::localize::track::{self, TrackOptions};
+use skyfix::Result;
 
 /// `skyfix track`
 #[derive(Debug, clap::Args)]

@@ -2,18 +2,22 @@
 //!
 //! Resumable and batched: tiles without a vector for the model are read in id order, a reader
 //! thread decodes and pre-processes the next batch (in parallel) while the model runs on the
-//! current one, and each batch is committed in one transaction. A killed run loses at most
-//! the batch in flight.
+//! current one, and each batch is committed in one transaction (the model is registered with
+//! the first one). A killed run loses at most the batch in flight; an interrupted one stops
+//! after the batch it is committing.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{Receiver, SyncSender};
 use std::time::Instant;
 
 use rayon::prelude::*;
-use rusqlite::{params, OpenFlags};
 use serde::Serialize;
 
-use super::{to_blob, Embedder, Manifest};
+use super::{Embedder, Manifest};
 use crate::error::{Error, Result};
+use crate::interrupt;
+use crate::progress::Progress;
+use crate::store::embeddings::NewModel;
 use crate::store::Store;
 
 /// What `skyfix embed --json` prints.
@@ -34,26 +38,103 @@ pub struct EmbedReport {
     pub tiles_per_s: f64,
 }
 
-/// Records `m` in the gallery (or checks it against the stored model of the same id).
-fn register_model(store: &Store, e: &Embedder) -> Result<()> {
+/// Refuses a model whose id the gallery already holds with another file or dim.
+fn check_identity(store: &Store, e: &Embedder) -> Result<()> {
     let m = &e.manifest;
-    if let Some(old) = store.models()?.into_iter().find(|x| x.id == m.id) {
+    if let Some(old) = store.model(&m.id)? {
         if old.dim != m.dim || old.file_sha256 != e.file_sha256 {
             return Err(Error::gallery(
                 &store.path,
                 format!(
                     "holds embeddings of model '{}' (dim {}, sha256 {}), but {} is dim {} sha256 {}: give the new model another id",
-                    m.id, old.dim, &old.file_sha256[..12], m.model.display(), m.dim, &e.file_sha256[..12]
+                    m.id, old.dim, &old.file_sha256[..12.min(old.file_sha256.len())], m.model.display(), m.dim, &e.file_sha256[..12]
                 ),
             ));
         }
-        return Ok(());
     }
-    store.conn.execute(
-        "INSERT INTO models (id, dim, file_sha256, manifest) VALUES (?1, ?2, ?3, ?4)",
-        params![m.id, m.dim as i64, e.file_sha256, m.to_toml()],
-    )?;
     Ok(())
+}
+
+/// A batch of pre-processed tiles: their ids and NCHW pixels.
+type Batch = (Vec<i64>, Vec<f32>);
+
+/// Reads, decodes and pre-processes the tiles `todo` in batches, sending each on `tx`.
+fn read_batches(
+    db: PathBuf,
+    todo: Vec<i64>,
+    batch: usize,
+    m: Manifest,
+    tx: SyncSender<Result<Batch>>,
+) {
+    let store = match Store::open_read(&db) {
+        Ok(s) => s,
+        Err(e) => {
+            let _ = tx.send(Err(e));
+            return;
+        }
+    };
+    let size = m.input_size as usize;
+    let per = 3 * size * size;
+    for ids in todo.chunks(batch) {
+        let r = (|| -> Result<Batch> {
+            let blobs: Vec<Vec<u8>> = ids
+                .iter()
+                .map(|&id| store.tile_image(id).map(|(b, _)| b))
+                .collect::<Result<_>>()?;
+            let mut pixels = vec![0f32; per * ids.len()];
+            pixels
+                .par_chunks_mut(per)
+                .zip(blobs.par_iter().zip(ids.par_iter()))
+                .try_for_each(|(out, (blob, id))| -> Result<()> {
+                    let img = image::load_from_memory(blob)
+                        .map_err(|e| {
+                            Error::gallery(&db, format!("tile {id} image is corrupt: {e}"))
+                        })?
+                        .to_rgb8();
+                    super::preprocess_into(&m, &img, out);
+                    Ok(())
+                })?;
+            Ok((ids.to_vec(), pixels))
+        })();
+        let failed = r.is_err();
+        if tx.send(r).is_err() || failed {
+            return;
+        }
+    }
+}
+
+/// Runs the model on every batch from `rx` and commits the vectors; returns how many tiles
+/// were embedded and the seconds spent in inference.
+fn embed_batches(
+    store: &mut Store,
+    embedder: &mut Embedder,
+    model: &NewModel,
+    rx: Receiver<Result<Batch>>,
+    progress: &dyn Progress,
+) -> (u64, f64, Result<()>) {
+    let (mut embedded, mut inference) = (0u64, 0.0);
+    for msg in rx {
+        let step = (|| -> Result<usize> {
+            let (ids, pixels) = msg?;
+            let ti = Instant::now();
+            let vecs = embedder.run(pixels, ids.len())?;
+            inference += ti.elapsed().as_secs_f64();
+            let rows: Vec<(i64, Vec<f32>)> = ids.into_iter().zip(vecs).collect();
+            store.write_embeddings(model, &rows)?;
+            Ok(rows.len())
+        })();
+        match step {
+            Ok(n) => {
+                embedded += n as u64;
+                progress.advance(n as u64);
+            }
+            Err(e) => return (embedded, inference, Err(e)),
+        }
+        if let Err(e) = interrupt::check() {
+            return (embedded, inference, Err(e));
+        }
+    }
+    (embedded, inference, Ok(()))
 }
 
 /// Embeds every tile of the gallery at `db` that has no vector for `manifest`'s model.
@@ -61,7 +142,7 @@ pub fn embed_gallery(
     db: &Path,
     manifest: Manifest,
     batch: usize,
-    progress: &indicatif::ProgressBar,
+    progress: &dyn Progress,
 ) -> Result<EmbedReport> {
     let t0 = Instant::now();
     if batch == 0 {
@@ -77,126 +158,37 @@ pub fn embed_gallery(
     let mut embedder = Embedder::new(manifest, 0)?;
     let load_seconds = t0.elapsed().as_secs_f64();
     let mut store = Store::open_write(db)?;
-    let total: i64 = store
-        .conn
-        .query_row("SELECT count(*) FROM tiles", [], |r| r.get(0))?;
-    if total == 0 {
+    if store.tile_count()? == 0 {
         return Err(Error::gallery(db, "has no tiles to embed"));
     }
-    let model_id = embedder.manifest.id.clone();
-    let existing: i64 = store.conn.query_row(
-        "SELECT count(*) FROM embeddings WHERE model_id = ?1",
-        [&model_id],
-        |r| r.get(0),
-    )?;
-    let todo: Vec<i64> = {
-        let mut st = store.conn.prepare(
-            "SELECT t.id FROM tiles t WHERE NOT EXISTS
-               (SELECT 1 FROM embeddings e WHERE e.model_id = ?1 AND e.tile_id = t.id)
-             ORDER BY t.id",
-        )?;
-        let ids = st
-            .query_map([&model_id], |r| r.get(0))?
-            .collect::<rusqlite::Result<_>>()?;
-        ids
+    check_identity(&store, &embedder)?;
+    let m = &embedder.manifest;
+    let model = NewModel {
+        id: m.id.clone(),
+        dim: m.dim,
+        file_sha256: embedder.file_sha256.clone(),
+        manifest: m.to_toml(),
     };
-    register_model(&store, &embedder)?;
-    store.conn.execute(
-        "INSERT OR REPLACE INTO gallery(key, value) VALUES ('default_model', ?1)",
-        [&model_id],
-    )?;
-    progress.set_length(todo.len() as u64);
-
-    // Reader: decode + pre-process the next batch while the model runs.
-    let size = embedder.manifest.input_size as usize;
-    let per = 3 * size * size;
-    let manifest = embedder.manifest.clone();
-    let db_path = db.to_path_buf();
-    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(Vec<i64>, Vec<f32>)>>(1);
-    let reader = std::thread::spawn(move || {
-        let conn =
-            match rusqlite::Connection::open_with_flags(&db_path, OpenFlags::SQLITE_OPEN_READ_ONLY)
-            {
-                Ok(c) => c,
-                Err(e) => {
-                    let _ = tx.send(Err(e.into()));
-                    return;
-                }
-            };
-        for ids in todo.chunks(batch) {
-            let r = (|| -> Result<(Vec<i64>, Vec<f32>)> {
-                let mut st = conn.prepare_cached("SELECT image FROM tiles WHERE id = ?1")?;
-                let blobs: Vec<Vec<u8>> = ids
-                    .iter()
-                    .map(|id| st.query_row([id], |r| r.get(0)))
-                    .collect::<rusqlite::Result<_>>()?;
-                let mut pixels = vec![0f32; per * ids.len()];
-                pixels
-                    .par_chunks_mut(per)
-                    .zip(blobs.par_iter().zip(ids.par_iter()))
-                    .try_for_each(|(out, (blob, id))| -> Result<()> {
-                        let img = image::load_from_memory(blob)
-                            .map_err(|e| {
-                                Error::gallery(&db_path, format!("tile {id} image is corrupt: {e}"))
-                            })?
-                            .to_rgb8();
-                        super::preprocess_into(&manifest, &img, out);
-                        Ok(())
-                    })?;
-                Ok((ids.to_vec(), pixels))
-            })();
-            let failed = r.is_err();
-            if tx.send(r).is_err() || failed {
-                return;
-            }
-        }
-    });
-
-    let mut embedded = 0u64;
-    let mut inference = 0.0;
-    let mut result = Ok(());
-    for msg in rx {
-        let (ids, pixels) = match msg {
-            Ok(v) => v,
-            Err(e) => {
-                result = Err(e);
-                break;
-            }
-        };
-        let ti = Instant::now();
-        let vecs = match embedder.run(pixels, ids.len()) {
-            Ok(v) => v,
-            Err(e) => {
-                result = Err(e);
-                break;
-            }
-        };
-        inference += ti.elapsed().as_secs_f64();
-        let tx = store.conn.transaction()?;
-        {
-            let mut ins = tx.prepare_cached(
-                "INSERT OR IGNORE INTO embeddings (tile_id, model_id, vector) VALUES (?1, ?2, ?3)",
-            )?;
-            for (id, v) in ids.iter().zip(&vecs) {
-                ins.execute(params![id, model_id, to_blob(v)])?;
-            }
-            tx.execute(
-                "UPDATE models SET generation = generation + 1 WHERE id = ?1",
-                [&model_id],
-            )?;
-        }
-        tx.commit()?;
-        embedded += ids.len() as u64;
-        progress.inc(ids.len() as u64);
+    let existing = store.embedding_count(&model.id)?;
+    let todo = store.unembedded_tiles(&model.id)?;
+    if todo.is_empty() {
+        // Nothing to add, but the model asked for becomes the default.
+        store.write_embeddings(&model, &[])?;
     }
+    progress.start(todo.len() as u64);
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Batch>>(1);
+    let (path, reader_manifest) = (db.to_path_buf(), embedder.manifest.clone());
+    let reader = std::thread::spawn(move || read_batches(path, todo, batch, reader_manifest, tx));
+    let (embedded, inference, result) =
+        embed_batches(&mut store, &mut embedder, &model, rx, progress);
     let _ = reader.join();
     result?;
-    progress.finish_and_clear();
+    progress.finish();
     let seconds = t0.elapsed().as_secs_f64();
     Ok(EmbedReport {
         db: db.display().to_string(),
-        model: model_id,
-        dim: embedder.manifest.dim,
+        model: model.id,
+        dim: model.dim,
         embedded,
         existing: existing as u64,
         seconds,

@@ -245,18 +245,6 @@ pub fn normalise(v: &mut [f32]) -> bool {
     true
 }
 
-/// Little-endian f32 bytes of a vector, as stored in the gallery.
-pub fn to_blob(v: &[f32]) -> Vec<u8> {
-    v.iter().flat_map(|x| x.to_le_bytes()).collect()
-}
-
-/// A stored vector back from its bytes.
-pub fn from_blob(b: &[u8]) -> Vec<f32> {
-    b.chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect()
-}
-
 /// The embedder for queries against a gallery: the model the gallery was embedded with
 /// (`model_id` picks one when it holds several), loaded from its recorded manifest or from
 /// `manifest` when given. A model whose id, dim or file differs from the gallery's is refused.
@@ -264,7 +252,7 @@ pub fn query_embedder(
     store: &crate::store::Store,
     model_id: Option<&str>,
     manifest: Option<&Path>,
-) -> Result<(crate::store::vectors::ModelRow, Embedder)> {
+) -> Result<(crate::store::ModelRow, Embedder)> {
     let given = match manifest {
         Some(p) => Some(Manifest::from_arg(Some(p))?),
         None => None,
@@ -295,27 +283,6 @@ pub fn query_embedder(
         ));
     }
     Ok((row, e))
-}
-
-/// Opens an image file (any format the `image` crate reads), refusing empty images.
-pub fn open_image(path: &Path) -> Result<image::DynamicImage> {
-    let img = image::ImageReader::open(path)
-        .map_err(|e| Error::image(path, format!("cannot read: {e}")))?
-        .with_guessed_format()
-        .map_err(|e| Error::image(path, format!("cannot read: {e}")))?
-        .decode()
-        .map_err(|e| Error::image(path, format!("cannot decode: {e}")))?;
-    if img.width() == 0 || img.height() == 0 {
-        return Err(Error::image(path, "has no pixels"));
-    }
-    Ok(img)
-}
-
-/// The centred largest square of an image.
-pub fn centre_square(img: &RgbImage) -> RgbImage {
-    let s = img.width().min(img.height());
-    let (x, y) = ((img.width() - s) / 2, (img.height() - s) / 2);
-    image::imageops::crop_imm(img, x, y, s, s).to_image()
 }
 
 #[cfg(test)]
@@ -367,11 +334,5 @@ mod tests {
         assert!(out[8..]
             .iter()
             .all(|v| (v - (128.0 / 255.0 - 0.5)).abs() < 1e-6));
-    }
-
-    #[test]
-    fn blobs_round_trip() {
-        let v = vec![1.5f32, -0.25, 3.0e-8];
-        assert_eq!(from_blob(&to_blob(&v)), v);
     }
 }

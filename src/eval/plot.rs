@@ -154,50 +154,22 @@ pub fn error_cdf(r: &EvalReport, path: &Path) -> Result<()> {
     })
 }
 
-/// Truth (green) vs fused estimate (red) per query, over the gallery's tile centres (grey)
-/// and footprint, in metres east/north of the footprint's centre.
-pub fn map(
-    r: &EvalReport,
-    centres: &[(f64, f64)],
-    footprint: Option<BBox>,
-    path: &Path,
-) -> Result<()> {
-    let bb = footprint.unwrap_or(BBox {
-        min_lat: r
-            .rows
-            .iter()
-            .map(|x| x.truth.lat)
-            .fold(f64::INFINITY, f64::min),
-        max_lat: r
-            .rows
-            .iter()
-            .map(|x| x.truth.lat)
-            .fold(f64::NEG_INFINITY, f64::max),
-        min_lon: r
-            .rows
-            .iter()
-            .map(|x| x.truth.lon)
-            .fold(f64::INFINITY, f64::min),
-        max_lon: r
-            .rows
-            .iter()
-            .map(|x| x.truth.lon)
-            .fold(f64::NEG_INFINITY, f64::max),
-    });
-    let (lat0, lon0) = (
-        (bb.min_lat + bb.max_lat) / 2.0,
-        (bb.min_lon + bb.max_lon) / 2.0,
-    );
-    let (my, mx) = (geo::metres_per_deg_lat(lat0), geo::metres_per_deg_lon(lat0));
-    let xy = move |lat: f64, lon: f64| ((lon - lon0) * mx, (lat - lat0) * my);
-    let mut pts: Vec<(f64, f64)> = Vec::new();
-    let corners = [xy(bb.min_lat, bb.min_lon), xy(bb.max_lat, bb.max_lon)];
-    pts.extend(corners);
-    for row in &r.rows {
-        pts.push(xy(row.truth.lat, row.truth.lon));
-        pts.push(xy(row.fused.lat, row.fused.lon));
+/// The box around every query's truth (the map's frame when the gallery has no footprint).
+fn truth_box(r: &EvalReport) -> BBox {
+    let lats = || r.rows.iter().map(|x| x.truth.lat);
+    let lons = || r.rows.iter().map(|x| x.truth.lon);
+    BBox {
+        min_lat: lats().fold(f64::INFINITY, f64::min),
+        max_lat: lats().fold(f64::NEG_INFINITY, f64::max),
+        min_lon: lons().fold(f64::INFINITY, f64::min),
+        max_lon: lons().fold(f64::NEG_INFINITY, f64::max),
     }
-    let (mut x0, mut x1, mut y0, mut y1) = pts.iter().fold(
+}
+
+/// Plot ranges (x0, x1, y0, y1) holding `pts` with equal metres per pixel on both axes and a
+/// margin.
+fn equal_ranges(pts: &[(f64, f64)]) -> (f64, f64, f64, f64) {
+    let (x0, x1, y0, y1) = pts.iter().fold(
         (
             f64::INFINITY,
             f64::NEG_INFINITY,
@@ -206,13 +178,39 @@ pub fn map(
         ),
         |a, p| (a.0.min(p.0), a.1.max(p.0), a.2.min(p.1), a.3.max(p.1)),
     );
-    // Equal metres per pixel on both axes, with a margin.
-    let span = ((x1 - x0) / f64::from(W - 80)).max((y1 - y0) / f64::from(H - 100)) * 1.05;
+    let (w, h) = (f64::from(W - 80), f64::from(H - 100));
+    let span = ((x1 - x0) / w).max((y1 - y0) / h) * 1.05;
     let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
-    x0 = cx - span * f64::from(W - 80) / 2.0;
-    x1 = cx + span * f64::from(W - 80) / 2.0;
-    y0 = cy - span * f64::from(H - 100) / 2.0;
-    y1 = cy + span * f64::from(H - 100) / 2.0;
+    (
+        cx - span * w / 2.0,
+        cx + span * w / 2.0,
+        cy - span * h / 2.0,
+        cy + span * h / 2.0,
+    )
+}
+
+/// Truth (green) vs fused estimate (red) per query, over the gallery's tile centres (grey)
+/// and footprint, in metres east/north of the footprint's centre.
+pub fn map(
+    r: &EvalReport,
+    centres: &[(f64, f64)],
+    footprint: Option<BBox>,
+    path: &Path,
+) -> Result<()> {
+    let bb = footprint.unwrap_or_else(|| truth_box(r));
+    let (lat0, lon0) = (
+        (bb.min_lat + bb.max_lat) / 2.0,
+        (bb.min_lon + bb.max_lon) / 2.0,
+    );
+    let (my, mx) = (geo::metres_per_deg_lat(lat0), geo::metres_per_deg_lon(lat0));
+    let xy = move |lat: f64, lon: f64| ((lon - lon0) * mx, (lat - lat0) * my);
+    let corners = [xy(bb.min_lat, bb.min_lon), xy(bb.max_lat, bb.max_lon)];
+    let mut pts: Vec<(f64, f64)> = corners.to_vec();
+    for row in &r.rows {
+        pts.push(xy(row.truth.lat, row.truth.lon));
+        pts.push(xy(row.fused.lat, row.fused.lon));
+    }
+    let (x0, x1, y0, y1) = equal_ranges(&pts);
     let step = (centres.len() / 20000).max(1);
     png(path, |root| {
         let mut c = ChartBuilder::on(root)

@@ -5,19 +5,10 @@
 //! - a folder of photos whose EXIF GPS is the truth;
 //! - `denseuav:DIR`, a DenseUAV dataset root (see [`crate::denseuav`]).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use crate::error::{Error, Result};
-
-/// A query photo and where it truly is.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Query {
-    pub path: PathBuf,
-    pub lat: f64,
-    pub lon: f64,
-    /// Class label (DenseUAV sampling point), when the set has them.
-    pub class: Option<String>,
-}
+pub use crate::imagery::Query;
 
 /// Reads the query set `spec`.
 pub fn load(spec: &str) -> Result<Vec<Query>> {
@@ -99,7 +90,7 @@ fn from_csv(path: &Path) -> Result<Vec<Query>> {
 }
 
 fn from_folder(dir: &Path) -> Result<Vec<Query>> {
-    let photos = crate::denseuav::files_with(dir, &["jpg", "jpeg", "tif", "tiff", "png"])?;
+    let photos = crate::imagery::files_with(dir, &["jpg", "jpeg", "tif", "tiff", "png"])?;
     let mut out = Vec::new();
     for p in photos {
         let bytes = std::fs::read(&p).map_err(|e| Error::image(&p, format!("cannot read: {e}")))?;

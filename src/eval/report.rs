@@ -34,10 +34,7 @@ pub fn markdown(r: &EvalReport, plots: &[String]) -> String {
         r.db,
         r.gallery_tiles,
         r.model,
-        serde_json::to_value(r.strategy)
-            .ok()
-            .and_then(|v| v.as_str().map(String::from))
-            .unwrap_or_default(),
+        r.strategy,
         r.queries,
         r.evaluated,
         r.failed.len()
@@ -78,6 +75,12 @@ pub fn markdown(r: &EvalReport, plots: &[String]) -> String {
     for p in plots {
         let _ = writeln!(o, "\n![{p}]({p})");
     }
+    queries_table(&mut o, r);
+    o
+}
+
+/// One line per query, then the failures.
+fn queries_table(o: &mut String, r: &EvalReport) {
     let _ = writeln!(
         o,
         "\n## Queries\n\n| query | truth lat, lon | fused lat, lon | error m | top-1 error m | R@1 | AP | SDM@1 |\n|---|---|---|---|---|---|---|---|"
@@ -105,5 +108,4 @@ pub fn markdown(r: &EvalReport, plots: &[String]) -> String {
     for f in &r.failed {
         let _ = writeln!(o, "\nfailed: `{}`: {}", f.query, f.error);
     }
-    o
 }

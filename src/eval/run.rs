@@ -21,7 +21,9 @@ use super::queries::Query;
 use super::{average_precision, ma_at, recall_at, sdm_at, sdm_m_at, Ranked};
 use crate::error::{Error, Result};
 use crate::geo;
-use crate::localize::{LocateOptions, Locator, Prior, Strategy};
+use crate::index::Hit;
+use crate::localize::{Fix, LocateOptions, Locator, Prior, PriorSource, Search, Strategy};
+use crate::progress::Progress;
 use crate::store::Store;
 
 /// K values reported for Recall@K, SDM@K and MA@K (metres).
@@ -49,11 +51,21 @@ impl Serialize for AtK {
     }
 }
 
+/// What makes a ranked tile a true match.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum HitBy {
+    /// The query's class (DenseUAV).
+    Class,
+    /// A tile centre within the threshold of the truth.
+    Distance,
+}
+
+crate::named_enum!(HitBy { Class => "class", Distance => "distance" });
+
 /// How the hits of a ranking are decided.
 #[derive(Debug, Clone, Serialize)]
 pub struct HitRule {
-    /// `class` or `distance`.
-    pub by: &'static str,
+    pub by: HitBy,
     /// The distance threshold, metres (distance rule only).
     pub threshold_m: Option<f64>,
 }
@@ -102,7 +114,7 @@ pub struct Estimate {
     pub lon: f64,
     /// The localizer's own 1-sigma uncertainty, metres.
     pub sigma_m: f64,
-    pub strategy: String,
+    pub strategy: Search,
     pub heading_deg: Option<f64>,
     pub score: f32,
 }
@@ -282,23 +294,7 @@ pub struct Aggregates {
     pub heading_error_deg: Option<Stats>,
 }
 
-/// Tile classes of the gallery (DenseUAV imports), by tile id.
-fn tile_classes(store: &Store) -> Result<HashMap<i64, String>> {
-    let mut st = store
-        .conn
-        .prepare("SELECT id, class FROM tiles WHERE class IS NOT NULL")?;
-    let rows = st.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?;
-    Ok(rows.collect::<rusqlite::Result<_>>()?)
-}
-
-/// Evaluates `queries` against the gallery behind `loc`.
-pub fn evaluate(
-    loc: &mut Locator,
-    store: &Store,
-    queries: &[Query],
-    o: &EvalOptions,
-    progress: &indicatif::ProgressBar,
-) -> Result<EvalReport> {
+fn check_options(o: &EvalOptions) -> Result<()> {
     if o.depth == 0 {
         return Err(Error::invalid("k", 0, "must be > 0"));
     }
@@ -312,90 +308,82 @@ pub fn evaluate(
     if !(o.sdm_m_scale.is_finite() && o.sdm_m_scale > 0.0) {
         return Err(Error::invalid("sdm-m-scale", o.sdm_m_scale, "must be > 0"));
     }
-    let classes = tile_classes(store)?;
-    let by_class = !classes.is_empty() && queries.iter().all(|q| q.class.is_some());
-    let hit_m = o.hit_m.unwrap_or(loc.params.spacing_m);
-    if !(hit_m.is_finite() && hit_m > 0.0) {
-        return Err(Error::invalid("hit-m", hit_m, "must be > 0"));
-    }
-    let hit = HitRule {
-        by: if by_class { "class" } else { "distance" },
-        threshold_m: (!by_class).then_some(hit_m),
-    };
-    let mut lo = o.locate.clone();
-    lo.strategy = o.strategy;
-    lo.gps_prior = false;
-    lo.near = None;
-    let full = loc.index.len();
-    let mut rows = Vec::new();
-    let mut curves = Vec::new();
-    let mut failed = Vec::new();
-    progress.set_length(queries.len() as u64);
-    for q in queries {
-        let name = q.path.display().to_string();
-        let t = Instant::now();
-        let prior = (o.strategy == Strategy::Neighbor).then_some(Prior {
-            lat: q.lat,
-            lon: q.lon,
-            radius_m: o.radius_m,
-            source: "truth",
-        });
-        let located = loc.prepare(&q.path, &lo.query).and_then(|p| {
-            let yaw = p.meta.yaw_deg;
-            loc.locate_ranked(&name, &p, prior, &lo, full)
-                .map(|(f, h)| (f, h, yaw))
-        });
-        let ms = t.elapsed().as_secs_f64() * 1e3;
-        progress.inc(1);
-        let (fix, hits, yaw) = match located {
-            Ok(v) => v,
-            Err(e) => {
-                failed.push(FailedQuery {
-                    query: name,
-                    error: e.to_string(),
-                });
-                continue;
-            }
-        };
-        let ranked: Vec<RankedTile> = hits
-            .iter()
+    Ok(())
+}
+
+/// How one evaluation judges and ranks: the hit rule, the gallery's classes, the options
+/// every query is located with.
+struct Judge<'a> {
+    o: &'a EvalOptions,
+    classes: HashMap<i64, String>,
+    by_class: bool,
+    hit_m: f64,
+    locate: LocateOptions,
+}
+
+impl Judge<'_> {
+    /// The ranking of a query as reported tiles, each marked hit or not.
+    fn ranked(&self, loc: &Locator, q: &Query, hits: &[Hit]) -> Vec<RankedTile> {
+        hits.iter()
             .map(|h| {
-                let (lat, lon) = (loc.index.lat[h.row], loc.index.lon[h.row]);
-                let class = classes.get(&h.id).cloned();
-                let distance_m = geo::distance_m(q.lat, q.lon, lat, lon);
+                let t = loc.index.hit(h.row);
+                let class = self.classes.get(&h.id).cloned();
+                let distance_m = geo::distance_m(q.lat, q.lon, t.lat, t.lon);
                 RankedTile {
                     id: h.id,
-                    lat,
-                    lon,
+                    lat: t.lat,
+                    lon: t.lon,
                     score: h.score,
-                    epoch: loc.index.epoch[h.row].clone(),
-                    scale: loc.index.scale[h.row],
-                    hit: if by_class {
+                    epoch: t.epoch.to_string(),
+                    scale: t.scale,
+                    hit: if self.by_class {
                         class.is_some() && class == q.class
                     } else {
-                        distance_m <= hit_m
+                        distance_m <= self.hit_m
                     },
                     class,
                     distance_m,
                 }
             })
+            .collect()
+    }
+
+    /// Locates one query and scores its ranking; also returns its SDM@K curve.
+    fn row(&self, loc: &mut Locator, q: &Query) -> Result<(Row, Vec<f64>)> {
+        let name = q.path.display().to_string();
+        let t = Instant::now();
+        let prior = (self.o.strategy == Strategy::Neighbor).then_some(Prior {
+            lat: q.lat,
+            lon: q.lon,
+            radius_m: self.o.radius_m,
+            source: PriorSource::Truth,
+        });
+        let p = loc.prepare(&q.path, &self.locate.query)?;
+        let yaw = p.meta.yaw_deg;
+        let full = loc.index.len();
+        let (fix, hits) = loc.locate_ranked(&name, &p, prior, &self.locate, full)?;
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        let ranked = self.ranked(loc, q, &hits);
+        let curve = (1..=self.o.depth)
+            .map(|k| sdm_at(&positions(&ranked), q.lat, q.lon, k))
             .collect();
-        let list: Vec<Ranked> = ranked
-            .iter()
-            .map(|r| Ranked {
-                hit: r.hit,
-                lat: r.lat,
-                lon: r.lon,
-            })
-            .collect();
+        Ok((self.score(name, q, fix, yaw, ranked, ms), curve))
+    }
+
+    /// The row of a located query.
+    fn score(
+        &self,
+        name: String,
+        q: &Query,
+        fix: Fix,
+        yaw: Option<f64>,
+        ranked: Vec<RankedTile>,
+        ms: f64,
+    ) -> Row {
+        let list = positions(&ranked);
         let at =
             |ks: &[usize], f: &dyn Fn(usize) -> f64| AtK(ks.iter().map(|&k| (k, f(k))).collect());
-        curves.push(
-            (1..=o.depth)
-                .map(|k| sdm_at(&list, q.lat, q.lon, k))
-                .collect::<Vec<_>>(),
-        );
-        rows.push(Row {
+        Row {
             query: name,
             truth: Truth {
                 lat: q.lat,
@@ -423,12 +411,69 @@ pub fn evaluate(
             recall: at(&RECALL_K, &|k| recall_at(&list, k)),
             ap: average_precision(&list),
             sdm: at(&SDM_K, &|k| sdm_at(&list, q.lat, q.lon, k)),
-            sdm_m: at(&SDM_K, &|k| sdm_m_at(&list, q.lat, q.lon, k, o.sdm_m_scale)),
+            sdm_m: at(&SDM_K, &|k| {
+                sdm_m_at(&list, q.lat, q.lon, k, self.o.sdm_m_scale)
+            }),
             ms,
-            top: ranked.into_iter().take(o.depth).collect(),
-        });
+            top: ranked.into_iter().take(self.o.depth).collect(),
+        }
     }
-    progress.finish_and_clear();
+}
+
+/// The ranking as the metrics see it.
+fn positions(ranked: &[RankedTile]) -> Vec<Ranked> {
+    ranked
+        .iter()
+        .map(|r| Ranked {
+            hit: r.hit,
+            lat: r.lat,
+            lon: r.lon,
+        })
+        .collect()
+}
+
+/// Evaluates `queries` against the gallery behind `loc`.
+pub fn evaluate(
+    loc: &mut Locator,
+    store: &Store,
+    queries: &[Query],
+    o: &EvalOptions,
+    progress: &dyn Progress,
+) -> Result<EvalReport> {
+    check_options(o)?;
+    let classes = store.tile_classes()?;
+    let by_class = !classes.is_empty() && queries.iter().all(|q| q.class.is_some());
+    let hit_m = o.hit_m.unwrap_or(loc.params.spacing_m);
+    if !(hit_m.is_finite() && hit_m > 0.0) {
+        return Err(Error::invalid("hit-m", hit_m, "must be > 0"));
+    }
+    let mut locate = o.locate.clone();
+    locate.strategy = o.strategy;
+    locate.gps_prior = false;
+    locate.near = None;
+    let judge = Judge {
+        o,
+        classes,
+        by_class,
+        hit_m,
+        locate,
+    };
+    let (mut rows, mut curves, mut failed) = (Vec::new(), Vec::new(), Vec::new());
+    progress.start(queries.len() as u64);
+    for q in queries {
+        match judge.row(loc, q) {
+            Ok((row, curve)) => {
+                rows.push(row);
+                curves.push(curve);
+            }
+            Err(e) => failed.push(FailedQuery {
+                query: q.path.display().to_string(),
+                error: e.to_string(),
+            }),
+        }
+        progress.advance(1);
+    }
+    progress.finish();
     let a = aggregate(&rows, o.depth, &curves);
     Ok(EvalReport {
         db: store.path.display().to_string(),
@@ -437,9 +482,16 @@ pub fn evaluate(
         queries: queries.len(),
         evaluated: rows.len(),
         failed,
-        gallery_tiles: full,
+        gallery_tiles: loc.index.len(),
         depth: o.depth,
-        hit,
+        hit: HitRule {
+            by: if by_class {
+                HitBy::Class
+            } else {
+                HitBy::Distance
+            },
+            threshold_m: (!by_class).then_some(hit_m),
+        },
         recall: a.recall,
         ap: a.ap,
         sdm: a.sdm,

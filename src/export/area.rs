@@ -42,24 +42,10 @@ impl Area {
         })
     }
 
-    /// The box `W,S,E,N` in degrees.
+    /// The box `W,S,E,N` in degrees (see [`BBox::parse_wsen`]).
     pub fn from_bbox(spec: &str) -> Result<Area> {
-        let v: Vec<f64> = spec
-            .split(',')
-            .map(|p| p.trim().parse::<f64>())
-            .collect::<std::result::Result<_, _>>()
-            .map_err(|_| Error::invalid("bbox", spec, "expected W,S,E,N in degrees"))?;
-        let [w, s, e, n] = v[..] else {
-            return Err(Error::invalid("bbox", spec, "expected W,S,E,N in degrees"));
-        };
-        if !(w < e && s < n && w >= -180.0 && e <= 180.0 && s >= -90.0 && n <= 90.0) {
-            return Err(Error::invalid(
-                "bbox",
-                spec,
-                "needs -180 <= W < E <= 180 and -90 <= S < N <= 90",
-            ));
-        }
-        Area::from_geometry(&Geometry::bbox(w, s, e, n)?)
+        let b = BBox::parse_wsen(spec)?;
+        Area::from_geometry(&Geometry::bbox(b.min_lon, b.min_lat, b.max_lon, b.max_lat)?)
     }
 
     /// Every geometry of the vector file at `path`, buffered by `buffer_m` ground metres.

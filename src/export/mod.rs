@@ -19,22 +19,30 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::error::{Error, Result};
-use crate::geo;
+use crate::geo::{self, BBox};
 use crate::mosaic::Resampling;
 use crate::outfile::TempOut;
-use crate::store::{Store, TileFormat};
+use crate::progress::Progress;
+use crate::store::containers::{self, Gpkg, MbTiles};
+use crate::store::{EpochSummary, GalleryParams, Store, Summary, TileFormat};
 use area::Area;
-use pyramid::Sink;
+use pyramid::{Counts, Sink};
 
 /// What `export` writes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
-#[serde(rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Format {
     Mbtiles,
     Gpkg,
     Xyz,
     Gallery,
 }
+
+crate::named_enum!(Format {
+    Mbtiles => "mbtiles",
+    Gpkg => "gpkg",
+    Xyz => "xyz",
+    Gallery => "gallery",
+});
 
 /// Options of an export.
 #[derive(Debug, Clone)]
@@ -119,93 +127,72 @@ fn same_file(a: &Path, b: &Path) -> bool {
     }
 }
 
-/// Runs an export.
-pub fn export(o: &ExportOptions, progress: &indicatif::ProgressBar) -> Result<ExportReport> {
-    let t0 = Instant::now();
-    let store = Store::open_read(&o.db)?;
-    if same_file(&o.db, &o.out) {
-        return Err(Error::Output {
-            path: o.out.clone(),
-            why: "is the gallery being exported".into(),
-        });
-    }
-    let summary = store.summary()?;
-    let params = summary
-        .params
-        .ok_or_else(|| Error::gallery(&store.path, "has no tiles (build it first)"))?;
-    let footprint = summary
-        .footprint_bbox
-        .ok_or_else(|| Error::gallery(&store.path, "has no tiles (build it first)"))?;
-    if !o.area.intersects(&footprint) {
-        return Err(Error::invalid(
-            "area",
-            format!(
-                "{:.6},{:.6},{:.6},{:.6}",
-                o.area.bbox.min_lon, o.area.bbox.min_lat, o.area.bbox.max_lon, o.area.bbox.max_lat
-            ),
-            format!(
-                "does not overlap the gallery (W,S,E,N {:.6},{:.6},{:.6},{:.6})",
-                footprint.min_lon, footprint.min_lat, footprint.max_lon, footprint.max_lat
-            ),
-        ));
-    }
-    if o.format == Format::Gallery {
-        let tmp = TempOut::new(&o.out, o.force)?;
-        let c = gallery::copy(&store, &o.area, &tmp.tmp)?;
-        let bounds = {
-            let s = Store::open_read(&tmp.tmp)?.summary()?;
-            s.footprint_bbox.unwrap_or(footprint)
-        };
-        tmp.commit()?;
-        return Ok(ExportReport {
-            out: o.out.display().to_string(),
-            format: o.format,
-            epoch: None,
-            min_zoom: None,
-            max_zoom: None,
-            tile_format: None,
-            tiles: c.tiles,
-            per_zoom: Vec::new(),
-            embeddings: Some(c.embeddings),
-            bounds: [
-                bounds.min_lon,
-                bounds.min_lat,
-                bounds.max_lon,
-                bounds.max_lat,
-            ],
-            bytes: size_of(&o.out),
-            seconds: t0.elapsed().as_secs_f64(),
-        });
-    }
-    // Map tiles: one epoch's mosaics.
+fn area_text(a: &Area) -> String {
+    let b = &a.bbox;
+    format!(
+        "{:.6},{:.6},{:.6},{:.6}",
+        b.min_lon, b.min_lat, b.max_lon, b.max_lat
+    )
+}
+
+/// The gallery's part inside the area as an onboard gallery at `tmp.tmp`.
+fn export_gallery(
+    store: &Store,
+    o: &ExportOptions,
+    footprint: BBox,
+    t0: Instant,
+) -> Result<ExportReport> {
+    let tmp = TempOut::new(&o.out, o.force)?;
+    let c = gallery::copy(store, &o.area, &tmp.tmp)?;
+    let bounds = Store::open_read(&tmp.tmp)?
+        .footprint()?
+        .unwrap_or(footprint);
+    tmp.commit()?;
+    Ok(ExportReport {
+        out: o.out.display().to_string(),
+        format: o.format,
+        epoch: None,
+        min_zoom: None,
+        max_zoom: None,
+        tile_format: None,
+        tiles: c.tiles,
+        per_zoom: Vec::new(),
+        embeddings: Some(c.embeddings),
+        bounds: bounds.wsen(),
+        bytes: size_of(&o.out),
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// The epoch whose mosaics map formats draw: `--epoch`, or the only one.
+fn pick_epoch<'a>(summary: &'a Summary, o: &ExportOptions) -> Result<&'a EpochSummary> {
     let labels: Vec<&str> = summary.epochs.iter().map(|e| e.epoch.as_str()).collect();
-    let epoch = match &o.epoch {
+    match &o.epoch {
         Some(e) => summary
             .epochs
             .iter()
             .find(|x| &x.epoch == e)
             .ok_or_else(|| {
                 Error::invalid("epoch", e, format!("the gallery has {}", labels.join(", ")))
-            })?,
-        None if summary.epochs.len() == 1 => &summary.epochs[0],
-        None => {
-            return Err(Error::invalid(
-                "epoch",
-                "(none)",
-                format!(
-                    "the gallery has epochs {}: choose one with --epoch",
-                    labels.join(", ")
-                ),
-            ))
-        }
-    };
-    let (zmin, zmax) = o
-        .zooms
-        .unwrap_or((params.zoom.saturating_sub(4), params.zoom));
+            }),
+        None if summary.epochs.len() == 1 => Ok(&summary.epochs[0]),
+        None => Err(Error::invalid(
+            "epoch",
+            "(none)",
+            format!(
+                "the gallery has epochs {}: choose one with --epoch",
+                labels.join(", ")
+            ),
+        )),
+    }
+}
+
+/// The epoch's mosaics as pyramid sources; each must be georeferenced and still in place.
+fn map_sources(store: &Store, epoch: &EpochSummary) -> Result<Vec<pyramid::Source>> {
     let mut sources = Vec::new();
     for m in &epoch.mosaics {
         let p = PathBuf::from(&m.path);
-        if m.srs.is_empty() {
+        if !m.is_georeferenced() {
             return Err(Error::gallery(
                 &store.path,
                 format!(
@@ -225,7 +212,11 @@ pub fn export(o: &ExportOptions, progress: &indicatif::ProgressBar) -> Result<Ex
         }
         sources.push(pyramid::source(&p)?);
     }
-    // What the export covers: the area inside the mosaics' extent.
+    Ok(sources)
+}
+
+/// The area inside the mosaics' (Web Mercator) extent.
+fn covered(sources: &[pyramid::Source], area: &Area) -> BBox {
     let ext = sources.iter().fold(
         [
             f64::INFINITY,
@@ -244,100 +235,152 @@ pub fn export(o: &ExportOptions, progress: &indicatif::ProgressBar) -> Result<Ex
     );
     let (s_lat, w_lon) = geo::from_mercator(ext[0], ext[1]);
     let (n_lat, e_lon) = geo::from_mercator(ext[2], ext[3]);
-    let bounds = [
-        w_lon.max(o.area.bbox.min_lon),
-        s_lat.max(o.area.bbox.min_lat),
-        e_lon.min(o.area.bbox.max_lon),
-        n_lat.min(o.area.bbox.max_lat),
-    ];
-    let levels = pyramid::levels(&sources, &o.area, zmin, zmax);
-    if levels[0].1.is_empty() || bounds[0] >= bounds[2] || bounds[1] >= bounds[3] {
+    BBox {
+        min_lon: w_lon.max(area.bbox.min_lon),
+        min_lat: s_lat.max(area.bbox.min_lat),
+        max_lon: e_lon.min(area.bbox.max_lon),
+        max_lat: n_lat.min(area.bbox.max_lat),
+    }
+}
+
+/// What a map export writes: the sources, tile levels and what the tiles cover.
+struct MapPlan<'a> {
+    store: &'a Store,
+    epoch: &'a EpochSummary,
+    sources: Vec<pyramid::Source>,
+    levels: pyramid::Levels,
+    zooms: (u8, u8),
+    bounds: BBox,
+    resampling: Resampling,
+    /// The output's file stem, for the container's name.
+    name: String,
+}
+
+impl MapPlan<'_> {
+    fn pyramid(&self, o: &ExportOptions, sink: &mut dyn Sink, p: &dyn Progress) -> Result<Counts> {
+        pyramid::build(
+            &self.sources,
+            &self.levels,
+            o.tile_format,
+            self.resampling,
+            sink,
+            p,
+        )
+    }
+
+    fn mbtiles(&self, o: &ExportOptions, tmp: &Path, p: &dyn Progress) -> Result<Counts> {
+        let mut s = MbTiles::create(tmp)?;
+        let counts = self.pyramid(o, &mut s, p)?;
+        let b = &self.bounds;
+        let (zmin, zmax) = self.zooms;
+        let (clat, clon) = ((b.min_lat + b.max_lat) / 2.0, (b.min_lon + b.max_lon) / 2.0);
+        let mut meta: Vec<(&str, String)> = vec![
+            ("name", format!("{} ({})", self.name, self.epoch.epoch)),
+            ("format", o.tile_format.extension().into()),
+            ("bounds", b.wsen().map(|v| format!("{v:.8}")).join(",")),
+            (
+                "center",
+                format!("{clon:.8},{clat:.8},{}", (zmin + zmax) / 2),
+            ),
+            ("minzoom", zmin.to_string()),
+            ("maxzoom", zmax.to_string()),
+            ("type", "baselayer".into()),
+            ("version", "1".into()),
+            (
+                "description",
+                format!(
+                    "skyfix export of {} epoch {}",
+                    self.store.path.display(),
+                    self.epoch.epoch
+                ),
+            ),
+        ];
+        let attribution = o
+            .attribution
+            .clone()
+            .or_else(|| self.sources.iter().find_map(|s| s.copyright.clone()));
+        if let Some(a) = attribution {
+            meta.push(("attribution", a));
+        }
+        s.finish(&meta)?;
+        Ok(counts)
+    }
+
+    fn gpkg(&self, o: &ExportOptions, tmp: &Path, p: &dyn Progress) -> Result<Counts> {
+        let mut s = Gpkg::create(tmp, &containers::table_name(&self.name))?;
+        let counts = self.pyramid(o, &mut s, p)?;
+        let b = &self.bounds;
+        let (x0, y0) = geo::to_mercator(b.min_lat, b.min_lon);
+        let (x1, y1) = geo::to_mercator(b.max_lat, b.max_lon);
+        let zooms: Vec<u8> = (self.zooms.0..=self.zooms.1).collect();
+        s.finish(
+            &format!("{} ({})", self.name, self.epoch.epoch),
+            [x0, y0, x1, y1],
+            &zooms,
+            pyramid::TILE_PX,
+        )?;
+        Ok(counts)
+    }
+}
+
+/// The map formats: one epoch's mosaics as a Web Mercator pyramid.
+fn export_map(
+    store: &Store,
+    summary: &Summary,
+    params: &GalleryParams,
+    o: &ExportOptions,
+    progress: &dyn Progress,
+    t0: Instant,
+) -> Result<ExportReport> {
+    let epoch = pick_epoch(summary, o)?;
+    let zooms = o
+        .zooms
+        .unwrap_or((params.zoom.saturating_sub(4), params.zoom));
+    let sources = map_sources(store, epoch)?;
+    let bounds = covered(&sources, &o.area);
+    let levels = pyramid::levels(&sources, &o.area, zooms.0, zooms.1);
+    if levels[0].1.is_empty()
+        || bounds.min_lon >= bounds.max_lon
+        || bounds.min_lat >= bounds.max_lat
+    {
         return Err(Error::invalid(
             "area",
-            format!(
-                "{:.6},{:.6},{:.6},{:.6}",
-                o.area.bbox.min_lon, o.area.bbox.min_lat, o.area.bbox.max_lon, o.area.bbox.max_lat
-            ),
+            area_text(&o.area),
             format!("does not overlap the mosaics of epoch {}", epoch.epoch),
         ));
     }
-    let tmp = TempOut::new(&o.out, o.force)?;
-    let resampling = o.resampling.unwrap_or(params.resampling);
-    let name = o
-        .out
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "skyfix".into());
-    let build = |sink: &mut dyn Sink| {
-        pyramid::build(&sources, &levels, o.tile_format, resampling, sink, progress)
+    let plan = MapPlan {
+        store,
+        epoch,
+        sources,
+        levels,
+        zooms,
+        bounds,
+        resampling: o.resampling.unwrap_or(params.resampling),
+        name: o
+            .out
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "skyfix".into()),
     };
+    let tmp = TempOut::new(&o.out, o.force)?;
     let counts = match o.format {
-        Format::Mbtiles => {
-            let mut s = sinks::MbTiles::create(&tmp.tmp)?;
-            let counts = build(&mut s)?;
-            let fmt = match o.tile_format {
-                TileFormat::Jpeg => "jpg",
-                TileFormat::Png => "png",
-                TileFormat::Webp => "webp",
-            };
-            let (clat, clon) = ((bounds[1] + bounds[3]) / 2.0, (bounds[0] + bounds[2]) / 2.0);
-            let mut meta: Vec<(&str, String)> = vec![
-                ("name", format!("{name} ({})", epoch.epoch)),
-                ("format", fmt.into()),
-                ("bounds", bounds.map(|v| format!("{v:.8}")).join(",")),
-                (
-                    "center",
-                    format!("{clon:.8},{clat:.8},{}", (zmin + zmax) / 2),
-                ),
-                ("minzoom", zmin.to_string()),
-                ("maxzoom", zmax.to_string()),
-                ("type", "baselayer".into()),
-                ("version", "1".into()),
-                (
-                    "description",
-                    format!(
-                        "skyfix export of {} epoch {}",
-                        store.path.display(),
-                        epoch.epoch
-                    ),
-                ),
-            ];
-            let attribution = o
-                .attribution
-                .clone()
-                .or_else(|| sources.iter().find_map(|s| s.copyright.clone()));
-            if let Some(a) = attribution {
-                meta.push(("attribution", a));
-            }
-            s.finish(&meta)?;
-            counts
-        }
-        Format::Gpkg => {
-            let mut s = sinks::Gpkg::create(&tmp.tmp, &sinks::table_name(&name))?;
-            let counts = build(&mut s)?;
-            let (x0, y0) = geo::to_mercator(bounds[1], bounds[0]);
-            let (x1, y1) = geo::to_mercator(bounds[3], bounds[2]);
-            let zooms: Vec<u8> = (zmin..=zmax).collect();
-            s.finish(
-                &format!("{name} ({})", epoch.epoch),
-                [x0, y0, x1, y1],
-                &zooms,
-            )?;
-            counts
-        }
-        Format::Xyz => {
-            let mut s = sinks::Xyz::create(&tmp.tmp, o.tile_format)?;
-            build(&mut s)?
-        }
-        Format::Gallery => unreachable!("handled above"),
+        Format::Mbtiles => plan.mbtiles(o, &tmp.tmp, progress)?,
+        Format::Gpkg => plan.gpkg(o, &tmp.tmp, progress)?,
+        Format::Xyz => plan.pyramid(
+            o,
+            &mut sinks::Xyz::create(&tmp.tmp, o.tile_format)?,
+            progress,
+        )?,
+        Format::Gallery => unreachable!("handled by export_gallery"),
     };
     tmp.commit()?;
     Ok(ExportReport {
         out: o.out.display().to_string(),
         format: o.format,
         epoch: Some(epoch.epoch.clone()),
-        min_zoom: Some(zmin),
-        max_zoom: Some(zmax),
+        min_zoom: Some(zooms.0),
+        max_zoom: Some(zooms.1),
         tile_format: Some(o.tile_format),
         tiles: counts.iter().map(|c| c.1).sum(),
         per_zoom: counts
@@ -346,10 +389,40 @@ pub fn export(o: &ExportOptions, progress: &indicatif::ProgressBar) -> Result<Ex
             .map(|&(zoom, tiles)| ZoomCount { zoom, tiles })
             .collect(),
         embeddings: None,
-        bounds,
+        bounds: bounds.wsen(),
         bytes: size_of(&o.out),
         seconds: t0.elapsed().as_secs_f64(),
     })
+}
+
+/// Runs an export.
+pub fn export(o: &ExportOptions, progress: &dyn Progress) -> Result<ExportReport> {
+    let t0 = Instant::now();
+    let store = Store::open_read(&o.db)?;
+    if same_file(&o.db, &o.out) {
+        return Err(Error::Output {
+            path: o.out.clone(),
+            why: "is the gallery being exported".into(),
+        });
+    }
+    let summary = store.summary()?;
+    let no_tiles = || Error::gallery(&store.path, "has no tiles (build it first)");
+    let params = summary.params.ok_or_else(no_tiles)?;
+    let footprint = summary.footprint_bbox.ok_or_else(no_tiles)?;
+    if !o.area.intersects(&footprint) {
+        return Err(Error::invalid(
+            "area",
+            area_text(&o.area),
+            format!(
+                "does not overlap the gallery (W,S,E,N {:.6},{:.6},{:.6},{:.6})",
+                footprint.min_lon, footprint.min_lat, footprint.max_lon, footprint.max_lat
+            ),
+        ));
+    }
+    if o.format == Format::Gallery {
+        return export_gallery(&store, o, footprint, t0);
+    }
+    export_map(&store, &summary, &params, o, progress, t0)
 }
 
 #[cfg(test)]

@@ -22,7 +22,9 @@ use rayon::prelude::*;
 use super::area::Area;
 use crate::error::{Error, Result};
 use crate::geo::{self, BBox};
+use crate::interrupt;
 use crate::mosaic::{self, Resampling};
+use crate::progress::Progress;
 use crate::store::TileFormat;
 
 pub const TILE_PX: u32 = 256;
@@ -263,65 +265,95 @@ pub fn levels(sources: &[Source], area: &Area, zmin: u8, zmax: u8) -> Levels {
         .collect()
 }
 
-/// Writes the pyramid of `levels` (from [`levels`]) into `sink`.
+/// Encodes a made tile, naming the failure.
+fn encoded(img: &RgbaImage, format: TileFormat) -> Result<Vec<u8>> {
+    encode(img, format).map_err(|e| Error::Failed(format!("cannot encode a tile: {e}")))
+}
+
+/// The tiles of one chunk of the highest zoom, warped from the mosaics (None: no data).
+fn base_chunk(
+    sources: &[Source],
+    z: u8,
+    chunk: &[(u32, u32)],
+    format: TileFormat,
+    resampling: Resampling,
+) -> Result<Vec<Option<Vec<u8>>>> {
+    chunk
+        .par_iter()
+        .map(|&(x, y)| {
+            base_tile(sources, z, x, y, resampling)?
+                .map(|i| encoded(&i, format))
+                .transpose()
+        })
+        .collect()
+}
+
+/// The tiles of one chunk of a lower zoom, averaged from their children in `sink`.
+fn overview_chunk(
+    sink: &mut dyn Sink,
+    z: u8,
+    chunk: &[(u32, u32)],
+    format: TileFormat,
+) -> Result<Vec<Option<Vec<u8>>>> {
+    let mut kids = Vec::with_capacity(chunk.len());
+    for &(x, y) in chunk {
+        let mut k: [Option<Vec<u8>>; 4] = Default::default();
+        for (q, slot) in k.iter_mut().enumerate() {
+            let (cx, cy) = (2 * x + q as u32 % 2, 2 * y + q as u32 / 2);
+            *slot = sink.get(z + 1, cx, cy)?;
+        }
+        kids.push(k);
+    }
+    kids.into_par_iter()
+        .map(|k| {
+            let [a, b, c, d] = k.map(|b| b.map(|b| decode(&b)).transpose());
+            overview([a?, b?, c?, d?])
+                .map(|i| encoded(&i, format))
+                .transpose()
+        })
+        .collect()
+}
+
+/// Writes the pyramid of `levels` (from [`levels`]) into `sink`. An interruption stops at
+/// the next chunk boundary.
 pub fn build(
     sources: &[Source],
     levels: &Levels,
     format: TileFormat,
     resampling: Resampling,
     sink: &mut dyn Sink,
-    progress: &indicatif::ProgressBar,
+    progress: &dyn Progress,
 ) -> Result<Counts> {
     let zmax = levels.first().map_or(0, |l| l.0);
-    progress.set_length(levels.iter().map(|l| l.1.len() as u64).sum());
+    progress.start(levels.iter().map(|l| l.1.len() as u64).sum());
     let mut counts = Vec::new();
-    let enc = |img: &RgbaImage| {
-        encode(img, format).map_err(|e| Error::Failed(format!("cannot encode a tile: {e}")))
-    };
-    for (z, tiles) in levels {
-        let z = *z;
-        let mut n = 0u64;
-        for chunk in tiles.chunks(CHUNK) {
-            let made: Vec<Option<Vec<u8>>> = if z == zmax {
-                chunk
-                    .par_iter()
-                    .map(|&(x, y)| {
-                        base_tile(sources, z, x, y, resampling)?
-                            .map(|i| enc(&i))
-                            .transpose()
-                    })
-                    .collect::<Result<_>>()?
-            } else {
-                let mut kids = Vec::with_capacity(chunk.len());
-                for &(x, y) in chunk {
-                    let mut k: [Option<Vec<u8>>; 4] = Default::default();
-                    for (q, slot) in k.iter_mut().enumerate() {
-                        let (cx, cy) = (2 * x + q as u32 % 2, 2 * y + q as u32 / 2);
-                        *slot = sink.get(z + 1, cx, cy)?;
+    let result = (|| -> Result<()> {
+        for (z, tiles) in levels {
+            let z = *z;
+            let mut n = 0u64;
+            for chunk in tiles.chunks(CHUNK) {
+                interrupt::check()?;
+                let made = if z == zmax {
+                    base_chunk(sources, z, chunk, format, resampling)?
+                } else {
+                    overview_chunk(sink, z, chunk, format)?
+                };
+                for (&(x, y), t) in chunk.iter().zip(made) {
+                    if let Some(t) = t {
+                        sink.put(z, x, y, &t)?;
+                        n += 1;
                     }
-                    kids.push(k);
                 }
-                kids.into_par_iter()
-                    .map(|k| {
-                        let imgs = k.map(|b| b.map(|b| decode(&b)).transpose());
-                        let [a, b, c, d] = imgs;
-                        overview([a?, b?, c?, d?]).map(|i| enc(&i)).transpose()
-                    })
-                    .collect::<Result<_>>()?
-            };
-            for (&(x, y), t) in chunk.iter().zip(made) {
-                if let Some(t) = t {
-                    sink.put(z, x, y, &t)?;
-                    n += 1;
-                }
+                progress.advance(chunk.len() as u64);
             }
-            progress.inc(chunk.len() as u64);
+            counts.push((z, n));
         }
-        counts.push((z, n));
-    }
+        Ok(())
+    })();
     mosaic::close_thread_datasets();
     rayon::broadcast(|_| mosaic::close_thread_datasets());
-    progress.finish_and_clear();
+    result?;
+    progress.finish();
     Ok(counts)
 }
 

@@ -16,12 +16,14 @@
 //! against the photo (SIFT, RANSAC); a verified fit replaces the fused position, heading and
 //! uncertainty (`refined: true`), the fused one stays in `retrieval`.
 
+pub mod fuse;
 pub mod photo;
 pub mod query;
 pub mod refine;
 pub mod track;
 
-use std::path::Path;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
@@ -30,27 +32,84 @@ use crate::error::{Error, Result};
 use crate::geo;
 use crate::index::{Filter, Hit, Region, VectorIndex};
 use crate::store::{GalleryParams, Store};
+pub use fuse::{fuse, Fused};
 use query::{GalleryScale, Prepared, QueryOptions};
 
 /// Hits looked at per fused candidate when searching for rival places.
 const RIVAL_POOL: usize = 5;
 
 /// Which search to run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
-#[serde(rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Strategy {
     Auto,
     Global,
     Neighbor,
 }
 
+crate::named_enum!(Strategy { Auto => "auto", Global => "global", Neighbor => "neighbor" });
+
+/// The search that was actually run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Search {
+    Global,
+    Neighbor,
+    /// A neighbour search found nothing good enough in range and searched everything.
+    GlobalFallback,
+}
+
+crate::named_enum!(Search {
+    Global => "global",
+    Neighbor => "neighbor",
+    GlobalFallback => "global-fallback",
+});
+
+/// Where a fix's heading came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum HeadingSource {
+    /// The photo's DJI XMP yaw.
+    Xmp,
+    /// The caller's `--heading-deg`.
+    Given,
+    /// The best of the headings tried.
+    Rotations,
+    /// The geometric fit of the refinement.
+    Refined,
+}
+
+crate::named_enum!(HeadingSource {
+    Xmp => "xmp",
+    Given => "given",
+    Rotations => "rotations",
+    Refined => "refined",
+});
+
 /// Where a prior position came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PriorSource {
+    /// `--near`.
+    Near,
+    /// The photo's EXIF GPS.
+    Gps,
+    /// A track's prediction.
+    Track,
+    /// The query's true position (evaluation of the neighbour search).
+    Truth,
+}
+
+crate::named_enum!(PriorSource {
+    Near => "near",
+    Gps => "gps",
+    Track => "track",
+    Truth => "truth",
+});
+
+/// A prior position and the radius searched around it.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Prior {
     pub lat: f64,
     pub lon: f64,
     pub radius_m: f64,
-    pub source: &'static str,
+    pub source: PriorSource,
 }
 
 /// Options of `locate`.
@@ -114,11 +173,11 @@ pub struct Fix {
     /// Best cosine similarity.
     pub score: f32,
     /// What was actually run: `global`, `neighbor` or `global-fallback`.
-    pub strategy: String,
+    pub strategy: Search,
     /// Heading of the photo's top edge (clockwise from north), when known or estimated.
     pub heading_deg: Option<f64>,
-    /// `xmp`, `given` or `rotations` (best of the tried headings).
-    pub heading_source: &'static str,
+    /// `xmp`, `given`, `rotations` (best of the tried headings) or `refined`.
+    pub heading_source: HeadingSource,
     /// Gallery scale matched.
     pub scale: Option<f64>,
     /// Ground side of the query square, metres, when the footprint is known.
@@ -151,11 +210,34 @@ pub struct Locator {
     pub params: GalleryParams,
     pub scales: Vec<GalleryScale>,
     /// The gallery file (stored tiles are read from it when a mosaic is gone).
-    pub db: std::path::PathBuf,
+    pub db: PathBuf,
     /// Each epoch's mosaic files.
-    pub epoch_mosaics: std::collections::HashMap<String, Vec<std::path::PathBuf>>,
+    pub epoch_mosaics: HashMap<String, Vec<PathBuf>>,
     refiner: Option<refine::Refiner>,
     tiles: Option<Store>,
+}
+
+/// The rankings of every variant (heading) of a query, and the search that made them.
+struct Ranking {
+    runs: Vec<Vec<Hit>>,
+    search: Search,
+}
+
+/// Each scale's tile width in pixels of the zoom (the same for every tile of a built
+/// gallery, and per height for an imported one), as ground metres at the gallery's origin:
+/// a gallery and any part exported from it prepare queries identically.
+fn gallery_scales(store: &Store, params: &GalleryParams) -> Result<Vec<GalleryScale>> {
+    Ok(store
+        .scale_widths()?
+        .into_iter()
+        .map(|s| {
+            let px = (s.width_m / geo::ground_res(s.lat, params.zoom) * 1e6).round() / 1e6;
+            GalleryScale {
+                scale: s.scale,
+                width_m: px * geo::ground_res(params.origin_lat, params.zoom),
+            }
+        })
+        .collect())
 }
 
 impl Locator {
@@ -173,51 +255,13 @@ impl Locator {
                 "has no embeddings (run skyfix embed)",
             ));
         }
-        // Each scale's tile width in pixels of the zoom (the same for every tile of a built
-        // gallery, and per height for an imported one), as ground metres at the gallery's
-        // origin: a gallery and any part exported from it prepare queries identically.
-        let mut st = store.conn.prepare(
-            "SELECT scale, width_m, lat FROM tiles
-             WHERE id IN (SELECT min(id) FROM tiles GROUP BY scale) ORDER BY scale",
-        )?;
-        let scales = st
-            .query_map([], |r| {
-                Ok((
-                    r.get::<_, f64>(0)?,
-                    r.get::<_, f64>(1)?,
-                    r.get::<_, f64>(2)?,
-                ))
-            })?
-            .collect::<rusqlite::Result<Vec<_>>>()?
-            .into_iter()
-            .map(|(scale, width_m, lat)| {
-                let px = (width_m / geo::ground_res(lat, params.zoom) * 1e6).round() / 1e6;
-                GalleryScale {
-                    scale,
-                    width_m: px * geo::ground_res(params.origin_lat, params.zoom),
-                }
-            })
-            .collect();
-        drop(st);
-        let mut epoch_mosaics: std::collections::HashMap<String, Vec<std::path::PathBuf>> =
-            Default::default();
-        for e in &summary.epochs {
-            // Pre-cut imports have no georeferenced mosaics: their stored tiles are used.
-            let paths: Vec<std::path::PathBuf> = e
-                .mosaics
-                .iter()
-                .filter(|m| !m.srs.is_empty())
-                .map(|m| m.path.clone().into())
-                .collect();
-            epoch_mosaics.insert(e.epoch.clone(), paths);
-        }
         Ok(Locator {
             embedder,
             index,
             params,
-            scales,
+            scales: gallery_scales(store, &params)?,
             db: store.path.clone(),
-            epoch_mosaics,
+            epoch_mosaics: summary.epoch_mosaics(),
             refiner: None,
             tiles: None,
         })
@@ -236,14 +280,14 @@ impl Locator {
                 lat,
                 lon,
                 radius_m: o.radius_m,
-                source: "near",
+                source: PriorSource::Near,
             }))
             .or(if o.gps_prior {
                 prepared.meta.gps.map(|(lat, lon)| Prior {
                     lat,
                     lon,
                     radius_m: o.radius_m,
-                    source: "gps",
+                    source: PriorSource::Gps,
                 })
             } else {
                 None
@@ -262,6 +306,92 @@ impl Locator {
         Ok(self.locate_ranked(name, p, prior, o, 0)?.0)
     }
 
+    /// Top-`n` of every variant of `p` (one per heading tried), optionally in `region`.
+    fn search_variants(
+        &self,
+        p: &Prepared,
+        vecs: &[Vec<f32>],
+        region: Option<Region>,
+        n: usize,
+        o: &LocateOptions,
+    ) -> Result<Vec<Vec<Hit>>> {
+        p.variants
+            .iter()
+            .zip(vecs)
+            .map(|(v, q)| {
+                let f = Filter {
+                    region,
+                    epochs: o.epochs.clone(),
+                    scales: v.scale.into_iter().collect(),
+                };
+                self.index.search(q, n, &f)
+            })
+            .collect()
+    }
+
+    /// Runs the strategy: a neighbour search around the prior when asked for (falling back
+    /// to a global one when its best score is below `min_score`), else a global search.
+    fn rank(
+        &self,
+        p: &Prepared,
+        vecs: &[Vec<f32>],
+        prior: Option<&Prior>,
+        o: &LocateOptions,
+        n: usize,
+    ) -> Result<Ranking> {
+        let top_score = |runs: &[Vec<Hit>]| {
+            runs.iter()
+                .filter_map(|h| h.first())
+                .map(|h| h.score)
+                .fold(f32::NEG_INFINITY, f32::max)
+        };
+        let want_neighbor = match o.strategy {
+            Strategy::Global => false,
+            Strategy::Neighbor => true,
+            Strategy::Auto => prior.is_some(),
+        };
+        let global = |search| -> Result<Ranking> {
+            Ok(Ranking {
+                runs: self.search_variants(p, vecs, None, n, o)?,
+                search,
+            })
+        };
+        match (want_neighbor, prior) {
+            (true, Some(pr)) => {
+                let circle = Region::Circle {
+                    lat: pr.lat,
+                    lon: pr.lon,
+                    radius_m: pr.radius_m,
+                };
+                let runs = self.search_variants(p, vecs, Some(circle), n, o)?;
+                if top_score(&runs) >= o.min_score {
+                    Ok(Ranking {
+                        runs,
+                        search: Search::Neighbor,
+                    })
+                } else {
+                    global(Search::GlobalFallback)
+                }
+            }
+            (true, None) => global(Search::GlobalFallback),
+            (false, _) => global(Search::Global),
+        }
+    }
+
+    /// Ground width of the tiles variant `v` was matched against (the smallest scale's when
+    /// it was matched against all).
+    fn variant_width(&self, scale: Option<f64>) -> f64 {
+        scale
+            .and_then(|s| self.scales.iter().find(|gs| gs.scale == s))
+            .map(|gs| gs.width_m)
+            .unwrap_or_else(|| {
+                self.scales
+                    .iter()
+                    .map(|gs| gs.width_m)
+                    .fold(f64::INFINITY, f64::min)
+            })
+    }
+
     /// [`Self::locate_prepared`], also returning the ranking of the winning heading to at
     /// least `depth` tiles (for evaluation). The fix is the same whatever `depth` is.
     pub fn locate_ranked(
@@ -277,51 +407,11 @@ impl Locator {
         let k = o.k.max(1);
         // Beyond the k fused, more hits let the fusion see rival places.
         let pool = k * RIVAL_POOL;
-        // Top-k of every variant (one per heading tried), optionally inside the prior's circle.
-        let search = |region: Option<Region>| -> Result<Vec<Vec<Hit>>> {
-            p.variants
-                .iter()
-                .zip(&vecs)
-                .map(|(v, q)| {
-                    let f = Filter {
-                        region,
-                        epochs: o.epochs.clone(),
-                        scales: v.scale.into_iter().collect(),
-                    };
-                    self.index.search(q, pool.max(depth), &f)
-                })
-                .collect()
-        };
-        let top_score = |runs: &[Vec<Hit>]| {
-            runs.iter()
-                .filter_map(|h| h.first())
-                .map(|h| h.score)
-                .fold(f32::NEG_INFINITY, f32::max)
-        };
-        let want_neighbor = match o.strategy {
-            Strategy::Global => false,
-            Strategy::Neighbor => true,
-            Strategy::Auto => prior.is_some(),
-        };
-        let (runs, strategy) = match (want_neighbor, prior.as_ref()) {
-            (true, Some(pr)) => {
-                let runs = search(Some(Region::Circle {
-                    lat: pr.lat,
-                    lon: pr.lon,
-                    radius_m: pr.radius_m,
-                }))?;
-                if top_score(&runs) >= o.min_score {
-                    (runs, "neighbor")
-                } else {
-                    (search(None)?, "global-fallback")
-                }
-            }
-            (true, None) => (search(None)?, "global-fallback"),
-            (false, _) => (search(None)?, "global"),
-        };
+        let ranking = self.rank(p, &vecs, prior.as_ref(), o, pool.max(depth))?;
         // The heading whose square scores best wins.
-        let (vi, hits) = runs
-            .iter()
+        let (vi, hits) = ranking
+            .runs
+            .into_iter()
             .enumerate()
             .filter(|(_, h)| !h.is_empty())
             .max_by(|a, b| a.1[0].score.total_cmp(&b.1[0].score))
@@ -329,21 +419,11 @@ impl Locator {
                 Error::NotFound(format!("{name}: no gallery tile matches the filters"))
             })?;
         let v = &p.variants[vi];
-        let width = v
-            .scale
-            .and_then(|s| self.scales.iter().find(|gs| gs.scale == s))
-            .map(|gs| gs.width_m)
-            .unwrap_or_else(|| {
-                self.scales
-                    .iter()
-                    .map(|gs| gs.width_m)
-                    .fold(f64::INFINITY, f64::min)
-            });
         let fused = fuse(
             &self.index,
             &hits[..hits.len().min(pool)],
             k,
-            width,
+            self.variant_width(v.scale),
             self.params.spacing_m,
             o.tau,
         );
@@ -352,58 +432,89 @@ impl Locator {
         } else {
             None
         };
+        let fix = self.make_fix(
+            name,
+            p,
+            vi,
+            &hits,
+            k,
+            fused,
+            ranking.search,
+            prior,
+            attempt,
+            o,
+        );
+        Ok((fix, hits))
+    }
+
+    /// The fix of a query from its ranking, fusion and refinement.
+    #[allow(clippy::too_many_arguments)]
+    fn make_fix(
+        &self,
+        name: &str,
+        p: &Prepared,
+        vi: usize,
+        hits: &[Hit],
+        k: usize,
+        fused: Fused,
+        search: Search,
+        prior: Option<Prior>,
+        attempt: Option<refine::Attempt>,
+        o: &LocateOptions,
+    ) -> Fix {
+        let v = &p.variants[vi];
         let refined = attempt.as_ref().and_then(|a| a.result.clone());
-        let retrieval = RetrievalFix {
-            lat: fused.lat,
-            lon: fused.lon,
-            error_m: fused.sigma_m,
+        let heading_source = if refined.is_some() {
+            HeadingSource::Refined
+        } else if p.heading_known {
+            if o.query.heading_deg.is_some() {
+                HeadingSource::Given
+            } else {
+                HeadingSource::Xmp
+            }
+        } else {
+            HeadingSource::Rotations
         };
-        let fix = Fix {
+        let heading_deg = match &refined {
+            Some(r) => Some(r.heading_deg),
+            None if p.heading_known || p.variants.len() > 1 => Some(v.heading_deg),
+            None => None,
+        };
+        Fix {
             image: name.to_string(),
             lat: refined.as_ref().map_or(fused.lat, |r| r.lat),
             lon: refined.as_ref().map_or(fused.lon, |r| r.lon),
             error_m: refined.as_ref().map_or(fused.sigma_m, |r| r.sigma_m),
             score: hits[0].score,
-            strategy: strategy.to_string(),
-            heading_deg: if let Some(r) = &refined {
-                Some(r.heading_deg)
-            } else if p.heading_known || p.variants.len() > 1 {
-                Some(v.heading_deg)
-            } else {
-                None
-            },
-            heading_source: if refined.is_some() {
-                "refined"
-            } else if p.heading_known {
-                if o.query.heading_deg.is_some() {
-                    "given"
-                } else {
-                    "xmp"
-                }
-            } else {
-                "rotations"
-            },
-            scale: v.scale.or(Some(self.index.scale[hits[0].row])),
+            strategy: search,
+            heading_deg,
+            heading_source,
+            scale: v.scale.or(Some(self.index.hit(hits[0].row).scale)),
             query_ground_m: v.ground_m,
             inliers: fused.inliers,
             prior,
-            top: hits
-                .iter()
-                .take(k)
-                .map(|h| Candidate {
-                    id: h.id,
-                    lat: self.index.lat[h.row],
-                    lon: self.index.lon[h.row],
-                    epoch: self.index.epoch[h.row].clone(),
-                    scale: self.index.scale[h.row],
-                    score: h.score,
-                })
-                .collect(),
+            top: hits.iter().take(k).map(|h| self.candidate(h)).collect(),
             refined: refined.is_some(),
-            retrieval,
+            retrieval: RetrievalFix {
+                lat: fused.lat,
+                lon: fused.lon,
+                error_m: fused.sigma_m,
+            },
             refinement: attempt,
-        };
-        Ok((fix, hits.clone()))
+        }
+    }
+
+    /// A hit as a reported candidate.
+    pub fn candidate(&self, h: &Hit) -> Candidate {
+        let t = self.index.hit(h.row);
+        Candidate {
+            id: t.id,
+            lat: t.lat,
+            lon: t.lon,
+            epoch: t.epoch.to_string(),
+            scale: t.scale,
+            score: h.score,
+        }
     }
 
     /// Geometric verification of `hits` (see [`refine`]).
@@ -415,16 +526,19 @@ impl Locator {
     ) -> Result<refine::Attempt> {
         let targets: Vec<refine::Target> = hits
             .iter()
-            .map(|h| refine::Target {
-                id: h.id,
-                lat: self.index.lat[h.row],
-                lon: self.index.lon[h.row],
-                width_m: self
-                    .scales
-                    .iter()
-                    .find(|g| g.scale == self.index.scale[h.row])
-                    .map_or(30.0, |g| g.width_m),
-                epoch: self.index.epoch[h.row].clone(),
+            .map(|h| {
+                let t = self.index.hit(h.row);
+                refine::Target {
+                    id: t.id,
+                    lat: t.lat,
+                    lon: t.lon,
+                    width_m: self
+                        .scales
+                        .iter()
+                        .find(|g| g.scale == t.scale)
+                        .map_or(refine::UNKNOWN_WIDTH_M, |g| g.width_m),
+                    epoch: t.epoch.to_string(),
+                }
             })
             .collect();
         if self.refiner.is_none() {
@@ -447,97 +561,5 @@ impl Locator {
             &mut tile_image,
             o,
         )
-    }
-}
-
-/// A fused position.
-#[derive(Debug, Clone, Copy)]
-pub struct Fused {
-    pub lat: f64,
-    pub lon: f64,
-    /// 1-sigma per axis, metres.
-    pub sigma_m: f64,
-    /// Votes that agreed with the chosen position.
-    pub inliers: usize,
-}
-
-/// Fuses ranked hits into one position.
-///
-/// Each of the first `k` hits votes for its tile centre with weight `exp((s - s_top) / tau)`.
-/// The position is the weighted mean of the votes within `r = clamp(2 * spacing, 6 m, tile
-/// width)` of the densest vote (Gaussian kernel density, bandwidth `r / 2`). Per-axis
-/// variance: the inliers' weighted spread, plus the grid's quantisation `spacing^2 / 12`,
-/// plus, for the best-scoring hit among all `hits` that lies more than `2r` from the
-/// position (a rival place), `exp(-lead / tau) * d^2 / 2`, where `lead` is how much the
-/// top score beats it and `d` its distance: a near tie with a distant place is an
-/// uncertain fix.
-pub fn fuse(
-    index: &VectorIndex,
-    hits: &[Hit],
-    k: usize,
-    tile_width_m: f64,
-    spacing_m: f64,
-    tau: f32,
-) -> Fused {
-    let ref_row = hits[0].row;
-    let (lat0, lon0) = (index.lat[ref_row], index.lon[ref_row]);
-    let (my, mx) = (geo::metres_per_deg_lat(lat0), geo::metres_per_deg_lon(lat0));
-    let top = hits[0].score;
-    let local = |h: &Hit| {
-        (
-            (index.lon[h.row] - lon0) * mx,
-            (index.lat[h.row] - lat0) * my,
-        )
-    };
-    // (x, y, weight) in local metres around the top-1 centre.
-    let votes: Vec<(f64, f64, f64)> = hits
-        .iter()
-        .take(k)
-        .map(|h| {
-            let (x, y) = local(h);
-            (x, y, f64::from(((h.score - top) / tau).exp()))
-        })
-        .collect();
-    let d2 = |a: (f64, f64), x: f64, y: f64| (a.0 - x).powi(2) + (a.1 - y).powi(2);
-    let r = (2.0 * spacing_m).max(6.0).min(tile_width_m.max(6.0));
-    let bw2 = 2.0 * (r / 2.0).powi(2);
-    let density: Vec<f64> = votes
-        .iter()
-        .map(|a| {
-            votes
-                .iter()
-                .map(|b| b.2 * (-d2((b.0, b.1), a.0, a.1) / bw2).exp())
-                .sum()
-        })
-        .collect();
-    let best = (0..votes.len())
-        .max_by(|&a, &b| density[a].total_cmp(&density[b]))
-        .expect("at least one vote");
-    let (bx, by) = (votes[best].0, votes[best].1);
-    let inl: Vec<&(f64, f64, f64)> = votes
-        .iter()
-        .filter(|v| d2((v.0, v.1), bx, by) <= r * r)
-        .collect();
-    let sw: f64 = inl.iter().map(|v| v.2).sum();
-    let cx = inl.iter().map(|v| v.0 * v.2).sum::<f64>() / sw;
-    let cy = inl.iter().map(|v| v.1 * v.2).sum::<f64>() / sw;
-    let spread = inl
-        .iter()
-        .map(|v| v.2 * d2((v.0, v.1), cx, cy))
-        .sum::<f64>()
-        / sw
-        / 2.0;
-    let quant = spacing_m * spacing_m / 12.0;
-    let ambiguity = hits
-        .iter()
-        .map(|h| (h, local(h)))
-        .find(|(_, p)| d2(*p, cx, cy) > 4.0 * r * r)
-        .map(|(h, p)| f64::from((-(top - h.score).max(0.0) / tau).exp()) * d2(p, cx, cy) / 2.0)
-        .unwrap_or(0.0);
-    Fused {
-        lat: lat0 + cy / my,
-        lon: lon0 + cx / mx,
-        sigma_m: (spread + quant + ambiguity).sqrt(),
-        inliers: inl.len(),
     }
 }

@@ -118,18 +118,9 @@ pub fn prepare(
     })
 }
 
-/// [`prepare`] for an already decoded image and its metadata.
-pub fn prepare_image(
-    img: &RgbImage,
-    meta: PhotoMeta,
-    scales: &[GalleryScale],
-    out_px: u32,
-    opts: &QueryOptions,
-) -> Result<Prepared> {
-    let (w, h) = (img.width() as f64, img.height() as f64);
-    let heading = opts
-        .heading_deg
-        .or(if opts.use_heading { meta.yaw_deg } else { None });
+/// Ground sample distance of the photo (m/px) from its altitude and field of view, the
+/// caller's values first, then the photo's own when `use_footprint`.
+fn ground_sample(meta: &PhotoMeta, opts: &QueryOptions, width_px: f64) -> Option<f64> {
     let altitude = opts.altitude_m.or(if opts.use_footprint {
         meta.relative_altitude_m
     } else {
@@ -140,12 +131,90 @@ pub fn prepare_image(
     } else {
         None
     });
-    let gsd = match (altitude, hfov) {
+    match (altitude, hfov) {
         (Some(a), Some(f)) if a > 0.0 && f > 0.0 && f < 180.0 => {
-            Some(2.0 * a * (f.to_radians() / 2.0).tan() / w)
+            Some(2.0 * a * (f.to_radians() / 2.0).tan() / width_px)
         }
         _ => None,
+    }
+}
+
+/// The north-up square of the photo at heading `psi`: the widest gallery scale that fits
+/// inside the rotated photo when the footprint is known (`gsd`), else the inscribed square.
+fn variant(
+    img: &RgbImage,
+    psi: f64,
+    gsd: Option<f64>,
+    scales: &[GalleryScale],
+    out_px: u32,
+) -> Result<Variant> {
+    let (w, h) = (img.width() as f64, img.height() as f64);
+    let unit = gsd.unwrap_or(1.0);
+    let (s, c) = psi.to_radians().sin_cos();
+    let side = w.min(h) * unit / (c.abs() + s.abs());
+    let (scale, crop) = match gsd {
+        Some(_) if !scales.is_empty() => {
+            let fits = scales
+                .iter()
+                .filter(|g| g.width_m <= side)
+                .max_by(|a, b| a.width_m.total_cmp(&b.width_m));
+            let pick =
+                fits.or_else(|| scales.iter().min_by(|a, b| a.width_m.total_cmp(&b.width_m)));
+            let g = pick.expect("scales not empty");
+            (Some(g.scale), g.width_m.min(side))
+        }
+        _ => (None, side),
     };
+    // Geotransform placing the photo centre at (0, 0), top edge facing psi.
+    let (a, b) = (unit * c, -unit * s); // column step: east, north
+    let (d, e) = (-unit * s, -unit * c); // row step
+    let x0 = -(a * w / 2.0 + d * h / 2.0);
+    let y0 = -(b * w / 2.0 + e * h / 2.0);
+    let half = crop / 2.0;
+    let win = mosaic::warp_image(
+        img,
+        [x0, a, d, y0, b, e],
+        [-half, -half, half, half],
+        out_px as usize,
+        Resampling::Cubic,
+    )?;
+    Ok(Variant {
+        image: RgbImage::from_raw(out_px, out_px, win.rgb).expect("size matches"),
+        heading_deg: psi.rem_euclid(360.0),
+        scale,
+        ground_m: gsd.map(|_| crop),
+    })
+}
+
+/// The photo kept for refinement: at most [`PHOTO_MAX_PX`] on its long side, and its scale.
+fn refinement_photo(img: &RgbImage) -> (RgbImage, f64) {
+    let long = img.width().max(img.height());
+    if long <= PHOTO_MAX_PX {
+        return (img.clone(), 1.0);
+    }
+    let f = f64::from(PHOTO_MAX_PX) / f64::from(long);
+    let (pw, ph) = (
+        (f64::from(img.width()) * f).round().max(1.0) as u32,
+        (f64::from(img.height()) * f).round().max(1.0) as u32,
+    );
+    (
+        image::imageops::resize(img, pw, ph, image::imageops::FilterType::Triangle),
+        f,
+    )
+}
+
+/// [`prepare`] for an already decoded image and its metadata.
+pub fn prepare_image(
+    img: &RgbImage,
+    meta: PhotoMeta,
+    scales: &[GalleryScale],
+    out_px: u32,
+    opts: &QueryOptions,
+) -> Result<Prepared> {
+    let heading = opts
+        .heading_deg
+        .or(if opts.use_heading { meta.yaw_deg } else { None });
+    let gsd = ground_sample(&meta, opts, img.width() as f64);
     let headings: Vec<f64> = match heading {
         Some(hd) => vec![hd],
         None => {
@@ -153,59 +222,11 @@ pub fn prepare_image(
             (0..n).map(|i| i as f64 * 360.0 / n as f64).collect()
         }
     };
-    let unit = gsd.unwrap_or(1.0);
-    let mut variants = Vec::new();
-    for psi in headings {
-        let (s, c) = psi.to_radians().sin_cos();
-        let side = w.min(h) * unit / (c.abs() + s.abs());
-        let (scale, crop) = match gsd {
-            Some(_) if !scales.is_empty() => {
-                let fits = scales
-                    .iter()
-                    .filter(|g| g.width_m <= side)
-                    .max_by(|a, b| a.width_m.total_cmp(&b.width_m));
-                let pick =
-                    fits.or_else(|| scales.iter().min_by(|a, b| a.width_m.total_cmp(&b.width_m)));
-                let g = pick.expect("scales not empty");
-                (Some(g.scale), g.width_m.min(side))
-            }
-            _ => (None, side),
-        };
-        // Geotransform placing the photo centre at (0, 0), top edge facing psi.
-        let (a, b) = (unit * c, -unit * s); // column step: east, north
-        let (d, e) = (-unit * s, -unit * c); // row step
-        let x0 = -(a * w / 2.0 + d * h / 2.0);
-        let y0 = -(b * w / 2.0 + e * h / 2.0);
-        let gt = [x0, a, d, y0, b, e];
-        let half = crop / 2.0;
-        let win = mosaic::warp_image(
-            img,
-            gt,
-            [-half, -half, half, half],
-            out_px as usize,
-            Resampling::Cubic,
-        )?;
-        variants.push(Variant {
-            image: RgbImage::from_raw(out_px, out_px, win.rgb).expect("size matches"),
-            heading_deg: psi.rem_euclid(360.0),
-            scale,
-            ground_m: gsd.map(|_| crop),
-        });
-    }
-    let long = img.width().max(img.height());
-    let (photo, photo_scale) = if long > PHOTO_MAX_PX {
-        let f = f64::from(PHOTO_MAX_PX) / f64::from(long);
-        let (pw, ph) = (
-            (w * f).round().max(1.0) as u32,
-            (h * f).round().max(1.0) as u32,
-        );
-        (
-            image::imageops::resize(img, pw, ph, image::imageops::FilterType::Triangle),
-            f,
-        )
-    } else {
-        (img.clone(), 1.0)
-    };
+    let variants = headings
+        .into_iter()
+        .map(|psi| variant(img, psi, gsd, scales, out_px))
+        .collect::<Result<_>>()?;
+    let (photo, photo_scale) = refinement_photo(img);
     Ok(Prepared {
         meta,
         variants,
@@ -214,6 +235,22 @@ pub fn prepare_image(
         photo,
         photo_scale,
     })
+}
+
+/// The embedding of an image's centred square, with the gallery model that made it (the
+/// query of `skyfix search --image`: no metadata, no rotation, no footprint).
+pub fn embed_square(
+    store: &crate::store::Store,
+    path: &Path,
+    model_id: Option<&str>,
+    manifest: Option<&Path>,
+) -> Result<(crate::store::ModelRow, Vec<f32>)> {
+    let img = crate::imagery::open_image(path)?.to_rgb8();
+    let (model, mut emb) = crate::embed::query_embedder(store, model_id, manifest)?;
+    let q = emb
+        .embed_images(&[&crate::imagery::centre_square(&img)])?
+        .remove(0);
+    Ok((model, q))
 }
 
 #[cfg(test)]

@@ -38,6 +38,39 @@ const RATIO: f32 = 0.85;
 /// refined 7 of 11 photos against 3 of 11 at the mosaic's resolution and 4 of 11 at 0.4x.
 const SOURCE_OVERSAMPLE: f64 = 0.5;
 
+/// Window width assumed for a candidate whose scale the gallery does not list, metres.
+pub const UNKNOWN_WIDTH_M: f64 = 30.0;
+/// A fit's scale may differ from the footprint's prediction by this factor.
+const SCALE_TOLERANCE: f64 = 1.6;
+/// Scales accepted when the footprint is unknown (window px per photo px).
+const SCALE_RANGE_UNKNOWN: std::ops::RangeInclusive<f64> = 0.05..=20.0;
+/// The window spans at least this many photo footprints, so the whole photo can match.
+const FOOTPRINT_MARGIN: f64 = 1.3;
+/// A candidate is skipped when its centre lies within this share of a tried window's side.
+const TRIED_OVERLAP: f64 = 0.25;
+/// Long side the photo is scaled to when its footprint is unknown, pixels.
+const UNKNOWN_FOOTPRINT_PX: f64 = 800.0;
+/// A photo is nadir (a similarity fits it) when its gimbal pitch is within this many
+/// degrees of -90.
+const NADIR_TOLERANCE_DEG: f64 = 15.0;
+/// RANSAC: reprojection threshold (px), iterations, confidence, refinement iterations.
+const RANSAC_PX: f64 = 3.0;
+const RANSAC_ITERS: usize = 4000;
+const RANSAC_CONFIDENCE: f64 = 0.995;
+const RANSAC_REFINE: usize = 10;
+/// SIFT: features kept, octave layers, contrast and edge thresholds, sigma (OpenCV's
+/// defaults but for a lower contrast threshold, which finds features in flat aerial scenes).
+const SIFT_FEATURES: i32 = 2000;
+const SIFT_LAYERS: i32 = 3;
+const SIFT_CONTRAST: f64 = 0.02;
+const SIFT_EDGE: f64 = 10.0;
+const SIFT_SIGMA: f64 = 1.6;
+/// Uncertainty of a fit, 1-sigma per axis: `res * (SIGMA_FLOOR_PX + SIGMA_RMS_GAIN * rms /
+/// sqrt(inliers))`: half a pixel of quantisation plus the residual's standard error, with a
+/// gain for the residual's correlation across neighbouring matches.
+const SIGMA_FLOOR_PX: f64 = 0.5;
+const SIGMA_RMS_GAIN: f64 = 2.0;
+
 /// Options of the refinement.
 #[derive(Debug, Clone)]
 pub struct RefineOptions {
@@ -91,9 +124,23 @@ pub struct Refinement {
     pub gsd_m: f64,
     /// Estimated ground width of the photo, metres.
     pub footprint_m: f64,
-    /// `similarity` or `homography`.
-    pub model: &'static str,
+    /// The transform fitted.
+    pub model: FitModel,
 }
+
+/// The transform a refinement fits from photo to window pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FitModel {
+    /// Rotation, uniform scale and shift: a nadir photo.
+    Similarity,
+    /// A plane seen obliquely.
+    Homography,
+}
+
+crate::named_enum!(FitModel {
+    Similarity => "similarity",
+    Homography => "homography",
+});
 
 /// What refinement did for one photo (also when it fell back).
 #[derive(Debug, Clone, Serialize)]
@@ -136,7 +183,14 @@ impl Refiner {
     /// `epoch_paths`: each epoch's mosaic files as recorded in the gallery.
     pub fn new(epoch_paths: HashMap<String, Vec<PathBuf>>) -> Result<Refiner> {
         Ok(Refiner {
-            sift: opencv::features2d::SIFT::create(2000, 3, 0.02, 10.0, 1.6).map_err(cv)?,
+            sift: opencv::features2d::SIFT::create(
+                SIFT_FEATURES,
+                SIFT_LAYERS,
+                SIFT_CONTRAST,
+                SIFT_EDGE,
+                SIFT_SIGMA,
+            )
+            .map_err(cv)?,
             matcher: opencv::features2d::BFMatcher::create(core::NORM_L2, false).map_err(cv)?,
             mosaics: HashMap::new(),
             epoch_paths,
@@ -226,8 +280,100 @@ impl Refiner {
         self.mosaics[epoch].clone()
     }
 
-    /// Verifies `targets` (best first) against the prepared photo.
-    #[allow(clippy::too_many_arguments)]
+    /// The photo's side of the matching: scaled to the windows' resolution `res_m` when its
+    /// footprint is known, greyed, with its features.
+    fn photo_side(&mut self, p: &Prepared, res_m: f64) -> Result<PhotoSide> {
+        let photo_gsd = p.gsd_m.map(|g| g / p.photo_scale);
+        let long = f64::from(p.photo.width().max(p.photo.height()));
+        let f = photo_gsd
+            .map(|g| (g / res_m).min(1.0))
+            .unwrap_or_else(|| UNKNOWN_FOOTPRINT_PX / long.max(UNKNOWN_FOOTPRINT_PX));
+        let small = image::imageops::resize(
+            &p.photo,
+            ((f64::from(p.photo.width()) * f).round() as u32).max(8),
+            ((f64::from(p.photo.height()) * f).round() as u32).max(8),
+            image::imageops::FilterType::Triangle,
+        );
+        let sx = f64::from(small.width()) / f64::from(p.photo.width());
+        let gray = image::DynamicImage::ImageRgb8(small).to_luma8();
+        Ok(PhotoSide {
+            features: self.features(&gray, None)?,
+            centre: (
+                f64::from(gray.width()) / 2.0,
+                f64::from(gray.height()) / 2.0,
+            ),
+            f,
+            sx,
+            gsd: photo_gsd,
+            nadir: p
+                .meta
+                .pitch_deg
+                .is_none_or(|pt| (pt + 90.0).abs() <= NADIR_TOLERANCE_DEG),
+            footprint_long: photo_gsd.map(|g| g * long),
+        })
+    }
+
+    /// Matches the photo against one window; the fit and its refinement when the fit is
+    /// good enough (inliers, plausible scale), and the inlier count of any fit.
+    fn verify(
+        &mut self,
+        q: &PhotoSide,
+        win: &Win,
+        t: &Target,
+        p: &Prepared,
+        o: &RefineOptions,
+    ) -> Result<(usize, Option<Refinement>)> {
+        let w = self.features(&win.gray, Some(&win.mask))?;
+        if q.features.kp.len() < 2 || w.kp.len() < 2 {
+            return Ok((0, None));
+        }
+        let (src, dst) = self.pairs(&q.features, &w)?;
+        if src.len() < o.min_inliers.max(4) {
+            return Ok((0, None));
+        }
+        let Some(fit) = fit(&src, &dst, q.nadir)? else {
+            return Ok((0, None));
+        };
+        // Scale: window px per small-photo px, as the footprint predicts when known.
+        let plausible = match q.gsd {
+            Some(g) => {
+                let expected = g / q.f / win.res_m;
+                (expected / SCALE_TOLERANCE..=expected * SCALE_TOLERANCE).contains(&fit.scale)
+            }
+            None => SCALE_RANGE_UNKNOWN.contains(&fit.scale),
+        };
+        if fit.inliers < o.min_inliers || !plausible {
+            return Ok((fit.inliers, None));
+        }
+        let (cx, cy) = q.centre;
+        let (u, v) = fit.map(cx, cy);
+        let (u_up, v_up) = fit.map(cx, cy - 10.0);
+        let (mx, my) = (win.merc[0] + u * win.merc_px, win.merc[3] - v * win.merc_px);
+        let (lat, lon) = geo::from_mercator(mx, my);
+        let gsd = fit.scale * win.res_m * q.sx;
+        let r = Refinement {
+            lat,
+            lon,
+            heading_deg: (u_up - u).atan2(-(v_up - v)).to_degrees().rem_euclid(360.0),
+            sigma_m: win.res_m
+                * (SIGMA_FLOOR_PX + SIGMA_RMS_GAIN * fit.rms_px / (fit.inliers as f64).sqrt()),
+            tile_id: t.id,
+            inliers: fit.inliers,
+            matches: src.len(),
+            rms_px: fit.rms_px,
+            gsd_m: gsd / p.photo_scale,
+            footprint_m: gsd * f64::from(p.photo.width()),
+            model: if q.nadir {
+                FitModel::Similarity
+            } else {
+                FitModel::Homography
+            },
+        };
+        Ok((fit.inliers, Some(r)))
+    }
+
+    /// Verifies `targets` (best first) against the prepared photo; the candidate with the
+    /// most inliers among the good fits wins.
     pub fn refine(
         &mut self,
         p: &Prepared,
@@ -243,93 +389,36 @@ impl Refiner {
             .and_then(|t| self.sources(&t.epoch))
             .map_or(0.0, |s| s.2);
         let res_m = geo::ground_res(lat0, zoom).max(src_res * SOURCE_OVERSAMPLE);
-        // The photo at the window's resolution when its footprint is known.
-        let photo_gsd = p.gsd_m.map(|g| g / p.photo_scale);
-        let f = photo_gsd
-            .map(|g| (g / res_m).min(1.0))
-            .unwrap_or_else(|| 800.0 / f64::from(p.photo.width().max(p.photo.height())).max(800.0));
-        let small = image::imageops::resize(
-            &p.photo,
-            ((f64::from(p.photo.width()) * f).round() as u32).max(8),
-            ((f64::from(p.photo.height()) * f).round() as u32).max(8),
-            image::imageops::FilterType::Triangle,
-        );
-        let sx = f64::from(small.width()) / f64::from(p.photo.width());
-        let gray = image::DynamicImage::ImageRgb8(small).to_luma8();
-        let q = self.features(&gray, None)?;
-        let nadir = p.meta.pitch_deg.is_none_or(|pt| (pt + 90.0).abs() <= 15.0);
-        let footprint_long =
-            photo_gsd.map(|g| g * f64::from(p.photo.width().max(p.photo.height())));
+        let q = self.photo_side(p, res_m)?;
         let mut tried: Vec<(f64, f64, f64)> = Vec::new();
-        let mut best: Option<(usize, Refinement)> = None;
+        let mut best: Option<Refinement> = None;
         let mut best_inliers = 0;
         for t in targets.iter().take(o.candidates) {
-            let side_m = (t.width_m * o.window_factor).max(footprint_long.map_or(0.0, |l| 1.3 * l));
-            if tried
-                .iter()
-                .any(|&(la, lo, s)| geo::distance_m(la, lo, t.lat, t.lon) < 0.25 * s.min(side_m))
-            {
+            let side_m = (t.width_m * o.window_factor)
+                .max(q.footprint_long.map_or(0.0, |l| FOOTPRINT_MARGIN * l));
+            let seen = tried.iter().any(|&(la, lo, s)| {
+                geo::distance_m(la, lo, t.lat, t.lon) < TRIED_OVERLAP * s.min(side_m)
+            });
+            if seen {
                 continue;
             }
             tried.push((t.lat, t.lon, side_m));
             let Some(win) = self.window(t, side_m, zoom, o, tile_image)? else {
                 continue;
             };
-            let w = self.features(&win.gray, Some(&win.mask))?;
-            if q.kp.len() < 2 || w.kp.len() < 2 {
-                continue;
-            }
-            let (src, dst) = self.pairs(&q, &w)?;
-            if src.len() < o.min_inliers.max(4) {
-                continue;
-            }
-            let Some(fit) = fit(&src, &dst, nadir)? else {
-                continue;
-            };
-            best_inliers = best_inliers.max(fit.inliers);
-            // Scale: window px per small-photo px, as the footprint predicts when known.
-            let plausible = match photo_gsd {
-                Some(g) => {
-                    let expected = g / f / win.res_m;
-                    (expected / 1.6..=expected * 1.6).contains(&fit.scale)
+            let (inliers, r) = self.verify(&q, &win, t, p, o)?;
+            best_inliers = best_inliers.max(inliers);
+            if let Some(r) = r {
+                if best.as_ref().is_none_or(|b| r.inliers > b.inliers) {
+                    best = Some(r);
                 }
-                None => (0.05..=20.0).contains(&fit.scale),
-            };
-            if fit.inliers < o.min_inliers || !plausible {
-                continue;
-            }
-            let (cx, cy) = (
-                f64::from(gray.width()) / 2.0,
-                f64::from(gray.height()) / 2.0,
-            );
-            let (u, v) = fit.map(cx, cy);
-            let (u_up, v_up) = fit.map(cx, cy - 10.0);
-            let (mx, my) = (win.merc[0] + u * win.merc_px, win.merc[3] - v * win.merc_px);
-            let (lat, lon) = geo::from_mercator(mx, my);
-            let heading = (u_up - u).atan2(-(v_up - v)).to_degrees().rem_euclid(360.0);
-            let gsd = fit.scale * win.res_m * sx;
-            let r = Refinement {
-                lat,
-                lon,
-                heading_deg: heading,
-                sigma_m: win.res_m * (0.5 + 2.0 * fit.rms_px / (fit.inliers as f64).sqrt()),
-                tile_id: t.id,
-                inliers: fit.inliers,
-                matches: src.len(),
-                rms_px: fit.rms_px,
-                gsd_m: gsd / p.photo_scale,
-                footprint_m: gsd * f64::from(p.photo.width()),
-                model: if nadir { "similarity" } else { "homography" },
-            };
-            if best.as_ref().is_none_or(|(n, _)| fit.inliers > *n) {
-                best = Some((fit.inliers, r));
             }
         }
         Ok(Attempt {
             windows: tried.len(),
             best_inliers,
             ms: t0.elapsed().as_secs_f64() * 1e3,
-            result: best.map(|b| b.1),
+            result: best,
         })
     }
 
@@ -386,6 +475,22 @@ impl Refiner {
     }
 }
 
+/// The photo's side of the matching (see [`Refiner::photo_side`]).
+struct PhotoSide {
+    features: Features,
+    /// Centre of the scaled photo, pixels.
+    centre: (f64, f64),
+    /// Scale from the prepared photo to the scaled one.
+    f: f64,
+    /// Scaled width per prepared width.
+    sx: f64,
+    /// Ground sample distance of the prepared photo, when the footprint is known.
+    gsd: Option<f64>,
+    nadir: bool,
+    /// Long side of the photo's footprint, metres.
+    footprint_long: Option<f64>,
+}
+
 struct Win {
     gray: GrayImage,
     mask: GrayImage,
@@ -427,20 +532,20 @@ pub fn fit(src: &Vector<Point2f>, dst: &Vector<Point2f>, similarity: bool) -> Re
             dst,
             &mut mask,
             opencv::calib3d::RANSAC,
-            3.0,
-            4000,
-            0.995,
-            10,
+            RANSAC_PX,
+            RANSAC_ITERS,
+            RANSAC_CONFIDENCE,
+            RANSAC_REFINE,
         )
     } else {
         opencv::calib3d::find_homography_ext(
             src,
             dst,
             opencv::calib3d::RANSAC,
-            3.0,
+            RANSAC_PX,
             &mut mask,
-            4000,
-            0.995,
+            RANSAC_ITERS as i32,
+            RANSAC_CONFIDENCE,
         )
     }
     .map_err(cv)?;

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use super::{photo, Fix, LocateOptions, Locator, Prior, Strategy};
+use super::{photo, Fix, LocateOptions, Locator, Prior, PriorSource, Strategy};
 use crate::error::{Error, Result};
 use crate::geo;
 
@@ -63,6 +63,9 @@ pub struct TrackFix {
     pub truth_error_m: Option<f64>,
 }
 
+/// 1-sigma of the unknown velocity at the start of a track, m/s.
+const START_SPEED_SIGMA: f64 = 5.0;
+
 /// A constant-velocity Kalman filter in local metres: state (x, y, vx, vy), the axes
 /// independent, so each axis is a 2-state filter with covariance [[pp, pv], [pv, vv]].
 #[derive(Debug, Clone, Copy)]
@@ -76,13 +79,12 @@ struct Axis {
 
 impl Axis {
     fn new(p: f64, var: f64) -> Axis {
-        // Unknown velocity at start: 5 m/s 1-sigma.
         Axis {
             p,
             v: 0.0,
             pp: var,
             pv: 0.0,
-            vv: 25.0,
+            vv: START_SPEED_SIGMA.powi(2),
         }
     }
 
@@ -194,52 +196,141 @@ pub fn read_flight(spec: &Path) -> Result<Vec<Frame>> {
     Ok(frames)
 }
 
-/// Tracks `frames`; per-frame errors are returned in place so one bad photo does not end
-/// the flight.
+/// Normalised innovation squared above which a fix is rejected: the chi-square 99.9% point
+/// for 2 degrees of freedom (the two axes).
+const GATE_NIS: f64 = 13.8;
+/// Smallest 1-sigma per axis a measurement is trusted with, metres.
+const MIN_SIGMA_M: f64 = 0.5;
+/// The window around a prediction is this many of its 1-sigma wide (at least `window_m`).
+const WINDOW_SIGMAS: f64 = 3.0;
+
+/// The constant-velocity filter of a track, in metres around the first fix since the last
+/// loss, with the time of its last update and the count of rejections in a row.
+#[derive(Debug, Default)]
+struct Tracker {
+    state: Option<(Axis, Axis, f64)>,
+    origin: Option<(f64, f64)>,
+    misses: usize,
+}
+
+/// The filter's state predicted to a frame's time.
+#[derive(Debug, Clone, Copy)]
+struct Prediction {
+    x: Axis,
+    y: Axis,
+    lat: f64,
+    lon: f64,
+}
+
+/// What the filter made of a fix.
+struct Outcome {
+    lat: f64,
+    lon: f64,
+    sigma_m: f64,
+    rejected: bool,
+    lost: bool,
+}
+
+fn to_latlon((la0, lo0): (f64, f64), x: f64, y: f64) -> (f64, f64) {
+    (
+        la0 + y / geo::metres_per_deg_lat(la0),
+        lo0 + x / geo::metres_per_deg_lon(la0),
+    )
+}
+
+impl Tracker {
+    /// The state predicted to time `t`, if the track is running.
+    fn predict(&self, t: f64, accel: f64) -> Option<Prediction> {
+        let ((mut x, mut y, t0), org) = (self.state?, self.origin?);
+        let dt = (t - t0).max(0.0);
+        x.predict(dt, accel);
+        y.predict(dt, accel);
+        let (lat, lon) = to_latlon(org, x.p, y.p);
+        Some(Prediction { x, y, lat, lon })
+    }
+
+    /// Gates `fix` against the prediction and updates the filter with it when it passes
+    /// (or starts the track with it); after `max_misses` rejections in a row the track is
+    /// lost and starts over at the next fix.
+    fn update(&mut self, fix: &Fix, t: f64, pred: Option<Prediction>, o: &TrackOptions) -> Outcome {
+        let org = *self.origin.get_or_insert((fix.lat, fix.lon));
+        let (my, mx) = (
+            geo::metres_per_deg_lat(org.0),
+            geo::metres_per_deg_lon(org.0),
+        );
+        let (zx, zy) = ((fix.lon - org.1) * mx, (fix.lat - org.0) * my);
+        let r = fix.error_m.max(MIN_SIGMA_M).powi(2);
+        let (mut rejected, mut lost) = (false, false);
+        match pred {
+            None => {
+                self.state = Some((Axis::new(zx, r), Axis::new(zy, r), t));
+                self.misses = 0;
+            }
+            Some(Prediction { mut x, mut y, .. }) => {
+                let nis = x.nis(zx, r) + y.nis(zy, r);
+                if nis <= GATE_NIS && fix.score >= o.locate.min_score {
+                    x.update(zx, r);
+                    y.update(zy, r);
+                    self.misses = 0;
+                } else {
+                    rejected = true;
+                    self.misses += 1;
+                }
+                self.state = Some((x, y, t));
+                lost = self.misses >= o.max_misses;
+            }
+        }
+        let (x, y, _) = self.state.expect("set above");
+        let (lat, lon) = to_latlon(org, x.p, y.p);
+        if lost {
+            *self = Tracker::default();
+        }
+        Outcome {
+            lat,
+            lon,
+            sigma_m: ((x.pp + y.pp) / 2.0).sqrt(),
+            rejected,
+            lost,
+        }
+    }
+}
+
+/// Tracks `frames` with the gallery behind `loc` (see [`track_with`]).
+pub fn track(loc: &mut Locator, frames: &[Frame], o: &TrackOptions) -> Vec<Result<TrackFix>> {
+    track_with(frames, o, |f, prior, lo| loc.locate(&f.path, prior, lo))
+}
+
+/// Tracks `frames`, locating each with `locate`; per-frame errors are returned in place so
+/// one bad photo does not end the flight.
 ///
 /// Each fix is gated against the filter's prediction (normalised innovation squared per
 /// axis summed, rejected above 13.8, the chi-square 99.9% point for 2 degrees of freedom);
 /// accepted fixes update the filter, rejected ones leave the prediction as the position.
 /// After `max_misses` rejections in a row the track is lost and the next frame starts over
 /// with a global search.
-pub fn track(loc: &mut Locator, frames: &[Frame], o: &TrackOptions) -> Vec<Result<TrackFix>> {
+pub fn track_with(
+    frames: &[Frame],
+    o: &TrackOptions,
+    mut locate: impl FnMut(&Frame, Option<Prior>, &LocateOptions) -> Result<Fix>,
+) -> Vec<Result<TrackFix>> {
     let mut out = Vec::with_capacity(frames.len());
-    // Filter state in metres around `origin`, with the time of its last update.
-    let mut state: Option<(Axis, Axis, f64)> = None;
-    let mut origin: Option<(f64, f64)> = None;
-    let mut misses = 0usize;
+    let mut tracker = Tracker::default();
     for (i, f) in frames.iter().enumerate() {
         let t = f.time_s.unwrap_or(i as f64);
-        let to_latlon = |(la0, lo0): (f64, f64), x: f64, y: f64| {
-            (
-                la0 + y / geo::metres_per_deg_lat(la0),
-                lo0 + x / geo::metres_per_deg_lon(la0),
-            )
-        };
-        // Predict.
-        let mut pred = state.map(|(mut ax, mut ay, t0)| {
-            let dt = (t - t0).max(0.0);
-            ax.predict(dt, o.accel_mps2);
-            ay.predict(dt, o.accel_mps2);
-            (ax, ay)
-        });
-        let predicted = match (pred, origin) {
-            (Some((ax, ay)), Some(org)) => Some(to_latlon(org, ax.p, ay.p)),
-            _ => None,
-        };
+        let pred = tracker.predict(t, o.accel_mps2);
         let mut lo = o.locate.clone();
-        let prior = match (pred, predicted) {
-            (Some((ax, ay)), Some((lat, lon))) => {
+        let prior = match pred {
+            Some(p) => {
                 lo.strategy = Strategy::Neighbor;
-                let sd = (ax.pp + ay.pp).sqrt();
+                let sd = (p.x.pp + p.y.pp).sqrt();
                 Some(Prior {
-                    lat,
-                    lon,
-                    radius_m: o.window_m.max(3.0 * sd),
-                    source: "track",
+                    lat: p.lat,
+                    lon: p.lon,
+                    radius_m: o.window_m.max(WINDOW_SIGMAS * sd),
+                    source: PriorSource::Track,
                 })
             }
-            _ => {
+            None => {
                 lo.strategy = if lo.gps_prior {
                     Strategy::Auto
                 } else {
@@ -248,67 +339,169 @@ pub fn track(loc: &mut Locator, frames: &[Frame], o: &TrackOptions) -> Vec<Resul
                 None
             }
         };
-        let fix = match loc.locate(&f.path, prior, &lo) {
+        let fix = match locate(f, prior, &lo) {
             Ok(fix) => fix,
             Err(e) => {
                 out.push(Err(e));
                 continue;
             }
         };
-        let org = *origin.get_or_insert((fix.lat, fix.lon));
-        let (my, mx) = (
-            geo::metres_per_deg_lat(org.0),
-            geo::metres_per_deg_lon(org.0),
-        );
-        let (zx, zy) = ((fix.lon - org.1) * mx, (fix.lat - org.0) * my);
-        let r = fix.error_m.max(0.5).powi(2);
         let measured = (fix.lat, fix.lon, fix.error_m);
-        let mut rejected = false;
-        let mut lost = false;
-        match pred.as_mut() {
-            None => {
-                state = Some((Axis::new(zx, r), Axis::new(zy, r), t));
-                misses = 0;
-            }
-            Some((ax, ay)) => {
-                let nis = ax.nis(zx, r) + ay.nis(zy, r);
-                if nis <= 13.8 && fix.score >= o.locate.min_score {
-                    ax.update(zx, r);
-                    ay.update(zy, r);
-                    misses = 0;
-                } else {
-                    rejected = true;
-                    misses += 1;
-                }
-                state = Some((*ax, *ay, t));
-                if misses >= o.max_misses {
-                    lost = true;
-                }
-            }
-        }
-        let (ax, ay, _) = state.expect("set above");
-        let (lat, lon) = to_latlon(org, ax.p, ay.p);
+        let r = tracker.update(&fix, t, pred, o);
         let mut fix = fix;
-        fix.lat = lat;
-        fix.lon = lon;
-        fix.error_m = ((ax.pp + ay.pp) / 2.0).sqrt();
-        if lost {
-            state = None;
-            origin = None;
-            misses = 0;
-        }
-        let truth_error_m = f.truth.map(|(la, lo)| geo::distance_m(la, lo, lat, lon));
+        (fix.lat, fix.lon, fix.error_m) = (r.lat, r.lon, r.sigma_m);
+        let truth_error_m = f
+            .truth
+            .map(|(la, lo)| geo::distance_m(la, lo, r.lat, r.lon));
         out.push(Ok(TrackFix {
             frame: i,
             time_s: f.time_s,
             fix,
             measured,
-            predicted,
-            rejected,
-            lost,
+            predicted: pred.map(|p| (p.lat, p.lon)),
+            rejected: r.rejected,
+            lost: r.lost,
             truth: f.truth,
             truth_error_m,
         }));
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::localize::{HeadingSource, RetrievalFix, Search};
+
+    const LAT0: f64 = 46.0;
+    const LON0: f64 = -92.0;
+
+    /// A retrieval fix `east` metres east of (LAT0, LON0) with 1-sigma `err`.
+    fn fix_at(east: f64, err: f64) -> Fix {
+        let lon = LON0 + east / geo::metres_per_deg_lon(LAT0);
+        Fix {
+            image: String::new(),
+            lat: LAT0,
+            lon,
+            error_m: err,
+            score: 0.9,
+            strategy: Search::Global,
+            heading_deg: None,
+            heading_source: HeadingSource::Rotations,
+            scale: None,
+            query_ground_m: None,
+            inliers: 1,
+            prior: None,
+            top: Vec::new(),
+            refined: false,
+            retrieval: RetrievalFix {
+                lat: LAT0,
+                lon,
+                error_m: err,
+            },
+            refinement: None,
+        }
+    }
+
+    fn east_of(lon: f64) -> f64 {
+        (lon - LON0) * geo::metres_per_deg_lon(LAT0)
+    }
+
+    fn frames(n: usize) -> Vec<Frame> {
+        (0..n)
+            .map(|i| Frame {
+                path: format!("f{i}.jpg").into(),
+                time_s: Some(i as f64),
+                truth: None,
+            })
+            .collect()
+    }
+
+    fn options() -> TrackOptions {
+        let mut o = TrackOptions::default();
+        o.locate.gps_prior = false;
+        o
+    }
+
+    /// Runs the tracker over fixes `east[i]` metres east (1-sigma 2 m), recording the prior
+    /// and strategy each frame was located with.
+    fn run(east: &[f64]) -> (Vec<TrackFix>, Vec<(Option<Prior>, Strategy)>) {
+        let mut asked = Vec::new();
+        let mut i = 0;
+        let out = track_with(&frames(east.len()), &options(), |_, prior, lo| {
+            asked.push((prior, lo.strategy));
+            i += 1;
+            Ok(fix_at(east[i - 1], 2.0))
+        });
+        (out.into_iter().map(|r| r.unwrap()).collect(), asked)
+    }
+
+    /// A steady 5 m/s flight: every fix is accepted, each frame is searched around the
+    /// prediction, which is close to the next fix.
+    #[test]
+    fn a_steady_flight_is_followed() {
+        let east: Vec<f64> = (0..6).map(|i| 5.0 * i as f64).collect();
+        let (out, asked) = run(&east);
+        assert!(out.iter().all(|f| !f.rejected && !f.lost));
+        assert_eq!(asked[0], (None, Strategy::Global));
+        for (i, (prior, strategy)) in asked.iter().enumerate().skip(1) {
+            let p = prior.expect("a prior from the track");
+            assert_eq!(
+                (p.source, *strategy),
+                (PriorSource::Track, Strategy::Neighbor)
+            );
+            assert!(p.radius_m >= 60.0);
+            if i >= 3 {
+                // The velocity is learnt: the prediction is within a few metres.
+                assert!((east_of(p.lon) - east[i]).abs() < 3.0, "frame {i}");
+            }
+        }
+        assert!((east_of(out[5].fix.lon) - 25.0).abs() < 2.0);
+    }
+
+    /// One outlier 400 m off is rejected by the gate: the position is the prediction and the
+    /// raw fix is kept in `measured`; the next fix is accepted again.
+    #[test]
+    fn an_outlier_is_rejected_by_the_gate() {
+        let (out, _) = run(&[0.0, 5.0, 10.0, 15.0, 420.0, 25.0]);
+        assert!(out[4].rejected && !out[4].lost);
+        assert!(
+            (east_of(out[4].fix.lon) - 20.0).abs() < 3.0,
+            "prediction kept"
+        );
+        assert!((east_of(out[4].measured.1) - 420.0).abs() < 1e-6);
+        assert!(!out[5].rejected && !out[5].lost);
+    }
+
+    /// Two rejections in a row lose the track; the next frame is searched globally and
+    /// starts a new track wherever it is found, accepted without a gate.
+    #[test]
+    fn two_misses_lose_the_track_and_a_global_search_reacquires() {
+        let (out, asked) = run(&[0.0, 5.0, 10.0, 900.0, 905.0, 910.0, 915.0]);
+        assert!(out[3].rejected && !out[3].lost);
+        assert!(out[4].rejected && out[4].lost);
+        assert_eq!(asked[5], (None, Strategy::Global), "lost: global search");
+        assert!(!out[5].rejected && !out[5].lost);
+        assert!((east_of(out[5].fix.lon) - 910.0).abs() < 1e-6);
+        assert!(out[5].predicted.is_none());
+        let p = asked[6].0.expect("tracking again");
+        assert!((east_of(p.lon) - 910.0).abs() < 10.0);
+        assert!(!out[6].rejected);
+    }
+
+    /// A frame that cannot be located is reported in place and does not break the track.
+    #[test]
+    fn a_failed_frame_is_reported_in_place() {
+        let mut i = 0;
+        let out = track_with(&frames(4), &options(), |_, _, _| {
+            i += 1;
+            if i == 2 {
+                Err(Error::image("f1.jpg", "cannot decode"))
+            } else {
+                Ok(fix_at(5.0 * (i - 1) as f64, 2.0))
+            }
+        });
+        assert!(out[1].is_err());
+        assert!(out[3].as_ref().is_ok_and(|f| !f.rejected && f.frame == 3));
+    }
 }

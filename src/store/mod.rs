@@ -1,18 +1,40 @@
-//! The gallery database: schema (from `migrations/`), the checks that a file is a skyfix
-//! gallery, and the short queries the commands need. Writes go through [`writer`].
+//! The gallery database, and the only module that speaks SQL.
+//!
+//! A gallery is one SQLite file (WAL) whose schema comes from `migrations/`, applied in order
+//! and counted by `PRAGMA user_version`; `PRAGMA application_id` marks it as skyfix's. The
+//! submodules are split by what they own:
+//!
+//! - [`params`]: the gallery's fixed parameters (zoom, grid, tile sizes) and their validation;
+//! - [`epochs`]: epochs, their mosaics, and the summary `skyfix info` prints;
+//! - [`tiles`]: tile listings, images and the metadata queries need;
+//! - [`embeddings`]: models, the vector blob codec, embedding writes and the vector loader;
+//! - [`spatial`]: nearest-coordinate lookups through the R*Tree;
+//! - [`writer`]: the one gallery writer (`build` and `import` share it);
+//! - [`copy`]: a region of a gallery copied into a new one (onboard galleries);
+//! - [`containers`]: the MBTiles and GeoPackage files `export` writes.
+//!
+//! The connection is private: other modules ask for what they need through typed methods.
 
-pub mod vectors;
+pub mod containers;
+pub mod copy;
+pub mod embeddings;
+pub mod epochs;
+pub mod params;
+pub mod spatial;
+pub mod tiles;
 pub mod writer;
 
 use std::path::{Path, PathBuf};
 
-use rusqlite::{params, Connection, OpenFlags, OptionalExtension};
-use serde::Serialize;
+use rusqlite::{Connection, OpenFlags};
 
 use crate::error::{Error, Result};
-use crate::geo::BBox;
-use crate::grid::Grid;
-use crate::mosaic::Resampling;
+
+pub use embeddings::ModelRow;
+pub use epochs::{EpochSummary, MosaicRow, ScaleCount, Summary};
+pub use params::{GalleryParams, TileFormat};
+pub use spatial::NearTile;
+pub use tiles::{TileFilter, TileRow};
 
 /// `PRAGMA application_id` of a skyfix gallery ("SKYF").
 pub const APPLICATION_ID: i32 = 0x534B_5946;
@@ -38,73 +60,9 @@ pub fn schema_version() -> i32 {
     MIGRATIONS.len() as i32
 }
 
-/// Tile image encoding inside the database.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum TileFormat {
-    Jpeg,
-    Png,
-    Webp,
-}
-
-impl TileFormat {
-    pub fn name(self) -> &'static str {
-        match self {
-            TileFormat::Jpeg => "jpeg",
-            TileFormat::Png => "png",
-            TileFormat::Webp => "webp",
-        }
-    }
-
-    pub fn parse(s: &str) -> Option<Self> {
-        match s {
-            "jpeg" | "jpg" => Some(TileFormat::Jpeg),
-            "png" => Some(TileFormat::Png),
-            "webp" => Some(TileFormat::Webp),
-            _ => None,
-        }
-    }
-}
-
-/// Parameters fixed when a gallery is created; every later build must agree with them.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct GalleryParams {
-    pub zoom: u8,
-    pub spacing_m: f64,
-    pub tile_px: u32,
-    pub out_px: u32,
-    pub format: TileFormat,
-    pub resampling: Resampling,
-    pub origin_lat: f64,
-    pub origin_lon: f64,
-}
-
-impl GalleryParams {
-    pub fn grid(&self) -> Grid {
-        Grid {
-            origin_lat: self.origin_lat,
-            origin_lon: self.origin_lon,
-            spacing_m: self.spacing_m,
-        }
-    }
-
-    fn to_pairs(self) -> Vec<(&'static str, String)> {
-        vec![
-            ("zoom", self.zoom.to_string()),
-            ("spacing_m", self.spacing_m.to_string()),
-            ("tile_px", self.tile_px.to_string()),
-            ("out_px", self.out_px.to_string()),
-            ("format", self.format.name().to_string()),
-            ("resampling", self.resampling.gdal_name().to_string()),
-            ("origin_lat", self.origin_lat.to_string()),
-            ("origin_lon", self.origin_lon.to_string()),
-        ]
-    }
-}
-
 /// An open gallery.
 pub struct Store {
-    pub conn: Connection,
+    conn: Connection,
     pub path: PathBuf,
 }
 
@@ -152,6 +110,15 @@ fn probe(path: &Path) -> Result<Probe> {
         ));
     }
     Ok(Probe::Skyfix(version))
+}
+
+/// Removes a gallery file and its journal files (a new gallery whose creation failed).
+pub fn remove_files(db: &Path) {
+    for suffix in ["", "-wal", "-shm", "-journal"] {
+        let mut p = db.as_os_str().to_owned();
+        p.push(suffix);
+        let _ = std::fs::remove_file(PathBuf::from(p));
+    }
 }
 
 impl Store {
@@ -210,289 +177,101 @@ impl Store {
         })
     }
 
-    /// The gallery's fixed parameters, or None for a gallery nothing was built into yet.
-    pub fn params(&self) -> Result<Option<GalleryParams>> {
-        let get = |k: &str| -> Result<Option<String>> {
-            Ok(self
-                .conn
-                .query_row("SELECT value FROM gallery WHERE key = ?1", [k], |r| {
-                    r.get(0)
-                })
-                .optional()?)
-        };
-        let Some(zoom) = get("zoom")? else {
-            return Ok(None);
-        };
-        let bad = |k: &str| Error::gallery(&self.path, format!("corrupt gallery parameter {k}"));
-        let num = |k: &str| -> Result<f64> {
-            get(k)?
-                .and_then(|v| v.parse::<f64>().ok())
-                .ok_or_else(|| bad(k))
-        };
-        Ok(Some(GalleryParams {
-            zoom: zoom.parse().map_err(|_| bad("zoom"))?,
-            spacing_m: num("spacing_m")?,
-            tile_px: num("tile_px")? as u32,
-            out_px: num("out_px")? as u32,
-            format: get("format")?
-                .and_then(|f| TileFormat::parse(&f))
-                .ok_or_else(|| bad("format"))?,
-            resampling: get("resampling")?
-                .and_then(|f| Resampling::parse(&f))
-                .ok_or_else(|| bad("resampling"))?,
-            origin_lat: num("origin_lat")?,
-            origin_lon: num("origin_lon")?,
-        }))
-    }
-
-    /// Records the parameters of a new gallery (inside the caller's transaction).
-    pub fn set_params(conn: &Connection, p: &GalleryParams) -> Result<()> {
-        for (k, v) in p.to_pairs() {
-            conn.execute(
-                "INSERT OR REPLACE INTO gallery(key, value) VALUES (?1, ?2)",
-                params![k, v],
-            )?;
-        }
-        Ok(())
-    }
-
-    /// Id of epoch `label`, if it exists.
-    pub fn epoch_id(&self, label: &str) -> Result<Option<i64>> {
+    /// The schema version of the open file.
+    pub fn file_schema_version(&self) -> Result<i32> {
         Ok(self
             .conn
-            .query_row("SELECT id FROM epochs WHERE label = ?1", [label], |r| {
-                r.get(0)
-            })
-            .optional()?)
+            .query_row("PRAGMA user_version", [], |r| r.get(0))?)
     }
 
-    /// Summary of what the gallery holds.
-    pub fn summary(&self) -> Result<Summary> {
-        let params = self.params()?;
-        let mut epochs = Vec::new();
-        let mut st = self
-            .conn
-            .prepare("SELECT id, label, created_at FROM epochs ORDER BY label")?;
-        let rows: Vec<(i64, String, String)> = st
-            .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?
-            .collect::<rusqlite::Result<_>>()?;
-        for (id, label, created_at) in rows {
-            let mut ms = self.conn.prepare(
-                "SELECT path, srs, width, height FROM mosaics WHERE epoch_id = ?1 ORDER BY id",
-            )?;
-            let mosaics = ms
-                .query_map([id], |r| {
-                    Ok(MosaicRow {
-                        path: r.get(0)?,
-                        srs: r.get(1)?,
-                        width: r.get(2)?,
-                        height: r.get(3)?,
-                    })
-                })?
-                .collect::<rusqlite::Result<_>>()?;
-            let mut sc = self.conn.prepare(
-                "SELECT s.scale, (SELECT count(*) FROM tiles t WHERE t.epoch_id = ?1 AND t.scale = s.scale),
-                        (SELECT count(*) FROM skipped k WHERE k.epoch_id = ?1 AND k.scale = s.scale)
-                 FROM (SELECT scale FROM tiles WHERE epoch_id = ?1
-                       UNION SELECT scale FROM skipped WHERE epoch_id = ?1) s ORDER BY s.scale",
-            )?;
-            let scales = sc
-                .query_map([id], |r| {
-                    Ok(ScaleCount {
-                        scale: r.get(0)?,
-                        tiles: r.get(1)?,
-                        skipped: r.get(2)?,
-                    })
-                })?
-                .collect::<rusqlite::Result<Vec<_>>>()?;
-            epochs.push(EpochSummary {
-                epoch: label,
-                created_at,
-                tiles: scales.iter().map(|s| s.tiles).sum(),
-                skipped: scales.iter().map(|s| s.skipped).sum(),
-                scales,
-                mosaics,
-            });
-        }
-        let (n, bbox) = self.conn.query_row(
-            "SELECT count(*), min(lat), min(lon), max(lat), max(lon) FROM tiles",
-            [],
-            |r| {
-                let n: i64 = r.get(0)?;
-                let b = if n > 0 {
-                    Some(BBox {
-                        min_lat: r.get(1)?,
-                        min_lon: r.get(2)?,
-                        max_lat: r.get(3)?,
-                        max_lon: r.get(4)?,
-                    })
-                } else {
-                    None
-                };
-                Ok((n, b))
-            },
-        )?;
-        let footprint = self.conn.query_row(
-            "SELECT min(min_lat), min(min_lon), max(max_lat), max(max_lon) FROM tiles_rtree",
-            [],
-            |r| {
-                Ok(match r.get::<_, Option<f64>>(0)? {
-                    Some(a) => Some(BBox {
-                        min_lat: a,
-                        min_lon: r.get(1)?,
-                        max_lat: r.get(2)?,
-                        max_lon: r.get(3)?,
-                    }),
-                    None => None,
-                })
-            },
-        )?;
-        let mut scales: Vec<f64> = epochs
-            .iter()
-            .flat_map(|e| e.scales.iter().map(|s| s.scale))
-            .collect();
-        scales.sort_by(f64::total_cmp);
-        scales.dedup();
-        let models = self.models()?;
-        Ok(Summary {
-            models,
-            db: self.path.display().to_string(),
-            schema_version: schema_version(),
-            zoom: params.map(|p| p.zoom),
-            params,
-            scales,
-            tiles: n,
-            epochs,
-            centres_bbox: bbox,
-            footprint_bbox: footprint,
-        })
+    /// Folds the write-ahead log into the database file (at the end of a long write).
+    pub fn checkpoint(&self) {
+        self.conn
+            .pragma_update(None, "wal_checkpoint", "TRUNCATE")
+            .ok();
     }
 
-    /// Streams every tile's metadata, ordered by id, to `f`.
-    pub fn for_each_tile(
-        &self,
-        filter: &TileFilter,
-        mut f: impl FnMut(TileRow) -> Result<()>,
-    ) -> Result<()> {
-        let mut sql = String::from(
-            "SELECT t.id, e.label, t.scale, t.lat, t.lon, t.width_m, t.px, t.z, t.x, t.y,
-                    t.row, t.col, m.path, t.format, t.nodata
-             FROM tiles t JOIN epochs e ON e.id = t.epoch_id JOIN mosaics m ON m.id = t.mosaic_id
-             WHERE 1=1",
-        );
-        let mut args: Vec<rusqlite::types::Value> = Vec::new();
-        if let Some(e) = &filter.epoch {
-            sql.push_str(" AND e.label = ?");
-            args.push(e.clone().into());
-        }
-        if let Some(s) = filter.scale {
-            sql.push_str(" AND abs(t.scale - ?) < 1e-9");
-            args.push(s.into());
-        }
-        sql.push_str(" ORDER BY t.id");
-        let mut st = self.conn.prepare(&sql)?;
-        let mut rows = st.query(rusqlite::params_from_iter(args))?;
-        while let Some(r) = rows.next()? {
-            f(TileRow {
-                id: r.get(0)?,
-                epoch: r.get(1)?,
-                scale: r.get(2)?,
-                lat: r.get(3)?,
-                lon: r.get(4)?,
-                width_m: r.get(5)?,
-                px: r.get(6)?,
-                z: r.get(7)?,
-                x: r.get(8)?,
-                y: r.get(9)?,
-                row: r.get(10)?,
-                col: r.get(11)?,
-                mosaic: r.get(12)?,
-                format: r.get(13)?,
-                nodata: r.get(14)?,
-            })?;
-        }
+    /// Turns a finished copy into one self-contained file (rollback journal, vacuumed).
+    pub fn compact(&self) -> Result<()> {
+        self.conn.pragma_update(None, "journal_mode", "DELETE")?;
+        self.conn.execute_batch("VACUUM")?;
         Ok(())
     }
+}
 
-    /// The encoded image of tile `id` and its format.
-    pub fn tile_image(&self, id: i64) -> Result<(Vec<u8>, String)> {
-        self.conn
-            .query_row("SELECT image, format FROM tiles WHERE id = ?1", [id], |r| {
-                Ok((r.get(0)?, r.get(1)?))
-            })
-            .optional()?
-            .ok_or_else(|| {
-                Error::NotFound(format!("no tile with id {id} in {}", self.path.display()))
-            })
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A gallery written by an older skyfix (schema 2, before tile classes) is migrated when
+    /// opened for reading, and everything in it reads back.
+    #[test]
+    fn an_old_schema_gallery_is_migrated_on_open() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = dir.path().join("old.sqlite");
+        {
+            let c = Connection::open(&db).unwrap();
+            c.execute_batch(include_str!("../../fixtures/gallery_v2.sql"))
+                .unwrap();
+            let v: i32 = c
+                .query_row("PRAGMA user_version", [], |r| r.get(0))
+                .unwrap();
+            assert_eq!(v, 2);
+        }
+        let s = Store::open_read(&db).unwrap();
+        assert_eq!(s.file_schema_version().unwrap(), schema_version());
+        let summary = s.summary().unwrap();
+        assert_eq!(summary.tiles, 2);
+        assert_eq!(summary.epochs[0].epoch, "2016");
+        let p = summary.params.unwrap();
+        assert_eq!((p.zoom, p.format), (20, TileFormat::Png));
+        assert!(
+            s.tile_classes().unwrap().is_empty(),
+            "old tiles have no class"
+        );
+        let m = s.query_model(None).unwrap();
+        assert_eq!((m.id.as_str(), m.dim, m.embedded), ("toy-4d", 4, 2));
+        assert_eq!(
+            s.vector("toy-4d", 2).unwrap(),
+            Some(vec![1.0, 0.0, 0.0, 0.0])
+        );
+        let (png, format) = s.tile_image(1).unwrap();
+        assert_eq!(format, "png");
+        assert_eq!(image::load_from_memory(&png).unwrap().width(), 2);
+        assert_eq!(s.near(46.76, -92.12, 5.0, None).unwrap()[0].id, 1);
+        // Opened again, it is current: read-only from now on.
+        drop(s);
+        let again = Store::open_read(&db).unwrap();
+        assert_eq!(again.file_schema_version().unwrap(), schema_version());
     }
-}
 
-/// Which tiles a listing returns.
-#[derive(Debug, Default, Clone)]
-pub struct TileFilter {
-    pub epoch: Option<String>,
-    pub scale: Option<f64>,
-}
-
-/// One tile's metadata (everything but the image).
-#[derive(Debug, Clone, Serialize)]
-pub struct TileRow {
-    pub id: i64,
-    pub epoch: String,
-    pub scale: f64,
-    pub lat: f64,
-    pub lon: f64,
-    pub width_m: f64,
-    pub px: u32,
-    pub z: u8,
-    pub x: u32,
-    pub y: u32,
-    pub row: i64,
-    pub col: i64,
-    pub mosaic: String,
-    pub format: String,
-    pub nodata: f64,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct MosaicRow {
-    pub path: String,
-    pub srs: String,
-    pub width: i64,
-    pub height: i64,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct ScaleCount {
-    pub scale: f64,
-    pub tiles: i64,
-    pub skipped: i64,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct EpochSummary {
-    pub epoch: String,
-    pub created_at: String,
-    pub tiles: i64,
-    pub skipped: i64,
-    pub scales: Vec<ScaleCount>,
-    pub mosaics: Vec<MosaicRow>,
-}
-
-/// What `skyfix info` reports.
-#[derive(Debug, Clone, Serialize)]
-pub struct Summary {
-    pub db: String,
-    pub schema_version: i32,
-    pub zoom: Option<u8>,
-    pub params: Option<GalleryParams>,
-    pub scales: Vec<f64>,
-    pub tiles: i64,
-    pub epochs: Vec<EpochSummary>,
-    /// Bounding box of tile centres.
-    pub centres_bbox: Option<BBox>,
-    /// Bounding box of tile footprints.
-    pub footprint_bbox: Option<BBox>,
-    /// Embedding models and how many tiles each has embedded.
-    pub models: Vec<vectors::ModelRow>,
+    /// A stored value no skyfix writes is an error naming the gallery, not a crash.
+    #[test]
+    fn corrupt_stored_values_are_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = dir.path().join("bad.sqlite");
+        {
+            let c = Connection::open(&db).unwrap();
+            c.execute_batch(include_str!("../../fixtures/gallery_v2.sql"))
+                .unwrap();
+            c.execute_batch("UPDATE models SET dim = 999999999")
+                .unwrap();
+        }
+        let s = Store::open_read(&db).unwrap();
+        let e = s.query_model(None).unwrap_err().to_string();
+        assert!(
+            e.contains("bad.sqlite") && e.contains("dim 999999999"),
+            "{e}"
+        );
+        drop(s);
+        let c = Connection::open(&db).unwrap();
+        c.execute_batch("UPDATE gallery SET value = '-3' WHERE key = 'out_px'")
+            .unwrap();
+        let e = Store::open_read(&db)
+            .unwrap()
+            .params()
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("corrupt gallery parameter"), "{e}");
+    }
 }

@@ -1,8 +1,16 @@
-//! The one writer: batches of new tiles (and skipped cells) each committed in one
-//! transaction, so a build killed at any moment leaves only whole batches behind.
+//! The one gallery writer, shared by `build` (tiles cut from mosaics) and `import` (pre-cut
+//! datasets): it records the parameters of a new gallery, registers epochs and their
+//! mosaics, tells which grid cells are already done, and commits batches of new tiles (and
+//! skipped cells) each in one transaction, so a write killed at any moment leaves only
+//! whole batches behind and a rerun resumes.
 
-use rusqlite::{params, Connection};
+use std::collections::HashSet;
+use std::path::Path;
 
+use rusqlite::params;
+
+use super::params::set_params;
+use super::{remove_files, GalleryParams, Store, TileFormat};
 use crate::error::Result;
 use crate::geo::BBox;
 
@@ -21,7 +29,7 @@ pub struct NewTile {
     pub y: u32,
     pub mosaic_id: i64,
     pub px: u32,
-    pub format: &'static str,
+    pub format: TileFormat,
     pub nodata: f64,
     pub image: Vec<u8>,
     pub bbox: BBox,
@@ -43,68 +51,212 @@ pub enum Record {
     },
 }
 
-/// Writes `batch` in one transaction. Cells already present are left as they are, so a
-/// batch replayed after a crash adds nothing twice.
-pub fn write_batch(conn: &mut Connection, batch: &[Record]) -> Result<()> {
-    let tx = conn.transaction()?;
-    {
-        let mut tile = tx.prepare_cached(
-            "INSERT OR IGNORE INTO tiles (epoch_id, scale, row, col, lat, lon, width_m, z, x, y,
-                                          mosaic_id, px, format, nodata, image, class)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16)",
-        )?;
-        let mut rtree = tx.prepare_cached(
-            "INSERT INTO tiles_rtree (id, min_lon, max_lon, min_lat, max_lat)
-             VALUES (?1, ?2, ?3, ?4, ?5)",
-        )?;
-        let mut skip = tx.prepare_cached(
-            "INSERT OR IGNORE INTO skipped (epoch_id, scale, row, col, nodata)
-             VALUES (?1, ?2, ?3, ?4, ?5)",
-        )?;
-        for r in batch {
-            match r {
-                Record::Tile(t) => {
-                    let n = tile.execute(params![
-                        t.epoch_id,
-                        t.scale,
-                        t.row,
-                        t.col,
-                        t.lat,
-                        t.lon,
-                        t.width_m,
-                        t.z,
-                        t.x,
-                        t.y,
-                        t.mosaic_id,
-                        t.px,
-                        t.format,
-                        t.nodata,
-                        t.image,
-                        t.class
-                    ])?;
-                    if n == 1 {
-                        let id = tx.last_insert_rowid();
-                        rtree.execute(params![
-                            id,
-                            t.bbox.min_lon,
-                            t.bbox.max_lon,
-                            t.bbox.min_lat,
-                            t.bbox.max_lat
-                        ])?;
-                    }
+/// A source image of an epoch: a georeferenced mosaic, or a pre-cut image (empty `srs`,
+/// its bbox the point it shows).
+#[derive(Debug, Clone)]
+pub struct NewMosaic {
+    pub path: String,
+    pub srs: String,
+    pub width: u64,
+    pub height: u64,
+    pub bbox: BBox,
+}
+
+/// An epoch and its sources.
+#[derive(Debug, Clone)]
+pub struct NewEpoch {
+    pub label: String,
+    pub mosaics: Vec<NewMosaic>,
+}
+
+/// Ids of the registered epochs and of each epoch's mosaics, in the order given.
+#[derive(Debug, Clone)]
+pub struct Registered {
+    pub epoch_ids: Vec<i64>,
+    pub mosaic_ids: Vec<Vec<i64>>,
+}
+
+/// A gallery open for writing tiles.
+pub struct GalleryWriter {
+    store: Store,
+    /// The file did not exist before this writer created it.
+    created: bool,
+}
+
+impl GalleryWriter {
+    /// Opens (or creates) the gallery at `db` and registers, in one transaction, the
+    /// parameters (a new gallery only; `source` marks pre-cut imports), the epochs and their
+    /// mosaics. A new gallery whose registration fails is removed again.
+    pub fn open(
+        db: &Path,
+        params: &GalleryParams,
+        source: Option<&str>,
+        epochs: &[NewEpoch],
+    ) -> Result<(GalleryWriter, Registered)> {
+        let created = !Store::check(db)?;
+        let mut store = Store::open_write(db)?;
+        match register(&mut store, params, source, epochs) {
+            Ok(ids) => Ok((GalleryWriter { store, created }, ids)),
+            Err(e) => {
+                drop(store);
+                if created {
+                    remove_files(db);
                 }
-                Record::Skipped {
-                    epoch_id,
-                    scale,
-                    row,
-                    col,
-                    nodata,
-                } => {
-                    skip.execute(params![epoch_id, scale, row, col, nodata])?;
-                }
+                Err(e)
             }
         }
     }
+
+    /// True when this writer created the gallery file.
+    pub fn created(&self) -> bool {
+        self.created
+    }
+
+    /// (scale bits, row, col) of every cell of an epoch already handled (a tile or a
+    /// skipped cell).
+    pub fn done_cells(&self, epoch_id: i64) -> Result<HashSet<(u64, i64, i64)>> {
+        let mut set = HashSet::new();
+        for sql in [
+            "SELECT scale, row, col FROM tiles WHERE epoch_id = ?1",
+            "SELECT scale, row, col FROM skipped WHERE epoch_id = ?1",
+        ] {
+            let mut st = self.store.conn.prepare(sql)?;
+            let rows = st.query_map([epoch_id], |r| {
+                Ok((r.get::<_, f64>(0)?.to_bits(), r.get(1)?, r.get(2)?))
+            })?;
+            for r in rows {
+                set.insert(r?);
+            }
+        }
+        Ok(set)
+    }
+
+    /// Writes `batch` in one transaction. Cells already present are left as they are, so a
+    /// batch replayed after a crash adds nothing twice.
+    pub fn write_batch(&mut self, batch: &[Record]) -> Result<()> {
+        let tx = self.store.conn.transaction()?;
+        {
+            let mut tile = tx.prepare_cached(
+                "INSERT OR IGNORE INTO tiles (epoch_id, scale, row, col, lat, lon, width_m, z, x, y,
+                                              mosaic_id, px, format, nodata, image, class)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16)",
+            )?;
+            let mut rtree = tx.prepare_cached(
+                "INSERT INTO tiles_rtree (id, min_lon, max_lon, min_lat, max_lat)
+                 VALUES (?1, ?2, ?3, ?4, ?5)",
+            )?;
+            let mut skip = tx.prepare_cached(
+                "INSERT OR IGNORE INTO skipped (epoch_id, scale, row, col, nodata)
+                 VALUES (?1, ?2, ?3, ?4, ?5)",
+            )?;
+            for r in batch {
+                match r {
+                    Record::Tile(t) => {
+                        let n = tile.execute(params![
+                            t.epoch_id,
+                            t.scale,
+                            t.row,
+                            t.col,
+                            t.lat,
+                            t.lon,
+                            t.width_m,
+                            t.z,
+                            t.x,
+                            t.y,
+                            t.mosaic_id,
+                            t.px,
+                            crate::named::Named::name(t.format),
+                            t.nodata,
+                            t.image,
+                            t.class
+                        ])?;
+                        if n == 1 {
+                            let b = &t.bbox;
+                            rtree.execute(params![
+                                tx.last_insert_rowid(),
+                                b.min_lon,
+                                b.max_lon,
+                                b.min_lat,
+                                b.max_lat
+                            ])?;
+                        }
+                    }
+                    Record::Skipped {
+                        epoch_id,
+                        scale,
+                        row,
+                        col,
+                        nodata,
+                    } => {
+                        skip.execute(params![epoch_id, scale, row, col, nodata])?;
+                    }
+                }
+            }
+        }
+        tx.commit()?;
+        Ok(())
+    }
+
+    /// Ends the write: folds the write-ahead log into the file.
+    pub fn finish(self) {
+        self.store.checkpoint();
+    }
+
+    /// Gives up a write that failed: a gallery this writer created is removed again.
+    pub fn discard(self) {
+        let (path, created) = (self.store.path.clone(), self.created);
+        drop(self.store);
+        if created {
+            remove_files(&path);
+        }
+    }
+}
+
+/// Records parameters (new gallery), epochs and mosaics in one transaction.
+fn register(
+    store: &mut Store,
+    params: &GalleryParams,
+    source: Option<&str>,
+    epochs: &[NewEpoch],
+) -> Result<Registered> {
+    let tx = store.conn.transaction()?;
+    let has: i64 = tx.query_row("SELECT count(*) FROM gallery", [], |r| r.get(0))?;
+    if has == 0 {
+        set_params(&tx, params, source)?;
+    }
+    let mut epoch_ids = Vec::with_capacity(epochs.len());
+    let mut mosaic_ids = Vec::with_capacity(epochs.len());
+    for e in epochs {
+        tx.execute(
+            "INSERT OR IGNORE INTO epochs(label) VALUES (?1)",
+            [&e.label],
+        )?;
+        let eid: i64 = tx.query_row("SELECT id FROM epochs WHERE label = ?1", [&e.label], |r| {
+            r.get(0)
+        })?;
+        let mut ids = Vec::with_capacity(e.mosaics.len());
+        for m in &e.mosaics {
+            let b = &m.bbox;
+            tx.execute(
+                "INSERT OR IGNORE INTO mosaics(epoch_id, path, srs, width, height, min_lat, min_lon, max_lat, max_lon)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
+                params![
+                    eid, m.path, m.srs, m.width as i64, m.height as i64,
+                    b.min_lat, b.min_lon, b.max_lat, b.max_lon
+                ],
+            )?;
+            ids.push(tx.query_row(
+                "SELECT id FROM mosaics WHERE epoch_id = ?1 AND path = ?2",
+                params![eid, m.path],
+                |r| r.get(0),
+            )?);
+        }
+        epoch_ids.push(eid);
+        mosaic_ids.push(ids);
+    }
     tx.commit()?;
-    Ok(())
+    Ok(Registered {
+        epoch_ids,
+        mosaic_ids,
+    })
 }

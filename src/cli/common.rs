@@ -1,0 +1,128 @@
+//! Flags shared by the query commands (`locate`, `track`, `eval`) and small value parsers.
+
+use std::path::PathBuf;
+
+use skyfix::localize::refine::RefineOptions;
+use skyfix::localize::{query::QueryOptions, LocateOptions, Locator};
+use skyfix::store::Store;
+use skyfix::{Error, Result};
+
+/// Options shared by `locate` and `track`.
+#[derive(Debug, clap::Args)]
+pub struct QueryArgs {
+    /// Gallery database.
+    #[arg(long)]
+    pub db: PathBuf,
+    /// Neighbour-search radius around the prior, metres.
+    #[arg(long, default_value_t = 200.0)]
+    pub radius_m: f64,
+    /// Ignore the photos' EXIF GPS (it is only ever a prior, never the answer).
+    #[arg(long)]
+    pub no_gps_prior: bool,
+    #[command(flatten)]
+    pub prep: PrepArgs,
+    #[command(flatten)]
+    pub refine: RefineArgs,
+    /// Candidates fused into the position.
+    #[arg(long, default_value_t = 10)]
+    pub k: usize,
+    /// Best score below which a neighbour search falls back to a global one.
+    #[arg(long, default_value_t = 0.5)]
+    pub min_score: f32,
+    /// Only tiles of these epochs (repeatable).
+    #[arg(long)]
+    pub epoch: Vec<String>,
+    /// Manifest to load the gallery's model from (when its file moved).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+}
+
+/// How query photos are prepared (shared by locate, track and eval).
+#[derive(Debug, clap::Args)]
+pub struct PrepArgs {
+    /// Ignore the photos' yaw: try --rotations headings instead.
+    #[arg(long)]
+    pub no_heading: bool,
+    /// Headings tried when a photo has no yaw.
+    #[arg(long, default_value_t = 4)]
+    pub rotations: usize,
+    /// Camera horizontal field of view in degrees (default: from EXIF focal length).
+    #[arg(long)]
+    pub hfov_deg: Option<f64>,
+    /// Height above ground in metres (default: DJI XMP RelativeAltitude).
+    #[arg(long)]
+    pub altitude_m: Option<f64>,
+}
+
+/// Geometric refinement (shared by locate, track and eval).
+#[derive(Debug, clap::Args)]
+pub struct RefineArgs {
+    /// Keep the retrieval fix: no feature matching against the candidates' imagery.
+    #[arg(long)]
+    pub no_refine: bool,
+    /// Retrieval candidates verified by feature matching.
+    #[arg(long, default_value_t = 10)]
+    pub refine_candidates: usize,
+    /// RANSAC inliers a match needs to replace the retrieval fix.
+    #[arg(long, default_value_t = 15)]
+    pub min_inliers: usize,
+}
+
+impl RefineArgs {
+    pub fn apply(&self, r: &mut RefineOptions) {
+        r.enabled = !self.no_refine;
+        r.candidates = self.refine_candidates.max(1);
+        r.min_inliers = self.min_inliers.max(4);
+    }
+}
+
+impl PrepArgs {
+    pub fn apply(&self, q: &mut QueryOptions) {
+        q.use_heading = !self.no_heading;
+        q.rotations = self.rotations.max(1);
+        q.hfov_deg = self.hfov_deg;
+        q.altitude_m = self.altitude_m;
+    }
+}
+
+impl QueryArgs {
+    pub fn options(&self) -> Result<LocateOptions> {
+        if !(self.radius_m.is_finite() && self.radius_m > 0.0) {
+            return Err(Error::invalid("radius-m", self.radius_m, "must be > 0"));
+        }
+        if self.k == 0 {
+            return Err(Error::invalid("k", 0, "must be > 0"));
+        }
+        let mut o = LocateOptions {
+            radius_m: self.radius_m,
+            gps_prior: !self.no_gps_prior,
+            k: self.k,
+            min_score: self.min_score,
+            epochs: self.epoch.clone(),
+            ..Default::default()
+        };
+        self.prep.apply(&mut o.query);
+        self.refine.apply(&mut o.refine);
+        Ok(o)
+    }
+
+    pub fn locator(&self) -> Result<Locator> {
+        let store = Store::open_read(&self.db)?;
+        Locator::open(&store, self.model.as_deref())
+    }
+}
+
+/// Parses `LAT,LON`.
+pub fn parse_latlon(s: &str) -> Result<(f64, f64)> {
+    let v: Vec<f64> = s.split(',').filter_map(|p| p.trim().parse().ok()).collect();
+    match v.as_slice() {
+        [lat, lon] if (-90.0..=90.0).contains(lat) && (-180.0..=180.0).contains(lon) => {
+            Ok((*lat, *lon))
+        }
+        _ => Err(Error::invalid(
+            "LAT,LON",
+            s,
+            "expected two numbers, lat in -90..90, lon in -180..180",
+        )),
+    }
+}

@@ -1,0 +1,254 @@
+//! Models and their embeddings: the blob codec, the writes `embed` makes, and the vector
+//! loader the index is built from.
+//!
+//! A vector is stored as the little-endian bytes of its `dim` f32 components. A model is
+//! registered in the same transaction as its first embeddings, so a failed `embed` leaves no
+//! trace of it.
+
+use rusqlite::{params, OptionalExtension};
+use serde::Serialize;
+
+use super::params::set_default_model;
+use super::Store;
+use crate::error::{Error, Result};
+
+/// Largest embedding dimension a gallery may record.
+pub const MAX_DIM: usize = 65536;
+
+/// A model whose embeddings the gallery holds.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelRow {
+    pub id: String,
+    pub dim: usize,
+    pub file_sha256: String,
+    /// The manifest as TOML, with an absolute model path.
+    #[serde(skip)]
+    pub manifest: String,
+    pub generation: i64,
+    /// Tiles embedded with this model.
+    pub embedded: i64,
+}
+
+/// A model about to be written with its first embeddings.
+#[derive(Debug, Clone)]
+pub struct NewModel {
+    pub id: String,
+    pub dim: usize,
+    pub file_sha256: String,
+    pub manifest: String,
+}
+
+/// One stored vector with the metadata of its tile.
+pub struct StoredVector<'a> {
+    pub id: i64,
+    pub lat: f64,
+    pub lon: f64,
+    pub epoch: &'a str,
+    pub scale: f64,
+    /// `dim` f32 values, little-endian.
+    pub blob: &'a [u8],
+}
+
+/// Little-endian f32 bytes of a vector, as stored in the gallery.
+pub fn to_blob(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// A stored vector back from its bytes.
+pub fn from_blob(b: &[u8]) -> Vec<f32> {
+    let mut v = Vec::with_capacity(b.len() / 4);
+    decode_into(b, &mut v);
+    v
+}
+
+/// Appends the f32 values of a stored vector to `out`.
+pub fn decode_into(b: &[u8], out: &mut Vec<f32>) {
+    out.extend(
+        b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
+    );
+}
+
+impl Store {
+    /// Every model with embeddings in the gallery.
+    pub fn models(&self) -> Result<Vec<ModelRow>> {
+        let mut st = self.conn.prepare(
+            "SELECT m.id, m.dim, m.file_sha256, m.manifest, m.generation,
+                    (SELECT count(*) FROM embeddings e WHERE e.model_id = m.id)
+             FROM models m ORDER BY m.created_at, m.id",
+        )?;
+        let rows: Vec<ModelRow> = st
+            .query_map([], |r| {
+                Ok(ModelRow {
+                    id: r.get(0)?,
+                    dim: r.get::<_, i64>(1)?.clamp(0, i64::MAX) as usize,
+                    file_sha256: r.get(2)?,
+                    manifest: r.get(3)?,
+                    generation: r.get(4)?,
+                    embedded: r.get(5)?,
+                })
+            })?
+            .collect::<rusqlite::Result<_>>()?;
+        if let Some(m) = rows.iter().find(|m| m.dim == 0 || m.dim > MAX_DIM) {
+            return Err(Error::gallery(
+                &self.path,
+                format!(
+                    "corrupt model record {}: dim {} outside 1..={MAX_DIM}",
+                    m.id, m.dim
+                ),
+            ));
+        }
+        Ok(rows)
+    }
+
+    /// The model queries use: `id` when given, else the gallery's default (last embedded).
+    pub fn query_model(&self, id: Option<&str>) -> Result<ModelRow> {
+        let models = self.models()?;
+        let want = match id {
+            Some(i) => Some(i.to_string()),
+            None => self.default_model()?,
+        };
+        let found = match &want {
+            Some(w) => models.iter().find(|m| &m.id == w),
+            None => models.last(),
+        };
+        let names = || {
+            models
+                .iter()
+                .map(|m| m.id.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        match found {
+            Some(m) if m.embedded > 0 => Ok(m.clone()),
+            Some(m) => Err(Error::gallery(
+                &self.path,
+                format!("has no embeddings of model {} yet (run skyfix embed)", m.id),
+            )),
+            None if want.is_some() && !models.is_empty() => Err(Error::gallery(
+                &self.path,
+                format!(
+                    "has no embeddings of model {} (it has: {})",
+                    want.unwrap_or_default(),
+                    names()
+                ),
+            )),
+            None => Err(Error::gallery(
+                &self.path,
+                "has no embeddings (run skyfix embed, or build with --model)",
+            )),
+        }
+    }
+
+    /// Ids of the tiles without a vector of `model`, ascending.
+    pub fn unembedded_tiles(&self, model: &str) -> Result<Vec<i64>> {
+        let mut st = self.conn.prepare(
+            "SELECT t.id FROM tiles t WHERE NOT EXISTS
+               (SELECT 1 FROM embeddings e WHERE e.model_id = ?1 AND e.tile_id = t.id)
+             ORDER BY t.id",
+        )?;
+        let ids = st
+            .query_map([model], |r| r.get(0))?
+            .collect::<rusqlite::Result<_>>()?;
+        Ok(ids)
+    }
+
+    /// Number of vectors of `model`.
+    pub fn embedding_count(&self, model: &str) -> Result<i64> {
+        Ok(self.conn.query_row(
+            "SELECT count(*) FROM embeddings WHERE model_id = ?1",
+            [model],
+            |r| r.get(0),
+        )?)
+    }
+
+    /// Writes vectors of `model` in one transaction, registering the model first when the
+    /// gallery does not know it yet and making it the default for queries. Vectors already
+    /// present are left as they are, so a batch replayed after a crash adds nothing twice.
+    pub fn write_embeddings(&mut self, model: &NewModel, rows: &[(i64, Vec<f32>)]) -> Result<()> {
+        let tx = self.conn.transaction()?;
+        tx.execute(
+            "INSERT OR IGNORE INTO models (id, dim, file_sha256, manifest) VALUES (?1, ?2, ?3, ?4)",
+            params![
+                model.id,
+                model.dim as i64,
+                model.file_sha256,
+                model.manifest
+            ],
+        )?;
+        set_default_model(&tx, &model.id)?;
+        {
+            let mut ins = tx.prepare_cached(
+                "INSERT OR IGNORE INTO embeddings (tile_id, model_id, vector) VALUES (?1, ?2, ?3)",
+            )?;
+            for (id, v) in rows {
+                ins.execute(params![id, model.id, to_blob(v)])?;
+            }
+        }
+        if !rows.is_empty() {
+            tx.execute(
+                "UPDATE models SET generation = generation + 1 WHERE id = ?1",
+                [&model.id],
+            )?;
+        }
+        tx.commit()?;
+        Ok(())
+    }
+
+    /// The stored record of model `id`, if any.
+    pub fn model(&self, id: &str) -> Result<Option<ModelRow>> {
+        Ok(self.models()?.into_iter().find(|m| m.id == id))
+    }
+
+    /// Streams every vector of `model` with its tile's metadata, in tile id order. A vector
+    /// of the wrong length is an error naming the gallery and the tile.
+    pub fn for_each_vector(
+        &self,
+        model: &ModelRow,
+        mut f: impl FnMut(StoredVector<'_>) -> Result<()>,
+    ) -> Result<()> {
+        let mut st = self.conn.prepare(
+            "SELECT t.id, t.lat, t.lon, ep.label, t.scale, e.vector
+             FROM embeddings e JOIN tiles t ON t.id = e.tile_id JOIN epochs ep ON ep.id = t.epoch_id
+             WHERE e.model_id = ?1 ORDER BY t.id",
+        )?;
+        let mut rows = st.query([&model.id])?;
+        while let Some(r) = rows.next()? {
+            let id: i64 = r.get(0)?;
+            let blob = r.get_ref(5)?.as_blob().map_err(rusqlite::Error::from)?;
+            if blob.len() != model.dim * 4 {
+                return Err(Error::gallery(
+                    &self.path,
+                    format!(
+                        "embedding of tile {id} has {} bytes, not {}",
+                        blob.len(),
+                        model.dim * 4
+                    ),
+                ));
+            }
+            let epoch = r.get_ref(3)?.as_str().map_err(rusqlite::Error::from)?;
+            f(StoredVector {
+                id,
+                lat: r.get(1)?,
+                lon: r.get(2)?,
+                epoch,
+                scale: r.get(4)?,
+                blob,
+            })?;
+        }
+        Ok(())
+    }
+
+    /// The vector of tile `id` for `model`, if stored.
+    pub fn vector(&self, model: &str, id: i64) -> Result<Option<Vec<f32>>> {
+        let b: Option<Vec<u8>> = self
+            .conn
+            .query_row(
+                "SELECT vector FROM embeddings WHERE model_id = ?1 AND tile_id = ?2",
+                params![model, id],
+                |r| r.get(0),
+            )
+            .optional()?;
+        Ok(b.map(|b| from_blob(&b)))
+    }
+}

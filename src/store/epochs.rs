@@ -1,0 +1,205 @@
+//! Epochs and their mosaics, and the summary of a gallery that `skyfix info` prints.
+
+use std::path::PathBuf;
+
+use rusqlite::OptionalExtension;
+use serde::Serialize;
+
+use super::{schema_version, GalleryParams, ModelRow, Store};
+use crate::error::Result;
+use crate::geo::BBox;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct MosaicRow {
+    pub path: String,
+    pub srs: String,
+    pub width: i64,
+    pub height: i64,
+}
+
+impl MosaicRow {
+    /// A georeferenced mosaic (pre-cut imports record their images with no CRS).
+    pub fn is_georeferenced(&self) -> bool {
+        !self.srs.is_empty()
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ScaleCount {
+    pub scale: f64,
+    pub tiles: i64,
+    pub skipped: i64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EpochSummary {
+    pub epoch: String,
+    pub created_at: String,
+    pub tiles: i64,
+    pub skipped: i64,
+    pub scales: Vec<ScaleCount>,
+    pub mosaics: Vec<MosaicRow>,
+}
+
+/// What `skyfix info` reports.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub db: String,
+    pub schema_version: i32,
+    pub zoom: Option<u8>,
+    pub params: Option<GalleryParams>,
+    pub scales: Vec<f64>,
+    pub tiles: i64,
+    pub epochs: Vec<EpochSummary>,
+    /// Bounding box of tile centres.
+    pub centres_bbox: Option<BBox>,
+    /// Bounding box of tile footprints.
+    pub footprint_bbox: Option<BBox>,
+    /// Embedding models and how many tiles each has embedded.
+    pub models: Vec<ModelRow>,
+}
+
+impl Summary {
+    /// Each epoch's georeferenced mosaic files (empty for pre-cut imports).
+    pub fn epoch_mosaics(&self) -> std::collections::HashMap<String, Vec<PathBuf>> {
+        self.epochs
+            .iter()
+            .map(|e| {
+                let paths = e
+                    .mosaics
+                    .iter()
+                    .filter(|m| m.is_georeferenced())
+                    .map(|m| PathBuf::from(&m.path))
+                    .collect();
+                (e.epoch.clone(), paths)
+            })
+            .collect()
+    }
+}
+
+/// A (lat, lon) box from four nullable columns (min_lat, min_lon, max_lat, max_lon).
+fn bbox_row(r: &rusqlite::Row) -> rusqlite::Result<Option<BBox>> {
+    Ok(match r.get::<_, Option<f64>>(0)? {
+        Some(a) => Some(BBox {
+            min_lat: a,
+            min_lon: r.get(1)?,
+            max_lat: r.get(2)?,
+            max_lon: r.get(3)?,
+        }),
+        None => None,
+    })
+}
+
+impl Store {
+    /// Id of epoch `label`, if it exists.
+    pub fn epoch_id(&self, label: &str) -> Result<Option<i64>> {
+        Ok(self
+            .conn
+            .query_row("SELECT id FROM epochs WHERE label = ?1", [label], |r| {
+                r.get(0)
+            })
+            .optional()?)
+    }
+
+    fn mosaics_of(&self, epoch_id: i64) -> Result<Vec<MosaicRow>> {
+        let mut st = self.conn.prepare_cached(
+            "SELECT path, srs, width, height FROM mosaics WHERE epoch_id = ?1 ORDER BY id",
+        )?;
+        let rows = st
+            .query_map([epoch_id], |r| {
+                Ok(MosaicRow {
+                    path: r.get(0)?,
+                    srs: r.get(1)?,
+                    width: r.get(2)?,
+                    height: r.get(3)?,
+                })
+            })?
+            .collect::<rusqlite::Result<_>>()?;
+        Ok(rows)
+    }
+
+    fn scale_counts(&self, epoch_id: i64) -> Result<Vec<ScaleCount>> {
+        let mut st = self.conn.prepare_cached(
+            "SELECT s.scale, (SELECT count(*) FROM tiles t WHERE t.epoch_id = ?1 AND t.scale = s.scale),
+                    (SELECT count(*) FROM skipped k WHERE k.epoch_id = ?1 AND k.scale = s.scale)
+             FROM (SELECT scale FROM tiles WHERE epoch_id = ?1
+                   UNION SELECT scale FROM skipped WHERE epoch_id = ?1) s ORDER BY s.scale",
+        )?;
+        let rows = st
+            .query_map([epoch_id], |r| {
+                Ok(ScaleCount {
+                    scale: r.get(0)?,
+                    tiles: r.get(1)?,
+                    skipped: r.get(2)?,
+                })
+            })?
+            .collect::<rusqlite::Result<_>>()?;
+        Ok(rows)
+    }
+
+    /// Every epoch with its mosaics and per-scale counts, by label.
+    pub fn epochs(&self) -> Result<Vec<EpochSummary>> {
+        let mut st = self
+            .conn
+            .prepare("SELECT id, label, created_at FROM epochs ORDER BY label")?;
+        let rows: Vec<(i64, String, String)> = st
+            .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?
+            .collect::<rusqlite::Result<_>>()?;
+        let mut out = Vec::with_capacity(rows.len());
+        for (id, label, created_at) in rows {
+            let scales = self.scale_counts(id)?;
+            out.push(EpochSummary {
+                epoch: label,
+                created_at,
+                tiles: scales.iter().map(|s| s.tiles).sum(),
+                skipped: scales.iter().map(|s| s.skipped).sum(),
+                scales,
+                mosaics: self.mosaics_of(id)?,
+            });
+        }
+        Ok(out)
+    }
+
+    /// Number of tiles and the bounding box of their centres.
+    fn centres(&self) -> Result<(i64, Option<BBox>)> {
+        Ok(self.conn.query_row(
+            "SELECT min(lat), min(lon), max(lat), max(lon), count(*) FROM tiles",
+            [],
+            |r| Ok((r.get(4)?, bbox_row(r)?)),
+        )?)
+    }
+
+    /// Bounding box of the tile footprints.
+    pub fn footprint(&self) -> Result<Option<BBox>> {
+        Ok(self.conn.query_row(
+            "SELECT min(min_lat), min(min_lon), max(max_lat), max(max_lon) FROM tiles_rtree",
+            [],
+            bbox_row,
+        )?)
+    }
+
+    /// Summary of what the gallery holds.
+    pub fn summary(&self) -> Result<Summary> {
+        let params = self.params()?;
+        let epochs = self.epochs()?;
+        let (tiles, centres_bbox) = self.centres()?;
+        let mut scales: Vec<f64> = epochs
+            .iter()
+            .flat_map(|e| e.scales.iter().map(|s| s.scale))
+            .collect();
+        scales.sort_by(f64::total_cmp);
+        scales.dedup();
+        Ok(Summary {
+            models: self.models()?,
+            db: self.path.display().to_string(),
+            schema_version: schema_version(),
+            zoom: params.map(|p| p.zoom),
+            params,
+            scales,
+            tiles,
+            epochs,
+            centres_bbox,
+            footprint_bbox: self.footprint()?,
+        })
+    }
+}
