@@ -8,8 +8,8 @@
 //! 1. [`geo`] (Web Mercator, ground metres) and [`error`], used by everything below;
 //! 2. [`mosaic`]: GDAL datasets, footprints, warped window reads;
 //! 3. [`grid`]: where tiles go (centres on a metre grid, scales, footprints);
-//! 4. [`imagery`]: image helpers and the query-set type shared by the readers below;
-//! 5. [`store`]: the gallery database (the only module that speaks SQL);
+//! 4. [`store`]: the gallery database (the only module that speaks SQL);
+//! 5. [`imagery`]: image helpers and the query-set type shared by the readers below;
 //! 6. [`build`] (tiles cut from mosaics) and [`denseuav`] (a pre-cut dataset), both writing
 //!    through `store::writer`;
 //! 7. [`embed`]: model manifests, the ONNX Runtime session, gallery embedding;
