@@ -340,6 +340,55 @@ pub fn warp_window(
     })
 }
 
+/// Cuts a square of `size` x `size` pixels from `sources`, centred at Web Mercator `centre`,
+/// `side` Mercator metres wide, its top edge facing `heading_deg` (clockwise from north):
+/// the destination is an in-memory EPSG:3857 dataset with a rotated geotransform (column
+/// step `ps * (cos h, -sin h)`, row step `ps * (-sin h, -cos h)` in (x, y), `ps = side /
+/// size`), filled by GDAL's warper with an alpha band for the valid pixels.
+#[allow(clippy::too_many_arguments)]
+pub fn warp_rotated(
+    sources: &[PathBuf],
+    centre: (f64, f64),
+    side: f64,
+    heading_deg: f64,
+    size: usize,
+    resampling: Resampling,
+    rgb_bands: [usize; 3],
+    fill_rgb: Option<[u8; 3]>,
+) -> Result<Window> {
+    init_gdal();
+    OPEN.with(|open| {
+        let mut open = open.borrow_mut();
+        for p in sources {
+            if !open.contains_key(p) {
+                let ds = Dataset::open(p).map_err(|e| Error::mosaic(p, gdal_msg(e)))?;
+                open.insert(p.clone(), ds);
+            }
+        }
+        let bands = open[&sources[0]].raster_count() + 1;
+        let drv = gdal::DriverManager::get_driver_by_name("MEM")?;
+        let mut dst = drv.create_with_band_type::<u8, _>("", size, size, bands)?;
+        let ps = side / size as f64;
+        let (s, c) = heading_deg.to_radians().sin_cos();
+        let (a, b, d, e) = (ps * c, -ps * s, -ps * s, -ps * c);
+        let half = size as f64 / 2.0;
+        let (x, y) = centre;
+        dst.set_geo_transform(&[x - (a + d) * half, a, d, y - (b + e) * half, b, e])?;
+        dst.set_spatial_ref(&SpatialRef::from_epsg(3857)?)?;
+        dst.rasterband(bands)?
+            .set_color_interpretation(ColorInterpretation::AlphaBand)?;
+        let mut handles: Vec<gdal_sys::GDALDatasetH> =
+            sources.iter().map(|p| open[p].c_dataset()).collect();
+        let args = vec![
+            "-r".to_string(),
+            resampling.gdal_name().into(),
+            "-dstalpha".into(),
+        ];
+        gdal_warp_into(&dst, &mut handles, &args).map_err(|why| Error::mosaic(&sources[0], why))?;
+        read_window(&dst, size, rgb_bands, fill_rgb)
+    })
+}
+
 /// Warps an in-memory RGB image placed on a plane by `geo_transform` (GDAL's six
 /// coefficients, any rotation) into the north-up square `bounds` of that plane, `size` px.
 /// Used for query photos: their plane is local ground metres around the camera's nadir.
@@ -420,11 +469,33 @@ fn read_window(
     Ok(Window { size, rgb, valid })
 }
 
-/// Runs `GDALWarp` (gdalwarp as a library call) on open datasets with gdalwarp's arguments.
+/// Runs `GDALWarp` (gdalwarp as a library call) on open datasets with gdalwarp's arguments,
+/// into a new dataset.
 fn gdal_warp(
     sources: &mut [gdal_sys::GDALDatasetH],
     args: &[String],
 ) -> std::result::Result<Dataset, String> {
+    // SAFETY: GDALWarp without a destination creates one whose handle we now own; the
+    // Dataset wrapper closes it.
+    run_warp(None, sources, args).map(|h| unsafe { Dataset::from_c_dataset(h) })
+}
+
+/// Runs `GDALWarp` into an existing destination dataset (its geotransform, CRS and size
+/// decide the output; the last band is the alpha band).
+fn gdal_warp_into(
+    dst: &Dataset,
+    sources: &mut [gdal_sys::GDALDatasetH],
+    args: &[String],
+) -> std::result::Result<(), String> {
+    // GDALWarp returns the destination's own handle, which stays owned by `dst`.
+    run_warp(Some(dst), sources, args).map(|_| ())
+}
+
+fn run_warp(
+    dst: Option<&Dataset>,
+    sources: &mut [gdal_sys::GDALDatasetH],
+    args: &[String],
+) -> std::result::Result<gdal_sys::GDALDatasetH, String> {
     let cargs: Vec<CString> = args
         .iter()
         .map(|a| CString::new(a.as_str()).expect("no NUL in warp args"))
@@ -434,19 +505,22 @@ fn gdal_warp(
         .map(|a| a.as_ptr() as *mut c_char)
         .chain(std::iter::once(null_mut()))
         .collect();
+    let empty = CString::new("").expect("no NUL");
+    let (dest_name, dst_h) = match dst {
+        Some(d) => (std::ptr::null(), d.c_dataset()),
+        None => (empty.as_ptr(), null_mut()),
+    };
     // SAFETY: argv is a NULL-terminated array of valid C strings that outlive the call;
-    // the source handles are open datasets owned by this thread; the returned handle is
-    // owned by the Dataset wrapper, which closes it.
+    // the source (and destination) handles are open datasets owned by this thread.
     unsafe {
         let opts = gdal_sys::GDALWarpAppOptionsNew(argv.as_mut_ptr(), null_mut());
         if opts.is_null() {
             return Err(last_cpl_error("invalid warp options"));
         }
-        let empty = CString::new("").unwrap();
         let mut usage: c_int = 0;
         let h = gdal_sys::GDALWarp(
-            empty.as_ptr(),
-            null_mut(),
+            dest_name,
+            dst_h,
             sources.len() as c_int,
             sources.as_mut_ptr(),
             opts,
@@ -456,7 +530,7 @@ fn gdal_warp(
         if h.is_null() {
             return Err(last_cpl_error("warp failed"));
         }
-        Ok(Dataset::from_c_dataset(h))
+        Ok(h)
     }
 }
 

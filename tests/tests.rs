@@ -3,6 +3,7 @@
 mod util;
 
 mod build;
+mod crossepoch;
 mod embed;
 mod errors;
 mod eval;

@@ -55,7 +55,7 @@ pub struct Args {
     json: bool,
 }
 
-fn parse_rgb(s: &str) -> Result<[u8; 3]> {
+pub fn parse_rgb(s: &str) -> Result<[u8; 3]> {
     let parts: Vec<_> = s.split(',').map(|p| p.trim().parse::<u8>()).collect();
     match parts.as_slice() {
         [Ok(r), Ok(g), Ok(b)] => Ok([*r, *g, *b]),

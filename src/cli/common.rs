@@ -52,6 +52,13 @@ pub struct PrepArgs {
     /// Height above ground in metres (default: DJI XMP RelativeAltitude).
     #[arg(long)]
     pub altitude_m: Option<f64>,
+    /// Ground width of the photos in metres (instead of altitude and field of view).
+    #[arg(long)]
+    pub footprint_m: Option<f64>,
+    /// Heading of the photos' top edge, degrees clockwise from north (instead of their
+    /// XMP yaw or trying --rotations headings).
+    #[arg(long, allow_hyphen_values = true)]
+    pub heading_deg: Option<f64>,
 }
 
 /// Geometric refinement (shared by locate, track and eval).
@@ -77,11 +84,28 @@ impl RefineArgs {
 }
 
 impl PrepArgs {
-    pub fn apply(&self, q: &mut QueryOptions) {
+    pub fn apply(&self, q: &mut QueryOptions) -> Result<()> {
+        if let Some(f) = self.footprint_m {
+            if !(f.is_finite() && f > 0.0) {
+                return Err(Error::invalid("footprint-m", f, "must be > 0"));
+            }
+        }
+        if let Some(h) = self.heading_deg {
+            if !h.is_finite() {
+                return Err(Error::invalid(
+                    "heading-deg",
+                    h,
+                    "must be a number of degrees",
+                ));
+            }
+        }
         q.use_heading = !self.no_heading;
         q.rotations = self.rotations.max(1);
         q.hfov_deg = self.hfov_deg;
         q.altitude_m = self.altitude_m;
+        q.footprint_m = self.footprint_m;
+        q.heading_deg = self.heading_deg;
+        Ok(())
     }
 }
 
@@ -101,7 +125,7 @@ impl QueryArgs {
             epochs: self.epoch.clone(),
             ..Default::default()
         };
-        self.prep.apply(&mut o.query);
+        self.prep.apply(&mut o.query)?;
         self.refine.apply(&mut o.refine);
         Ok(o)
     }

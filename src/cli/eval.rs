@@ -38,6 +38,13 @@ pub struct Args {
     /// Candidates fused into the position estimate (as locate --k).
     #[arg(long, default_value_t = 10)]
     fuse_k: usize,
+    /// True headings of the queries, a CSV path,heading_deg (as cut-queries writes it): the
+    /// heading error is measured against them.
+    #[arg(long, value_name = "CSV")]
+    headings: Option<PathBuf>,
+    /// Give the --headings to the localizer (a known heading) instead of letting it search.
+    #[arg(long, requires = "headings")]
+    known_headings: bool,
     #[command(flatten)]
     prep: PrepArgs,
     #[command(flatten)]
@@ -134,7 +141,7 @@ pub fn run(a: Args) -> Result<()> {
         epochs: a.epoch.clone(),
         ..Default::default()
     };
-    a.prep.apply(&mut locate.query);
+    a.prep.apply(&mut locate.query)?;
     a.refine.apply(&mut locate.refine);
     let o = EvalOptions {
         strategy: a.strategy,
@@ -143,6 +150,11 @@ pub fn run(a: Args) -> Result<()> {
         sdm_m_scale: a.sdm_m_scale,
         radius_m: a.radius_m,
         locate,
+        headings: match &a.headings {
+            Some(p) => queries::load_headings(p)?,
+            None => Default::default(),
+        },
+        headings_known: a.known_headings,
     };
     let pb = super::progress_bar(a.quiet, "eval");
     let r = run::evaluate(&mut loc, &store, &qs, &o, &pb)?;

@@ -3,6 +3,7 @@
 
 mod build;
 mod common;
+mod cut;
 mod embed;
 mod eval;
 mod export;
@@ -54,6 +55,8 @@ pub enum Command {
     Track(track::Args),
     /// Measure a gallery + model + strategy on queries with truth (R@K, AP, SDM@K, MA@K).
     Eval(eval::Args),
+    /// Cut an evaluation set of query squares (and their truth) from a newer mosaic.
+    CutQueries(cut::Args),
     /// Import a dataset's pre-cut satellite gallery (DenseUAV).
     Import(import::Args),
     /// Cut what a flight needs out of a gallery: MBTiles, GeoPackage, XYZ, onboard gallery.
@@ -64,7 +67,11 @@ pub enum Command {
 pub fn run(cli: Cli) -> Result<()> {
     if matches!(
         cli.command,
-        Command::Build(_) | Command::Embed(_) | Command::Import(_) | Command::Export(_)
+        Command::Build(_)
+            | Command::Embed(_)
+            | Command::Import(_)
+            | Command::Export(_)
+            | Command::CutQueries(_)
     ) {
         stop_on_ctrl_c();
     }
@@ -79,6 +86,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Locate(a) => locate::run(a),
         Command::Track(a) => track::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::CutQueries(a) => cut::run(a),
         Command::Import(a) => import::run(a),
         Command::Export(a) => export::run(a),
     }

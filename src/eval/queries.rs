@@ -5,6 +5,7 @@
 //! - a folder of photos whose EXIF GPS is the truth;
 //! - `denseuav:DIR`, a DenseUAV dataset root (see [`crate::denseuav`]).
 
+use std::collections::HashMap;
 use std::path::Path;
 
 use crate::error::{Error, Result};
@@ -85,6 +86,41 @@ fn from_csv(path: &Path) -> Result<Vec<Query>> {
     }
     if out.is_empty() {
         return Err(Error::input(path, "lists no queries"));
+    }
+    Ok(out)
+}
+
+/// A path in a form that two spellings of the same file share.
+pub fn path_key(p: &Path) -> std::path::PathBuf {
+    std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf())
+}
+
+/// Reads a headings file `path,heading_deg` (header optional, paths relative to the file,
+/// degrees clockwise from north of each image's top edge), as `cut-queries` writes it.
+pub fn load_headings(path: &Path) -> Result<HashMap<std::path::PathBuf, f64>> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| Error::input(path, format!("cannot read: {e}")))?;
+    let base = path.parent().unwrap_or(Path::new("."));
+    let mut out = HashMap::new();
+    for (i, line) in text.lines().enumerate() {
+        if line.trim().is_empty() || line.trim_start().starts_with('#') {
+            continue;
+        }
+        let f = csv_fields(line);
+        let bad = |why: &str| Error::input(path, format!("line {}: {why}", i + 1));
+        if f.len() != 2 {
+            return Err(bad("expected path,heading_deg"));
+        }
+        match f[1].parse::<f64>() {
+            Ok(h) if h.is_finite() => {
+                out.insert(path_key(&base.join(&f[0])), h);
+            }
+            _ if out.is_empty() && i == 0 => continue,
+            _ => return Err(bad(&format!("bad heading '{}'", f[1]))),
+        }
+    }
+    if out.is_empty() {
+        return Err(Error::input(path, "lists no headings"));
     }
     Ok(out)
 }

@@ -84,6 +84,12 @@ pub struct EvalOptions {
     /// Radius of the simulated Neighbor-Search prior, metres.
     pub radius_m: f64,
     pub locate: LocateOptions,
+    /// True headings of the queries' top edges (by [`super::queries::path_key`]), for the
+    /// heading error (in place of the photos' XMP yaw).
+    pub headings: HashMap<std::path::PathBuf, f64>,
+    /// Give those headings to the localizer (as `--heading-deg`), instead of letting it
+    /// find them.
+    pub headings_known: bool,
 }
 
 /// One ranked result of a query.
@@ -358,10 +364,15 @@ impl Judge<'_> {
             radius_m: self.o.radius_m,
             source: PriorSource::Truth,
         });
-        let p = loc.prepare(&q.path, &self.locate.query)?;
-        let yaw = p.meta.yaw_deg;
+        let given = self.o.headings.get(&super::queries::path_key(&q.path));
+        let mut lo = std::borrow::Cow::Borrowed(&self.locate);
+        if let (Some(&h), true) = (given, self.o.headings_known) {
+            lo.to_mut().query.heading_deg = Some(h);
+        }
+        let p = loc.prepare(&q.path, &lo.query)?;
+        let yaw = given.copied().or(p.meta.yaw_deg);
         let full = loc.index.len();
-        let (fix, hits) = loc.locate_ranked(&name, &p, prior, &self.locate, full)?;
+        let (fix, hits) = loc.locate_ranked(&name, &p, prior, &lo, full)?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
         let ranked = self.ranked(loc, q, &hits);
         let curve = (1..=self.o.depth)

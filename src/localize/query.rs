@@ -36,6 +36,9 @@ pub struct QueryOptions {
     pub hfov_deg: Option<f64>,
     /// Height above ground, overriding XMP `RelativeAltitude`.
     pub altitude_m: Option<f64>,
+    /// Ground width of the photo (its horizontal extent), metres: overrides altitude and
+    /// field of view.
+    pub footprint_m: Option<f64>,
     /// Heading of the photo's top edge, overriding XMP yaw.
     pub heading_deg: Option<f64>,
     /// Use the photo's own yaw (XMP) when present.
@@ -50,6 +53,7 @@ impl Default for QueryOptions {
             rotations: 4,
             hfov_deg: None,
             altitude_m: None,
+            footprint_m: None,
             heading_deg: None,
             use_heading: true,
             use_footprint: true,
@@ -121,6 +125,9 @@ pub fn prepare(
 /// Ground sample distance of the photo (m/px) from its altitude and field of view, the
 /// caller's values first, then the photo's own when `use_footprint`.
 fn ground_sample(meta: &PhotoMeta, opts: &QueryOptions, width_px: f64) -> Option<f64> {
+    if let Some(f) = opts.footprint_m {
+        return Some(f / width_px);
+    }
     let altitude = opts.altitude_m.or(if opts.use_footprint {
         meta.relative_altitude_m
     } else {
