@@ -13,6 +13,7 @@
 //! 6. [`build`] (tiles cut from mosaics) and [`denseuav`] (a pre-cut dataset), both writing
 //!    through `store::writer`;
 //! 7. [`embed`]: model manifests, the ONNX Runtime session, gallery embedding;
+//!    [`adapt`]: a model fitted to the region from the gallery's own epochs;
 //! 8. [`index`]: the in-memory vector matrix and its exact top-k scan;
 //! 9. [`localize`]: query preparation, strategies, fusion, refinement, tracking;
 //! 10. [`eval`]: metrics, query sets, reports and plots;
@@ -22,6 +23,7 @@
 //! (progress reporting for long calls), [`interrupt`] (cooperative Ctrl-C) and [`outfile`]
 //! (outputs that appear whole or not at all).
 
+pub mod adapt;
 pub mod build;
 pub mod denseuav;
 pub mod embed;

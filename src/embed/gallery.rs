@@ -17,7 +17,7 @@ use super::{Embedder, Manifest};
 use crate::error::{Error, Result};
 use crate::interrupt;
 use crate::progress::Progress;
-use crate::store::embeddings::NewModel;
+use crate::store::embeddings::{NewModel, VectorRow};
 use crate::store::Store;
 
 /// What `skyfix embed --json` prints.
@@ -53,6 +53,43 @@ fn check_identity(store: &Store, e: &Embedder) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Gives `e` the fitted transform its manifest names, from the gallery.
+pub fn load_transform(store: &Store, e: &mut Embedder) -> Result<()> {
+    fitted_transform(store, e).map(|_| ())
+}
+
+/// For a model that applies a fitted transform (`skyfix adapt`): the transform as the
+/// gallery stores it, given to the embedder.
+fn fitted_transform(
+    store: &Store,
+    e: &mut Embedder,
+) -> Result<Option<crate::store::embeddings::StoredTransform>> {
+    let Some(sha) = e.manifest.transform.clone() else {
+        return Ok(None);
+    };
+    let stored = store
+        .transform(&e.manifest.id)?
+        .filter(|t| t.sha256 == sha)
+        .ok_or_else(|| {
+            Error::gallery(
+                &store.path,
+                format!(
+                    "holds no transform {} for model {} (run skyfix adapt)",
+                    &sha[..12.min(sha.len())],
+                    e.manifest.id
+                ),
+            )
+        })?;
+    let fitted = super::Fitted::decode(&stored.data).ok_or_else(|| {
+        Error::gallery(
+            &store.path,
+            format!("transform of model {} is corrupt", e.manifest.id),
+        )
+    })?;
+    e.set_fitted(fitted)?;
+    Ok(Some(stored))
 }
 
 /// A batch of pre-processed tiles: their ids and NCHW pixels.
@@ -117,9 +154,17 @@ fn embed_batches(
         let step = (|| -> Result<usize> {
             let (ids, pixels) = msg?;
             let ti = Instant::now();
-            let vecs = embedder.run(pixels, ids.len())?;
+            let vecs = embedder.run_full(pixels, ids.len())?;
             inference += ti.elapsed().as_secs_f64();
-            let rows: Vec<(i64, Vec<f32>)> = ids.into_iter().zip(vecs).collect();
+            let rows: Vec<VectorRow> = ids
+                .into_iter()
+                .zip(vecs)
+                .map(|(tile_id, e)| VectorRow {
+                    tile_id,
+                    vector: e.global,
+                    patches: e.patches,
+                })
+                .collect();
             store.write_embeddings(model, &rows)?;
             Ok(rows.len())
         })();
@@ -162,12 +207,14 @@ pub fn embed_gallery(
         return Err(Error::gallery(db, "has no tiles to embed"));
     }
     check_identity(&store, &embedder)?;
+    let transform = fitted_transform(&store, &mut embedder)?;
     let m = &embedder.manifest;
     let model = NewModel {
         id: m.id.clone(),
         dim: m.dim,
         file_sha256: embedder.file_sha256.clone(),
         manifest: m.to_toml(),
+        transform,
     };
     let existing = store.embedding_count(&model.id)?;
     let todo = store.unembedded_tiles(&model.id)?;

@@ -9,8 +9,13 @@
 //! mean = [0.485, 0.456, 0.406]    # per channel, on 0..1 values
 //! std = [0.229, 0.224, 0.225]
 //! output = "features"             # a graph output or any intermediate tensor
-//! pooling = "cls"                 # cls | mean | gem | none (output already [B, D])
+//! pooling = "cls"                 # cls | mean | gem | vlad | none (output already [B, D])
 //! dim = 512
+//! # optional:
+//! token_norm = true               # parameter-free layer norm of each token (intermediate blocks)
+//! circle = true                   # pool only the patches inside the inscribed circle
+//! patch_output = "..."            # tokens kept as patch descriptors for verification
+//! transform = "<sha256>"          # a transform fitted by `skyfix adapt`, stored in the gallery
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -33,6 +38,10 @@ pub enum Pooling {
     /// Generalised mean, p = 3, of the patch tokens clamped at 1e-6:
     /// `(1/n * sum max(x,1e-6)^3)^(1/3)`.
     Gem,
+    /// VLAD over the patch tokens with a vocabulary fitted on the gallery (`skyfix adapt`):
+    /// hard assignment of each L2-normalised token to its nearest centre (cosine), residuals
+    /// summed per centre, each centre's sum L2-normalised, signed square root, L2.
+    Vlad,
     /// The output is already `[B, D]`.
     None,
 }
@@ -60,6 +69,24 @@ pub struct Manifest {
     pub output: String,
     pub pooling: Pooling,
     pub dim: usize,
+    /// Layer-normalise each token (without learnt scale or shift) before pooling: the
+    /// residual stream of intermediate blocks has no normalisation of its own.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub token_norm: bool,
+    /// Pool only the patches inside the inscribed circle of the input, the part of a tile
+    /// that stays the same ground under any rotation about its centre.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub circle: bool,
+    /// A tensor `[B, T, D]` whose patch tokens become the tile's patch descriptors.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub patch_output: Option<String>,
+    /// sha256 of the fitted transform this model applies (stored in the gallery).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub transform: Option<String>,
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 fn rgb() -> ChannelOrder {
@@ -133,6 +160,17 @@ impl Manifest {
                 why: "no such model file (run scripts/setup.sh for the default model)".into(),
             })
         }
+    }
+
+    /// The tensors a forward pass fetches: the output, then the patch output (if another).
+    pub fn tensors(&self) -> Vec<&str> {
+        let mut v = vec![self.output.as_str()];
+        if let Some(p) = &self.patch_output {
+            if *p != self.output {
+                v.push(p.as_str());
+            }
+        }
+        v
     }
 
     /// Manifest text with the model path made absolute, as stored in a gallery.

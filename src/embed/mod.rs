@@ -4,9 +4,11 @@
 //! normalised per channel `(v - mean) / std` and laid out NCHW. The model output is pooled
 //! ([`Pooling`]) to one vector and L2-normalised, so cosine similarity is a dot product.
 
+pub mod fitted;
 pub mod gallery;
 pub mod manifest;
 pub mod onnx;
+pub mod tokens;
 
 use std::path::Path;
 use std::sync::OnceLock;
@@ -17,6 +19,7 @@ use ort::value::Tensor;
 use sha2::{Digest, Sha256};
 
 use crate::error::{Error, Result};
+pub use fitted::{Fitted, Matrix};
 pub use manifest::{ChannelOrder, Manifest, Pooling};
 
 static ORT_INIT: OnceLock<std::result::Result<(), String>> = OnceLock::new();
@@ -57,13 +60,51 @@ pub struct Embedder {
     input: String,
     /// sha256 of the ONNX file as on disk.
     pub file_sha256: String,
+    /// The transform the manifest names (`skyfix adapt`), once given.
+    fitted: Option<Fitted>,
 }
+
+/// One image's embedding: its global vector and, for models with a `patch_output`, its
+/// patch descriptors.
+#[derive(Debug, Clone)]
+pub struct Embedded {
+    pub global: Vec<f32>,
+    pub patches: Option<Patches>,
+}
+
+pub use crate::store::embeddings::Patches;
+
+/// A raw model output: its shape and values.
+pub type Tensor3 = (Vec<i64>, Vec<f32>);
 
 fn model_err(m: &Manifest, why: impl ToString) -> Error {
     Error::Model {
         path: m.model.clone(),
         why: why.to_string(),
     }
+}
+
+/// The model bytes with every tensor of `wanted` fetchable (rewriting the graph's outputs
+/// when one is an intermediate tensor).
+fn with_tensors(bytes: Vec<u8>, wanted: &[&str], m: &Manifest) -> Result<Vec<u8>> {
+    let (outputs, produced) =
+        onnx::tensor_names(&bytes).ok_or_else(|| model_err(m, "is not an ONNX model"))?;
+    if let Some(w) = wanted
+        .iter()
+        .find(|w| !outputs.iter().any(|o| o == *w) && !produced.iter().any(|p| p == *w))
+    {
+        return Err(model_err(
+            m,
+            format!(
+                "has no tensor named '{w}' (outputs: {})",
+                outputs.join(", ")
+            ),
+        ));
+    }
+    if wanted.iter().all(|w| outputs.iter().any(|o| o == *w)) {
+        return Ok(bytes);
+    }
+    onnx::with_outputs(&bytes, wanted).ok_or_else(|| model_err(m, "is not an ONNX model"))
 }
 
 impl Embedder {
@@ -73,23 +114,7 @@ impl Embedder {
         let bytes = std::fs::read(&manifest.model)
             .map_err(|e| model_err(&manifest, format!("cannot read ONNX file: {e}")))?;
         let file_sha256 = format!("{:x}", Sha256::digest(&bytes));
-        let (outputs, produced) = onnx::tensor_names(&bytes)
-            .ok_or_else(|| model_err(&manifest, "is not an ONNX model"))?;
-        let bytes = if outputs.contains(&manifest.output) {
-            bytes
-        } else if produced.contains(&manifest.output) {
-            onnx::with_output(&bytes, &manifest.output)
-                .ok_or_else(|| model_err(&manifest, "is not an ONNX model"))?
-        } else {
-            return Err(model_err(
-                &manifest,
-                format!(
-                    "has no tensor named '{}' (outputs: {})",
-                    manifest.output,
-                    outputs.join(", ")
-                ),
-            ));
-        };
+        let bytes = with_tensors(bytes, &manifest.tensors(), &manifest)?;
         let threads = if threads == 0 {
             std::thread::available_parallelism()
                 .map(|n| n.get())
@@ -119,7 +144,27 @@ impl Embedder {
             manifest,
             input,
             file_sha256,
+            fitted: None,
         })
+    }
+
+    /// Gives the transform the manifest names; refuses any other.
+    pub fn set_fitted(&mut self, f: Fitted) -> Result<()> {
+        match &self.manifest.transform {
+            Some(sha) if *sha == f.sha256() => {
+                self.fitted = Some(f);
+                Ok(())
+            }
+            Some(sha) => Err(model_err(
+                &self.manifest,
+                format!(
+                    "the stored transform has sha256 {}, the manifest names {}",
+                    &f.sha256()[..12],
+                    &sha[..12.min(sha.len())]
+                ),
+            )),
+            None => Err(model_err(&self.manifest, "applies no fitted transform")),
+        }
     }
 
     /// Writes one image's normalised NCHW pixels into `out` (`3 * size * size` floats).
@@ -127,8 +172,9 @@ impl Embedder {
         preprocess_into(&self.manifest, img, out)
     }
 
-    /// Runs the model on `n` pre-processed images laid out back to back.
-    pub fn run(&mut self, pixels: Vec<f32>, n: usize) -> Result<Vec<Vec<f32>>> {
+    /// Runs the model on `n` pre-processed images laid out back to back; the raw values of
+    /// each tensor in `names`.
+    pub fn forward(&mut self, pixels: Vec<f32>, n: usize, names: &[&str]) -> Result<Vec<Tensor3>> {
         let s = self.manifest.input_size as i64;
         let tensor = Tensor::from_array(([n as i64, 3, s, s], pixels))
             .map_err(|e| model_err(&self.manifest, e))?;
@@ -136,19 +182,56 @@ impl Embedder {
             .session
             .run(ort::inputs![self.input.as_str() => tensor])
             .map_err(|e| model_err(&self.manifest, format!("inference failed: {e}")))?;
-        let out = &outputs[self.manifest.output.as_str()];
-        let (shape, data) = out
-            .try_extract_tensor::<f32>()
-            .map_err(|e| model_err(&self.manifest, format!("output is not f32: {e}")))?;
-        let dims: Vec<i64> = shape.iter().copied().collect();
-        pool(&self.manifest, &dims, data, n).map_err(|why| model_err(&self.manifest, why))
+        names
+            .iter()
+            .map(|name| {
+                let (shape, data) = outputs[*name]
+                    .try_extract_tensor::<f32>()
+                    .map_err(|e| model_err(&self.manifest, format!("output is not f32: {e}")))?;
+                Ok((shape.iter().copied().collect(), data.to_vec()))
+            })
+            .collect()
     }
 
-    /// Embeds images (any size; each is resized to the model's input).
-    pub fn embed_images(&mut self, imgs: &[&RgbImage]) -> Result<Vec<Vec<f32>>> {
-        if imgs.is_empty() {
-            return Ok(Vec::new());
-        }
+    /// Runs the model on `n` pre-processed images: their global vectors and patches.
+    pub fn run_full(&mut self, pixels: Vec<f32>, n: usize) -> Result<Vec<Embedded>> {
+        let m = self.manifest.clone();
+        let names = m.tensors();
+        let outs = self.forward(pixels, n, &names)?;
+        let (gdims, gdata) = &outs[0];
+        let globals =
+            pool(&m, gdims, gdata, n, self.fitted.as_ref()).map_err(|why| model_err(&m, why))?;
+        let patches = match &m.patch_output {
+            Some(_) => {
+                let (pdims, pdata) = outs.last().expect("patch tensor fetched");
+                Some(
+                    patches(&m, pdims, pdata, n, self.fitted.as_ref())
+                        .map_err(|why| model_err(&m, why))?,
+                )
+            }
+            None => None,
+        };
+        Ok(globals
+            .into_iter()
+            .enumerate()
+            .map(|(i, global)| Embedded {
+                global,
+                patches: patches.as_ref().map(|p| p[i].clone()),
+            })
+            .collect())
+    }
+
+    /// Runs the model on `n` pre-processed images laid out back to back.
+    pub fn run(&mut self, pixels: Vec<f32>, n: usize) -> Result<Vec<Vec<f32>>> {
+        Ok(self
+            .run_full(pixels, n)?
+            .into_iter()
+            .map(|e| e.global)
+            .collect())
+    }
+
+    /// The pixels of images (any size; each is resized to the model's input).
+    fn pixels(&self, imgs: &[&RgbImage]) -> Vec<f32> {
         let per = 3 * (self.manifest.input_size as usize).pow(2);
         let mut pixels = vec![0f32; per * imgs.len()];
         use rayon::prelude::*;
@@ -156,7 +239,25 @@ impl Embedder {
             .par_chunks_mut(per)
             .zip(imgs.par_iter())
             .for_each(|(out, img)| preprocess_into(&self.manifest, img, out));
+        pixels
+    }
+
+    /// Embeds images (any size; each is resized to the model's input).
+    pub fn embed_images(&mut self, imgs: &[&RgbImage]) -> Result<Vec<Vec<f32>>> {
+        if imgs.is_empty() {
+            return Ok(Vec::new());
+        }
+        let pixels = self.pixels(imgs);
         self.run(pixels, imgs.len())
+    }
+
+    /// Embeds images with their patch descriptors.
+    pub fn embed_full(&mut self, imgs: &[&RgbImage]) -> Result<Vec<Embedded>> {
+        if imgs.is_empty() {
+            return Ok(Vec::new());
+        }
+        let pixels = self.pixels(imgs);
+        self.run_full(pixels, imgs.len())
     }
 }
 
@@ -184,50 +285,82 @@ pub fn preprocess_into(m: &Manifest, img: &RgbImage, out: &mut [f32]) {
     }
 }
 
-/// Pools a raw output to `n` L2-normalised vectors of the manifest's `dim`.
+/// The patch tokens `1..T` of image `i` of a `[B, T, D]` output, layer-normalised per
+/// token when the manifest asks for it.
+fn image_tokens(m: &Manifest, data: &[f32], i: usize, t: usize, d: usize) -> Vec<f32> {
+    let mut tok = data[(i * t + 1) * d..(i + 1) * t * d].to_vec();
+    if m.token_norm {
+        tokens::layer_norm(&mut tok, d);
+    }
+    tok
+}
+
+/// Pools a raw output to `n` L2-normalised vectors of the manifest's `dim` (see
+/// [`Pooling`]), projected by the fitted transform when it has a global projection.
 pub fn pool(
     m: &Manifest,
     dims: &[i64],
     data: &[f32],
     n: usize,
+    fitted: Option<&Fitted>,
 ) -> std::result::Result<Vec<Vec<f32>>, String> {
-    let d = m.dim;
+    let mismatch = || {
+        format!(
+            "output shape {dims:?} does not fit pooling {:?} with dim {}",
+            m.pooling, m.dim
+        )
+    };
+    let proj = fitted.and_then(|f| f.get(tokens::GLOBAL_PROJ));
+    let mean = fitted.and_then(|f| f.get(tokens::GLOBAL_MEAN));
     let mut out = Vec::with_capacity(n);
     match (m.pooling, dims) {
-        (Pooling::None, [b, dd]) if *b as usize == n && *dd as usize == d => {
-            for i in 0..n {
-                out.push(data[i * d..(i + 1) * d].to_vec());
-            }
+        (Pooling::None, [b, dd]) if *b as usize == n && *dd as usize == m.dim => {
+            out.extend(data.chunks_exact(m.dim).take(n).map(|v| v.to_vec()));
         }
-        (Pooling::Cls | Pooling::Mean | Pooling::Gem, [b, t, dd])
-            if *b as usize == n && *dd as usize == d && *t >= 2 =>
+        (Pooling::Cls | Pooling::Mean | Pooling::Gem | Pooling::Vlad, [b, t, dd])
+            if *b as usize == n && *t >= 2 =>
         {
-            let t = *t as usize;
+            let (t, d) = (*t as usize, *dd as usize);
+            let g = tokens::grid_side(t - 1);
+            let mask = match (m.circle, g) {
+                (true, Some(g)) => Some(tokens::circle_mask(g)),
+                (true, None) => {
+                    return Err(format!("{} patch tokens are not a square grid", t - 1))
+                }
+                _ => None,
+            };
             for i in 0..n {
-                let seq = &data[i * t * d..(i + 1) * t * d];
-                let v: Vec<f32> = match m.pooling {
-                    Pooling::Cls => seq[..d].to_vec(),
-                    Pooling::Mean => (0..d)
-                        .map(|k| (1..t).map(|j| seq[j * d + k]).sum::<f32>() / (t - 1) as f32)
-                        .collect(),
-                    _ => (0..d)
-                        .map(|k| {
-                            let s: f32 = (1..t).map(|j| seq[j * d + k].max(1e-6).powi(3)).sum();
-                            (s / (t - 1) as f32).cbrt()
-                        })
-                        .collect(),
+                if m.pooling == Pooling::Cls {
+                    out.push(data[i * t * d..(i * t + 1) * d].to_vec());
+                    continue;
+                }
+                let tok = image_tokens(m, data, i, t, d);
+                let v = match m.pooling {
+                    Pooling::Mean => tokens::mean(&tok, d, mask.as_deref()),
+                    Pooling::Gem => tokens::gem(&tok, d, mask.as_deref()),
+                    _ => {
+                        let c = fitted
+                            .and_then(|f| f.get(tokens::VLAD_CENTRES))
+                            .filter(|c| c.cols == d)
+                            .ok_or("pooling vlad needs a fitted vocabulary of the tokens' dim")?;
+                        tokens::vlad(&tok, d, c, mask.as_deref())
+                    }
                 };
                 out.push(v);
             }
         }
-        _ => {
-            return Err(format!(
-                "output shape {dims:?} does not fit pooling {:?} with dim {d}",
-                m.pooling
-            ))
-        }
+        _ => return Err(mismatch()),
     }
     for v in &mut out {
+        if let Some(p) = proj {
+            if p.cols != v.len() {
+                return Err(mismatch());
+            }
+            *v = tokens::project(v, mean, p);
+        }
+        if v.len() != m.dim {
+            return Err(mismatch());
+        }
         if !normalise(v) {
             return Err("model produced a zero or non-finite vector".into());
         }
@@ -235,14 +368,43 @@ pub fn pool(
     Ok(out)
 }
 
+/// The patch descriptors of `n` images from a `[B, T, D]` output (see
+/// [`tokens::patch_descriptors`]); the fitted transform must hold the patch projection.
+pub fn patches(
+    m: &Manifest,
+    dims: &[i64],
+    data: &[f32],
+    n: usize,
+    fitted: Option<&Fitted>,
+) -> std::result::Result<Vec<Patches>, String> {
+    let [b, t, d] = dims else {
+        return Err(format!("patch output shape {dims:?} is not [B, T, D]"));
+    };
+    let (t, d) = (*t as usize, *d as usize);
+    let grid = tokens::grid_side(t.saturating_sub(1))
+        .filter(|_| *b as usize == n)
+        .ok_or_else(|| format!("patch output shape {dims:?} has no square patch grid"))?;
+    let (mean, proj) = match fitted.map(|f| (f.get(tokens::PATCH_MEAN), f.get(tokens::PATCH_PROJ)))
+    {
+        Some((Some(mu), Some(p))) if mu.cols == d && p.cols == d => (mu, p),
+        _ => {
+            return Err(
+                "patch descriptors need a fitted patch projection of the tokens' dim".into(),
+            )
+        }
+    };
+    Ok((0..n)
+        .map(|i| Patches {
+            grid,
+            dim: proj.rows,
+            data: tokens::patch_descriptors(&image_tokens(m, data, i, t, d), d, mean, proj),
+        })
+        .collect())
+}
+
 /// L2-normalises in place; false if the vector is zero or not finite.
 pub fn normalise(v: &mut [f32]) -> bool {
-    let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
-    if !n.is_finite() || n == 0.0 {
-        return false;
-    }
-    v.iter_mut().for_each(|x| *x /= n);
-    true
+    tokens::normalise(v)
 }
 
 /// The embedder for queries against a gallery: the model the gallery was embedded with
@@ -271,7 +433,10 @@ pub fn query_embedder(
             ),
         ));
     }
-    let e = Embedder::new(m, 0)?;
+    let mut e = Embedder::new(m, 0)?;
+    if e.manifest.transform.is_some() {
+        gallery::load_transform(store, &mut e)?;
+    }
     if e.file_sha256 != row.file_sha256 {
         return Err(model_err(
             &e.manifest,
@@ -301,6 +466,10 @@ mod tests {
             output: "o".into(),
             pooling,
             dim,
+            token_norm: false,
+            circle: false,
+            patch_output: None,
+            transform: None,
         }
     }
 
@@ -308,18 +477,18 @@ mod tests {
     fn pooling_by_hand() {
         // One image, 3 tokens of dim 2: cls = (3,4) -> (0.6, 0.8); mean of (1,0),(1,2) = (1,1).
         let data = [3.0, 4.0, 1.0, 0.0, 1.0, 2.0];
-        let cls = pool(&manifest(Pooling::Cls, 2), &[1, 3, 2], &data, 1).unwrap();
+        let cls = pool(&manifest(Pooling::Cls, 2), &[1, 3, 2], &data, 1, None).unwrap();
         assert!((cls[0][0] - 0.6).abs() < 1e-6 && (cls[0][1] - 0.8).abs() < 1e-6);
-        let mean = pool(&manifest(Pooling::Mean, 2), &[1, 3, 2], &data, 1).unwrap();
+        let mean = pool(&manifest(Pooling::Mean, 2), &[1, 3, 2], &data, 1, None).unwrap();
         let r = std::f32::consts::FRAC_1_SQRT_2;
         assert!((mean[0][0] - r).abs() < 1e-6 && (mean[0][1] - r).abs() < 1e-6);
         // GeM p=3 of (1,1) and (0->1e-6, 2): ((1+1)/2)^(1/3)=1, ((1e-18+8)/2)^(1/3)=1.5874
-        let gem = pool(&manifest(Pooling::Gem, 2), &[1, 3, 2], &data, 1).unwrap();
+        let gem = pool(&manifest(Pooling::Gem, 2), &[1, 3, 2], &data, 1, None).unwrap();
         let (a, b) = (1.0f32, 4f32.cbrt());
         let n = (a * a + b * b).sqrt();
         assert!((gem[0][0] - a / n).abs() < 1e-5 && (gem[0][1] - b / n).abs() < 1e-5);
-        assert!(pool(&manifest(Pooling::Cls, 3), &[1, 3, 2], &data, 1).is_err());
-        assert!(pool(&manifest(Pooling::None, 2), &[1, 2], &[0.0, 0.0], 1).is_err());
+        assert!(pool(&manifest(Pooling::Cls, 3), &[1, 3, 2], &data, 1, None).is_err());
+        assert!(pool(&manifest(Pooling::None, 2), &[1, 2], &[0.0, 0.0], 1, None).is_err());
     }
 
     #[test]

@@ -108,6 +108,12 @@ pub fn tensor_names(model: &[u8]) -> Option<(Vec<String>, Vec<String>)> {
 /// The model with `tensor` as its only (float) graph output. None if the bytes are not an
 /// ONNX model.
 pub fn with_output(model: &[u8], tensor: &str) -> Option<Vec<u8>> {
+    with_outputs(model, &[tensor])
+}
+
+/// The model with `tensors` as its (float) graph outputs, in that order. None if the bytes
+/// are not an ONNX model.
+pub fn with_outputs(model: &[u8], tensors: &[&str]) -> Option<Vec<u8>> {
     let mut out = Vec::with_capacity(model.len() + 64);
     for f in fields(model)? {
         if f.number != 7 || f.wire != 2 {
@@ -120,14 +126,16 @@ pub fn with_output(model: &[u8], tensor: &str) -> Option<Vec<u8>> {
                 graph.extend_from_slice(g.raw);
             }
         }
-        // TypeProto.Tensor { elem_type (1) = FLOAT (1) }
-        let tensor_type = [0x08, 0x01];
-        let mut type_proto = Vec::new();
-        put_bytes(&mut type_proto, 1, &tensor_type);
-        let mut value_info = Vec::new();
-        put_bytes(&mut value_info, 1, tensor.as_bytes());
-        put_bytes(&mut value_info, 2, &type_proto);
-        put_bytes(&mut graph, 12, &value_info);
+        for tensor in tensors {
+            // TypeProto.Tensor { elem_type (1) = FLOAT (1) }
+            let tensor_type = [0x08, 0x01];
+            let mut type_proto = Vec::new();
+            put_bytes(&mut type_proto, 1, &tensor_type);
+            let mut value_info = Vec::new();
+            put_bytes(&mut value_info, 1, tensor.as_bytes());
+            put_bytes(&mut value_info, 2, &type_proto);
+            put_bytes(&mut graph, 12, &value_info);
+        }
         put_bytes(&mut out, 7, &graph);
     }
     Some(out)

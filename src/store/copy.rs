@@ -1,5 +1,6 @@
 //! A part of a gallery copied into a new one: the chosen tiles (every epoch and scale they
-//! have), their epochs, mosaics, footprints and embeddings, with the source's parameters,
+//! have), their epochs, mosaics, footprints, embeddings and patch descriptors (with the
+//! transforms of adapted models), with the source's parameters,
 //! models and tile ids, so queries inside the part give the source gallery's answers.
 
 use std::path::Path;
@@ -37,6 +38,11 @@ const COPY_SQL: &str = "
       SELECT id, dim, file_sha256, manifest, generation, created_at FROM src.models;
     INSERT INTO main.embeddings (tile_id, model_id, vector)
       SELECT tile_id, model_id, vector FROM src.embeddings
+      WHERE tile_id IN (SELECT id FROM temp.keep);
+    INSERT INTO main.transforms (model_id, sha256, data, fitted_on)
+      SELECT model_id, sha256, data, fitted_on FROM src.transforms;
+    INSERT INTO main.patches (tile_id, model_id, grid, dim, data)
+      SELECT tile_id, model_id, grid, dim, data FROM src.patches
       WHERE tile_id IN (SELECT id FROM temp.keep);
     DROP TABLE temp.keep;";
 

@@ -36,6 +36,41 @@ pub struct NewModel {
     pub dim: usize,
     pub file_sha256: String,
     pub manifest: String,
+    /// The transform an adapted model fitted on the gallery.
+    pub transform: Option<StoredTransform>,
+}
+
+/// A fitted transform as stored: its encoded bytes, their sha256, and a JSON note of what
+/// it was fitted on.
+#[derive(Debug, Clone)]
+pub struct StoredTransform {
+    pub sha256: String,
+    pub data: Vec<u8>,
+    pub fitted_on: String,
+}
+
+/// Patch descriptors of one tile: `grid x grid` patches of `dim` int8 values.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Patches {
+    pub grid: usize,
+    pub dim: usize,
+    pub data: Vec<i8>,
+}
+
+/// One tile's vectors to write.
+#[derive(Debug, Clone)]
+pub struct VectorRow {
+    pub tile_id: i64,
+    pub vector: Vec<f32>,
+    pub patches: Option<Patches>,
+}
+
+/// Largest patch grid side and descriptor dim read back.
+const MAX_GRID: usize = 64;
+const MAX_PATCH_DIM: usize = 1024;
+
+fn i8_blob(v: &[i8]) -> Vec<u8> {
+    v.iter().map(|x| *x as u8).collect()
 }
 
 /// One stored vector with the metadata of its tile.
@@ -162,10 +197,11 @@ impl Store {
         )?)
     }
 
-    /// Writes vectors of `model` in one transaction, registering the model first when the
-    /// gallery does not know it yet and making it the default for queries. Vectors already
-    /// present are left as they are, so a batch replayed after a crash adds nothing twice.
-    pub fn write_embeddings(&mut self, model: &NewModel, rows: &[(i64, Vec<f32>)]) -> Result<()> {
+    /// Writes vectors of `model` in one transaction, registering the model (and its
+    /// transform) first when the gallery does not know it yet and making it the default for
+    /// queries. Vectors already present are left as they are, so a batch replayed after a
+    /// crash adds nothing twice.
+    pub fn write_embeddings(&mut self, model: &NewModel, rows: &[VectorRow]) -> Result<()> {
         let tx = self.conn.transaction()?;
         tx.execute(
             "INSERT OR IGNORE INTO models (id, dim, file_sha256, manifest) VALUES (?1, ?2, ?3, ?4)",
@@ -176,13 +212,28 @@ impl Store {
                 model.manifest
             ],
         )?;
+        if let Some(t) = &model.transform {
+            tx.execute(
+                "INSERT OR IGNORE INTO transforms (model_id, sha256, data, fitted_on)
+                 VALUES (?1, ?2, ?3, ?4)",
+                params![model.id, t.sha256, t.data, t.fitted_on],
+            )?;
+        }
         set_default_model(&tx, &model.id)?;
         {
             let mut ins = tx.prepare_cached(
                 "INSERT OR IGNORE INTO embeddings (tile_id, model_id, vector) VALUES (?1, ?2, ?3)",
             )?;
-            for (id, v) in rows {
-                ins.execute(params![id, model.id, to_blob(v)])?;
+            let mut pat = tx.prepare_cached(
+                "INSERT OR IGNORE INTO patches (tile_id, model_id, grid, dim, data)
+                 VALUES (?1, ?2, ?3, ?4, ?5)",
+            )?;
+            for r in rows {
+                ins.execute(params![r.tile_id, model.id, to_blob(&r.vector)])?;
+                if let Some(p) = &r.patches {
+                    let (g, d) = (p.grid as i64, p.dim as i64);
+                    pat.execute(params![r.tile_id, model.id, g, d, i8_blob(&p.data)])?;
+                }
             }
         }
         if !rows.is_empty() {
@@ -235,6 +286,60 @@ impl Store {
                 scale: r.get(4)?,
                 blob,
             })?;
+        }
+        Ok(())
+    }
+
+    /// The stored transform of `model` (encoded bytes and sha256), if it has one.
+    pub fn transform(&self, model: &str) -> Result<Option<StoredTransform>> {
+        Ok(self
+            .conn
+            .query_row(
+                "SELECT sha256, data, fitted_on FROM transforms WHERE model_id = ?1",
+                [model],
+                |r| {
+                    Ok(StoredTransform {
+                        sha256: r.get(0)?,
+                        data: r.get(1)?,
+                        fitted_on: r.get(2)?,
+                    })
+                },
+            )
+            .optional()?)
+    }
+
+    /// Streams the patch descriptors of every tile of `model`, in tile id order; a record of
+    /// the wrong size is an error naming the gallery and the tile.
+    pub fn for_each_patches(
+        &self,
+        model: &str,
+        mut f: impl FnMut(i64, Patches) -> Result<()>,
+    ) -> Result<()> {
+        let mut st = self.conn.prepare(
+            "SELECT tile_id, grid, dim, data FROM patches WHERE model_id = ?1 ORDER BY tile_id",
+        )?;
+        let mut rows = st.query([model])?;
+        while let Some(r) = rows.next()? {
+            let id: i64 = r.get(0)?;
+            let (grid, dim): (i64, i64) = (r.get(1)?, r.get(2)?);
+            let blob = r.get_ref(3)?.as_blob().map_err(rusqlite::Error::from)?;
+            let ok = (1..=MAX_GRID as i64).contains(&grid)
+                && (1..=MAX_PATCH_DIM as i64).contains(&dim)
+                && blob.len() as i64 == grid * grid * dim;
+            if !ok {
+                return Err(Error::gallery(
+                    &self.path,
+                    format!("corrupt patch descriptors of tile {id} (model {model})"),
+                ));
+            }
+            f(
+                id,
+                Patches {
+                    grid: grid as usize,
+                    dim: dim as usize,
+                    data: blob.iter().map(|b| *b as i8).collect(),
+                },
+            )?;
         }
         Ok(())
     }

@@ -53,6 +53,10 @@ pub const MIGRATIONS: &[(&str, &str)] = &[
         "0003_classes",
         include_str!("../../migrations/0003_classes.sql"),
     ),
+    (
+        "0004_adapted_models",
+        include_str!("../../migrations/0004_adapted_models.sql"),
+    ),
 ];
 
 /// Latest schema version this build knows.
