@@ -242,7 +242,7 @@ mod tests {
             .collect();
         let p = pca(&x, n, d, 3, true).unwrap();
         assert!((p.mean[0] - 5.0).abs() < 0.5);
-        let dir: Vec<f32> = p.rows[0].iter().map(|v| *v).collect();
+        let dir: Vec<f32> = p.rows[0].clone();
         let norm = dir.iter().map(|v| v * v).sum::<f32>().sqrt();
         let cos = (dir[0] * 0.6 + dir[1] * 0.8).abs() / norm;
         assert!(cos > 0.999, "{cos}");
