@@ -79,40 +79,51 @@ impl Projection {
     }
 }
 
-/// PCA of `n` rows of `d` values to `k` components (at most `n - 1`), whitened when asked
-/// (see the module docs).
+/// PCA of `n` rows of `d` values to `k` components (at most `min(n - 1, d)`), whitened
+/// when asked (see the module docs): through the `n x n` Gram matrix when `d > n`, else
+/// through the `d x d` covariance.
 pub fn pca(x: &[f32], n: usize, d: usize, k: usize, whiten: bool) -> Result<Projection> {
     if n < 2 {
         return Err(Error::Failed("PCA needs at least two samples".into()));
     }
     let mean = mean_row(x, n, d);
-    let c: Vec<f64> = x
-        .chunks_exact(d)
-        .take(n)
-        .flat_map(|r| r.iter().zip(&mean).map(|(a, m)| f64::from(a - m)))
+    let c = Mat::<f64>::from_fn(n, d, |i, j| f64::from(x[i * d + j] - mean[j]));
+    let k = k.min(n - 1).min(d);
+    // (variance s / n along unit direction v), strongest first.
+    let comps: Vec<(f64, Vec<f64>)> = if d > n {
+        let gram = &c * c.transpose();
+        let g: Vec<f64> = (0..n * n).map(|i| gram[(i / n, i % n)]).collect();
+        let (vals, vecs) = sym_eigen(&g, n)?;
+        vals.into_iter()
+            .zip(vecs)
+            .take(k)
+            .map(|(s, u)| {
+                // v = X^T u / sqrt(s): unit length.
+                let s = s.max(1e-300);
+                let v = (0..d)
+                    .map(|j| (0..n).map(|i| u[i] * c[(i, j)]).sum::<f64>() / s.sqrt())
+                    .collect();
+                (s, v)
+            })
+            .collect()
+    } else {
+        let cov = c.transpose() * &c;
+        let a: Vec<f64> = (0..d * d).map(|i| cov[(i / d, i % d)]).collect();
+        let (vals, vecs) = sym_eigen(&a, d)?;
+        vals.into_iter().zip(vecs).take(k).collect()
+    };
+    let floor = EIGEN_FLOOR * comps.iter().map(|c| c.0).sum::<f64>() / k.max(1) as f64;
+    let rows = comps
+        .into_iter()
+        .map(|(s, v)| {
+            let scale = if whiten {
+                1.0 / (s.max(floor) / n as f64).sqrt()
+            } else {
+                1.0
+            };
+            v.into_iter().map(|a| (a * scale) as f32).collect()
+        })
         .collect();
-    let xm = Mat::<f64>::from_fn(n, d, |i, j| c[i * d + j]);
-    let gram = &xm * xm.transpose();
-    let g: Vec<f64> = (0..n * n).map(|i| gram[(i / n, i % n)]).collect();
-    let (vals, vecs) = sym_eigen(&g, n)?;
-    let k = k.min(n - 1);
-    let floor = EIGEN_FLOOR * vals.iter().take(k).sum::<f64>() / k.max(1) as f64;
-    let mut rows = Vec::with_capacity(k);
-    for (s, u) in vals.iter().zip(&vecs).take(k) {
-        let s = s.max(floor);
-        // v = X^T u / sqrt(s): unit length; variance along it s / n.
-        let mut v = vec![0f64; d];
-        for (i, ui) in u.iter().enumerate() {
-            let row = &c[i * d..(i + 1) * d];
-            v.iter_mut().zip(row).for_each(|(a, b)| *a += ui * b);
-        }
-        let scale = if whiten {
-            1.0 / s.sqrt() / (s / n as f64).sqrt()
-        } else {
-            1.0 / s.sqrt()
-        };
-        rows.push(v.into_iter().map(|a| (a * scale) as f32).collect());
-    }
     Ok(Projection { mean, rows })
 }
 

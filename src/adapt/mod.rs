@@ -1,4 +1,558 @@
 //! `skyfix adapt`: an embedding adapted to the region, fitted on the gallery's own epochs.
+//!
+//! A later flight sees the region in another year or through another sensor: roofs, crops
+//! and trees change while roads and field edges stay. The adapted model keeps the same
+//! backbone (DINOv2 ViT-S/14) and fits, on the gallery alone:
+//!
+//! 1. a VLAD vocabulary of `clusters` centres (spherical k-means) on the per-token
+//!    layer-normalised tokens of an intermediate block (`vlad_tensor`), the global vector
+//!    being VLAD over the patches inside the inscribed circle (the ground that stays inside
+//!    a tile under any rotation) — as AnyLoc aggregates DINOv2 tokens;
+//! 2. PCA-whitening of those VLAD vectors to `dim`, then learned whitening (see
+//!    [`linalg::learned_whitening`]) from positive pairs: the same grid cell in two fitting
+//!    epochs, or, for a gallery of one epoch, a tile and an augmented view of it (colour,
+//!    blur, scale, rotation, noise: what a later flight changes); negatives are the other
+//!    cells, through the whitened data's principal axes;
+//! 3. patch descriptors for geometric verification: the tokens of a later block
+//!    (`patch_tensor`), layer-normalised, minus their gallery mean, projected on their
+//!    first `patch_dim` principal axes, L2-normalised, int8.
+//!
+//! Everything is fitted on the tiles of the fitting epochs (`--epochs`, default every epoch
+//! of the gallery) and recorded with the model (`fitted_on`): an evaluation must never fit
+//! on the epoch its queries come from. The model gets its own id and dim, the transform is
+//! stored with its first embeddings, every tile of the gallery is embedded with it, and it
+//! becomes the default of `search`, `locate`, `track` and `eval`. A run that is killed or
+//! interrupted resumes with the stored transform.
 
+pub mod augment;
 pub mod kmeans;
 pub mod linalg;
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+use std::time::Instant;
+
+use image::RgbImage;
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::embed::fitted::{Fitted, Matrix};
+use crate::embed::gallery::{embed_with, EmbedReport};
+use crate::embed::tokens::{self, layer_norm};
+use crate::embed::{Embedder, Manifest, Pooling};
+use crate::error::{Error, Result};
+use crate::progress::Progress;
+use crate::store::embeddings::StoredTransform;
+use crate::store::{Store, TileFilter};
+use kmeans::Rng;
+
+/// Tokens per fitting tile that go into k-means and the patch PCA.
+const TOKENS_PER_TILE: usize = 64;
+/// Most tokens k-means runs on.
+const KMEANS_TOKENS: usize = 60_000;
+
+/// What to fit.
+#[derive(Debug, Clone)]
+pub struct AdaptOptions {
+    pub db: PathBuf,
+    /// The backbone's manifest (the shipped default).
+    pub base: Manifest,
+    /// Id of the adapted model (default `<base>-adapted`).
+    pub id: Option<String>,
+    /// Fitting epochs (empty: every epoch of the gallery).
+    pub epochs: Vec<String>,
+    pub vlad_tensor: String,
+    pub patch_tensor: String,
+    pub clusters: usize,
+    pub dim: usize,
+    pub patch_dim: usize,
+    /// Most fitting tiles (chosen by cell, so that pairs are kept whole).
+    pub sample: usize,
+    /// Augmented views per tile when there is a single fitting epoch.
+    pub views: usize,
+    pub seed: u64,
+    pub batch: usize,
+}
+
+impl AdaptOptions {
+    pub fn new(db: impl Into<PathBuf>, base: Manifest) -> AdaptOptions {
+        AdaptOptions {
+            db: db.into(),
+            base,
+            id: None,
+            epochs: Vec::new(),
+            vlad_tensor: "/backbone/encoder/layer.5/Add_1_output_0".into(),
+            patch_tensor: "/backbone/encoder/layer.7/Add_1_output_0".into(),
+            clusters: 32,
+            dim: 256,
+            patch_dim: 64,
+            sample: 1200,
+            views: 2,
+            seed: 1,
+            batch: 16,
+        }
+    }
+}
+
+/// What a transform was fitted on (stored with it as JSON, and reported).
+#[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
+pub struct FittedOn {
+    pub base: String,
+    pub epochs: Vec<String>,
+    /// Fitting tiles (views with augmentation) and positive pairs.
+    pub tiles: usize,
+    pub pairs: usize,
+    /// Pairs were a tile and augmented views of it (one fitting epoch).
+    pub augmented: bool,
+    pub clusters: usize,
+    pub dim: usize,
+    pub patch_dim: usize,
+    pub seed: u64,
+}
+
+/// What `skyfix adapt --json` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct AdaptReport {
+    pub db: String,
+    pub model: String,
+    pub dim: usize,
+    pub fitted_on: FittedOn,
+    /// The transform existed already (a resumed run): nothing was fitted.
+    pub resumed: bool,
+    pub fit_seconds: f64,
+    pub embed: EmbedReport,
+    pub seconds: f64,
+}
+
+/// Positive pairs: indices of two views of one place.
+type Pairs = Vec<(usize, usize)>;
+
+/// A fitting tile: its id and grid cell (scale bits, row, col).
+#[derive(Debug, Clone)]
+struct FitTile {
+    id: i64,
+    cell: (u64, i64, i64),
+}
+
+/// The adapted model's manifest: the base backbone, VLAD over `vlad_tensor`, patches of
+/// `patch_tensor`, the transform `sha`.
+fn derived_manifest(o: &AdaptOptions, id: &str, dim: usize, sha: &str) -> Manifest {
+    Manifest {
+        id: id.to_string(),
+        output: o.vlad_tensor.clone(),
+        pooling: Pooling::Vlad,
+        dim,
+        token_norm: true,
+        circle: true,
+        patch_output: Some(o.patch_tensor.clone()),
+        transform: Some(sha.to_string()),
+        ..o.base.clone()
+    }
+}
+
+fn check(o: &AdaptOptions) -> Result<()> {
+    let within = |what: &'static str, v: usize, lo: usize, hi: usize| {
+        if (lo..=hi).contains(&v) {
+            Ok(())
+        } else {
+            Err(Error::invalid(what, v, format!("must be {lo}..={hi}")))
+        }
+    };
+    within("clusters", o.clusters, 2, 256)?;
+    within("dim", o.dim, 8, 2048)?;
+    within("patch-dim", o.patch_dim, 8, 384)?;
+    within("sample", o.sample, 16, 100_000)?;
+    within("views", o.views, 1, 16)?;
+    within("batch", o.batch, 1, 256)?;
+    if let Some(id) = &o.id {
+        if id.trim().is_empty() || id == &o.base.id {
+            return Err(Error::invalid(
+                "id",
+                id,
+                "must be a new, non-empty model id",
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The fitting tiles, by epoch, after checking the epochs exist.
+fn fitting_tiles(store: &Store, o: &AdaptOptions) -> Result<(Vec<String>, Vec<FitTile>)> {
+    let labels: Vec<String> = store.epochs()?.into_iter().map(|e| e.epoch).collect();
+    if labels.is_empty() {
+        return Err(Error::gallery(&store.path, "has no tiles (build it first)"));
+    }
+    let chosen: Vec<String> = if o.epochs.is_empty() {
+        labels.clone()
+    } else {
+        for e in &o.epochs {
+            if !labels.contains(e) {
+                return Err(Error::invalid(
+                    "epochs",
+                    e,
+                    format!("the gallery has {}", labels.join(", ")),
+                ));
+            }
+        }
+        o.epochs
+            .iter()
+            .cloned()
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .collect()
+    };
+    let mut tiles = Vec::new();
+    store.for_each_tile(&TileFilter::default(), |t| {
+        if chosen.contains(&t.epoch) {
+            tiles.push(FitTile {
+                id: t.id,
+                cell: (t.scale.to_bits(), t.row, t.col),
+            });
+        }
+        Ok(())
+    })?;
+    Ok((chosen, tiles))
+}
+
+/// Up to `o.sample` fitting tiles, whole cells at a time (seeded), with the positive pairs
+/// among them (indices into the sample): tiles of one cell in different epochs.
+fn choose_sample(
+    store: &Store,
+    o: &AdaptOptions,
+    epochs: &[String],
+    tiles: Vec<FitTile>,
+) -> Result<(Vec<FitTile>, Pairs)> {
+    let mut cells: BTreeMap<(u64, i64, i64), Vec<FitTile>> = BTreeMap::new();
+    for t in tiles {
+        cells.entry(t.cell).or_default().push(t);
+    }
+    let mut keys: Vec<_> = cells.keys().copied().collect();
+    if epochs.len() > 1 {
+        keys.retain(|k| cells[k].len() > 1);
+        if keys.is_empty() {
+            return Err(Error::gallery(
+                &store.path,
+                format!(
+                    "has no epochs to pair: {} share no grid cell",
+                    epochs.join(", ")
+                ),
+            ));
+        }
+    }
+    let mut rng = Rng(o.seed);
+    for i in (1..keys.len()).rev() {
+        keys.swap(i, rng.below(i + 1));
+    }
+    let (mut sample, mut pairs) = (Vec::new(), Vec::new());
+    for k in keys {
+        let group = cells.remove(&k).expect("a cell");
+        if !sample.is_empty() && sample.len() + group.len() > o.sample {
+            break;
+        }
+        let base = sample.len();
+        for a in 0..group.len() {
+            for b in a + 1..group.len() {
+                pairs.push((base + a, base + b));
+            }
+        }
+        sample.extend(group);
+    }
+    Ok((sample, pairs))
+}
+
+/// What one forward pass over the fitting views keeps: every view's VLAD tokens (for the
+/// vectors once the vocabulary exists), a subsample of its tokens for k-means and for the
+/// patch PCA, and the running sum of patch tokens (their mean).
+struct FitFeatures {
+    d: usize,
+    vlad_tokens: Vec<Vec<f32>>,
+    kmeans_tokens: Vec<f32>,
+    patch_tokens: Vec<f32>,
+    patch_sum: Vec<f64>,
+    patch_count: usize,
+}
+
+/// The layer-normalised patch tokens (class token dropped) of image `i` of `[B, T, D]`.
+fn tokens_of(t: &crate::embed::Tensor3, i: usize) -> Result<(Vec<f32>, usize)> {
+    let [_, n, d] = t.0[..] else {
+        return Err(Error::Failed(format!("a token tensor of shape {:?}", t.0)));
+    };
+    let (n, d) = (n as usize, d as usize);
+    let mut tok = t.1[(i * n + 1) * d..(i + 1) * n * d].to_vec();
+    layer_norm(&mut tok, d);
+    Ok((tok, d))
+}
+
+/// `TOKENS_PER_TILE` tokens of one view, drawn with `rng`.
+fn some_tokens(tok: &[f32], d: usize, rng: &mut Rng, out: &mut Vec<f32>) {
+    let n = tok.len() / d;
+    for _ in 0..TOKENS_PER_TILE.min(n) {
+        let i = rng.below(n);
+        out.extend_from_slice(&tok[i * d..(i + 1) * d]);
+    }
+}
+
+/// Runs the backbone over the fitting views in batches.
+fn forward_views(
+    o: &AdaptOptions,
+    embedder: &mut Embedder,
+    views: &[RgbImage],
+    progress: &dyn Progress,
+) -> Result<FitFeatures> {
+    let names = [o.vlad_tensor.as_str(), o.patch_tensor.as_str()];
+    let mut rng = Rng(o.seed ^ 0x5eed);
+    let mut f = FitFeatures {
+        d: 0,
+        vlad_tokens: Vec::with_capacity(views.len()),
+        kmeans_tokens: Vec::new(),
+        patch_tokens: Vec::new(),
+        patch_sum: Vec::new(),
+        patch_count: 0,
+    };
+    for chunk in views.chunks(o.batch) {
+        crate::interrupt::check()?;
+        let per = 3 * (embedder.manifest.input_size as usize).pow(2);
+        let mut pixels = vec![0f32; per * chunk.len()];
+        pixels
+            .par_chunks_mut(per)
+            .zip(chunk.par_iter())
+            .for_each(|(out, img)| embedder.preprocess_into(img, out));
+        let outs = embedder.forward(pixels, chunk.len(), &names)?;
+        for i in 0..chunk.len() {
+            let (vt, d) = tokens_of(&outs[0], i)?;
+            let (pt, pd) = tokens_of(&outs[1], i)?;
+            f.d = d;
+            some_tokens(&vt, d, &mut rng, &mut f.kmeans_tokens);
+            some_tokens(&pt, pd, &mut rng, &mut f.patch_tokens);
+            if f.patch_sum.is_empty() {
+                f.patch_sum = vec![0.0; pd];
+            }
+            for t in pt.chunks_exact(pd) {
+                f.patch_sum
+                    .iter_mut()
+                    .zip(t)
+                    .for_each(|(s, v)| *s += f64::from(*v));
+                f.patch_count += 1;
+            }
+            f.vlad_tokens.push(vt);
+        }
+        progress.advance(chunk.len() as u64);
+    }
+    Ok(f)
+}
+
+/// Decodes the fitting tiles and, with one epoch, adds `views` augmented views of each
+/// (pairs: tile and view). Returns the views and the pairs among them.
+fn fitting_views(
+    store: &Store,
+    o: &AdaptOptions,
+    sample: &[FitTile],
+    mut pairs: Pairs,
+    single_epoch: bool,
+) -> Result<(Vec<RgbImage>, Pairs)> {
+    let mut views = Vec::with_capacity(sample.len() * (1 + o.views * usize::from(single_epoch)));
+    for t in sample {
+        let (bytes, _) = store.tile_image(t.id)?;
+        let img = image::load_from_memory(&bytes)
+            .map_err(|e| {
+                Error::gallery(&store.path, format!("tile {} image is corrupt: {e}", t.id))
+            })?
+            .to_rgb8();
+        views.push(img);
+    }
+    if single_epoch {
+        let n = views.len();
+        let mut rng = Rng(o.seed ^ 0xa06);
+        for i in 0..n {
+            for _ in 0..o.views {
+                let seed = rng.next_u64();
+                views.push(augment::view(&views[i], seed));
+                pairs.push((i, views.len() - 1));
+            }
+        }
+    }
+    Ok((views, pairs))
+}
+
+/// Fits the transform (see the module docs) on the fitting views.
+fn fit_transform(
+    o: &AdaptOptions,
+    f: &FitFeatures,
+    pairs: &[(usize, usize)],
+) -> Result<(Fitted, usize)> {
+    let d = f.d;
+    let mut km = f.kmeans_tokens.clone();
+    for t in km.chunks_exact_mut(d) {
+        tokens::normalise(t);
+    }
+    let n_km = (km.len() / d).min(KMEANS_TOKENS);
+    km.truncate(n_km * d);
+    let centres = kmeans::spherical_kmeans(&km, d, o.clusters, o.seed);
+    let centres = Matrix::new(o.clusters, d, centres);
+    let g = tokens::grid_side(f.vlad_tokens[0].len() / d)
+        .ok_or_else(|| Error::Failed("the VLAD tensor has no square patch grid".into()))?;
+    let mask = tokens::circle_mask(g);
+    let vlad: Vec<f32> = f
+        .vlad_tokens
+        .par_iter()
+        .flat_map_iter(|t| tokens::vlad(t, d, &centres, Some(&mask)))
+        .collect();
+    let (n, dv) = (f.vlad_tokens.len(), o.clusters * d);
+    let pca = linalg::pca(&vlad, n, dv, o.dim, true)?;
+    let reduced: Vec<f32> = vlad.chunks_exact(dv).flat_map(|v| pca.apply(v)).collect();
+    let k = pca.dim();
+    // Learned whitening needs more pairs than dims for a full-rank pair covariance.
+    let proj = if pairs.len() > k {
+        let lw = linalg::learned_whitening(&reduced, n, k, pairs, k)?;
+        compose(&lw, &pca)
+    } else {
+        pca
+    };
+    let pd = f.patch_sum.len();
+    let patch_mean: Vec<f32> = f
+        .patch_sum
+        .iter()
+        .map(|s| (s / f.patch_count.max(1) as f64) as f32)
+        .collect();
+    let mut centred = f.patch_tokens.clone();
+    for t in centred.chunks_exact_mut(pd) {
+        t.iter_mut().zip(&patch_mean).for_each(|(v, m)| *v -= m);
+    }
+    let patch = linalg::pca(&centred, centred.len() / pd, pd, o.patch_dim, false)?;
+    let mut fitted = Fitted::default();
+    fitted.insert(tokens::VLAD_CENTRES, centres);
+    fitted.insert(tokens::GLOBAL_MEAN, Matrix::new(1, dv, proj.mean.clone()));
+    fitted.insert(
+        tokens::GLOBAL_PROJ,
+        Matrix::new(proj.dim(), dv, proj.matrix()),
+    );
+    fitted.insert(tokens::PATCH_MEAN, Matrix::new(1, pd, patch_mean));
+    fitted.insert(
+        tokens::PATCH_PROJ,
+        Matrix::new(patch.dim(), pd, patch.matrix()),
+    );
+    Ok((fitted, proj.dim()))
+}
+
+/// `second ∘ first` as one projection: `B (A (x - m1) - m2)` with `m2` the mean of the
+/// first's outputs on the fitting data, which is zero for a PCA fitted on the same data.
+fn compose(second: &linalg::Projection, first: &linalg::Projection) -> linalg::Projection {
+    let rows = second
+        .rows
+        .iter()
+        .map(|b| {
+            let mut r = vec![0f32; first.mean.len()];
+            for (w, a) in b.iter().zip(&first.rows) {
+                r.iter_mut().zip(a).for_each(|(x, y)| *x += w * y);
+            }
+            r
+        })
+        .collect();
+    linalg::Projection {
+        mean: first.mean.clone(),
+        rows,
+    }
+}
+
+/// The transform of an earlier run of the same model, when there is one.
+fn earlier(
+    store: &Store,
+    id: &str,
+    epochs: &[String],
+) -> Result<Option<(Manifest, StoredTransform, FittedOn)>> {
+    let (Some(row), Some(t)) = (store.model(id)?, store.transform(id)?) else {
+        return Ok(None);
+    };
+    let on: FittedOn = serde_json::from_str(&t.fitted_on)
+        .map_err(|_| Error::gallery(&store.path, format!("transform of model {id} is corrupt")))?;
+    if on.epochs != epochs {
+        return Err(Error::gallery(
+            &store.path,
+            format!(
+                "already holds model {id} fitted on epochs {}: give another --id to fit on {}",
+                on.epochs.join(", "),
+                epochs.join(", ")
+            ),
+        ));
+    }
+    let m = Manifest::parse(&row.manifest, std::path::Path::new("/"), &store.path)?;
+    Ok(Some((m, t, on)))
+}
+
+/// Fits the adapted model on the gallery and embeds every tile with it.
+pub fn adapt(o: &AdaptOptions, progress: &dyn Progress) -> Result<AdaptReport> {
+    let t0 = Instant::now();
+    check(o)?;
+    o.base.check_file()?;
+    let store = Store::open_read(&o.db)?;
+    let (epochs, tiles) = fitting_tiles(&store, o)?;
+    let id =
+        o.id.clone()
+            .unwrap_or_else(|| format!("{}-adapted", o.base.id));
+    if let Some((manifest, stored, on)) = earlier(&store, &id, &epochs)? {
+        drop(store);
+        let fitted = Fitted::decode(&stored.data)
+            .ok_or_else(|| Error::gallery(&o.db, format!("transform of model {id} is corrupt")))?;
+        let embed = embed_with(&o.db, manifest, Some((fitted, stored)), o.batch, progress)?;
+        return Ok(report(o, id, on, true, 0.0, embed, t0));
+    }
+    let (sample, pairs) = choose_sample(&store, o, &epochs, tiles)?;
+    let (views, pairs) = fitting_views(&store, o, &sample, pairs, epochs.len() == 1)?;
+    drop(store);
+    let tf = Instant::now();
+    // The backbone with the two token tensors as its outputs.
+    let tensors = Manifest {
+        output: o.vlad_tensor.clone(),
+        patch_output: Some(o.patch_tensor.clone()),
+        transform: None,
+        ..o.base.clone()
+    };
+    let mut backbone = Embedder::new(tensors, 0)?;
+    progress.start(views.len() as u64);
+    let feats = forward_views(o, &mut backbone, &views, progress)?;
+    drop(backbone);
+    let (fitted, dim) = fit_transform(o, &feats, &pairs)?;
+    drop(feats);
+    let fit_seconds = tf.elapsed().as_secs_f64();
+    let on = FittedOn {
+        base: o.base.id.clone(),
+        epochs,
+        tiles: views.len(),
+        pairs: pairs.len(),
+        augmented: views.len() > sample.len(),
+        clusters: o.clusters,
+        dim,
+        patch_dim: o.patch_dim,
+        seed: o.seed,
+    };
+    let sha = fitted.sha256();
+    let stored = StoredTransform {
+        sha256: sha.clone(),
+        data: fitted.encode(),
+        fitted_on: serde_json::to_string(&on).map_err(std::io::Error::other)?,
+    };
+    let manifest = derived_manifest(o, &id, dim, &sha);
+    let embed = embed_with(&o.db, manifest, Some((fitted, stored)), o.batch, progress)?;
+    Ok(report(o, id, on, false, fit_seconds, embed, t0))
+}
+
+fn report(
+    o: &AdaptOptions,
+    model: String,
+    fitted_on: FittedOn,
+    resumed: bool,
+    fit_seconds: f64,
+    embed: EmbedReport,
+    t0: Instant,
+) -> AdaptReport {
+    AdaptReport {
+        db: o.db.display().to_string(),
+        dim: embed.dim,
+        model,
+        fitted_on,
+        resumed,
+        fit_seconds,
+        embed,
+        seconds: t0.elapsed().as_secs_f64(),
+    }
+}

@@ -1,6 +1,7 @@
 //! Command-line interface: one file per subcommand, on top of the library. Each returns the
 //! library's errors; `main` turns them into one `error: ...` line and an exit code.
 
+mod adapt;
 mod build;
 mod common;
 mod cut;
@@ -45,6 +46,8 @@ pub enum Command {
     Tile(tile::Args),
     /// Compute the embeddings a gallery is missing (resumable).
     Embed(embed::Args),
+    /// Fit an embedding to the region on the gallery's own epochs (cross-epoch search).
+    Adapt(adapt::Args),
     /// Nearest-feature lookup: the tiles most similar to an image or a tile.
     Search(search::Args),
     /// Nearest-coordinate lookup: the tiles nearest to a position.
@@ -72,6 +75,7 @@ pub fn run(cli: Cli) -> Result<()> {
             | Command::Import(_)
             | Command::Export(_)
             | Command::CutQueries(_)
+            | Command::Adapt(_)
     ) {
         stop_on_ctrl_c();
     }
@@ -81,6 +85,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Tiles(a) => tiles::run(a),
         Command::Tile(a) => tile::run(a),
         Command::Embed(a) => embed::run(a),
+        Command::Adapt(a) => adapt::run(a),
         Command::Search(a) => search::run(a),
         Command::Near(a) => near::run(a),
         Command::Locate(a) => locate::run(a),

@@ -17,7 +17,7 @@ use super::{Embedder, Manifest};
 use crate::error::{Error, Result};
 use crate::interrupt;
 use crate::progress::Progress;
-use crate::store::embeddings::{NewModel, VectorRow};
+use crate::store::embeddings::{NewModel, StoredTransform, VectorRow};
 use crate::store::Store;
 
 /// What `skyfix embed --json` prints.
@@ -62,10 +62,7 @@ pub fn load_transform(store: &Store, e: &mut Embedder) -> Result<()> {
 
 /// For a model that applies a fitted transform (`skyfix adapt`): the transform as the
 /// gallery stores it, given to the embedder.
-fn fitted_transform(
-    store: &Store,
-    e: &mut Embedder,
-) -> Result<Option<crate::store::embeddings::StoredTransform>> {
+fn fitted_transform(store: &Store, e: &mut Embedder) -> Result<Option<StoredTransform>> {
     let Some(sha) = e.manifest.transform.clone() else {
         return Ok(None);
     };
@@ -189,6 +186,19 @@ pub fn embed_gallery(
     batch: usize,
     progress: &dyn Progress,
 ) -> Result<EmbedReport> {
+    embed_with(db, manifest, None, batch, progress)
+}
+
+/// [`embed_gallery`] for a model whose fitted transform is not in the gallery yet
+/// (`skyfix adapt`): it is stored with the first committed batch. With `fresh` None, the
+/// manifest's transform must already be in the gallery.
+pub fn embed_with(
+    db: &Path,
+    manifest: Manifest,
+    fresh: Option<(super::Fitted, StoredTransform)>,
+    batch: usize,
+    progress: &dyn Progress,
+) -> Result<EmbedReport> {
     let t0 = Instant::now();
     if batch == 0 {
         return Err(Error::invalid("batch", 0, "must be > 0"));
@@ -207,7 +217,13 @@ pub fn embed_gallery(
         return Err(Error::gallery(db, "has no tiles to embed"));
     }
     check_identity(&store, &embedder)?;
-    let transform = fitted_transform(&store, &mut embedder)?;
+    let transform = match fresh {
+        Some((fitted, stored)) => {
+            embedder.set_fitted(fitted)?;
+            Some(stored)
+        }
+        None => fitted_transform(&store, &mut embedder)?,
+    };
     let m = &embedder.manifest;
     let model = NewModel {
         id: m.id.clone(),

@@ -185,7 +185,9 @@ impl Embedder {
         names
             .iter()
             .map(|name| {
-                let (shape, data) = outputs[*name]
+                let (shape, data) = outputs
+                    .get(name)
+                    .ok_or_else(|| model_err(&self.manifest, format!("has no output '{name}'")))?
                     .try_extract_tensor::<f32>()
                     .map_err(|e| model_err(&self.manifest, format!("output is not f32: {e}")))?;
                 Ok((shape.iter().copied().collect(), data.to_vec()))

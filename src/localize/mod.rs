@@ -20,7 +20,9 @@ pub mod fuse;
 pub mod photo;
 pub mod query;
 pub mod refine;
+pub mod rerank;
 pub mod track;
+pub mod verify;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -74,6 +76,8 @@ pub enum HeadingSource {
     Rotations,
     /// The geometric fit of the refinement.
     Refined,
+    /// The rotation of the patch-descriptor fit that verified the best candidate.
+    Verified,
 }
 
 crate::named_enum!(HeadingSource {
@@ -81,6 +85,7 @@ crate::named_enum!(HeadingSource {
     Given => "given",
     Rotations => "rotations",
     Refined => "refined",
+    Verified => "verified",
 });
 
 /// Where a prior position came from.
@@ -132,6 +137,8 @@ pub struct LocateOptions {
     pub query: QueryOptions,
     /// Geometric verification of the top candidates.
     pub refine: refine::RefineOptions,
+    /// Re-ranking of the shortlist by patch descriptors (models that keep them).
+    pub rerank: rerank::RerankOptions,
 }
 
 impl Default for LocateOptions {
@@ -147,6 +154,7 @@ impl Default for LocateOptions {
             epochs: Vec::new(),
             query: QueryOptions::default(),
             refine: refine::RefineOptions::default(),
+            rerank: rerank::RerankOptions::default(),
         }
     }
 }
@@ -189,8 +197,12 @@ pub struct Fix {
     pub top: Vec<Candidate>,
     /// The position comes from a geometric fit to a candidate's imagery.
     pub refined: bool,
+    /// The best candidate was verified by its patch descriptors (models that keep them).
+    pub verified: bool,
     /// The retrieval-only fix (equal to lat/lon/error_m when not refined).
     pub retrieval: RetrievalFix,
+    /// What the re-ranking verified (models with patch descriptors, unless --no-rerank).
+    pub rerank: Option<rerank::RerankSummary>,
     /// What the refinement tried and found (absent with --no-refine).
     pub refinement: Option<refine::Attempt>,
 }
@@ -215,6 +227,19 @@ pub struct Locator {
     pub epoch_mosaics: HashMap<String, Vec<PathBuf>>,
     refiner: Option<refine::Refiner>,
     tiles: Option<Store>,
+    /// Patch descriptors of the gallery's tiles (models that keep them).
+    patches: Option<rerank::PatchCache>,
+}
+
+/// What locating a query found, before it becomes a [`Fix`].
+struct Outcome {
+    /// The winning variant (heading).
+    vi: usize,
+    fused: Fused,
+    search: Search,
+    prior: Option<Prior>,
+    rerank: Option<rerank::RerankSummary>,
+    attempt: Option<refine::Attempt>,
 }
 
 /// The rankings of every variant (heading) of a query, and the search that made them.
@@ -255,6 +280,13 @@ impl Locator {
                 "has no embeddings (run skyfix embed)",
             ));
         }
+        let patches = match embedder.manifest.patch_output {
+            Some(_) => Some(rerank::PatchCache::new(
+                Store::open_read(&store.path)?,
+                &row.id,
+            )),
+            None => None,
+        };
         Ok(Locator {
             embedder,
             index,
@@ -264,6 +296,7 @@ impl Locator {
             epoch_mosaics: summary.epoch_mosaics(),
             refiner: None,
             tiles: None,
+            patches,
         })
     }
 
@@ -403,67 +436,111 @@ impl Locator {
         depth: usize,
     ) -> Result<(Fix, Vec<Hit>)> {
         let imgs: Vec<&image::RgbImage> = p.variants.iter().map(|v| &v.image).collect();
-        let vecs = self.embedder.embed_images(&imgs)?;
+        let embedded = self.embedder.embed_full(&imgs)?;
+        let (vecs, patches): (Vec<Vec<f32>>, Vec<Option<crate::embed::Patches>>) =
+            embedded.into_iter().map(|e| (e.global, e.patches)).unzip();
         let k = o.k.max(1);
         // Beyond the k fused, more hits let the fusion see rival places.
         let pool = k * RIVAL_POOL;
-        let ranking = self.rank(p, &vecs, prior.as_ref(), o, pool.max(depth))?;
-        // The heading whose square scores best wins.
-        let (vi, hits) = ranking
+        let reranking =
+            o.rerank.enabled && self.patches.is_some() && patches.iter().all(Option::is_some);
+        let n = pool
+            .max(depth)
+            .max(if reranking { o.rerank.shortlist } else { 0 });
+        let ranking = self.rank(p, &vecs, prior.as_ref(), o, n)?;
+        // The heading whose square scores best wins, unless verification says otherwise.
+        let (mut vi, best_hits) = ranking
             .runs
-            .into_iter()
+            .iter()
             .enumerate()
             .filter(|(_, h)| !h.is_empty())
             .max_by(|a, b| a.1[0].score.total_cmp(&b.1[0].score))
+            .map(|(i, h)| (i, h.clone()))
             .ok_or_else(|| {
                 Error::NotFound(format!("{name}: no gallery tile matches the filters"))
             })?;
-        let v = &p.variants[vi];
         let fused = fuse(
             &self.index,
-            &hits[..hits.len().min(pool)],
+            &best_hits[..best_hits.len().min(pool)],
             k,
-            self.variant_width(v.scale),
+            self.variant_width(p.variants[vi].scale),
             self.params.spacing_m,
             o.tau,
         );
+        let (hits, summary) = if reranking {
+            let (hits, summary, winner) =
+                self.reranked(p, &ranking.runs, &patches, &best_hits, o)?;
+            if let Some(w) = winner {
+                vi = w;
+            }
+            (hits, Some(summary))
+        } else {
+            (best_hits, None)
+        };
+        let verified_at = summary
+            .as_ref()
+            .and_then(|s| s.best.as_ref())
+            .map(|b| (b.lat, b.lon));
         let attempt = if o.refine.enabled {
-            Some(self.refine(p, &hits[..hits.len().min(o.refine.candidates)], &o.refine)?)
+            let top = &hits[..hits.len().min(o.refine.candidates)];
+            Some(self.refine(p, top, &o.refine, verified_at)?)
         } else {
             None
         };
-        let fix = self.make_fix(
-            name,
-            p,
+        let outcome = Outcome {
             vi,
-            &hits,
-            k,
             fused,
-            ranking.search,
+            search: ranking.search,
             prior,
+            rerank: summary,
             attempt,
-            o,
-        );
+        };
+        let fix = self.make_fix(name, p, &hits, k, outcome, o);
         Ok((fix, hits))
     }
 
-    /// The fix of a query from its ranking, fusion and refinement.
-    #[allow(clippy::too_many_arguments)]
+    /// Re-ranks the shortlist of every variant's ranking by patch verification: the new
+    /// order (shortlist first, then the rest of `best_hits`), what was verified, and the
+    /// variant of the best verified candidate.
+    fn reranked(
+        &mut self,
+        p: &Prepared,
+        runs: &[Vec<Hit>],
+        patches: &[Option<crate::embed::Patches>],
+        best_hits: &[Hit],
+        o: &LocateOptions,
+    ) -> Result<(Vec<Hit>, rerank::RerankSummary, Option<usize>)> {
+        let cands = rerank::shortlist(runs, o.rerank.shortlist);
+        let headings: Vec<f64> = p.variants.iter().map(|v| v.heading_deg).collect();
+        let scales = self.scales.clone();
+        let width = move |s: f64| {
+            scales
+                .iter()
+                .find(|g| g.scale == s)
+                .map_or(refine::UNKNOWN_WIDTH_M, |g| g.width_m)
+        };
+        let cache = self.patches.as_mut().expect("a model with patches");
+        let r = rerank::rerank(cands, patches, &headings, cache, &self.index, &width)?;
+        let winner = r.summary.best.as_ref().map(|_| r.order[0].variant);
+        let mut hits: Vec<Hit> = r.order.iter().map(|c| c.hit).collect();
+        let seen: std::collections::HashSet<i64> = hits.iter().map(|h| h.id).collect();
+        hits.extend(best_hits.iter().filter(|h| !seen.contains(&h.id)).copied());
+        Ok((hits, r.summary, winner))
+    }
+
+    /// The fix of a query from its ranking, fusion, verification and refinement.
     fn make_fix(
         &self,
         name: &str,
         p: &Prepared,
-        vi: usize,
         hits: &[Hit],
         k: usize,
-        fused: Fused,
-        search: Search,
-        prior: Option<Prior>,
-        attempt: Option<refine::Attempt>,
+        out: Outcome,
         o: &LocateOptions,
     ) -> Fix {
-        let v = &p.variants[vi];
-        let refined = attempt.as_ref().and_then(|a| a.result.clone());
+        let v = &p.variants[out.vi];
+        let refined = out.attempt.as_ref().and_then(|a| a.result.clone());
+        let verified = out.rerank.as_ref().and_then(|r| r.best.clone());
         let heading_source = if refined.is_some() {
             HeadingSource::Refined
         } else if p.heading_known {
@@ -472,35 +549,46 @@ impl Locator {
             } else {
                 HeadingSource::Xmp
             }
+        } else if verified.is_some() {
+            HeadingSource::Verified
         } else {
             HeadingSource::Rotations
         };
-        let heading_deg = match &refined {
-            Some(r) => Some(r.heading_deg),
-            None if p.heading_known || p.variants.len() > 1 => Some(v.heading_deg),
-            None => None,
+        let heading_deg = match (&refined, &verified) {
+            (Some(r), _) => Some(r.heading_deg),
+            (None, Some(b)) if !p.heading_known => Some(b.heading_deg),
+            _ if p.heading_known || p.variants.len() > 1 => Some(v.heading_deg),
+            _ => None,
+        };
+        let fused = out.fused;
+        let (lat, lon, error_m) = match (&refined, &verified) {
+            (Some(r), _) => (r.lat, r.lon, r.sigma_m),
+            (None, Some(b)) => (b.lat, b.lon, b.sigma_m),
+            _ => (fused.lat, fused.lon, fused.sigma_m),
         };
         Fix {
             image: name.to_string(),
-            lat: refined.as_ref().map_or(fused.lat, |r| r.lat),
-            lon: refined.as_ref().map_or(fused.lon, |r| r.lon),
-            error_m: refined.as_ref().map_or(fused.sigma_m, |r| r.sigma_m),
+            lat,
+            lon,
+            error_m,
             score: hits[0].score,
-            strategy: search,
+            strategy: out.search,
             heading_deg,
             heading_source,
             scale: v.scale.or(Some(self.index.hit(hits[0].row).scale)),
             query_ground_m: v.ground_m,
             inliers: fused.inliers,
-            prior,
+            prior: out.prior,
             top: hits.iter().take(k).map(|h| self.candidate(h)).collect(),
             refined: refined.is_some(),
+            verified: verified.is_some(),
             retrieval: RetrievalFix {
                 lat: fused.lat,
                 lon: fused.lon,
                 error_m: fused.sigma_m,
             },
-            refinement: attempt,
+            rerank: out.rerank,
+            refinement: out.attempt,
         }
     }
 
@@ -523,15 +611,22 @@ impl Locator {
         p: &Prepared,
         hits: &[Hit],
         o: &refine::RefineOptions,
+        first_at: Option<(f64, f64)>,
     ) -> Result<refine::Attempt> {
         let targets: Vec<refine::Target> = hits
             .iter()
-            .map(|h| {
+            .enumerate()
+            .map(|(i, h)| {
                 let t = self.index.hit(h.row);
+                // The first window is centred on the verified position, when there is one.
+                let (lat, lon) = match first_at {
+                    Some(at) if i == 0 => at,
+                    _ => (t.lat, t.lon),
+                };
                 refine::Target {
                     id: t.id,
-                    lat: t.lat,
-                    lon: t.lon,
+                    lat,
+                    lon,
                     width_m: self
                         .scales
                         .iter()

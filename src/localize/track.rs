@@ -394,11 +394,13 @@ mod tests {
             prior: None,
             top: Vec::new(),
             refined: false,
+            verified: false,
             retrieval: RetrievalFix {
                 lat: LAT0,
                 lon,
                 error_m: err,
             },
+            rerank: None,
             refinement: None,
         }
     }

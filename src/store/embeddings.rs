@@ -308,6 +308,45 @@ impl Store {
             .optional()?)
     }
 
+    /// The patch descriptors of tile `id` for `model`, if stored.
+    pub fn patches(&self, model: &str, id: i64) -> Result<Option<Patches>> {
+        let row: Option<(i64, i64, Vec<u8>)> = self
+            .conn
+            .prepare_cached(
+                "SELECT grid, dim, data FROM patches WHERE model_id = ?1 AND tile_id = ?2",
+            )?
+            .query_row(params![model, id], |r| {
+                Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+            })
+            .optional()?;
+        row.map(|(grid, dim, blob)| self.checked_patches(model, id, grid, dim, &blob))
+            .transpose()
+    }
+
+    fn checked_patches(
+        &self,
+        model: &str,
+        id: i64,
+        grid: i64,
+        dim: i64,
+        blob: &[u8],
+    ) -> Result<Patches> {
+        let ok = (1..=MAX_GRID as i64).contains(&grid)
+            && (1..=MAX_PATCH_DIM as i64).contains(&dim)
+            && blob.len() as i64 == grid * grid * dim;
+        if !ok {
+            return Err(Error::gallery(
+                &self.path,
+                format!("corrupt patch descriptors of tile {id} (model {model})"),
+            ));
+        }
+        Ok(Patches {
+            grid: grid as usize,
+            dim: dim as usize,
+            data: blob.iter().map(|b| *b as i8).collect(),
+        })
+    }
+
     /// Streams the patch descriptors of every tile of `model`, in tile id order; a record of
     /// the wrong size is an error naming the gallery and the tile.
     pub fn for_each_patches(
@@ -323,23 +362,7 @@ impl Store {
             let id: i64 = r.get(0)?;
             let (grid, dim): (i64, i64) = (r.get(1)?, r.get(2)?);
             let blob = r.get_ref(3)?.as_blob().map_err(rusqlite::Error::from)?;
-            let ok = (1..=MAX_GRID as i64).contains(&grid)
-                && (1..=MAX_PATCH_DIM as i64).contains(&dim)
-                && blob.len() as i64 == grid * grid * dim;
-            if !ok {
-                return Err(Error::gallery(
-                    &self.path,
-                    format!("corrupt patch descriptors of tile {id} (model {model})"),
-                ));
-            }
-            f(
-                id,
-                Patches {
-                    grid: grid as usize,
-                    dim: dim as usize,
-                    data: blob.iter().map(|b| *b as i8).collect(),
-                },
-            )?;
+            f(id, self.checked_patches(model, id, grid, dim, blob)?)?;
         }
         Ok(())
     }

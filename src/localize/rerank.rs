@@ -1,0 +1,206 @@
+//! Re-ranking of the retrieval shortlist by geometric verification ([`super::verify`]) for
+//! models that keep patch descriptors (`skyfix adapt`).
+//!
+//! The shortlist is the `shortlist` best tiles over every heading tried (each tile with the
+//! heading that scored it best). Each candidate's stored patch descriptors are matched
+//! against that heading's query patches; verified candidates (a fit beyond chance) move to
+//! the front, most inliers first, the others keep their retrieval order, and the rest of the
+//! ranking follows. The best verified fit also gives a position: the query centre mapped
+//! into the candidate tile (`east = tx * p`, `north = -ty * p` with `p` the tile's ground
+//! width per patch), and a heading: the tried heading plus the fit's rotation (clockwise).
+//! Its 1-sigma per axis is `p * sqrt(rms^2 / inliers + 1/12)`: the fit's standard error plus
+//! the quantisation of a patch.
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use serde::Serialize;
+
+use super::verify::{verify, Verification, VerifyOptions};
+use crate::embed::Patches;
+use crate::error::Result;
+use crate::geo;
+use crate::index::{Hit, VectorIndex};
+use crate::store::Store;
+
+/// Options of the re-ranking.
+#[derive(Debug, Clone)]
+pub struct RerankOptions {
+    pub enabled: bool,
+    /// Candidates verified.
+    pub shortlist: usize,
+}
+
+impl Default for RerankOptions {
+    fn default() -> Self {
+        RerankOptions {
+            enabled: true,
+            shortlist: 100,
+        }
+    }
+}
+
+/// A candidate with the heading (variant) that scored it best.
+#[derive(Debug, Clone, Copy)]
+pub struct Candidate {
+    pub hit: Hit,
+    pub variant: usize,
+}
+
+/// The best verified candidate, as a position.
+#[derive(Debug, Clone, Serialize)]
+pub struct Verified {
+    pub tile_id: i64,
+    pub lat: f64,
+    pub lon: f64,
+    /// 1-sigma per axis, metres.
+    pub sigma_m: f64,
+    pub heading_deg: f64,
+    pub inliers: usize,
+    pub matches: usize,
+    /// log10 of the number of false alarms of the fit (< 0).
+    pub log_nfa: f64,
+    /// Candidate patches per query patch.
+    pub scale: f64,
+}
+
+/// What the re-ranking did (in every fix of a model with patches).
+#[derive(Debug, Clone, Serialize)]
+pub struct RerankSummary {
+    /// Candidates verified.
+    pub candidates: usize,
+    /// Of them, verified beyond chance.
+    pub verified: usize,
+    pub ms: f64,
+    pub best: Option<Verified>,
+}
+
+/// The shortlist: the best `n` distinct tiles over all variants' rankings.
+pub fn shortlist(runs: &[Vec<Hit>], n: usize) -> Vec<Candidate> {
+    let mut best: HashMap<i64, Candidate> = HashMap::new();
+    for (v, hits) in runs.iter().enumerate() {
+        for h in hits.iter().take(n) {
+            let e = best.entry(h.id).or_insert(Candidate {
+                hit: *h,
+                variant: v,
+            });
+            if h.score > e.hit.score {
+                *e = Candidate {
+                    hit: *h,
+                    variant: v,
+                };
+            }
+        }
+    }
+    let mut v: Vec<Candidate> = best.into_values().collect();
+    v.sort_by(|a, b| {
+        b.hit
+            .score
+            .total_cmp(&a.hit.score)
+            .then(a.hit.id.cmp(&b.hit.id))
+    });
+    v.truncate(n);
+    v
+}
+
+/// Stored patch descriptors, read from the gallery once each.
+pub struct PatchCache {
+    model: String,
+    store: Store,
+    cache: HashMap<i64, Option<Patches>>,
+}
+
+impl PatchCache {
+    pub fn new(store: Store, model: &str) -> PatchCache {
+        PatchCache {
+            model: model.to_string(),
+            store,
+            cache: HashMap::new(),
+        }
+    }
+
+    pub fn get(&mut self, id: i64) -> Result<Option<&Patches>> {
+        if !self.cache.contains_key(&id) {
+            let p = self.store.patches(&self.model, id)?;
+            self.cache.insert(id, p);
+        }
+        Ok(self.cache[&id].as_ref())
+    }
+}
+
+/// The outcome of re-ranking: the new order and what was verified.
+pub struct Reranked {
+    /// Candidates in their new order (verified first).
+    pub order: Vec<Candidate>,
+    /// Each candidate's verification, in the new order.
+    pub checks: Vec<Option<Verification>>,
+    pub summary: RerankSummary,
+}
+
+/// Verifies the shortlist against the query patches of each variant and re-orders it.
+pub fn rerank(
+    cands: Vec<Candidate>,
+    query: &[Option<Patches>],
+    headings: &[f64],
+    cache: &mut PatchCache,
+    index: &VectorIndex,
+    width_m: &dyn Fn(f64) -> f64,
+) -> Result<Reranked> {
+    let t0 = Instant::now();
+    let opts = VerifyOptions::default();
+    let mut checked: Vec<(Candidate, Option<Verification>)> = Vec::with_capacity(cands.len());
+    for c in cands {
+        let v = match (&query[c.variant], cache.get(c.hit.id)?) {
+            (Some(q), Some(p)) => verify(q, p, &opts).filter(|v| v.verified()),
+            _ => None,
+        };
+        checked.push((c, v));
+    }
+    let n = checked.len();
+    checked.sort_by(|a, b| {
+        let key = |x: &(Candidate, Option<Verification>)| x.1.map_or(0, |v| v.inliers);
+        key(b).cmp(&key(a))
+    });
+    let verified = checked.iter().filter(|c| c.1.is_some()).count();
+    let best = checked.first().and_then(|(c, v)| {
+        let grid = query[c.variant].as_ref().map_or(1, |q| q.grid);
+        let w = width_m(index.hit(c.hit.row).scale);
+        v.map(|v| position(c, &v, headings[c.variant], index, w, grid))
+    });
+    let (order, checks) = checked.into_iter().unzip();
+    Ok(Reranked {
+        order,
+        checks,
+        summary: RerankSummary {
+            candidates: n,
+            verified,
+            ms: t0.elapsed().as_secs_f64() * 1e3,
+            best,
+        },
+    })
+}
+
+/// The position, heading and uncertainty a verified candidate gives (see the module docs).
+fn position(
+    c: &Candidate,
+    v: &Verification,
+    heading: f64,
+    index: &VectorIndex,
+    width_m: f64,
+    grid: usize,
+) -> Verified {
+    let t = index.hit(c.hit.row);
+    let pm = width_m / grid as f64;
+    let (east, north) = (v.fit.tx * pm, -v.fit.ty * pm);
+    Verified {
+        tile_id: t.id,
+        lat: t.lat + north / geo::metres_per_deg_lat(t.lat),
+        lon: t.lon + east / geo::metres_per_deg_lon(t.lat),
+        sigma_m: pm * (v.rms * v.rms / v.inliers.max(1) as f64 + 1.0 / 12.0).sqrt(),
+        heading_deg: (heading + v.fit.theta_deg).rem_euclid(360.0),
+        inliers: v.inliers,
+        matches: v.matches,
+        log_nfa: v.log_nfa,
+        scale: v.fit.scale,
+    }
+}
