@@ -15,7 +15,7 @@ pub trait Named: Copy + 'static {
     }
 }
 
-/// Implements [`Named`] and a `serde::Serialize` that writes the name.
+/// Implements [`Named`], `Display`, and serde (de)serialisation as the name.
 #[macro_export]
 macro_rules! named_enum {
     ($t:ty { $($v:ident => $n:literal),+ $(,)? }) => {
@@ -28,6 +28,14 @@ macro_rules! named_enum {
         impl serde::Serialize for $t {
             fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
                 s.serialize_str($crate::named::Named::name(*self))
+            }
+        }
+        impl<'de> serde::Deserialize<'de> for $t {
+            fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+                let s = <std::borrow::Cow<'de, str> as serde::Deserialize>::deserialize(d)?;
+                <$t as $crate::named::Named>::from_name(&s).ok_or_else(|| {
+                    serde::de::Error::custom(format!("unknown value '{s}'"))
+                })
             }
         }
         impl std::fmt::Display for $t {

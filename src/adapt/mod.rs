@@ -36,13 +36,13 @@ use image::RgbImage;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::embed::fitted::{Fitted, Matrix};
+use crate::embed::fitted::{Fitted, FittedOn, Matrix, Whitening};
 use crate::embed::gallery::{embed_with, EmbedReport};
 use crate::embed::tokens::{self, layer_norm};
 use crate::embed::{Embedder, Manifest, Pooling};
 use crate::error::{Error, Result};
 use crate::progress::Progress;
-use crate::store::embeddings::StoredTransform;
+use crate::store::embeddings::{NewModel, Patches, StoredTransform, VectorRow};
 use crate::store::{Store, TileFilter};
 use kmeans::Rng;
 
@@ -64,8 +64,13 @@ pub struct AdaptOptions {
     pub vlad_tensor: String,
     pub patch_tensor: String,
     pub clusters: usize,
+    /// Dimension of the whitened global vector (with whitening).
     pub dim: usize,
+    pub whiten: Whitening,
+    /// Dimension of the patch descriptors (the tokens' own dim: no projection).
     pub patch_dim: usize,
+    /// Number of fitting epochs (set by `adapt`).
+    epochs_fitted: usize,
     /// Most fitting tiles (chosen by cell, so that pairs are kept whole).
     pub sample: usize,
     /// Augmented views per tile when there is a single fitting epoch.
@@ -85,29 +90,15 @@ impl AdaptOptions {
             patch_tensor: "/backbone/encoder/layer.7/Add_1_output_0".into(),
             clusters: 32,
             dim: 256,
-            patch_dim: 64,
+            whiten: Whitening::Auto,
+            patch_dim: 384,
+            epochs_fitted: 0,
             sample: 1200,
             views: 2,
             seed: 1,
             batch: 16,
         }
     }
-}
-
-/// What a transform was fitted on (stored with it as JSON, and reported).
-#[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
-pub struct FittedOn {
-    pub base: String,
-    pub epochs: Vec<String>,
-    /// Fitting tiles (views with augmentation) and positive pairs.
-    pub tiles: usize,
-    pub pairs: usize,
-    /// Pairs were a tile and augmented views of it (one fitting epoch).
-    pub augmented: bool,
-    pub clusters: usize,
-    pub dim: usize,
-    pub patch_dim: usize,
-    pub seed: u64,
 }
 
 /// What `skyfix adapt --json` prints.
@@ -160,7 +151,7 @@ fn check(o: &AdaptOptions) -> Result<()> {
     };
     within("clusters", o.clusters, 2, 256)?;
     within("dim", o.dim, 8, 2048)?;
-    within("patch-dim", o.patch_dim, 8, 384)?;
+    within("patch-dim", o.patch_dim, 8, 4096)?;
     within("sample", o.sample, 16, 100_000)?;
     within("views", o.views, 1, 16)?;
     within("batch", o.batch, 1, 256)?;
@@ -261,15 +252,28 @@ fn choose_sample(
 }
 
 /// What one forward pass over the fitting views keeps: every view's VLAD tokens (for the
-/// vectors once the vocabulary exists), a subsample of its tokens for k-means and for the
-/// patch PCA, and the running sum of patch tokens (their mean).
+/// vectors once the vocabulary exists), a subsample of its tokens for k-means and (with
+/// their grid positions) for the patch PCA, and the running sum of patch tokens at each
+/// grid position (their per-position mean).
 struct FitFeatures {
     d: usize,
     vlad_tokens: Vec<Vec<f32>>,
     kmeans_tokens: Vec<f32>,
     patch_tokens: Vec<f32>,
+    patch_positions: Vec<usize>,
+    /// positions x patch dim.
     patch_sum: Vec<f64>,
     patch_count: usize,
+    /// Every token of the first `keep` views (the gallery tiles), so their embeddings need
+    /// no second forward pass.
+    patch_full: Vec<Vec<f32>>,
+}
+
+impl FitFeatures {
+    /// Dimension of the patch tokens.
+    fn d_patch(&self) -> usize {
+        self.patch_tokens.len() / self.patch_positions.len().max(1)
+    }
 }
 
 /// The layer-normalised patch tokens (class token dropped) of image `i` of `[B, T, D]`.
@@ -283,13 +287,16 @@ fn tokens_of(t: &crate::embed::Tensor3, i: usize) -> Result<(Vec<f32>, usize)> {
     Ok((tok, d))
 }
 
-/// `TOKENS_PER_TILE` tokens of one view, drawn with `rng`.
-fn some_tokens(tok: &[f32], d: usize, rng: &mut Rng, out: &mut Vec<f32>) {
+/// `TOKENS_PER_TILE` tokens of one view, drawn with `rng`; their positions.
+fn some_tokens(tok: &[f32], d: usize, rng: &mut Rng, out: &mut Vec<f32>) -> Vec<usize> {
     let n = tok.len() / d;
-    for _ in 0..TOKENS_PER_TILE.min(n) {
-        let i = rng.below(n);
-        out.extend_from_slice(&tok[i * d..(i + 1) * d]);
-    }
+    (0..TOKENS_PER_TILE.min(n))
+        .map(|_| {
+            let i = rng.below(n);
+            out.extend_from_slice(&tok[i * d..(i + 1) * d]);
+            i
+        })
+        .collect()
 }
 
 /// Runs the backbone over the fitting views in batches.
@@ -297,6 +304,7 @@ fn forward_views(
     o: &AdaptOptions,
     embedder: &mut Embedder,
     views: &[RgbImage],
+    keep: usize,
     progress: &dyn Progress,
 ) -> Result<FitFeatures> {
     let names = [o.vlad_tensor.as_str(), o.patch_tensor.as_str()];
@@ -306,8 +314,10 @@ fn forward_views(
         vlad_tokens: Vec::with_capacity(views.len()),
         kmeans_tokens: Vec::new(),
         patch_tokens: Vec::new(),
+        patch_positions: Vec::new(),
         patch_sum: Vec::new(),
         patch_count: 0,
+        patch_full: Vec::new(),
     };
     for chunk in views.chunks(o.batch) {
         crate::interrupt::check()?;
@@ -323,16 +333,18 @@ fn forward_views(
             let (pt, pd) = tokens_of(&outs[1], i)?;
             f.d = d;
             some_tokens(&vt, d, &mut rng, &mut f.kmeans_tokens);
-            some_tokens(&pt, pd, &mut rng, &mut f.patch_tokens);
+            let at = some_tokens(&pt, pd, &mut rng, &mut f.patch_tokens);
+            f.patch_positions.extend(at);
             if f.patch_sum.is_empty() {
-                f.patch_sum = vec![0.0; pd];
+                f.patch_sum = vec![0.0; pt.len()];
             }
-            for t in pt.chunks_exact(pd) {
-                f.patch_sum
-                    .iter_mut()
-                    .zip(t)
-                    .for_each(|(s, v)| *s += f64::from(*v));
-                f.patch_count += 1;
+            f.patch_sum
+                .iter_mut()
+                .zip(&pt)
+                .for_each(|(s, v)| *s += f64::from(*v));
+            f.patch_count += 1;
+            if f.vlad_tokens.len() < keep {
+                f.patch_full.push(pt);
             }
             f.vlad_tokens.push(vt);
         }
@@ -398,40 +410,70 @@ fn fit_transform(
         .flat_map_iter(|t| tokens::vlad(t, d, &centres, Some(&mask)))
         .collect();
     let (n, dv) = (f.vlad_tokens.len(), o.clusters * d);
-    let pca = linalg::pca(&vlad, n, dv, o.dim, true)?;
-    let reduced: Vec<f32> = vlad.chunks_exact(dv).flat_map(|v| pca.apply(v)).collect();
-    let k = pca.dim();
-    // Learned whitening needs more pairs than dims for a full-rank pair covariance.
-    let proj = if pairs.len() > k {
-        let lw = linalg::learned_whitening(&reduced, n, k, pairs, k)?;
-        compose(&lw, &pca)
-    } else {
-        pca
-    };
-    let pd = f.patch_sum.len();
+    let proj = global_projection(o, &vlad, n, dv, pairs)?;
+    let pd = f.d_patch();
     let patch_mean: Vec<f32> = f
         .patch_sum
         .iter()
         .map(|s| (s / f.patch_count.max(1) as f64) as f32)
         .collect();
     let mut centred = f.patch_tokens.clone();
-    for t in centred.chunks_exact_mut(pd) {
-        t.iter_mut().zip(&patch_mean).for_each(|(v, m)| *v -= m);
+    for (t, &at) in centred.chunks_exact_mut(pd).zip(&f.patch_positions) {
+        let mu = &patch_mean[at * pd..(at + 1) * pd];
+        t.iter_mut().zip(mu).for_each(|(v, m)| *v -= m);
     }
-    let patch = linalg::pca(&centred, centred.len() / pd, pd, o.patch_dim, false)?;
+    let patch = (o.patch_dim < pd)
+        .then(|| linalg::pca(&centred, centred.len() / pd, pd, o.patch_dim, false))
+        .transpose()?;
     let mut fitted = Fitted::default();
     fitted.insert(tokens::VLAD_CENTRES, centres);
-    fitted.insert(tokens::GLOBAL_MEAN, Matrix::new(1, dv, proj.mean.clone()));
-    fitted.insert(
-        tokens::GLOBAL_PROJ,
-        Matrix::new(proj.dim(), dv, proj.matrix()),
-    );
-    fitted.insert(tokens::PATCH_MEAN, Matrix::new(1, pd, patch_mean));
-    fitted.insert(
-        tokens::PATCH_PROJ,
-        Matrix::new(patch.dim(), pd, patch.matrix()),
-    );
-    Ok((fitted, proj.dim()))
+    let dim = match &proj {
+        Some(p) => {
+            fitted.insert(tokens::GLOBAL_MEAN, Matrix::new(1, dv, p.mean.clone()));
+            fitted.insert(tokens::GLOBAL_PROJ, Matrix::new(p.dim(), dv, p.matrix()));
+            p.dim()
+        }
+        None => dv,
+    };
+    let positions = patch_mean.len() / pd;
+    fitted.insert(tokens::PATCH_MEAN, Matrix::new(positions, pd, patch_mean));
+    if let Some(p) = patch {
+        fitted.insert(tokens::PATCH_PROJ, Matrix::new(p.dim(), pd, p.matrix()));
+    }
+    Ok((fitted, dim))
+}
+
+/// The projection of the VLAD vectors (`n` rows of `dv`), as `o.whiten` asks: none (the
+/// vectors as they are), PCA-whitening to `o.dim`, or PCA-whitening then learned whitening
+/// from the positive pairs (see the module docs). `Auto` takes the pairs when they are
+/// other epochs of the same cells (augmented views alone do not justify whitening: fitted
+/// on few samples of one epoch it amplifies noise) and there are more pairs than dims.
+fn global_projection(
+    o: &AdaptOptions,
+    vlad: &[f32],
+    n: usize,
+    dv: usize,
+    pairs: &[(usize, usize)],
+) -> Result<Option<linalg::Projection>> {
+    let whiten = match o.whiten {
+        Whitening::Auto if o.epochs_fitted > 1 && pairs.len() > o.dim => Whitening::Pairs,
+        Whitening::Auto => Whitening::None,
+        w => w,
+    };
+    if whiten == Whitening::None {
+        return Ok(None);
+    }
+    let pca = linalg::pca(vlad, n, dv, o.dim, whiten != Whitening::Reduce)?;
+    if whiten == Whitening::Reduce {
+        return Ok(Some(pca));
+    }
+    if whiten == Whitening::Pca || pairs.len() <= pca.dim() {
+        return Ok(Some(pca));
+    }
+    let reduced: Vec<f32> = vlad.chunks_exact(dv).flat_map(|v| pca.apply(v)).collect();
+    let k = pca.dim();
+    let lw = linalg::learned_whitening(&reduced, n, k, pairs, k)?;
+    Ok(Some(compose(&lw, &pca)))
 }
 
 /// `second ∘ first` as one projection: `B (A (x - m1) - m2)` with `m2` the mean of the
@@ -496,8 +538,13 @@ pub fn adapt(o: &AdaptOptions, progress: &dyn Progress) -> Result<AdaptReport> {
         let embed = embed_with(&o.db, manifest, Some((fitted, stored)), o.batch, progress)?;
         return Ok(report(o, id, on, true, 0.0, embed, t0));
     }
+    let mut o = o.clone();
+    o.epochs_fitted = epochs.len();
+    let o = &o;
     let (sample, pairs) = choose_sample(&store, o, &epochs, tiles)?;
-    let (views, pairs) = fitting_views(&store, o, &sample, pairs, epochs.len() == 1)?;
+    // Augmented views are the positives of a single epoch, for the pair whitening.
+    let augment = epochs.len() == 1 && o.whiten == Whitening::Pairs;
+    let (views, pairs) = fitting_views(&store, o, &sample, pairs, augment)?;
     drop(store);
     let tf = Instant::now();
     // The backbone with the two token tensors as its outputs.
@@ -508,11 +555,18 @@ pub fn adapt(o: &AdaptOptions, progress: &dyn Progress) -> Result<AdaptReport> {
         ..o.base.clone()
     };
     let mut backbone = Embedder::new(tensors, 0)?;
+    let file_sha256 = backbone.file_sha256.clone();
     progress.start(views.len() as u64);
-    let feats = forward_views(o, &mut backbone, &views, progress)?;
+    // The tiles' own tokens are kept while they fit in memory, so they are embedded from
+    // this pass.
+    let keep = if sample.len() <= MAX_KEPT_TILES {
+        sample.len()
+    } else {
+        0
+    };
+    let feats = forward_views(o, &mut backbone, &views, keep, progress)?;
     drop(backbone);
     let (fitted, dim) = fit_transform(o, &feats, &pairs)?;
-    drop(feats);
     let fit_seconds = tf.elapsed().as_secs_f64();
     let on = FittedOn {
         base: o.base.id.clone(),
@@ -522,6 +576,7 @@ pub fn adapt(o: &AdaptOptions, progress: &dyn Progress) -> Result<AdaptReport> {
         augmented: views.len() > sample.len(),
         clusters: o.clusters,
         dim,
+        whiten: o.whiten,
         patch_dim: o.patch_dim,
         seed: o.seed,
     };
@@ -532,8 +587,73 @@ pub fn adapt(o: &AdaptOptions, progress: &dyn Progress) -> Result<AdaptReport> {
         fitted_on: serde_json::to_string(&on).map_err(std::io::Error::other)?,
     };
     let manifest = derived_manifest(o, &id, dim, &sha);
-    let embed = embed_with(&o.db, manifest, Some((fitted, stored)), o.batch, progress)?;
+    let model = NewModel {
+        id: id.clone(),
+        dim,
+        file_sha256,
+        manifest: manifest.to_toml(),
+        transform: Some(stored.clone()),
+    };
+    let kept = write_kept(&o.db, &model, &manifest, &fitted, &feats, &sample)?;
+    drop(feats);
+    let mut embed = embed_with(&o.db, manifest, Some((fitted, stored)), o.batch, progress)?;
+    embed.embedded += kept;
+    embed.existing -= kept.min(embed.existing);
     Ok(report(o, id, on, false, fit_seconds, embed, t0))
+}
+
+/// Most fitting tiles whose every token is kept for embedding them from the fitting pass
+/// (about 0.4 MB each).
+const MAX_KEPT_TILES: usize = 2500;
+/// Tiles per transaction when writing the kept tiles' vectors.
+const WRITE_BATCH: usize = 64;
+
+/// Embeds the fitting tiles whose tokens were kept, with exactly the pooling and
+/// projections a query gets, and writes them (the first batch registers the model and its
+/// transform); returns how many.
+fn write_kept(
+    db: &std::path::Path,
+    model: &NewModel,
+    m: &Manifest,
+    fitted: &Fitted,
+    f: &FitFeatures,
+    sample: &[FitTile],
+) -> Result<u64> {
+    let g = tokens::grid_side(f.vlad_tokens.first().map_or(0, |t| t.len() / f.d))
+        .ok_or_else(|| Error::Failed("the VLAD tensor has no square patch grid".into()))?;
+    let mask = m.circle.then(|| tokens::circle_mask(g));
+    let mean = fitted.get(tokens::PATCH_MEAN).expect("fitted patch mean");
+    let proj = fitted.get(tokens::PATCH_PROJ);
+    let pd = f.d_patch();
+    let pgrid = tokens::grid_side(f.patch_full.first().map_or(0, |t| t.len() / pd)).unwrap_or(g);
+    let rows: Vec<VectorRow> = f
+        .patch_full
+        .par_iter()
+        .zip(f.vlad_tokens.par_iter())
+        .zip(sample.par_iter())
+        .map(|((pt, vt), tile)| -> Result<VectorRow> {
+            let bad = |why: String| Error::Failed(format!("tile {}: {why}", tile.id));
+            let pooled = crate::embed::pool_tokens(m, vt, f.d, mask.as_deref(), Some(fitted))
+                .map_err(bad)?;
+            let vector = crate::embed::finish_vector(m, pooled, Some(fitted)).map_err(bad)?;
+            let data = tokens::patch_descriptors(pt, pd, mean, proj);
+            Ok(VectorRow {
+                tile_id: tile.id,
+                vector,
+                patches: Some(Patches {
+                    grid: pgrid,
+                    dim: proj.map_or(pd, |p| p.rows),
+                    data,
+                }),
+            })
+        })
+        .collect::<Result<_>>()?;
+    let mut store = Store::open_write(db)?;
+    for chunk in rows.chunks(WRITE_BATCH) {
+        crate::interrupt::check()?;
+        store.write_embeddings(model, chunk)?;
+    }
+    Ok(rows.len() as u64)
 }
 
 fn report(

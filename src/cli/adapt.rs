@@ -1,6 +1,7 @@
 use std::path::PathBuf;
 
 use skyfix::adapt::{self, AdaptOptions};
+use skyfix::embed::fitted::Whitening;
 use skyfix::embed::Manifest;
 use skyfix::Result;
 
@@ -23,11 +24,16 @@ pub struct Args {
     /// VLAD vocabulary size.
     #[arg(long, default_value_t = 32)]
     clusters: usize,
-    /// Dimension of the adapted global vector.
+    /// Dimension of the adapted global vector (with whitening).
     #[arg(long, default_value_t = 256)]
     dim: usize,
-    /// Dimension of the patch descriptors kept for verification.
-    #[arg(long, default_value_t = 64)]
+    /// Projection of the VLAD vector: auto (learned whitening from other epochs of the same
+    /// cells when the gallery has several, else none), none, pca, or pairs.
+    #[arg(long, value_parser = super::named::<Whitening>(), default_value = "auto")]
+    whiten: Whitening,
+    /// Dimension of the patch descriptors kept for verification (384, the tokens' own:
+    /// no projection).
+    #[arg(long, default_value_t = 384)]
     patch_dim: usize,
     /// Most gallery tiles fitted on.
     #[arg(long, default_value_t = 1200)]
@@ -50,6 +56,7 @@ pub fn run(a: Args) -> Result<()> {
     o.epochs = a.epochs;
     o.clusters = a.clusters;
     o.dim = a.dim;
+    o.whiten = a.whiten;
     o.patch_dim = a.patch_dim;
     o.sample = a.sample;
     o.seed = a.seed;

@@ -6,6 +6,7 @@
 //! stored matrices. Encoding (little-endian): `SKYFIT1\0`, a u32 count, then per matrix a
 //! u16 name length, the UTF-8 name, u32 rows, u32 cols and `rows * cols` f32 (row-major).
 
+use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 /// Magic bytes of an encoded transform.
@@ -111,6 +112,47 @@ impl Fitted {
     pub fn sha256(&self) -> String {
         format!("{:x}", Sha256::digest(self.encode()))
     }
+}
+
+/// How `skyfix adapt` projects the VLAD vector.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Whitening {
+    /// Learned whitening when the gallery has several epochs, else none.
+    Auto,
+    /// The VLAD vector as it is.
+    None,
+    /// PCA to `dim` components without whitening (a smaller vector, the same geometry
+    /// within the gallery's span).
+    Reduce,
+    /// PCA-whitening.
+    Pca,
+    /// PCA-whitening, then learned whitening from positive pairs.
+    Pairs,
+}
+
+crate::named_enum!(Whitening {
+    Auto => "auto",
+    None => "none",
+    Reduce => "reduce",
+    Pca => "pca",
+    Pairs => "pairs",
+});
+
+/// What a transform was fitted on (stored with it as JSON, and reported).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct FittedOn {
+    pub base: String,
+    pub epochs: Vec<String>,
+    /// Fitting tiles (views with augmentation) and positive pairs.
+    pub tiles: usize,
+    pub pairs: usize,
+    /// Pairs were a tile and augmented views of it (one fitting epoch).
+    pub augmented: bool,
+    pub clusters: usize,
+    pub dim: usize,
+    pub whiten: Whitening,
+    pub patch_dim: usize,
+    pub seed: u64,
 }
 
 #[cfg(test)]

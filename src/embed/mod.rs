@@ -197,17 +197,49 @@ impl Embedder {
 
     /// Runs the model on `n` pre-processed images: their global vectors and patches.
     pub fn run_full(&mut self, pixels: Vec<f32>, n: usize) -> Result<Vec<Embedded>> {
+        self.run_masked(pixels, n, &[])
+    }
+
+    /// [`Self::run_full`] where `masks[i]` (when given) marks the pixels of image `i`, a
+    /// square of `input_size`, that are real: the tokens of the others are left out of the
+    /// pooling and their patch descriptors are zero.
+    pub fn run_masked(
+        &mut self,
+        pixels: Vec<f32>,
+        n: usize,
+        masks: &[Option<Vec<bool>>],
+    ) -> Result<Vec<Embedded>> {
         let m = self.manifest.clone();
         let names = m.tensors();
         let outs = self.forward(pixels, n, &names)?;
         let (gdims, gdata) = &outs[0];
-        let globals =
-            pool(&m, gdims, gdata, n, self.fitted.as_ref()).map_err(|why| model_err(&m, why))?;
+        let side = m.input_size as usize;
+        let token_masks = |dims: &[i64]| -> Vec<Option<Vec<bool>>> {
+            let g = dims
+                .get(1)
+                .and_then(|t| tokens::grid_side((*t as usize).saturating_sub(1)));
+            (0..n)
+                .map(|i| match (g, masks.get(i).and_then(|x| x.as_ref())) {
+                    (Some(g), Some(px)) => Some(tokens::token_mask(px, side, g)),
+                    _ => None,
+                })
+                .collect()
+        };
+        let globals = pool(
+            &m,
+            gdims,
+            gdata,
+            n,
+            self.fitted.as_ref(),
+            &token_masks(gdims),
+        )
+        .map_err(|why| model_err(&m, why))?;
         let patches = match &m.patch_output {
             Some(_) => {
                 let (pdims, pdata) = outs.last().expect("patch tensor fetched");
+                let pm = token_masks(pdims);
                 Some(
-                    patches(&m, pdims, pdata, n, self.fitted.as_ref())
+                    patches(&m, pdims, pdata, n, self.fitted.as_ref(), &pm)
                         .map_err(|why| model_err(&m, why))?,
                 )
             }
@@ -255,11 +287,40 @@ impl Embedder {
 
     /// Embeds images with their patch descriptors.
     pub fn embed_full(&mut self, imgs: &[&RgbImage]) -> Result<Vec<Embedded>> {
+        self.embed_masked(imgs, &[])
+    }
+
+    /// [`Self::embed_full`] with the validity of each image's pixels (same size as the
+    /// image, which must be square), see [`Self::run_masked`].
+    pub fn embed_masked(
+        &mut self,
+        imgs: &[&RgbImage],
+        valid: &[Option<&[bool]>],
+    ) -> Result<Vec<Embedded>> {
         if imgs.is_empty() {
             return Ok(Vec::new());
         }
+        let s = self.manifest.input_size;
+        let masks: Vec<Option<Vec<bool>>> = imgs
+            .iter()
+            .enumerate()
+            .map(|(i, img)| {
+                valid.get(i).copied().flatten().map(|v| {
+                    let m = image::GrayImage::from_fn(img.width(), img.height(), |x, y| {
+                        image::Luma([if v[(y * img.width() + x) as usize] {
+                            255
+                        } else {
+                            0
+                        }])
+                    });
+                    let r =
+                        image::imageops::resize(&m, s, s, image::imageops::FilterType::Triangle);
+                    r.pixels().map(|p| p.0[0] >= 128).collect()
+                })
+            })
+            .collect();
         let pixels = self.pixels(imgs);
-        self.run_full(pixels, imgs.len())
+        self.run_masked(pixels, imgs.len(), &masks)
     }
 }
 
@@ -305,6 +366,7 @@ pub fn pool(
     data: &[f32],
     n: usize,
     fitted: Option<&Fitted>,
+    masks: &[Option<Vec<bool>>],
 ) -> std::result::Result<Vec<Vec<f32>>, String> {
     let mismatch = || {
         format!(
@@ -312,8 +374,6 @@ pub fn pool(
             m.pooling, m.dim
         )
     };
-    let proj = fitted.and_then(|f| f.get(tokens::GLOBAL_PROJ));
-    let mean = fitted.and_then(|f| f.get(tokens::GLOBAL_MEAN));
     let mut out = Vec::with_capacity(n);
     match (m.pooling, dims) {
         (Pooling::None, [b, dd]) if *b as usize == n && *dd as usize == m.dim => {
@@ -337,37 +397,68 @@ pub fn pool(
                     continue;
                 }
                 let tok = image_tokens(m, data, i, t, d);
-                let v = match m.pooling {
-                    Pooling::Mean => tokens::mean(&tok, d, mask.as_deref()),
-                    Pooling::Gem => tokens::gem(&tok, d, mask.as_deref()),
-                    _ => {
-                        let c = fitted
-                            .and_then(|f| f.get(tokens::VLAD_CENTRES))
-                            .filter(|c| c.cols == d)
-                            .ok_or("pooling vlad needs a fitted vocabulary of the tokens' dim")?;
-                        tokens::vlad(&tok, d, c, mask.as_deref())
-                    }
-                };
-                out.push(v);
+                let mask = tokens::and_masks(mask.clone(), masks.get(i).cloned().flatten());
+                out.push(pool_tokens(m, &tok, d, mask.as_deref(), fitted)?);
             }
         }
         _ => return Err(mismatch()),
     }
-    for v in &mut out {
-        if let Some(p) = proj {
-            if p.cols != v.len() {
-                return Err(mismatch());
-            }
-            *v = tokens::project(v, mean, p);
+    out.into_iter()
+        .map(|v| finish_vector(m, v, fitted))
+        .collect()
+}
+
+/// Pools one image's patch tokens (`n x d`, normalised as the manifest asks) with the
+/// manifest's pooling over the kept tokens (not projected yet).
+pub fn pool_tokens(
+    m: &Manifest,
+    tok: &[f32],
+    d: usize,
+    mask: Option<&[bool]>,
+    fitted: Option<&Fitted>,
+) -> std::result::Result<Vec<f32>, String> {
+    Ok(match m.pooling {
+        Pooling::Mean => tokens::mean(tok, d, mask),
+        Pooling::Gem => tokens::gem(tok, d, mask),
+        Pooling::Vlad => {
+            let c = fitted
+                .and_then(|f| f.get(tokens::VLAD_CENTRES))
+                .filter(|c| c.cols == d)
+                .ok_or("pooling vlad needs a fitted vocabulary of the tokens' dim")?;
+            tokens::vlad(tok, d, c, mask)
         }
-        if v.len() != m.dim {
-            return Err(mismatch());
+        p => return Err(format!("pooling {p:?} does not pool patch tokens")),
+    })
+}
+
+/// The final vector of a pooled one: projected by the fitted transform when it has a
+/// global projection, L2-normalised, of the manifest's dim.
+pub fn finish_vector(
+    m: &Manifest,
+    mut v: Vec<f32>,
+    fitted: Option<&Fitted>,
+) -> std::result::Result<Vec<f32>, String> {
+    if let Some(p) = fitted.and_then(|f| f.get(tokens::GLOBAL_PROJ)) {
+        if p.cols != v.len() {
+            return Err(format!(
+                "the fitted projection takes {} values, not {}",
+                p.cols,
+                v.len()
+            ));
         }
-        if !normalise(v) {
-            return Err("model produced a zero or non-finite vector".into());
-        }
+        v = tokens::project(&v, fitted.and_then(|f| f.get(tokens::GLOBAL_MEAN)), p);
     }
-    Ok(out)
+    if v.len() != m.dim {
+        return Err(format!(
+            "the model gives {} values, its manifest says dim {}",
+            v.len(),
+            m.dim
+        ));
+    }
+    if !normalise(&mut v) {
+        return Err("model produced a zero or non-finite vector".into());
+    }
+    Ok(v)
 }
 
 /// The patch descriptors of `n` images from a `[B, T, D]` output (see
@@ -378,6 +469,7 @@ pub fn patches(
     data: &[f32],
     n: usize,
     fitted: Option<&Fitted>,
+    masks: &[Option<Vec<bool>>],
 ) -> std::result::Result<Vec<Patches>, String> {
     let [b, t, d] = dims else {
         return Err(format!("patch output shape {dims:?} is not [B, T, D]"));
@@ -386,20 +478,32 @@ pub fn patches(
     let grid = tokens::grid_side(t.saturating_sub(1))
         .filter(|_| *b as usize == n)
         .ok_or_else(|| format!("patch output shape {dims:?} has no square patch grid"))?;
-    let (mean, proj) = match fitted.map(|f| (f.get(tokens::PATCH_MEAN), f.get(tokens::PATCH_PROJ)))
-    {
-        Some((Some(mu), Some(p))) if mu.cols == d && p.cols == d => (mu, p),
-        _ => {
-            return Err(
-                "patch descriptors need a fitted patch projection of the tokens' dim".into(),
-            )
-        }
-    };
+    let mean = fitted
+        .and_then(|f| f.get(tokens::PATCH_MEAN))
+        .filter(|mu| mu.cols == d && (mu.rows == 1 || mu.rows == t - 1))
+        .ok_or("patch descriptors need fitted mean tokens of the tokens' dim")?;
+    let proj = fitted.and_then(|f| f.get(tokens::PATCH_PROJ));
+    if proj.is_some_and(|p| p.cols != d) {
+        return Err("the fitted patch projection does not fit the tokens' dim".into());
+    }
+    let pd = proj.map_or(d, |p| p.rows);
     Ok((0..n)
-        .map(|i| Patches {
-            grid,
-            dim: proj.rows,
-            data: tokens::patch_descriptors(&image_tokens(m, data, i, t, d), d, mean, proj),
+        .map(|i| {
+            let mut data =
+                tokens::patch_descriptors(&image_tokens(m, data, i, t, d), d, mean, proj);
+            // Patches outside the photo get no descriptor (zeros match nothing).
+            if let Some(Some(valid)) = masks.get(i) {
+                for (desc, ok) in data.chunks_exact_mut(pd).zip(valid) {
+                    if !ok {
+                        desc.fill(0);
+                    }
+                }
+            }
+            Patches {
+                grid,
+                dim: pd,
+                data,
+            }
         })
         .collect())
 }
@@ -479,18 +583,26 @@ mod tests {
     fn pooling_by_hand() {
         // One image, 3 tokens of dim 2: cls = (3,4) -> (0.6, 0.8); mean of (1,0),(1,2) = (1,1).
         let data = [3.0, 4.0, 1.0, 0.0, 1.0, 2.0];
-        let cls = pool(&manifest(Pooling::Cls, 2), &[1, 3, 2], &data, 1, None).unwrap();
+        let cls = pool(&manifest(Pooling::Cls, 2), &[1, 3, 2], &data, 1, None, &[]).unwrap();
         assert!((cls[0][0] - 0.6).abs() < 1e-6 && (cls[0][1] - 0.8).abs() < 1e-6);
-        let mean = pool(&manifest(Pooling::Mean, 2), &[1, 3, 2], &data, 1, None).unwrap();
+        let mean = pool(&manifest(Pooling::Mean, 2), &[1, 3, 2], &data, 1, None, &[]).unwrap();
         let r = std::f32::consts::FRAC_1_SQRT_2;
         assert!((mean[0][0] - r).abs() < 1e-6 && (mean[0][1] - r).abs() < 1e-6);
         // GeM p=3 of (1,1) and (0->1e-6, 2): ((1+1)/2)^(1/3)=1, ((1e-18+8)/2)^(1/3)=1.5874
-        let gem = pool(&manifest(Pooling::Gem, 2), &[1, 3, 2], &data, 1, None).unwrap();
+        let gem = pool(&manifest(Pooling::Gem, 2), &[1, 3, 2], &data, 1, None, &[]).unwrap();
         let (a, b) = (1.0f32, 4f32.cbrt());
         let n = (a * a + b * b).sqrt();
         assert!((gem[0][0] - a / n).abs() < 1e-5 && (gem[0][1] - b / n).abs() < 1e-5);
-        assert!(pool(&manifest(Pooling::Cls, 3), &[1, 3, 2], &data, 1, None).is_err());
-        assert!(pool(&manifest(Pooling::None, 2), &[1, 2], &[0.0, 0.0], 1, None).is_err());
+        assert!(pool(&manifest(Pooling::Cls, 3), &[1, 3, 2], &data, 1, None, &[]).is_err());
+        assert!(pool(
+            &manifest(Pooling::None, 2),
+            &[1, 2],
+            &[0.0, 0.0],
+            1,
+            None,
+            &[]
+        )
+        .is_err());
     }
 
     #[test]

@@ -64,6 +64,33 @@ pub fn circle_mask(g: usize) -> Vec<bool> {
         .collect()
 }
 
+/// Token validity on a `g x g` grid from the pixel mask of a `side x side` image: a token
+/// is valid when at least half of the pixels it covers are.
+pub fn token_mask(pixels: &[bool], side: usize, g: usize) -> Vec<bool> {
+    (0..g * g)
+        .map(|t| {
+            let (r, c) = (t / g, t % g);
+            let (y0, y1) = (r * side / g, ((r + 1) * side / g).max(r * side / g + 1));
+            let (x0, x1) = (c * side / g, ((c + 1) * side / g).max(c * side / g + 1));
+            let n = (y1 - y0) * (x1 - x0);
+            let ok = (y0..y1)
+                .flat_map(|y| (x0..x1).map(move |x| (x, y)))
+                .filter(|&(x, y)| pixels[y * side + x])
+                .count();
+            2 * ok >= n
+        })
+        .collect()
+}
+
+/// `a && b` per token; either may be absent (all valid).
+pub fn and_masks(a: Option<Vec<bool>>, b: Option<Vec<bool>>) -> Option<Vec<bool>> {
+    match (a, b) {
+        (Some(a), Some(b)) => Some(a.iter().zip(&b).map(|(x, y)| *x && *y).collect()),
+        (a, None) => a,
+        (None, b) => b,
+    }
+}
+
 /// The tokens kept by `mask` (all when None).
 fn kept<'a>(
     tokens: &'a [f32],
@@ -146,12 +173,29 @@ pub fn project(v: &[f32], mean: Option<&Matrix>, proj: &Matrix) -> Vec<f32> {
     out
 }
 
-/// Patch descriptors: each token minus `mean`, projected by `proj` (`p x d`), L2-normalised
-/// and quantised to int8 (`round(v * 127)`); `n x p` values.
-pub fn patch_descriptors(tokens: &[f32], d: usize, mean: &Matrix, proj: &Matrix) -> Vec<i8> {
-    let mut out = Vec::with_capacity(tokens.len() / d * proj.rows);
-    for t in tokens.chunks_exact(d) {
-        let v = project(t, Some(mean), proj);
+/// Patch descriptors: each token minus the mean token of its grid position (`mean` has one
+/// row per position, or one row for all), projected by `proj` (`p x d`) when given,
+/// L2-normalised and quantised to int8 (`round(v * 127)`); `n x p` values.
+///
+/// Centring per position matters: ViT tokens carry their position, so without it unrelated
+/// images match patch for patch at the same grid cell, which fakes geometric consistency.
+pub fn patch_descriptors(
+    tokens: &[f32],
+    d: usize,
+    mean: &Matrix,
+    proj: Option<&Matrix>,
+) -> Vec<i8> {
+    let n = tokens.len() / d;
+    let p = proj.map_or(d, |m| m.rows);
+    let mut out = Vec::with_capacity(n * p);
+    for (i, t) in tokens.chunks_exact(d).enumerate() {
+        let mu = mean.row(if mean.rows == n { i } else { 0 });
+        let c: Vec<f32> = t.iter().zip(mu).map(|(a, b)| a - b).collect();
+        let mut v = match proj {
+            Some(m) => m.apply(&c),
+            None => c,
+        };
+        normalise(&mut v);
         out.extend(
             v.iter()
                 .map(|x| (x * PATCH_Q).round().clamp(-PATCH_Q, PATCH_Q) as i8),
@@ -230,7 +274,11 @@ mod tests {
     fn patch_descriptors_are_unit_int8() {
         let mean = Matrix::new(1, 3, vec![0.0, 0.0, 1.0]);
         let proj = Matrix::new(2, 3, vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
-        let d = patch_descriptors(&[3.0, 4.0, 5.0, 0.0, -2.0, 1.0], 3, &mean, &proj);
+        let d = patch_descriptors(&[3.0, 4.0, 5.0, 0.0, -2.0, 1.0], 3, &mean, Some(&proj));
         assert_eq!(d, vec![76, 102, 0, -127]);
+        // Per-position means, no projection.
+        let per = Matrix::new(2, 3, vec![3.0, 0.0, 5.0, 0.0, 0.0, 1.0]);
+        let d = patch_descriptors(&[3.0, 4.0, 5.0, 0.0, -2.0, 1.0], 3, &per, None);
+        assert_eq!(d, vec![0, 127, 0, 0, -127, 0]);
     }
 }

@@ -139,6 +139,8 @@ pub struct Row {
     pub error_m: f64,
     /// The estimate came from geometric refinement.
     pub refined: bool,
+    /// What the re-ranking by patch verification found (models with patch descriptors).
+    pub rerank: Option<crate::localize::rerank::RerankSummary>,
     /// Distance from the truth to the retrieval-only (fused) estimate, metres.
     pub retrieval_error_m: f64,
     /// Heading error against the photo's own XMP yaw, degrees (refined fixes with a yaw).
@@ -405,6 +407,7 @@ impl Judge<'_> {
             top1_error_m: ranked[0].distance_m,
             error_m: geo::distance_m(q.lat, q.lon, fix.lat, fix.lon),
             refined: fix.refined,
+            rerank: fix.rerank.clone(),
             retrieval_error_m: geo::distance_m(q.lat, q.lon, fix.retrieval.lat, fix.retrieval.lon),
             heading_error_deg: match (fix.refined, fix.heading_deg, yaw) {
                 (true, Some(h), Some(y)) => Some(angle_between(h, y)),

@@ -37,6 +37,10 @@ use crate::store::{GalleryParams, Store};
 pub use fuse::{fuse, Fused};
 use query::{GalleryScale, Prepared, QueryOptions};
 
+/// A guided refinement looks for each feature within this many sigmas of the verified
+/// fit's position (at least one patch).
+const GUIDE_SIGMAS: f64 = 3.0;
+
 /// Hits looked at per fused candidate when searching for rival places.
 const RIVAL_POOL: usize = 5;
 
@@ -251,7 +255,7 @@ struct Ranking {
 /// Each scale's tile width in pixels of the zoom (the same for every tile of a built
 /// gallery, and per height for an imported one), as ground metres at the gallery's origin:
 /// a gallery and any part exported from it prepare queries identically.
-fn gallery_scales(store: &Store, params: &GalleryParams) -> Result<Vec<GalleryScale>> {
+pub fn gallery_scales(store: &Store, params: &GalleryParams) -> Result<Vec<GalleryScale>> {
     Ok(store
         .scale_widths()?
         .into_iter()
@@ -300,9 +304,12 @@ impl Locator {
         })
     }
 
-    /// Prepares the photo at `path` for this gallery.
+    /// Prepares the photo at `path` for this gallery (full squares for models that pool
+    /// inside the inscribed circle).
     pub fn prepare(&self, path: &Path, opts: &QueryOptions) -> Result<Prepared> {
-        query::prepare(path, &self.scales, self.params.out_px, opts)
+        let mut o = opts.clone();
+        o.circle = self.embedder.manifest.circle;
+        query::prepare(path, &self.scales, self.params.out_px, &o)
     }
 
     /// Locates a photo. `prior` (the previous fix, for tracking) wins over `--near` and GPS.
@@ -436,7 +443,8 @@ impl Locator {
         depth: usize,
     ) -> Result<(Fix, Vec<Hit>)> {
         let imgs: Vec<&image::RgbImage> = p.variants.iter().map(|v| &v.image).collect();
-        let embedded = self.embedder.embed_full(&imgs)?;
+        let valid: Vec<Option<&[bool]>> = p.variants.iter().map(|v| v.valid.as_deref()).collect();
+        let embedded = self.embedder.embed_masked(&imgs, &valid)?;
         let (vecs, patches): (Vec<Vec<f32>>, Vec<Option<crate::embed::Patches>>) =
             embedded.into_iter().map(|e| (e.global, e.patches)).unzip();
         let k = o.k.max(1);
@@ -477,15 +485,22 @@ impl Locator {
         } else {
             (best_hits, None)
         };
-        let verified_at = summary
-            .as_ref()
-            .and_then(|s| s.best.as_ref())
-            .map(|b| (b.lat, b.lon));
-        let attempt = if o.refine.enabled {
-            let top = &hits[..hits.len().min(o.refine.candidates)];
-            Some(self.refine(p, top, &o.refine, verified_at)?)
-        } else {
-            None
+        let guide = summary.as_ref().and_then(|s| s.best.as_ref()).map(|b| {
+            let g = refine::Guide {
+                heading_deg: b.heading_deg,
+                radius_m: (GUIDE_SIGMAS * b.sigma_m).max(b.patch_m),
+            };
+            (b.lat, b.lon, g)
+        });
+        let attempt = match (o.refine.enabled, summary.is_some(), guide) {
+            (false, _, _) => None,
+            // A model with patch descriptors refines only what it verified: across years
+            // unguided SIFT matching finds nothing, and costs a second a photo.
+            (true, true, None) => Some(refine::Attempt::skipped()),
+            (true, _, guide) => {
+                let top = &hits[..hits.len().min(o.refine.candidates)];
+                Some(self.refine(p, top, &o.refine, guide)?)
+            }
         };
         let outcome = Outcome {
             vi,
@@ -520,7 +535,12 @@ impl Locator {
                 .map_or(refine::UNKNOWN_WIDTH_M, |g| g.width_m)
         };
         let cache = self.patches.as_mut().expect("a model with patches");
-        let r = rerank::rerank(cands, patches, &headings, cache, &self.index, &width)?;
+        // With a footprint the query square covers the tile's ground: scale about 1.
+        let vo = match p.gsd_m {
+            Some(_) => verify::VerifyOptions::default(),
+            None => verify::VerifyOptions::unknown_scale(),
+        };
+        let r = rerank::rerank(cands, patches, &headings, cache, &self.index, &width, &vo)?;
         let winner = r.summary.best.as_ref().map(|_| r.order[0].variant);
         let mut hits: Vec<Hit> = r.order.iter().map(|c| c.hit).collect();
         let seen: std::collections::HashSet<i64> = hits.iter().map(|h| h.id).collect();
@@ -541,6 +561,11 @@ impl Locator {
         let v = &p.variants[out.vi];
         let refined = out.attempt.as_ref().and_then(|a| a.result.clone());
         let verified = out.rerank.as_ref().and_then(|r| r.best.clone());
+        // An unaccepted fit still places the query better than the tile centres, with an
+        // uncertainty that spans the rival place.
+        let fitted = verified
+            .clone()
+            .or_else(|| out.rerank.as_ref().and_then(|r| r.top.clone()));
         let heading_source = if refined.is_some() {
             HeadingSource::Refined
         } else if p.heading_known {
@@ -561,7 +586,7 @@ impl Locator {
             _ => None,
         };
         let fused = out.fused;
-        let (lat, lon, error_m) = match (&refined, &verified) {
+        let (lat, lon, error_m) = match (&refined, &fitted) {
             (Some(r), _) => (r.lat, r.lon, r.sigma_m),
             (None, Some(b)) => (b.lat, b.lon, b.sigma_m),
             _ => (fused.lat, fused.lon, fused.sigma_m),
@@ -611,17 +636,18 @@ impl Locator {
         p: &Prepared,
         hits: &[Hit],
         o: &refine::RefineOptions,
-        first_at: Option<(f64, f64)>,
+        guide: Option<(f64, f64, refine::Guide)>,
     ) -> Result<refine::Attempt> {
         let targets: Vec<refine::Target> = hits
             .iter()
             .enumerate()
             .map(|(i, h)| {
                 let t = self.index.hit(h.row);
-                // The first window is centred on the verified position, when there is one.
-                let (lat, lon) = match first_at {
-                    Some(at) if i == 0 => at,
-                    _ => (t.lat, t.lon),
+                // The first window is centred on the verified position, when there is one, and
+                // its features are matched where the verified fit puts them.
+                let (lat, lon, g) = match guide {
+                    Some((la, lo, g)) if i == 0 => (la, lo, Some(g)),
+                    _ => (t.lat, t.lon, None),
                 };
                 refine::Target {
                     id: t.id,
@@ -633,6 +659,7 @@ impl Locator {
                         .find(|g| g.scale == t.scale)
                         .map_or(refine::UNKNOWN_WIDTH_M, |g| g.width_m),
                     epoch: t.epoch.to_string(),
+                    guide: g,
                 }
             })
             .collect();

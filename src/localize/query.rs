@@ -45,6 +45,10 @@ pub struct QueryOptions {
     pub use_heading: bool,
     /// Use the photo's altitude and focal length when present.
     pub use_footprint: bool,
+    /// Cut each heading's square at the full tile width that the photo's inscribed circle
+    /// holds (for models that pool and verify inside the circle), rather than the smaller
+    /// square that fits inside the turned photo.
+    pub circle: bool,
 }
 
 impl Default for QueryOptions {
@@ -57,6 +61,7 @@ impl Default for QueryOptions {
             heading_deg: None,
             use_heading: true,
             use_footprint: true,
+            circle: false,
         }
     }
 }
@@ -77,6 +82,9 @@ pub struct Variant {
     pub scale: Option<f64>,
     /// Ground side of the square in metres, when known.
     pub ground_m: Option<f64>,
+    /// Pixels of the square that come from the photo, when some do not (a full square
+    /// turned to a heading: its corners lie outside the photo and hold its mean colour).
+    pub valid: Option<Vec<bool>>,
 }
 
 /// A prepared query.
@@ -154,11 +162,17 @@ fn variant(
     gsd: Option<f64>,
     scales: &[GalleryScale],
     out_px: u32,
+    circle: bool,
 ) -> Result<Variant> {
     let (w, h) = (img.width() as f64, img.height() as f64);
     let unit = gsd.unwrap_or(1.0);
     let (s, c) = psi.to_radians().sin_cos();
-    let side = w.min(h) * unit / (c.abs() + s.abs());
+    // The inscribed circle's diameter (any heading), or the turned photo's inscribed square.
+    let side = if circle {
+        w.min(h) * unit
+    } else {
+        w.min(h) * unit / (c.abs() + s.abs())
+    };
     let (scale, crop) = match gsd {
         Some(_) if !scales.is_empty() => {
             let fits = scales
@@ -185,12 +199,34 @@ fn variant(
         out_px as usize,
         Resampling::Cubic,
     )?;
+    let (rgb, valid) = fill_invalid(win.rgb, win.valid);
     Ok(Variant {
-        image: RgbImage::from_raw(out_px, out_px, win.rgb).expect("size matches"),
+        image: RgbImage::from_raw(out_px, out_px, rgb).expect("size matches"),
         heading_deg: psi.rem_euclid(360.0),
         scale,
         ground_m: gsd.map(|_| crop),
+        valid,
     })
+}
+
+/// Pixels outside the photo take the mean colour of those inside (no artificial edges for
+/// the model to see); the validity mask is kept when any pixel is outside.
+fn fill_invalid(mut rgb: Vec<u8>, valid: Vec<bool>) -> (Vec<u8>, Option<Vec<bool>>) {
+    if valid.iter().all(|v| *v) {
+        return (rgb, None);
+    }
+    let mut sum = [0u64; 3];
+    let n = valid.iter().filter(|v| **v).count().max(1) as u64;
+    for (px, _) in rgb.chunks_exact(3).zip(&valid).filter(|(_, v)| **v) {
+        for k in 0..3 {
+            sum[k] += u64::from(px[k]);
+        }
+    }
+    let mean = sum.map(|s| (s / n) as u8);
+    for (px, _) in rgb.chunks_exact_mut(3).zip(&valid).filter(|(_, v)| !**v) {
+        px.copy_from_slice(&mean);
+    }
+    (rgb, Some(valid))
 }
 
 /// The photo kept for refinement: at most [`PHOTO_MAX_PX`] on its long side, and its scale.
@@ -231,7 +267,7 @@ pub fn prepare_image(
     };
     let variants = headings
         .into_iter()
-        .map(|psi| variant(img, psi, gsd, scales, out_px))
+        .map(|psi| variant(img, psi, gsd, scales, out_px, opts.circle))
         .collect::<Result<_>>()?;
     let (photo, photo_scale) = refinement_photo(img);
     Ok(Prepared {

@@ -105,7 +105,28 @@ pub struct Target {
     pub lon: f64,
     pub width_m: f64,
     pub epoch: String,
+    /// Where the photo already lies in this window (a verified patch fit): features are
+    /// matched only near their predicted place.
+    pub guide: Option<Guide>,
 }
+
+/// A prior placement of the photo in a window: its centre at the window's centre, its top
+/// edge facing `heading_deg`, each feature within `radius_m` of its predicted place.
+#[derive(Debug, Clone, Copy)]
+pub struct Guide {
+    pub heading_deg: f64,
+    pub radius_m: f64,
+}
+
+/// Features and contrast threshold of the guided matching's SIFT.
+const GUIDED_FEATURES: i32 = 4000;
+const GUIDED_CONTRAST: f64 = 0.01;
+/// A guided fit's inliers must exceed the chance level by this many standard deviations.
+const GUIDED_SIGMAS: f64 = 3.0;
+
+/// Lowe's ratio among the window features near a predicted place (fewer rivals than in
+/// the whole window, so a looser ratio keeps the same reliability).
+const GUIDED_RATIO: f32 = 0.9;
 
 /// The outcome of a successful refinement.
 #[derive(Debug, Clone, Serialize)]
@@ -152,9 +173,23 @@ pub struct Attempt {
     pub result: Option<Refinement>,
 }
 
+impl Attempt {
+    /// No window was tried.
+    pub fn skipped() -> Attempt {
+        Attempt {
+            windows: 0,
+            best_inliers: 0,
+            ms: 0.0,
+            result: None,
+        }
+    }
+}
+
 /// SIFT and a matcher, plus the mosaics of each epoch (opened lazily).
 pub struct Refiner {
     sift: Ptr<opencv::features2d::SIFT>,
+    /// More, weaker features for guided matching, where the guide resolves ambiguity.
+    sift_dense: Ptr<opencv::features2d::SIFT>,
     matcher: Ptr<opencv::features2d::BFMatcher>,
     /// Epoch -> its mosaic paths and colour bands; None when a mosaic is missing.
     mosaics: HashMap<String, Option<Sources>>,
@@ -191,6 +226,14 @@ impl Refiner {
                 SIFT_SIGMA,
             )
             .map_err(cv)?,
+            sift_dense: opencv::features2d::SIFT::create(
+                GUIDED_FEATURES,
+                SIFT_LAYERS,
+                GUIDED_CONTRAST,
+                SIFT_EDGE,
+                SIFT_SIGMA,
+            )
+            .map_err(cv)?,
             matcher: opencv::features2d::BFMatcher::create(core::NORM_L2, false).map_err(cv)?,
             mosaics: HashMap::new(),
             epoch_paths,
@@ -198,17 +241,7 @@ impl Refiner {
     }
 
     fn features(&mut self, g: &GrayImage, mask: Option<&GrayImage>) -> Result<Features> {
-        let img = gray_mat(g)?;
-        let mask = match mask {
-            Some(m) => gray_mat(m)?,
-            None => Mat::default(),
-        };
-        let mut kp = Vector::<KeyPoint>::new();
-        let mut desc = Mat::default();
-        self.sift
-            .detect_and_compute(&img, &mask, &mut kp, &mut desc, false)
-            .map_err(cv)?;
-        Ok(Features { kp, desc })
+        detect(&mut self.sift, g, mask)
     }
 
     /// Photo-to-window point pairs that pass Lowe's ratio test.
@@ -298,6 +331,7 @@ impl Refiner {
         let gray = image::DynamicImage::ImageRgb8(small).to_luma8();
         Ok(PhotoSide {
             features: self.features(&gray, None)?,
+            dense: detect(&mut self.sift_dense, &gray, None)?,
             centre: (
                 f64::from(gray.width()) / 2.0,
                 f64::from(gray.height()) / 2.0,
@@ -334,7 +368,26 @@ impl Refiner {
         let Some(fit) = fit(&src, &dst, q.nadir)? else {
             return Ok((0, None));
         };
-        // Scale: window px per small-photo px, as the footprint predicts when known.
+        if fit.inliers < o.min_inliers {
+            return Ok((fit.inliers, None));
+        }
+        let n = src.len();
+        Ok(self.accept(q, win, t, p, o, fit, n))
+    }
+
+    /// The refinement a fit gives, when its scale is plausible (window px per small-photo
+    /// px, as the footprint predicts when known) and it has enough inliers.
+    #[allow(clippy::too_many_arguments)]
+    fn accept(
+        &self,
+        q: &PhotoSide,
+        win: &Win,
+        t: &Target,
+        p: &Prepared,
+        o: &RefineOptions,
+        fit: Fit,
+        matches: usize,
+    ) -> (usize, Option<Refinement>) {
         let plausible = match q.gsd {
             Some(g) => {
                 let expected = g / q.f / win.res_m;
@@ -343,7 +396,7 @@ impl Refiner {
             None => SCALE_RANGE_UNKNOWN.contains(&fit.scale),
         };
         if fit.inliers < o.min_inliers || !plausible {
-            return Ok((fit.inliers, None));
+            return (fit.inliers, None);
         }
         let (cx, cy) = q.centre;
         let (u, v) = fit.map(cx, cy);
@@ -359,7 +412,7 @@ impl Refiner {
                 * (SIGMA_FLOOR_PX + SIGMA_RMS_GAIN * fit.rms_px / (fit.inliers as f64).sqrt()),
             tile_id: t.id,
             inliers: fit.inliers,
-            matches: src.len(),
+            matches,
             rms_px: fit.rms_px,
             gsd_m: gsd / p.photo_scale,
             footprint_m: gsd * f64::from(p.photo.width()),
@@ -369,7 +422,56 @@ impl Refiner {
                 FitModel::Homography
             },
         };
-        Ok((fit.inliers, Some(r)))
+        (fit.inliers, Some(r))
+    }
+
+    /// Guided matching (Hartley and Zisserman's guided matching): each photo feature is
+    /// paired with the best window feature within the guide's radius of where the guide puts
+    /// it (ratio test among those), a RANSAC fit runs on the pairs, and it counts when its
+    /// inliers are beyond chance: with `n` pairs a wrong one falls within the RANSAC
+    /// threshold `t` of the fit with probability `p = (t / r)^2`, so the inliers must exceed
+    /// `n p + 3 sqrt(n p (1 - p))`. The fit cannot move the position further than the
+    /// guide's radius: it sharpens a verified position, it does not find one.
+    fn verify_guided(
+        &mut self,
+        q: &PhotoSide,
+        win: &Win,
+        t: &Target,
+        p: &Prepared,
+        o: &RefineOptions,
+        g: Guide,
+    ) -> Result<(usize, Option<Refinement>)> {
+        let Some(gsd) = q.gsd else {
+            return self.verify(q, win, t, p, o);
+        };
+        let w = detect(&mut self.sift_dense, &win.gray, Some(&win.mask))?;
+        let scale = gsd / q.f / win.res_m;
+        let (s, c) = g.heading_deg.to_radians().sin_cos();
+        let (wc, hc) = (
+            f64::from(win.gray.width()) / 2.0,
+            f64::from(win.gray.height()) / 2.0,
+        );
+        let predict = |x: f64, y: f64| {
+            let (dx, dy) = ((x - q.centre.0) * scale, (y - q.centre.1) * scale);
+            (wc + c * dx - s * dy, hc + s * dx + c * dy)
+        };
+        let radius = g.radius_m / win.res_m;
+        let (src, dst) = guided_pairs(&q.dense, &w, &predict, radius)?;
+        if src.len() < o.min_inliers.max(4) {
+            return Ok((0, None));
+        }
+        let Some(fit) = fit(&src, &dst, q.nadir)? else {
+            return Ok((0, None));
+        };
+        // A wrong pair lies within the RANSAC threshold of the fit by chance with
+        // probability (t / r)^2: the fit must hold GUIDED_SIGMAS standard deviations more.
+        let n = src.len() as f64;
+        let chance = (RANSAC_PX / radius).powi(2).min(1.0);
+        let needed = n * chance + GUIDED_SIGMAS * (n * chance * (1.0 - chance)).sqrt();
+        if (fit.inliers as f64) < needed {
+            return Ok((fit.inliers, None));
+        }
+        Ok(self.accept(q, win, t, p, o, fit, src.len()))
     }
 
     /// Verifies `targets` (best first) against the prepared photo; the candidate with the
@@ -406,12 +508,19 @@ impl Refiner {
             let Some(win) = self.window(t, side_m, zoom, o, tile_image)? else {
                 continue;
             };
-            let (inliers, r) = self.verify(&q, &win, t, p, o)?;
+            let (inliers, r) = match t.guide {
+                Some(g) => self.verify_guided(&q, &win, t, p, o, g)?,
+                None => self.verify(&q, &win, t, p, o)?,
+            };
             best_inliers = best_inliers.max(inliers);
             if let Some(r) = r {
                 if best.as_ref().is_none_or(|b| r.inliers > b.inliers) {
                     best = Some(r);
                 }
+            }
+            if t.guide.is_some() {
+                // A guided window decides: the unguided ones find nothing the guide missed.
+                break;
             }
         }
         Ok(Attempt {
@@ -475,9 +584,86 @@ impl Refiner {
     }
 }
 
+/// SIFT features of `g` (inside `mask`).
+fn detect(
+    sift: &mut Ptr<opencv::features2d::SIFT>,
+    g: &GrayImage,
+    mask: Option<&GrayImage>,
+) -> Result<Features> {
+    let img = gray_mat(g)?;
+    let mask = match mask {
+        Some(m) => gray_mat(m)?,
+        None => Mat::default(),
+    };
+    let mut kp = Vector::<KeyPoint>::new();
+    let mut desc = Mat::default();
+    sift.detect_and_compute(&img, &mask, &mut kp, &mut desc, false)
+        .map_err(cv)?;
+    Ok(Features { kp, desc })
+}
+
+/// Photo-to-window point pairs for guided matching: each photo feature's best window
+/// feature among those within `radius` px of `predict(photo point)`, kept when it passes
+/// the ratio test among them (or is alone there).
+fn guided_pairs(
+    q: &Features,
+    w: &Features,
+    predict: &dyn Fn(f64, f64) -> (f64, f64),
+    radius: f64,
+) -> Result<(Vector<Point2f>, Vector<Point2f>)> {
+    let (mut src, mut dst) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
+    if q.kp.is_empty() || w.kp.is_empty() {
+        return Ok((src, dst));
+    }
+    // Window features in cells of `radius`, so each lookup sees a 3 x 3 block.
+    let cell = radius.max(1.0);
+    let mut grid: HashMap<(i64, i64), Vec<usize>> = HashMap::new();
+    let wpts: Vec<Point2f> = w.kp.iter().map(|k| k.pt()).collect();
+    for (i, p) in wpts.iter().enumerate() {
+        let key = (
+            (f64::from(p.x) / cell) as i64,
+            (f64::from(p.y) / cell) as i64,
+        );
+        grid.entry(key).or_default().push(i);
+    }
+    for (i, k) in q.kp.iter().enumerate() {
+        let pt = k.pt();
+        let (px, py) = predict(f64::from(pt.x), f64::from(pt.y));
+        let (cx, cy) = ((px / cell) as i64, (py / cell) as i64);
+        let qd = q.desc.at_row::<f32>(i as i32).map_err(cv)?;
+        let (mut best, mut second) = ((f32::INFINITY, usize::MAX), f32::INFINITY);
+        for gx in cx - 1..=cx + 1 {
+            for gy in cy - 1..=cy + 1 {
+                for &j in grid.get(&(gx, gy)).map_or(&[][..], |v| v.as_slice()) {
+                    let p = wpts[j];
+                    if (f64::from(p.x) - px).hypot(f64::from(p.y) - py) > radius {
+                        continue;
+                    }
+                    let wd = w.desc.at_row::<f32>(j as i32).map_err(cv)?;
+                    let d: f32 = qd.iter().zip(wd).map(|(a, b)| (a - b) * (a - b)).sum();
+                    if d < best.0 {
+                        second = best.0;
+                        best = (d, j);
+                    } else if d < second {
+                        second = d;
+                    }
+                }
+            }
+        }
+        // Squared distances: the ratio test on distances squares too.
+        if best.1 != usize::MAX && best.0 < GUIDED_RATIO * GUIDED_RATIO * second {
+            src.push(pt);
+            dst.push(wpts[best.1]);
+        }
+    }
+    Ok((src, dst))
+}
+
 /// The photo's side of the matching (see [`Refiner::photo_side`]).
 struct PhotoSide {
     features: Features,
+    /// The denser features for guided matching.
+    dense: Features,
     /// Centre of the scaled photo, pixels.
     centre: (f64, f64),
     /// Scale from the prepared photo to the scaled one.

@@ -62,6 +62,8 @@ pub struct Verified {
     pub log_nfa: f64,
     /// Candidate patches per query patch.
     pub scale: f64,
+    /// Ground width of a patch of the candidate tile, metres.
+    pub patch_m: f64,
 }
 
 /// What the re-ranking did (in every fix of a model with patches).
@@ -71,7 +73,15 @@ pub struct RerankSummary {
     pub candidates: usize,
     /// Of them, verified beyond chance.
     pub verified: usize,
+    /// Inliers of the first candidate after re-ranking (accepted or not).
+    pub top_inliers: usize,
+    /// Most inliers among the candidates that do not overlap the first (a rival place).
+    pub rival_inliers: usize,
     pub ms: f64,
+    /// The position the first candidate's fit gives, accepted or not (when not, its sigma
+    /// also spans the distance to the rival place).
+    pub top: Option<Verified>,
+    /// The same when accepted: beyond chance and distinct from every rival place.
     pub best: Option<Verified>,
 }
 
@@ -119,6 +129,7 @@ impl PatchCache {
         }
     }
 
+    /// The patches of tile `id`, if stored.
     pub fn get(&mut self, id: i64) -> Result<Option<&Patches>> {
         if !self.cache.contains_key(&id) {
             let p = self.store.patches(&self.model, id)?;
@@ -137,7 +148,16 @@ pub struct Reranked {
     pub summary: RerankSummary,
 }
 
-/// Verifies the shortlist against the query patches of each variant and re-orders it.
+/// The first candidate's inliers must exceed the best rival place's by this factor for its
+/// fit to be accepted (a distinctiveness test in the manner of Lowe's ratio test: a street
+/// grid or a field pattern repeats, and a fit that another place matches almost as well
+/// says little about which place it is).
+pub const RIVAL_RATIO: f64 = 1.5;
+
+/// Verifies the shortlist against the query patches of each variant and re-orders it by
+/// inliers (ties keep the retrieval order). The first candidate's fit is accepted as a
+/// position when it is beyond chance (NFA < 1) and distinct: [`RIVAL_RATIO`] times the
+/// inliers of the best candidate that does not overlap it.
 pub fn rerank(
     cands: Vec<Candidate>,
     query: &[Option<Patches>],
@@ -145,27 +165,61 @@ pub fn rerank(
     cache: &mut PatchCache,
     index: &VectorIndex,
     width_m: &dyn Fn(f64) -> f64,
+    opts: &VerifyOptions,
 ) -> Result<Reranked> {
     let t0 = Instant::now();
-    let opts = VerifyOptions::default();
     let mut checked: Vec<(Candidate, Option<Verification>)> = Vec::with_capacity(cands.len());
     for c in cands {
         let v = match (&query[c.variant], cache.get(c.hit.id)?) {
-            (Some(q), Some(p)) => verify(q, p, &opts).filter(|v| v.verified()),
+            (Some(q), Some(p)) => verify(q, p, opts),
             _ => None,
         };
         checked.push((c, v));
     }
     let n = checked.len();
+    // Stable: equal inlier counts keep the retrieval order.
     checked.sort_by(|a, b| {
         let key = |x: &(Candidate, Option<Verification>)| x.1.map_or(0, |v| v.inliers);
         key(b).cmp(&key(a))
     });
-    let verified = checked.iter().filter(|c| c.1.is_some()).count();
-    let best = checked.first().and_then(|(c, v)| {
+    let verified = checked
+        .iter()
+        .filter(|c| c.1.as_ref().is_some_and(Verification::verified))
+        .count();
+    let top = checked.first().and_then(|(c, v)| {
         let grid = query[c.variant].as_ref().map_or(1, |q| q.grid);
         let w = width_m(index.hit(c.hit.row).scale);
         v.map(|v| position(c, &v, headings[c.variant], index, w, grid))
+    });
+    let inliers = |x: &(Candidate, Option<Verification>)| x.1.map_or(0, |v| v.inliers);
+    let top_inliers = checked.first().map_or(0, inliers);
+    // The best candidate that does not overlap the first: a rival place.
+    let rival = checked.first().and_then(|first| {
+        let t = index.hit(first.0.hit.row);
+        let away = width_m(t.scale);
+        checked
+            .iter()
+            .filter(|c| {
+                let u = index.hit(c.0.hit.row);
+                geo::distance_m(t.lat, t.lon, u.lat, u.lon) > away
+            })
+            .max_by_key(|c| inliers(c))
+            .map(|c| (inliers(c), index.hit(c.0.hit.row)))
+    });
+    let rival_inliers = rival.map_or(0, |r| r.0);
+    let accepted = checked.first().and_then(|c| c.1).is_some_and(|v| {
+        v.verified() && v.inliers as f64 >= RIVAL_RATIO * rival_inliers.max(1) as f64
+    });
+    let best = top.clone().filter(|_| accepted);
+    // An unaccepted fit is either this place or the rival: its uncertainty spans both.
+    let top = top.map(|mut t| {
+        if !accepted {
+            if let Some((_, r)) = rival {
+                let d = geo::distance_m(t.lat, t.lon, r.lat, r.lon);
+                t.sigma_m = (t.sigma_m.powi(2) + d * d / 2.0).sqrt();
+            }
+        }
+        t
     });
     let (order, checks) = checked.into_iter().unzip();
     Ok(Reranked {
@@ -174,7 +228,10 @@ pub fn rerank(
         summary: RerankSummary {
             candidates: n,
             verified,
+            top_inliers,
+            rival_inliers,
             ms: t0.elapsed().as_secs_f64() * 1e3,
+            top,
             best,
         },
     })
@@ -202,5 +259,6 @@ fn position(
         matches: v.matches,
         log_nfa: v.log_nfa,
         scale: v.fit.scale,
+        patch_m: pm,
     }
 }

@@ -20,7 +20,12 @@ use crate::embed::tokens::patch_xy;
 use crate::store::embeddings::Patches;
 
 /// Inlier tolerance, patches.
-pub const TOLERANCE: f64 = 1.0;
+pub const TOLERANCE: f64 = 1.5;
+/// Mutual matches kept (the most similar): beyond them the weakest add only noise.
+const MAX_MATCHES: usize = 96;
+/// Two matches define a hypothesis only when their query patches are this far apart
+/// (closer ones fix rotation and scale badly).
+const MIN_SEPARATION: f64 = 1.0;
 /// Two-match samples tried at most (all of them when there are fewer).
 const MAX_HYPOTHESES: usize = 600;
 /// Least-squares refinements of the best hypothesis.
@@ -36,9 +41,20 @@ pub struct VerifyOptions {
 }
 
 impl Default for VerifyOptions {
+    /// A query square of the tile's ground width, any heading.
     fn default() -> Self {
         VerifyOptions {
-            scale: (0.6, 1.7),
+            scale: (0.8, 1.25),
+            max_angle_deg: 180.0,
+        }
+    }
+}
+
+impl VerifyOptions {
+    /// A query of unknown footprint, any heading.
+    pub fn unknown_scale() -> Self {
+        VerifyOptions {
+            scale: (0.5, 2.0),
             max_angle_deg: 180.0,
         }
     }
@@ -84,13 +100,17 @@ impl Verification {
     }
 }
 
-/// Mutual nearest neighbours: (query index, candidate index) pairs.
+/// Mutual nearest neighbours: (query index, candidate index) pairs, the [`MAX_MATCHES`]
+/// most similar.
 pub fn mutual_matches(q: &Patches, c: &Patches) -> Vec<(usize, usize)> {
     let d = q.dim;
     let (nq, nc) = (q.data.len() / d, c.data.len() / d);
     let mut best_q = vec![(i32::MIN, 0usize); nq];
     let mut best_c = vec![(i32::MIN, 0usize); nc];
     for (i, a) in q.data.chunks_exact(d).enumerate() {
+        if a.iter().all(|v| *v == 0) {
+            continue; // a patch outside the photo
+        }
         for (j, b) in c.data.chunks_exact(d).enumerate() {
             let s: i32 = a
                 .iter()
@@ -105,10 +125,13 @@ pub fn mutual_matches(q: &Patches, c: &Patches) -> Vec<(usize, usize)> {
             }
         }
     }
-    (0..nq)
-        .filter(|&i| best_c[best_q[i].1].1 == i)
-        .map(|i| (i, best_q[i].1))
-        .collect()
+    let mut m: Vec<(i32, usize, usize)> = (0..nq)
+        .filter(|&i| best_q[i].0 > i32::MIN && best_c[best_q[i].1].1 == i)
+        .map(|i| (best_q[i].0, i, best_q[i].1))
+        .collect();
+    m.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+    m.truncate(MAX_MATCHES);
+    m.into_iter().map(|(_, i, j)| (i, j)).collect()
 }
 
 /// A match as (query position, candidate position) on the patch grids.
@@ -121,7 +144,7 @@ fn from_two(a: PointPair, b: PointPair) -> Option<Similarity> {
         (b.1 .0 - a.1 .0, b.1 .1 - a.1 .1),
     );
     let lq = dq.0.hypot(dq.1);
-    if lq < 1e-9 {
+    if lq <= MIN_SEPARATION {
         return None;
     }
     let scale = dc.0.hypot(dc.1) / lq;
@@ -346,8 +369,8 @@ mod tests {
         let c = grid(16, 32, 5);
         let q = turned(&c);
         let v = verify(&q, &c, &VerifyOptions::default()).unwrap();
-        assert_eq!(v.matches, 256);
-        assert_eq!(v.inliers, 256);
+        assert_eq!(v.matches, MAX_MATCHES);
+        assert_eq!(v.inliers, MAX_MATCHES);
         assert!(v.verified());
         assert!(
             (v.fit.theta_deg.rem_euclid(360.0) - 90.0).abs() < 1e-6,
