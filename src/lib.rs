@@ -19,8 +19,9 @@
 //! 11. [`export`]: map tile pyramids (MBTiles, GeoPackage, XYZ) and onboard galleries.
 //!
 //! Beside the flow: [`named`] (closed sets of names shared by flags and JSON), [`progress`]
-//! (progress reporting for long calls), [`interrupt`] (cooperative Ctrl-C) and [`outfile`]
-//! (outputs that appear whole or not at all).
+//! (progress reporting for long calls), [`interrupt`] (cooperative Ctrl-C), [`outfile`]
+//! (outputs that appear whole or not at all), [`input`] (bounded reads of every file skyfix
+//! is given) and [`value`] (one validation for numbers and labels, given or stored).
 
 pub mod build;
 pub mod denseuav;
@@ -32,6 +33,7 @@ pub mod geo;
 pub mod grid;
 pub mod imagery;
 pub mod index;
+pub mod input;
 pub mod interrupt;
 pub mod localize;
 pub mod mosaic;
@@ -39,5 +41,6 @@ pub mod named;
 pub mod outfile;
 pub mod progress;
 pub mod store;
+pub mod value;
 
 pub use error::{Error, Result};
