@@ -37,18 +37,109 @@ pub fn files_with(dir: &Path, exts: &[&str]) -> Result<Vec<PathBuf>> {
     Ok(v)
 }
 
-/// Opens an image file (any format the `image` crate reads), refusing empty images.
-pub fn open_image(path: &Path) -> Result<image::DynamicImage> {
-    let img = image::ImageReader::open(path)
-        .map_err(|e| Error::image(path, format!("cannot read: {e}")))?
-        .with_guessed_format()
-        .map_err(|e| Error::image(path, format!("cannot read: {e}")))?
-        .decode()
-        .map_err(|e| Error::image(path, format!("cannot decode: {e}")))?;
-    if img.width() == 0 || img.height() == 0 {
-        return Err(Error::image(path, "has no pixels"));
+/// Largest image side skyfix decodes, pixels.
+pub const MAX_IMAGE_SIDE: u32 = 16384;
+/// Most pixels skyfix decodes in one image (64 Mpx: 8000 x 6000 photos fit).
+pub const MAX_IMAGE_PIXELS: u64 = 64 << 20;
+/// Most bytes a decoder may allocate for one image.
+const MAX_DECODE_BYTES: u64 = 512 << 20;
+
+/// Decodes image bytes strictly: at most [`MAX_IMAGE_SIDE`] a side and [`MAX_IMAGE_PIXELS`]
+/// (checked from the header, before decoding), and a JPEG must be whole: the `image` crate
+/// decodes a truncated JPEG without a word, filling the missing part, so a JPEG without its
+/// end-of-image marker is refused here. Errors are the reason, for the caller to name the file.
+pub fn decode(bytes: &[u8]) -> std::result::Result<image::DynamicImage, String> {
+    let reader = || {
+        let mut r = image::ImageReader::new(Cursor::new(bytes))
+            .with_guessed_format()
+            .map_err(|e| format!("cannot read: {e}"))?;
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(MAX_IMAGE_SIDE);
+        limits.max_image_height = Some(MAX_IMAGE_SIDE);
+        limits.max_alloc = Some(MAX_DECODE_BYTES);
+        r.limits(limits);
+        Ok::<_, String>(r)
+    };
+    let (w, h) = reader()?
+        .into_dimensions()
+        .map_err(|e| format!("cannot decode: {e}"))?;
+    if w == 0 || h == 0 {
+        return Err("has no pixels".into());
     }
-    Ok(img)
+    if u64::from(w) * u64::from(h) > MAX_IMAGE_PIXELS {
+        return Err(format!(
+            "is {w} x {h} px, more than the {} Mpx skyfix decodes",
+            MAX_IMAGE_PIXELS >> 20
+        ));
+    }
+    if !jpeg_complete(bytes) {
+        return Err("is truncated: the JPEG data ends before its end-of-image marker".into());
+    }
+    reader()?
+        .decode()
+        .map_err(|e| format!("cannot decode: {e}"))
+}
+
+/// False for a JPEG whose entropy-coded data has no end-of-image marker (FF D9) after its
+/// first start-of-scan; true for complete JPEGs and for other formats. Marker segments before
+/// the scan are skipped by their lengths, so a thumbnail's marker in EXIF does not count.
+fn jpeg_complete(b: &[u8]) -> bool {
+    if !b.starts_with(&[0xFF, 0xD8]) {
+        return true;
+    }
+    let mut i = 2;
+    while i + 4 <= b.len() {
+        if b[i] != 0xFF {
+            return false;
+        }
+        match b[i + 1] {
+            0xFF => i += 1,
+            0x01 | 0xD0..=0xD8 => i += 2,
+            0xD9 => return true,
+            0xDA => return b[i + 2..].windows(2).rev().any(|w| w == [0xFF, 0xD9]),
+            _ => i += 2 + usize::from(u16::from_be_bytes([b[i + 2], b[i + 3]])),
+        }
+    }
+    false
+}
+
+/// Opens an image file: a bounded read ([`crate::input::IMAGE`]) and a strict [`decode`].
+pub fn open_image(path: &Path) -> Result<image::DynamicImage> {
+    let bytes = crate::input::read(path, crate::input::IMAGE)?;
+    decode(&bytes).map_err(|why| Error::image(path, why))
+}
+
+/// Shortest side a query photo needs, pixels.
+pub const MIN_QUERY_PX: u32 = 32;
+
+/// Refuses a query image that cannot support a fix: fewer than [`MIN_QUERY_PX`] on its
+/// short side, or one uniform colour (the luminance of a sample of its pixels varies by
+/// less than one grey level).
+pub fn check_content(img: &RgbImage) -> std::result::Result<(), String> {
+    let (w, h) = img.dimensions();
+    if w.min(h) < MIN_QUERY_PX {
+        return Err(format!(
+            "has {w} x {h} px: too few pixels to match (a query needs at least {MIN_QUERY_PX} px on its short side)"
+        ));
+    }
+    let step = ((u64::from(w) * u64::from(h) / 65536) as f64)
+        .sqrt()
+        .max(1.0) as usize;
+    let (mut n, mut s, mut s2) = (0f64, 0f64, 0f64);
+    for y in (0..h).step_by(step) {
+        for x in (0..w).step_by(step) {
+            let p = img.get_pixel(x, y).0;
+            let l = 0.299 * f64::from(p[0]) + 0.587 * f64::from(p[1]) + 0.114 * f64::from(p[2]);
+            n += 1.0;
+            s += l;
+            s2 += l * l;
+        }
+    }
+    let var = (s2 / n - (s / n).powi(2)).max(0.0);
+    if var.sqrt() < 1.0 {
+        return Err("is one uniform colour: no image content to match".into());
+    }
+    Ok(())
 }
 
 /// The centred largest square of an image.

@@ -66,8 +66,8 @@ fn band_interps(ds: &Dataset, path: &Path) -> Result<Vec<ColorInterpretation>> {
             return Err(Error::mosaic(
                 path,
                 format!(
-                    "band {i} is {:?}, not 8-bit; convert with gdal_translate -ot Byte -scale",
-                    b.band_type()
+                    "band {i} is {}, not 8-bit; convert with gdal_translate -ot Byte -scale",
+                    b.band_type().name()
                 ),
             ));
         }
@@ -133,6 +133,9 @@ pub fn inspect(path: &Path, fill_rgb: Option<[u8; 3]>) -> Result<MosaicInfo> {
     init_gdal();
     if !path.exists() {
         return Err(Error::mosaic(path, "no such file"));
+    }
+    if let Some(kind) = crate::input::special_file(path) {
+        return Err(Error::mosaic(path, format!("is {kind}, not a raster file")));
     }
     let ds = Dataset::open(path)
         .map_err(|e| Error::mosaic(path, format!("GDAL cannot open it ({})", gdal_msg(e))))?;

@@ -92,18 +92,18 @@ impl Manifest {
         if m.dim == 0 || m.dim > 65536 {
             return Err(bad(format!("dim {} outside 1..=65536", m.dim)));
         }
-        if m.std.iter().any(|s| *s <= 0.0) {
-            return Err(bad("std values must be > 0".into()));
+        if m.std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+            return Err(bad("std values must be finite numbers > 0".into()));
+        }
+        if m.mean.iter().any(|v| !v.is_finite()) {
+            return Err(bad("mean values must be finite numbers".into()));
         }
         Ok(m)
     }
 
     /// Reads a manifest file.
     pub fn load(path: &Path) -> Result<Manifest> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::Model {
-            path: path.to_path_buf(),
-            why: format!("cannot read manifest: {e}"),
-        })?;
+        let text = crate::input::read_text(path, crate::input::MANIFEST)?;
         let base = path.parent().unwrap_or(Path::new("."));
         Manifest::parse(&text, base, path)
     }

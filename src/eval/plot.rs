@@ -33,7 +33,7 @@ fn font() -> Result<()> {
             .chain(FONT_PATHS.iter().map(PathBuf::from))
             .collect();
         for p in &candidates {
-            if let Ok(bytes) = std::fs::read(p) {
+            if let Ok(bytes) = crate::input::read(p, crate::input::TEXT) {
                 let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
                 if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
                     return Ok(());

@@ -50,8 +50,7 @@ fn csv_fields(line: &str) -> Vec<String> {
 }
 
 fn from_csv(path: &Path) -> Result<Vec<Query>> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| Error::input(path, format!("cannot read: {e}")))?;
+    let text = crate::input::read_text(path, crate::input::TEXT)?;
     let base = path.parent().unwrap_or(Path::new("."));
     let mut out = Vec::new();
     for (i, line) in text.lines().enumerate() {
@@ -93,7 +92,7 @@ fn from_folder(dir: &Path) -> Result<Vec<Query>> {
     let photos = crate::imagery::files_with(dir, &["jpg", "jpeg", "tif", "tiff", "png"])?;
     let mut out = Vec::new();
     for p in photos {
-        let bytes = std::fs::read(&p).map_err(|e| Error::image(&p, format!("cannot read: {e}")))?;
+        let bytes = crate::input::read(&p, crate::input::IMAGE)?;
         let (lat, lon) = crate::localize::photo::read_meta(&bytes)
             .gps
             .ok_or_else(|| {

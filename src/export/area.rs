@@ -54,6 +54,7 @@ impl Area {
             return Err(Error::invalid("buffer-m", buffer_m, "must be >= 0"));
         }
         crate::mosaic::init_gdal();
+        crate::input::check(path, crate::input::TEXT)?;
         let bad = |why: String| Error::input(path, why);
         let ds = gdal::Dataset::open_ex(
             path,

@@ -24,6 +24,10 @@ pub struct PhotoMeta {
     pub orientation: u32,
     /// Capture time, seconds since 1970 (local camera clock; only differences matter).
     pub time_s: Option<f64>,
+    /// Values the photo carries that cannot be true (EXIF latitude 999, a NaN yaw): each was
+    /// left out, and says so here.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
 }
 
 fn rational(v: &Value, i: usize) -> Option<f64> {
@@ -105,8 +109,12 @@ pub fn read_meta(bytes: &[u8]) -> PhotoMeta {
             dms(&exif, Tag::GPSLatitude, Tag::GPSLatitudeRef, "S"),
             dms(&exif, Tag::GPSLongitude, Tag::GPSLongitudeRef, "W"),
         ) {
-            if lat.is_finite() && lon.is_finite() && (lat != 0.0 || lon != 0.0) {
+            if lat.abs() <= 90.0 && lon.abs() <= 180.0 && (lat != 0.0 || lon != 0.0) {
                 m.gps = Some((lat, lon));
+            } else if lat != 0.0 || lon != 0.0 {
+                m.warnings.push(format!(
+                    "EXIF GPS {lat},{lon} is not a position on Earth: not used as a prior"
+                ));
             }
         }
         if let Some(f) = exif.get_field(Tag::Orientation, In::PRIMARY) {
@@ -140,12 +148,31 @@ pub fn read_meta(bytes: &[u8]) -> PhotoMeta {
     m.relative_altitude_m = xmp_value(bytes, "RelativeAltitude");
     m.yaw_deg = xmp_value(bytes, "GimbalYawDegree").or_else(|| xmp_value(bytes, "FlightYawDegree"));
     m.pitch_deg = xmp_value(bytes, "GimbalPitchDegree");
+    drop_impossible(&mut m);
     m
 }
 
-/// Reads a photo file's metadata.
-pub fn read_meta_file(path: &Path) -> std::io::Result<PhotoMeta> {
-    Ok(read_meta(&std::fs::read(path)?))
+/// Leaves out XMP values that cannot be true (NaN, infinite, a pitch beyond a half turn),
+/// with a warning each. An altitude that is finite but absurd stays: the footprint it gives
+/// is refused where the query is prepared.
+fn drop_impossible(m: &mut PhotoMeta) {
+    let mut check = |name: &str, v: &mut Option<f64>, max: f64| {
+        if let Some(x) = *v {
+            if !(x.is_finite() && x.abs() <= max) {
+                m.warnings
+                    .push(format!("XMP {name} {x} is impossible: not used"));
+                *v = None;
+            }
+        }
+    };
+    check("RelativeAltitude", &mut m.relative_altitude_m, f64::MAX);
+    check("yaw", &mut m.yaw_deg, 1e6);
+    check("GimbalPitchDegree", &mut m.pitch_deg, 180.0);
+}
+
+/// Reads a photo file's metadata (a bounded read, see [`crate::input`]).
+pub fn read_meta_file(path: &Path) -> crate::Result<PhotoMeta> {
+    Ok(read_meta(&crate::input::read(path, crate::input::IMAGE)?))
 }
 
 /// Applies an EXIF orientation so the image is as the camera saw it.

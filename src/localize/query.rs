@@ -22,6 +22,7 @@ use serde::Serialize;
 
 use super::photo::{self, PhotoMeta};
 use crate::error::{Error, Result};
+use crate::imagery;
 use crate::mosaic::{self, Resampling};
 
 /// Width of the 35 mm frame's equivalent for a 4:3 sensor: 43.27 mm diagonal x 4/5.
@@ -104,14 +105,11 @@ pub fn prepare(
     out_px: u32,
     opts: &QueryOptions,
 ) -> Result<Prepared> {
-    let bytes = std::fs::read(path).map_err(|e| Error::image(path, format!("cannot read: {e}")))?;
+    let bytes = crate::input::read(path, crate::input::IMAGE)?;
     let meta = photo::read_meta(&bytes);
-    let img = image::load_from_memory(&bytes)
-        .map_err(|e| Error::image(path, format!("cannot decode: {e}")))?;
-    if img.width() == 0 || img.height() == 0 {
-        return Err(Error::image(path, "has no pixels"));
-    }
+    let img = imagery::decode(&bytes).map_err(|why| Error::image(path, why))?;
     let img = photo::apply_orientation(img, meta.orientation).to_rgb8();
+    imagery::check_content(&img).map_err(|why| Error::image(path, why))?;
     prepare_image(&img, meta, scales, out_px, opts).map_err(|e| match e {
         Error::Image { why, .. } => Error::image(path, why),
         e => e,
@@ -165,6 +163,9 @@ fn variant(
         }
         _ => (None, side),
     };
+    if crop / unit < MIN_SQUARE_PX {
+        return Err(too_coarse(crop, unit));
+    }
     // Geotransform placing the photo centre at (0, 0), top edge facing psi.
     let (a, b) = (unit * c, -unit * s); // column step: east, north
     let (d, e) = (-unit * s, -unit * c); // row step
@@ -184,6 +185,21 @@ fn variant(
         scale,
         ground_m: gsd.map(|_| crop),
     })
+}
+
+/// Fewest photo pixels the matched square may span: fewer hold no detail to match.
+pub const MIN_SQUARE_PX: f64 = 16.0;
+
+/// The error for a footprint so large (an absurd altitude) that the gallery's tiles cover
+/// only a few pixels of the photo.
+fn too_coarse(crop_m: f64, gsd: f64) -> Error {
+    Error::image(
+        "<query>",
+        format!(
+            "its footprint ({gsd:.3} m per pixel from altitude and field of view) puts the gallery's {crop_m:.1} m tiles on only {:.1} px of it, fewer than {MIN_SQUARE_PX}: check --altitude-m, --hfov-deg or the photo's RelativeAltitude",
+            crop_m / gsd
+        ),
+    )
 }
 
 /// The photo kept for refinement: at most [`PHOTO_MAX_PX`] on its long side, and its scale.
@@ -246,6 +262,7 @@ pub fn embed_square(
     manifest: Option<&Path>,
 ) -> Result<(crate::store::ModelRow, Vec<f32>)> {
     let img = crate::imagery::open_image(path)?.to_rgb8();
+    crate::imagery::check_content(&img).map_err(|why| Error::image(path, why))?;
     let (model, mut emb) = crate::embed::query_embedder(store, model_id, manifest)?;
     let q = emb
         .embed_images(&[&crate::imagery::centre_square(&img)])?

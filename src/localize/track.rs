@@ -149,8 +149,7 @@ pub fn read_flight(spec: &Path) -> Result<Vec<Frame>> {
         }
         return Ok(frames);
     }
-    let text = std::fs::read_to_string(spec)
-        .map_err(|e| Error::image(spec, format!("cannot read flight: {e}")))?;
+    let text = crate::input::read_text(spec, crate::input::TEXT)?;
     let base = spec.parent().unwrap_or(Path::new("."));
     let mut frames = Vec::new();
     for (i, line) in text.lines().enumerate() {
@@ -168,19 +167,13 @@ pub fn read_flight(spec: &Path) -> Result<Vec<Frame>> {
             3 => match (cols[1].parse::<f64>(), cols[2].parse::<f64>()) {
                 (Ok(la), Ok(lo)) => Some((la, lo)),
                 _ => {
-                    return Err(Error::invalid(
-                        "flight line",
-                        format!("{}:{}", spec.display(), i + 1),
-                        "expected path,lat,lon",
-                    ))
+                    let why = format!("line {}: expected path,lat,lon", i + 1);
+                    return Err(Error::input(spec, why));
                 }
             },
             _ => {
-                return Err(Error::invalid(
-                    "flight line",
-                    format!("{}:{}", spec.display(), i + 1),
-                    "expected path or path,lat,lon",
-                ))
+                let why = format!("line {}: expected path or path,lat,lon", i + 1);
+                return Err(Error::input(spec, why));
             }
         };
         let time_s = photo::read_meta_file(&p).ok().and_then(|m| m.time_s);
