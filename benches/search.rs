@@ -204,6 +204,7 @@ fn main() {
                 max_lon: 0.0,
             },
         }],
+        skip_rule: None,
     };
     let (mut writer, ids) = GalleryWriter::open(&gdb, &params, None, &[epoch]).unwrap();
     // A 20 m grid near 46.8 N, like a zoom-20 gallery.

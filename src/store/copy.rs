@@ -19,8 +19,8 @@ pub struct Copied {
 /// Every column of each copied table, so the copy does not depend on column order.
 const COPY_SQL: &str = "
     INSERT INTO main.gallery (key, value) SELECT key, value FROM src.gallery;
-    INSERT INTO main.epochs (id, label, created_at)
-      SELECT id, label, created_at FROM src.epochs
+    INSERT INTO main.epochs (id, label, created_at, max_nodata, fill_rgb)
+      SELECT id, label, created_at, max_nodata, fill_rgb FROM src.epochs
       WHERE id IN (SELECT epoch_id FROM src.tiles WHERE id IN (SELECT id FROM temp.keep));
     INSERT INTO main.mosaics (id, epoch_id, path, srs, width, height, min_lat, min_lon, max_lat, max_lon)
       SELECT id, epoch_id, path, srs, width, height, min_lat, min_lon, max_lat, max_lon FROM src.mosaics

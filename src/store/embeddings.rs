@@ -89,12 +89,24 @@ impl Store {
                 })
             })?
             .collect::<rusqlite::Result<_>>()?;
+        // Stored values are checked like user input.
         if let Some(m) = rows.iter().find(|m| m.dim == 0 || m.dim > MAX_DIM) {
             return Err(Error::gallery(
                 &self.path,
                 format!(
                     "corrupt model record {}: dim {} outside 1..={MAX_DIM}",
                     m.id, m.dim
+                ),
+            ));
+        }
+        let hex = |s: &str| s.len() == 64 && s.bytes().all(|b| b.is_ascii_hexdigit());
+        if let Some(m) = rows.iter().find(|m| !hex(&m.file_sha256)) {
+            return Err(Error::gallery(
+                &self.path,
+                format!(
+                    "corrupt model record {}: file_sha256 '{}' is not a sha256",
+                    m.id,
+                    m.file_sha256.escape_debug()
                 ),
             ));
         }
@@ -164,8 +176,14 @@ impl Store {
 
     /// Writes vectors of `model` in one transaction, registering the model first when the
     /// gallery does not know it yet and making it the default for queries. Vectors already
-    /// present are left as they are, so a batch replayed after a crash adds nothing twice.
-    pub fn write_embeddings(&mut self, model: &NewModel, rows: &[(i64, Vec<f32>)]) -> Result<()> {
+    /// present are left as they are, so a batch replayed after a crash (or written by a
+    /// concurrent run) adds nothing twice; returns how many this call stored.
+    pub fn write_embeddings(
+        &mut self,
+        model: &NewModel,
+        rows: &[(i64, Vec<f32>)],
+    ) -> Result<usize> {
+        let mut stored = 0;
         let tx = self.conn.transaction()?;
         tx.execute(
             "INSERT OR IGNORE INTO models (id, dim, file_sha256, manifest) VALUES (?1, ?2, ?3, ?4)",
@@ -182,7 +200,7 @@ impl Store {
                 "INSERT OR IGNORE INTO embeddings (tile_id, model_id, vector) VALUES (?1, ?2, ?3)",
             )?;
             for (id, v) in rows {
-                ins.execute(params![id, model.id, to_blob(v)])?;
+                stored += ins.execute(params![id, model.id, to_blob(v)])?;
             }
         }
         if !rows.is_empty() {
@@ -192,7 +210,7 @@ impl Store {
             )?;
         }
         tx.commit()?;
-        Ok(())
+        Ok(stored)
     }
 
     /// The stored record of model `id`, if any.
@@ -227,14 +245,24 @@ impl Store {
                 ));
             }
             let epoch = r.get_ref(3)?.as_str().map_err(rusqlite::Error::from)?;
-            f(StoredVector {
+            let v = StoredVector {
                 id,
                 lat: r.get(1)?,
                 lon: r.get(2)?,
                 epoch,
                 scale: r.get(4)?,
                 blob,
-            })?;
+            };
+            if !(v.lat.abs() <= 90.0 && v.lon.abs() <= 180.0 && v.scale > 0.0) {
+                return Err(Error::gallery(
+                    &self.path,
+                    format!(
+                        "tile {id} has a corrupt centre or scale ({}, {}, scale {})",
+                        v.lat, v.lon, v.scale
+                    ),
+                ));
+            }
+            f(v)?;
         }
         Ok(())
     }

@@ -53,6 +53,10 @@ pub const MIGRATIONS: &[(&str, &str)] = &[
         "0003_classes",
         include_str!("../../migrations/0003_classes.sql"),
     ),
+    (
+        "0004_epoch_skip_rules",
+        include_str!("../../migrations/0004_epoch_skip_rules.sql"),
+    ),
 ];
 
 /// Latest schema version this build knows.
@@ -85,14 +89,14 @@ fn probe(path: &Path) -> Result<Probe> {
     match std::fs::metadata(path) {
         Err(_) => return Ok(Probe::New),
         Ok(m) if m.is_dir() => return Err(not_skyfix(path, "is a directory")),
+        Ok(m) if !m.is_file() => {
+            let kind = crate::input::special_file(path).unwrap_or("not a regular file");
+            return Err(not_skyfix(path, format!("is {kind}, not a database file")));
+        }
         Ok(m) if m.len() == 0 => return Ok(Probe::New),
         Ok(_) => {}
     }
-    let conn = Connection::open_with_flags(
-        path,
-        OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
-    )
-    .map_err(|e| not_skyfix(path, format!("cannot be opened ({e})")))?;
+    let conn = open_ro(path)?;
     let app: i32 = conn
         .query_row("PRAGMA application_id", [], |r| r.get(0))
         .map_err(|_| not_skyfix(path, "is not an SQLite database"))?;
@@ -110,6 +114,59 @@ fn probe(path: &Path) -> Result<Probe> {
         ));
     }
     Ok(Probe::Skyfix(version))
+}
+
+/// Opens `path` read-only. On storage SQLite cannot write (a read-only mount, a write-protected
+/// medium) it cannot create the shared-memory file (`-shm`) a WAL database is read through;
+/// such a gallery is opened `immutable` (nothing can change it there), unless its write-ahead
+/// log holds changes the database file does not have yet, which is said instead.
+fn open_ro(path: &Path) -> Result<Connection> {
+    let flags = OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX;
+    let conn = Connection::open_with_flags(path, flags)
+        .map_err(|e| not_skyfix(path, format!("cannot be opened ({e})")))?;
+    match conn.query_row("PRAGMA schema_version", [], |r| r.get::<_, i64>(0)) {
+        Err(e) if storage_is_read_only(&e) => {}
+        // Other errors (not a database...) are the caller's to name.
+        _ => return Ok(conn),
+    }
+    drop(conn);
+    if wal_holds_data(path) {
+        return Err(Error::gallery(
+            path,
+            "is on read-only storage and its write-ahead log (-wal) holds changes not yet in the database file: open it once where it can be written (or copy the three files) to fold them in",
+        ));
+    }
+    let uri = format!("file:{}?immutable=1", uri_path(&std::path::absolute(path)?));
+    Connection::open_with_flags(uri, flags | OpenFlags::SQLITE_OPEN_URI)
+        .map_err(|e| not_skyfix(path, format!("cannot be opened read-only ({e})")))
+}
+
+/// SQLite's answer when it cannot create a WAL database's `-shm` file.
+fn storage_is_read_only(e: &rusqlite::Error) -> bool {
+    matches!(
+        e.sqlite_error_code(),
+        Some(rusqlite::ErrorCode::CannotOpen | rusqlite::ErrorCode::ReadOnly)
+    )
+}
+
+fn wal_holds_data(db: &Path) -> bool {
+    let mut wal = db.as_os_str().to_owned();
+    wal.push("-wal");
+    std::fs::metadata(PathBuf::from(wal)).is_ok_and(|m| m.len() > 0)
+}
+
+/// A path as the path part of an SQLite URI: `%`-escapes all but unreserved characters.
+fn uri_path(p: &Path) -> String {
+    use std::os::unix::ffi::OsStrExt;
+    let mut out = String::new();
+    for &b in p.as_os_str().as_bytes() {
+        if b.is_ascii_alphanumeric() || b"/-._~".contains(&b) {
+            out.push(b as char);
+        } else {
+            out.push_str(&format!("%{b:02X}"));
+        }
+    }
+    out
 }
 
 /// Removes a gallery file and its journal files (a new gallery whose creation failed).
@@ -137,13 +194,16 @@ impl Store {
             )),
             Probe::Skyfix(v) if v < schema_version() => {
                 // An older schema: open writable once to migrate it.
-                Store::open_write(path)
+                Store::open_write(path).map_err(|e| match e {
+                    Error::Sqlite(s) if storage_is_read_only(&s) => Error::gallery(
+                        path,
+                        format!("has schema version {v}, which skyfix upgrades once where the file can be written; it is on read-only storage"),
+                    ),
+                    e => e,
+                })
             }
             Probe::Skyfix(_) => {
-                let conn = Connection::open_with_flags(
-                    path,
-                    OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
-                )?;
+                let conn = open_ro(path)?;
                 conn.busy_timeout(std::time::Duration::from_secs(10))?;
                 Ok(Store {
                     conn,

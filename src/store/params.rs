@@ -176,6 +176,28 @@ pub(super) fn set_params(conn: &Connection, p: &GalleryParams, source: Option<&s
     Ok(())
 }
 
+/// Refuses to mix tiles of two sources in one gallery: tiles cut from mosaics (`source`
+/// None) and a pre-cut dataset's (e.g. `denseuav`, whose tiles carry classes), either way.
+pub(super) fn check_source(
+    conn: &Connection,
+    db: &std::path::Path,
+    source: Option<&str>,
+) -> Result<()> {
+    let have = get_value(conn, SOURCE_KEY)?;
+    if have.as_deref() == source {
+        return Ok(());
+    }
+    let why = match (have, source) {
+        (None, Some(s)) => format!("was built from mosaics; import {s} into a new database"),
+        (Some(h), None) => format!(
+            "was imported from {h} (pre-cut images with classes); build from mosaics into a new database"
+        ),
+        (Some(h), Some(s)) => format!("was imported from {h}; import {s} into a new database"),
+        (None, None) => unreachable!("equal sources return early"),
+    };
+    Err(Error::gallery(db, why))
+}
+
 /// Makes `model` the gallery's default for queries (inside the caller's transaction).
 pub(super) fn set_default_model(conn: &Connection, model: &str) -> Result<()> {
     set_value(conn, DEFAULT_MODEL_KEY, model)
@@ -228,6 +250,15 @@ impl Store {
             ));
         }
         Ok(Some(p))
+    }
+
+    /// Refuses to add tiles of `source` (None: cut from mosaics) to a gallery that holds
+    /// another source's (see [`check_source`]).
+    pub fn check_source(&self, source: Option<&str>) -> Result<()> {
+        if self.params()?.is_none() {
+            return Ok(());
+        }
+        check_source(&self.conn, &self.path, source)
     }
 
     /// Where the gallery's tiles came from: None for mosaics, else e.g. `denseuav`.

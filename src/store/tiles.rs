@@ -126,7 +126,8 @@ impl Store {
         Ok(rows.collect::<rusqlite::Result<_>>()?)
     }
 
-    /// Each scale's ground width, read off the first tile of the scale (by id).
+    /// Each scale's ground width, read off the first tile of the scale (by id); a width or
+    /// latitude no skyfix writes is an error naming the gallery.
     pub fn scale_widths(&self) -> Result<Vec<ScaleWidth>> {
         let mut st = self.conn.prepare(
             "SELECT scale, width_m, lat FROM tiles
@@ -139,6 +140,19 @@ impl Store {
                 lat: r.get(2)?,
             })
         })?;
-        Ok(rows.collect::<rusqlite::Result<_>>()?)
+        let widths: Vec<ScaleWidth> = rows.collect::<rusqlite::Result<_>>()?;
+        if let Some(w) = widths
+            .iter()
+            .find(|w| !(w.width_m > 0.0 && w.width_m < 1e7 && w.scale > 0.0 && w.lat.abs() <= 90.0))
+        {
+            return Err(Error::gallery(
+                &self.path,
+                format!(
+                    "corrupt tile of scale {}: width {} m at latitude {}",
+                    w.scale, w.width_m, w.lat
+                ),
+            ));
+        }
+        Ok(widths)
     }
 }

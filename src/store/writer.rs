@@ -9,9 +9,9 @@ use std::path::Path;
 
 use rusqlite::params;
 
-use super::params::set_params;
+use super::params::{check_source, set_params};
 use super::{remove_files, GalleryParams, Store, TileFormat};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::geo::BBox;
 
 /// A tile ready to be stored.
@@ -62,11 +62,21 @@ pub struct NewMosaic {
     pub bbox: BBox,
 }
 
+/// How a build decides which cells of an epoch to skip. It is recorded with the epoch, so a
+/// later build of the same epoch with other values is refused instead of mixing two rules.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SkipRule {
+    pub max_nodata: f64,
+    pub fill_rgb: Option<[u8; 3]>,
+}
+
 /// An epoch and its sources.
 #[derive(Debug, Clone)]
 pub struct NewEpoch {
     pub label: String,
     pub mosaics: Vec<NewMosaic>,
+    /// The build's skip rule (None for pre-cut imports, which skip nothing).
+    pub skip_rule: Option<SkipRule>,
 }
 
 /// Ids of the registered epochs and of each epoch's mosaics, in the order given.
@@ -131,9 +141,11 @@ impl GalleryWriter {
         Ok(set)
     }
 
-    /// Writes `batch` in one transaction. Cells already present are left as they are, so a
-    /// batch replayed after a crash adds nothing twice.
-    pub fn write_batch(&mut self, batch: &[Record]) -> Result<()> {
+    /// Writes `batch` in one transaction; returns, per record, whether this call stored it.
+    /// Cells already present (a batch replayed after a crash, or a concurrent build's) are
+    /// left as they are and count as not stored.
+    pub fn write_batch(&mut self, batch: &[Record]) -> Result<Vec<bool>> {
+        let mut stored = Vec::with_capacity(batch.len());
         let tx = self.store.conn.transaction()?;
         {
             let mut tile = tx.prepare_cached(
@@ -170,6 +182,7 @@ impl GalleryWriter {
                             t.image,
                             t.class
                         ])?;
+                        stored.push(n == 1);
                         if n == 1 {
                             let b = &t.bbox;
                             rtree.execute(params![
@@ -188,13 +201,14 @@ impl GalleryWriter {
                         col,
                         nodata,
                     } => {
-                        skip.execute(params![epoch_id, scale, row, col, nodata])?;
+                        let n = skip.execute(params![epoch_id, scale, row, col, nodata])?;
+                        stored.push(n == 1);
                     }
                 }
             }
         }
         tx.commit()?;
-        Ok(())
+        Ok(stored)
     }
 
     /// Ends the write: folds the write-ahead log into the file.
@@ -212,6 +226,63 @@ impl GalleryWriter {
     }
 }
 
+/// `--fill-rgb` as stored: `R,G,B`, or `none`.
+fn fill_text(fill: Option<[u8; 3]>) -> String {
+    fill.map_or("none".into(), |[r, g, b]| format!("{r},{g},{b}"))
+}
+
+/// Records an epoch's skip rule, or refuses one that differs from the rule it was built
+/// with (an epoch without a recorded rule takes this one).
+fn record_skip_rule(
+    tx: &rusqlite::Transaction,
+    db: &Path,
+    epoch_id: i64,
+    label: &str,
+    rule: SkipRule,
+) -> Result<()> {
+    let (nodata, fill): (Option<f64>, Option<String>) = tx.query_row(
+        "SELECT max_nodata, fill_rgb FROM epochs WHERE id = ?1",
+        [epoch_id],
+        |r| Ok((r.get(0)?, r.get(1)?)),
+    )?;
+    let want_fill = fill_text(rule.fill_rgb);
+    let clash = |flag: &str, have: String, want: String| {
+        Err(Error::gallery(
+            db,
+            format!("epoch {label} was built with --{flag} {have}; this build asks for {want} (use the same value, or another epoch label)"),
+        ))
+    };
+    match (nodata, fill) {
+        (Some(n), _) if n != rule.max_nodata => {
+            clash("max-nodata", n.to_string(), rule.max_nodata.to_string())
+        }
+        (_, Some(f)) if f != want_fill => clash("fill-rgb", f, want_fill),
+        (Some(_), Some(_)) => Ok(()),
+        _ => {
+            tx.execute(
+                "UPDATE epochs SET max_nodata = ?1, fill_rgb = ?2 WHERE id = ?3",
+                params![rule.max_nodata, want_fill, epoch_id],
+            )?;
+            Ok(())
+        }
+    }
+}
+
+impl Store {
+    /// Columns of the cells of one grid row of an epoch and scale already handled (a tile
+    /// or a skipped cell): the build looks a row up just before cutting it.
+    pub fn done_cols(&self, epoch_id: i64, scale: f64, row: i64) -> Result<HashSet<i64>> {
+        let mut st = self.conn.prepare_cached(
+            "SELECT col FROM tiles WHERE epoch_id = ?1 AND scale = ?2 AND row = ?3
+             UNION ALL SELECT col FROM skipped WHERE epoch_id = ?1 AND scale = ?2 AND row = ?3",
+        )?;
+        let cols = st
+            .query_map(params![epoch_id, scale, row], |r| r.get(0))?
+            .collect::<rusqlite::Result<_>>()?;
+        Ok(cols)
+    }
+}
+
 /// Records parameters (new gallery), epochs and mosaics in one transaction.
 fn register(
     store: &mut Store,
@@ -219,10 +290,13 @@ fn register(
     source: Option<&str>,
     epochs: &[NewEpoch],
 ) -> Result<Registered> {
+    let path = store.path.clone();
     let tx = store.conn.transaction()?;
     let has: i64 = tx.query_row("SELECT count(*) FROM gallery", [], |r| r.get(0))?;
     if has == 0 {
         set_params(&tx, params, source)?;
+    } else {
+        check_source(&tx, &path, source)?;
     }
     let mut epoch_ids = Vec::with_capacity(epochs.len());
     let mut mosaic_ids = Vec::with_capacity(epochs.len());
@@ -234,6 +308,9 @@ fn register(
         let eid: i64 = tx.query_row("SELECT id FROM epochs WHERE label = ?1", [&e.label], |r| {
             r.get(0)
         })?;
+        if let Some(rule) = e.skip_rule {
+            record_skip_rule(&tx, &path, eid, &e.label, rule)?;
+        }
         let mut ids = Vec::with_capacity(e.mosaics.len());
         for m in &e.mosaics {
             let b = &m.bbox;
