@@ -21,8 +21,9 @@ use crate::interrupt;
 use crate::mosaic::{self, MosaicInfo, Resampling};
 use crate::progress::Progress;
 use crate::store::params::{check_out_px, check_spacing, check_tile_px, check_zoom};
-use crate::store::writer::{GalleryWriter, NewEpoch, NewMosaic, NewTile, Record};
+use crate::store::writer::{GalleryWriter, NewEpoch, NewMosaic, NewTile, Record, SkipRule};
 use crate::store::{GalleryParams, Store, TileFormat};
+use crate::value::{self, Bound};
 
 /// Default scales: DenseUAV's small/middle/big crops (640/768/896 px of 768).
 pub const DEFAULT_SCALES: [f64; 3] = [0.75, 1.0, 1.25];
@@ -128,6 +129,11 @@ pub struct BuildReport {
     pub per_scale: Vec<ScaleReport>,
 }
 
+/// Largest scale a tile may have (a tile of scale s covers tile-px * s pixels).
+pub const MAX_SCALE: f64 = 64.0;
+/// Most cells per transaction (`--batch`).
+pub const MAX_BATCH: usize = 4096;
+
 fn validate(o: &BuildOptions) -> Result<()> {
     if o.mosaics.is_empty() {
         return Err(Error::invalid(
@@ -136,29 +142,41 @@ fn validate(o: &BuildOptions) -> Result<()> {
             "at least one --mosaic is needed",
         ));
     }
+    for m in &o.mosaics {
+        value::label("epoch", &m.epoch)?;
+    }
     o.zoom.map(check_zoom).transpose()?;
     o.spacing_m.map(check_spacing).transpose()?;
     if o.scales.is_empty() {
         return Err(Error::invalid("scales", "", "at least one scale is needed"));
     }
     for &s in &o.scales {
-        if !(s.is_finite() && s > 0.0) {
-            return Err(Error::invalid("scale", s, "must be > 0"));
-        }
+        value::number("scale", s, Bound::Excl(0.0), Bound::Incl(MAX_SCALE))?;
     }
     o.tile_px.map(check_tile_px).transpose()?;
     o.out_px.map(check_out_px).transpose()?;
-    if !(0.0..=1.0).contains(&o.max_nodata) {
-        return Err(Error::invalid(
-            "max-nodata",
-            o.max_nodata,
-            "must be within 0..=1",
-        ));
-    }
-    if o.batch == 0 {
-        return Err(Error::invalid("batch", 0, "must be > 0"));
-    }
+    value::number(
+        "max-nodata",
+        o.max_nodata,
+        Bound::Incl(0.0),
+        Bound::Incl(1.0),
+    )?;
+    value::count("batch", o.batch, 1, MAX_BATCH)?;
     Ok(())
+}
+
+/// The options with each scale once (`1,1,1.0` is one scale), in the order given.
+fn unique_scales(o: &BuildOptions) -> BuildOptions {
+    let mut scales: Vec<f64> = Vec::with_capacity(o.scales.len());
+    for &s in &o.scales {
+        if !scales.iter().any(|x| x.to_bits() == s.to_bits()) {
+            scales.push(s);
+        }
+    }
+    BuildOptions {
+        scales,
+        ..o.clone()
+    }
 }
 
 /// Merges the requested parameters with the gallery's, refusing any that disagree.
@@ -280,29 +298,49 @@ fn plan_epochs(o: &BuildOptions) -> Result<(Vec<MosaicInfo>, Vec<EpochPlan>)> {
     Ok((infos, plans))
 }
 
-/// The grid cells of each epoch; an epoch whose mosaics hold no grid centre is an error.
-fn plan_cells(plans: &[EpochPlan], params: &GalleryParams) -> Result<Vec<Vec<grid::Cell>>> {
+/// The number of grid cells of each epoch, counted without listing them: a spacing that
+/// puts more than [`grid::MAX_CELLS`] into an epoch's mosaics is refused (estimated from the
+/// extent first, so an absurd spacing costs nothing), and an epoch whose mosaics hold no
+/// grid centre is an error.
+fn count_cells(plans: &[EpochPlan], params: &GalleryParams) -> Result<Vec<u64>> {
     let grid = params.grid();
-    plans
-        .iter()
-        .map(|p| {
-            let cells = grid.cells_in(&p.bbox);
-            if cells.is_empty() {
-                return Err(Error::mosaic(
-                    &p.mosaics[0].path,
-                    format!(
-                        "covers nothing: no grid centre ({} m spacing) falls inside it",
-                        params.spacing_m
-                    ),
-                ));
-            }
-            Ok(cells)
-        })
-        .collect()
+    let too_many = |p: &EpochPlan, n: String| {
+        Error::invalid(
+            "spacing-m",
+            params.spacing_m,
+            format!(
+                "puts {n} grid cells into the mosaics of epoch {}, more than the {} one build cuts per epoch (use a larger --spacing-m, or build the area in parts)",
+                p.label,
+                grid::MAX_CELLS
+            ),
+        )
+    };
+    let mut counts = Vec::with_capacity(plans.len());
+    for p in plans {
+        let estimate = grid.estimate(&p.bbox);
+        if estimate > grid::MAX_CELLS as f64 {
+            return Err(too_many(p, format!("about {estimate:.3e}")));
+        }
+        let n: u64 = grid.rows_in(p.bbox).map(|r| r.len() as u64).sum();
+        if n > grid::MAX_CELLS {
+            return Err(too_many(p, n.to_string()));
+        }
+        if n == 0 {
+            return Err(Error::mosaic(
+                &p.mosaics[0].path,
+                format!(
+                    "covers nothing: no grid centre ({} m spacing) falls inside it",
+                    params.spacing_m
+                ),
+            ));
+        }
+        counts.push(n);
+    }
+    Ok(counts)
 }
 
-/// The epochs and mosaics as the gallery records them.
-fn new_epochs(plans: &[EpochPlan]) -> Vec<NewEpoch> {
+/// The epochs and mosaics as the gallery records them, with this build's skip rule.
+fn new_epochs(plans: &[EpochPlan], o: &BuildOptions) -> Vec<NewEpoch> {
     plans
         .iter()
         .map(|p| NewEpoch {
@@ -318,62 +356,91 @@ fn new_epochs(plans: &[EpochPlan]) -> Vec<NewEpoch> {
                     bbox: m.bbox,
                 })
                 .collect(),
+            skip_rule: Some(SkipRule {
+                max_nodata: o.max_nodata,
+                fill_rgb: o.fill_rgb,
+            }),
         })
         .collect()
 }
 
-/// The cells still to cut (in epoch, scale, grid order) and a report per (epoch, scale).
-fn pending(
-    writer: &GalleryWriter,
+/// Walks every cell of every (epoch, scale) in order, row by row: cells already in the
+/// gallery count as existing, the others are handed to `send` in chunks of `o.batch`.
+/// Memory holds one row and one chunk, whatever the grid's size.
+fn walk(
     o: &BuildOptions,
     plans: &[EpochPlan],
-    cells: &[Vec<grid::Cell>],
+    params: &GalleryParams,
     epoch_ids: &[i64],
-) -> Result<(Vec<Task>, Vec<ScaleReport>)> {
-    let mut reports = Vec::new();
-    let mut tasks = Vec::new();
+    reports: &mut [ScaleReport],
+    progress: &dyn Progress,
+    send: &mut Send,
+) -> Result<()> {
+    let reader = Store::open_read(&o.db)?;
+    let mut chunk = Vec::with_capacity(o.batch);
     for (ei, p) in plans.iter().enumerate() {
-        let done = writer.done_cells(epoch_ids[ei])?;
         for (si, &scale) in o.scales.iter().enumerate() {
-            let mut rep = ScaleReport {
-                epoch: p.label.clone(),
-                scale,
-                ..Default::default()
-            };
-            for &cell in &cells[ei] {
-                if done.contains(&(scale.to_bits(), cell.row, cell.col)) {
-                    rep.existing += 1;
-                } else {
-                    tasks.push(Task {
+            for row in params.grid().rows_in(p.bbox) {
+                let Some(first) = row.first() else { continue };
+                let done = reader.done_cols(epoch_ids[ei], scale, first.row)?;
+                for cell in row {
+                    if done.contains(&cell.col) {
+                        reports[ei * o.scales.len() + si].existing += 1;
+                        progress.advance(1);
+                        continue;
+                    }
+                    chunk.push(Task {
                         epoch: ei,
                         scale_idx: si,
                         cell,
                     });
+                    if chunk.len() == o.batch {
+                        send(&mut chunk)?;
+                    }
                 }
             }
-            reports.push(rep);
         }
     }
-    Ok((tasks, reports))
+    if !chunk.is_empty() {
+        send(&mut chunk)?;
+    }
+    Ok(())
+}
+
+/// An empty report per (epoch, scale), in walking order.
+fn empty_reports(plans: &[EpochPlan], scales: &[f64]) -> Vec<ScaleReport> {
+    plans
+        .iter()
+        .flat_map(|p| {
+            scales.iter().map(|&scale| ScaleReport {
+                epoch: p.label.clone(),
+                scale,
+                ..Default::default()
+            })
+        })
+        .collect()
 }
 
 /// Runs a build. `progress` advances once per cell.
 pub fn build(o: &BuildOptions, progress: &dyn Progress) -> Result<BuildReport> {
     let t0 = Instant::now();
+    let o = &unique_scales(o);
     validate(o)?;
     let (infos, plans) = plan_epochs(o)?;
     // The database, still read-only.
     let existing_params = if Store::check(&o.db)? {
-        Store::open_read(&o.db)?.params()?
+        let store = Store::open_read(&o.db)?;
+        store.check_source(None)?;
+        store.params()?
     } else {
         None
     };
     let params = resolve_params(o, existing_params, &infos, &o.db)?;
-    let cells = plan_cells(&plans, &params)?;
+    let cells = count_cells(&plans, &params)?;
     // Now write: schema, parameters, epochs and mosaics, in one transaction.
-    let (writer, ids) = GalleryWriter::open(&o.db, &params, None, &new_epochs(&plans))?;
-    let (tasks, mut reports) = pending(&writer, o, &plans, &cells, &ids.epoch_ids)?;
-    progress.start(tasks.len() as u64);
+    let (writer, ids) = GalleryWriter::open(&o.db, &params, None, &new_epochs(&plans, o))?;
+    progress.start(cells.iter().sum::<u64>() * o.scales.len() as u64);
+    let mut reports = empty_reports(&plans, &o.scales);
     let cut = |t: &Task| -> Result<Record> {
         let p = &plans[t.epoch];
         cut_cell(
@@ -385,16 +452,17 @@ pub fn build(o: &BuildOptions, progress: &dyn Progress) -> Result<BuildReport> {
             &ids.mosaic_ids[t.epoch],
         )
     };
-    let counted = |t: &Task, r: &Record, reports: &mut Vec<ScaleReport>| {
-        let rep = &mut reports[t.epoch * o.scales.len() + t.scale_idx];
-        match r {
-            Record::Tile(_) => rep.written += 1,
-            Record::Skipped { .. } => rep.skipped += 1,
-        }
+    let walker = |reports: &mut Vec<ScaleReport>, send: &mut Send| {
+        walk(o, &plans, &params, &ids.epoch_ids, reports, progress, send)
     };
-    cut_and_write(writer, &tasks, o.batch, &cut, progress, |t, r| {
-        counted(t, r, &mut reports)
-    })?;
+    cut_and_write(
+        writer,
+        o.scales.len(),
+        &mut reports,
+        &walker,
+        &cut,
+        progress,
+    )?;
     progress.finish();
     Ok(BuildReport {
         db: o.db.display().to_string(),
@@ -410,61 +478,82 @@ pub fn build(o: &BuildOptions, progress: &dyn Progress) -> Result<BuildReport> {
     })
 }
 
-/// Cuts `tasks` in parallel chunks of `batch` (in order) and commits each chunk from one
-/// writer thread; `counted` sees every record before it is sent. An interruption stops at
-/// the next chunk boundary, after everything sent so far is committed.
+/// A chunk of cut cells on their way to the writer: (report index, record).
+type Chunk = Vec<(usize, Record)>;
+/// Takes each chunk of cells to cut.
+type Send<'a> = dyn FnMut(&mut Vec<Task>) -> Result<()> + 'a;
+/// Walks the cells, handing chunks to a [`Send`].
+type Walk<'a> = dyn Fn(&mut Vec<ScaleReport>, &mut Send) -> Result<()> + 'a;
+
+/// Walks the cells (see [`walk`]), cuts each chunk in parallel (in order) and commits it
+/// from one writer thread, which counts what each commit really stored: cells a concurrent
+/// build wrote first count as existing, not written. An interruption stops at the next chunk
+/// boundary, after everything sent so far is committed.
 fn cut_and_write(
-    mut writer: GalleryWriter,
-    tasks: &[Task],
-    batch: usize,
+    writer: GalleryWriter,
+    n_scales: usize,
+    reports: &mut Vec<ScaleReport>,
+    walk: &Walk,
     cut: &(dyn Fn(&Task) -> Result<Record> + Sync),
     progress: &dyn Progress,
-    mut counted: impl FnMut(&Task, &Record),
 ) -> Result<()> {
-    let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<Record>>(2);
-    let thread = std::thread::spawn(move || -> Result<()> {
-        for batch in rx {
-            writer.write_batch(&batch)?;
-        }
-        writer.finish();
-        Ok(())
-    });
-    let mut failure = None;
-    for chunk in tasks.chunks(batch) {
-        if let Err(e) = interrupt::check() {
-            failure = Some(e);
-            break;
-        }
-        let records: Result<Vec<Record>> = chunk
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Chunk>(2);
+    let n_reports = reports.len();
+    let thread = std::thread::spawn(move || write_chunks(writer, rx, n_reports));
+    let mut send = |chunk: &mut Vec<Task>| -> Result<()> {
+        interrupt::check()?;
+        let records: Vec<Record> = chunk
             .par_iter()
             .map(|t| {
                 let r = cut(t);
                 progress.advance(1);
                 r
             })
+            .collect::<Result<_>>()?;
+        let msg: Chunk = chunk
+            .drain(..)
+            .map(|t| t.epoch * n_scales + t.scale_idx)
+            .zip(records)
             .collect();
-        match records {
-            Ok(recs) => {
-                for (t, r) in chunk.iter().zip(&recs) {
-                    counted(t, r);
-                }
-                if tx.send(recs).is_err() {
-                    break; // the writer failed; its error is reported below
-                }
-            }
-            Err(e) => {
-                failure = Some(e);
-                break;
-            }
-        }
-    }
+        // A closed channel means the writer failed; its error is reported below.
+        tx.send(msg)
+            .map_err(|_| Error::Failed("the gallery writer stopped".into()))
+    };
+    let walked = walk(reports, &mut send);
     drop(tx);
     rayon::broadcast(|_| mosaic::close_thread_datasets());
-    let wrote = thread.join().expect("writer thread panicked");
-    if let Some(e) = failure {
-        return Err(e);
+    let tallies = thread.join().expect("writer thread panicked")?;
+    walked?;
+    for (r, [written, skipped, existing]) in reports.iter_mut().zip(tallies) {
+        r.written += written;
+        r.skipped += skipped;
+        r.existing += existing;
     }
-    wrote
+    Ok(())
+}
+
+/// The writer thread: commits each chunk and counts, per report, the tiles and skipped cells
+/// it stored and the cells it found already stored.
+fn write_chunks(
+    mut writer: GalleryWriter,
+    rx: std::sync::mpsc::Receiver<Chunk>,
+    n_reports: usize,
+) -> Result<Vec<[u64; 3]>> {
+    let mut tallies = vec![[0u64; 3]; n_reports];
+    for chunk in rx {
+        let (at, records): (Vec<usize>, Vec<Record>) = chunk.into_iter().unzip();
+        let stored = writer.write_batch(&records)?;
+        for ((i, r), stored) in at.into_iter().zip(&records).zip(stored) {
+            let slot = match (stored, r) {
+                (true, Record::Tile(_)) => 0,
+                (true, Record::Skipped { .. }) => 1,
+                (false, _) => 2,
+            };
+            tallies[i][slot] += 1;
+        }
+    }
+    writer.finish();
+    Ok(tallies)
 }
 
 fn cut_cell(

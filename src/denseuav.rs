@@ -66,8 +66,7 @@ fn key(p: &str) -> String {
 impl Positions {
     /// Reads a positions file; a malformed line is an error naming the file and line.
     pub fn load(path: &Path) -> Result<Positions> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| Error::input(path, format!("cannot read: {e}")))?;
+        let text = crate::input::read_text(path, crate::input::TEXT)?;
         let mut by_key = HashMap::new();
         for (i, line) in text.lines().enumerate() {
             let line = line.trim();
@@ -194,6 +193,7 @@ pub fn gallery_images(root: &Path, pos: &Positions) -> Result<Vec<SatImage>> {
                     true,
                 ),
             };
+            crate::input::check(&f, crate::input::IMAGE)?;
             let dims = image::image_dimensions(&f)
                 .map_err(|e| Error::image(&f, format!("cannot read: {e}")))?;
             out.push(SatImage {
@@ -338,13 +338,8 @@ fn cut(img: &SatImage, o: &ImportOptions, epoch_id: i64, mosaic_id: i64) -> Resu
 
 /// Refuses a gallery built from mosaics, or imported with other parameters.
 fn check_existing(store: &Store, o: &ImportOptions) -> Result<()> {
+    store.check_source(Some(SOURCE))?;
     if let Some(p) = store.params()? {
-        if store.source()?.as_deref() != Some(SOURCE) {
-            return Err(Error::gallery(
-                &store.path,
-                "was built from mosaics; import DenseUAV into a new database",
-            ));
-        }
         if p.zoom != o.zoom || p.out_px != o.out_px || p.format != o.format {
             return Err(Error::gallery(
                 &store.path,
@@ -390,6 +385,7 @@ fn import_epochs(o: &ImportOptions, images: &[SatImage]) -> Result<Vec<NewEpoch>
     let mut epochs = [&o.epoch, &o.old_epoch].map(|label| NewEpoch {
         label: label.clone(),
         mosaics: Vec::new(),
+        skip_rule: None,
     });
     for img in images {
         let (w, h) = img.dims;
@@ -413,6 +409,8 @@ fn import_epochs(o: &ImportOptions, images: &[SatImage]) -> Result<Vec<NewEpoch>
 fn check_options(o: &ImportOptions) -> Result<()> {
     crate::store::params::check_zoom(o.zoom)?;
     crate::store::params::check_out_px(o.out_px)?;
+    crate::value::label("epochs", &o.epoch)?;
+    crate::value::label("epochs", &o.old_epoch)?;
     if o.epoch.is_empty() || o.old_epoch.is_empty() || o.epoch == o.old_epoch {
         return Err(Error::invalid(
             "epochs",
@@ -471,7 +469,8 @@ pub fn import(o: &ImportOptions, progress: &dyn Progress) -> Result<ImportReport
     })
 }
 
-/// Writes the images not yet in the gallery, 64 per transaction; returns how many.
+/// Writes the images not yet in the gallery, 64 per transaction; returns how many this run
+/// stored.
 fn write_images(
     writer: &mut GalleryWriter,
     o: &ImportOptions,
@@ -498,17 +497,19 @@ fn write_images(
         }
     }
     progress.start(todo.len() as u64);
+    let mut written = 0;
     for chunk in todo.chunks(64) {
         interrupt::check()?;
         let batch: Vec<Record> = chunk
             .par_iter()
             .map(|(mosaic_id, img)| cut(img, o, epoch_of(img), *mosaic_id))
             .collect::<Result<_>>()?;
-        writer.write_batch(&batch)?;
+        // Count what this run stored: a concurrent import may have written some first.
+        written += writer.write_batch(&batch)?.iter().filter(|s| **s).count();
         progress.advance(chunk.len() as u64);
     }
     progress.finish();
-    Ok(todo.len())
+    Ok(written)
 }
 
 #[cfg(test)]

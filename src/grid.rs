@@ -7,6 +7,10 @@
 
 use crate::geo::{self, BBox};
 
+/// Most grid cells one build cuts per epoch (per scale): a spacing that puts more into the
+/// mosaics' extent is refused before anything is enumerated.
+pub const MAX_CELLS: u64 = 10_000_000;
+
 /// The grid of a gallery.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Grid {
@@ -49,27 +53,50 @@ impl Grid {
 
     /// Every cell whose centre lies inside `bbox`, in row then column order.
     pub fn cells_in(&self, bbox: &BBox) -> Vec<Cell> {
+        self.rows_in(*bbox).flatten().collect()
+    }
+
+    /// The cells inside `bbox` row by row (south to north, each west to east), made as they
+    /// are asked for: memory holds one row, whatever the grid's size.
+    pub fn rows_in(self, bbox: BBox) -> impl Iterator<Item = Vec<Cell>> {
         let mid = (bbox.min_lat + bbox.max_lat) / 2.0;
         let per_row = self.spacing_m / geo::metres_per_deg_lat(mid);
         let r0 = ((bbox.min_lat - self.origin_lat) / per_row).floor() as i64 - 2;
         let r1 = ((bbox.max_lat - self.origin_lat) / per_row).ceil() as i64 + 2;
-        let mut out = Vec::new();
-        for row in r0..=r1 {
+        (r0..=r1).filter_map(move |row| {
             let lat = self.row_lat(row);
             if lat < bbox.min_lat || lat > bbox.max_lat {
-                continue;
+                return None;
             }
             let per_col = self.spacing_m / geo::metres_per_deg_lon(lat);
             let c0 = ((bbox.min_lon - self.origin_lon) / per_col).floor() as i64 - 1;
             let c1 = ((bbox.max_lon - self.origin_lon) / per_col).ceil() as i64 + 1;
-            for col in c0..=c1 {
-                let lon = self.col_lon(lat, col);
-                if bbox.contains(lat, lon) {
-                    out.push(Cell { row, col, lat, lon });
-                }
-            }
-        }
-        out
+            let cells: Vec<Cell> = (c0..=c1)
+                .map(|col| Cell {
+                    row,
+                    col,
+                    lat,
+                    lon: self.col_lon(lat, col),
+                })
+                .filter(|c| bbox.contains(c.lat, c.lon))
+                .collect();
+            Some(cells)
+        })
+    }
+
+    /// An upper bound of the cells inside `bbox` from its size alone (nothing enumerated):
+    /// rows across its latitude span times columns across its longitude span where a degree
+    /// of longitude is longest (nearest the equator), plus the edges.
+    pub fn estimate(&self, bbox: &BBox) -> f64 {
+        let mid = (bbox.min_lat + bbox.max_lat) / 2.0;
+        let rows = (bbox.max_lat - bbox.min_lat) * geo::metres_per_deg_lat(mid) / self.spacing_m;
+        let widest = if bbox.min_lat > 0.0 {
+            bbox.min_lat
+        } else {
+            bbox.max_lat.min(0.0)
+        };
+        let cols = (bbox.max_lon - bbox.min_lon) * geo::metres_per_deg_lon(widest) / self.spacing_m;
+        (rows + 3.0) * (cols + 3.0)
     }
 }
 
