@@ -20,6 +20,12 @@ use crate::progress::Progress;
 use crate::store::embeddings::NewModel;
 use crate::store::Store;
 
+/// Most tiles per inference batch (`--batch`).
+pub const MAX_BATCH: usize = 256;
+
+/// Most bytes of pre-processed pixels one batch holds (larger batches are split).
+const PIXEL_BUDGET_BYTES: usize = 256 << 20;
+
 /// What `skyfix embed --json` prints.
 #[derive(Debug, Clone, Serialize)]
 pub struct EmbedReport {
@@ -36,23 +42,6 @@ pub struct EmbedReport {
     /// Seconds spent inside the ONNX Runtime session.
     pub inference_seconds: f64,
     pub tiles_per_s: f64,
-}
-
-/// Refuses a model whose id the gallery already holds with another file or dim.
-fn check_identity(store: &Store, e: &Embedder) -> Result<()> {
-    let m = &e.manifest;
-    if let Some(old) = store.model(&m.id)? {
-        if old.dim != m.dim || old.file_sha256 != e.file_sha256 {
-            return Err(Error::gallery(
-                &store.path,
-                format!(
-                    "holds embeddings of model '{}' (dim {}, sha256 {}), but {} is dim {} sha256 {}: give the new model another id",
-                    m.id, old.dim, &old.file_sha256[..12.min(old.file_sha256.len())], m.model.display(), m.dim, &e.file_sha256[..12]
-                ),
-            ));
-        }
-    }
-    Ok(())
 }
 
 /// A batch of pre-processed tiles: their ids and NCHW pixels.
@@ -86,7 +75,7 @@ fn read_batches(
                 .par_chunks_mut(per)
                 .zip(blobs.par_iter().zip(ids.par_iter()))
                 .try_for_each(|(out, (blob, id))| -> Result<()> {
-                    let img = image::load_from_memory(blob)
+                    let img = crate::imagery::decode(blob)
                         .map_err(|e| {
                             Error::gallery(&db, format!("tile {id} image is corrupt: {e}"))
                         })?
@@ -120,8 +109,7 @@ fn embed_batches(
             let vecs = embedder.run(pixels, ids.len())?;
             inference += ti.elapsed().as_secs_f64();
             let rows: Vec<(i64, Vec<f32>)> = ids.into_iter().zip(vecs).collect();
-            store.write_embeddings(model, &rows)?;
-            Ok(rows.len())
+            store.write_embeddings(model, &rows)
         })();
         match step {
             Ok(n) => {
@@ -145,9 +133,7 @@ pub fn embed_gallery(
     progress: &dyn Progress,
 ) -> Result<EmbedReport> {
     let t0 = Instant::now();
-    if batch == 0 {
-        return Err(Error::invalid("batch", 0, "must be > 0"));
-    }
+    crate::value::count("batch", batch, 1, MAX_BATCH)?;
     if !Store::check(db)? {
         return Err(Error::NotSkyfixDb {
             path: db.to_path_buf(),
@@ -155,13 +141,23 @@ pub fn embed_gallery(
         });
     }
     // Load the model before touching the gallery: a bad model leaves it as it was.
-    let mut embedder = Embedder::new(manifest, 0)?;
+    let embedder = Embedder::new(manifest, 0)?;
+    embed_with(db, embedder, t0, batch, progress)
+}
+
+/// [`embed_gallery`] with a model already loaded (at `t0`).
+pub fn embed_with(
+    db: &Path,
+    mut embedder: Embedder,
+    t0: Instant,
+    batch: usize,
+    progress: &dyn Progress,
+) -> Result<EmbedReport> {
     let load_seconds = t0.elapsed().as_secs_f64();
+    crate::value::count("batch", batch, 1, MAX_BATCH)?;
+    // Identity and one real forward pass, read-only: a failed embed changes nothing.
+    let todo = super::identity::check_gallery(db, &mut embedder)?;
     let mut store = Store::open_write(db)?;
-    if store.tile_count()? == 0 {
-        return Err(Error::gallery(db, "has no tiles to embed"));
-    }
-    check_identity(&store, &embedder)?;
     let m = &embedder.manifest;
     let model = NewModel {
         id: m.id.clone(),
@@ -170,12 +166,14 @@ pub fn embed_gallery(
         manifest: m.to_toml(),
     };
     let existing = store.embedding_count(&model.id)?;
-    let todo = store.unembedded_tiles(&model.id)?;
     if todo.is_empty() {
         // Nothing to add, but the model asked for becomes the default.
         store.write_embeddings(&model, &[])?;
     }
     progress.start(todo.len() as u64);
+    // A batch's pixels stay within the budget whatever the input size.
+    let per_image = 12 * (m.input_size as usize).pow(2);
+    let batch = batch.min((PIXEL_BUDGET_BYTES / per_image).max(1));
     let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Batch>>(1);
     let (path, reader_manifest) = (db.to_path_buf(), embedder.manifest.clone());
     let reader = std::thread::spawn(move || read_batches(path, todo, batch, reader_manifest, tx));

@@ -5,6 +5,7 @@
 //! ([`Pooling`]) to one vector and L2-normalised, so cosine similarity is a dot product.
 
 pub mod gallery;
+pub mod identity;
 pub mod manifest;
 pub mod onnx;
 
@@ -70,8 +71,7 @@ impl Embedder {
     /// Loads the manifest's model with `threads` intra-op threads (0 = all cores).
     pub fn new(manifest: Manifest, threads: usize) -> Result<Embedder> {
         init_runtime()?;
-        let bytes = std::fs::read(&manifest.model)
-            .map_err(|e| model_err(&manifest, format!("cannot read ONNX file: {e}")))?;
+        let bytes = crate::input::read(&manifest.model, crate::input::ONNX)?;
         let file_sha256 = format!("{:x}", Sha256::digest(&bytes));
         let (outputs, produced) = onnx::tensor_names(&bytes)
             .ok_or_else(|| model_err(&manifest, "is not an ONNX model"))?;
@@ -120,6 +120,16 @@ impl Embedder {
             input,
             file_sha256,
         })
+    }
+
+    /// Name of the input the model is fed.
+    pub fn input_name(&self) -> &str {
+        &self.input
+    }
+
+    /// Name of the model's first input (what a manifest without `input` feeds).
+    pub fn first_input(&self) -> &str {
+        self.session.inputs.first().map_or("", |i| i.name.as_str())
     }
 
     /// Writes one image's normalised NCHW pixels into `out` (`3 * size * size` floats).
@@ -247,7 +257,8 @@ pub fn normalise(v: &mut [f32]) -> bool {
 
 /// The embedder for queries against a gallery: the model the gallery was embedded with
 /// (`model_id` picks one when it holds several), loaded from its recorded manifest or from
-/// `manifest` when given. A model whose id, dim or file differs from the gallery's is refused.
+/// `manifest` when given. A model that differs from the gallery's in anything that changes
+/// vectors (see [`identity`]) is refused, naming the field.
 pub fn query_embedder(
     store: &crate::store::Store,
     model_id: Option<&str>,
@@ -272,17 +283,17 @@ pub fn query_embedder(
         ));
     }
     let e = Embedder::new(m, 0)?;
-    if e.file_sha256 != row.file_sha256 {
-        return Err(model_err(
-            &e.manifest,
-            format!(
-                "is not the file the gallery was embedded with (sha256 {} vs {})",
-                &e.file_sha256[..12],
-                &row.file_sha256[..12]
-            ),
-        ));
-    }
-    Ok((row, e))
+    let why = match identity::difference(store, &row, &e)? {
+        None => return Ok((row, e)),
+        Some([f, have, want]) if f == "file sha256" => {
+            format!("is not the file the gallery was embedded with (sha256 {want} vs {have})")
+        }
+        Some([f, have, want]) => format!(
+            "has {f} {want}, the gallery's model {} was embedded with {f} {have}: queries need the gallery's exact model",
+            row.id
+        ),
+    };
+    Err(model_err(&e.manifest, why))
 }
 
 #[cfg(test)]
