@@ -117,7 +117,8 @@ impl TopK {
     fn new(k: usize) -> Self {
         TopK {
             k,
-            heap: BinaryHeap::with_capacity(k + 1),
+            // Grown as hits come: a huge k costs nothing until the hits exist.
+            heap: BinaryHeap::with_capacity(k.min(1024) + 1),
         }
     }
 

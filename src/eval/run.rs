@@ -25,6 +25,7 @@ use crate::index::Hit;
 use crate::localize::{Fix, LocateOptions, Locator, Prior, PriorSource, Search, Strategy};
 use crate::progress::Progress;
 use crate::store::Store;
+use crate::value;
 
 /// K values reported for Recall@K, SDM@K and MA@K (metres).
 pub const RECALL_K: [usize; 3] = [1, 5, 10];
@@ -294,21 +295,24 @@ pub struct Aggregates {
     pub heading_error_deg: Option<Stats>,
 }
 
-fn check_options(o: &EvalOptions) -> Result<()> {
-    if o.depth == 0 {
-        return Err(Error::invalid("k", 0, "must be > 0"));
+impl EvalOptions {
+    /// Checks every option against its range (see [`crate::value`]).
+    pub fn validate(&self) -> Result<()> {
+        value::count("k", self.depth, 1, crate::localize::validate::MAX_K)?;
+        if !matches!(self.strategy, Strategy::Global | Strategy::Neighbor) {
+            return Err(Error::invalid(
+                "strategy",
+                "auto",
+                "eval runs global or neighbor",
+            ));
+        }
+        value::positive("sdm-m-scale", self.sdm_m_scale)?;
+        value::positive("radius-m", self.radius_m)?;
+        if let Some(h) = self.hit_m {
+            value::positive("hit-m", h)?;
+        }
+        self.locate.validate()
     }
-    if !matches!(o.strategy, Strategy::Global | Strategy::Neighbor) {
-        return Err(Error::invalid(
-            "strategy",
-            "auto",
-            "eval runs global or neighbor",
-        ));
-    }
-    if !(o.sdm_m_scale.is_finite() && o.sdm_m_scale > 0.0) {
-        return Err(Error::invalid("sdm-m-scale", o.sdm_m_scale, "must be > 0"));
-    }
-    Ok(())
 }
 
 /// How one evaluation judges and ranks: the hit rule, the gallery's classes, the options
@@ -440,7 +444,7 @@ pub fn evaluate(
     o: &EvalOptions,
     progress: &dyn Progress,
 ) -> Result<EvalReport> {
-    check_options(o)?;
+    o.validate()?;
     let classes = store.tile_classes()?;
     let by_class = !classes.is_empty() && queries.iter().all(|q| q.class.is_some());
     let hit_m = o.hit_m.unwrap_or(loc.params.spacing_m);

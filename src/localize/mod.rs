@@ -21,6 +21,7 @@ pub mod photo;
 pub mod query;
 pub mod refine;
 pub mod track;
+pub mod validate;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -215,12 +216,25 @@ pub struct Locator {
     pub epoch_mosaics: HashMap<String, Vec<PathBuf>>,
     refiner: Option<refine::Refiner>,
     tiles: Option<Store>,
+    /// Photo values left out by [`Locator::locate`] (see `PhotoMeta::warnings`), with the
+    /// photo's path, for the caller to show and clear.
+    pub warnings: Vec<String>,
 }
 
 /// The rankings of every variant (heading) of a query, and the search that made them.
 struct Ranking {
     runs: Vec<Vec<Hit>>,
     search: Search,
+}
+
+/// Embeds the variants of a query [`validate::ROTATION_BATCH`] at a time: the model's
+/// memory stays that of one small batch whatever `--rotations` is.
+fn embed_in_batches(e: &mut Embedder, imgs: &[&image::RgbImage]) -> Result<Vec<Vec<f32>>> {
+    let mut out = Vec::with_capacity(imgs.len());
+    for chunk in imgs.chunks(validate::ROTATION_BATCH) {
+        out.extend(e.embed_images(chunk)?);
+    }
+    Ok(out)
 }
 
 /// Each scale's tile width in pixels of the zoom (the same for every tile of a built
@@ -264,6 +278,7 @@ impl Locator {
             epoch_mosaics: summary.epoch_mosaics(),
             refiner: None,
             tiles: None,
+            warnings: Vec::new(),
         })
     }
 
@@ -275,6 +290,8 @@ impl Locator {
     /// Locates a photo. `prior` (the previous fix, for tracking) wins over `--near` and GPS.
     pub fn locate(&mut self, path: &Path, prior: Option<Prior>, o: &LocateOptions) -> Result<Fix> {
         let prepared = self.prepare(path, &o.query)?;
+        let at = path.display();
+        (self.warnings).extend(prepared.meta.warnings.iter().map(|w| format!("{at}: {w}")));
         let prior = prior
             .or(o.near.map(|(lat, lon)| Prior {
                 lat,
@@ -402,8 +419,9 @@ impl Locator {
         o: &LocateOptions,
         depth: usize,
     ) -> Result<(Fix, Vec<Hit>)> {
+        o.validate()?;
         let imgs: Vec<&image::RgbImage> = p.variants.iter().map(|v| &v.image).collect();
-        let vecs = self.embedder.embed_images(&imgs)?;
+        let vecs = embed_in_batches(&mut self.embedder, &imgs)?;
         let k = o.k.max(1);
         // Beyond the k fused, more hits let the fusion see rival places.
         let pool = k * RIVAL_POOL;
@@ -550,7 +568,7 @@ impl Locator {
                 *tiles = Some(Store::open_read(db)?);
             }
             let (bytes, _) = tiles.as_ref().expect("opened").tile_image(id)?;
-            Ok(image::load_from_memory(&bytes)
+            Ok(crate::imagery::decode(&bytes)
                 .map_err(|e| Error::gallery(db, format!("tile {id} cannot be decoded: {e}")))?
                 .to_rgb8())
         };
