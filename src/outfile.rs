@@ -1,6 +1,7 @@
 //! Output files that appear whole or not at all: written under a temporary name beside the
 //! target and renamed over it at the end, so a failed or killed command leaves nothing
-//! half-written behind.
+//! half-written behind (the temporary files of a killed run are removed by the next run
+//! for the same target). `--force` replaces a file, never a folder.
 
 use std::path::{Path, PathBuf};
 
@@ -15,12 +16,18 @@ pub struct TempOut {
 
 impl TempOut {
     /// Reserves a temporary name for `target`. With `force` false an existing target is an
-    /// error; its folder must exist.
+    /// error; an existing folder always is (`--force` never deletes a tree); its folder must
+    /// exist.
     pub fn new(target: &Path, force: bool) -> Result<TempOut> {
         let err = |why: String| Error::Output {
             path: target.to_path_buf(),
             why,
         };
+        if target.is_dir() {
+            return Err(err(
+                "is a folder: --force replaces a file, never a folder (remove it yourself, or choose another output)".into(),
+            ));
+        }
         if target.exists() && !force {
             return Err(err("exists (use --force to replace it)".into()));
         }
@@ -38,6 +45,7 @@ impl TempOut {
             .into_owned();
         let tmp = dir.join(format!(".{name}.skyfix-{}.tmp", std::process::id()));
         remove_all(&tmp);
+        remove_stale(&dir, &name);
         Ok(TempOut {
             tmp,
             target: target.to_path_buf(),
@@ -45,24 +53,13 @@ impl TempOut {
         })
     }
 
-    /// Moves the finished temporary file (or folder) over the target.
+    /// Moves the finished temporary file (or folder) over the target (a file; a folder that
+    /// appeared meanwhile is left alone and the move fails).
     pub fn commit(mut self) -> Result<()> {
-        let err = |e: std::io::Error| Error::Output {
+        std::fs::rename(&self.tmp, &self.target).map_err(|e| Error::Output {
             path: self.target.clone(),
             why: format!("cannot move the finished output into place: {e}"),
-        };
-        if self.target.is_dir() && self.tmp.is_dir() {
-            // rename(2) does not replace a non-empty folder: swap it out first.
-            let old = self.tmp.with_extension("old");
-            std::fs::rename(&self.target, &old).map_err(err)?;
-            std::fs::rename(&self.tmp, &self.target).map_err(err)?;
-            remove_all(&old);
-        } else {
-            if self.target.is_dir() {
-                std::fs::remove_dir_all(&self.target).map_err(err)?;
-            }
-            std::fs::rename(&self.tmp, &self.target).map_err(err)?;
-        }
+        })?;
         self.done = true;
         Ok(())
     }
@@ -72,6 +69,29 @@ impl Drop for TempOut {
     fn drop(&mut self) {
         if !self.done {
             remove_all(&self.tmp);
+        }
+    }
+}
+
+/// Removes the temporary outputs for `name` in `dir` left by runs that were killed: those
+/// whose process is gone (`/proc/PID`); a live run's are left alone.
+fn remove_stale(dir: &Path, name: &str) {
+    if !Path::new("/proc/self").exists() {
+        return; // no way to tell a live run from a dead one
+    }
+    let prefix = format!(".{name}.skyfix-");
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let file = e.file_name().to_string_lossy().into_owned();
+        let Some(rest) = file.strip_prefix(&prefix) else {
+            continue;
+        };
+        let pid: String = rest.chars().take_while(char::is_ascii_digit).collect();
+        let ours = pid == std::process::id().to_string();
+        if !pid.is_empty() && !ours && !Path::new("/proc").join(&pid).exists() {
+            remove_all(&e.path());
         }
     }
 }

@@ -143,7 +143,7 @@ fn export_gallery(
     t0: Instant,
 ) -> Result<ExportReport> {
     let tmp = TempOut::new(&o.out, o.force)?;
-    let c = gallery::copy(store, &o.area, &tmp.tmp)?;
+    let c = gallery::copy(store, &o.area, &tmp.tmp).map_err(|e| naming_output(e, &o.out))?;
     let bounds = Store::open_read(&tmp.tmp)?
         .footprint()?
         .unwrap_or(footprint);
@@ -365,15 +365,13 @@ fn export_map(
     };
     let tmp = TempOut::new(&o.out, o.force)?;
     let counts = match o.format {
-        Format::Mbtiles => plan.mbtiles(o, &tmp.tmp, progress)?,
-        Format::Gpkg => plan.gpkg(o, &tmp.tmp, progress)?,
-        Format::Xyz => plan.pyramid(
-            o,
-            &mut sinks::Xyz::create(&tmp.tmp, o.tile_format)?,
-            progress,
-        )?,
+        Format::Mbtiles => plan.mbtiles(o, &tmp.tmp, progress),
+        Format::Gpkg => plan.gpkg(o, &tmp.tmp, progress),
+        Format::Xyz => sinks::Xyz::create(&tmp.tmp, o.tile_format)
+            .and_then(|mut sink| plan.pyramid(o, &mut sink, progress)),
         Format::Gallery => unreachable!("handled by export_gallery"),
-    };
+    }
+    .map_err(|e| naming_output(e, &o.out))?;
     tmp.commit()?;
     Ok(ExportReport {
         out: o.out.display().to_string(),
@@ -393,6 +391,18 @@ fn export_map(
         bytes: size_of(&o.out),
         seconds: t0.elapsed().as_secs_f64(),
     })
+}
+
+/// An SQLite error while the output is written (a full disk) names the output, not the
+/// gallery read.
+fn naming_output(e: Error, out: &Path) -> Error {
+    match e {
+        Error::Sqlite(s) => Error::Output {
+            path: out.to_path_buf(),
+            why: format!("cannot write: {s}"),
+        },
+        e => e,
+    }
 }
 
 /// Runs an export.
