@@ -92,6 +92,21 @@ impl Error {
         }
     }
 
+    /// A write to a closed pipe (`skyfix info | head`): the reader has what it wanted, so the
+    /// command ends quietly.
+    pub fn is_broken_pipe(&self) -> bool {
+        matches!(self, Error::Io(e) if e.kind() == std::io::ErrorKind::BrokenPipe)
+    }
+
+    /// A bare SQLite error (a disk-full write, a corrupt page) as an error naming the gallery
+    /// it came from; other errors are returned as they are.
+    pub fn naming_gallery(self, db: &std::path::Path) -> Self {
+        match self {
+            Error::Sqlite(e) => Error::gallery(db, format!("sqlite: {e}")),
+            e => e,
+        }
+    }
+
     /// Exit code the binary uses for this error: 2 for bad input values, 1 otherwise.
     pub fn exit_code(&self) -> i32 {
         match self {

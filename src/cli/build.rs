@@ -10,7 +10,7 @@ use skyfix::{Error, Result};
 pub struct Args {
     /// Gallery database (created when absent; an existing one is extended).
     #[arg(long)]
-    db: PathBuf,
+    pub db: PathBuf,
     /// A mosaic and its epoch label, PATH@EPOCH (repeat for more mosaics or epochs).
     #[arg(long = "mosaic", required = true, value_name = "PATH@EPOCH")]
     mosaics: Vec<String>,
@@ -85,26 +85,38 @@ pub fn run(a: Args) -> Result<()> {
     o.fill_rgb = a.fill_rgb.as_deref().map(parse_rgb).transpose()?;
     o.batch = a.batch;
     // Load the model first, so a bad manifest fails before any tile is cut.
-    let manifest = super::embed::manifest_for(a.model.as_deref())?;
+    let manifest = super::embed::model_for(a.model.as_deref(), &a.db)?;
     let pb = super::progress_bar(a.quiet, "build");
     let report = build::build(&o, &pb)?;
     let embedded = super::embed::after(&a.db, manifest, a.quiet)?;
     if a.json {
         super::embed::print_with(&report, &embedded)?;
     } else if !a.quiet {
-        println!(
+        outln!(
             "{}: {} tiles written, {} skipped (no-data), {} already present, {:.1} s",
-            report.db, report.written, report.skipped, report.existing, report.seconds
-        );
-        println!(
+            report.db,
+            report.written,
+            report.skipped,
+            report.existing,
+            report.seconds
+        )?;
+        outln!(
             "{:<12} {:>6} {:>8} {:>8} {:>9}",
-            "epoch", "scale", "written", "skipped", "existing"
-        );
+            "epoch",
+            "scale",
+            "written",
+            "skipped",
+            "existing"
+        )?;
         for r in &report.per_scale {
-            println!(
+            outln!(
                 "{:<12} {:>6} {:>8} {:>8} {:>9}",
-                r.epoch, r.scale, r.written, r.skipped, r.existing
-            );
+                r.epoch,
+                r.scale,
+                r.written,
+                r.skipped,
+                r.existing
+            )?;
         }
         if let Some(e) = &embedded {
             super::embed::report(e, false, false)?;

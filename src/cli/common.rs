@@ -2,6 +2,7 @@
 
 use std::path::PathBuf;
 
+use skyfix::index::VectorIndex;
 use skyfix::localize::refine::RefineOptions;
 use skyfix::localize::{query::QueryOptions, LocateOptions, Locator};
 use skyfix::store::Store;
@@ -71,27 +72,25 @@ pub struct RefineArgs {
 impl RefineArgs {
     pub fn apply(&self, r: &mut RefineOptions) {
         r.enabled = !self.no_refine;
-        r.candidates = self.refine_candidates.max(1);
-        r.min_inliers = self.min_inliers.max(4);
+        r.candidates = self.refine_candidates;
+        r.min_inliers = self.min_inliers;
     }
 }
 
 impl PrepArgs {
     pub fn apply(&self, q: &mut QueryOptions) {
         q.use_heading = !self.no_heading;
-        q.rotations = self.rotations.max(1);
+        q.rotations = self.rotations;
         q.hfov_deg = self.hfov_deg;
         q.altitude_m = self.altitude_m;
     }
 }
 
 impl QueryArgs {
+    /// The options, each checked against its range (exit 2 naming the flag).
     pub fn options(&self) -> Result<LocateOptions> {
-        if !(self.radius_m.is_finite() && self.radius_m > 0.0) {
-            return Err(Error::invalid("radius-m", self.radius_m, "must be > 0"));
-        }
-        if self.k == 0 {
-            return Err(Error::invalid("k", 0, "must be > 0"));
+        for e in &self.epoch {
+            skyfix::value::label("epoch", e)?;
         }
         let mut o = LocateOptions {
             radius_m: self.radius_m,
@@ -103,13 +102,31 @@ impl QueryArgs {
         };
         self.prep.apply(&mut o.query);
         self.refine.apply(&mut o.refine);
+        o.validate()?;
         Ok(o)
     }
 
     pub fn locator(&self) -> Result<Locator> {
         let store = Store::open_read(&self.db)?;
-        Locator::open(&store, self.model.as_deref())
+        let loc = Locator::open(&store, self.model.as_deref())?;
+        warn_partial(&store, &loc.index)?;
+        Ok(loc)
     }
+}
+
+/// Warns (on stderr) when the model searched has vectors for only part of the gallery's
+/// tiles: the others cannot be found until `skyfix embed` has run.
+pub fn warn_partial(store: &Store, index: &VectorIndex) -> Result<()> {
+    let tiles = store.tile_count()?;
+    if (index.len() as i64) < tiles {
+        eprintln!(
+            "warning: database {}: only {} of {tiles} tiles are embedded with model {}; the others cannot be found (run skyfix embed)",
+            store.path.display(),
+            index.len(),
+            index.model
+        );
+    }
+    Ok(())
 }
 
 /// Parses `LAT,LON`.

@@ -1,6 +1,6 @@
 use std::path::PathBuf;
 
-use skyfix::embed::{gallery, Manifest};
+use skyfix::embed::{gallery, identity, Embedder, Manifest};
 use skyfix::Result;
 
 /// `skyfix embed`
@@ -8,7 +8,7 @@ use skyfix::Result;
 pub struct Args {
     /// Gallery database.
     #[arg(long)]
-    db: PathBuf,
+    pub db: PathBuf,
     /// Model manifest (TOML); the shipped DINOv2 ViT-S/14 when omitted or `default`.
     #[arg(long)]
     model: Option<PathBuf>,
@@ -35,24 +35,34 @@ pub fn report(r: &gallery::EmbedReport, json: bool, quiet: bool) -> Result<()> {
         super::print_json(r)
     } else {
         if !quiet {
-            println!(
+            outln!(
                 "{}: {} tiles embedded with {} ({} already), {:.1} s, {:.1} tiles/s",
-                r.db, r.embedded, r.model, r.existing, r.seconds, r.tiles_per_s
-            );
+                r.db,
+                r.embedded,
+                r.model,
+                r.existing,
+                r.seconds,
+                r.tiles_per_s
+            )?;
         }
         Ok(())
     }
 }
 
 /// The manifest of `--model` for a build or import that embeds afterwards, loaded and
-/// checked (with the runtime) before any tile is written, so a bad model fails first.
-pub fn manifest_for(model: Option<&std::path::Path>) -> Result<Option<Manifest>> {
-    let manifest = model.map(|m| Manifest::from_arg(Some(m))).transpose()?;
-    if let Some(m) = &manifest {
-        m.check_file()?;
-        skyfix::embed::init_runtime()?;
-    }
-    Ok(manifest)
+/// checked before any tile is written (one forward pass, and its identity against the
+/// gallery's model of the same id), so a bad model fails first and changes nothing. The
+/// model is not kept loaded while tiles are cut.
+pub fn model_for(
+    model: Option<&std::path::Path>,
+    db: &std::path::Path,
+) -> Result<Option<Manifest>> {
+    let Some(m) = model else { return Ok(None) };
+    let manifest = Manifest::from_arg(Some(m))?;
+    manifest.check_file()?;
+    let mut e = Embedder::new(manifest, 0)?;
+    identity::check_before_build(db, &mut e)?;
+    Ok(Some(e.manifest))
 }
 
 /// Embeds a gallery just built or imported, when a model was asked for.

@@ -14,7 +14,7 @@ use skyfix::{Error, Result};
 pub struct Args {
     /// Gallery database (embedded).
     #[arg(long)]
-    db: PathBuf,
+    pub db: PathBuf,
     /// Queries with truth: a CSV path,lat,lon[,class], a folder of photos with EXIF GPS, or
     /// denseuav:DIR (a DenseUAV dataset root).
     #[arg(long, value_name = "SPEC")]
@@ -69,8 +69,8 @@ fn line(name: &str, a: &AtK) -> String {
         .join("  ")
 }
 
-fn summary(r: &EvalReport) {
-    println!(
+fn summary(r: &EvalReport) -> Result<()> {
+    outln!(
         "{} queries ({} located) against {} tiles, {}",
         r.queries,
         r.evaluated,
@@ -79,56 +79,49 @@ fn summary(r: &EvalReport) {
             Some(t) => format!("hit = tile within {t} m"),
             None => "hit = same class".into(),
         }
-    );
-    println!("{}  AP {:.2}%", line("R", &r.recall), r.ap * 100.0);
-    println!("{}", line("SDM", &r.sdm));
-    println!("{}  (s = {}/m)", line("SDM-m", &r.sdm_m), r.sdm_m_scale);
-    println!("{}  (top-1 tile)", line("MA", &r.ma));
+    )?;
+    outln!("{}  AP {:.2}%", line("R", &r.recall), r.ap * 100.0)?;
+    outln!("{}", line("SDM", &r.sdm))?;
+    outln!("{}  (s = {}/m)", line("SDM-m", &r.sdm_m), r.sdm_m_scale)?;
+    outln!("{}  (top-1 tile)", line("MA", &r.ma))?;
     for (name, s) in [
         ("top-1 error", r.top1_error_m),
         ("retrieval error", r.retrieval_error_m),
         ("fix error", r.error_m),
     ] {
         if let Some(s) = s {
-            println!(
+            outln!(
                 "{name}: median {:.1} m, mean {:.1} m, p90 {:.1} m",
-                s.median, s.mean, s.p90
-            );
+                s.median,
+                s.mean,
+                s.p90
+            )?;
         }
     }
     if let Some(h) = r.heading_error_deg {
-        println!(
+        outln!(
             "refined {:.0}% of queries; heading error median {:.1} deg, p90 {:.1} deg",
             r.refined_share * 100.0,
             h.median,
             h.p90
-        );
+        )?;
     } else {
-        println!("refined {:.0}% of queries", r.refined_share * 100.0);
+        outln!("refined {:.0}% of queries", r.refined_share * 100.0)?;
     }
-    println!(
+    outln!(
         "{:.0} ms per query ({:.0} ms of it refining)",
-        r.ms_per_query, r.refine_ms_per_query
-    );
+        r.ms_per_query,
+        r.refine_ms_per_query
+    )?;
+    Ok(())
 }
 
-pub fn run(a: Args) -> Result<()> {
-    if !matches!(a.strategy, Strategy::Global | Strategy::Neighbor) {
-        return Err(Error::invalid(
-            "strategy",
-            "auto",
-            "eval runs global or neighbor",
-        ));
+/// The options of an evaluation, each checked against its range (exit 2 naming the flag).
+fn options(a: &Args) -> Result<EvalOptions> {
+    skyfix::value::count("fuse-k", a.fuse_k, 1, skyfix::localize::validate::MAX_K)?;
+    for e in &a.epoch {
+        skyfix::value::label("epoch", e)?;
     }
-    if a.fuse_k == 0 {
-        return Err(Error::invalid("fuse-k", 0, "must be > 0"));
-    }
-    if !(a.radius_m.is_finite() && a.radius_m > 0.0) {
-        return Err(Error::invalid("radius-m", a.radius_m, "must be > 0"));
-    }
-    let qs = queries::load(&a.queries)?;
-    let store = Store::open_read(&a.db)?;
-    let mut loc = Locator::open(&store, a.model.as_deref())?;
     let mut locate = LocateOptions {
         k: a.fuse_k,
         epochs: a.epoch.clone(),
@@ -144,8 +137,24 @@ pub fn run(a: Args) -> Result<()> {
         radius_m: a.radius_m,
         locate,
     };
+    o.validate()?;
+    Ok(o)
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let o = options(&a)?;
+    let qs = queries::load(&a.queries)?;
+    let store = Store::open_read(&a.db)?;
+    let mut loc = Locator::open(&store, a.model.as_deref())?;
+    super::common::warn_partial(&store, &loc.index)?;
     let pb = super::progress_bar(a.quiet, "eval");
     let r = run::evaluate(&mut loc, &store, &qs, &o, &pb)?;
+    if let [f] = &r.failed[..] {
+        if r.queries == 1 {
+            // One query: its error is the command's (one line, not two).
+            return Err(Error::Failed(f.error.clone()));
+        }
+    }
     for f in &r.failed {
         eprintln!("error: {}", f.error);
     }
@@ -175,14 +184,14 @@ pub fn run(a: Args) -> Result<()> {
     }
     let json = serde_json::to_string(&r).map_err(std::io::Error::other)?;
     match a.json.as_deref() {
-        Some(p) if p.as_os_str() == "-" => println!("{json}"),
+        Some(p) if p.as_os_str() == "-" => outln!("{json}")?,
         Some(p) => {
             write_atomic(p, json.as_bytes())?;
             if !a.quiet {
-                summary(&r);
+                summary(&r)?;
             }
         }
-        None => summary(&r),
+        None => summary(&r)?,
     }
     all_located(r.failed.len(), r.queries, "queries")
 }

@@ -10,7 +10,7 @@ use skyfix::{Error, Result};
 pub struct Args {
     /// Gallery database.
     #[arg(long)]
-    db: PathBuf,
+    pub db: PathBuf,
     /// Area W,S,E,N in degrees.
     #[arg(
         long,
@@ -83,13 +83,13 @@ pub fn run(a: Args) -> Result<()> {
     if !a.quiet {
         let mb = r.bytes as f64 / 1e6;
         match r.format {
-            Format::Gallery => println!(
+            Format::Gallery => outln!(
                 "{}: {} tiles, {} embeddings, {mb:.1} MB",
                 r.out,
                 r.tiles,
                 r.embeddings.unwrap_or(0)
-            ),
-            _ => println!(
+            )?,
+            _ => outln!(
                 "{}: {} tiles of epoch {}, zoom {}-{}, {mb:.1} MB, {:.1} s",
                 r.out,
                 r.tiles,
@@ -97,7 +97,7 @@ pub fn run(a: Args) -> Result<()> {
                 r.min_zoom.unwrap_or(0),
                 r.max_zoom.unwrap_or(0),
                 r.seconds
-            ),
+            )?,
         }
     }
     Ok(())

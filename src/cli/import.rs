@@ -48,6 +48,14 @@ struct DenseArgs {
     json: bool,
 }
 
+impl Args {
+    /// The gallery written.
+    pub fn db(&self) -> &std::path::Path {
+        let What::Denseuav(a) = &self.what;
+        &a.db
+    }
+}
+
 pub fn run(a: Args) -> Result<()> {
     let What::Denseuav(a) = a.what;
     let (epoch, old_epoch) = a
@@ -55,7 +63,7 @@ pub fn run(a: Args) -> Result<()> {
         .split_once(',')
         .map(|(x, y)| (x.trim().to_string(), y.trim().to_string()))
         .ok_or_else(|| Error::invalid("epochs", &a.epochs, "expected CURRENT,OLD"))?;
-    let manifest = super::embed::manifest_for(a.model.as_deref())?;
+    let manifest = super::embed::model_for(a.model.as_deref(), &a.db)?;
     let o = ImportOptions {
         root: a.root,
         db: a.db.clone(),
@@ -70,15 +78,20 @@ pub fn run(a: Args) -> Result<()> {
     if a.json {
         super::embed::print_with(&r, &embedded)?;
     } else if !a.quiet {
-        println!(
+        outln!(
             "{}: {} classes, {} tiles written, {} already present, spacing {:.1} m, {:.1} s",
-            r.db, r.classes, r.written, r.existing, r.spacing_m, r.seconds
-        );
+            r.db,
+            r.classes,
+            r.written,
+            r.existing,
+            r.spacing_m,
+            r.seconds
+        )?;
         if r.inherited_positions > 0 {
-            println!(
+            outln!(
                 "{} images took the position of another image of their class",
                 r.inherited_positions
-            );
+            )?;
         }
         if let Some(e) = &embedded {
             super::embed::report(e, false, false)?;

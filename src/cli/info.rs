@@ -8,7 +8,7 @@ use skyfix::Result;
 pub struct Args {
     /// Gallery database.
     #[arg(long)]
-    db: PathBuf,
+    pub db: PathBuf,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -20,10 +20,10 @@ pub fn run(a: Args) -> Result<()> {
     if a.json {
         return super::print_json(&s);
     }
-    println!("gallery   {}", s.db);
-    println!("schema    {}", s.schema_version);
+    outln!("gallery   {}", s.db)?;
+    outln!("schema    {}", s.schema_version)?;
     if let Some(p) = &s.params {
-        println!(
+        outln!(
             "zoom      {} (spacing {} m, tile {} px, stored {} px {}, {} resampling)",
             p.zoom,
             p.spacing_m,
@@ -31,40 +31,47 @@ pub fn run(a: Args) -> Result<()> {
             p.out_px,
             p.format,
             p.resampling.gdal_name()
-        );
+        )?;
     }
     let scales: Vec<String> = s.scales.iter().map(|x| x.to_string()).collect();
-    println!("scales    {}", scales.join(", "));
-    println!("tiles     {}", s.tiles);
+    outln!("scales    {}", scales.join(", "))?;
+    outln!("tiles     {}", s.tiles)?;
     if let Some(b) = s.footprint_bbox {
-        println!(
+        outln!(
             "bbox      lat {:.7} .. {:.7}, lon {:.7} .. {:.7}",
-            b.min_lat, b.max_lat, b.min_lon, b.max_lon
-        );
+            b.min_lat,
+            b.max_lat,
+            b.min_lon,
+            b.max_lon
+        )?;
     }
     for m in &s.models {
-        println!(
+        outln!(
             "model     {} (dim {}, {} of {} tiles embedded, sha256 {})",
             m.id,
             m.dim,
             m.embedded,
             s.tiles,
             &m.file_sha256[..12.min(m.file_sha256.len())]
-        );
+        )?;
     }
     for e in &s.epochs {
-        println!(
+        outln!(
             "epoch {}: {} tiles, {} skipped",
-            e.epoch, e.tiles, e.skipped
-        );
+            e.epoch,
+            e.tiles,
+            e.skipped
+        )?;
         for m in &e.mosaics {
-            println!("  mosaic {} ({}, {}x{})", m.path, m.srs, m.width, m.height);
+            outln!("  mosaic {} ({}, {}x{})", m.path, m.srs, m.width, m.height)?;
         }
         for sc in &e.scales {
-            println!(
+            outln!(
                 "  scale {:<6} {:>8} tiles {:>8} skipped",
-                sc.scale, sc.tiles, sc.skipped
-            );
+                sc.scale,
+                sc.tiles,
+                sc.skipped
+            )?;
         }
     }
     Ok(())

@@ -15,7 +15,7 @@ pub struct Args {
     #[arg(required = true)]
     images: Vec<PathBuf>,
     #[command(flatten)]
-    q: QueryArgs,
+    pub q: QueryArgs,
     /// global, neighbor, or auto (neighbor when a prior exists).
     #[arg(long, value_parser = super::named::<Strategy>(), default_value = "auto")]
     strategy: Strategy,
@@ -63,7 +63,11 @@ pub fn run(a: Args) -> Result<()> {
         _ => {}
     }
     for img in &a.images {
-        match loc.locate(img, None, &o) {
+        let located = loc.locate(img, None, &o);
+        for w in loc.warnings.drain(..) {
+            eprintln!("warning: {w}");
+        }
+        match located {
             Ok(f) => match format {
                 Format::Json => writeln!(out, "{}", fix_json(&f))?,
                 Format::Geojson => feats.push(feature(&f)),
@@ -82,6 +86,8 @@ pub fn run(a: Args) -> Result<()> {
                     w = width
                 )?,
             },
+            // One photo: its error is the command's (one line, not two).
+            Err(e) if a.images.len() == 1 => return Err(e),
             Err(e) => {
                 failed += 1;
                 eprintln!("error: {e}");

@@ -1,6 +1,15 @@
 //! Command-line interface: one file per subcommand, on top of the library. Each returns the
 //! library's errors; `main` turns them into one `error: ...` line and an exit code.
 
+/// `println!` that returns the write's error instead of panicking, so a closed stdout
+/// (`skyfix info | head`) ends the command quietly (see `main`).
+macro_rules! outln {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout().lock(), $($arg)*)
+    }};
+}
+
 mod build;
 mod common;
 mod embed;
@@ -68,7 +77,8 @@ pub fn run(cli: Cli) -> Result<()> {
     ) {
         stop_on_ctrl_c();
     }
-    match cli.command {
+    let db = cli.command.db().to_path_buf();
+    let result = match cli.command {
         Command::Build(a) => build::run(a),
         Command::Info(a) => info::run(a),
         Command::Tiles(a) => tiles::run(a),
@@ -81,6 +91,27 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval(a) => eval::run(a),
         Command::Import(a) => import::run(a),
         Command::Export(a) => export::run(a),
+    };
+    result.map_err(|e| e.naming_gallery(&db))
+}
+
+impl Command {
+    /// The gallery the command reads or writes (its `--db`).
+    fn db(&self) -> &std::path::Path {
+        match self {
+            Command::Build(a) => &a.db,
+            Command::Info(a) => &a.db,
+            Command::Tiles(a) => &a.db,
+            Command::Tile(a) => &a.db,
+            Command::Embed(a) => &a.db,
+            Command::Search(a) => &a.db,
+            Command::Near(a) => &a.db,
+            Command::Locate(a) => &a.q.db,
+            Command::Track(a) => &a.q.db,
+            Command::Eval(a) => &a.db,
+            Command::Import(a) => a.db(),
+            Command::Export(a) => &a.db,
+        }
     }
 }
 
@@ -139,7 +170,8 @@ pub fn progress_bar(quiet: bool, what: &str) -> Bar {
 pub fn print_json<T: serde::Serialize>(v: &T) -> Result<()> {
     use std::io::Write;
     let mut out = std::io::stdout().lock();
-    serde_json::to_writer(&mut out, v).map_err(std::io::Error::other)?;
+    // From keeps the kind of an I/O error (a closed pipe) that serde_json passes through.
+    serde_json::to_writer(&mut out, v).map_err(std::io::Error::from)?;
     writeln!(out)?;
     Ok(())
 }

@@ -9,7 +9,7 @@ use skyfix::{Error, Result};
 pub struct Args {
     /// Gallery database.
     #[arg(long)]
-    db: PathBuf,
+    pub db: PathBuf,
     #[arg(long, allow_hyphen_values = true)]
     lat: f64,
     #[arg(long, allow_hyphen_values = true)]
@@ -33,6 +33,9 @@ pub fn run(a: Args) -> Result<()> {
             "not a position",
         ));
     }
+    if let Some(k) = a.k {
+        skyfix::value::count("k", k, 1, skyfix::localize::validate::MAX_K)?;
+    }
     let store = Store::open_read(&a.db)?;
     let tiles = match (a.k, a.radius_m) {
         (Some(k), r) => match r {
@@ -43,19 +46,29 @@ pub fn run(a: Args) -> Result<()> {
         (None, None) => unreachable!("clap requires --k or --radius-m"),
     };
     if !a.json {
-        println!(
+        outln!(
             "{:>8} {:>12} {:>13} {:<10} {:>5} {:>10}",
-            "id", "lat", "lon", "epoch", "scale", "distance_m"
-        );
+            "id",
+            "lat",
+            "lon",
+            "epoch",
+            "scale",
+            "distance_m"
+        )?;
     }
     for t in &tiles {
         if a.json {
             super::print_json(t)?;
         } else {
-            println!(
+            outln!(
                 "{:>8} {:>12.7} {:>13.7} {:<10} {:>5} {:>10.2}",
-                t.id, t.lat, t.lon, t.epoch, t.scale, t.distance_m
-            );
+                t.id,
+                t.lat,
+                t.lon,
+                t.epoch,
+                t.scale,
+                t.distance_m
+            )?;
         }
     }
     Ok(())

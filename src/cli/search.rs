@@ -15,7 +15,7 @@ use skyfix::{Error, Result};
 pub struct Args {
     /// Gallery database.
     #[arg(long)]
-    db: PathBuf,
+    pub db: PathBuf,
     /// Query image (its centred square is embedded).
     #[arg(long)]
     image: Option<PathBuf>,
@@ -63,6 +63,7 @@ struct Row<'a> {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    skyfix::value::count("k", a.k, 1, skyfix::localize::validate::MAX_K)?;
     let store = Store::open_read(&a.db)?;
     let mut filter = Filter {
         epochs: a.epoch.clone(),
@@ -71,9 +72,7 @@ pub fn run(a: Args) -> Result<()> {
     };
     if let (Some(n), Some(r)) = (&a.near, a.radius_m) {
         let (lat, lon) = parse_latlon(n)?;
-        if !(r.is_finite() && r > 0.0) {
-            return Err(Error::invalid("radius-m", r, "must be > 0"));
-        }
+        skyfix::value::positive("radius-m", r)?;
         filter.region = Some(Region::Circle {
             lat,
             lon,
@@ -99,12 +98,19 @@ pub fn run(a: Args) -> Result<()> {
         let (model, q) = embed_square(&store, path, a.model_id.as_deref(), a.model.as_deref())?;
         (q, VectorIndex::load(&store, &model)?)
     };
+    super::common::warn_partial(&store, &index)?;
     let hits = index.search(&q, a.k, &filter)?;
     if !a.json {
-        println!(
+        outln!(
             "{:>4} {:>8} {:>12} {:>13} {:<10} {:>5} {:>8}",
-            "rank", "id", "lat", "lon", "epoch", "scale", "score"
-        );
+            "rank",
+            "id",
+            "lat",
+            "lon",
+            "epoch",
+            "scale",
+            "score"
+        )?;
     }
     for (i, h) in hits.iter().enumerate() {
         let t = index.hit(h.row);
@@ -120,10 +126,16 @@ pub fn run(a: Args) -> Result<()> {
         if a.json {
             super::print_json(&r)?;
         } else {
-            println!(
+            outln!(
                 "{:>4} {:>8} {:>12.7} {:>13.7} {:<10} {:>5} {:>8.4}",
-                r.rank, r.id, r.lat, r.lon, r.epoch, r.scale, r.score
-            );
+                r.rank,
+                r.id,
+                r.lat,
+                r.lon,
+                r.epoch,
+                r.scale,
+                r.score
+            )?;
         }
     }
     Ok(())

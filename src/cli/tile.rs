@@ -1,5 +1,6 @@
 use std::path::PathBuf;
 
+use skyfix::outfile::write_atomic;
 use skyfix::store::Store;
 use skyfix::{Error, Result};
 
@@ -8,7 +9,7 @@ use skyfix::{Error, Result};
 pub struct Args {
     /// Gallery database.
     #[arg(long)]
-    db: PathBuf,
+    pub db: PathBuf,
     /// Tile id (see `skyfix tiles`).
     #[arg(long)]
     id: i64,
@@ -20,16 +21,17 @@ pub struct Args {
 pub fn run(a: Args) -> Result<()> {
     let store = Store::open_read(&a.db)?;
     let (bytes, _format) = store.tile_image(a.id)?;
-    let img = image::load_from_memory(&bytes)
+    let img = skyfix::imagery::decode(&bytes)
         .map_err(|e| Error::gallery(&a.db, format!("tile {} image is corrupt: {e}", a.id)))?;
     let fmt = image::ImageFormat::from_path(&a.output).map_err(|_| Error::Output {
         path: a.output.clone(),
         why: "unknown image extension (use .png, .jpg or .webp)".into(),
     })?;
-    img.save_with_format(&a.output, fmt)
-        .map_err(|e| Error::Output {
-            path: a.output.clone(),
-            why: e.to_string(),
-        })?;
-    Ok(())
+    let mut encoded = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut encoded, fmt).map_err(|e| Error::Output {
+        path: a.output.clone(),
+        why: e.to_string(),
+    })?;
+    // Whole or not at all: a full disk leaves no empty or partial file behind.
+    write_atomic(&a.output, encoded.get_ref())
 }

@@ -9,7 +9,7 @@ use skyfix::Result;
 pub struct Args {
     /// Gallery database.
     #[arg(long)]
-    db: PathBuf,
+    pub db: PathBuf,
     /// Only this epoch.
     #[arg(long)]
     epoch: Option<String>,
@@ -37,7 +37,7 @@ pub fn run(a: Args) -> Result<()> {
     }
     let res = store.for_each_tile(&filter, |t| {
         if a.json {
-            serde_json::to_writer(&mut out, &t).map_err(std::io::Error::other)?;
+            serde_json::to_writer(&mut out, &t).map_err(std::io::Error::from)?;
             writeln!(out)?;
         } else {
             writeln!(
@@ -55,15 +55,7 @@ pub fn run(a: Args) -> Result<()> {
         }
         Ok(())
     });
-    match res {
-        // A closed pipe (`| head`) is a normal end for a listing.
-        Err(skyfix::Error::Io(e)) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
-        r => {
-            r?;
-            match out.flush() {
-                Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
-                r => Ok(r?),
-            }
-        }
-    }
+    // A closed pipe (`| head`) ends the listing quietly (see `main`).
+    res?;
+    Ok(out.flush()?)
 }

@@ -15,7 +15,7 @@ pub struct Args {
     #[arg(long)]
     flight: PathBuf,
     #[command(flatten)]
-    q: QueryArgs,
+    pub q: QueryArgs,
     /// Neighbour window around the predicted position, metres.
     #[arg(long, default_value_t = 60.0)]
     window_m: f64,
@@ -33,22 +33,27 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let frames = track::read_flight(&a.flight)?;
     let o = TrackOptions {
         locate: a.q.options()?,
         window_m: a.window_m,
         accel_mps2: a.accel,
-        max_misses: a.max_misses.max(1),
+        max_misses: a.max_misses,
     };
+    o.validate()?;
+    let frames = track::read_flight(&a.flight)?;
     let format = if a.json { Format::Json } else { a.format };
     let mut loc = a.q.locator()?;
     let results = track::track(&mut loc, &frames, &o);
+    for w in loc.warnings.drain(..) {
+        eprintln!("warning: {w}");
+    }
     let mut out = std::io::stdout().lock();
     let mut failed = 0;
     let mut fixes = Vec::new();
     for r in results {
         match r {
             Ok(f) => fixes.push(f),
+            Err(e) if frames.len() == 1 => return Err(e),
             Err(e) => {
                 failed += 1;
                 eprintln!("error: {e}");
