@@ -12,7 +12,7 @@ fn main() {
         Ok(()) => {}
         Err(e) if e.is_broken_pipe() => std::process::exit(0),
         Err(e) => {
-            eprintln!("error: {e}");
+            eprintln!("error: {}", cli::one_line(&e));
             std::process::exit(e.exit_code());
         }
     }

@@ -156,7 +156,7 @@ pub fn run(a: Args) -> Result<()> {
         }
     }
     for f in &r.failed {
-        eprintln!("error: {}", f.error);
+        eprintln!("error: {}", super::one_line(&f.error));
     }
     let mut plots = Vec::new();
     if let Some(dir) = &a.plots {

@@ -90,7 +90,7 @@ pub fn run(a: Args) -> Result<()> {
             Err(e) if a.images.len() == 1 => return Err(e),
             Err(e) => {
                 failed += 1;
-                eprintln!("error: {e}");
+                eprintln!("error: {}", super::one_line(&e));
             }
         }
         out.flush()?;

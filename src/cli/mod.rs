@@ -127,6 +127,17 @@ fn stop_on_ctrl_c() {
     }
 }
 
+/// An error as one line: messages from below (ONNX Runtime, GDAL) may span several.
+pub fn one_line(e: &impl std::fmt::Display) -> String {
+    let text = e.to_string();
+    let parts: Vec<&str> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect();
+    parts.join(" ")
+}
+
 /// A clap value parser for a library enum: its names are the possible values.
 pub fn named<T: Named + Clone + Send + Sync>() -> impl TypedValueParser<Value = T> {
     PossibleValuesParser::new(T::ALL.iter().map(|v| v.name()))

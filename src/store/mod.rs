@@ -99,7 +99,12 @@ fn probe(path: &Path) -> Result<Probe> {
     let conn = open_ro(path)?;
     let app: i32 = conn
         .query_row("PRAGMA application_id", [], |r| r.get(0))
-        .map_err(|_| not_skyfix(path, "is not an SQLite database"))?;
+        .map_err(|e| match e.sqlite_error_code() {
+            Some(rusqlite::ErrorCode::NotADatabase) => {
+                not_skyfix(path, "is not an SQLite database")
+            }
+            _ => not_skyfix(path, format!("cannot be read ({e})")),
+        })?;
     if app != APPLICATION_ID {
         return Err(not_skyfix(path, "is not a skyfix database"));
     }
@@ -223,7 +228,9 @@ impl Store {
         conn.pragma_update(None, "foreign_keys", "ON")?;
         let version: i32 = conn.query_row("PRAGMA user_version", [], |r| r.get(0))?;
         if (version as usize) < MIGRATIONS.len() {
-            let tx = conn.transaction()?;
+            // Immediate: a concurrent writer migrating too waits, then finds nothing to do.
+            let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
+            let version: i32 = tx.query_row("PRAGMA user_version", [], |r| r.get(0))?;
             for (_, sql) in &MIGRATIONS[version as usize..] {
                 tx.execute_batch(sql)?;
             }

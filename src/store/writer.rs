@@ -291,7 +291,11 @@ fn register(
     epochs: &[NewEpoch],
 ) -> Result<Registered> {
     let path = store.path.clone();
-    let tx = store.conn.transaction()?;
+    // Immediate: it reads before it writes, and a concurrent build's commit in between
+    // would otherwise fail the upgrade to a write at once (SQLITE_BUSY) instead of waiting.
+    let tx = store
+        .conn
+        .transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
     let has: i64 = tx.query_row("SELECT count(*) FROM gallery", [], |r| r.get(0))?;
     if has == 0 {
         set_params(&tx, params, source)?;
