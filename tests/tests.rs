@@ -3,8 +3,10 @@
 mod util;
 
 mod build;
+mod corpus;
 mod embed;
 mod errors;
 mod eval;
 mod export;
 mod locate;
+mod reliability;

@@ -308,3 +308,325 @@ pub fn count_rows(db: &Path, table: &str) -> i64 {
         .and_then(|c| c.query_row(&format!("SELECT count(*) FROM {table}"), [], |r| r.get(0)))
         .unwrap_or(0)
 }
+
+// ---- Small generated inputs: a textured raster, a toy ONNX model, their gallery. ----
+
+/// Writes `bytes` to `path` through a temporary name, so concurrent tests creating the same
+/// file never see half of it.
+pub fn write_whole(path: &Path, bytes: &[u8]) {
+    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
+    std::fs::write(&tmp, bytes).unwrap();
+    std::fs::rename(&tmp, path).unwrap();
+}
+
+/// Deterministic texture: a hash of (x, y, band) in 0..=255.
+pub fn noise(x: u32, y: u32, b: u32) -> u8 {
+    let mut h =
+        x.wrapping_mul(0x9E37_79B9) ^ y.wrapping_mul(0x85EB_CA6B) ^ b.wrapping_mul(0xC2B2_AE35);
+    h ^= h >> 15;
+    h = h.wrapping_mul(0x2C1B_3C6D);
+    h ^= h >> 12;
+    (h & 0xFF) as u8
+}
+
+/// A `px` x `px` RGB GeoTIFF in EPSG:3857 (0.6 m pixels, near 41 N 9 E) filled with texture
+/// (`bits` 8 or 16).
+pub fn make_raster(path: &Path, px: usize, bits: u8) {
+    use gdal::DriverManager;
+    let tmp = path.with_extension(format!("tmp{}.tif", std::process::id()));
+    {
+        let drv = DriverManager::get_driver_by_name("GTiff").unwrap();
+        let gt = [1_000_000.0, 0.6, 0.0, 5_000_000.0, 0.0, -0.6];
+        let srs = gdal::spatial_ref::SpatialRef::from_epsg(3857).unwrap();
+        if bits == 16 {
+            let mut ds = drv
+                .create_with_band_type::<u16, _>(&tmp, px, px, 3)
+                .unwrap();
+            ds.set_geo_transform(&gt).unwrap();
+            ds.set_spatial_ref(&srs).unwrap();
+            for b in 1..=3 {
+                let v: Vec<u16> = (0..px * px)
+                    .map(|i| noise((i % px) as u32, (i / px) as u32, b) as u16 * 200)
+                    .collect();
+                let mut buf = gdal::raster::Buffer::new((px, px), v);
+                ds.rasterband(b as usize)
+                    .unwrap()
+                    .write((0, 0), (px, px), &mut buf)
+                    .unwrap();
+            }
+        } else {
+            let mut ds = drv.create_with_band_type::<u8, _>(&tmp, px, px, 3).unwrap();
+            ds.set_geo_transform(&gt).unwrap();
+            ds.set_spatial_ref(&srs).unwrap();
+            for b in 1..=3 {
+                let v: Vec<u8> = (0..px * px)
+                    .map(|i| noise((i % px) as u32 / 4, (i / px) as u32 / 4, b))
+                    .collect();
+                let mut buf = gdal::raster::Buffer::new((px, px), v);
+                ds.rasterband(b as usize)
+                    .unwrap()
+                    .write((0, 0), (px, px), &mut buf)
+                    .unwrap();
+            }
+        }
+    }
+    std::fs::rename(&tmp, path).unwrap();
+}
+
+/// Protobuf field `n` with a length-delimited payload.
+fn pb(n: u64, payload: &[u8]) -> Vec<u8> {
+    let mut out = Vec::new();
+    let varint = |mut v: u64, out: &mut Vec<u8>| {
+        while v >= 0x80 {
+            out.push((v as u8) | 0x80);
+            v >>= 7;
+        }
+        out.push(v as u8);
+    };
+    varint((n << 3) | 2, &mut out);
+    varint(payload.len() as u64, &mut out);
+    out.extend_from_slice(payload);
+    out
+}
+
+/// A toy ONNX model, x [B,3,H,W] -> GlobalAveragePool -> Flatten -> y [B,3]: an image's
+/// mean colour. It loads in milliseconds, so the tests of bad input do not wait for ViTs.
+pub fn toy_onnx() -> Vec<u8> {
+    let node = |op: &str, i: &str, o: &str| {
+        pb(
+            1,
+            &[
+                pb(1, i.as_bytes()),
+                pb(2, o.as_bytes()),
+                pb(4, op.as_bytes()),
+            ]
+            .concat(),
+        )
+    };
+    let dim_param = |s: &str| pb(1, &pb(2, s.as_bytes()));
+    let dim3 = pb(1, &[0x08, 0x03]);
+    let tensor = |dims: Vec<Vec<u8>>| {
+        pb(
+            2,
+            &pb(1, &[vec![0x08, 0x01], pb(2, &dims.concat())].concat()),
+        )
+    };
+    let x = pb(
+        11,
+        &[
+            pb(1, b"x"),
+            tensor(vec![
+                dim_param("B"),
+                dim3.clone(),
+                dim_param("H"),
+                dim_param("W"),
+            ]),
+        ]
+        .concat(),
+    );
+    let y = pb(
+        12,
+        &[pb(1, b"y"), tensor(vec![dim_param("B"), dim3])].concat(),
+    );
+    let graph = [
+        node("GlobalAveragePool", "x", "p"),
+        node("Flatten", "p", "y"),
+        pb(2, b"toy"),
+        x,
+        y,
+    ]
+    .concat();
+    let opset = pb(8, &[0x10, 13]); // version (field 2) = 13, default domain
+    [vec![0x08, 0x07], opset, pb(7, &graph)].concat()
+}
+
+/// The toy model's manifest text (`extra` lines replace the defaults they name).
+pub fn toy_manifest(model: &Path, extra: &[(&str, &str)]) -> String {
+    let mut fields = vec![
+        ("id", "\"toy\"".to_string()),
+        ("model", format!("{:?}", model.display().to_string())),
+        ("input_size", "16".into()),
+        ("mean", "[0.0, 0.0, 0.0]".into()),
+        ("std", "[1.0, 1.0, 1.0]".into()),
+        ("output", "\"y\"".into()),
+        ("pooling", "\"none\"".into()),
+        ("dim", "3".into()),
+    ];
+    for (k, v) in extra {
+        match fields.iter_mut().find(|f| f.0 == *k) {
+            Some(f) => f.1 = v.to_string(),
+            None => fields.push((k, v.to_string())),
+        }
+    }
+    fields.iter().map(|(k, v)| format!("{k} = {v}\n")).collect()
+}
+
+/// Shared generated inputs (under the target's tmp folder): a 256 px textured raster, the
+/// toy model and its manifest.
+pub struct Toy {
+    pub raster: PathBuf,
+    pub onnx: PathBuf,
+    pub manifest: PathBuf,
+}
+
+pub fn toy() -> Toy {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("toy");
+    std::fs::create_dir_all(&dir).unwrap();
+    let t = Toy {
+        raster: dir.join("texture.tif"),
+        onnx: dir.join("toy.onnx"),
+        manifest: dir.join("toy.toml"),
+    };
+    if !t.raster.exists() {
+        make_raster(&t.raster, 256, 8);
+    }
+    if !t.onnx.exists() {
+        write_whole(&t.onnx, &toy_onnx());
+    }
+    if !t.manifest.exists() {
+        write_whole(&t.manifest, toy_manifest(&t.onnx, &[]).as_bytes());
+    }
+    t
+}
+
+/// The build arguments (after `--db`) of the toy gallery: zoom 18, 64 px tiles stored at
+/// 32 px, one scale, a 20 m grid (about 20 tiles).
+pub fn toy_build_args(t: &Toy) -> Vec<String> {
+    [
+        "--mosaic",
+        &format!("{}@2020", t.raster.display()),
+        "--zoom",
+        "18",
+        "--tile-px",
+        "64",
+        "--out-px",
+        "32",
+        "--scales",
+        "1",
+        "--spacing-m",
+        "20",
+        "--quiet",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect()
+}
+
+/// The toy gallery, embedded with the toy model (shared, read-only: copy it to change it).
+pub fn toy_gallery() -> PathBuf {
+    let t = toy();
+    let mut args = toy_build_args(&t);
+    args.extend(["--model".into(), t.manifest.display().to_string()]);
+    shared_gallery("toy", &args)
+}
+
+/// A JPEG of `w` x `h` px of texture, with `segment` (e.g. XMP text) in a COM marker.
+pub fn textured_jpeg(w: u32, h: u32, segment: &str) -> Vec<u8> {
+    let img = image::RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb([
+            noise(x / 3, y / 3, 0),
+            noise(x / 3, y / 3, 1),
+            noise(x / 3, y / 3, 2),
+        ])
+    });
+    let mut buf = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut buf, image::ImageFormat::Jpeg).unwrap();
+    let jpeg = buf.into_inner();
+    if segment.is_empty() {
+        return jpeg;
+    }
+    let len = (segment.len() + 2) as u16;
+    [
+        &jpeg[..2],
+        &[0xFF, 0xFE],
+        &len.to_be_bytes()[..],
+        segment.as_bytes(),
+        &jpeg[2..],
+    ]
+    .concat()
+}
+
+/// How a command ended, with its peak resident memory.
+pub struct Measured {
+    /// Exit code; None when a signal ended it.
+    pub code: Option<i32>,
+    pub signal: Option<i32>,
+    pub stdout: String,
+    pub stderr: String,
+    pub peak_rss_mib: f64,
+    pub timed_out: bool,
+}
+
+/// Address space every measured command runs in: a regression that allocates without bound
+/// fails there (an abort) instead of taking the machine down.
+pub const ADDRESS_LIMIT: u64 = 4 << 30;
+
+/// Runs `cmd` with at most [`ADDRESS_LIMIT`] of address space (as `prlimit --as`), killed
+/// after `timeout`; reports its peak RSS.
+// The child is reaped by wait4 (for its rusage), not by Child::wait.
+#[allow(clippy::zombie_processes)]
+pub fn measured(mut cmd: Command, timeout: std::time::Duration) -> Measured {
+    use std::io::Read;
+    use std::os::unix::process::CommandExt;
+    // SAFETY: setrlimit is async-signal-safe and touches only the child being exec'd.
+    unsafe {
+        cmd.pre_exec(|| {
+            let r = libc::rlimit {
+                rlim_cur: ADDRESS_LIMIT,
+                rlim_max: ADDRESS_LIMIT,
+            };
+            libc::setrlimit(libc::RLIMIT_AS, &r);
+            Ok(())
+        });
+    }
+    cmd.stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped());
+    let mut child = cmd.spawn().expect("spawn skyfix");
+    let pid = child.id() as libc::pid_t;
+    let mut out = child.stdout.take().unwrap();
+    let mut err = child.stderr.take().unwrap();
+    let t_out = std::thread::spawn(move || {
+        let mut s = Vec::new();
+        let _ = out.read_to_end(&mut s);
+        s
+    });
+    let t_err = std::thread::spawn(move || {
+        let mut s = Vec::new();
+        let _ = err.read_to_end(&mut s);
+        s
+    });
+    let t0 = std::time::Instant::now();
+    let mut status = 0;
+    // SAFETY: zeroed rusage is a valid value; wait4 on our own child's pid.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    let mut timed_out = false;
+    loop {
+        let r = unsafe { libc::wait4(pid, &mut status, libc::WNOHANG, &mut usage) };
+        if r == pid {
+            break;
+        }
+        if t0.elapsed() > timeout && !timed_out {
+            timed_out = true;
+            unsafe { libc::kill(pid, libc::SIGKILL) };
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    let exited = libc::WIFEXITED(status);
+    Measured {
+        code: exited.then(|| libc::WEXITSTATUS(status)),
+        signal: libc::WIFSIGNALED(status).then(|| libc::WTERMSIG(status)),
+        stdout: String::from_utf8_lossy(&t_out.join().unwrap()).into_owned(),
+        stderr: String::from_utf8_lossy(&t_err.join().unwrap()).into_owned(),
+        peak_rss_mib: usage.ru_maxrss as f64 / 1024.0,
+        timed_out,
+    }
+}
+
+/// A copy of a gallery (and its WAL) at `to`.
+pub fn copy_gallery(from: &Path, to: &Path) {
+    rusqlite::Connection::open_with_flags(from, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
+        .unwrap()
+        .execute("VACUUM INTO ?1", [to.display().to_string()])
+        .unwrap();
+}
