@@ -196,12 +196,13 @@ fn many_rotations_stay_in_bounded_memory() {
         "--no-refine",
         "--json",
     ];
-    let out = run(&env, &[&args[..], &["--rotations", "16", &photo]].concat());
+    // Measured: 441-447 MiB for 8 to 72 headings; 864 MiB for 40 when all were one batch.
+    let out = run(&env, &[&args[..], &["--rotations", "40", &photo]].concat());
     assert_eq!(out.code, Some(0), "{}", out.stderr);
     let fix: Value = serde_json::from_str(out.stdout.trim()).unwrap();
     assert_eq!(fix["heading_source"], "rotations");
-    eprintln!("16 rotations: peak {:.0} MiB", out.peak_rss_mib);
-    assert!(out.peak_rss_mib < 560.0, "{:.0} MiB", out.peak_rss_mib);
+    eprintln!("40 rotations: peak {:.0} MiB", out.peak_rss_mib);
+    assert!(out.peak_rss_mib < 600.0, "{:.0} MiB", out.peak_rss_mib);
     let out = run(
         &env,
         &[&args[..], &["--rotations", "1000", &photo]].concat(),
