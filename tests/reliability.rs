@@ -476,18 +476,15 @@ fn full_disks_and_killed_runs_leave_nothing_half_written() {
 
 /// JSON of a build report.
 fn build_json(env: &Env, db: &Path, mosaic: &str, extra: &[&str]) -> Value {
-    let mut a = vec!["build", "--db", db.to_str().unwrap(), "--mosaic", mosaic];
-    a.extend([
-        "--zoom",
-        "18",
-        "--tile-px",
-        "64",
-        "--out-px",
-        "32",
-        "--spacing-m",
-        "20",
+    let mut a = vec![
+        "build",
+        "--db",
+        db.to_str().unwrap(),
+        "--mosaic",
+        mosaic,
         "--json",
-    ]);
+    ];
+    a.extend(util::TOY_GRID);
     a.extend(extra);
     serde_json::from_str(env.ok(&a).trim()).unwrap()
 }

@@ -329,46 +329,38 @@ pub fn noise(x: u32, y: u32, b: u32) -> u8 {
     (h & 0xFF) as u8
 }
 
-/// A `px` x `px` RGB GeoTIFF in EPSG:3857 (0.6 m pixels, near 41 N 9 E) filled with texture
-/// (`bits` 8 or 16).
+/// Writes a 3-band `px` x `px` GeoTIFF in EPSG:3857 (0.6 m pixels, near 41 N 9 E) whose
+/// band `b` pixel (x, y) is `value(x, y, b)`.
+fn write_raster<T: gdal::raster::GdalType + Copy>(
+    path: &Path,
+    px: usize,
+    value: impl Fn(u32, u32, u32) -> T,
+) {
+    let drv = gdal::DriverManager::get_driver_by_name("GTiff").unwrap();
+    let mut ds = drv.create_with_band_type::<T, _>(path, px, px, 3).unwrap();
+    ds.set_geo_transform(&[1_000_000.0, 0.6, 0.0, 5_000_000.0, 0.0, -0.6])
+        .unwrap();
+    ds.set_spatial_ref(&gdal::spatial_ref::SpatialRef::from_epsg(3857).unwrap())
+        .unwrap();
+    for b in 1..=3u32 {
+        let v: Vec<T> = (0..px * px)
+            .map(|i| value((i % px) as u32, (i / px) as u32, b))
+            .collect();
+        let mut buf = gdal::raster::Buffer::new((px, px), v);
+        ds.rasterband(b as usize)
+            .unwrap()
+            .write((0, 0), (px, px), &mut buf)
+            .unwrap();
+    }
+}
+
+/// A `px` x `px` RGB GeoTIFF of texture (`bits` 8, or 16 for a raster skyfix refuses).
 pub fn make_raster(path: &Path, px: usize, bits: u8) {
-    use gdal::DriverManager;
     let tmp = path.with_extension(format!("tmp{}.tif", std::process::id()));
-    {
-        let drv = DriverManager::get_driver_by_name("GTiff").unwrap();
-        let gt = [1_000_000.0, 0.6, 0.0, 5_000_000.0, 0.0, -0.6];
-        let srs = gdal::spatial_ref::SpatialRef::from_epsg(3857).unwrap();
-        if bits == 16 {
-            let mut ds = drv
-                .create_with_band_type::<u16, _>(&tmp, px, px, 3)
-                .unwrap();
-            ds.set_geo_transform(&gt).unwrap();
-            ds.set_spatial_ref(&srs).unwrap();
-            for b in 1..=3 {
-                let v: Vec<u16> = (0..px * px)
-                    .map(|i| noise((i % px) as u32, (i / px) as u32, b) as u16 * 200)
-                    .collect();
-                let mut buf = gdal::raster::Buffer::new((px, px), v);
-                ds.rasterband(b as usize)
-                    .unwrap()
-                    .write((0, 0), (px, px), &mut buf)
-                    .unwrap();
-            }
-        } else {
-            let mut ds = drv.create_with_band_type::<u8, _>(&tmp, px, px, 3).unwrap();
-            ds.set_geo_transform(&gt).unwrap();
-            ds.set_spatial_ref(&srs).unwrap();
-            for b in 1..=3 {
-                let v: Vec<u8> = (0..px * px)
-                    .map(|i| noise((i % px) as u32 / 4, (i / px) as u32 / 4, b))
-                    .collect();
-                let mut buf = gdal::raster::Buffer::new((px, px), v);
-                ds.rasterband(b as usize)
-                    .unwrap()
-                    .write((0, 0), (px, px), &mut buf)
-                    .unwrap();
-            }
-        }
+    if bits == 16 {
+        write_raster::<u16>(&tmp, px, |x, y, b| u16::from(noise(x, y, b)) * 200);
+    } else {
+        write_raster::<u8>(&tmp, px, |x, y, b| noise(x / 4, y / 4, b));
     }
     std::fs::rename(&tmp, path).unwrap();
 }
@@ -489,27 +481,27 @@ pub fn toy() -> Toy {
     t
 }
 
-/// The build arguments (after `--db`) of the toy gallery: zoom 18, 64 px tiles stored at
-/// 32 px, one scale, a 20 m grid (about 20 tiles).
+/// The grid of the toy gallery: zoom 18, 64 px tiles stored at 32 px, a 20 m grid.
+pub const TOY_GRID: [&str; 8] = [
+    "--zoom",
+    "18",
+    "--tile-px",
+    "64",
+    "--out-px",
+    "32",
+    "--spacing-m",
+    "20",
+];
+
+/// The build arguments (after `--db`) of the toy gallery: [`TOY_GRID`], one scale (about
+/// 20 tiles).
 pub fn toy_build_args(t: &Toy) -> Vec<String> {
-    [
-        "--mosaic",
-        &format!("{}@2020", t.raster.display()),
-        "--zoom",
-        "18",
-        "--tile-px",
-        "64",
-        "--out-px",
-        "32",
-        "--scales",
-        "1",
-        "--spacing-m",
-        "20",
-        "--quiet",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect()
+    let mosaic = format!("{}@2020", t.raster.display());
+    ["--mosaic", &mosaic, "--scales", "1", "--quiet"]
+        .into_iter()
+        .chain(TOY_GRID)
+        .map(str::to_string)
+        .collect()
 }
 
 /// The toy gallery, embedded with the toy model (shared, read-only: copy it to change it).
