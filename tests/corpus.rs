@@ -367,6 +367,8 @@ fn bad_numbers_through_every_command() {
         &["nan", "-1"],
     );
     add(&["embed", "--db", &g], "batch", &["0", "1000000"]);
+    add(&["tiles", "--db", &g], "scale", &["nan", "-1"]);
+    add(&["search", "--db", &g, "--tile", "1"], "scale", &["nan"]);
     let out = s(&env.path("out.sqlite"));
     let export = ["export", "--db", &g, "--format", "gallery", "-o", &out];
     add(&export, "bbox", &["nan,0,1,1", "0,0,0,0"]);

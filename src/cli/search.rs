@@ -64,6 +64,9 @@ struct Row<'a> {
 
 pub fn run(a: Args) -> Result<()> {
     skyfix::value::count("k", a.k, 1, skyfix::localize::validate::MAX_K)?;
+    for &s in &a.scale {
+        skyfix::value::positive("scale", s)?;
+    }
     let store = Store::open_read(&a.db)?;
     let mut filter = Filter {
         epochs: a.epoch.clone(),

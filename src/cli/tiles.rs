@@ -22,6 +22,9 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    if let Some(s) = a.scale {
+        skyfix::value::positive("scale", s)?;
+    }
     let store = Store::open_read(&a.db)?;
     let filter = TileFilter {
         epoch: a.epoch,
