@@ -135,6 +135,13 @@ pub fn read_text(path: &Path, limit: Limit) -> Result<String> {
     String::from_utf8(read(path, limit)?).map_err(|_| error(path, limit.kind, "is not UTF-8 text"))
 }
 
+/// True for a path that is a FIFO or a character device (`/dev/stdout`, a terminal): a
+/// stream an output can be written into but not replaced.
+pub fn is_stream(path: &Path) -> bool {
+    use std::os::unix::fs::FileTypeExt;
+    std::fs::metadata(path).is_ok_and(|m| m.file_type().is_fifo() || m.file_type().is_char_device())
+}
+
 /// What a path that exists but is a device, FIFO or socket is, in words (GDAL would block on
 /// a FIFO or read a device without end); None for regular files, folders and missing paths.
 pub fn special_file(path: &Path) -> Option<&'static str> {

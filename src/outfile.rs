@@ -28,6 +28,11 @@ impl TempOut {
                 "is a folder: --force replaces a file, never a folder (remove it yourself, or choose another output)".into(),
             ));
         }
+        if let Some(kind) = crate::input::special_file(target) {
+            return Err(err(format!(
+                "is {kind}: --force replaces a regular file only"
+            )));
+        }
         if target.exists() && !force {
             return Err(err("exists (use --force to replace it)".into()));
         }
@@ -109,7 +114,15 @@ fn remove_all(p: &Path) {
 }
 
 /// Writes `bytes` to `path` whole (temporary file, then rename); replaces an existing file.
+/// A stream that exists (a FIFO, `/dev/stdout`) is written into directly: it cannot be
+/// replaced, only fed.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    if crate::input::is_stream(path) {
+        return std::fs::write(path, bytes).map_err(|e| Error::Output {
+            path: path.to_path_buf(),
+            why: format!("cannot write: {e}"),
+        });
+    }
     let t = TempOut::new(path, true)?;
     std::fs::write(&t.tmp, bytes).map_err(|e| Error::Output {
         path: path.to_path_buf(),

@@ -326,11 +326,81 @@ fn export_force_never_deletes_a_folder() {
             "{format} deleted the folder"
         );
     }
+    // Nor a device: an export is never renamed over /dev/null.
+    let out = run(
+        &env,
+        &[
+            "export",
+            "--db",
+            &db,
+            "--bbox=-180,-85,180,85",
+            "--format",
+            "gallery",
+            "-o",
+            "/dev/null",
+            "--force",
+        ],
+    );
+    assert!(
+        one_error(&out.stderr).contains("character device"),
+        "{}",
+        out.stderr
+    );
+    assert!(crate::util::is_char_device(Path::new("/dev/null")));
     let left: Vec<_> = std::fs::read_dir(env.dir.path())
         .unwrap()
         .flatten()
         .collect();
     assert_eq!(left.len(), 1, "no temporary output is left: {left:?}");
+}
+
+/// The export's counterpart of item 1: zoom levels that would put billions of tiles into the
+/// area (a coarse 640 km mosaic at zoom 24) are refused before any tile is listed.
+#[test]
+fn an_export_beyond_its_tile_count_is_refused() {
+    let env = Env::new();
+    let coarse = env.path("coarse.tif");
+    util::write_raster::<u8>(&coarse, 64, 10_000.0, util::noise);
+    let db = s(&env.path("g.sqlite"));
+    let m = format!("{}@a", coarse.display());
+    env.ok(&[
+        "build",
+        "--db",
+        &db,
+        "--mosaic",
+        &m,
+        "--zoom",
+        "6",
+        "--tile-px",
+        "64",
+        "--out-px",
+        "32",
+        "--spacing-m",
+        "100000",
+        "--scales",
+        "1",
+        "-q",
+    ]);
+    let out = run(
+        &env,
+        &[
+            "export",
+            "--db",
+            &db,
+            "--bbox=-180,-85,180,85",
+            "--format",
+            "xyz",
+            "--zoom",
+            "10-24",
+            "-o",
+            "x",
+        ],
+    );
+    assert_eq!(out.code, Some(2), "{}", out.stderr);
+    let e = one_error(&out.stderr);
+    assert!(e.contains("zoom '10-24'") && e.contains("tiles"), "{e}");
+    assert!(out.peak_rss_mib < 300.0, "{:.0} MiB", out.peak_rss_mib);
+    assert!(!env.path("x").exists());
 }
 
 /// Item 12: a WAL gallery on read-only storage is read (opened immutable); one whose

@@ -329,16 +329,17 @@ pub fn noise(x: u32, y: u32, b: u32) -> u8 {
     (h & 0xFF) as u8
 }
 
-/// Writes a 3-band `px` x `px` GeoTIFF in EPSG:3857 (0.6 m pixels, near 41 N 9 E) whose
-/// band `b` pixel (x, y) is `value(x, y, b)`.
-fn write_raster<T: gdal::raster::GdalType + Copy>(
+/// Writes a 3-band `px` x `px` GeoTIFF in EPSG:3857 (pixels of `pixel_m` Mercator metres,
+/// from near 41 N 9 E) whose band `b` pixel (x, y) is `value(x, y, b)`.
+pub fn write_raster<T: gdal::raster::GdalType + Copy>(
     path: &Path,
     px: usize,
+    pixel_m: f64,
     value: impl Fn(u32, u32, u32) -> T,
 ) {
     let drv = gdal::DriverManager::get_driver_by_name("GTiff").unwrap();
     let mut ds = drv.create_with_band_type::<T, _>(path, px, px, 3).unwrap();
-    ds.set_geo_transform(&[1_000_000.0, 0.6, 0.0, 5_000_000.0, 0.0, -0.6])
+    ds.set_geo_transform(&[1_000_000.0, pixel_m, 0.0, 5_000_000.0, 0.0, -pixel_m])
         .unwrap();
     ds.set_spatial_ref(&gdal::spatial_ref::SpatialRef::from_epsg(3857).unwrap())
         .unwrap();
@@ -358,9 +359,9 @@ fn write_raster<T: gdal::raster::GdalType + Copy>(
 pub fn make_raster(path: &Path, px: usize, bits: u8) {
     let tmp = path.with_extension(format!("tmp{}.tif", std::process::id()));
     if bits == 16 {
-        write_raster::<u16>(&tmp, px, |x, y, b| u16::from(noise(x, y, b)) * 200);
+        write_raster::<u16>(&tmp, px, 0.6, |x, y, b| u16::from(noise(x, y, b)) * 200);
     } else {
-        write_raster::<u8>(&tmp, px, |x, y, b| noise(x / 4, y / 4, b));
+        write_raster::<u8>(&tmp, px, 0.6, |x, y, b| noise(x / 4, y / 4, b));
     }
     std::fs::rename(&tmp, path).unwrap();
 }
@@ -621,4 +622,10 @@ pub fn copy_gallery(from: &Path, to: &Path) {
         .unwrap()
         .execute("VACUUM INTO ?1", [to.display().to_string()])
         .unwrap();
+}
+
+/// True for a character device (/dev/null is still one after a test).
+pub fn is_char_device(p: &Path) -> bool {
+    use std::os::unix::fs::FileTypeExt;
+    std::fs::metadata(p).is_ok_and(|m| m.file_type().is_char_device())
 }

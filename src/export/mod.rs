@@ -337,6 +337,17 @@ fn export_map(
         .zooms
         .unwrap_or((params.zoom.saturating_sub(4), params.zoom));
     let sources = map_sources(store, epoch)?;
+    let n = pyramid::count_bound(&sources, &o.area, zooms.0, zooms.1);
+    if n > pyramid::MAX_TILES {
+        return Err(Error::invalid(
+            "zoom",
+            format!("{}-{}", zooms.0, zooms.1),
+            format!(
+                "puts up to {n} tiles into the area, more than the {} one export writes (use fewer zoom levels or a smaller area)",
+                pyramid::MAX_TILES
+            ),
+        ));
+    }
     let bounds = covered(&sources, &o.area);
     let levels = pyramid::levels(&sources, &o.area, zooms.0, zooms.1);
     if levels[0].1.is_empty()

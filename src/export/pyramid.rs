@@ -258,6 +258,26 @@ pub type Counts = Vec<(u8, u64)>;
 /// The tiles of each zoom `zmax` down to `zmin` (highest first), as [`tiles_at`].
 pub type Levels = Vec<(u8, Vec<(u32, u32)>)>;
 
+/// Most tiles one export writes (all zooms): more is refused before any is listed.
+pub const MAX_TILES: u64 = 50_000_000;
+
+/// An upper bound of the tiles of zooms `zmin..=zmax` (each source's tile range under the
+/// area's box), from the ranges alone: nothing is listed.
+pub fn count_bound(sources: &[Source], area: &Area, zmin: u8, zmax: u8) -> u64 {
+    let mut n = 0u64;
+    for z in zmin..=zmax {
+        let (ax0, ay0) = geo::tile_xyz(area.bbox.max_lat, area.bbox.min_lon, z);
+        let (ax1, ay1) = geo::tile_xyz(area.bbox.min_lat, area.bbox.max_lon, z);
+        for s in sources {
+            let (x0, y0, x1, y1) = tile_range(s.merc, z);
+            let w = u64::from(x1.min(ax1)).saturating_sub(u64::from(x0.max(ax0))) + 1;
+            let h = u64::from(y1.min(ay1)).saturating_sub(u64::from(y0.max(ay0))) + 1;
+            n = n.saturating_add(w * h);
+        }
+    }
+    n
+}
+
 pub fn levels(sources: &[Source], area: &Area, zmin: u8, zmax: u8) -> Levels {
     (zmin..=zmax)
         .rev()
