@@ -279,6 +279,11 @@ fn content_free_and_truncated_photos_are_errors() {
             vec!["--hfov-deg", "80", "--altitude-m", "90000"],
             "footprint",
         ),
+        (
+            &textured,
+            vec!["--hfov-deg", "80", "--altitude-m", "0.01"],
+            "smaller than",
+        ),
         (&cut, vec![], "truncated"),
     ] {
         let mut a = vec!["locate", "--db", &db, "--no-refine", p.to_str().unwrap()];

@@ -159,6 +159,9 @@ fn variant(
             let pick =
                 fits.or_else(|| scales.iter().min_by(|a, b| a.width_m.total_cmp(&b.width_m)));
             let g = pick.expect("scales not empty");
+            if side * MAX_SCALE_GAP < g.width_m {
+                return Err(too_small(side, g.width_m));
+            }
             (Some(g.scale), g.width_m.min(side))
         }
         _ => (None, side),
@@ -189,6 +192,20 @@ fn variant(
 
 /// Fewest photo pixels the matched square may span: fewer hold no detail to match.
 pub const MIN_SQUARE_PX: f64 = 16.0;
+
+/// A photo whose footprint is this many times smaller than the gallery's smallest tiles
+/// cannot be matched at their scale (an absurdly low altitude or narrow field of view).
+const MAX_SCALE_GAP: f64 = 4.0;
+
+/// The error for a footprint far smaller than any gallery tile.
+fn too_small(side_m: f64, tile_m: f64) -> Error {
+    Error::image(
+        "<query>",
+        format!(
+            "its footprint ({side_m:.2} m across, from altitude and field of view) is more than {MAX_SCALE_GAP} times smaller than the gallery's smallest tiles ({tile_m:.1} m): check --altitude-m, --hfov-deg or the photo's RelativeAltitude"
+        ),
+    )
+}
 
 /// The error for a footprint so large (an absurd altitude) that the gallery's tiles cover
 /// only a few pixels of the photo.
