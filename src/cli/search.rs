@@ -62,12 +62,12 @@ struct Row<'a> {
     score: f32,
 }
 
-pub fn run(a: Args) -> Result<()> {
+/// The filter of the flags, each value checked (exit 2 naming the flag).
+fn filter(a: &Args) -> Result<Filter> {
     skyfix::value::count("k", a.k, 1, skyfix::localize::validate::MAX_K)?;
     for &s in &a.scale {
         skyfix::value::positive("scale", s)?;
     }
-    let store = Store::open_read(&a.db)?;
     let mut filter = Filter {
         epochs: a.epoch.clone(),
         scales: a.scale.clone(),
@@ -85,6 +85,12 @@ pub fn run(a: Args) -> Result<()> {
     if let Some(b) = &a.bbox {
         filter.region = Some(Region::Box(BBox::parse_wsen(b)?));
     }
+    Ok(filter)
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let filter = filter(&a)?;
+    let store = Store::open_read(&a.db)?;
     let (q, index) = if let Some(id) = a.tile {
         let model = store.query_model(a.model_id.as_deref())?;
         let index = VectorIndex::load(&store, &model)?;

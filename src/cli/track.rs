@@ -47,7 +47,6 @@ pub fn run(a: Args) -> Result<()> {
     for w in loc.warnings.drain(..) {
         eprintln!("warning: {w}");
     }
-    let mut out = std::io::stdout().lock();
     let mut failed = 0;
     let mut fixes = Vec::new();
     for r in results {
@@ -60,9 +59,16 @@ pub fn run(a: Args) -> Result<()> {
             }
         }
     }
+    print(&fixes, format)?;
+    all_located(failed, frames.len(), "frames")
+}
+
+/// Prints the tracked fixes in `format`.
+fn print(fixes: &[track::TrackFix], format: Format) -> Result<()> {
+    let mut out = std::io::stdout().lock();
     match format {
         Format::Json => {
-            for f in &fixes {
+            for f in fixes {
                 writeln!(
                     out,
                     "{}",
@@ -72,7 +78,7 @@ pub fn run(a: Args) -> Result<()> {
         }
         Format::Csv | Format::Text => {
             writeln!(out, "frame,{CSV_HEADER},rejected,lost,truth_error_m")?;
-            for f in &fixes {
+            for f in fixes {
                 writeln!(
                     out,
                     "{},{},{},{},{}",
@@ -98,7 +104,7 @@ pub fn run(a: Args) -> Result<()> {
                 "properties": {"kind": "track", "frames": fixes.len(),
                                "lost": fixes.iter().filter(|f| f.lost).count()}
             })];
-            for f in &fixes {
+            for f in fixes {
                 feats.push(json!({
                     "type": "Feature",
                     "geometry": {"type": "Point", "coordinates": [f.fix.lon, f.fix.lat]},
@@ -113,5 +119,5 @@ pub fn run(a: Args) -> Result<()> {
             write_collection(&mut out, feats)?;
         }
     }
-    all_located(failed, frames.len(), "frames")
+    Ok(())
 }

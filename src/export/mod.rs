@@ -323,6 +323,23 @@ impl MapPlan<'_> {
     }
 }
 
+/// Refuses zoom levels that put more than [`pyramid::MAX_TILES`] tiles into the area,
+/// before any tile is listed.
+fn check_tile_count(sources: &[pyramid::Source], area: &Area, zooms: (u8, u8)) -> Result<()> {
+    let n = pyramid::count_bound(sources, area, zooms.0, zooms.1);
+    if n > pyramid::MAX_TILES {
+        return Err(Error::invalid(
+            "zoom",
+            format!("{}-{}", zooms.0, zooms.1),
+            format!(
+                "puts up to {n} tiles into the area, more than the {} one export writes (use fewer zoom levels or a smaller area)",
+                pyramid::MAX_TILES
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// The map formats: one epoch's mosaics as a Web Mercator pyramid.
 fn export_map(
     store: &Store,
@@ -337,17 +354,7 @@ fn export_map(
         .zooms
         .unwrap_or((params.zoom.saturating_sub(4), params.zoom));
     let sources = map_sources(store, epoch)?;
-    let n = pyramid::count_bound(&sources, &o.area, zooms.0, zooms.1);
-    if n > pyramid::MAX_TILES {
-        return Err(Error::invalid(
-            "zoom",
-            format!("{}-{}", zooms.0, zooms.1),
-            format!(
-                "puts up to {n} tiles into the area, more than the {} one export writes (use fewer zoom levels or a smaller area)",
-                pyramid::MAX_TILES
-            ),
-        ));
-    }
+    check_tile_count(&sources, &o.area, zooms)?;
     let bounds = covered(&sources, &o.area);
     let levels = pyramid::levels(&sources, &o.area, zooms.0, zooms.1);
     if levels[0].1.is_empty()
