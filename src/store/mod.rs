@@ -54,8 +54,8 @@ pub const MIGRATIONS: &[(&str, &str)] = &[
         include_str!("../../migrations/0003_classes.sql"),
     ),
     (
-        "0004_epoch_skip_rules",
-        include_str!("../../migrations/0004_epoch_skip_rules.sql"),
+        "0005_epoch_skip_rules",
+        include_str!("../../migrations/0005_epoch_skip_rules.sql"),
     ),
 ];
 
