@@ -291,7 +291,8 @@ impl Locator {
     pub fn locate(&mut self, path: &Path, prior: Option<Prior>, o: &LocateOptions) -> Result<Fix> {
         let prepared = self.prepare(path, &o.query)?;
         let at = path.display();
-        (self.warnings).extend(prepared.meta.warnings.iter().map(|w| format!("{at}: {w}")));
+        let found = prepared.meta.warnings.iter().map(|w| format!("{at}: {w}"));
+        self.warnings.extend(found);
         let prior = prior
             .or(o.near.map(|(lat, lon)| Prior {
                 lat,

@@ -63,7 +63,8 @@ impl RefineOptions {
 }
 
 impl LocateOptions {
-    /// Checks every option (and the query and refinement options) before a photo is read.
+    /// Checks every option (and the query and refinement options): the CLI before any file
+    /// is read, the locator again before each search.
     pub fn validate(&self) -> Result<()> {
         value::positive("radius-m", self.radius_m)?;
         value::count("k", self.k, 1, MAX_K)?;
