@@ -275,9 +275,7 @@ fn bad_numbers_through_every_command() {
     util::copy_gallery(&util::toy_gallery(), &db);
     let g = s(&db);
     let t = util::toy();
-    let photo = env.path("p.jpg");
-    std::fs::write(&photo, util::textured_jpeg(200, 150, "")).unwrap();
-    let p = s(&photo);
+    let p = util::textured_photo(&env);
     let m = format!("{}@2020", t.raster.display());
     let d = Some(db.as_path());
     let mut cases = Vec::new();
@@ -487,10 +485,9 @@ fn bad_manifests_change_nothing() {
     }
     // Queries refuse a manifest that differs from the gallery's model, naming the field.
     let mean = &table[8].0;
-    let photo = env.path("p.jpg");
-    std::fs::write(&photo, util::textured_jpeg(200, 150, "")).unwrap();
+    let photo = util::textured_photo(&env);
     cases.push(Case::new(
-        &["search", "--db", &g, "--image", &s(&photo), "--model", mean],
+        &["search", "--db", &g, "--image", &photo, "--model", mean],
         Some(1),
         "mean",
         d,
@@ -523,9 +520,7 @@ fn bad_manifests_change_nothing() {
 fn corrupt_stored_values_are_named_errors() {
     let env = Env::new();
     let t = util::toy();
-    let photo = env.path("p.jpg");
-    std::fs::write(&photo, util::textured_jpeg(200, 150, "")).unwrap();
-    let p = s(&photo);
+    let p = util::textured_photo(&env);
     let nan_manifest = util::toy_manifest(&t.onnx, &[("std", "[nan, 1.0, 1.0]")]);
     let table: Vec<(String, &[&str], &str)> = vec![
         (

@@ -46,16 +46,8 @@ fn toy_gallery_is_embedded_with_the_toy_model() {
     assert!(info["tiles"].as_i64().unwrap() >= 10, "{info}");
     assert_eq!(info["models"][0]["id"], "toy");
     assert_eq!(info["models"][0]["embedded"], info["tiles"]);
-    let photo = env.path("p.jpg");
-    std::fs::write(&photo, util::textured_jpeg(200, 150, "")).unwrap();
-    let fix = &env.json_lines(&[
-        "locate",
-        "--db",
-        &s(&db),
-        "--no-refine",
-        "--json",
-        &s(&photo),
-    ])[0];
+    let photo = util::textured_photo(&env);
+    let fix = &env.json_lines(&["locate", "--db", &s(&db), "--no-refine", "--json", &photo])[0];
     assert!(fix["lat"].as_f64().unwrap() > 40.0, "{fix}");
 }
 
@@ -216,9 +208,7 @@ fn many_rotations_stay_in_bounded_memory() {
 fn a_closed_stdout_ends_quietly() {
     let env = Env::new();
     let db = s(&util::toy_gallery());
-    let photo = env.path("p.jpg");
-    std::fs::write(&photo, util::textured_jpeg(200, 150, "")).unwrap();
-    let p = s(&photo);
+    let p = util::textured_photo(&env);
     for args in [
         vec!["info", "--db", &db],
         vec!["info", "--db", &db, "--json"],
@@ -308,22 +298,15 @@ fn export_force_never_deletes_a_folder() {
     let dir = env.path("precious");
     std::fs::create_dir(&dir).unwrap();
     std::fs::write(dir.join("thesis.tex"), "years of work").unwrap();
+    let export = |format: &str, out: &str| {
+        let bbox = "--bbox=-180,-85,180,85";
+        let a = [
+            "export", "--db", &db, bbox, "--format", format, "-o", out, "--force",
+        ];
+        run(&env, &a)
+    };
     for format in ["gallery", "mbtiles", "xyz"] {
-        let out = run(
-            &env,
-            &[
-                "export",
-                "--db",
-                &db,
-                "--bbox=-180,-85,180,85",
-                "--format",
-                format,
-                "-o",
-                dir.to_str().unwrap(),
-                "--force",
-                "-q",
-            ],
-        );
+        let out = export(format, dir.to_str().unwrap());
         assert_eq!(out.code, Some(1), "{format}: {}", out.stderr);
         assert!(one_error(&out.stderr).contains("is a folder"));
         assert!(
@@ -332,20 +315,7 @@ fn export_force_never_deletes_a_folder() {
         );
     }
     // Nor a device: an export is never renamed over /dev/null.
-    let out = run(
-        &env,
-        &[
-            "export",
-            "--db",
-            &db,
-            "--bbox=-180,-85,180,85",
-            "--format",
-            "gallery",
-            "-o",
-            "/dev/null",
-            "--force",
-        ],
-    );
+    let out = export("gallery", "/dev/null");
     assert!(
         one_error(&out.stderr).contains("character device"),
         "{}",

@@ -539,6 +539,14 @@ pub fn textured_jpeg(w: u32, h: u32, segment: &str) -> Vec<u8> {
     .concat()
 }
 
+/// A 200 x 150 px textured JPEG `p.jpg` in `env` (a photo every gallery can be asked
+/// about), as a path string.
+pub fn textured_photo(env: &Env) -> String {
+    let p = env.path("p.jpg");
+    std::fs::write(&p, textured_jpeg(200, 150, "")).unwrap();
+    p.display().to_string()
+}
+
 /// How a command ended, with its peak resident memory.
 pub struct Measured {
     /// Exit code; None when a signal ended it.
