@@ -3,9 +3,11 @@
 mod util;
 
 mod build;
+mod corpus;
 mod crossepoch;
 mod embed;
 mod errors;
 mod eval;
 mod export;
 mod locate;
+mod reliability;

@@ -37,7 +37,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::embed::fitted::{Fitted, FittedOn, Matrix, Whitening};
-use crate::embed::gallery::{embed_with, EmbedReport};
+use crate::embed::gallery::{embed_fitted, EmbedReport};
 use crate::embed::tokens::{self, layer_norm};
 use crate::embed::{Embedder, Manifest, Pooling};
 use crate::error::{Error, Result};
@@ -535,7 +535,7 @@ pub fn adapt(o: &AdaptOptions, progress: &dyn Progress) -> Result<AdaptReport> {
         drop(store);
         let fitted = Fitted::decode(&stored.data)
             .ok_or_else(|| Error::gallery(&o.db, format!("transform of model {id} is corrupt")))?;
-        let embed = embed_with(&o.db, manifest, Some((fitted, stored)), o.batch, progress)?;
+        let embed = embed_fitted(&o.db, manifest, Some((fitted, stored)), o.batch, progress)?;
         return Ok(report(o, id, on, true, 0.0, embed, t0));
     }
     let mut o = o.clone();
@@ -596,7 +596,7 @@ pub fn adapt(o: &AdaptOptions, progress: &dyn Progress) -> Result<AdaptReport> {
     };
     let kept = write_kept(&o.db, &model, &manifest, &fitted, &feats, &sample)?;
     drop(feats);
-    let mut embed = embed_with(&o.db, manifest, Some((fitted, stored)), o.batch, progress)?;
+    let mut embed = embed_fitted(&o.db, manifest, Some((fitted, stored)), o.batch, progress)?;
     embed.embedded += kept;
     embed.existing -= kept.min(embed.existing);
     Ok(report(o, id, on, false, fit_seconds, embed, t0))

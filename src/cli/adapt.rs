@@ -10,7 +10,7 @@ use skyfix::Result;
 pub struct Args {
     /// Gallery database.
     #[arg(long)]
-    db: PathBuf,
+    pub db: PathBuf,
     /// Epochs to fit on (comma-separated; default every epoch of the gallery). Never the
     /// epoch the queries of an evaluation come from.
     #[arg(long, value_delimiter = ',')]
@@ -66,7 +66,7 @@ pub fn run(a: Args) -> Result<()> {
     }
     if !a.quiet {
         let f = &r.fitted_on;
-        println!(
+        outln!(
             "{}: model {} (dim {}) fitted on epochs {} ({} tiles, {} pairs{}){}, {} tiles embedded, {:.1} s",
             r.db,
             r.model,
@@ -78,7 +78,7 @@ pub fn run(a: Args) -> Result<()> {
             if r.resumed { ", resumed" } else { "" },
             r.embed.embedded,
             r.seconds
-        );
+        )?;
     }
     Ok(())
 }

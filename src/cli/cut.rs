@@ -11,7 +11,7 @@ pub struct Args {
     mosaic: PathBuf,
     /// A gallery: queries fall inside its tiles' area, with its tile width as footprint.
     #[arg(long)]
-    db: Option<PathBuf>,
+    pub db: Option<PathBuf>,
     /// Number of queries.
     #[arg(long, default_value_t = 40)]
     n: usize,
@@ -66,14 +66,20 @@ pub fn run(a: Args) -> Result<()> {
         return super::print_json(&r);
     }
     if !a.quiet {
-        println!(
+        outln!(
             "{}: {} queries of {:.1} m ({} px) from {} ({} drawn), {:.1} s",
-            r.out, r.queries, r.footprint_m, r.px, r.mosaic, r.drawn, r.seconds
-        );
-        println!(
+            r.out,
+            r.queries,
+            r.footprint_m,
+            r.px,
+            r.mosaic,
+            r.drawn,
+            r.seconds
+        )?;
+        outln!(
             "evaluate with: skyfix eval --db GALLERY --queries {0}/queries.csv --headings {0}/headings.csv --footprint-m {1:.3}",
             r.out, r.footprint_m
-        );
+        )?;
     }
     Ok(())
 }

@@ -1,6 +1,15 @@
 //! Command-line interface: one file per subcommand, on top of the library. Each returns the
 //! library's errors; `main` turns them into one `error: ...` line and an exit code.
 
+/// `println!` that returns the write's error instead of panicking, so a closed stdout
+/// (`skyfix info | head`) ends the command quietly (see `main`).
+macro_rules! outln {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout().lock(), $($arg)*)
+    }};
+}
+
 mod adapt;
 mod build;
 mod common;
@@ -79,7 +88,8 @@ pub fn run(cli: Cli) -> Result<()> {
     ) {
         stop_on_ctrl_c();
     }
-    match cli.command {
+    let db = cli.command.db().to_path_buf();
+    let result = match cli.command {
         Command::Build(a) => build::run(a),
         Command::Info(a) => info::run(a),
         Command::Tiles(a) => tiles::run(a),
@@ -94,6 +104,29 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::CutQueries(a) => cut::run(a),
         Command::Import(a) => import::run(a),
         Command::Export(a) => export::run(a),
+    };
+    result.map_err(|e| e.naming_gallery(&db))
+}
+
+impl Command {
+    /// The gallery the command reads or writes (its `--db`).
+    fn db(&self) -> &std::path::Path {
+        match self {
+            Command::Build(a) => &a.db,
+            Command::Info(a) => &a.db,
+            Command::Tiles(a) => &a.db,
+            Command::Tile(a) => &a.db,
+            Command::Embed(a) => &a.db,
+            Command::Search(a) => &a.db,
+            Command::Near(a) => &a.db,
+            Command::Locate(a) => &a.q.db,
+            Command::Track(a) => &a.q.db,
+            Command::Eval(a) => &a.db,
+            Command::Adapt(a) => &a.db,
+            Command::CutQueries(a) => a.db.as_deref().unwrap_or(std::path::Path::new("")),
+            Command::Import(a) => a.db(),
+            Command::Export(a) => &a.db,
+        }
     }
 }
 
@@ -107,6 +140,17 @@ fn stop_on_ctrl_c() {
         let _ = signal_hook::flag::register_conditional_shutdown(sig, 130, flag.clone());
         let _ = signal_hook::flag::register(sig, flag.clone());
     }
+}
+
+/// An error as one line: messages from below (ONNX Runtime, GDAL) may span several.
+pub fn one_line(e: &impl std::fmt::Display) -> String {
+    let text = e.to_string();
+    let parts: Vec<&str> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect();
+    parts.join(" ")
 }
 
 /// A clap value parser for a library enum: its names are the possible values.
@@ -152,7 +196,8 @@ pub fn progress_bar(quiet: bool, what: &str) -> Bar {
 pub fn print_json<T: serde::Serialize>(v: &T) -> Result<()> {
     use std::io::Write;
     let mut out = std::io::stdout().lock();
-    serde_json::to_writer(&mut out, v).map_err(std::io::Error::other)?;
+    // From keeps the kind of an I/O error (a closed pipe) that serde_json passes through.
+    serde_json::to_writer(&mut out, v).map_err(std::io::Error::from)?;
     writeln!(out)?;
     Ok(())
 }

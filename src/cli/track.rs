@@ -15,7 +15,7 @@ pub struct Args {
     #[arg(long)]
     flight: PathBuf,
     #[command(flatten)]
-    q: QueryArgs,
+    pub q: QueryArgs,
     /// Neighbour window around the predicted position, metres.
     #[arg(long, default_value_t = 60.0)]
     window_m: f64,
@@ -33,31 +33,42 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let frames = track::read_flight(&a.flight)?;
     let o = TrackOptions {
         locate: a.q.options()?,
         window_m: a.window_m,
         accel_mps2: a.accel,
-        max_misses: a.max_misses.max(1),
+        max_misses: a.max_misses,
     };
+    o.validate()?;
+    let frames = track::read_flight(&a.flight)?;
     let format = if a.json { Format::Json } else { a.format };
     let mut loc = a.q.locator()?;
     let results = track::track(&mut loc, &frames, &o);
-    let mut out = std::io::stdout().lock();
+    for w in loc.warnings.drain(..) {
+        eprintln!("warning: {w}");
+    }
     let mut failed = 0;
     let mut fixes = Vec::new();
     for r in results {
         match r {
             Ok(f) => fixes.push(f),
+            Err(e) if frames.len() == 1 => return Err(e),
             Err(e) => {
                 failed += 1;
-                eprintln!("error: {e}");
+                eprintln!("error: {}", super::one_line(&e));
             }
         }
     }
+    print(&fixes, format)?;
+    all_located(failed, frames.len(), "frames")
+}
+
+/// Prints the tracked fixes in `format`.
+fn print(fixes: &[track::TrackFix], format: Format) -> Result<()> {
+    let mut out = std::io::stdout().lock();
     match format {
         Format::Json => {
-            for f in &fixes {
+            for f in fixes {
                 writeln!(
                     out,
                     "{}",
@@ -67,7 +78,7 @@ pub fn run(a: Args) -> Result<()> {
         }
         Format::Csv | Format::Text => {
             writeln!(out, "frame,{CSV_HEADER},rejected,lost,truth_error_m")?;
-            for f in &fixes {
+            for f in fixes {
                 writeln!(
                     out,
                     "{},{},{},{},{}",
@@ -93,7 +104,7 @@ pub fn run(a: Args) -> Result<()> {
                 "properties": {"kind": "track", "frames": fixes.len(),
                                "lost": fixes.iter().filter(|f| f.lost).count()}
             })];
-            for f in &fixes {
+            for f in fixes {
                 feats.push(json!({
                     "type": "Feature",
                     "geometry": {"type": "Point", "coordinates": [f.fix.lon, f.fix.lat]},
@@ -108,5 +119,5 @@ pub fn run(a: Args) -> Result<()> {
             write_collection(&mut out, feats)?;
         }
     }
-    all_located(failed, frames.len(), "frames")
+    Ok(())
 }

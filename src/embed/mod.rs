@@ -6,6 +6,7 @@
 
 pub mod fitted;
 pub mod gallery;
+pub mod identity;
 pub mod manifest;
 pub mod onnx;
 pub mod tokens;
@@ -111,8 +112,7 @@ impl Embedder {
     /// Loads the manifest's model with `threads` intra-op threads (0 = all cores).
     pub fn new(manifest: Manifest, threads: usize) -> Result<Embedder> {
         init_runtime()?;
-        let bytes = std::fs::read(&manifest.model)
-            .map_err(|e| model_err(&manifest, format!("cannot read ONNX file: {e}")))?;
+        let bytes = crate::input::read(&manifest.model, crate::input::ONNX)?;
         let file_sha256 = format!("{:x}", Sha256::digest(&bytes));
         let bytes = with_tensors(bytes, &manifest.tensors(), &manifest)?;
         let threads = if threads == 0 {
@@ -165,6 +165,16 @@ impl Embedder {
             )),
             None => Err(model_err(&self.manifest, "applies no fitted transform")),
         }
+    }
+
+    /// Name of the input the model is fed.
+    pub fn input_name(&self) -> &str {
+        &self.input
+    }
+
+    /// Name of the model's first input (what a manifest without `input` feeds).
+    pub fn first_input(&self) -> &str {
+        self.session.inputs.first().map_or("", |i| i.name.as_str())
     }
 
     /// Writes one image's normalised NCHW pixels into `out` (`3 * size * size` floats).
@@ -515,7 +525,8 @@ pub fn normalise(v: &mut [f32]) -> bool {
 
 /// The embedder for queries against a gallery: the model the gallery was embedded with
 /// (`model_id` picks one when it holds several), loaded from its recorded manifest or from
-/// `manifest` when given. A model whose id, dim or file differs from the gallery's is refused.
+/// `manifest` when given. A model that differs from the gallery's in anything that changes
+/// vectors (see [`identity`]) is refused, naming the field.
 pub fn query_embedder(
     store: &crate::store::Store,
     model_id: Option<&str>,
@@ -543,17 +554,17 @@ pub fn query_embedder(
     if e.manifest.transform.is_some() {
         gallery::load_transform(store, &mut e)?;
     }
-    if e.file_sha256 != row.file_sha256 {
-        return Err(model_err(
-            &e.manifest,
-            format!(
-                "is not the file the gallery was embedded with (sha256 {} vs {})",
-                &e.file_sha256[..12],
-                &row.file_sha256[..12]
-            ),
-        ));
-    }
-    Ok((row, e))
+    let why = match identity::difference(store, &row, &e)? {
+        None => return Ok((row, e)),
+        Some([f, have, want]) if f == "file sha256" => {
+            format!("is not the file the gallery was embedded with (sha256 {want} vs {have})")
+        }
+        Some([f, have, want]) => format!(
+            "has {f} {want}, the gallery's model {} was embedded with {f} {have}: queries need the gallery's exact model",
+            row.id
+        ),
+    };
+    Err(model_err(&e.manifest, why))
 }
 
 #[cfg(test)]

@@ -143,7 +143,7 @@ fn export_gallery(
     t0: Instant,
 ) -> Result<ExportReport> {
     let tmp = TempOut::new(&o.out, o.force)?;
-    let c = gallery::copy(store, &o.area, &tmp.tmp)?;
+    let c = gallery::copy(store, &o.area, &tmp.tmp).map_err(|e| naming_output(e, &o.out))?;
     let bounds = Store::open_read(&tmp.tmp)?
         .footprint()?
         .unwrap_or(footprint);
@@ -323,6 +323,23 @@ impl MapPlan<'_> {
     }
 }
 
+/// Refuses zoom levels that put more than [`pyramid::MAX_TILES`] tiles into the area,
+/// before any tile is listed.
+fn check_tile_count(sources: &[pyramid::Source], area: &Area, zooms: (u8, u8)) -> Result<()> {
+    let n = pyramid::count_bound(sources, area, zooms.0, zooms.1);
+    if n > pyramid::MAX_TILES {
+        return Err(Error::invalid(
+            "zoom",
+            format!("{}-{}", zooms.0, zooms.1),
+            format!(
+                "puts up to {n} tiles into the area, more than the {} one export writes (use fewer zoom levels or a smaller area)",
+                pyramid::MAX_TILES
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// The map formats: one epoch's mosaics as a Web Mercator pyramid.
 fn export_map(
     store: &Store,
@@ -337,6 +354,7 @@ fn export_map(
         .zooms
         .unwrap_or((params.zoom.saturating_sub(4), params.zoom));
     let sources = map_sources(store, epoch)?;
+    check_tile_count(&sources, &o.area, zooms)?;
     let bounds = covered(&sources, &o.area);
     let levels = pyramid::levels(&sources, &o.area, zooms.0, zooms.1);
     if levels[0].1.is_empty()
@@ -365,15 +383,13 @@ fn export_map(
     };
     let tmp = TempOut::new(&o.out, o.force)?;
     let counts = match o.format {
-        Format::Mbtiles => plan.mbtiles(o, &tmp.tmp, progress)?,
-        Format::Gpkg => plan.gpkg(o, &tmp.tmp, progress)?,
-        Format::Xyz => plan.pyramid(
-            o,
-            &mut sinks::Xyz::create(&tmp.tmp, o.tile_format)?,
-            progress,
-        )?,
+        Format::Mbtiles => plan.mbtiles(o, &tmp.tmp, progress),
+        Format::Gpkg => plan.gpkg(o, &tmp.tmp, progress),
+        Format::Xyz => sinks::Xyz::create(&tmp.tmp, o.tile_format)
+            .and_then(|mut sink| plan.pyramid(o, &mut sink, progress)),
         Format::Gallery => unreachable!("handled by export_gallery"),
-    };
+    }
+    .map_err(|e| naming_output(e, &o.out))?;
     tmp.commit()?;
     Ok(ExportReport {
         out: o.out.display().to_string(),
@@ -393,6 +409,18 @@ fn export_map(
         bytes: size_of(&o.out),
         seconds: t0.elapsed().as_secs_f64(),
     })
+}
+
+/// An SQLite error while the output is written (a full disk) names the output, not the
+/// gallery read.
+fn naming_output(e: Error, out: &Path) -> Error {
+    match e {
+        Error::Sqlite(s) => Error::Output {
+            path: out.to_path_buf(),
+            why: format!("cannot write: {s}"),
+        },
+        e => e,
+    }
 }
 
 /// Runs an export.

@@ -22,6 +22,7 @@ pub mod query;
 pub mod refine;
 pub mod rerank;
 pub mod track;
+pub mod validate;
 pub mod verify;
 
 use std::collections::HashMap;
@@ -233,6 +234,9 @@ pub struct Locator {
     tiles: Option<Store>,
     /// Patch descriptors of the gallery's tiles (models that keep them).
     patches: Option<rerank::PatchCache>,
+    /// Photo values left out by [`Locator::locate`] (see `PhotoMeta::warnings`), with the
+    /// photo's path, for the caller to show and clear.
+    pub warnings: Vec<String>,
 }
 
 /// What locating a query found, before it becomes a [`Fix`].
@@ -250,6 +254,23 @@ struct Outcome {
 struct Ranking {
     runs: Vec<Vec<Hit>>,
     search: Search,
+}
+
+/// Embeds the variants of a query [`validate::ROTATION_BATCH`] at a time: the model's
+/// memory stays that of one small batch whatever `--rotations` is.
+fn embed_in_batches(
+    e: &mut Embedder,
+    imgs: &[&image::RgbImage],
+    valid: &[Option<&[bool]>],
+) -> Result<Vec<crate::embed::Embedded>> {
+    let mut out = Vec::with_capacity(imgs.len());
+    for (chunk, v) in imgs
+        .chunks(validate::ROTATION_BATCH)
+        .zip(valid.chunks(validate::ROTATION_BATCH))
+    {
+        out.extend(e.embed_masked(chunk, v)?);
+    }
+    Ok(out)
 }
 
 /// Each scale's tile width in pixels of the zoom (the same for every tile of a built
@@ -301,6 +322,7 @@ impl Locator {
             refiner: None,
             tiles: None,
             patches,
+            warnings: Vec::new(),
         })
     }
 
@@ -315,6 +337,9 @@ impl Locator {
     /// Locates a photo. `prior` (the previous fix, for tracking) wins over `--near` and GPS.
     pub fn locate(&mut self, path: &Path, prior: Option<Prior>, o: &LocateOptions) -> Result<Fix> {
         let prepared = self.prepare(path, &o.query)?;
+        let at = path.display();
+        let found = prepared.meta.warnings.iter().map(|w| format!("{at}: {w}"));
+        self.warnings.extend(found);
         let prior = prior
             .or(o.near.map(|(lat, lon)| Prior {
                 lat,
@@ -442,9 +467,10 @@ impl Locator {
         o: &LocateOptions,
         depth: usize,
     ) -> Result<(Fix, Vec<Hit>)> {
+        o.validate()?;
         let imgs: Vec<&image::RgbImage> = p.variants.iter().map(|v| &v.image).collect();
         let valid: Vec<Option<&[bool]>> = p.variants.iter().map(|v| v.valid.as_deref()).collect();
-        let embedded = self.embedder.embed_masked(&imgs, &valid)?;
+        let embedded = embed_in_batches(&mut self.embedder, &imgs, &valid)?;
         let (vecs, patches): (Vec<Vec<f32>>, Vec<Option<crate::embed::Patches>>) =
             embedded.into_iter().map(|e| (e.global, e.patches)).unzip();
         let k = o.k.max(1);
@@ -672,7 +698,7 @@ impl Locator {
                 *tiles = Some(Store::open_read(db)?);
             }
             let (bytes, _) = tiles.as_ref().expect("opened").tile_image(id)?;
-            Ok(image::load_from_memory(&bytes)
+            Ok(crate::imagery::decode(&bytes)
                 .map_err(|e| Error::gallery(db, format!("tile {id} cannot be decoded: {e}")))?
                 .to_rgb8())
         };
