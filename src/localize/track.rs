@@ -306,11 +306,42 @@ pub fn track_with(
     o: &TrackOptions,
     mut locate: impl FnMut(&Frame, Option<Prior>, &LocateOptions) -> Result<Fix>,
 ) -> Vec<Result<TrackFix>> {
-    let mut out = Vec::with_capacity(frames.len());
-    let mut tracker = Tracker::default();
-    for (i, f) in frames.iter().enumerate() {
+    let mut track = Track::default();
+    frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| {
+            let plan = track.plan(i, f, o);
+            let fix = locate(f, plan.prior, &plan.options)?;
+            Ok(track.feed(f, plan, fix, o))
+        })
+        .collect()
+}
+
+/// A track fed one frame at a time (a server receiving photos as they are taken): the
+/// state [`track_with`] keeps between frames.
+#[derive(Debug, Default)]
+pub struct Track {
+    tracker: Tracker,
+}
+
+/// How to locate the next frame of a [`Track`].
+#[derive(Debug, Clone)]
+pub struct Plan {
+    /// The window around the prediction, while the track runs (None: not started or lost).
+    pub prior: Option<Prior>,
+    /// The options to locate with (a neighbour search while the track runs).
+    pub options: LocateOptions,
+    frame: usize,
+    time_s: f64,
+    pred: Option<Prediction>,
+}
+
+impl Track {
+    /// The prior and options for frame number `i` (its time is `f.time_s`, else `i` s).
+    pub fn plan(&self, i: usize, f: &Frame, o: &TrackOptions) -> Plan {
         let t = f.time_s.unwrap_or(i as f64);
-        let pred = tracker.predict(t, o.accel_mps2);
+        let pred = self.tracker.predict(t, o.accel_mps2);
         let mut lo = o.locate.clone();
         let prior = match pred {
             Some(p) => {
@@ -332,33 +363,36 @@ pub fn track_with(
                 None
             }
         };
-        let fix = match locate(f, prior, &lo) {
-            Ok(fix) => fix,
-            Err(e) => {
-                out.push(Err(e));
-                continue;
-            }
-        };
+        Plan {
+            prior,
+            options: lo,
+            frame: i,
+            time_s: t,
+            pred,
+        }
+    }
+
+    /// Feeds the fix of the frame `plan` was made for: gates it, updates the filter.
+    pub fn feed(&mut self, f: &Frame, plan: Plan, fix: Fix, o: &TrackOptions) -> TrackFix {
         let measured = (fix.lat, fix.lon, fix.error_m);
-        let r = tracker.update(&fix, t, pred, o);
+        let r = self.tracker.update(&fix, plan.time_s, plan.pred, o);
         let mut fix = fix;
         (fix.lat, fix.lon, fix.error_m) = (r.lat, r.lon, r.sigma_m);
         let truth_error_m = f
             .truth
             .map(|(la, lo)| geo::distance_m(la, lo, r.lat, r.lon));
-        out.push(Ok(TrackFix {
-            frame: i,
+        TrackFix {
+            frame: plan.frame,
             time_s: f.time_s,
             fix,
             measured,
-            predicted: pred.map(|p| (p.lat, p.lon)),
+            predicted: plan.pred.map(|p| (p.lat, p.lon)),
             rejected: r.rejected,
             lost: r.lost,
             truth: f.truth,
             truth_error_m,
-        }));
+        }
     }
-    out
 }
 
 #[cfg(test)]
