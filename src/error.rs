@@ -52,6 +52,17 @@ pub enum Error {
     Interrupted,
 }
 
+/// A message as one line: messages from below (ONNX Runtime, GDAL) may span several.
+pub fn one_line(e: &impl std::fmt::Display) -> String {
+    let text = e.to_string();
+    let parts: Vec<&str> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect();
+    parts.join(" ")
+}
+
 /// Result alias used throughout the library.
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 

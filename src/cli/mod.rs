@@ -144,13 +144,7 @@ fn stop_on_ctrl_c() {
 
 /// An error as one line: messages from below (ONNX Runtime, GDAL) may span several.
 pub fn one_line(e: &impl std::fmt::Display) -> String {
-    let text = e.to_string();
-    let parts: Vec<&str> = text
-        .lines()
-        .map(str::trim)
-        .filter(|l| !l.is_empty())
-        .collect();
-    parts.join(" ")
+    skyfix::error::one_line(e)
 }
 
 /// A clap value parser for a library enum: its names are the possible values.
