@@ -17,7 +17,9 @@
 //! 8. [`index`]: the in-memory vector matrix and its exact top-k scan;
 //! 9. [`localize`]: query preparation, strategies, fusion, refinement, tracking;
 //! 10. [`eval`]: metrics, query sets, reports and plots;
-//! 11. [`export`]: map tile pyramids (MBTiles, GeoPackage, XYZ) and onboard galleries.
+//! 11. [`export`]: map tile pyramids (MBTiles, GeoPackage, XYZ) and onboard galleries;
+//! 12. [`geotag`]: a located flight written where photogrammetry tools read positions;
+//!     `serve` (feature `serve`): the onboard server, fixes to the autopilot over MAVLink.
 //!
 //! Beside the flow: [`named`] (closed sets of names shared by flags and JSON), [`progress`]
 //! (progress reporting for long calls), [`interrupt`] (cooperative Ctrl-C), [`outfile`]
@@ -32,6 +34,7 @@ pub mod error;
 pub mod eval;
 pub mod export;
 pub mod geo;
+pub mod geotag;
 pub mod grid;
 pub mod imagery;
 pub mod index;
@@ -42,6 +45,8 @@ pub mod mosaic;
 pub mod named;
 pub mod outfile;
 pub mod progress;
+#[cfg(feature = "serve")]
+pub mod serve;
 pub mod store;
 pub mod value;
 
