@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use skyfix::index::VectorIndex;
 use skyfix::localize::refine::RefineOptions;
+use skyfix::localize::track::TrackOptions;
 use skyfix::localize::{query::QueryOptions, LocateOptions, Locator};
 use skyfix::store::Store;
 use skyfix::{Error, Result};
@@ -36,6 +37,34 @@ pub struct QueryArgs {
     /// Manifest to load the gallery's model from (when its file moved).
     #[arg(long)]
     pub model: Option<PathBuf>,
+}
+
+/// The motion model of a track (shared by track and geotag).
+#[derive(Debug, clap::Args)]
+pub struct TrackArgs {
+    /// Neighbour window around the predicted position, metres.
+    #[arg(long, default_value_t = 60.0)]
+    pub window_m: f64,
+    /// Acceleration noise of the constant-velocity motion model, m/s^2.
+    #[arg(long, default_value_t = 0.5)]
+    pub accel: f64,
+    /// Consecutive rejected fixes after which the track is lost.
+    #[arg(long, default_value_t = 2)]
+    pub max_misses: usize,
+}
+
+impl TrackArgs {
+    /// The track's options around `locate`, each checked against its range.
+    pub fn options(&self, locate: LocateOptions) -> Result<TrackOptions> {
+        let o = TrackOptions {
+            locate,
+            window_m: self.window_m,
+            accel_mps2: self.accel,
+            max_misses: self.max_misses,
+        };
+        o.validate()?;
+        Ok(o)
+    }
 }
 
 /// How query photos are prepared (shared by locate, track and eval).

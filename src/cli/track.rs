@@ -3,9 +3,9 @@ use std::path::PathBuf;
 
 use serde_json::json;
 
-use super::common::QueryArgs;
+use super::common::{QueryArgs, TrackArgs};
 use super::output::{all_located, csv_row, write_collection, Format, CSV_HEADER};
-use skyfix::localize::track::{self, TrackOptions};
+use skyfix::localize::track;
 use skyfix::Result;
 
 /// `skyfix track`
@@ -16,15 +16,8 @@ pub struct Args {
     flight: PathBuf,
     #[command(flatten)]
     pub q: QueryArgs,
-    /// Neighbour window around the predicted position, metres.
-    #[arg(long, default_value_t = 60.0)]
-    window_m: f64,
-    /// Acceleration noise of the constant-velocity motion model, m/s^2.
-    #[arg(long, default_value_t = 0.5)]
-    accel: f64,
-    /// Consecutive rejected fixes after which the track is lost.
-    #[arg(long, default_value_t = 2)]
-    max_misses: usize,
+    #[command(flatten)]
+    pub t: TrackArgs,
     #[arg(long, value_enum, default_value = "geojson")]
     format: Format,
     /// Same as --format json.
@@ -33,13 +26,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let o = TrackOptions {
-        locate: a.q.options()?,
-        window_m: a.window_m,
-        accel_mps2: a.accel,
-        max_misses: a.max_misses,
-    };
-    o.validate()?;
+    let o = a.t.options(a.q.options()?)?;
     let frames = track::read_flight(&a.flight)?;
     let format = if a.json { Format::Json } else { a.format };
     let mut loc = a.q.locator()?;
