@@ -5,8 +5,9 @@
 //! the `Exif` APP1 segment stays byte for byte where it is (maker notes keep their
 //! offsets); a new GPS IFD and a copy of IFD0 whose `GPSInfo` points to it are appended to
 //! it, and the header is pointed at the new IFD0. A JPEG without EXIF gets a minimal one.
-//! Tags written: GPSVersionID 2.3, latitude and longitude (degrees and decimal minutes, as
-//! the EXIF standard allows), altitude when known, image direction (true north) when the
+//! Tags written: GPSVersionID 2.3, latitude and longitude (degrees, minutes, and seconds
+//! to a millionth: readers that print rationals to six digits, as GDAL does, still get the
+//! position to a few millimetres), altitude when known, image direction (true north) when the
 //! heading is known, map datum WGS-84, `GPSHPositioningError` (the fix's `error_m`) and
 //! `GPSProcessingMethod` naming skyfix as the source.
 
@@ -171,14 +172,16 @@ impl Order {
     }
 }
 
-/// Degrees as EXIF `dd/1, mmmmmmmmm/10000000, 0/1` (whole degrees, decimal minutes).
-fn degrees_minutes(v: f64) -> [(u32, u32); 3] {
-    let total = (v.abs() * 60.0 * 1e7).round() as u64;
-    let per_deg = 60 * 10_000_000u64;
+/// Degrees as EXIF `dd/1, mm/1, ssssssss/1000000` (whole degrees and minutes, seconds to
+/// a millionth).
+fn degrees_minutes_seconds(v: f64) -> [(u32, u32); 3] {
+    const PER_S: u64 = 1_000_000;
+    let total = (v.abs() * 3600.0 * PER_S as f64).round() as u64;
+    let (per_min, per_deg) = (60 * PER_S, 3600 * PER_S);
     [
         ((total / per_deg) as u32, 1),
-        ((total % per_deg) as u32, 10_000_000),
-        (0, 1),
+        ((total % per_deg / per_min) as u32, 1),
+        ((total % per_min) as u32, PER_S as u32),
     ]
 }
 
@@ -201,9 +204,19 @@ fn gps_entries(g: &Geotag, o: Order) -> Vec<Entry> {
     let mut v = vec![
         e(0x0000, BYTE, 4, vec![2, 3, 0, 0]),
         e(0x0001, ASCII, 2, ascii(if g.lat < 0.0 { "S" } else { "N" })),
-        e(0x0002, RATIONAL, 3, o.rationals(&degrees_minutes(g.lat))),
+        e(
+            0x0002,
+            RATIONAL,
+            3,
+            o.rationals(&degrees_minutes_seconds(g.lat)),
+        ),
         e(0x0003, ASCII, 2, ascii(if g.lon < 0.0 { "W" } else { "E" })),
-        e(0x0004, RATIONAL, 3, o.rationals(&degrees_minutes(g.lon))),
+        e(
+            0x0004,
+            RATIONAL,
+            3,
+            o.rationals(&degrees_minutes_seconds(g.lon)),
+        ),
     ];
     if let Some(a) = g.alt_m.filter(|a| a.is_finite()) {
         v.push(e(0x0005, BYTE, 1, vec![u8::from(a < 0.0)]));
@@ -454,7 +467,7 @@ mod tests {
     #[test]
     fn odm_geo_and_csv_lines() {
         let g = tag(50.8, -0.1);
-        let text = odm_geo(&[g.clone()]);
+        let text = odm_geo(std::slice::from_ref(&g));
         assert_eq!(
             text,
             "EPSG:4326\na.jpg -0.10000000 50.80000000 -12.500 270.00 -90.00 0.00 2.250 10.000\n"
