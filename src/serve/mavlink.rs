@@ -8,17 +8,27 @@
 //!   36000 = north) only when the heading was measured by the refinement, GPS week and
 //!   millisecond of the photo's arrival; altitude, velocities and their accuracies, and
 //!   VDOP are flagged as ignored: skyfix does not measure them.
-//! - PX4: `GLOBAL_POSITION_SENSOR` (296), source `VISION`, `eph` = `error_m`, a retrieval
-//!   fix flagged `UNHEALTHY`, altitudes NaN, `processing_time` from arrival to sending.
+//! - PX4 with auxiliary global position fusion (`EKF2_AGP_CTRL`): `GLOBAL_POSITION_SENSOR`
+//!   (296), source `VISION`, `eph` = `error_m`, a retrieval fix flagged `UNHEALTHY`,
+//!   altitudes NaN, `processing_time` from arrival to sending.
+//! - PX4 through external vision (`EKF2_EV_CTRL`): `ODOMETRY` (331) in `LOCAL_NED` metres
+//!   from the first fix, which is sent once before it as `SET_GPS_GLOBAL_ORIGIN` (48), so
+//!   the EKF's local frame is the one the positions are in; the position variance is
+//!   `error_m` squared, everything else (height, attitude, velocity) NaN, and `quality` is
+//!   100 for a refined fix, 1 for a retrieval fix (`EKF2_EV_QMIN` 2 fuses refined fixes only).
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use mavlink::dialects::common::{
     GlobalPositionFlags, GlobalPositionSrc, GpsFixType, GpsInputIgnoreFlags, MavAutopilot,
-    MavMessage, MavModeFlag, MavState, MavType, GLOBAL_POSITION_SENSOR_DATA, GPS_INPUT_DATA,
-    HEARTBEAT_DATA,
+    MavEstimatorType, MavFrame, MavMessage, MavModeFlag, MavState, MavType,
+    GLOBAL_POSITION_SENSOR_DATA, GPS_INPUT_DATA, HEARTBEAT_DATA, ODOMETRY_DATA,
 };
+// Superseded in MAVLink by the command MAV_CMD_DO_SET_GLOBAL_ORIGIN (2025), which the PX4
+// releases that need ODOMETRY (those without auxiliary global position) do not know.
+#[allow(deprecated)]
+use mavlink::dialects::common::SET_GPS_GLOBAL_ORIGIN_DATA;
 use mavlink::{MavConnection, MavHeader};
 
 use crate::error::{Error, Result};
@@ -31,9 +41,11 @@ pub enum Autopilot {
     ArduPilot,
     /// `GLOBAL_POSITION_SENSOR`.
     Px4,
+    /// `ODOMETRY` from the origin given by `SET_GPS_GLOBAL_ORIGIN`.
+    Px4Odometry,
 }
 
-crate::named_enum!(Autopilot { ArduPilot => "ardupilot", Px4 => "px4" });
+crate::named_enum!(Autopilot { ArduPilot => "ardupilot", Px4 => "px4", Px4Odometry => "px4-odometry" });
 
 /// Component id skyfix sends as (`MAV_COMP_ID_ONBOARD_COMPUTER`).
 pub const COMPONENT_ID: u8 = 191;
@@ -60,6 +72,8 @@ pub struct LinkOptions {
 pub struct Link {
     conn: mavlink::Connection<MavMessage>,
     opts: LinkOptions,
+    /// The origin of `ODOMETRY` positions: the first fix sent.
+    origin: Mutex<Option<(f64, f64)>>,
 }
 
 /// GPS week and millisecond of the week at `t`.
@@ -153,6 +167,57 @@ pub fn global_position(
     }
 }
 
+/// `SET_GPS_GLOBAL_ORIGIN` at `(lat, lon)` for the vehicle `target` (altitude 0: skyfix
+/// measures none, the EKF's height comes from its barometer).
+#[allow(deprecated)]
+pub fn global_origin(
+    lat: f64,
+    lon: f64,
+    target: u8,
+    now: SystemTime,
+) -> SET_GPS_GLOBAL_ORIGIN_DATA {
+    SET_GPS_GLOBAL_ORIGIN_DATA {
+        latitude: deg_e7(lat),
+        longitude: deg_e7(lon),
+        altitude: 0,
+        target_system: target,
+        time_usec: micros(now),
+    }
+}
+
+/// `ODOMETRY` for `fix`, a photo that arrived at `arrived`: north and east metres from
+/// `origin` (a local tangent plane: `x = dlat * m_per_deg_lat`, `y = dlon * m_per_deg_lon`
+/// at the origin's latitude), variance `error_m^2` on both axes, the rest unknown (NaN).
+pub fn odometry(fix: &Fix, origin: (f64, f64), arrived: SystemTime) -> ODOMETRY_DATA {
+    let (lat0, lon0) = origin;
+    let x = (fix.lat - lat0) * crate::geo::metres_per_deg_lat(lat0);
+    let y = (fix.lon - lon0) * crate::geo::metres_per_deg_lon(lat0);
+    let var = (fix.error_m * fix.error_m) as f32;
+    let mut pose = [f32::NAN; 21];
+    // Upper triangle row by row: (x, x) is element 0, (y, y) element 6.
+    (pose[0], pose[1], pose[6]) = (var, 0.0, var);
+    ODOMETRY_DATA {
+        time_usec: micros(arrived),
+        x: x as f32,
+        y: y as f32,
+        z: f32::NAN,
+        q: [f32::NAN; 4],
+        vx: f32::NAN,
+        vy: f32::NAN,
+        vz: f32::NAN,
+        rollspeed: f32::NAN,
+        pitchspeed: f32::NAN,
+        yawspeed: f32::NAN,
+        pose_covariance: pose,
+        velocity_covariance: [f32::NAN; 21],
+        frame_id: MavFrame::MAV_FRAME_LOCAL_NED,
+        child_frame_id: MavFrame::MAV_FRAME_BODY_FRD,
+        reset_counter: 0,
+        estimator_type: MavEstimatorType::MAV_ESTIMATOR_TYPE_VISION,
+        quality: if fix.refined { 100 } else { 1 },
+    }
+}
+
 /// The `HEARTBEAT` of an onboard computer.
 pub fn heartbeat() -> HEARTBEAT_DATA {
     HEARTBEAT_DATA {
@@ -171,7 +236,11 @@ impl Link {
         let mut conn = mavlink::connect::<MavMessage>(&opts.url)
             .map_err(|e| Error::invalid("mavlink", &opts.url, e))?;
         conn.set_protocol_version(mavlink::MavlinkVersion::V2);
-        Ok(Arc::new(Link { conn, opts }))
+        Ok(Arc::new(Link {
+            conn,
+            opts,
+            origin: Mutex::new(None),
+        }))
     }
 
     fn send(&self, msg: &MavMessage) -> Result<()> {
@@ -190,6 +259,7 @@ impl Link {
     }
 
     /// Sends `fix` in the message of the autopilot.
+    #[allow(deprecated)]
     pub fn send_fix(&self, fix: &Fix, arrived: SystemTime) -> Result<()> {
         let msg = match self.opts.autopilot {
             Autopilot::ArduPilot => {
@@ -201,6 +271,19 @@ impl Link {
                 arrived,
                 SystemTime::now(),
             )),
+            Autopilot::Px4Odometry => {
+                let mut origin = self.origin.lock().unwrap_or_else(|p| p.into_inner());
+                let o = match *origin {
+                    Some(o) => o,
+                    None => {
+                        let set =
+                            global_origin(fix.lat, fix.lon, self.opts.system_id, SystemTime::now());
+                        self.send(&MavMessage::SET_GPS_GLOBAL_ORIGIN(set))?;
+                        *origin.insert((fix.lat, fix.lon))
+                    }
+                };
+                MavMessage::ODOMETRY(odometry(fix, o, arrived))
+            }
         };
         self.send(&msg)
     }
@@ -227,6 +310,47 @@ mod tests {
         // 2024-01-01T00:00:00Z is GPS week 2295, 86418 s into it (Monday + 18 leap s).
         let t = UNIX_EPOCH + Duration::from_secs(1_704_067_200);
         assert_eq!(gps_time(t), (2295, 86_418_000));
+    }
+
+    #[test]
+    fn odometry_is_north_east_metres_from_the_origin() {
+        use crate::localize::{RetrievalFix, Search};
+        let (lat0, lon0) = (46.84, -91.99);
+        // 30 m north and 40 m east of the origin, along the geodesic.
+        let (lat, lon) = crate::geo::destination(lat0, lon0, 0.0, 30.0);
+        let (lat, lon) = crate::geo::destination(lat, lon, 90.0, 40.0);
+        let retrieval = RetrievalFix {
+            lat,
+            lon,
+            error_m: 2.0,
+        };
+        let fix = Fix {
+            image: "a.jpg".into(),
+            lat,
+            lon,
+            error_m: 2.0,
+            score: 0.8,
+            strategy: Search::Global,
+            heading_deg: Some(10.0),
+            heading_source: HeadingSource::Refined,
+            scale: Some(1.0),
+            query_ground_m: Some(30.0),
+            inliers: 40,
+            prior: None,
+            top: Vec::new(),
+            refined: true,
+            verified: false,
+            retrieval,
+            rerank: None,
+            refinement: None,
+        };
+        let o = odometry(&fix, (lat0, lon0), UNIX_EPOCH);
+        assert!(
+            (o.x - 30.0).abs() < 0.05 && (o.y - 40.0).abs() < 0.05,
+            "{o:?}"
+        );
+        assert_eq!((o.pose_covariance[0], o.pose_covariance[6]), (4.0, 4.0));
+        assert_eq!(o.quality, 100);
     }
 
     #[test]
