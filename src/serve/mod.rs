@@ -63,6 +63,8 @@ pub struct ServeOptions {
 pub trait Report: Send + Sync {
     /// The HTTP server is listening at `addr`.
     fn listening(&self, addr: SocketAddr);
+    /// The folder `dir` is watched; `skipped` photos were there already.
+    fn watching(&self, dir: &std::path::Path, skipped: usize);
     /// A frame was located: the JSON object `POST /locate` answers.
     fn fix(&self, v: &serde_json::Value);
     fn warning(&self, text: &str);
@@ -308,8 +310,9 @@ pub fn run(loc: Locator, opts: ServeOptions, report: Arc<dyn Report>) -> Result<
         let s = shared.clone();
         std::thread::spawn(move || accept(l, s));
     }
-    if let Some((w, skipped)) = watcher {
+    if let (Some((w, skipped)), Some(dir)) = (watcher, &opts.watch) {
         shared.stats().watch_skipped = skipped as u64;
+        shared.report.watching(dir, skipped);
         let s = shared.clone();
         std::thread::spawn(move || watch_folder(w, s));
     }
