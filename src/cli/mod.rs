@@ -17,12 +17,14 @@ mod cut;
 mod embed;
 mod eval;
 mod export;
+mod geotag;
 mod import;
 mod info;
 mod locate;
 mod near;
 mod output;
 mod search;
+mod serve;
 mod tile;
 mod tiles;
 mod track;
@@ -65,6 +67,11 @@ pub enum Command {
     Locate(locate::Args),
     /// Track a flight: fixes in capture order with a motion prior.
     Track(track::Args),
+    /// Onboard server: model and gallery loaded once, frames located as they come (HTTP,
+    /// a camera folder), fixes to the flight controller over MAVLink.
+    Serve(serve::Args),
+    /// Locate a finished flight and write its positions: CSV, ODM geo.txt, EXIF copies.
+    Geotag(geotag::Args),
     /// Measure a gallery + model + strategy on queries with truth (R@K, AP, SDM@K, MA@K).
     Eval(eval::Args),
     /// Cut an evaluation set of query squares (and their truth) from a newer mosaic.
@@ -85,6 +92,7 @@ pub fn run(cli: Cli) -> Result<()> {
             | Command::Export(_)
             | Command::CutQueries(_)
             | Command::Adapt(_)
+            | Command::Serve(_)
     ) {
         stop_on_ctrl_c();
     }
@@ -100,6 +108,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Near(a) => near::run(a),
         Command::Locate(a) => locate::run(a),
         Command::Track(a) => track::run(a),
+        Command::Serve(a) => serve::run(a),
+        Command::Geotag(a) => geotag::run(a),
         Command::Eval(a) => eval::run(a),
         Command::CutQueries(a) => cut::run(a),
         Command::Import(a) => import::run(a),
@@ -121,6 +131,8 @@ impl Command {
             Command::Near(a) => &a.db,
             Command::Locate(a) => &a.q.db,
             Command::Track(a) => &a.q.db,
+            Command::Serve(a) => &a.q.db,
+            Command::Geotag(a) => &a.q.db,
             Command::Eval(a) => &a.db,
             Command::Adapt(a) => &a.db,
             Command::CutQueries(a) => a.db.as_deref().unwrap_or(std::path::Path::new("")),

@@ -1,0 +1,147 @@
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use super::common::{parse_latlon, QueryArgs};
+use skyfix::localize::track::TrackOptions;
+use skyfix::localize::Strategy;
+use skyfix::serve::mavlink::{Autopilot, LinkOptions};
+use skyfix::serve::{Report, ServeOptions};
+use skyfix::value::{count, positive};
+use skyfix::Result;
+
+/// `skyfix serve`
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    pub q: QueryArgs,
+    /// global, neighbor, or auto (neighbor when a prior exists), until the track runs.
+    #[arg(long, value_parser = super::named::<Strategy>(), default_value = "auto")]
+    strategy: Strategy,
+    /// Prior position LAT,LON for frames located without a track (instead of the EXIF GPS).
+    #[arg(long, value_name = "LAT,LON")]
+    near: Option<String>,
+    /// Address for HTTP (port 0: any free port); the address is printed on stderr.
+    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:8080")]
+    http: String,
+    /// No HTTP server (with --watch).
+    #[arg(long)]
+    no_http: bool,
+    /// Folder a camera writes photos into: each new complete photo is located.
+    #[arg(long, value_name = "DIR")]
+    watch: Option<PathBuf>,
+    /// Send fixes to the flight controller: udpout:HOST:PORT, tcpout:HOST:PORT or
+    /// serial:DEVICE:BAUD.
+    #[arg(long, value_name = "URL")]
+    mavlink: Option<String>,
+    /// The flight stack and its message: ardupilot (GPS_INPUT), px4 (GLOBAL_POSITION_SENSOR)
+    /// or px4-odometry (ODOMETRY from the first fix, sent as SET_GPS_GLOBAL_ORIGIN).
+    #[arg(long, value_parser = super::named::<Autopilot>(), default_value = "ardupilot")]
+    autopilot: Autopilot,
+    /// GPS instance fed (GPS_INPUT gps_id: 0 for GPS1_TYPE=14, 1 for GPS2_TYPE=14).
+    #[arg(long, default_value_t = 0)]
+    gps_id: usize,
+    /// MAVLink system id to send as (the vehicle's).
+    #[arg(long, default_value_t = 1)]
+    system_id: usize,
+    /// Smallest neighbour window around the track's prediction, metres.
+    #[arg(long, default_value_t = 60.0)]
+    track_window_m: f64,
+    /// Acceleration noise of the track's constant-velocity model, m/s^2.
+    #[arg(long, default_value_t = 0.5)]
+    accel: f64,
+    /// Consecutive rejected fixes after which the track is lost.
+    #[arg(long, default_value_t = 2)]
+    max_misses: usize,
+    /// Locate every frame on its own, without a track.
+    #[arg(long)]
+    no_track: bool,
+    /// Largest upload accepted, MiB (a larger one is refused before it is read).
+    #[arg(long, default_value_t = 64)]
+    max_upload_mib: usize,
+}
+
+/// Fixes as JSON lines on stdout, the rest on stderr. A closed stdout stops the lines,
+/// not the server: the flight controller still gets its fixes.
+struct Printer {
+    stdout_open: AtomicBool,
+}
+
+impl Report for Printer {
+    fn listening(&self, addr: SocketAddr) {
+        eprintln!("skyfix serve: listening on http://{addr}");
+    }
+
+    fn watching(&self, dir: &std::path::Path, skipped: usize) {
+        eprintln!(
+            "skyfix serve: watching {} ({skipped} photos already there are skipped)",
+            dir.display()
+        );
+    }
+
+    fn fix(&self, v: &serde_json::Value) {
+        if self.stdout_open.load(Ordering::Relaxed) && outln!("{v}").is_err() {
+            self.stdout_open.store(false, Ordering::Relaxed);
+            eprintln!("warning: stdout is closed: fixes are no longer printed (serving goes on)");
+        }
+    }
+
+    fn warning(&self, text: &str) {
+        eprintln!("warning: {text}");
+    }
+
+    fn error(&self, text: &str) {
+        eprintln!("error: {text}");
+    }
+}
+
+impl Args {
+    fn options(&self) -> Result<ServeOptions> {
+        let mut locate = self.q.options()?;
+        locate.strategy = self.strategy;
+        locate.near = self.near.as_deref().map(parse_latlon).transpose()?;
+        positive("track-window-m", self.track_window_m)?;
+        let track = TrackOptions {
+            locate,
+            window_m: self.track_window_m,
+            accel_mps2: self.accel,
+            max_misses: self.max_misses,
+        };
+        track.validate()?;
+        count("max-upload-mib", self.max_upload_mib, 1, 256)?;
+        let mavlink = match &self.mavlink {
+            Some(url) => Some(LinkOptions {
+                url: url.clone(),
+                autopilot: self.autopilot,
+                system_id: count("system-id", self.system_id, 1, 255)? as u8,
+                gps_id: count("gps-id", self.gps_id, 0, 9)? as u8,
+            }),
+            None => None,
+        };
+        if self.no_http && self.watch.is_none() {
+            return Err(skyfix::Error::invalid(
+                "no-http",
+                "",
+                "needs --watch: the server would have no input",
+            ));
+        }
+        Ok(ServeOptions {
+            track,
+            tracking: !self.no_track,
+            http: (!self.no_http).then(|| self.http.clone()),
+            watch: self.watch.clone(),
+            mavlink,
+            max_upload: (self.max_upload_mib as u64) << 20,
+        })
+    }
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let opts = a.options()?;
+    let loc = a.q.locator()?;
+    let report = Arc::new(Printer {
+        stdout_open: AtomicBool::new(true),
+    });
+    skyfix::serve::run(loc, opts, report)
+}
