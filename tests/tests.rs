@@ -11,3 +11,4 @@ mod eval;
 mod export;
 mod locate;
 mod reliability;
+mod serve;

@@ -1,0 +1,675 @@
+//! `skyfix serve` on a free localhost port with the Brighton gallery (uploads answered like
+//! `locate`, the track kept like `track`, bad requests refused, MAVLink decoded by the
+//! `mavlink` crate's own parser, a watched folder with half-written and stale photos) and
+//! `skyfix geotag` read back (CSV, ODM geo.txt, EXIF of the copies through GDAL).
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{TcpStream, UdpSocket};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+use crate::util::{self, Env};
+
+/// A running `skyfix serve`, killed on drop; its stdout lines and stderr are collected.
+struct Server {
+    child: Child,
+    addr: String,
+    out: Arc<Mutex<Vec<String>>>,
+    err: Arc<Mutex<String>>,
+}
+
+impl Server {
+    /// Starts `skyfix serve ARGS` and waits (up to 120 s) for its ready line on stderr.
+    fn start(env: &Env, args: &[&str]) -> Server {
+        let mut a = vec!["serve"];
+        a.extend(args);
+        let mut child = env
+            .cmd(&a)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn skyfix serve");
+        let out = Arc::new(Mutex::new(Vec::new()));
+        let err = Arc::new(Mutex::new(String::new()));
+        let (o, e) = (out.clone(), err.clone());
+        let stdout = child.stdout.take().unwrap();
+        std::thread::spawn(move || {
+            for l in BufReader::new(stdout).lines().map_while(Result::ok) {
+                o.lock().unwrap().push(l);
+            }
+        });
+        let stderr = child.stderr.take().unwrap();
+        std::thread::spawn(move || {
+            for l in BufReader::new(stderr).lines().map_while(Result::ok) {
+                let mut e = e.lock().unwrap();
+                e.push_str(&l);
+                e.push('\n');
+            }
+        });
+        let mut srv = Server {
+            child,
+            addr: String::new(),
+            out,
+            err,
+        };
+        let ready = util::wait_until(&mut srv.child, || {
+            let e = srv.err.lock().unwrap();
+            e.contains("listening on http://") || e.contains("watching ")
+        });
+        let text = srv.err.lock().unwrap().clone();
+        assert!(ready, "serve did not start: {text}");
+        srv.addr = text
+            .split("listening on http://")
+            .nth(1)
+            .map(|s| s.lines().next().unwrap().to_string())
+            .unwrap_or_default();
+        srv
+    }
+
+    /// One request on its own connection: (status, body).
+    fn request(&self, method: &str, target: &str, body: &[u8]) -> (u16, String) {
+        let mut s = TcpStream::connect(&self.addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(180))).unwrap();
+        let head = format!(
+            "{method} {target} HTTP/1.1\r\nHost: test\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+            body.len()
+        );
+        s.write_all(head.as_bytes()).unwrap();
+        s.write_all(body).unwrap();
+        let mut resp = Vec::new();
+        s.read_to_end(&mut resp).unwrap();
+        parse_response(&resp)
+    }
+
+    /// `POST /locate?QUERY` of `photo`: (status, JSON body).
+    fn locate(&self, photo: &Path, query: &str) -> (u16, Value) {
+        let bytes = std::fs::read(photo).unwrap();
+        let (status, body) = self.request("POST", &format!("/locate?{query}"), &bytes);
+        let v = serde_json::from_str(&body).unwrap_or_else(|e| panic!("{body}: {e}"));
+        (status, v)
+    }
+
+    fn health(&self) -> Value {
+        let (status, body) = self.request("GET", "/health", b"");
+        assert_eq!(status, 200, "{body}");
+        serde_json::from_str(&body).unwrap()
+    }
+
+    fn lines(&self) -> Vec<Value> {
+        let out = self.out.lock().unwrap();
+        out.iter()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn parse_response(resp: &[u8]) -> (u16, String) {
+    let text = String::from_utf8_lossy(resp).into_owned();
+    let status = text
+        .split(' ')
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no status in {text:?}"));
+    let body = text.split_once("\r\n\r\n").map(|(_, b)| b).unwrap_or("");
+    (status, body.to_string())
+}
+
+/// A query value with the characters the server's query syntax gives meaning escaped.
+fn enc(s: &str) -> String {
+    s.chars()
+        .map(|c| match c {
+            '%' | '&' | '=' | '+' | ' ' | '#' | '?' => format!("%{:02X}", c as u32),
+            c => c.to_string(),
+        })
+        .collect()
+}
+
+fn photo(n: u32) -> PathBuf {
+    util::data(&format!("brighton_beach/drone/DJI_00{n}.JPG"))
+}
+
+/// `v` without the fields that differ between runs (timings) or that `locate` lacks.
+fn comparable(v: &Value) -> Value {
+    let mut v = v.clone();
+    let o = v.as_object_mut().unwrap();
+    o.remove("track");
+    if let Some(r) = o.get_mut("refinement").and_then(Value::as_object_mut) {
+        r.remove("ms");
+    }
+    v
+}
+
+fn f(v: &Value) -> f64 {
+    v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
+}
+
+#[test]
+fn serve_answers_like_locate_and_keeps_the_track_like_track() {
+    let env = Env::new();
+    let db = util::brighton_gallery();
+    let db_s = db.display().to_string();
+    let photos: Vec<PathBuf> = [23, 24, 25].into_iter().map(photo).collect();
+    let srv = Server::start(&env, &["--db", &db_s, "--http", "127.0.0.1:0"]);
+    // The same photos through `track` (capture order) and the first through `locate`.
+    let list = env.path("flight.csv");
+    let rows: Vec<String> = photos.iter().map(|p| p.display().to_string()).collect();
+    std::fs::write(&list, rows.join("\n")).unwrap();
+    let tracked = env.json_lines(&[
+        "track",
+        "--db",
+        &db_s,
+        "--flight",
+        list.to_str().unwrap(),
+        "--json",
+    ]);
+    let first = tracked[0]["image"].as_str().unwrap().to_string();
+    let located = env.json_lines(&["locate", "--db", &db_s, "--json", &first]);
+    let mut answers = Vec::new();
+    for t in &tracked {
+        let p = t["image"].as_str().unwrap();
+        let (status, v) = srv.locate(Path::new(p), &format!("name={}", enc(p)));
+        assert_eq!(status, 200, "{v}");
+        answers.push(v);
+    }
+    // The first frame is located exactly as `locate` locates it.
+    assert_eq!(comparable(&answers[0]), comparable(&located[0]));
+    // Every frame: its own fix is track's measurement, its track state track's estimate.
+    for (a, t) in answers.iter().zip(&tracked) {
+        let m = &t["measured"];
+        assert!((f(&a["lat"]) - f(&m[0])).abs() < 1e-9, "{a} vs {t}");
+        assert!((f(&a["lon"]) - f(&m[1])).abs() < 1e-9);
+        let s = &a["track"];
+        for k in ["lat", "lon", "error_m"] {
+            assert!((f(&s[k]) - f(&t[k])).abs() < 1e-9, "{k}: {s} vs {t}");
+        }
+        assert_eq!((&s["rejected"], &s["lost"]), (&t["rejected"], &t["lost"]));
+    }
+    assert_eq!(answers[1]["prior"]["source"], "track");
+    // The same objects were printed as JSON lines.
+    let lines = srv.lines();
+    assert_eq!(lines.len(), 3);
+    assert_eq!(comparable(&lines[2]), comparable(&answers[2]));
+    let h = srv.health();
+    assert_eq!(h["frames"]["in"], 3);
+    assert_eq!(h["frames"]["out"], 3);
+    assert_eq!(h["frames"]["dropped"], 0);
+    assert_eq!(h["gallery"]["tiles"], 854);
+    assert!(f(&h["last_fix_age_s"]) < 600.0);
+    let (status, metrics) = srv.request("GET", "/metrics", b"");
+    assert_eq!(status, 200);
+    for stage in ["queue", "retrieval", "refine", "output", "total"] {
+        let line = format!("skyfix_stage_seconds_count{{stage=\"{stage}\"}} 3");
+        assert!(metrics.contains(&line), "{line} in {metrics}");
+    }
+    let refined = answers.iter().filter(|a| a["refined"] == true).count();
+    let line = format!("skyfix_fixes_total{{kind=\"refined\"}} {refined}");
+    assert!(metrics.contains(&line), "{metrics}");
+}
+
+#[test]
+fn serve_refuses_bad_requests_and_keeps_running() {
+    let env = Env::new();
+    let db = util::brighton_gallery();
+    let srv = Server::start(
+        &env,
+        &[
+            "--db",
+            db.to_str().unwrap(),
+            "--http",
+            "127.0.0.1:0",
+            "--max-upload-mib",
+            "1",
+        ],
+    );
+    let error = |(status, body): (u16, String)| {
+        let v: Value = serde_json::from_str(&body).unwrap_or_else(|e| panic!("{body}: {e}"));
+        assert!(v["error"].is_string(), "{body}");
+        status
+    };
+    assert_eq!(error(srv.request("POST", "/locate", b"not an image")), 415);
+    assert_eq!(error(srv.request("POST", "/locate", b"")), 400);
+    assert_eq!(error(srv.request("GET", "/nowhere", b"")), 404);
+    assert_eq!(error(srv.request("GET", "/locate", b"")), 405);
+    let truncated = std::fs::read(photo(23)).unwrap()[..4000].to_vec();
+    assert_eq!(error(srv.request("POST", "/locate", &truncated)), 422);
+    let jpeg = std::fs::read(photo(23)).unwrap();
+    let bad = srv.request("POST", "/locate?radius-m=-1", &jpeg);
+    assert!(bad.1.contains("radius-m"), "{}", bad.1);
+    assert_eq!(error(bad), 400);
+    assert_eq!(error(srv.request("POST", "/locate?colour=red", &jpeg)), 400);
+    // Over the limit: refused on the head alone, before a byte of the body is sent.
+    let mut s = TcpStream::connect(&srv.addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    let head = "POST /locate HTTP/1.1\r\nHost: t\r\nContent-Length: 2000000\r\nExpect: 100-continue\r\n\r\n";
+    s.write_all(head.as_bytes()).unwrap();
+    let mut resp = Vec::new();
+    s.read_to_end(&mut resp).unwrap();
+    assert_eq!(error(parse_response(&resp)), 413);
+    // A client that sends the body anyway gets the same answer.
+    let big = vec![0xFFu8; 2_000_000];
+    assert_eq!(error(srv.request("POST", "/locate", &big)), 413);
+    let h = srv.health();
+    assert_eq!(h["frames"]["failed"], 1, "{h}");
+    assert!(srv.child_alive());
+}
+
+impl Server {
+    fn child_alive(&self) -> bool {
+        // SAFETY: kill(pid, 0) only checks that the process exists.
+        unsafe { libc::kill(self.child.id() as libc::pid_t, 0) == 0 }
+    }
+}
+
+/// A decoded MAVLink message and when it was read (None: it waited in the socket's buffer
+/// before receiving started, so its time says nothing of when it was sent).
+type Received = (Option<Instant>, mavlink::dialects::common::MavMessage);
+
+fn decode(bytes: &[u8]) -> mavlink::dialects::common::MavMessage {
+    let (_, msg) = mavlink::MavlinkReader::new(bytes)
+        .read_message::<mavlink::dialects::common::MavMessage>(mavlink::MavlinkVersion::V2)
+        .expect("a MAVLink 2 message");
+    msg
+}
+
+/// Decoded MAVLink messages received on `sock`: those already waiting, then new ones until
+/// `done` says so (or 60 s).
+fn receive(sock: &UdpSocket, mut done: impl FnMut(&[Received]) -> bool) -> Vec<Received> {
+    let mut got = Vec::new();
+    let mut buf = [0u8; 512];
+    sock.set_nonblocking(true).unwrap();
+    while let Ok(n) = sock.recv(&mut buf) {
+        got.push((None, decode(&buf[..n])));
+    }
+    sock.set_nonblocking(false).unwrap();
+    sock.set_read_timeout(Some(Duration::from_millis(100)))
+        .unwrap();
+    let t0 = Instant::now();
+    while !done(&got) && t0.elapsed() < Duration::from_secs(60) {
+        if let Ok(n) = sock.recv(&mut buf) {
+            got.push((Some(Instant::now()), decode(&buf[..n])));
+        }
+    }
+    got
+}
+
+#[test]
+fn serve_sends_gps_input_and_heartbeats_over_udp() {
+    use mavlink::dialects::common::{GpsFixType, GpsInputIgnoreFlags, MavMessage};
+    let env = Env::new();
+    let db = util::brighton_gallery();
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let url = format!("udpout:{}", sock.local_addr().unwrap());
+    let srv = Server::start(
+        &env,
+        &[
+            "--db",
+            db.to_str().unwrap(),
+            "--http",
+            "127.0.0.1:0",
+            "--no-track",
+            "--mavlink",
+            &url,
+        ],
+    );
+    // DJI_0023 refines; DJI_0020 (tree canopy) keeps its retrieval fix.
+    let fixes: Vec<Value> = [23, 20]
+        .into_iter()
+        .map(|n| srv.locate(&photo(n), "").1)
+        .collect();
+    assert_eq!(
+        (&fixes[0]["refined"], &fixes[1]["refined"]),
+        (&Value::Bool(true), &Value::Bool(false))
+    );
+    let got = receive(&sock, |g| {
+        let beats = g
+            .iter()
+            .filter(|(t, m)| t.is_some() && matches!(m, MavMessage::HEARTBEAT(_)))
+            .count();
+        let gps = g
+            .iter()
+            .filter(|(_, m)| matches!(m, MavMessage::GPS_INPUT(_)))
+            .count();
+        beats >= 4 && gps >= 2
+    });
+    let gps: Vec<_> = got
+        .iter()
+        .filter_map(|(_, m)| match m {
+            MavMessage::GPS_INPUT(d) => Some(d.clone()),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(gps.len(), 2, "{got:?}");
+    for (g, fix) in gps.iter().zip(&fixes) {
+        assert_eq!(g.lat, (f(&fix["lat"]) * 1e7).round() as i32);
+        assert_eq!(g.lon, (f(&fix["lon"]) * 1e7).round() as i32);
+        assert!((f64::from(g.horiz_accuracy) - f(&fix["error_m"])).abs() < 1e-3);
+        let refined = fix["refined"] == true;
+        let want = if refined {
+            GpsFixType::GPS_FIX_TYPE_3D_FIX
+        } else {
+            GpsFixType::GPS_FIX_TYPE_2D_FIX
+        };
+        assert_eq!(g.fix_type, want);
+        let yaw = if refined {
+            ((f(&fix["heading_deg"]).rem_euclid(360.0) * 100.0).round()) as u16
+        } else {
+            0
+        };
+        assert_eq!(g.yaw, yaw);
+        assert!(g
+            .ignore_flags
+            .contains(GpsInputIgnoreFlags::GPS_INPUT_IGNORE_FLAG_ALT));
+        assert!(!g
+            .ignore_flags
+            .contains(GpsInputIgnoreFlags::GPS_INPUT_IGNORE_FLAG_HORIZONTAL_ACCURACY));
+        assert!(g.time_week > 2000 && g.time_week_ms < 604_800_000);
+    }
+    // HEARTBEAT at 1 Hz (timed over those received live).
+    let beats: Vec<Instant> = got
+        .iter()
+        .filter(|(_, m)| matches!(m, MavMessage::HEARTBEAT(_)))
+        .filter_map(|(t, _)| *t)
+        .collect();
+    let gaps: Vec<f64> = beats
+        .windows(2)
+        .map(|w| (w[1] - w[0]).as_secs_f64())
+        .collect();
+    let mean = gaps.iter().sum::<f64>() / gaps.len() as f64;
+    assert!((0.85..1.35).contains(&mean), "heartbeat gaps {gaps:?}");
+    assert!(
+        gaps.iter().all(|g| (0.4..2.5).contains(g)),
+        "heartbeat gaps {gaps:?}"
+    );
+    drop(srv);
+
+    // PX4: GLOBAL_POSITION_SENSOR from a vision source.
+    let srv = Server::start(
+        &env,
+        &[
+            "--db",
+            db.to_str().unwrap(),
+            "--http",
+            "127.0.0.1:0",
+            "--mavlink",
+            &url,
+            "--autopilot",
+            "px4",
+        ],
+    );
+    let fix = srv.locate(&photo(23), "").1;
+    let got = receive(&sock, |g| {
+        g.iter()
+            .any(|(_, m)| matches!(m, MavMessage::GLOBAL_POSITION_SENSOR(_)))
+    });
+    let g = got
+        .iter()
+        .find_map(|(_, m)| match m {
+            MavMessage::GLOBAL_POSITION_SENSOR(d) => Some(d.clone()),
+            _ => None,
+        })
+        .expect("GLOBAL_POSITION_SENSOR");
+    assert_eq!(g.lat, (f(&fix["lat"]) * 1e7).round() as i32);
+    assert!((f64::from(g.eph) - f(&fix["error_m"])).abs() < 1e-3);
+    assert_eq!(
+        g.source,
+        mavlink::dialects::common::GlobalPositionSrc::GLOBAL_POSITION_SRC_VISION
+    );
+    drop(srv);
+
+    // PX4 through external vision: the first fix as the EKF's origin, then ODOMETRY in
+    // north/east metres from it.
+    let srv = Server::start(
+        &env,
+        &[
+            "--db",
+            db.to_str().unwrap(),
+            "--http",
+            "127.0.0.1:0",
+            "--mavlink",
+            &url,
+            "--autopilot",
+            "px4-odometry",
+        ],
+    );
+    let fixes: Vec<Value> = [23, 25]
+        .into_iter()
+        .map(|n| srv.locate(&photo(n), "").1)
+        .collect();
+    let got = receive(&sock, |g| {
+        g.iter()
+            .filter(|(_, m)| matches!(m, MavMessage::ODOMETRY(_)))
+            .count()
+            >= 2
+    });
+    #[allow(deprecated)]
+    let origins: Vec<(i32, i32)> = got
+        .iter()
+        .filter_map(|(_, m)| match m {
+            MavMessage::SET_GPS_GLOBAL_ORIGIN(o) => Some((o.latitude, o.longitude)),
+            _ => None,
+        })
+        .collect();
+    let (lat0, lon0) = (f(&fixes[0]["lat"]), f(&fixes[0]["lon"]));
+    assert_eq!(
+        origins,
+        [((lat0 * 1e7).round() as i32, (lon0 * 1e7).round() as i32)]
+    );
+    let odo: Vec<_> = got
+        .iter()
+        .filter_map(|(_, m)| match m {
+            MavMessage::ODOMETRY(d) => Some(d.clone()),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(odo.len(), 2);
+    assert!(
+        odo[0].x.abs() < 1e-3 && odo[0].y.abs() < 1e-3,
+        "{:?}",
+        odo[0]
+    );
+    let (lat1, lon1) = (f(&fixes[1]["lat"]), f(&fixes[1]["lon"]));
+    // The offset agrees with the geodesic distance between the two fixes.
+    let d = skyfix::geo::distance_m(lat0, lon0, lat1, lon1);
+    let (x, y) = (f64::from(odo[1].x), f64::from(odo[1].y));
+    assert!(
+        d > 5.0 && ((x * x + y * y).sqrt() - d).abs() < 0.01 * d + 0.01,
+        "{x},{y} vs {d}"
+    );
+    assert_eq!((x > 0.0, y > 0.0), (lat1 > lat0, lon1 > lon0));
+    for (o, fix) in odo.iter().zip(&fixes) {
+        let var = f(&fix["error_m"]).powi(2);
+        assert!((f64::from(o.pose_covariance[0]) - var).abs() < 1e-3 * var.max(1.0));
+        assert!((f64::from(o.pose_covariance[6]) - var).abs() < 1e-3 * var.max(1.0));
+        assert!(o.z.is_nan() && o.q[0].is_nan());
+        assert_eq!(o.quality, if fix["refined"] == true { 100 } else { 1 });
+    }
+}
+
+#[test]
+fn serve_watches_a_folder_only_complete_photos_newest_first() {
+    let env = Env::new();
+    let db = util::brighton_gallery();
+    let dir = env.path("camera");
+    std::fs::create_dir(&dir).unwrap();
+    std::fs::copy(photo(18), dir.join("old.jpg")).unwrap();
+    let srv = Server::start(
+        &env,
+        &[
+            "--db",
+            db.to_str().unwrap(),
+            "--http",
+            "127.0.0.1:0",
+            "--watch",
+            dir.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(srv.health()["frames"]["watch_skipped"], 1);
+    // A photo being written: a stable size is not enough without its end marker.
+    let a = std::fs::read(photo(23)).unwrap();
+    let mut file = std::fs::File::create(dir.join("a.jpg")).unwrap();
+    file.write_all(&a[..a.len() * 3 / 5]).unwrap();
+    file.flush().unwrap();
+    std::thread::sleep(Duration::from_millis(600));
+    assert_eq!(
+        srv.health()["frames"]["in"],
+        0,
+        "a half-written photo was picked up"
+    );
+    file.write_all(&a[a.len() * 3 / 5..]).unwrap();
+    drop(file);
+    let t0 = Instant::now();
+    while srv.health()["frames"]["in"] != 1 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the finished photo was not picked up"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // While it is located, three photos arrive (renamed in, oldest first): only the newest
+    // is located next, the two stale ones are dropped.
+    let now = std::time::SystemTime::now();
+    for (i, (name, n)) in [("b.jpg", 24), ("c.jpg", 25), ("d.jpg", 26)]
+        .into_iter()
+        .enumerate()
+    {
+        let tmp = dir.join(format!(".{name}.part"));
+        std::fs::copy(photo(n), &tmp).unwrap();
+        let f = std::fs::File::options().write(true).open(&tmp).unwrap();
+        f.set_modified(now + Duration::from_secs(i as u64)).unwrap();
+        drop(f);
+        std::fs::rename(&tmp, dir.join(name)).unwrap();
+    }
+    let t0 = Instant::now();
+    while srv.lines().len() < 2 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "{}",
+            srv.err.lock().unwrap()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    let names: Vec<String> = srv
+        .lines()
+        .iter()
+        .map(|l| {
+            l["image"]
+                .as_str()
+                .unwrap()
+                .rsplit('/')
+                .next()
+                .unwrap()
+                .to_string()
+        })
+        .collect();
+    assert_eq!(names, ["a.jpg", "d.jpg"]);
+    let h = srv.health();
+    assert_eq!(
+        (
+            &h["frames"]["in"],
+            &h["frames"]["out"],
+            &h["frames"]["dropped"]
+        ),
+        (&Value::from(4), &Value::from(2), &Value::from(2)),
+        "{h}"
+    );
+}
+
+#[test]
+fn geotag_writes_csv_geo_txt_and_exif_copies_that_agree() {
+    let env = Env::new();
+    let db = util::brighton_gallery();
+    let photos: Vec<PathBuf> = [23, 24, 25].into_iter().map(photo).collect();
+    let before: Vec<_> = photos.iter().map(|p| util::fingerprint(p)).collect();
+    let list = env.path("flight.csv");
+    let rows: Vec<String> = photos.iter().map(|p| p.display().to_string()).collect();
+    std::fs::write(&list, rows.join("\n")).unwrap();
+    let args = [
+        "geotag",
+        "--db",
+        db.to_str().unwrap(),
+        "--flight",
+        list.to_str().unwrap(),
+        "--no-gps-prior",
+        "--csv",
+        "pos.csv",
+        "--odm-geo",
+        "geo.txt",
+        "--write-exif",
+        "copies",
+    ];
+    env.ok(&args);
+    let csv = std::fs::read_to_string(env.path("pos.csv")).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(lines.next(), Some(skyfix::geotag::CSV_HEADER));
+    let rows: Vec<Vec<String>> = lines
+        .map(|l| l.split(',').map(str::to_string).collect())
+        .collect();
+    assert_eq!(rows.len(), 3);
+    let geo = std::fs::read_to_string(env.path("geo.txt")).unwrap();
+    let geo: Vec<&str> = geo.lines().collect();
+    assert_eq!(geo[0], "EPSG:4326");
+    for (i, r) in rows.iter().enumerate() {
+        let (lat, lon): (f64, f64) = (r[1].parse().unwrap(), r[2].parse().unwrap());
+        assert!(r[6].starts_with("skyfix "), "{r:?}");
+        // geo.txt: image lon lat alt yaw pitch roll horizontal vertical accuracy.
+        let g: Vec<&str> = geo[i + 1].split(' ').collect();
+        assert_eq!(g[0], r[0]);
+        assert!((g[1].parse::<f64>().unwrap() - lon).abs() < 1e-8);
+        assert!((g[2].parse::<f64>().unwrap() - lat).abs() < 1e-8);
+        assert_eq!(g.len(), 9, "{g:?}");
+        assert!((g[7].parse::<f64>().unwrap() - r[4].parse::<f64>().unwrap()).abs() < 0.01);
+        // The copy's EXIF, as GDAL reads it, is the CSV's position.
+        let copy = env.path("copies").join(&r[0]);
+        let (elat, elon) = util::gdal_gps(&copy);
+        assert!(
+            (elat - lat).abs() < 1e-7 && (elon - lon).abs() < 1e-7,
+            "{copy:?}: {elat},{elon} vs {lat},{lon}"
+        );
+        // The source of the position, as GDAL reads GPSProcessingMethod: the 8-byte
+        // character code `ASCII\0\0\0`, then the text (printed as hex bytes).
+        let info = std::process::Command::new("gdalinfo")
+            .arg(&copy)
+            .output()
+            .unwrap();
+        let info = String::from_utf8_lossy(&info.stdout);
+        let method: Vec<u8> = info
+            .lines()
+            .find_map(|l| l.trim().strip_prefix("EXIF_GPSProcessingMethod="))
+            .unwrap_or_else(|| panic!("no GPSProcessingMethod in {info}"))
+            .split(' ')
+            .map(|b| u8::from_str_radix(b.trim_start_matches("0x"), 16).unwrap())
+            .collect();
+        assert_eq!(&method[..8], b"ASCII\0\0\0");
+        assert_eq!(String::from_utf8_lossy(&method[8..]), r[6]);
+        // The photo is the same photo; the GNSS truth is near.
+        let orig = image::open(&photos[i]).unwrap().to_rgb8();
+        assert_eq!(image::open(&copy).unwrap().to_rgb8(), orig);
+        let (tlat, tlon) = util::gdal_gps(&photos[i]);
+        let e = skyfix::geo::distance_m(tlat, tlon, lat, lon);
+        assert!(e < 20.0, "{}: {e:.1} m from its GNSS position", r[0]);
+    }
+    let after: Vec<_> = photos.iter().map(|p| util::fingerprint(p)).collect();
+    assert_eq!(before, after, "the originals are untouched");
+    // Existing outputs need --force; the originals' own folder is refused.
+    let out = env.fails(&args);
+    assert_eq!(out.status.code(), Some(1));
+    let drone = photos[0].parent().unwrap().to_str().unwrap().to_string();
+    let mut into_originals = args.to_vec();
+    into_originals[11] = &drone;
+    into_originals.push("--force");
+    let out = env.fails(&into_originals);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("originals"));
+}
