@@ -41,6 +41,14 @@ impl Grid {
         .0
     }
 
+    /// The (fractional) row at latitude `lat`: the geodesic length along the origin's
+    /// meridian in spacings, exact however far from the origin (a linear estimate drifts by
+    /// rows hundreds of kilometres away).
+    fn row_at(&self, lat: f64) -> f64 {
+        let d = geo::distance_m(self.origin_lat, self.origin_lon, lat, self.origin_lon);
+        d.copysign(lat - self.origin_lat) / self.spacing_m
+    }
+
     /// Centre of cell (row, col).
     pub fn centre(&self, row: i64, col: i64) -> (f64, f64) {
         let lat = self.row_lat(row);
@@ -59,10 +67,8 @@ impl Grid {
     /// The cells inside `bbox` row by row (south to north, each west to east), made as they
     /// are asked for: memory holds one row, whatever the grid's size.
     pub fn rows_in(self, bbox: BBox) -> impl Iterator<Item = Vec<Cell>> {
-        let mid = (bbox.min_lat + bbox.max_lat) / 2.0;
-        let per_row = self.spacing_m / geo::metres_per_deg_lat(mid);
-        let r0 = ((bbox.min_lat - self.origin_lat) / per_row).floor() as i64 - 2;
-        let r1 = ((bbox.max_lat - self.origin_lat) / per_row).ceil() as i64 + 2;
+        let r0 = self.row_at(bbox.min_lat).floor() as i64 - 1;
+        let r1 = self.row_at(bbox.max_lat).ceil() as i64 + 1;
         (r0..=r1).filter_map(move |row| {
             let lat = self.row_lat(row);
             if lat < bbox.min_lat || lat > bbox.max_lat {
@@ -187,6 +193,37 @@ mod tests {
         // 0.003 deg lat ~ 333 m -> 13 or 14 rows; 0.004 deg lon ~ 309 m -> 12 or 13 columns.
         let rows: std::collections::HashSet<_> = cells.iter().map(|c| c.row).collect();
         assert!((13..=14).contains(&rows.len()), "{}", rows.len());
+    }
+
+    /// A box ten degrees of latitude from the origin gets its cells too (a later epoch far
+    /// from the first one's origin).
+    #[test]
+    fn cells_far_from_the_origin_are_found() {
+        let g = Grid {
+            origin_lat: 47.0,
+            origin_lon: -99.2,
+            spacing_m: 100.0,
+        };
+        let bbox = BBox {
+            min_lat: 37.0612,
+            min_lon: -94.5094,
+            max_lat: 37.0658,
+            max_lon: -94.5037,
+        };
+        let cells = g.cells_in(&bbox);
+        // 510 m x 505 m at a 100 m spacing: 5 or 6 rows and columns.
+        assert!((25..=36).contains(&cells.len()), "{}", cells.len());
+        for c in &cells {
+            assert!(bbox.contains(c.lat, c.lon));
+        }
+        let rows: std::collections::HashSet<i64> = cells.iter().map(|c| c.row).collect();
+        for r in [
+            rows.iter().min().unwrap() - 1,
+            rows.iter().max().unwrap() + 1,
+        ] {
+            let lat = g.row_lat(r);
+            assert!(lat < bbox.min_lat || lat > bbox.max_lat, "row {r} missed");
+        }
     }
 
     #[test]
