@@ -14,6 +14,7 @@
 use std::collections::HashMap;
 use std::time::Instant;
 
+use rayon::prelude::*;
 use serde::Serialize;
 
 use super::verify::{verify, Verification, VerifyOptions};
@@ -168,14 +169,22 @@ pub fn rerank(
     opts: &VerifyOptions,
 ) -> Result<Reranked> {
     let t0 = Instant::now();
-    let mut checked: Vec<(Candidate, Option<Verification>)> = Vec::with_capacity(cands.len());
-    for c in cands {
-        let v = match (&query[c.variant], cache.get(c.hit.id)?) {
-            (Some(q), Some(p)) => verify(q, p, opts),
-            _ => None,
-        };
-        checked.push((c, v));
-    }
+    // Read every candidate's patches first (one connection), then verify in parallel.
+    let stored: Vec<Option<Patches>> = cands
+        .iter()
+        .map(|c| Ok(cache.get(c.hit.id)?.cloned()))
+        .collect::<Result<_>>()?;
+    let mut checked: Vec<(Candidate, Option<Verification>)> = cands
+        .into_par_iter()
+        .zip(stored.into_par_iter())
+        .map(|(c, p)| {
+            let v = match (&query[c.variant], p) {
+                (Some(q), Some(p)) => verify(q, &p, opts),
+                _ => None,
+            };
+            (c, v)
+        })
+        .collect();
     let n = checked.len();
     // Stable: equal inlier counts keep the retrieval order.
     checked.sort_by(|a, b| {
@@ -186,6 +195,7 @@ pub fn rerank(
         .iter()
         .filter(|c| c.1.as_ref().is_some_and(Verification::verified))
         .count();
+    nearest_first(&mut checked, query, headings, index, width_m);
     let top = checked.first().and_then(|(c, v)| {
         let grid = query[c.variant].as_ref().map_or(1, |q| q.grid);
         let w = width_m(index.hit(c.hit.row).scale);
@@ -235,6 +245,39 @@ pub fn rerank(
             best,
         },
     })
+}
+
+/// Among the candidates that show the same place as the first (a tile within one tile width
+/// of the first's fitted position, matched nearly as well: at least `1 / RIVAL_RATIO` of its
+/// inliers), the one whose centre lies nearest that position goes first: overlapping tiles
+/// of one place match alike, and the tile centred on the query describes it best.
+fn nearest_first(
+    checked: &mut [(Candidate, Option<Verification>)],
+    query: &[Option<Patches>],
+    headings: &[f64],
+    index: &VectorIndex,
+    width_m: &dyn Fn(f64) -> f64,
+) {
+    let Some((c, Some(v))) = checked.first().copied() else {
+        return;
+    };
+    let grid = query[c.variant].as_ref().map_or(1, |q| q.grid);
+    let w = width_m(index.hit(c.hit.row).scale);
+    let at = position(&c, &v, headings[c.variant], index, w, grid);
+    let floor = v.inliers as f64 / RIVAL_RATIO;
+    let nearest = checked
+        .iter()
+        .enumerate()
+        .filter(|(_, x)| x.1.is_some_and(|u| u.inliers as f64 >= floor))
+        .map(|(i, x)| {
+            let t = index.hit(x.0.hit.row);
+            (i, geo::distance_m(at.lat, at.lon, t.lat, t.lon))
+        })
+        .filter(|(_, d)| *d <= w)
+        .min_by(|a, b| a.1.total_cmp(&b.1));
+    if let Some((i, _)) = nearest {
+        checked[..=i].rotate_right(1);
+    }
 }
 
 /// The position, heading and uncertainty a verified candidate gives (see the module docs).

@@ -105,31 +105,35 @@ impl Verification {
 pub fn mutual_matches(q: &Patches, c: &Patches) -> Vec<(usize, usize)> {
     let d = q.dim;
     let (nq, nc) = (q.data.len() / d, c.data.len() / d);
-    let mut best_q = vec![(i32::MIN, 0usize); nq];
-    let mut best_c = vec![(i32::MIN, 0usize); nc];
-    for (i, a) in q.data.chunks_exact(d).enumerate() {
-        if a.iter().all(|v| *v == 0) {
-            continue; // a patch outside the photo
-        }
-        for (j, b) in c.data.chunks_exact(d).enumerate() {
-            let s: i32 = a
-                .iter()
-                .zip(b)
-                .map(|(x, y)| i32::from(*x) * i32::from(*y))
-                .sum();
+    // int8 descriptors as f32: |x y| <= 127^2 and d <= 1024 keep every sum below 2^24,
+    // so the matrix product is exact (the same as integer dot products) in any order.
+    let qm = faer::Mat::<f32>::from_fn(nq, d, |i, k| f32::from(q.data[i * d + k]));
+    let cm = faer::Mat::<f32>::from_fn(nc, d, |j, k| f32::from(c.data[j * d + k]));
+    let sim = &qm * cm.transpose();
+    let valid: Vec<bool> = q
+        .data
+        .chunks_exact(d)
+        .map(|a| a.iter().any(|v| *v != 0))
+        .collect();
+    let mut best_q = vec![(f32::NEG_INFINITY, 0usize); nq];
+    let mut best_c = vec![(f32::NEG_INFINITY, 0usize); nc];
+    for (j, bc) in best_c.iter_mut().enumerate() {
+        let col = sim.col(j);
+        for i in (0..nq).filter(|&i| valid[i]) {
+            let s = col[i];
             if s > best_q[i].0 {
                 best_q[i] = (s, j);
             }
-            if s > best_c[j].0 {
-                best_c[j] = (s, i);
+            if s > bc.0 {
+                *bc = (s, i);
             }
         }
     }
-    let mut m: Vec<(i32, usize, usize)> = (0..nq)
-        .filter(|&i| best_q[i].0 > i32::MIN && best_c[best_q[i].1].1 == i)
+    let mut m: Vec<(f32, usize, usize)> = (0..nq)
+        .filter(|&i| valid[i] && best_c[best_q[i].1].1 == i)
         .map(|i| (best_q[i].0, i, best_q[i].1))
         .collect();
-    m.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+    m.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
     m.truncate(MAX_MATCHES);
     m.into_iter().map(|(_, i, j)| (i, j)).collect()
 }
