@@ -208,5 +208,251 @@ fn cut_queries_bad_input_writes_nothing() {
     }
     std::fs::create_dir(env.path("out")).unwrap();
     let out = env.fails(&["cut-queries", "--mosaic", &m2020, "--db", &db, "-o", "out"]);
-    assert!(String::from_utf8_lossy(&out.stderr).contains("exists"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("out") && err.contains("folder"), "{err}");
+}
+
+/// The R@1, median fix error and refined share of an eval report.
+fn summary(report: &serde_json::Value) -> (f64, f64, f64) {
+    (
+        report["recall"]["1"].as_f64().unwrap(),
+        report["error_m"]["median"].as_f64().unwrap(),
+        report["refined_share"].as_f64().unwrap(),
+    )
+}
+
+/// Cuts `n` queries from `mosaic` into `dir` and evaluates them against `db`: north-up with
+/// the heading known, or at random headings the localizer must find (8 tried).
+#[allow(clippy::too_many_arguments)]
+fn cross_epoch_eval(
+    env: &Env,
+    db: &str,
+    mosaic: &str,
+    dir: &str,
+    north: bool,
+    n: &str,
+    hit_m: &str,
+    seed: &str,
+) -> serde_json::Value {
+    let heading = if north { "north" } else { "random" };
+    let cut = env.json_lines(&[
+        "cut-queries",
+        "--mosaic",
+        mosaic,
+        "--db",
+        db,
+        "--n",
+        n,
+        "--heading",
+        heading,
+        "--seed",
+        seed,
+        "-o",
+        dir,
+        "--json",
+    ]);
+    let footprint = cut[0]["footprint_m"].as_f64().unwrap().to_string();
+    let (q, h) = (format!("{dir}/queries.csv"), format!("{dir}/headings.csv"));
+    let mut a = vec![
+        "eval",
+        "--db",
+        db,
+        "--queries",
+        &q,
+        "--headings",
+        &h,
+        "--footprint-m",
+        &footprint,
+        "--hit-m",
+        hit_m,
+        "--json",
+        "-",
+    ];
+    if north {
+        a.push("--known-headings");
+    } else {
+        a.extend(["--rotations", "8"]);
+    }
+    env.json_lines(&a).remove(0)
+}
+
+/// NAIP farmland: a gallery of 2009 and 2014 adapted on those two epochs, queries from 2020
+/// (an epoch neither in the gallery nor fitted). The landed baseline found about 15% of
+/// such queries; the floors are far above it and below what this measures (README).
+#[test]
+fn naip_queries_from_another_year_are_found_after_adapt() {
+    let env = Env::new();
+    let db = env.path("naip.sqlite");
+    let dbs = db.to_str().unwrap();
+    env.ok(&[
+        "build",
+        "--db",
+        dbs,
+        "--mosaic",
+        &format!("{}@2009", util::naip(2009)),
+        "--mosaic",
+        &format!("{}@2014", util::naip(2014)),
+        "--zoom",
+        "15",
+        "--tile-px",
+        "256",
+        "--scales",
+        "1",
+        "--spacing-m",
+        "300",
+        "--quiet",
+    ]);
+    let a = env
+        .json_lines(&["adapt", "--db", dbs, "--json", "-q"])
+        .remove(0);
+    assert_eq!(
+        a["fitted_on"]["epochs"],
+        serde_json::json!(["2009", "2014"])
+    );
+    assert_eq!(
+        a["embed"]["embedded"].as_u64(),
+        a["fitted_on"]["tiles"].as_u64()
+    );
+    // The adapted model is the gallery's default now.
+    let info: serde_json::Value =
+        serde_json::from_str(&env.ok(&["info", "--db", dbs, "--json"])).unwrap();
+    assert!(info["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|m| m["id"] == a["model"]));
+    let m2020 = util::naip(2020);
+    let north = cross_epoch_eval(&env, dbs, &m2020, "n", true, "20", "300", "7");
+    let (r1, med, refined) = summary(&north);
+    eprintln!("naip 2020 north-up: R@1 {r1:.2}, median {med:.1} m, refined {refined:.2}");
+    assert!(r1 >= 0.7, "R@1 {r1}");
+    assert!(med <= 30.0, "median {med} m");
+    let rot = cross_epoch_eval(&env, dbs, &m2020, "r", false, "20", "300", "8");
+    let (r1, med, _) = summary(&rot);
+    eprintln!("naip 2020 random heading: R@1 {r1:.2}, median {med:.1} m");
+    assert!(r1 >= 0.5, "R@1 {r1}");
+    // The verified heading of a found query is its true heading.
+    let good: Vec<f64> = rot["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|r| r["rerank"]["best"].is_object())
+        .filter_map(|r| r["heading_error_deg"].as_f64())
+        .collect();
+    assert!(!good.is_empty() && util::median(&good) < 5.0, "{good:?}");
+}
+
+/// xBD Joplin: a 2009 QuickBird gallery (one epoch: VLAD on its own vocabulary), queries
+/// from WorldView-2 in 2011 after a tornado (another sensor, another year).
+#[test]
+fn xbd_queries_from_another_sensor_and_year_are_found_after_adapt() {
+    let env = Env::new();
+    let db = env.path("xbd.sqlite");
+    let dbs = db.to_str().unwrap();
+    let pre = util::data("xbd_joplin/joplin-tornado_00000000_pre.tif");
+    let post = util::data("xbd_joplin/joplin-tornado_00000000_post.tif");
+    env.ok(&[
+        "build",
+        "--db",
+        dbs,
+        "--mosaic",
+        &format!("{}@2009", pre.display()),
+        "--zoom",
+        "18",
+        "--tile-px",
+        "224",
+        "--scales",
+        "1",
+        "--spacing-m",
+        "20",
+        "--quiet",
+    ]);
+    let a = env
+        .json_lines(&["adapt", "--db", dbs, "--json", "-q"])
+        .remove(0);
+    assert_eq!(a["fitted_on"]["epochs"], serde_json::json!(["2009"]));
+    let post = post.display().to_string();
+    let north = cross_epoch_eval(&env, dbs, &post, "n", true, "20", "20", "3");
+    let (r1, med, refined) = summary(&north);
+    eprintln!("xbd 2011 north-up: R@1 {r1:.2}, median {med:.1} m, refined {refined:.2}");
+    assert!(r1 >= 0.45, "R@1 {r1}");
+    assert!(med <= 15.0, "median {med} m");
+    let rot = cross_epoch_eval(&env, dbs, &post, "r", false, "20", "20", "4");
+    let (r1, med, _) = summary(&rot);
+    eprintln!("xbd 2011 random heading: R@1 {r1:.2}, median {med:.1} m");
+    assert!(r1 >= 0.25, "R@1 {r1}");
+    // A rerun resumes: nothing fitted again, nothing embedded again.
+    let again = env
+        .json_lines(&["adapt", "--db", dbs, "--json", "-q"])
+        .remove(0);
+    assert_eq!(
+        (
+            again["resumed"].as_bool(),
+            again["embed"]["embedded"].as_u64()
+        ),
+        (Some(true), Some(0))
+    );
+}
+
+#[test]
+fn adapt_bad_input_changes_nothing() {
+    let env = Env::new();
+    let db = small_gallery(&env);
+    let state = util::db_state(Path::new(&db));
+    for (args, needle) in [
+        (vec!["--epochs", "1999"], "epochs '1999'"),
+        (vec!["--clusters", "1"], "clusters '1'"),
+        (
+            vec!["--id", "dinov2-vits14-mean"],
+            "id 'dinov2-vits14-mean'",
+        ),
+        (vec!["--whiten", "zca"], "zca"),
+    ] {
+        let mut a = vec!["adapt", "--db", db.as_str()];
+        a.extend(args);
+        let out = env.fails(&a);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.lines().filter(|l| l.starts_with("error:")).count() == 1 && err.contains(needle),
+            "{a:?}: {err}"
+        );
+        assert_eq!(
+            util::db_state(Path::new(&db)),
+            state,
+            "{a:?} changed the gallery"
+        );
+    }
+    // Two epochs that share no grid cell: nothing to pair.
+    let far = env.path("far.sqlite");
+    let fs = far.to_str().unwrap();
+    let xbd = util::data("xbd_joplin/joplin-tornado_00000000_pre.tif");
+    for m in [
+        format!("{}@2009", util::naip(2009)),
+        format!("{}@2011", xbd.display()),
+    ] {
+        let args = [
+            "build",
+            "--db",
+            fs,
+            "--mosaic",
+            &m,
+            "--zoom",
+            "16",
+            "--tile-px",
+            "64",
+            "--out-px",
+            "32",
+            "--spacing-m",
+            "100",
+            "--quiet",
+        ];
+        env.ok(&args);
+    }
+    let state = util::db_state(&far);
+    let out = env.fails(&["adapt", "--db", fs]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no epochs to pair"), "{err}");
+    assert_eq!(util::db_state(&far), state);
+    let out = env.fails(&["adapt", "--db", "missing.sqlite"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("missing.sqlite"));
 }

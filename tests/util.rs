@@ -77,6 +77,9 @@ pub fn brighton_ortho() -> String {
 pub fn naip(year: u32) -> String {
     let f = match year {
         2009 => "naip_nd/m_4709963_se_14_1_20090818.tif",
+        2010 => "naip_nd/m_4709963_se_14_1_20100629.tif",
+        2014 => "naip_nd/m_4709963_se_14_1_20140720.tif",
+        2015 => "naip_nd/m_4709963_se_14_1_20150926.tif",
         2020 => "naip_nd/m_4709963_se_14_1_20200831.tif",
         _ => panic!("no NAIP {year}"),
     };
