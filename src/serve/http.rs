@@ -323,16 +323,21 @@ pub fn serve_connection(
     }
 }
 
-/// After refusing a request whose body was not read, stops writing and reads a little of
-/// what the client still sends, so that closing does not reset the connection before the
-/// client has read the answer; never more than 1 MiB or 2 s.
+/// Most a refused request's body is read (and thrown away) for, after the answer.
+const LINGER: Duration = Duration::from_secs(2);
+const LINGER_BYTES: usize = 64 << 20;
+
+/// After refusing a request whose body was not read, stops writing and reads (and throws
+/// away) what the client still sends, so that closing does not reset the connection before
+/// the client has read the answer (a close with unread data sends a reset, and the client
+/// may lose the answer with it); never longer than [`LINGER`] or more than 64 MiB.
 fn linger(w: &mut TcpStream, r: &mut TcpStream) {
     let _ = w.shutdown(std::net::Shutdown::Write);
     let _ = r.set_read_timeout(Some(Duration::from_millis(200)));
     let t0 = std::time::Instant::now();
-    let mut buf = [0u8; 16 * 1024];
+    let mut buf = [0u8; 64 * 1024];
     let mut seen = 0usize;
-    while seen < (1 << 20) && t0.elapsed() < Duration::from_secs(2) {
+    while seen < LINGER_BYTES && t0.elapsed() < LINGER {
         match r.read(&mut buf) {
             Ok(0) | Err(_) => break,
             Ok(n) => seen += n,
