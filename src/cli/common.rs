@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use skyfix::index::VectorIndex;
 use skyfix::localize::refine::RefineOptions;
 use skyfix::localize::track::TrackOptions;
-use skyfix::localize::{query::QueryOptions, LocateOptions, Locator};
+use skyfix::localize::{query::QueryOptions, LocateOptions, Locator, Strategy};
 use skyfix::store::Store;
 use skyfix::{Error, Result};
 
@@ -37,6 +37,26 @@ pub struct QueryArgs {
     /// Manifest to load the gallery's model from (when its file moved).
     #[arg(long)]
     pub model: Option<PathBuf>,
+}
+
+/// Where a photo is searched (shared by locate and serve).
+#[derive(Debug, clap::Args)]
+pub struct SearchArgs {
+    /// global, neighbor, or auto (neighbor when a prior exists; for serve, until the track
+    /// runs).
+    #[arg(long, value_parser = super::named::<Strategy>(), default_value = "auto")]
+    pub strategy: Strategy,
+    /// Prior position LAT,LON for the neighbour search (instead of the EXIF GPS).
+    #[arg(long, value_name = "LAT,LON")]
+    pub near: Option<String>,
+}
+
+impl SearchArgs {
+    pub fn apply(&self, o: &mut LocateOptions) -> Result<()> {
+        o.strategy = self.strategy;
+        o.near = self.near.as_deref().map(parse_latlon).transpose()?;
+        Ok(())
+    }
 }
 
 /// The motion model of a track (shared by track and geotag).

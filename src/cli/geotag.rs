@@ -53,23 +53,11 @@ pub fn run(a: Args) -> Result<()> {
         .map(|p| TempOut::new(p, a.force))
         .transpose()?;
     let exif_dir = exif_folder(&a, &frames)?;
-    let mut loc = a.q.locator()?;
-    let results = track::track(&mut loc, &frames, &o);
-    for w in loc.warnings.drain(..) {
-        eprintln!("warning: {w}");
-    }
-    let mut failed = 0;
-    let mut tags = Vec::new();
-    for r in results {
-        match r {
-            Ok(f) => tags.push((geotag_of(&f)?, f)),
-            Err(e) if frames.len() == 1 => return Err(e),
-            Err(e) => {
-                failed += 1;
-                eprintln!("error: {}", super::one_line(&e));
-            }
-        }
-    }
+    let (fixes, failed) = super::track::track_flight(&a.q, &frames, &o)?;
+    let tags = fixes
+        .into_iter()
+        .map(|f| Ok((geotag_of(&f)?, f)))
+        .collect::<Result<Vec<_>>>()?;
     let rows: Vec<Geotag> = tags.iter().map(|(g, _)| g.clone()).collect();
     let csv_text: String = std::iter::once(geotag::CSV_HEADER.to_string())
         .chain(rows.iter().map(geotag::csv_row))

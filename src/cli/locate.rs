@@ -1,11 +1,10 @@
 use std::io::Write;
 use std::path::PathBuf;
 
-use super::common::{parse_latlon, QueryArgs};
+use super::common::{QueryArgs, SearchArgs};
 use super::output::{
     all_located, csv_row, feature, fix_json, write_collection, Format, CSV_HEADER,
 };
-use skyfix::localize::Strategy;
 use skyfix::Result;
 
 /// `skyfix locate`
@@ -16,12 +15,8 @@ pub struct Args {
     images: Vec<PathBuf>,
     #[command(flatten)]
     pub q: QueryArgs,
-    /// global, neighbor, or auto (neighbor when a prior exists).
-    #[arg(long, value_parser = super::named::<Strategy>(), default_value = "auto")]
-    strategy: Strategy,
-    /// Prior position LAT,LON for the neighbour search (instead of the EXIF GPS).
-    #[arg(long, value_name = "LAT,LON")]
-    near: Option<String>,
+    #[command(flatten)]
+    search: SearchArgs,
     #[arg(long, value_enum, default_value = "text")]
     format: Format,
     /// Same as --format json.
@@ -31,8 +26,7 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     let mut o = a.q.options()?;
-    o.strategy = a.strategy;
-    o.near = a.near.as_deref().map(parse_latlon).transpose()?;
+    a.search.apply(&mut o)?;
     let format = if a.json { Format::Json } else { a.format };
     let mut loc = a.q.locator()?;
     let mut out = std::io::stdout().lock();

@@ -3,9 +3,8 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
-use super::common::{parse_latlon, QueryArgs};
+use super::common::{QueryArgs, SearchArgs};
 use skyfix::localize::track::TrackOptions;
-use skyfix::localize::Strategy;
 use skyfix::serve::mavlink::{Autopilot, LinkOptions};
 use skyfix::serve::{Report, ServeOptions};
 use skyfix::value::{count, positive};
@@ -16,12 +15,8 @@ use skyfix::Result;
 pub struct Args {
     #[command(flatten)]
     pub q: QueryArgs,
-    /// global, neighbor, or auto (neighbor when a prior exists), until the track runs.
-    #[arg(long, value_parser = super::named::<Strategy>(), default_value = "auto")]
-    strategy: Strategy,
-    /// Prior position LAT,LON for frames located without a track (instead of the EXIF GPS).
-    #[arg(long, value_name = "LAT,LON")]
-    near: Option<String>,
+    #[command(flatten)]
+    search: SearchArgs,
     /// Address for HTTP (port 0: any free port); the address is printed on stderr.
     #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:8080")]
     http: String,
@@ -99,8 +94,7 @@ impl Report for Printer {
 impl Args {
     fn options(&self) -> Result<ServeOptions> {
         let mut locate = self.q.options()?;
-        locate.strategy = self.strategy;
-        locate.near = self.near.as_deref().map(parse_latlon).transpose()?;
+        self.search.apply(&mut locate)?;
         positive("track-window-m", self.track_window_m)?;
         let track = TrackOptions {
             locate,

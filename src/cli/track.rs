@@ -5,7 +5,7 @@ use serde_json::json;
 
 use super::common::{QueryArgs, TrackArgs};
 use super::output::{all_located, csv_row, write_collection, Format, CSV_HEADER};
-use skyfix::localize::track;
+use skyfix::localize::track::{self, TrackOptions};
 use skyfix::Result;
 
 /// `skyfix track`
@@ -29,8 +29,21 @@ pub fn run(a: Args) -> Result<()> {
     let o = a.t.options(a.q.options()?)?;
     let frames = track::read_flight(&a.flight)?;
     let format = if a.json { Format::Json } else { a.format };
-    let mut loc = a.q.locator()?;
-    let results = track::track(&mut loc, &frames, &o);
+    let (fixes, failed) = track_flight(&a.q, &frames, &o)?;
+    print(&fixes, format)?;
+    all_located(failed, frames.len(), "frames")
+}
+
+/// Tracks `frames` with the gallery of `q` (shared by track and geotag): the fixes in
+/// frame order and how many frames failed, each reported on stderr; a flight of one frame
+/// fails with that frame's error.
+pub fn track_flight(
+    q: &QueryArgs,
+    frames: &[track::Frame],
+    o: &TrackOptions,
+) -> Result<(Vec<track::TrackFix>, usize)> {
+    let mut loc = q.locator()?;
+    let results = track::track(&mut loc, frames, o);
     for w in loc.warnings.drain(..) {
         eprintln!("warning: {w}");
     }
@@ -46,8 +59,7 @@ pub fn run(a: Args) -> Result<()> {
             }
         }
     }
-    print(&fixes, format)?;
-    all_located(failed, frames.len(), "frames")
+    Ok((fixes, failed))
 }
 
 /// Prints the tracked fixes in `format`.
