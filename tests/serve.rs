@@ -10,6 +10,7 @@ use std::process::{Child, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use mavlink::dialects::common::MavMessage;
 use serde_json::Value;
 
 use crate::util::{self, Env};
@@ -23,9 +24,16 @@ struct Server {
 }
 
 impl Server {
-    /// Starts `skyfix serve ARGS` and waits (up to 120 s) for its ready line on stderr.
-    fn start(env: &Env, args: &[&str]) -> Server {
-        let mut a = vec!["serve"];
+    /// Starts `skyfix serve --db DB --http 127.0.0.1:0 ARGS` (any free port) and waits (up
+    /// to 120 s) for its ready line on stderr.
+    fn start(env: &Env, db: &Path, args: &[&str]) -> Server {
+        let mut a = vec![
+            "serve",
+            "--db",
+            db.to_str().unwrap(),
+            "--http",
+            "127.0.0.1:0",
+        ];
         a.extend(args);
         let mut child = env
             .cmd(&a)
@@ -151,6 +159,14 @@ fn comparable(v: &Value) -> Value {
     v
 }
 
+/// A flight CSV listing `photos` in order.
+fn flight_csv(env: &Env, photos: &[PathBuf]) -> PathBuf {
+    let list = env.path("flight.csv");
+    let rows: Vec<String> = photos.iter().map(|p| p.display().to_string()).collect();
+    std::fs::write(&list, rows.join("\n")).unwrap();
+    list
+}
+
 fn f(v: &Value) -> f64 {
     v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
 }
@@ -161,11 +177,9 @@ fn serve_answers_like_locate_and_keeps_the_track_like_track() {
     let db = util::brighton_gallery();
     let db_s = db.display().to_string();
     let photos: Vec<PathBuf> = [23, 24, 25].into_iter().map(photo).collect();
-    let srv = Server::start(&env, &["--db", &db_s, "--http", "127.0.0.1:0"]);
+    let srv = Server::start(&env, &db, &[]);
     // The same photos through `track` (capture order) and the first through `locate`.
-    let list = env.path("flight.csv");
-    let rows: Vec<String> = photos.iter().map(|p| p.display().to_string()).collect();
-    std::fs::write(&list, rows.join("\n")).unwrap();
+    let list = flight_csv(&env, &photos);
     let tracked = env.json_lines(&[
         "track",
         "--db",
@@ -222,17 +236,7 @@ fn serve_answers_like_locate_and_keeps_the_track_like_track() {
 fn serve_refuses_bad_requests_and_keeps_running() {
     let env = Env::new();
     let db = util::brighton_gallery();
-    let srv = Server::start(
-        &env,
-        &[
-            "--db",
-            db.to_str().unwrap(),
-            "--http",
-            "127.0.0.1:0",
-            "--max-upload-mib",
-            "1",
-        ],
-    );
+    let srv = Server::start(&env, &db, &["--max-upload-mib", "1"]);
     let error = |(status, body): (u16, String)| {
         let v: Value = serde_json::from_str(&body).unwrap_or_else(|e| panic!("{body}: {e}"));
         assert!(v["error"].is_string(), "{body}");
@@ -274,13 +278,18 @@ impl Server {
 
 /// A decoded MAVLink message and when it was read (None: it waited in the socket's buffer
 /// before receiving started, so its time says nothing of when it was sent).
-type Received = (Option<Instant>, mavlink::dialects::common::MavMessage);
+type Received = (Option<Instant>, MavMessage);
 
-fn decode(bytes: &[u8]) -> mavlink::dialects::common::MavMessage {
+fn decode(bytes: &[u8]) -> MavMessage {
     let (_, msg) = mavlink::MavlinkReader::new(bytes)
-        .read_message::<mavlink::dialects::common::MavMessage>(mavlink::MavlinkVersion::V2)
+        .read_message::<MavMessage>(mavlink::MavlinkVersion::V2)
         .expect("a MAVLink 2 message");
     msg
+}
+
+/// What `pick` takes from the messages of `got`, in order.
+fn pick<T>(got: &[Received], pick: impl Fn(&MavMessage) -> Option<T>) -> Vec<T> {
+    got.iter().filter_map(|(_, m)| pick(m)).collect()
 }
 
 /// Decoded MAVLink messages received on `sock`: those already waiting, then new ones until
@@ -306,23 +315,12 @@ fn receive(sock: &UdpSocket, mut done: impl FnMut(&[Received]) -> bool) -> Vec<R
 
 #[test]
 fn serve_sends_gps_input_and_heartbeats_over_udp() {
-    use mavlink::dialects::common::{GpsFixType, GpsInputIgnoreFlags, MavMessage};
+    use mavlink::dialects::common::{GpsFixType, GpsInputIgnoreFlags};
     let env = Env::new();
     let db = util::brighton_gallery();
     let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
     let url = format!("udpout:{}", sock.local_addr().unwrap());
-    let srv = Server::start(
-        &env,
-        &[
-            "--db",
-            db.to_str().unwrap(),
-            "--http",
-            "127.0.0.1:0",
-            "--no-track",
-            "--mavlink",
-            &url,
-        ],
-    );
+    let srv = Server::start(&env, &db, &["--no-track", "--mavlink", &url]);
     // DJI_0023 refines; DJI_0020 (tree canopy) keeps its retrieval fix.
     let fixes: Vec<Value> = [23, 20]
         .into_iter()
@@ -343,13 +341,10 @@ fn serve_sends_gps_input_and_heartbeats_over_udp() {
             .count();
         beats >= 4 && gps >= 2
     });
-    let gps: Vec<_> = got
-        .iter()
-        .filter_map(|(_, m)| match m {
-            MavMessage::GPS_INPUT(d) => Some(d.clone()),
-            _ => None,
-        })
-        .collect();
+    let gps = pick(&got, |m| match m {
+        MavMessage::GPS_INPUT(d) => Some(d.clone()),
+        _ => None,
+    });
     assert_eq!(gps.len(), 2, "{got:?}");
     for (g, fix) in gps.iter().zip(&fixes) {
         assert_eq!(g.lat, (f(&fix["lat"]) * 1e7).round() as i32);
@@ -395,31 +390,18 @@ fn serve_sends_gps_input_and_heartbeats_over_udp() {
     drop(srv);
 
     // PX4: GLOBAL_POSITION_SENSOR from a vision source.
-    let srv = Server::start(
-        &env,
-        &[
-            "--db",
-            db.to_str().unwrap(),
-            "--http",
-            "127.0.0.1:0",
-            "--mavlink",
-            &url,
-            "--autopilot",
-            "px4",
-        ],
-    );
+    let srv = Server::start(&env, &db, &["--mavlink", &url, "--autopilot", "px4"]);
     let fix = srv.locate(&photo(23), "").1;
     let got = receive(&sock, |g| {
         g.iter()
             .any(|(_, m)| matches!(m, MavMessage::GLOBAL_POSITION_SENSOR(_)))
     });
-    let g = got
-        .iter()
-        .find_map(|(_, m)| match m {
-            MavMessage::GLOBAL_POSITION_SENSOR(d) => Some(d.clone()),
-            _ => None,
-        })
-        .expect("GLOBAL_POSITION_SENSOR");
+    let sensor = pick(&got, |m| match m {
+        MavMessage::GLOBAL_POSITION_SENSOR(d) => Some(d.clone()),
+        _ => None,
+    });
+    assert_eq!(sensor.len(), 1, "{got:?}");
+    let g = &sensor[0];
     assert_eq!(g.lat, (f(&fix["lat"]) * 1e7).round() as i32);
     assert!((f64::from(g.eph) - f(&fix["error_m"])).abs() < 1e-3);
     assert_eq!(
@@ -432,16 +414,8 @@ fn serve_sends_gps_input_and_heartbeats_over_udp() {
     // north/east metres from it.
     let srv = Server::start(
         &env,
-        &[
-            "--db",
-            db.to_str().unwrap(),
-            "--http",
-            "127.0.0.1:0",
-            "--mavlink",
-            &url,
-            "--autopilot",
-            "px4-odometry",
-        ],
+        &db,
+        &["--mavlink", &url, "--autopilot", "px4-odometry"],
     );
     let fixes: Vec<Value> = [23, 25]
         .into_iter()
@@ -454,25 +428,19 @@ fn serve_sends_gps_input_and_heartbeats_over_udp() {
             >= 2
     });
     #[allow(deprecated)]
-    let origins: Vec<(i32, i32)> = got
-        .iter()
-        .filter_map(|(_, m)| match m {
-            MavMessage::SET_GPS_GLOBAL_ORIGIN(o) => Some((o.latitude, o.longitude)),
-            _ => None,
-        })
-        .collect();
+    let origins = pick(&got, |m| match m {
+        MavMessage::SET_GPS_GLOBAL_ORIGIN(o) => Some((o.latitude, o.longitude)),
+        _ => None,
+    });
     let (lat0, lon0) = (f(&fixes[0]["lat"]), f(&fixes[0]["lon"]));
     assert_eq!(
         origins,
         [((lat0 * 1e7).round() as i32, (lon0 * 1e7).round() as i32)]
     );
-    let odo: Vec<_> = got
-        .iter()
-        .filter_map(|(_, m)| match m {
-            MavMessage::ODOMETRY(d) => Some(d.clone()),
-            _ => None,
-        })
-        .collect();
+    let odo = pick(&got, |m| match m {
+        MavMessage::ODOMETRY(d) => Some(d.clone()),
+        _ => None,
+    });
     assert_eq!(odo.len(), 2);
     assert!(
         odo[0].x.abs() < 1e-3 && odo[0].y.abs() < 1e-3,
@@ -504,17 +472,7 @@ fn serve_watches_a_folder_only_complete_photos_newest_first() {
     let dir = env.path("camera");
     std::fs::create_dir(&dir).unwrap();
     std::fs::copy(photo(18), dir.join("old.jpg")).unwrap();
-    let srv = Server::start(
-        &env,
-        &[
-            "--db",
-            db.to_str().unwrap(),
-            "--http",
-            "127.0.0.1:0",
-            "--watch",
-            dir.to_str().unwrap(),
-        ],
-    );
+    let srv = Server::start(&env, &db, &["--watch", dir.to_str().unwrap()]);
     assert_eq!(srv.health()["frames"]["watch_skipped"], 1);
     // A photo being written: a stable size is not enough without its end marker.
     let a = std::fs::read(photo(23)).unwrap();
@@ -593,9 +551,7 @@ fn geotag_writes_csv_geo_txt_and_exif_copies_that_agree() {
     let db = util::brighton_gallery();
     let photos: Vec<PathBuf> = [23, 24, 25].into_iter().map(photo).collect();
     let before: Vec<_> = photos.iter().map(|p| util::fingerprint(p)).collect();
-    let list = env.path("flight.csv");
-    let rows: Vec<String> = photos.iter().map(|p| p.display().to_string()).collect();
-    std::fs::write(&list, rows.join("\n")).unwrap();
+    let list = flight_csv(&env, &photos);
     let args = [
         "geotag",
         "--db",
