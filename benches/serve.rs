@@ -1,0 +1,214 @@
+//! Serve benchmark: frames/s and per-frame latency (p50/p95) of one `skyfix serve` (model
+//! and gallery loaded once, the photos POSTed to `/locate` one after another) against one
+//! `skyfix locate` process per photo, on the Brighton gallery and its 11 photos over the
+//! orthophoto (DJI_0019-29), default flags (refinement on).
+//!
+//!     cargo bench --bench serve                          # 3 rounds of the 11 photos
+//!     SKYFIX_BENCH_ROUNDS=1 cargo bench --bench serve
+//!
+//! A locate's latency is its whole process (start, model and gallery load, the photo); a
+//! serve frame's is its HTTP round trip (the upload, the fix, the answer); the server's
+//! start-up is reported apart. The gallery is built once under the bench's target tmp
+//! folder and reused. Not a test: it asserts nothing about time; it prints a report.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Instant;
+
+const SKYFIX: &str = env!("CARGO_BIN_EXE_skyfix");
+
+fn data(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/data")
+        .join(rel)
+}
+
+/// The Brighton gallery of the tests (orthophoto, zoom 20, 256 px at 0.75/1/1.25, 5 m
+/// grid, default model), built once.
+fn gallery() -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bench-serve");
+    std::fs::create_dir_all(&dir).unwrap();
+    let db = dir.join("brighton.sqlite");
+    if db.exists() {
+        println!("gallery: {} (reused)", db.display());
+        return db;
+    }
+    let tmp = dir.join("brighton.building.sqlite");
+    for suffix in ["", "-wal", "-shm"] {
+        let _ = std::fs::remove_file(format!("{}{suffix}", tmp.display()));
+    }
+    let ortho = data("brighton_beach/ortho/webodm_fixture_orthophoto.tif");
+    let t0 = Instant::now();
+    let out = Command::new(SKYFIX)
+        .args(["build", "--db"])
+        .arg(&tmp)
+        .arg("--mosaic")
+        .arg(format!("{}@2016", ortho.display()))
+        .args([
+            "--tile-px",
+            "256",
+            "--scales",
+            "0.75,1,1.25",
+            "--spacing-m",
+            "5",
+        ])
+        .args(["--fill-rgb", "255,255,255", "--model", "default", "--quiet"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "build: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    std::fs::rename(&tmp, &db).unwrap();
+    println!(
+        "gallery: {} built in {:.1} s",
+        db.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    db
+}
+
+/// Nearest-rank percentile `q` (0..1) of `v`, milliseconds.
+fn percentile_ms(v: &[f64], q: f64) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let rank = ((q * s.len() as f64).ceil() as usize).clamp(1, s.len());
+    s[rank - 1] * 1000.0
+}
+
+/// One line of the report: throughput and latency of `what`.
+fn report(what: &str, latencies: &[f64], total_s: f64) -> f64 {
+    let fps = latencies.len() as f64 / total_s;
+    println!(
+        "{what}: {} frames in {total_s:.1} s = {fps:.2} frames/s; latency p50 {:.0} ms, p95 {:.0} ms",
+        latencies.len(),
+        percentile_ms(latencies, 0.5),
+        percentile_ms(latencies, 0.95)
+    );
+    fps
+}
+
+/// A `skyfix serve` on a free port: the child and its address.
+fn start_serve(db: &Path, extra: &[&str]) -> (Child, String, f64) {
+    let t0 = Instant::now();
+    let mut child = Command::new(SKYFIX)
+        .arg("serve")
+        .arg("--db")
+        .arg(db)
+        .args(["--http", "127.0.0.1:0"])
+        .args(extra)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = BufReader::new(child.stderr.take().unwrap());
+    let mut line = String::new();
+    let addr = loop {
+        line.clear();
+        assert!(err.read_line(&mut line).unwrap() > 0, "serve ended");
+        if let Some(a) = line.trim().split("listening on http://").nth(1) {
+            break a.to_string();
+        }
+    };
+    // Keep draining stderr so the server never blocks on it.
+    std::thread::spawn(move || std::io::copy(&mut err, &mut std::io::sink()));
+    (child, addr, t0.elapsed().as_secs_f64())
+}
+
+/// POSTs `photo` to `/locate`: (seconds, the fix's lat/lon).
+fn post(addr: &str, photo: &Path) -> (f64, (f64, f64)) {
+    let bytes = std::fs::read(photo).unwrap();
+    let t0 = Instant::now();
+    let mut s = TcpStream::connect(addr).unwrap();
+    let head = format!(
+        "POST /locate HTTP/1.1\r\nHost: bench\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+        bytes.len()
+    );
+    s.write_all(head.as_bytes()).unwrap();
+    s.write_all(&bytes).unwrap();
+    let mut resp = Vec::new();
+    s.read_to_end(&mut resp).unwrap();
+    let secs = t0.elapsed().as_secs_f64();
+    let text = String::from_utf8_lossy(&resp);
+    assert!(text.starts_with("HTTP/1.1 200"), "{text}");
+    let body = text.split_once("\r\n\r\n").unwrap().1;
+    (secs, latlon(body))
+}
+
+fn latlon(json: &str) -> (f64, f64) {
+    let v: serde_json::Value = serde_json::from_str(json.trim()).unwrap();
+    (v["lat"].as_f64().unwrap(), v["lon"].as_f64().unwrap())
+}
+
+fn main() {
+    let rounds: usize = std::env::var("SKYFIX_BENCH_ROUNDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(3);
+    let db = gallery();
+    let photos: Vec<PathBuf> = (19..=29)
+        .map(|i| data(&format!("brighton_beach/drone/DJI_00{i}.JPG")))
+        .collect();
+    let frames: Vec<&PathBuf> = (0..rounds).flat_map(|_| &photos).collect();
+    println!(
+        "{} frames: {} photos x {rounds} rounds, {} cores",
+        frames.len(),
+        photos.len(),
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    );
+
+    // One process per photo.
+    let mut lat_locate = Vec::new();
+    let mut fixes_locate = Vec::new();
+    let t0 = Instant::now();
+    for p in &frames {
+        let t = Instant::now();
+        let out = Command::new(SKYFIX)
+            .arg("locate")
+            .arg("--db")
+            .arg(&db)
+            .arg("--json")
+            .arg(p)
+            .output()
+            .unwrap();
+        lat_locate.push(t.elapsed().as_secs_f64());
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        fixes_locate.push(latlon(&String::from_utf8_lossy(&out.stdout)));
+    }
+    let fps_locate = report(
+        "locate, one process per photo",
+        &lat_locate,
+        t0.elapsed().as_secs_f64(),
+    );
+
+    // One server: each frame on its own (as locate), then keeping the track.
+    for (what, extra) in [
+        ("serve --no-track", &["--no-track"][..]),
+        ("serve (tracking)", &[][..]),
+    ] {
+        let (mut child, addr, startup) = start_serve(&db, extra);
+        let mut lat = Vec::new();
+        let mut same = 0;
+        let t0 = Instant::now();
+        for (p, want) in frames.iter().zip(&fixes_locate) {
+            let (secs, fix) = post(&addr, p);
+            lat.push(secs);
+            same += usize::from(fix == *want);
+        }
+        let fps = report(what, &lat, t0.elapsed().as_secs_f64());
+        println!(
+            "  start-up to listening {startup:.2} s (excluded); fixes equal to locate's: {same} of {}; {:.1}x locate's frames/s",
+            frames.len(),
+            fps / fps_locate
+        );
+        let _ = child.kill();
+        let _ = child.wait();
+    }
+}
