@@ -8,8 +8,8 @@
 //!
 //! A locate's latency is its whole process (start, model and gallery load, the photo); a
 //! serve frame's is its HTTP round trip (the upload, the fix, the answer); the server's
-//! start-up is reported apart. The gallery is built once under the bench's target tmp
-//! folder and reused. Not a test: it asserts nothing about time; it prints a report.
+//! start-up is reported apart. The gallery is the tests' shared Brighton gallery (built
+//! once per skyfix binary, under the target's tmp folder). Not a test: it asserts nothing about time; it prints a report.
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpStream;
@@ -17,59 +17,11 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Instant;
 
+// The tests' harness: the same shared Brighton gallery and data paths.
+#[path = "../tests/util.rs"]
+mod util;
+
 const SKYFIX: &str = env!("CARGO_BIN_EXE_skyfix");
-
-fn data(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data")
-        .join(rel)
-}
-
-/// The Brighton gallery of the tests (orthophoto, zoom 20, 256 px at 0.75/1/1.25, 5 m
-/// grid, default model), built once.
-fn gallery() -> PathBuf {
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bench-serve");
-    std::fs::create_dir_all(&dir).unwrap();
-    let db = dir.join("brighton.sqlite");
-    if db.exists() {
-        println!("gallery: {} (reused)", db.display());
-        return db;
-    }
-    let tmp = dir.join("brighton.building.sqlite");
-    for suffix in ["", "-wal", "-shm"] {
-        let _ = std::fs::remove_file(format!("{}{suffix}", tmp.display()));
-    }
-    let ortho = data("brighton_beach/ortho/webodm_fixture_orthophoto.tif");
-    let t0 = Instant::now();
-    let out = Command::new(SKYFIX)
-        .args(["build", "--db"])
-        .arg(&tmp)
-        .arg("--mosaic")
-        .arg(format!("{}@2016", ortho.display()))
-        .args([
-            "--tile-px",
-            "256",
-            "--scales",
-            "0.75,1,1.25",
-            "--spacing-m",
-            "5",
-        ])
-        .args(["--fill-rgb", "255,255,255", "--model", "default", "--quiet"])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "build: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    std::fs::rename(&tmp, &db).unwrap();
-    println!(
-        "gallery: {} built in {:.1} s",
-        db.display(),
-        t0.elapsed().as_secs_f64()
-    );
-    db
-}
 
 /// Nearest-rank percentile `q` (0..1) of `v`, milliseconds.
 fn percentile_ms(v: &[f64], q: f64) -> f64 {
@@ -148,9 +100,15 @@ fn main() {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(3);
-    let db = gallery();
+    let t0 = Instant::now();
+    let db = util::brighton_gallery();
+    println!(
+        "gallery: {} ({:.1} s to build or find)",
+        db.display(),
+        t0.elapsed().as_secs_f64()
+    );
     let photos: Vec<PathBuf> = (19..=29)
-        .map(|i| data(&format!("brighton_beach/drone/DJI_00{i}.JPG")))
+        .map(|i| util::data(&format!("brighton_beach/drone/DJI_00{i}.JPG")))
         .collect();
     let frames: Vec<&PathBuf> = (0..rounds).flat_map(|_| &photos).collect();
     println!(

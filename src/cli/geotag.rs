@@ -1,8 +1,8 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use super::common::{QueryArgs, TrackArgs};
 use super::output::all_located;
+use super::track::FlightArgs;
 use skyfix::geotag::{self, Geotag};
 use skyfix::localize::track::{self, TrackFix};
 use skyfix::outfile::TempOut;
@@ -11,13 +11,8 @@ use skyfix::{Error, Result};
 /// `skyfix geotag`
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// A folder of photos (ordered by EXIF capture time) or a CSV of path[,lat,lon].
-    #[arg(long)]
-    flight: PathBuf,
     #[command(flatten)]
-    pub q: QueryArgs,
-    #[command(flatten)]
-    t: TrackArgs,
+    pub f: FlightArgs,
     /// Write the positions as CSV here (default: stdout).
     #[arg(long, value_name = "OUT")]
     csv: Option<PathBuf>,
@@ -39,8 +34,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let o = a.t.options(a.q.options()?)?;
-    let frames = track::read_flight(&a.flight)?;
+    let (frames, o) = a.f.read()?;
     // Outputs are checked before any photo is located.
     let csv = a
         .csv
@@ -53,7 +47,7 @@ pub fn run(a: Args) -> Result<()> {
         .map(|p| TempOut::new(p, a.force))
         .transpose()?;
     let exif_dir = exif_folder(&a, &frames)?;
-    let (fixes, failed) = super::track::track_flight(&a.q, &frames, &o)?;
+    let (fixes, failed) = a.f.track(&frames, &o)?;
     let tags = fixes
         .into_iter()
         .map(|f| Ok((geotag_of(&f)?, f)))

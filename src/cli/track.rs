@@ -8,16 +8,23 @@ use super::output::{all_located, csv_row, write_collection, Format, CSV_HEADER};
 use skyfix::localize::track::{self, TrackOptions};
 use skyfix::Result;
 
-/// `skyfix track`
+/// A flight and how to track it (shared by track and geotag).
 #[derive(Debug, clap::Args)]
-pub struct Args {
+pub struct FlightArgs {
     /// A folder of photos (ordered by EXIF capture time) or a CSV of path[,lat,lon].
     #[arg(long)]
     flight: PathBuf,
     #[command(flatten)]
     pub q: QueryArgs,
     #[command(flatten)]
-    pub t: TrackArgs,
+    t: TrackArgs,
+}
+
+/// `skyfix track`
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    pub f: FlightArgs,
     #[arg(long, value_enum, default_value = "geojson")]
     format: Format,
     /// Same as --format json.
@@ -26,40 +33,47 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let o = a.t.options(a.q.options()?)?;
-    let frames = track::read_flight(&a.flight)?;
+    let (frames, o) = a.f.read()?;
     let format = if a.json { Format::Json } else { a.format };
-    let (fixes, failed) = track_flight(&a.q, &frames, &o)?;
+    let (fixes, failed) = a.f.track(&frames, &o)?;
     print(&fixes, format)?;
     all_located(failed, frames.len(), "frames")
 }
 
-/// Tracks `frames` with the gallery of `q` (shared by track and geotag): the fixes in
-/// frame order and how many frames failed, each reported on stderr; a flight of one frame
-/// fails with that frame's error.
-pub fn track_flight(
-    q: &QueryArgs,
-    frames: &[track::Frame],
-    o: &TrackOptions,
-) -> Result<(Vec<track::TrackFix>, usize)> {
-    let mut loc = q.locator()?;
-    let results = track::track(&mut loc, frames, o);
-    for w in loc.warnings.drain(..) {
-        eprintln!("warning: {w}");
+impl FlightArgs {
+    /// The flight's frames and the track's options, each checked.
+    pub fn read(&self) -> Result<(Vec<track::Frame>, TrackOptions)> {
+        let o = self.t.options(self.q.options()?)?;
+        Ok((track::read_flight(&self.flight)?, o))
     }
-    let mut failed = 0;
-    let mut fixes = Vec::new();
-    for r in results {
-        match r {
-            Ok(f) => fixes.push(f),
-            Err(e) if frames.len() == 1 => return Err(e),
-            Err(e) => {
-                failed += 1;
-                eprintln!("error: {}", super::one_line(&e));
+
+    /// Tracks `frames` with the gallery: the fixes in frame order and how many frames
+    /// failed, each reported on stderr; a flight of one frame fails with that frame's
+    /// error.
+    pub fn track(
+        &self,
+        frames: &[track::Frame],
+        o: &TrackOptions,
+    ) -> Result<(Vec<track::TrackFix>, usize)> {
+        let mut loc = self.q.locator()?;
+        let results = track::track(&mut loc, frames, o);
+        for w in loc.warnings.drain(..) {
+            eprintln!("warning: {w}");
+        }
+        let mut failed = 0;
+        let mut fixes = Vec::new();
+        for r in results {
+            match r {
+                Ok(f) => fixes.push(f),
+                Err(e) if frames.len() == 1 => return Err(e),
+                Err(e) => {
+                    failed += 1;
+                    eprintln!("error: {}", super::one_line(&e));
+                }
             }
         }
+        Ok((fixes, failed))
     }
-    Ok((fixes, failed))
 }
 
 /// Prints the tracked fixes in `format`.
