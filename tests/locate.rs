@@ -242,6 +242,46 @@ fn brighton_with_gps_prior_and_fallback() {
     assert_eq!(r["strategy"], "global-fallback");
 }
 
+/// A refinement stops when its next window would overrun `--refine-budget-ms`, and a photo
+/// located again in the same process matches against the cached windows, with the same fix.
+#[test]
+fn refinement_keeps_its_budget_and_reuses_windows() {
+    let env = Env::new();
+    let db = util::brighton_gallery();
+    let dbs = db.to_str().unwrap();
+    // DJI_0027 refines only at its fourth candidate (README).
+    let p = util::brighton_photos()[8].display().to_string();
+    let locate = |budget: &str| {
+        env.json_lines(&[
+            "locate",
+            "--db",
+            dbs,
+            "--no-gps-prior",
+            "--refine-budget-ms",
+            budget,
+            "--json",
+            &p,
+            &p,
+        ])
+    };
+    let rows = locate("0");
+    let (a, b) = (&rows[0]["refinement"], &rows[1]["refinement"]);
+    assert!(a["windows"].as_u64().unwrap() >= 2, "{a}");
+    assert!(a["stopped"].is_null(), "{a}");
+    assert_eq!(a["cached_windows"], 0, "{a}");
+    assert_eq!(b["cached_windows"], b["windows"], "{b}");
+    assert_eq!(a["best_inliers"], b["best_inliers"]);
+    assert_eq!(rows[0]["lat"], rows[1]["lat"]);
+    assert_eq!(rows[0]["lon"], rows[1]["lon"]);
+    // One millisecond: the first window only.
+    let r = &locate("1")[0]["refinement"];
+    assert_eq!(r["windows"], 1, "{r}");
+    assert_eq!(r["stopped"], "budget", "{r}");
+    let out = env.fails(&["locate", "--db", dbs, "--refine-budget-ms=-5", &p]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("refine-budget-ms"));
+}
+
 #[test]
 fn locate_formats_and_bad_images() {
     let env = Env::new();

@@ -74,13 +74,25 @@ pub struct RefineArgs {
     /// RANSAC inliers a match needs to replace the retrieval fix.
     #[arg(long, default_value_t = 15)]
     pub min_inliers: usize,
+    /// Time budget of one photo's refinement in ms: no further candidate is tried when it
+    /// would end later (the first always is); 0: no limit.
+    #[arg(long, default_value_t = skyfix::localize::refine::DEFAULT_BUDGET_MS)]
+    pub refine_budget_ms: f64,
 }
 
 impl RefineArgs {
-    pub fn apply(&self, r: &mut RefineOptions) {
+    pub fn apply(&self, r: &mut RefineOptions) -> Result<()> {
+        skyfix::value::number(
+            "refine-budget-ms",
+            self.refine_budget_ms,
+            skyfix::value::Bound::Incl(0.0),
+            skyfix::value::Bound::Open,
+        )?;
         r.enabled = !self.no_refine;
         r.candidates = self.refine_candidates;
         r.min_inliers = self.min_inliers;
+        r.budget_ms = (self.refine_budget_ms > 0.0).then_some(self.refine_budget_ms);
+        Ok(())
     }
 }
 
@@ -118,7 +130,7 @@ impl QueryArgs {
             ..Default::default()
         };
         self.prep.apply(&mut o.query)?;
-        self.refine.apply(&mut o.refine);
+        self.refine.apply(&mut o.refine)?;
         o.validate()?;
         Ok(o)
     }

@@ -135,7 +135,7 @@ fn options(a: &Args) -> Result<EvalOptions> {
         ..Default::default()
     };
     a.prep.apply(&mut locate.query)?;
-    a.refine.apply(&mut locate.refine);
+    a.refine.apply(&mut locate.refine)?;
     let o = EvalOptions {
         strategy: a.strategy,
         depth: a.k,

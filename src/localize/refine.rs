@@ -17,7 +17,7 @@
 //! footprint. Uncertainty, 1-sigma per axis: `res * (0.5 + 2 * rms / sqrt(inliers))`, with
 //! `rms` the inliers' reprojection residual in window pixels and `res` metres per pixel.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -71,6 +71,17 @@ const SIFT_SIGMA: f64 = 1.6;
 const SIGMA_FLOOR_PX: f64 = 0.5;
 const SIGMA_RMS_GAIN: f64 = 2.0;
 
+/// A fit with this many times `min_inliers` is clearly beyond chance (chance fits have 6-8
+/// inliers on every set measured): the candidates after it are not tried.
+const CLEAR_FIT_FACTOR: usize = 2;
+/// Candidate windows (with their features) kept between photos: a track sees the same
+/// candidates frame after frame.
+const WINDOW_CACHE: usize = 24;
+/// Window sides are rounded up to a power of this factor.
+const WINDOW_STEP: f64 = 1.1;
+/// Default time budget of one photo's refinement, ms (README: refinement).
+pub const DEFAULT_BUDGET_MS: f64 = 300.0;
+
 /// Options of the refinement.
 #[derive(Debug, Clone)]
 pub struct RefineOptions {
@@ -79,6 +90,9 @@ pub struct RefineOptions {
     pub candidates: usize,
     /// Fewer RANSAC inliers than this: the retrieval fix stands.
     pub min_inliers: usize,
+    /// No further window is tried when it would end after this many ms (the first always
+    /// is); None: no limit.
+    pub budget_ms: Option<f64>,
     /// Window side in candidate tile widths.
     pub window_factor: f64,
     /// Largest window side in pixels.
@@ -91,6 +105,7 @@ impl Default for RefineOptions {
             enabled: true,
             candidates: 10,
             min_inliers: 15,
+            budget_ms: Some(DEFAULT_BUDGET_MS),
             window_factor: 2.5,
             max_window_px: 1024,
         }
@@ -163,13 +178,31 @@ crate::named_enum!(FitModel {
     Homography => "homography",
 });
 
+/// Why refinement stopped before its last candidate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stop {
+    /// A fit clearly beyond chance was found.
+    ClearFit,
+    /// The next window would have overrun the time budget.
+    Budget,
+}
+
+crate::named_enum!(Stop {
+    ClearFit => "clear-fit",
+    Budget => "budget",
+});
+
 /// What refinement did for one photo (also when it fell back).
 #[derive(Debug, Clone, Serialize)]
 pub struct Attempt {
     pub windows: usize,
+    /// Windows whose features came from the cache (an earlier photo's).
+    pub cached_windows: usize,
     /// Best inlier count seen.
     pub best_inliers: usize,
     pub ms: f64,
+    /// Why it stopped early; null when every candidate was tried.
+    pub stopped: Option<Stop>,
     pub result: Option<Refinement>,
 }
 
@@ -178,12 +211,23 @@ impl Attempt {
     pub fn skipped() -> Attempt {
         Attempt {
             windows: 0,
+            cached_windows: 0,
             best_inliers: 0,
             ms: 0.0,
+            stopped: None,
             result: None,
         }
     }
 }
+
+/// A candidate window's geometry and features, as cached.
+struct CachedWindow {
+    win: Win,
+    features: Features,
+}
+
+/// Key of a cached window: tile, side in centimetres, dense features.
+type WindowKey = (i64, i64, bool);
 
 /// SIFT and a matcher, plus the mosaics of each epoch (opened lazily).
 pub struct Refiner {
@@ -194,6 +238,8 @@ pub struct Refiner {
     /// Epoch -> its mosaic paths and colour bands; None when a mosaic is missing.
     mosaics: HashMap<String, Option<Sources>>,
     epoch_paths: HashMap<String, Vec<PathBuf>>,
+    /// The last windows used, most recent at the back.
+    cache: VecDeque<(WindowKey, CachedWindow)>,
 }
 
 fn cv(e: opencv::Error) -> Error {
@@ -237,6 +283,7 @@ impl Refiner {
             matcher: opencv::features2d::BFMatcher::create(core::NORM_L2, false).map_err(cv)?,
             mosaics: HashMap::new(),
             epoch_paths,
+            cache: VecDeque::new(),
         })
     }
 
@@ -350,18 +397,18 @@ impl Refiner {
     /// Matches the photo against one window; the fit and its refinement when the fit is
     /// good enough (inliers, plausible scale), and the inlier count of any fit.
     fn verify(
-        &mut self,
+        &self,
         q: &PhotoSide,
-        win: &Win,
+        c: &CachedWindow,
         t: &Target,
         p: &Prepared,
         o: &RefineOptions,
     ) -> Result<(usize, Option<Refinement>)> {
-        let w = self.features(&win.gray, Some(&win.mask))?;
+        let (win, w) = (&c.win, &c.features);
         if q.features.kp.len() < 2 || w.kp.len() < 2 {
             return Ok((0, None));
         }
-        let (src, dst) = self.pairs(&q.features, &w)?;
+        let (src, dst) = self.pairs(&q.features, w)?;
         if src.len() < o.min_inliers.max(4) {
             return Ok((0, None));
         }
@@ -432,31 +479,27 @@ impl Refiner {
     /// threshold `t` of the fit with probability `p = (t / r)^2`, so the inliers must exceed
     /// `n p + 3 sqrt(n p (1 - p))`. The fit cannot move the position further than the
     /// guide's radius: it sharpens a verified position, it does not find one.
+    #[allow(clippy::too_many_arguments)]
     fn verify_guided(
-        &mut self,
+        &self,
         q: &PhotoSide,
-        win: &Win,
+        cw: &CachedWindow,
+        gsd: f64,
         t: &Target,
         p: &Prepared,
         o: &RefineOptions,
         g: Guide,
     ) -> Result<(usize, Option<Refinement>)> {
-        let Some(gsd) = q.gsd else {
-            return self.verify(q, win, t, p, o);
-        };
-        let w = detect(&mut self.sift_dense, &win.gray, Some(&win.mask))?;
+        let (win, w) = (&cw.win, &cw.features);
         let scale = gsd / q.f / win.res_m;
         let (s, c) = g.heading_deg.to_radians().sin_cos();
-        let (wc, hc) = (
-            f64::from(win.gray.width()) / 2.0,
-            f64::from(win.gray.height()) / 2.0,
-        );
+        let (wc, hc) = (f64::from(win.px.0) / 2.0, f64::from(win.px.1) / 2.0);
         let predict = |x: f64, y: f64| {
             let (dx, dy) = ((x - q.centre.0) * scale, (y - q.centre.1) * scale);
             (wc + c * dx - s * dy, hc + s * dx + c * dy)
         };
         let radius = g.radius_m / win.res_m;
-        let (src, dst) = guided_pairs(&q.dense, &w, &predict, radius)?;
+        let (src, dst) = guided_pairs(&q.dense, w, &predict, radius)?;
         if src.len() < o.min_inliers.max(4) {
             return Ok((0, None));
         }
@@ -494,24 +537,36 @@ impl Refiner {
         let q = self.photo_side(p, res_m)?;
         let mut tried: Vec<(f64, f64, f64)> = Vec::new();
         let mut best: Option<Refinement> = None;
-        let mut best_inliers = 0;
+        let (mut best_inliers, mut cached, mut stopped) = (0, 0, None);
+        // The slowest window so far predicts the next one's cost.
+        let mut window_ms: f64 = 0.0;
         for t in targets.iter().take(o.candidates) {
-            let side_m = (t.width_m * o.window_factor)
-                .max(q.footprint_long.map_or(0.0, |l| FOOTPRINT_MARGIN * l));
+            let side_m = window_side(
+                (t.width_m * o.window_factor)
+                    .max(q.footprint_long.map_or(0.0, |l| FOOTPRINT_MARGIN * l)),
+            );
             let seen = tried.iter().any(|&(la, lo, s)| {
                 geo::distance_m(la, lo, t.lat, t.lon) < TRIED_OVERLAP * s.min(side_m)
             });
             if seen {
                 continue;
             }
+            let elapsed = t0.elapsed().as_secs_f64() * 1e3;
+            if !tried.is_empty() && o.budget_ms.is_some_and(|b| elapsed + window_ms > b) {
+                stopped = Some(Stop::Budget);
+                break;
+            }
             tried.push((t.lat, t.lon, side_m));
-            let Some(win) = self.window(t, side_m, zoom, o, tile_image)? else {
-                continue;
+            // Guided matching needs the footprint (it predicts where features go).
+            let guided = t.guide.zip(q.gsd);
+            let hit = self.window_features(t, side_m, zoom, o, tile_image, guided.is_some())?;
+            cached += usize::from(hit);
+            let c = &self.cache.back().expect("just used").1;
+            let (inliers, r) = match guided {
+                Some((g, gsd)) => self.verify_guided(&q, c, gsd, t, p, o, g)?,
+                None => self.verify(&q, c, t, p, o)?,
             };
-            let (inliers, r) = match t.guide {
-                Some(g) => self.verify_guided(&q, &win, t, p, o, g)?,
-                None => self.verify(&q, &win, t, p, o)?,
-            };
+            window_ms = window_ms.max(t0.elapsed().as_secs_f64() * 1e3 - elapsed);
             best_inliers = best_inliers.max(inliers);
             if let Some(r) = r {
                 if best.as_ref().is_none_or(|b| r.inliers > b.inliers) {
@@ -522,13 +577,54 @@ impl Refiner {
                 // A guided window decides: the unguided ones find nothing the guide missed.
                 break;
             }
+            if best
+                .as_ref()
+                .is_some_and(|b| b.inliers >= CLEAR_FIT_FACTOR * o.min_inliers)
+            {
+                stopped = Some(Stop::ClearFit);
+                break;
+            }
         }
         Ok(Attempt {
             windows: tried.len(),
+            cached_windows: cached,
             best_inliers,
             ms: t0.elapsed().as_secs_f64() * 1e3,
+            stopped,
             result: best,
         })
+    }
+
+    /// Puts a candidate's window with its features (sparse SIFT, or the dense one of guided
+    /// matching) at the back of the cache, from the cache itself when an earlier photo used
+    /// it (then true).
+    fn window_features(
+        &mut self,
+        t: &Target,
+        side_m: f64,
+        zoom: u8,
+        o: &RefineOptions,
+        tile_image: &mut dyn FnMut(i64) -> Result<RgbImage>,
+        dense: bool,
+    ) -> Result<bool> {
+        let key = (t.id, (side_m * 100.0).round() as i64, dense);
+        if let Some(i) = self.cache.iter().position(|(k, _)| *k == key) {
+            let e = self.cache.remove(i).expect("found");
+            self.cache.push_back(e);
+            return Ok(true);
+        }
+        let (win, gray, mask) = self.window(t, side_m, zoom, o, tile_image)?;
+        let sift = if dense {
+            &mut self.sift_dense
+        } else {
+            &mut self.sift
+        };
+        let features = detect(sift, &gray, Some(&mask))?;
+        if self.cache.len() == WINDOW_CACHE {
+            self.cache.pop_front();
+        }
+        self.cache.push_back((key, CachedWindow { win, features }));
+        Ok(false)
     }
 
     /// The north-up window around a candidate, grey with its validity mask.
@@ -539,7 +635,7 @@ impl Refiner {
         zoom: u8,
         o: &RefineOptions,
         tile_image: &mut dyn FnMut(i64) -> Result<RgbImage>,
-    ) -> Result<Option<Win>> {
+    ) -> Result<(Win, GrayImage, GrayImage)> {
         let scale = 1.0 / t.lat.to_radians().cos();
         let (x, y) = geo::to_mercator(t.lat, t.lon);
         match self.sources(&t.epoch) {
@@ -559,29 +655,37 @@ impl Refiner {
                         0
                     }])
                 });
-                Ok(Some(Win {
-                    gray: image::DynamicImage::ImageRgb8(rgb).to_luma8(),
-                    mask,
+                let win = Win {
+                    px: (px, px),
                     merc,
                     merc_px: 2.0 * half / f64::from(px),
                     res_m: side_m / f64::from(px),
-                }))
+                };
+                Ok((win, image::DynamicImage::ImageRgb8(rgb).to_luma8(), mask))
             }
             None => {
                 // The mosaic is gone (an onboard gallery): the stored tile, no margin.
                 let img = tile_image(t.id)?;
                 let px = img.width();
                 let half = t.width_m / 2.0 * scale;
-                Ok(Some(Win {
-                    gray: image::DynamicImage::ImageRgb8(img).to_luma8(),
-                    mask: GrayImage::from_pixel(px, px, image::Luma([255])),
+                let win = Win {
+                    px: (px, img.height()),
                     merc: [x - half, y - half, x + half, y + half],
                     merc_px: 2.0 * half / f64::from(px),
                     res_m: t.width_m / f64::from(px),
-                }))
+                };
+                let mask = GrayImage::from_pixel(px, img.height(), image::Luma([255]));
+                Ok((win, image::DynamicImage::ImageRgb8(img).to_luma8(), mask))
             }
         }
     }
+}
+
+/// A window side rounded up to the next step of [`WINDOW_STEP`]: photos of a flight whose
+/// footprints differ a little share their candidates' windows (and the cache).
+fn window_side(side_m: f64) -> f64 {
+    // (A side already on a step stays there despite rounding in the logarithm.)
+    WINDOW_STEP.powf((side_m.ln() / WINDOW_STEP.ln() - 1e-9).ceil())
 }
 
 /// SIFT features of `g` (inside `mask`).
@@ -678,8 +782,8 @@ struct PhotoSide {
 }
 
 struct Win {
-    gray: GrayImage,
-    mask: GrayImage,
+    /// Width and height, pixels.
+    px: (u32, u32),
     /// min_x, min_y, max_x, max_y (EPSG:3857).
     merc: [f64; 4],
     /// Mercator metres per window pixel.
@@ -854,6 +958,20 @@ mod tests {
         let got = f.h[1].atan2(f.h[0]).to_degrees();
         assert!((got - angle).abs() < 1.0, "angle {got}");
         assert!((f.scale - scale).abs() < 0.01, "scale {}", f.scale);
+    }
+
+    /// Window sides round up by less than one step, and nearby sides share a window.
+    #[test]
+    fn window_sides_round_up_to_shared_steps() {
+        for side in [20.0, 49.0, 63.7, 100.0, 835.0] {
+            let w = window_side(side);
+            assert!(
+                w >= side - 1e-9 && w < side * WINDOW_STEP + 1e-9,
+                "{side} -> {w}"
+            );
+            assert_eq!(window_side(w), w);
+        }
+        assert_eq!(window_side(61.0), window_side(62.0));
     }
 
     /// Points moved by a known similarity are recovered to well within a pixel and a degree.
