@@ -3,6 +3,7 @@
 //! 1. memory bandwidth: a parallel streaming read over the vector buffer itself;
 //! 2. exact kNN over N x 384 f32 (default N = 1,000,000; single query, k = 10) against the
 //!    bandwidth bound (bytes scanned / bandwidth);
+//!    and Q = 1, 16, 256 queries batched in one pass against Q single scans;
 //! 3. the same exact search with sqlite-vec (`vec0`, crate 0.1.9) on the same vectors;
 //! 4. nearest-coordinate latency on N tiles (R*Tree in a real skyfix gallery);
 //! 5. embedding throughput of `skyfix embed` against the bare ONNX Runtime session on the
@@ -115,6 +116,37 @@ fn main() {
         bound * 1e3,
         knn_t / bound
     );
+
+    // 2b. Batched: Q queries in one pass against Q single scans, same top-10.
+    for nq in [1usize, 16, 256] {
+        let qs: Vec<Vec<f32>> = (0..nq)
+            .map(|i| vectors[(i * 7907 + 11) % n * DIM..][..DIM].to_vec())
+            .collect();
+        let refs: Vec<&[f32]> = qs.iter().map(|q| q.as_slice()).collect();
+        let reps = if nq >= 256 { 2 } else { 5 };
+        let (one_t, singles) = best_of(reps, || {
+            refs.iter()
+                .map(|q| idx.search(q, 10, &Filter::default()).unwrap())
+                .collect::<Vec<_>>()
+        });
+        let (many_t, many) = best_of(reps, || {
+            idx.search_many(&refs, 10, &Filter::default()).unwrap()
+        });
+        let same = singles
+            .iter()
+            .zip(&many)
+            .filter(|(a, b)| {
+                a.iter().map(|h| h.id).collect::<Vec<_>>()
+                    == b.iter().map(|h| h.id).collect::<Vec<_>>()
+            })
+            .count();
+        println!(
+            "batched kNN k=10, Q={nq}: {:.2} ms per query against {:.2} ms for Q single scans ({:.1}x); same top-10 for {same}/{nq}",
+            many_t * 1e3 / nq as f64,
+            one_t * 1e3 / nq as f64,
+            one_t / many_t
+        );
+    }
 
     // 3. sqlite-vec on the same vectors.
     let dir = tempfile::tempdir().unwrap();

@@ -383,14 +383,101 @@ impl VectorIndex {
                 top
             })
             .collect();
-        let mut all = TopK::new(k);
-        for h in heaps {
-            for w in h.heap {
-                all.push(w.0);
+        Ok(merge(k, heaps))
+    }
+
+    /// [`Self::search`] for many queries in one pass over the matrix: each block of rows
+    /// is multiplied with all the queries at once (a matrix product, which keeps a block in
+    /// cache for every query instead of streaming the matrix once per query). Scores are
+    /// the same dot products summed in another order (they may differ in the last bits).
+    pub fn search_many(&self, qs: &[&[f32]], k: usize, filter: &Filter) -> Result<Vec<Vec<Hit>>> {
+        for q in qs {
+            self.check_query(q)?;
+        }
+        if qs.len() <= 1 {
+            return qs.iter().map(|q| self.search(q, k, filter)).collect();
+        }
+        if self.is_empty() {
+            return Err(Error::NotFound(format!(
+                "the gallery of model {} is empty",
+                self.model
+            )));
+        }
+        if k == 0 {
+            return Ok(vec![Vec::new(); qs.len()]);
+        }
+        let bbox = filter.region.map(|r| match r {
+            Region::Box(b) => b,
+            Region::Circle { lat, lon, radius_m } => geo::radius_bbox(lat, lon, radius_m),
+        });
+        let filtered =
+            filter.region.is_some() || !filter.epochs.is_empty() || !filter.scales.is_empty();
+        let (dim, nq) = (self.dim, qs.len());
+        let qm = faer::Mat::<f32>::from_fn(dim, nq, |d, j| qs[j][d]);
+        let block_rows = (BATCH_SCORES / nq).clamp(64, CHUNK);
+        let heaps: Vec<Vec<TopK>> = self
+            .vectors
+            .par_chunks(block_rows * dim)
+            .enumerate()
+            .map(|(ci, block)| {
+                let base = ci * block_rows;
+                let rows = block.len() / dim;
+                let keep: Vec<bool> = (0..rows)
+                    .map(|i| !filtered || self.keep(base + i, filter, bbox.as_ref()))
+                    .collect();
+                let mut tops: Vec<TopK> = (0..nq).map(|_| TopK::new(k)).collect();
+                if !keep.iter().any(|k| *k) {
+                    return tops;
+                }
+                let g = faer::MatRef::from_row_major_slice(block, rows, dim);
+                let mut sc = faer::Mat::<f32>::zeros(rows, nq);
+                faer::linalg::matmul::matmul(
+                    sc.as_mut(),
+                    faer::Accum::Replace,
+                    g,
+                    qm.as_ref(),
+                    1.0,
+                    faer::Par::Seq,
+                );
+                for (j, top) in tops.iter_mut().enumerate() {
+                    let col = sc.col(j);
+                    for i in (0..rows).filter(|&i| keep[i]) {
+                        let s = col[i];
+                        if s.is_nan() || s < top.floor() {
+                            continue;
+                        }
+                        top.push(Hit {
+                            row: base + i,
+                            id: self.ids[base + i],
+                            score: s,
+                        });
+                    }
+                }
+                tops
+            })
+            .collect();
+        let mut per_query: Vec<Vec<TopK>> = (0..nq).map(|_| Vec::new()).collect();
+        for chunk in heaps {
+            for (j, t) in chunk.into_iter().enumerate() {
+                per_query[j].push(t);
             }
         }
-        Ok(all.into_sorted())
+        Ok(per_query.into_iter().map(|h| merge(k, h)).collect())
     }
+}
+
+/// Scores one block of a batched search holds (rows x queries).
+const BATCH_SCORES: usize = 1 << 20;
+
+/// The best `k` of the chunks' heaps, best first.
+fn merge(k: usize, heaps: Vec<TopK>) -> Vec<Hit> {
+    let mut all = TopK::new(k);
+    for h in heaps {
+        for w in h.heap {
+            all.push(w.0);
+        }
+    }
+    all.into_sorted()
 }
 
 #[cfg(test)]
@@ -516,6 +603,42 @@ mod tests {
                 same(&fast, &slow);
             }
         }
+    }
+
+    /// A batch equals one search per query (the scores are exact, so id for id), with and
+    /// without filters, over several blocks and a ragged last one.
+    #[test]
+    fn batched_search_equals_single_searches() {
+        let idx = random_index(20_001, 100, 5);
+        let qs: Vec<Vec<f32>> = (0..37).map(|i| idx.vector(i * 541).to_vec()).collect();
+        let refs: Vec<&[f32]> = qs.iter().map(|q| q.as_slice()).collect();
+        let filters = [
+            Filter::default(),
+            Filter {
+                region: Some(Region::Circle {
+                    lat: 46.005,
+                    lon: -91.995,
+                    radius_m: 200.0,
+                }),
+                scales: vec![1.0],
+                ..Default::default()
+            },
+        ];
+        for f in &filters {
+            for k in [1, 10, 300] {
+                let many = idx.search_many(&refs, k, f).unwrap();
+                assert_eq!(many.len(), qs.len());
+                for (q, got) in qs.iter().zip(&many) {
+                    let want = naive(&idx, q, k, f);
+                    assert!(!want.is_empty());
+                    same(got, &want);
+                }
+            }
+        }
+        let mut bad = refs.clone();
+        let short = [0.0f32; 99];
+        bad.push(&short);
+        assert!(idx.search_many(&bad, 5, &Filter::default()).is_err());
     }
 
     #[test]

@@ -380,18 +380,29 @@ impl Locator {
         n: usize,
         o: &LocateOptions,
     ) -> Result<Vec<Vec<Hit>>> {
-        p.variants
-            .iter()
-            .zip(vecs)
-            .map(|(v, q)| {
-                let f = Filter {
-                    region,
-                    epochs: o.epochs.clone(),
-                    scales: v.scale.into_iter().collect(),
-                };
-                self.index.search(q, n, &f)
-            })
-            .collect()
+        // Variants matched against the same scales are ranked in one batched pass.
+        let mut runs: Vec<Vec<Hit>> = vec![Vec::new(); vecs.len()];
+        let mut done = vec![false; vecs.len()];
+        for i in 0..vecs.len() {
+            if done[i] {
+                continue;
+            }
+            let scale = p.variants[i].scale;
+            let group: Vec<usize> = (i..vecs.len())
+                .filter(|&j| p.variants[j].scale == scale)
+                .collect();
+            let f = Filter {
+                region,
+                epochs: o.epochs.clone(),
+                scales: scale.into_iter().collect(),
+            };
+            let qs: Vec<&[f32]> = group.iter().map(|&j| vecs[j].as_slice()).collect();
+            for (j, hits) in group.into_iter().zip(self.index.search_many(&qs, n, &f)?) {
+                runs[j] = hits;
+                done[j] = true;
+            }
+        }
+        Ok(runs)
     }
 
     /// Runs the strategy: a neighbour search around the prior when asked for (falling back
