@@ -1,0 +1,97 @@
+#!/usr/bin/env bash
+# Cross-epoch measurement behind the README's table: galleries from older epochs, queries
+# cut from a newer epoch or another sensor, the default model against the same gallery
+# after `skyfix adapt`, north-up (heading known) and at random headings (8 tried).
+#
+#   bash scripts/crossepoch.sh [OUT_DIR]      # N=40 queries per set, SEED=7
+#
+# Writes OUT_DIR/<set>_<model>_<heading>.json (eval reports) and prints a Markdown table.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+# SKYFIX=path/to/skyfix measures that binary instead of a fresh release build.
+if [ -z "${SKYFIX:-}" ]; then
+    cargo build --release --quiet
+fi
+S=${SKYFIX:-target/release/skyfix}
+D=../shared/data
+O=${1:-target/crossepoch}
+N=${N:-40}
+SEED=${SEED:-7}
+mkdir -p "$O"
+
+naip() { ls "$D"/naip_nd/m_4709963_se_14_1_"$1"*.tif; }
+
+# gallery NAME ARGS...: built once with the default model, then copied and adapted.
+gallery() {
+    local name=$1
+    shift
+    if [ ! -f "$O/$name.base.sqlite" ]; then
+        $S build --db "$O/$name.tmp.sqlite" "$@" --model default --quiet
+        mv "$O/$name.tmp.sqlite" "$O/$name.base.sqlite"
+    fi
+    if [ ! -f "$O/$name.adapted.sqlite" ]; then
+        cp "$O/$name.base.sqlite" "$O/$name.tmp.sqlite"
+        $S adapt --db "$O/$name.tmp.sqlite" --json --quiet > "$O/$name.adapt.json"
+        mv "$O/$name.tmp.sqlite" "$O/$name.adapted.sqlite"
+    fi
+}
+
+# queries SET MOSAIC GALLERY HEADING: cuts N queries (kept between runs).
+queries() {
+    local dir="$O/q_$1_$4"
+    [ -f "$dir/cut.json" ] || {
+        rm -rf "$dir"
+        $S cut-queries --mosaic "$2" --db "$O/$3.base.sqlite" --n "$N" --heading "$4" \
+            --seed "$SEED" -o "$dir" --json > "$O/cut.tmp.json"
+        mv "$O/cut.tmp.json" "$dir/cut.json"
+    }
+    echo "$dir"
+}
+
+# evaluate SET MOSAIC GALLERY
+evaluate() {
+    local set=$1 mosaic=$2 g=$3
+    for heading in north random; do
+        local dir
+        dir=$(queries "$set" "$mosaic" "$g" "$heading")
+        local fp
+        fp=$(sed -n 's/.*"footprint_m": *\([0-9.]*\).*/\1/p' "$dir/cut.json")
+        local mode=(--known-headings)
+        [ "$heading" = random ] && mode=(--rotations 8)
+        for model in base adapted; do
+            local out="$O/${set}_${model}_${heading}.json"
+            [ -f "$out" ] || $S eval --db "$O/$g.$model.sqlite" --queries "$dir/queries.csv" \
+                --headings "$dir/headings.csv" --footprint-m "$fp" "${mode[@]}" \
+                --json "$out" --quiet > /dev/null
+        done
+    done
+}
+
+gallery naip --mosaic "$(naip 2009)@2009" --mosaic "$(naip 2010)@2010" \
+    --mosaic "$(naip 2014)@2014" --zoom 15 --tile-px 256 --scales 1 --spacing-m 200
+gallery xbd --mosaic "$D/xbd_joplin/joplin-tornado_00000000_pre.tif@2009" \
+    --zoom 18 --tile-px 224 --scales 1 --spacing-m 20
+
+evaluate naip2015 "$(naip 2015)" naip
+evaluate naip2020 "$(naip 2020)" naip
+evaluate xbd2011 "$D/xbd_joplin/joplin-tornado_00000000_post.tif" xbd
+
+python3 - "$O" <<'EOF'
+import json, sys, os
+o = sys.argv[1]
+sets = [("naip2015", "NAIP 2009+2010+2014 gallery, 2015 queries"),
+        ("naip2020", "NAIP 2009+2010+2014 gallery, 2020 queries"),
+        ("xbd2011", "xBD Joplin 2009 QuickBird gallery, 2011 WorldView-2 queries")]
+print("| queries | heading | model | R@1 | R@10 | refined | median fix error | p90 | ms/query |")
+print("|---|---|---|---|---|---|---|---|---|")
+for s, label in sets:
+    for h in ("north", "random"):
+        for m in ("base", "adapted"):
+            r = json.load(open(os.path.join(o, f"{s}_{m}_{h}.json")))
+            e = r["error_m"]
+            print(f"| {label} | {'known (north-up)' if h == 'north' else 'random, 8 tried'} "
+                  f"| {'default' if m == 'base' else 'adapted'} "
+                  f"| {100 * r['recall']['1']:.1f}% | {100 * r['recall']['10']:.1f}% "
+                  f"| {100 * r['refined_share']:.0f}% | {e['median']:.1f} m | {e['p90']:.1f} m "
+                  f"| {r['ms_per_query']:.0f} |")
+EOF
