@@ -316,13 +316,19 @@ fn naip_queries_from_another_year_are_found_after_adapt() {
     // The adapted model is the gallery's default now.
     let info: serde_json::Value =
         serde_json::from_str(&env.ok(&["info", "--db", dbs, "--json"])).unwrap();
-    assert!(info["models"]
+    let model = info["models"]
         .as_array()
         .unwrap()
         .iter()
-        .any(|m| m["id"] == a["model"]));
+        .find(|m| m["id"] == a["model"])
+        .expect("the adapted model in info");
+    assert_eq!(model["fitted_on"], a["fitted_on"]);
+    let text = env.ok(&["info", "--db", dbs]);
+    assert!(text.contains("on epochs 2009, 2014"), "{text}");
     let m2020 = util::naip(2020);
     let north = cross_epoch_eval(&env, dbs, &m2020, "n", true, "20", "300", "7");
+    // The report says what the model saw: 2020 is not among its epochs.
+    assert_eq!(north["fitted_on"], a["fitted_on"]);
     let (r1, med, refined) = summary(&north);
     eprintln!("naip 2020 north-up: R@1 {r1:.2}, median {med:.1} m, refined {refined:.2}");
     assert!(r1 >= 0.7, "R@1 {r1}");

@@ -54,6 +54,25 @@ pub fn run(a: Args) -> Result<()> {
             s.tiles,
             &m.file_sha256[..12.min(m.file_sha256.len())]
         )?;
+        if let Some(f) = &m.fitted_on {
+            let epochs: Vec<&str> = f["epochs"]
+                .as_array()
+                .map(|a| a.iter().filter_map(|e| e.as_str()).collect())
+                .unwrap_or_default();
+            outln!(
+                "          adapted from {} on epochs {} ({} tiles, {} pairs{}, whitening {})",
+                f["base"].as_str().unwrap_or("?"),
+                epochs.join(", "),
+                f["tiles"],
+                f["pairs"],
+                if f["augmented"] == true {
+                    " of augmented views"
+                } else {
+                    ""
+                },
+                f["whiten"].as_str().unwrap_or("?"),
+            )?;
+        }
     }
     for e in &s.epochs {
         outln!(

@@ -39,6 +39,13 @@ pub fn markdown(r: &EvalReport, plots: &[String]) -> String {
         r.evaluated,
         r.failed.len()
     );
+    if let Some(f) = &r.fitted_on {
+        let _ = writeln!(
+            o,
+            "- model adapted on epochs {} ({} tiles, {} pairs)",
+            f["epochs"], f["tiles"], f["pairs"]
+        );
+    }
     let _ = match r.hit.threshold_m {
         Some(t) => writeln!(o, "- a hit: a tile centre within {t} m of the truth"),
         None => writeln!(o, "- a hit: a tile of the query's class"),

@@ -204,6 +204,9 @@ pub struct FailedQuery {
 pub struct EvalReport {
     pub db: String,
     pub model: String,
+    /// What the model was fitted on, for an adapted model (`skyfix adapt`): queries from
+    /// one of its epochs do not measure another year.
+    pub fitted_on: Option<serde_json::Value>,
     pub strategy: Strategy,
     pub queries: usize,
     pub evaluated: usize,
@@ -496,6 +499,11 @@ pub fn evaluate(
     Ok(EvalReport {
         db: store.path.display().to_string(),
         model: loc.index.model.clone(),
+        fitted_on: store
+            .models()?
+            .into_iter()
+            .find(|m| m.id == loc.index.model)
+            .and_then(|m| m.fitted_on),
         strategy: o.strategy,
         queries: queries.len(),
         evaluated: rows.len(),

@@ -27,6 +27,9 @@ pub struct ModelRow {
     pub generation: i64,
     /// Tiles embedded with this model.
     pub embedded: i64,
+    /// What an adapted model was fitted on (epochs, tiles, pairs, augmentation); null for
+    /// a model without a fitted transform.
+    pub fitted_on: Option<serde_json::Value>,
 }
 
 /// A model about to be written with its first embeddings.
@@ -109,7 +112,8 @@ impl Store {
     pub fn models(&self) -> Result<Vec<ModelRow>> {
         let mut st = self.conn.prepare(
             "SELECT m.id, m.dim, m.file_sha256, m.manifest, m.generation,
-                    (SELECT count(*) FROM embeddings e WHERE e.model_id = m.id)
+                    (SELECT count(*) FROM embeddings e WHERE e.model_id = m.id),
+                    (SELECT t.fitted_on FROM transforms t WHERE t.model_id = m.id)
              FROM models m ORDER BY m.created_at, m.id",
         )?;
         let rows: Vec<ModelRow> = st
@@ -121,6 +125,10 @@ impl Store {
                     manifest: r.get(3)?,
                     generation: r.get(4)?,
                     embedded: r.get(5)?,
+                    // A note that is not JSON is shown as the text it is.
+                    fitted_on: r
+                        .get::<_, Option<String>>(6)?
+                        .map(|t| serde_json::from_str(&t).unwrap_or(serde_json::Value::String(t))),
                 })
             })?
             .collect::<rusqlite::Result<_>>()?;
