@@ -210,6 +210,36 @@ pub struct Fix {
     pub rerank: Option<rerank::RerankSummary>,
     /// What the refinement tried and found (absent with --no-refine).
     pub refinement: Option<refine::Attempt>,
+    /// Milliseconds of each stage of this fix.
+    pub stages_ms: Stages,
+}
+
+/// Milliseconds of each stage of a fix: the query's preparation, then embedding, scan,
+/// fusion, re-ranking and refinement.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Stages {
+    #[serde(flatten)]
+    pub prep: query::PrepStages,
+    pub embed: f64,
+    pub scan: f64,
+    pub fuse: f64,
+    pub rerank: f64,
+    pub refine: f64,
+}
+
+impl Stages {
+    pub fn total(&self) -> f64 {
+        let p = &self.prep;
+        p.read
+            + p.exif
+            + p.decode
+            + p.warp
+            + self.embed
+            + self.scan
+            + self.fuse
+            + self.rerank
+            + self.refine
+    }
 }
 
 /// The fused retrieval position, before refinement.
@@ -479,9 +509,15 @@ impl Locator {
         depth: usize,
     ) -> Result<(Fix, Vec<Hit>)> {
         o.validate()?;
+        let mut stages = Stages {
+            prep: p.stages,
+            ..Stages::default()
+        };
+        let mut t = std::time::Instant::now();
         let imgs: Vec<&image::RgbImage> = p.variants.iter().map(|v| &v.image).collect();
         let valid: Vec<Option<&[bool]>> = p.variants.iter().map(|v| v.valid.as_deref()).collect();
         let embedded = embed_in_batches(&mut self.embedder, &imgs, &valid)?;
+        stages.embed = query::lap(&mut t);
         let (vecs, patches): (Vec<Vec<f32>>, Vec<Option<crate::embed::Patches>>) =
             embedded.into_iter().map(|e| (e.global, e.patches)).unzip();
         let k = o.k.max(1);
@@ -493,6 +529,7 @@ impl Locator {
             .max(depth)
             .max(if reranking { o.rerank.shortlist } else { 0 });
         let ranking = self.rank(p, &vecs, prior.as_ref(), o, n)?;
+        stages.scan = query::lap(&mut t);
         // The heading whose square scores best wins, unless verification says otherwise.
         let (mut vi, best_hits) = ranking
             .runs
@@ -512,6 +549,7 @@ impl Locator {
             self.params.spacing_m,
             o.tau,
         );
+        stages.fuse = query::lap(&mut t);
         let (hits, summary) = if reranking {
             let (hits, summary, winner) =
                 self.reranked(p, &ranking.runs, &patches, &best_hits, o)?;
@@ -522,6 +560,7 @@ impl Locator {
         } else {
             (best_hits, None)
         };
+        stages.rerank = query::lap(&mut t);
         let guide = summary.as_ref().and_then(|s| s.best.as_ref()).map(|b| {
             let g = refine::Guide {
                 heading_deg: b.heading_deg,
@@ -539,6 +578,7 @@ impl Locator {
                 Some(self.refine(p, top, &o.refine, guide)?)
             }
         };
+        stages.refine = query::lap(&mut t);
         let outcome = Outcome {
             vi,
             fused,
@@ -547,7 +587,9 @@ impl Locator {
             rerank: summary,
             attempt,
         };
-        let fix = self.make_fix(name, p, &hits, k, outcome, o);
+        let mut fix = self.make_fix(name, p, &hits, k, outcome, o);
+        stages.fuse += query::lap(&mut t);
+        fix.stages_ms = stages;
         Ok((fix, hits))
     }
 
@@ -651,6 +693,7 @@ impl Locator {
             },
             rerank: out.rerank,
             refinement: out.attempt,
+            stages_ms: Stages::default(),
         }
     }
 

@@ -100,6 +100,29 @@ pub struct Prepared {
     /// refinement, and its pixels per original pixel.
     pub photo: RgbImage,
     pub photo_scale: f64,
+    /// Time each preparation step took.
+    pub stages: PrepStages,
+}
+
+/// Milliseconds of each step of a query's preparation.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct PrepStages {
+    /// Reading the file.
+    pub read: f64,
+    /// EXIF and XMP.
+    pub exif: f64,
+    /// Decoding, orientation and the content check.
+    pub decode: f64,
+    /// Cutting the north-up squares (GDAL warps) and the refinement photo.
+    pub warp: f64,
+}
+
+/// Milliseconds since `t`, restarting it.
+pub(crate) fn lap(t: &mut std::time::Instant) -> f64 {
+    let now = std::time::Instant::now();
+    let ms = (now - *t).as_secs_f64() * 1e3;
+    *t = now;
+    ms
 }
 
 /// Long side of the photo kept for refinement.
@@ -117,15 +140,23 @@ pub fn prepare(
     out_px: u32,
     opts: &QueryOptions,
 ) -> Result<Prepared> {
+    let mut t = std::time::Instant::now();
     let bytes = crate::input::read(path, crate::input::IMAGE)?;
+    let read = lap(&mut t);
     let meta = photo::read_meta(&bytes);
+    let exif = lap(&mut t);
     let img = imagery::decode(&bytes).map_err(|why| Error::image(path, why))?;
     let img = photo::apply_orientation(img, meta.orientation).to_rgb8();
     imagery::check_content(&img).map_err(|why| Error::image(path, why))?;
-    prepare_image(&img, meta, scales, out_px, opts).map_err(|e| match e {
+    let decode = lap(&mut t);
+    let mut p = prepare_image(&img, meta, scales, out_px, opts).map_err(|e| match e {
         Error::Image { why, .. } => Error::image(path, why),
         e => e,
-    })
+    })?;
+    p.stages.read = read;
+    p.stages.exif = exif;
+    p.stages.decode = decode;
+    Ok(p)
 }
 
 /// Ground sample distance of the photo (m/px) from its altitude and field of view, the
@@ -287,6 +318,7 @@ pub fn prepare_image(
     out_px: u32,
     opts: &QueryOptions,
 ) -> Result<Prepared> {
+    let t0 = std::time::Instant::now();
     let heading = opts
         .heading_deg
         .or(if opts.use_heading { meta.yaw_deg } else { None });
@@ -303,6 +335,10 @@ pub fn prepare_image(
         .map(|psi| variant(img, psi, gsd, scales, out_px, opts.circle))
         .collect::<Result<_>>()?;
     let (photo, photo_scale) = refinement_photo(img);
+    let stages = PrepStages {
+        warp: t0.elapsed().as_secs_f64() * 1e3,
+        ..PrepStages::default()
+    };
     Ok(Prepared {
         meta,
         variants,
@@ -310,6 +346,7 @@ pub fn prepare_image(
         heading_known: heading.is_some(),
         photo,
         photo_scale,
+        stages,
     })
 }
 

@@ -395,6 +395,7 @@ mod tests {
             },
             rerank: None,
             refinement: None,
+            stages_ms: Default::default(),
         }
     }
 
