@@ -75,8 +75,9 @@ pub struct RefineArgs {
     #[arg(long, default_value_t = 15)]
     pub min_inliers: usize,
     /// Time budget of one photo's refinement in ms: no further candidate is tried when it
-    /// would end later (the first always is); 0: no limit.
-    #[arg(long, default_value_t = skyfix::localize::refine::DEFAULT_BUDGET_MS)]
+    /// would end later (the first always is); 0 (the default): no limit, so fixes do not
+    /// depend on the machine's load.
+    #[arg(long, default_value_t = 0.0)]
     pub refine_budget_ms: f64,
 }
 

@@ -79,8 +79,6 @@ const CLEAR_FIT_FACTOR: usize = 2;
 const WINDOW_CACHE: usize = 24;
 /// Window sides are rounded up to a power of this factor.
 const WINDOW_STEP: f64 = 1.1;
-/// Default time budget of one photo's refinement, ms (README: refinement).
-pub const DEFAULT_BUDGET_MS: f64 = 300.0;
 
 /// Options of the refinement.
 #[derive(Debug, Clone)]
@@ -105,7 +103,9 @@ impl Default for RefineOptions {
             enabled: true,
             candidates: 10,
             min_inliers: 15,
-            budget_ms: Some(DEFAULT_BUDGET_MS),
+            // A budget makes the fix depend on the machine's load (README: refinement), so
+            // it is the caller's choice.
+            budget_ms: None,
             window_factor: 2.5,
             max_window_px: 1024,
         }
