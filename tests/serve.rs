@@ -153,6 +153,7 @@ fn comparable(v: &Value) -> Value {
     let mut v = v.clone();
     let o = v.as_object_mut().unwrap();
     o.remove("track");
+    o.remove("stages_ms");
     if let Some(r) = o.get_mut("refinement").and_then(Value::as_object_mut) {
         r.remove("ms");
     }
@@ -223,7 +224,10 @@ fn serve_answers_like_locate_and_keeps_the_track_like_track() {
     assert!(f(&h["last_fix_age_s"]) < 600.0);
     let (status, metrics) = srv.request("GET", "/metrics", b"");
     assert_eq!(status, 200);
-    for stage in ["queue", "retrieval", "refine", "output", "total"] {
+    for stage in [
+        "queue", "read", "exif", "decode", "warp", "embed", "scan", "fuse", "rerank", "refine",
+        "output", "total",
+    ] {
         let line = format!("skyfix_stage_seconds_count{{stage=\"{stage}\"}} 3");
         assert!(metrics.contains(&line), "{line} in {metrics}");
     }

@@ -210,6 +210,36 @@ pub struct Fix {
     pub rerank: Option<rerank::RerankSummary>,
     /// What the refinement tried and found (absent with --no-refine).
     pub refinement: Option<refine::Attempt>,
+    /// Milliseconds of each stage of this fix.
+    pub stages_ms: Stages,
+}
+
+/// Milliseconds of each stage of a fix: the query's preparation, then embedding, scan,
+/// fusion, re-ranking and refinement.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Stages {
+    #[serde(flatten)]
+    pub prep: query::PrepStages,
+    pub embed: f64,
+    pub scan: f64,
+    pub fuse: f64,
+    pub rerank: f64,
+    pub refine: f64,
+}
+
+impl Stages {
+    pub fn total(&self) -> f64 {
+        let p = &self.prep;
+        p.read
+            + p.exif
+            + p.decode
+            + p.warp
+            + self.embed
+            + self.scan
+            + self.fuse
+            + self.rerank
+            + self.refine
+    }
 }
 
 /// The fused retrieval position, before refinement.
@@ -380,18 +410,29 @@ impl Locator {
         n: usize,
         o: &LocateOptions,
     ) -> Result<Vec<Vec<Hit>>> {
-        p.variants
-            .iter()
-            .zip(vecs)
-            .map(|(v, q)| {
-                let f = Filter {
-                    region,
-                    epochs: o.epochs.clone(),
-                    scales: v.scale.into_iter().collect(),
-                };
-                self.index.search(q, n, &f)
-            })
-            .collect()
+        // Variants matched against the same scales are ranked in one batched pass.
+        let mut runs: Vec<Vec<Hit>> = vec![Vec::new(); vecs.len()];
+        let mut done = vec![false; vecs.len()];
+        for i in 0..vecs.len() {
+            if done[i] {
+                continue;
+            }
+            let scale = p.variants[i].scale;
+            let group: Vec<usize> = (i..vecs.len())
+                .filter(|&j| p.variants[j].scale == scale)
+                .collect();
+            let f = Filter {
+                region,
+                epochs: o.epochs.clone(),
+                scales: scale.into_iter().collect(),
+            };
+            let qs: Vec<&[f32]> = group.iter().map(|&j| vecs[j].as_slice()).collect();
+            for (j, hits) in group.into_iter().zip(self.index.search_many(&qs, n, &f)?) {
+                runs[j] = hits;
+                done[j] = true;
+            }
+        }
+        Ok(runs)
     }
 
     /// Runs the strategy: a neighbour search around the prior when asked for (falling back
@@ -468,9 +509,15 @@ impl Locator {
         depth: usize,
     ) -> Result<(Fix, Vec<Hit>)> {
         o.validate()?;
+        let mut stages = Stages {
+            prep: p.stages,
+            ..Stages::default()
+        };
+        let mut t = std::time::Instant::now();
         let imgs: Vec<&image::RgbImage> = p.variants.iter().map(|v| &v.image).collect();
         let valid: Vec<Option<&[bool]>> = p.variants.iter().map(|v| v.valid.as_deref()).collect();
         let embedded = embed_in_batches(&mut self.embedder, &imgs, &valid)?;
+        stages.embed = query::lap(&mut t);
         let (vecs, patches): (Vec<Vec<f32>>, Vec<Option<crate::embed::Patches>>) =
             embedded.into_iter().map(|e| (e.global, e.patches)).unzip();
         let k = o.k.max(1);
@@ -482,6 +529,7 @@ impl Locator {
             .max(depth)
             .max(if reranking { o.rerank.shortlist } else { 0 });
         let ranking = self.rank(p, &vecs, prior.as_ref(), o, n)?;
+        stages.scan = query::lap(&mut t);
         // The heading whose square scores best wins, unless verification says otherwise.
         let (mut vi, best_hits) = ranking
             .runs
@@ -501,6 +549,7 @@ impl Locator {
             self.params.spacing_m,
             o.tau,
         );
+        stages.fuse = query::lap(&mut t);
         let (hits, summary) = if reranking {
             let (hits, summary, winner) =
                 self.reranked(p, &ranking.runs, &patches, &best_hits, o)?;
@@ -511,6 +560,7 @@ impl Locator {
         } else {
             (best_hits, None)
         };
+        stages.rerank = query::lap(&mut t);
         let guide = summary.as_ref().and_then(|s| s.best.as_ref()).map(|b| {
             let g = refine::Guide {
                 heading_deg: b.heading_deg,
@@ -528,6 +578,7 @@ impl Locator {
                 Some(self.refine(p, top, &o.refine, guide)?)
             }
         };
+        stages.refine = query::lap(&mut t);
         let outcome = Outcome {
             vi,
             fused,
@@ -536,7 +587,9 @@ impl Locator {
             rerank: summary,
             attempt,
         };
-        let fix = self.make_fix(name, p, &hits, k, outcome, o);
+        let mut fix = self.make_fix(name, p, &hits, k, outcome, o);
+        stages.fuse += query::lap(&mut t);
+        fix.stages_ms = stages;
         Ok((fix, hits))
     }
 
@@ -640,6 +693,7 @@ impl Locator {
             },
             rerank: out.rerank,
             refinement: out.attempt,
+            stages_ms: Stages::default(),
         }
     }
 

@@ -429,6 +429,7 @@ mod tests {
             },
             rerank: None,
             refinement: None,
+            stages_ms: Default::default(),
         }
     }
 

@@ -343,6 +343,7 @@ mod tests {
             retrieval,
             rerank: None,
             refinement: None,
+            stages_ms: Default::default(),
         };
         let o = odometry(&fix, (lat0, lon0), UNIX_EPOCH);
         assert!(

@@ -13,10 +13,14 @@ pub const BUCKETS_S: [f64; 12] = [
     0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0,
 ];
 
-/// The stages a frame goes through, in order: waiting in the queue, retrieval (decoding,
-/// query preparation, embedding, search, fusion), refinement (feature matching), output
-/// (JSON and MAVLink), and all of it from arrival to answer.
-pub const STAGES: [&str; 5] = ["queue", "retrieval", "refine", "output", "total"];
+/// The stages a frame goes through, in order: waiting in the queue; the fix's own stages
+/// (`stages_ms` of the fix: reading the file, EXIF/XMP, decoding, the GDAL warps, the
+/// embedding, the scan, fusion, re-ranking, refinement); output (JSON and MAVLink); and all
+/// of it from arrival to answer.
+pub const STAGES: [&str; 12] = [
+    "queue", "read", "exif", "decode", "warp", "embed", "scan", "fuse", "rerank", "refine",
+    "output", "total",
+];
 
 /// A cumulative histogram of durations.
 #[derive(Debug, Clone, Default)]

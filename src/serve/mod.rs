@@ -108,8 +108,6 @@ pub struct Located {
     pub fix: Fix,
     pub track: Option<TrackState>,
     pub warnings: Vec<String>,
-    pub retrieval_s: f64,
-    pub refine_s: f64,
 }
 
 impl Located {
@@ -172,7 +170,6 @@ impl Engine {
 
     /// Locates one frame (and feeds it to the track).
     pub fn locate(&mut self, f: &FrameIn) -> Result<Located> {
-        let t0 = Instant::now();
         let frame = Frame {
             path: f.path.clone(),
             time_s: Some(self.frame_time(f)),
@@ -211,12 +208,9 @@ impl Engine {
                 lost: tf.lost,
             }
         });
-        let refine_s = fix.refinement.as_ref().map_or(0.0, |a| a.ms / 1000.0);
         Ok(Located {
             track,
             warnings,
-            retrieval_s: (t0.elapsed().as_secs_f64() - refine_s).max(0.0),
-            refine_s,
             fix,
         })
     }
@@ -405,8 +399,20 @@ fn deliver(
         lon: l.fix.lon,
         error_m: l.fix.error_m,
     });
-    st.observe("retrieval", l.retrieval_s);
-    st.observe("refine", l.refine_s);
+    let (s, p) = (&l.fix.stages_ms, &l.fix.stages_ms.prep);
+    for (stage, ms) in [
+        ("read", p.read),
+        ("exif", p.exif),
+        ("decode", p.decode),
+        ("warp", p.warp),
+        ("embed", s.embed),
+        ("scan", s.scan),
+        ("fuse", s.fuse),
+        ("rerank", s.rerank),
+        ("refine", s.refine),
+    ] {
+        st.observe(stage, ms / 1000.0);
+    }
     st.observe("output", t0.elapsed().as_secs_f64());
     json
 }
