@@ -31,14 +31,24 @@ fn percentile_ms(v: &[f64], q: f64) -> f64 {
     s[rank - 1] * 1000.0
 }
 
-/// One line of the report: throughput and latency of `what`.
-fn report(what: &str, latencies: &[f64], total_s: f64) -> f64 {
+/// The report of `what`: throughput and latency over all frames, then over the first
+/// round alone (`first` frames, each photo once: later rounds repeat the photos, which
+/// the refinement's window cache serves faster than a flight's new photos).
+fn report(what: &str, latencies: &[f64], total_s: f64, first: usize) -> f64 {
     let fps = latencies.len() as f64 / total_s;
+    let one = &latencies[..first.min(latencies.len())];
     println!(
         "{what}: {} frames in {total_s:.1} s = {fps:.2} frames/s; latency p50 {:.0} ms, p95 {:.0} ms",
         latencies.len(),
         percentile_ms(latencies, 0.5),
         percentile_ms(latencies, 0.95)
+    );
+    println!(
+        "  first round ({} photos once): {:.2} frames/s; latency p50 {:.0} ms, p95 {:.0} ms",
+        one.len(),
+        one.len() as f64 / one.iter().sum::<f64>(),
+        percentile_ms(one, 0.5),
+        percentile_ms(one, 0.95)
     );
     fps
 }
@@ -144,6 +154,7 @@ fn main() {
         "locate, one process per photo",
         &lat_locate,
         t0.elapsed().as_secs_f64(),
+        photos.len(),
     );
 
     // One server: each frame on its own (as locate), then keeping the track.
@@ -160,7 +171,7 @@ fn main() {
             lat.push(secs);
             same += usize::from(fix == *want);
         }
-        let fps = report(what, &lat, t0.elapsed().as_secs_f64());
+        let fps = report(what, &lat, t0.elapsed().as_secs_f64(), photos.len());
         println!(
             "  start-up to listening {startup:.2} s (excluded); fixes equal to locate's: {same} of {}; {:.1}x locate's frames/s",
             frames.len(),
