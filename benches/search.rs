@@ -13,6 +13,7 @@
 //!
 //!     cargo bench --bench search                  # N = 1,000,000
 //!     SKYFIX_BENCH_N=200000 cargo bench --bench search
+//!     SKYFIX_BENCH_KNN_ONLY=1 cargo bench --bench search   # parts 1-2 only
 //!
 //! Not a test: it prints a report and asserts nothing about time.
 
@@ -148,6 +149,9 @@ fn main() {
         );
     }
 
+    if std::env::var_os("SKYFIX_BENCH_KNN_ONLY").is_some() {
+        return;
+    }
     // 3. sqlite-vec on the same vectors.
     let dir = tempfile::tempdir().unwrap();
     // SAFETY: registers sqlite-vec's entry point for connections opened afterwards.

@@ -413,7 +413,9 @@ impl VectorIndex {
         let filtered =
             filter.region.is_some() || !filter.epochs.is_empty() || !filter.scales.is_empty();
         let (dim, nq) = (self.dim, qs.len());
-        let qm = faer::Mat::<f32>::from_fn(dim, nq, |d, j| qs[j][d]);
+        // Queries as rows (nq x dim); a block of gallery rows read as its transpose (dim x
+        // rows, column-major: the block's own memory), so the product is nq x rows.
+        let qm = faer::Mat::<f32>::from_fn(nq, dim, |j, d| qs[j][d]);
         let block_rows = (BATCH_SCORES / nq).clamp(64, CHUNK);
         let heaps: Vec<Vec<TopK>> = self
             .vectors
@@ -429,20 +431,21 @@ impl VectorIndex {
                 if !keep.iter().any(|k| *k) {
                     return tops;
                 }
-                let g = faer::MatRef::from_row_major_slice(block, rows, dim);
-                let mut sc = faer::Mat::<f32>::zeros(rows, nq);
+                let gt = faer::MatRef::from_column_major_slice(block, dim, rows);
+                let mut sc = faer::Mat::<f32>::zeros(nq, rows);
                 faer::linalg::matmul::matmul(
                     sc.as_mut(),
                     faer::Accum::Replace,
-                    g,
                     qm.as_ref(),
+                    gt,
                     1.0,
                     faer::Par::Seq,
                 );
-                for (j, top) in tops.iter_mut().enumerate() {
-                    let col = sc.col(j);
-                    for i in (0..rows).filter(|&i| keep[i]) {
-                        let s = col[i];
+                // Row by row: each row's scores for all queries are contiguous.
+                for i in (0..rows).filter(|&i| keep[i]) {
+                    let col = sc.col(i);
+                    for (j, top) in tops.iter_mut().enumerate() {
+                        let s = col[j];
                         if s.is_nan() || s < top.floor() {
                             continue;
                         }
