@@ -4,7 +4,8 @@ use std::path::PathBuf;
 
 use skyfix::index::VectorIndex;
 use skyfix::localize::refine::RefineOptions;
-use skyfix::localize::{query::QueryOptions, LocateOptions, Locator};
+use skyfix::localize::track::TrackOptions;
+use skyfix::localize::{query::QueryOptions, LocateOptions, Locator, Strategy};
 use skyfix::store::Store;
 use skyfix::{Error, Result};
 
@@ -36,6 +37,54 @@ pub struct QueryArgs {
     /// Manifest to load the gallery's model from (when its file moved).
     #[arg(long)]
     pub model: Option<PathBuf>,
+}
+
+/// Where a photo is searched (shared by locate and serve).
+#[derive(Debug, clap::Args)]
+pub struct SearchArgs {
+    /// global, neighbor, or auto (neighbor when a prior exists; for serve, until the track
+    /// runs).
+    #[arg(long, value_parser = super::named::<Strategy>(), default_value = "auto")]
+    pub strategy: Strategy,
+    /// Prior position LAT,LON for the neighbour search (instead of the EXIF GPS).
+    #[arg(long, value_name = "LAT,LON")]
+    pub near: Option<String>,
+}
+
+impl SearchArgs {
+    pub fn apply(&self, o: &mut LocateOptions) -> Result<()> {
+        o.strategy = self.strategy;
+        o.near = self.near.as_deref().map(parse_latlon).transpose()?;
+        Ok(())
+    }
+}
+
+/// The motion model of a track (shared by track and geotag).
+#[derive(Debug, clap::Args)]
+pub struct TrackArgs {
+    /// Neighbour window around the predicted position, metres.
+    #[arg(long, default_value_t = 60.0)]
+    pub window_m: f64,
+    /// Acceleration noise of the constant-velocity motion model, m/s^2.
+    #[arg(long, default_value_t = 0.5)]
+    pub accel: f64,
+    /// Consecutive rejected fixes after which the track is lost.
+    #[arg(long, default_value_t = 2)]
+    pub max_misses: usize,
+}
+
+impl TrackArgs {
+    /// The track's options around `locate`, each checked against its range.
+    pub fn options(&self, locate: LocateOptions) -> Result<TrackOptions> {
+        let o = TrackOptions {
+            locate,
+            window_m: self.window_m,
+            accel_mps2: self.accel,
+            max_misses: self.max_misses,
+        };
+        o.validate()?;
+        Ok(o)
+    }
 }
 
 /// How query photos are prepared (shared by locate, track and eval).

@@ -17,12 +17,14 @@ mod cut;
 mod embed;
 mod eval;
 mod export;
+mod geotag;
 mod import;
 mod info;
 mod locate;
 mod near;
 mod output;
 mod search;
+mod serve;
 mod tile;
 mod tiles;
 mod track;
@@ -65,6 +67,11 @@ pub enum Command {
     Locate(locate::Args),
     /// Track a flight: fixes in capture order with a motion prior.
     Track(track::Args),
+    /// Onboard server: model and gallery loaded once, frames located as they come (HTTP,
+    /// a camera folder), fixes to the flight controller over MAVLink.
+    Serve(serve::Args),
+    /// Locate a finished flight and write its positions: CSV, ODM geo.txt, EXIF copies.
+    Geotag(geotag::Args),
     /// Measure a gallery + model + strategy on queries with truth (R@K, AP, SDM@K, MA@K).
     Eval(eval::Args),
     /// Cut an evaluation set of query squares (and their truth) from a newer mosaic.
@@ -85,6 +92,7 @@ pub fn run(cli: Cli) -> Result<()> {
             | Command::Export(_)
             | Command::CutQueries(_)
             | Command::Adapt(_)
+            | Command::Serve(_)
     ) {
         stop_on_ctrl_c();
     }
@@ -100,6 +108,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Near(a) => near::run(a),
         Command::Locate(a) => locate::run(a),
         Command::Track(a) => track::run(a),
+        Command::Serve(a) => serve::run(a),
+        Command::Geotag(a) => geotag::run(a),
         Command::Eval(a) => eval::run(a),
         Command::CutQueries(a) => cut::run(a),
         Command::Import(a) => import::run(a),
@@ -120,7 +130,9 @@ impl Command {
             Command::Search(a) => &a.db,
             Command::Near(a) => &a.db,
             Command::Locate(a) => &a.q.db,
-            Command::Track(a) => &a.q.db,
+            Command::Track(a) => &a.f.q.db,
+            Command::Serve(a) => &a.q.db,
+            Command::Geotag(a) => &a.f.q.db,
             Command::Eval(a) => &a.db,
             Command::Adapt(a) => &a.db,
             Command::CutQueries(a) => a.db.as_deref().unwrap_or(std::path::Path::new("")),
@@ -144,13 +156,7 @@ fn stop_on_ctrl_c() {
 
 /// An error as one line: messages from below (ONNX Runtime, GDAL) may span several.
 pub fn one_line(e: &impl std::fmt::Display) -> String {
-    let text = e.to_string();
-    let parts: Vec<&str> = text
-        .lines()
-        .map(str::trim)
-        .filter(|l| !l.is_empty())
-        .collect();
-    parts.join(" ")
+    skyfix::error::one_line(e)
 }
 
 /// A clap value parser for a library enum: its names are the possible values.

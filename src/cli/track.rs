@@ -3,28 +3,28 @@ use std::path::PathBuf;
 
 use serde_json::json;
 
-use super::common::QueryArgs;
+use super::common::{QueryArgs, TrackArgs};
 use super::output::{all_located, csv_row, write_collection, Format, CSV_HEADER};
 use skyfix::localize::track::{self, TrackOptions};
 use skyfix::Result;
 
-/// `skyfix track`
+/// A flight and how to track it (shared by track and geotag).
 #[derive(Debug, clap::Args)]
-pub struct Args {
+pub struct FlightArgs {
     /// A folder of photos (ordered by EXIF capture time) or a CSV of path[,lat,lon].
     #[arg(long)]
     flight: PathBuf,
     #[command(flatten)]
     pub q: QueryArgs,
-    /// Neighbour window around the predicted position, metres.
-    #[arg(long, default_value_t = 60.0)]
-    window_m: f64,
-    /// Acceleration noise of the constant-velocity motion model, m/s^2.
-    #[arg(long, default_value_t = 0.5)]
-    accel: f64,
-    /// Consecutive rejected fixes after which the track is lost.
-    #[arg(long, default_value_t = 2)]
-    max_misses: usize,
+    #[command(flatten)]
+    t: TrackArgs,
+}
+
+/// `skyfix track`
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    pub f: FlightArgs,
     #[arg(long, value_enum, default_value = "geojson")]
     format: Format,
     /// Same as --format json.
@@ -33,34 +33,47 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let o = TrackOptions {
-        locate: a.q.options()?,
-        window_m: a.window_m,
-        accel_mps2: a.accel,
-        max_misses: a.max_misses,
-    };
-    o.validate()?;
-    let frames = track::read_flight(&a.flight)?;
+    let (frames, o) = a.f.read()?;
     let format = if a.json { Format::Json } else { a.format };
-    let mut loc = a.q.locator()?;
-    let results = track::track(&mut loc, &frames, &o);
-    for w in loc.warnings.drain(..) {
-        eprintln!("warning: {w}");
-    }
-    let mut failed = 0;
-    let mut fixes = Vec::new();
-    for r in results {
-        match r {
-            Ok(f) => fixes.push(f),
-            Err(e) if frames.len() == 1 => return Err(e),
-            Err(e) => {
-                failed += 1;
-                eprintln!("error: {}", super::one_line(&e));
-            }
-        }
-    }
+    let (fixes, failed) = a.f.track(&frames, &o)?;
     print(&fixes, format)?;
     all_located(failed, frames.len(), "frames")
+}
+
+impl FlightArgs {
+    /// The flight's frames and the track's options, each checked.
+    pub fn read(&self) -> Result<(Vec<track::Frame>, TrackOptions)> {
+        let o = self.t.options(self.q.options()?)?;
+        Ok((track::read_flight(&self.flight)?, o))
+    }
+
+    /// Tracks `frames` with the gallery: the fixes in frame order and how many frames
+    /// failed, each reported on stderr; a flight of one frame fails with that frame's
+    /// error.
+    pub fn track(
+        &self,
+        frames: &[track::Frame],
+        o: &TrackOptions,
+    ) -> Result<(Vec<track::TrackFix>, usize)> {
+        let mut loc = self.q.locator()?;
+        let results = track::track(&mut loc, frames, o);
+        for w in loc.warnings.drain(..) {
+            eprintln!("warning: {w}");
+        }
+        let mut failed = 0;
+        let mut fixes = Vec::new();
+        for r in results {
+            match r {
+                Ok(f) => fixes.push(f),
+                Err(e) if frames.len() == 1 => return Err(e),
+                Err(e) => {
+                    failed += 1;
+                    eprintln!("error: {}", super::one_line(&e));
+                }
+            }
+        }
+        Ok((fixes, failed))
+    }
 }
 
 /// Prints the tracked fixes in `format`.
