@@ -85,8 +85,8 @@ fn model_err(m: &Manifest, why: impl ToString) -> Error {
     }
 }
 
-/// The model bytes with every tensor of `wanted` fetchable (rewriting the graph's outputs
-/// when one is an intermediate tensor).
+/// The model bytes with exactly the tensors of `wanted` as outputs (rewriting the graph's
+/// outputs, and dropping the nodes that do not feed them, unless they are its outputs).
 fn with_tensors(bytes: Vec<u8>, wanted: &[&str], m: &Manifest) -> Result<Vec<u8>> {
     let (outputs, produced) =
         onnx::tensor_names(&bytes).ok_or_else(|| model_err(m, "is not an ONNX model"))?;
@@ -102,7 +102,7 @@ fn with_tensors(bytes: Vec<u8>, wanted: &[&str], m: &Manifest) -> Result<Vec<u8>
             ),
         ));
     }
-    if wanted.iter().all(|w| outputs.iter().any(|o| o == *w)) {
+    if outputs.len() == wanted.len() && wanted.iter().all(|w| outputs.iter().any(|o| o == *w)) {
         return Ok(bytes);
     }
     onnx::with_outputs(&bytes, wanted).ok_or_else(|| model_err(m, "is not an ONNX model"))
