@@ -18,7 +18,8 @@ pub struct Args {
     /// Id of the adapted model (default: the base model's id + "-adapted").
     #[arg(long)]
     id: Option<String>,
-    /// Backbone manifest (default: the shipped DINOv2 ViT-S/14).
+    /// Backbone: a shipped model's name (`dinov2-vits14-int8`) or a manifest path
+    /// (default: the shipped DINOv2 ViT-S/14).
     #[arg(long)]
     model: Option<PathBuf>,
     /// VLAD vocabulary size.

@@ -41,7 +41,8 @@ pub struct Args {
     /// A colour that also counts as no-data, R,G,B (e.g. 255,255,255 for white collars).
     #[arg(long, value_name = "R,G,B")]
     fill_rgb: Option<String>,
-    /// Also embed the tiles with this model manifest (`default` for the shipped model).
+    /// Also embed the tiles with this model: `default`, a shipped model's name
+    /// (`dinov2-vits14-int8`) or a manifest path.
     #[arg(long)]
     model: Option<PathBuf>,
     /// Cells committed per transaction.

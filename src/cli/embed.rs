@@ -9,7 +9,8 @@ pub struct Args {
     /// Gallery database.
     #[arg(long)]
     pub db: PathBuf,
-    /// Model manifest (TOML); the shipped DINOv2 ViT-S/14 when omitted or `default`.
+    /// Model: a shipped model's name (`dinov2-vits14-int8`: the int8 one) or a manifest
+    /// (TOML) path; the shipped DINOv2 ViT-S/14 when omitted or `default`.
     #[arg(long)]
     model: Option<PathBuf>,
     /// Tiles per inference batch.

@@ -25,7 +25,8 @@ struct DenseArgs {
     /// Gallery database (created when absent; a rerun adds what is missing).
     #[arg(long)]
     db: PathBuf,
-    /// Also embed the tiles with this model manifest (`default` for the shipped model).
+    /// Also embed the tiles with this model: `default`, a shipped model's name
+    /// (`dinov2-vits14-int8`) or a manifest path.
     #[arg(long)]
     model: Option<PathBuf>,
     /// Zoom whose resolution the satellite images have (DenseUAV: level 20).

@@ -141,13 +141,50 @@ impl Manifest {
         Manifest::parse(DEFAULT_MANIFEST, &dir, &dir.join("dinov2-vits14.toml"))
     }
 
-    /// `--model` value: a manifest path, or `default`.
+    /// `--model` value: `default`, the name of a shipped manifest (its file stem in
+    /// [`model_dir`], e.g. `dinov2-vits14-int8`), or a manifest path. A bare name (no path
+    /// separator, no `.toml`) that is neither shipped nor an existing file is an error that
+    /// lists the shipped names.
     pub fn from_arg(arg: Option<&Path>) -> Result<Manifest> {
-        match arg {
-            None => Manifest::default_model(),
-            Some(p) if p.as_os_str() == "default" => Manifest::default_model(),
-            Some(p) => Manifest::load(p),
+        let Some(p) = arg else {
+            return Manifest::default_model();
+        };
+        if p.as_os_str() == "default" {
+            return Manifest::default_model();
         }
+        let Some(name) = bare_name(p) else {
+            return Manifest::load(p);
+        };
+        Manifest::shipped_in(&model_dir(), name).or_else(|e| {
+            if p.is_file() {
+                Manifest::load(p)
+            } else {
+                Err(e)
+            }
+        })
+    }
+
+    /// The shipped manifest `<dir>/<name>.toml`; when there is none, an invalid `--model`
+    /// value (exit code 2) naming the shipped ones.
+    pub fn shipped_in(dir: &Path, name: &str) -> Result<Manifest> {
+        let path = dir.join(format!("{name}.toml"));
+        if path.is_file() {
+            return Manifest::load(&path);
+        }
+        let names = shipped_names(dir);
+        Err(Error::invalid(
+            "--model",
+            name,
+            format!(
+                "no such shipped model (shipped in {}: {}; or give a manifest path)",
+                dir.display(),
+                if names.is_empty() {
+                    "none".to_string()
+                } else {
+                    names.join(", ")
+                }
+            ),
+        ))
     }
 
     /// Fails unless the model file exists (checked before long work starts).
@@ -177,6 +214,34 @@ impl Manifest {
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("manifest serialises")
     }
+}
+
+/// `p` as the name of a shipped manifest: one path component, not ending in `.toml`.
+fn bare_name(p: &Path) -> Option<&str> {
+    let s = p.to_str()?;
+    let plain = !s.is_empty()
+        && !s.contains(std::path::MAIN_SEPARATOR)
+        && !s.contains('/')
+        && !s.ends_with(".toml")
+        && s != "."
+        && s != "..";
+    plain.then_some(s)
+}
+
+/// The names `--model` accepts besides paths: the stems of the manifests in `dir`, sorted.
+pub fn shipped_names(dir: &Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            let n = e.file_name().into_string().ok()?;
+            let stem = n.strip_suffix(".toml")?;
+            (e.path().is_file() && !stem.is_empty()).then(|| stem.to_string())
+        })
+        .collect();
+    names.sort();
+    names
 }
 
 /// Where models and the ONNX Runtime library live: `$SKYFIX_MODELS`, else the source tree's
@@ -218,6 +283,62 @@ mod tests {
             again.model, m.model,
             "stored manifests keep absolute model paths"
         );
+    }
+
+    #[test]
+    fn shipped_manifests_by_name() {
+        // The source tree's models/ folder, whatever $SKYFIX_MODELS says.
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+        let names = shipped_names(&dir);
+        assert!(
+            names.iter().any(|n| n == "dinov2-vits14")
+                && names.iter().any(|n| n == "dinov2-vits14-int8"),
+            "{names:?}"
+        );
+        let int8 = Manifest::shipped_in(&dir, "dinov2-vits14-int8").unwrap();
+        assert_eq!(int8.id, "dinov2-vits14-int8");
+        assert_eq!(int8.model, dir.join("vit_s_focus_int8.onnx"));
+        let f32 = Manifest::shipped_in(&dir, "dinov2-vits14").unwrap();
+        let default = Manifest::parse(DEFAULT_MANIFEST, &dir, Path::new("x")).unwrap();
+        assert_eq!(f32.to_toml(), default.to_toml());
+        // Everything but the model file and the id is the default's.
+        let mut same = int8.clone();
+        same.id = default.id.clone();
+        same.model = default.model.clone();
+        assert_eq!(same.to_toml(), default.to_toml());
+
+        let e = Manifest::shipped_in(&dir, "dinov2-vitl14").unwrap_err();
+        assert_eq!(e.exit_code(), 2, "a bad value");
+        let e = e.to_string();
+        assert!(!e.contains('\n'), "one line: {e}");
+        assert!(
+            e.contains("dinov2-vitl14") && e.contains("dinov2-vits14, dinov2-vits14-int8"),
+            "{e}"
+        );
+        let empty = tempfile::tempdir().unwrap();
+        let e = Manifest::shipped_in(empty.path(), "x")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("none"), "{e}");
+    }
+
+    #[test]
+    fn model_args_that_are_names_or_paths() {
+        for (arg, name) in [
+            ("dinov2-vits14-int8", Some("dinov2-vits14-int8")),
+            ("default", Some("default")),
+            ("m.toml", None),
+            ("dir/m", None),
+            ("./m", None),
+            ("..", None),
+            ("", None),
+        ] {
+            assert_eq!(bare_name(Path::new(arg)), name, "{arg}");
+        }
+        // A path to a manifest is loaded as before.
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+        let m = Manifest::from_arg(Some(&dir.join("dinov2-vits14-int8.toml"))).unwrap();
+        assert_eq!(m.id, "dinov2-vits14-int8");
     }
 
     #[test]
