@@ -354,3 +354,139 @@ fn model_mismatch_and_missing_embeddings_are_clear_errors() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("gone.onnx"));
     assert_eq!(util::db_state(Path::new(&db)), state);
 }
+
+/// The int8 model, picked by its shipped name, embeds the same real tiles to nearly the
+/// f32 default's vectors (measured on these 17 Brighton tiles: cosine min 0.9986, mean
+/// 0.9994; 76 tiles of a 10 m grid: 0.9946 and 0.9992);
+/// the file is the one setup.sh pins; an unknown name is a one-line error.
+#[test]
+fn int8_model_by_name_embeds_real_tiles_close_to_the_f32_model() {
+    let env = Env::new();
+    // The Brighton orthophoto on a 20 m grid, one scale: few tiles, so the test stays fast.
+    let db = env.path("g.sqlite").display().to_string();
+    let mosaic = format!("{}@2016", util::brighton_ortho());
+    env.ok(&[
+        "build",
+        "--db",
+        &db,
+        "--mosaic",
+        &mosaic,
+        "--tile-px",
+        "256",
+        "--spacing-m",
+        "20",
+        "--scales",
+        "1",
+        "--fill-rgb",
+        "255,255,255",
+        "--model",
+        "default",
+        "--quiet",
+    ]);
+
+    let state = util::db_state(Path::new(&db));
+    let out = env.fails(&["embed", "--db", &db, "--model", "dinov2-vitl14"]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(
+        err.starts_with("error: ")
+            && err.contains("'dinov2-vitl14'")
+            && err.contains("dinov2-vits14, dinov2-vits14-int8"),
+        "{err}"
+    );
+    assert_eq!(
+        util::db_state(Path::new(&db)),
+        state,
+        "refused: gallery unchanged"
+    );
+
+    let rep: Value = serde_json::from_str(
+        env.ok(&[
+            "embed",
+            "--db",
+            &db,
+            "--model",
+            "dinov2-vits14-int8",
+            "--quiet",
+            "--json",
+        ])
+        .trim(),
+    )
+    .unwrap();
+    assert_eq!(rep["model"], "dinov2-vits14-int8");
+    let tiles = count(&db, "SELECT count(*) FROM tiles");
+    assert_eq!(rep["embedded"], tiles);
+
+    // The int8 file is the one scripts/setup.sh makes and pins.
+    let setup =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/setup.sh")).unwrap();
+    let pinned = setup
+        .lines()
+        .find_map(|l| l.strip_prefix("INT8_SHA="))
+        .expect("setup.sh pins INT8_SHA");
+    let info: Value =
+        serde_json::from_str(env.ok(&["info", "--db", &db, "--json"]).trim()).unwrap();
+    let int8 = info["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["id"] == "dinov2-vits14-int8")
+        .expect("int8 model recorded");
+    assert_eq!(int8["file_sha256"], pinned);
+    assert_eq!(int8["embedded"], tiles);
+
+    // Tile by tile, the int8 vector against the f32 one.
+    let c = rusqlite::Connection::open(&db).unwrap();
+    let mut st = c
+        .prepare(
+            "SELECT a.vector, b.vector FROM embeddings a JOIN embeddings b USING (tile_id)
+             WHERE a.model_id = 'dinov2-vits14-mean' AND b.model_id = 'dinov2-vits14-int8'",
+        )
+        .unwrap();
+    let floats = |b: Vec<u8>| -> Vec<f32> {
+        b.chunks(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    };
+    let cos: Vec<f32> = st
+        .query_map([], |r| {
+            Ok((r.get::<_, Vec<u8>>(0)?, r.get::<_, Vec<u8>>(1)?))
+        })
+        .unwrap()
+        .map(|r| {
+            let (a, b) = r.unwrap();
+            floats(a).iter().zip(floats(b)).map(|(x, y)| x * y).sum()
+        })
+        .collect();
+    assert_eq!(cos.len() as i64, tiles);
+    let min = cos.iter().copied().fold(f32::INFINITY, f32::min);
+    let mean = cos.iter().sum::<f32>() / cos.len() as f32;
+    eprintln!("int8 vs f32 on {tiles} Brighton tiles: cosine min {min:.4}, mean {mean:.4}");
+    assert!(min > 0.995 && mean > 0.998, "min {min}, mean {mean}");
+    // Another model all the same: not the f32 vectors.
+    assert!(
+        cos.iter().any(|&c| c < 0.99999),
+        "int8 gave the f32 vectors"
+    );
+
+    // A bare name that is a manifest file where skyfix runs still loads that file.
+    let mine = env.path("mine");
+    let model = skyfix::embed::manifest::model_dir().join("vit_s_focus_int8.onnx");
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/models/dinov2-vits14-int8.toml"
+    ))
+    .unwrap()
+    .replace("vit_s_focus_int8.onnx", model.to_str().unwrap());
+    std::fs::write(&mine, text).unwrap();
+    let rep: Value = serde_json::from_str(
+        env.ok(&["embed", "--db", &db, "--model", "mine", "--quiet", "--json"])
+            .trim(),
+    )
+    .unwrap();
+    assert_eq!(
+        (rep["embedded"].as_i64(), rep["existing"].as_i64()),
+        (Some(0), Some(tiles))
+    );
+}
