@@ -353,12 +353,11 @@ fn embedding(dir: &tempfile::TempDir) {
     }
     let bytes = std::fs::read(&m.model).unwrap();
     let bytes = skyfix::embed::onnx::with_output(&bytes, &m.output).unwrap();
-    let mut bare = ort::session::Session::builder()
-        .unwrap()
-        .with_intra_threads(std::thread::available_parallelism().unwrap().get())
-        .unwrap()
-        .commit_from_memory(&bytes)
-        .unwrap();
+    let mut bare =
+        skyfix::embed::session_builder(std::thread::available_parallelism().unwrap().get())
+            .unwrap()
+            .commit_from_memory(&bytes)
+            .unwrap();
     let runs = (tiles as usize).div_ceil(batch).clamp(2, 12);
     let warm = ort::value::Tensor::from_array(([batch as i64, 3, 224, 224], px.clone())).unwrap();
     bare.run(ort::inputs!["input_image" => warm]).unwrap();

@@ -108,6 +108,18 @@ fn with_tensors(bytes: Vec<u8>, wanted: &[&str], m: &Manifest) -> Result<Vec<u8>
     onnx::with_outputs(&bytes, wanted).ok_or_else(|| model_err(m, "is not an ONNX model"))
 }
 
+/// The ONNX Runtime session options skyfix runs models with (`cargo bench --bench embed`
+/// measures the alternatives): `threads` intra-op threads that sleep when idle instead of
+/// spinning (spinning threads took CPU from the batch reader and from other processes on
+/// two cores: 1.2x f32 and 1.5x int8 tiles/s without them, measured under load), and ONNX
+/// Runtime's default graph optimisation, all levels (basic or none were slower, extended
+/// the same).
+pub fn session_builder(threads: usize) -> ort::Result<ort::session::builder::SessionBuilder> {
+    Session::builder()?
+        .with_intra_threads(threads)?
+        .with_intra_op_spinning(false)
+}
+
 impl Embedder {
     /// Loads the manifest's model with `threads` intra-op threads (0 = all cores).
     pub fn new(manifest: Manifest, threads: usize) -> Result<Embedder> {
@@ -122,8 +134,7 @@ impl Embedder {
         } else {
             threads
         };
-        let session = Session::builder()
-            .and_then(|b| b.with_intra_threads(threads))
+        let session = session_builder(threads)
             .and_then(|b| b.commit_from_memory(&bytes))
             .map_err(|e| model_err(&manifest, format!("ONNX Runtime refused it: {e}")))?;
         let input = match &manifest.input {

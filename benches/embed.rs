@@ -1,0 +1,213 @@
+//! Inference throughput of the f32 and the int8 DINOv2-S, and the ONNX Runtime session
+//! options that matter for them, side by side in one run on the same real tiles (Brighton
+//! orthophoto, 256 px tiles resized to 224, batches of 16):
+//!
+//! - intra-op threads: one vs all cores (what skyfix uses);
+//! - graph optimisation: disabled, basic, extended, all (ONNX Runtime's default and skyfix's);
+//! - intra-op spinning: ONNX Runtime spins its idle threads by default, skyfix turns it off
+//!   (`skyfix::embed::session_builder`);
+//! - the graph skyfix runs (only the nodes that feed the fetched tensor) against the whole
+//!   graph (the model's own saliency head too, as before skyfix pruned it).
+//!
+//! Each measurement makes a session, warms it with one batch and times `SKYFIX_BENCH_BATCHES`
+//! more (default 2); rounds (`SKYFIX_BENCH_ROUNDS`, default 3) go through every
+//! configuration in turn, so a change of load on this shared machine hits all of them alike.
+//! The median over rounds is reported with the best.
+//!
+//!     cargo bench --bench embed
+//!
+//! Not a test: it prints a report and asserts nothing about time.
+
+use std::path::Path;
+use std::time::Instant;
+
+use ort::session::builder::GraphOptimizationLevel;
+use ort::session::Session;
+use ort::value::Tensor;
+
+use skyfix::embed::{onnx, preprocess_into, Manifest};
+
+const BATCH: usize = 16;
+
+#[derive(Clone, Copy)]
+struct Config {
+    name: &'static str,
+    threads: usize,
+    /// ONNX Runtime's graph optimisation level: 0 disabled, 1 basic, 2 extended, 3 all.
+    level: u8,
+    spinning: bool,
+    whole_graph: bool,
+}
+
+fn env_usize(name: &str, default: usize) -> usize {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+/// Tiles per second of `batches` timed runs of a fresh session with `c` on `m`.
+fn measure(m: &Manifest, bytes: &[u8], c: Config, batches: &[Vec<f32>]) -> f64 {
+    let mut tensors = vec![m.output.as_str()];
+    if c.whole_graph {
+        // Fetching the model's own output as well keeps the saliency head alive.
+        tensors.push("output_importance");
+    }
+    let graph = onnx::with_outputs(bytes, &tensors).expect("an ONNX model");
+    let b = Session::builder()
+        .unwrap()
+        .with_intra_threads(c.threads)
+        .unwrap()
+        .with_intra_op_spinning(c.spinning)
+        .unwrap()
+        .with_optimization_level(match c.level {
+            0 => GraphOptimizationLevel::Disable,
+            1 => GraphOptimizationLevel::Level1,
+            2 => GraphOptimizationLevel::Level2,
+            _ => GraphOptimizationLevel::Level3,
+        })
+        .unwrap();
+    let mut s = b.commit_from_memory(&graph).unwrap();
+    let input = s.inputs[0].name.clone();
+    let side = m.input_size as i64;
+    let mut run = |px: &Vec<f32>| {
+        let t = Tensor::from_array(([BATCH as i64, 3, side, side], px.clone())).unwrap();
+        let out = s.run(ort::inputs![input.as_str() => t]).unwrap();
+        std::hint::black_box(out.len());
+    };
+    run(&batches[0]);
+    let t0 = Instant::now();
+    for px in &batches[1..] {
+        run(px);
+    }
+    ((batches.len() - 1) * BATCH) as f64 / t0.elapsed().as_secs_f64()
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
+    }
+}
+
+fn main() {
+    let rounds = env_usize("SKYFIX_BENCH_ROUNDS", 3).max(1);
+    let timed = env_usize("SKYFIX_BENCH_BATCHES", 2).max(1);
+    skyfix::embed::init_runtime().unwrap();
+    let cores = std::thread::available_parallelism().unwrap().get();
+
+    // Real tiles: the Brighton orthophoto on a 10 m grid, one scale.
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("brighton.sqlite");
+    let ortho = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/data/brighton_beach/ortho/webodm_fixture_orthophoto.tif");
+    let st = std::process::Command::new(env!("CARGO_BIN_EXE_skyfix"))
+        .args(["build", "--db", db.to_str().unwrap(), "--mosaic"])
+        .arg(format!("{}@2016", ortho.display()))
+        .args(["--tile-px", "256", "--spacing-m", "10", "--scales", "1"])
+        .args(["--fill-rgb", "255,255,255", "--quiet"])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let conn = rusqlite::Connection::open(&db).unwrap();
+    let mut q = conn.prepare("SELECT image FROM tiles ORDER BY id").unwrap();
+    let imgs: Vec<image::RgbImage> = q
+        .query_map([], |r| r.get::<_, Vec<u8>>(0))
+        .unwrap()
+        .map(|b| image::load_from_memory(&b.unwrap()).unwrap().to_rgb8())
+        .collect();
+    let n_tiles = (timed + 1) * BATCH;
+    assert!(imgs.len() >= n_tiles, "{} tiles", imgs.len());
+
+    let models = [
+        Manifest::from_arg(Some(Path::new("default"))).unwrap(),
+        Manifest::from_arg(Some(Path::new("dinov2-vits14-int8"))).unwrap(),
+    ];
+    let per = 3 * (models[0].input_size as usize).pow(2);
+    let batches: Vec<Vec<f32>> = imgs[..n_tiles]
+        .chunks(BATCH)
+        .map(|c| {
+            let mut px = vec![0f32; per * BATCH];
+            for (img, out) in c.iter().zip(px.chunks_mut(per)) {
+                preprocess_into(&models[0], img, out);
+            }
+            px
+        })
+        .collect();
+    let bytes: Vec<Vec<u8>> = models
+        .iter()
+        .map(|m| std::fs::read(&m.model).unwrap())
+        .collect();
+
+    let skyfix = Config {
+        name: "skyfix: all cores, no spinning, optimisation all, fetched graph",
+        threads: cores,
+        level: 3,
+        spinning: false,
+        whole_graph: false,
+    };
+    let configs = [
+        skyfix,
+        Config {
+            name: "1 intra-op thread",
+            threads: 1,
+            ..skyfix
+        },
+        Config {
+            name: "optimisation extended",
+            level: 2,
+            ..skyfix
+        },
+        Config {
+            name: "optimisation basic",
+            level: 1,
+            ..skyfix
+        },
+        Config {
+            name: "optimisation disabled",
+            level: 0,
+            ..skyfix
+        },
+        Config {
+            name: "intra-op spinning on (ONNX Runtime's default)",
+            spinning: true,
+            ..skyfix
+        },
+        Config {
+            name: "whole graph (saliency head too)",
+            whole_graph: true,
+            ..skyfix
+        },
+    ];
+    // rates[config][model] over rounds
+    let mut rates = vec![[Vec::new(), Vec::new()]; configs.len()];
+    for r in 0..rounds {
+        for (ci, c) in configs.iter().enumerate() {
+            for (mi, m) in models.iter().enumerate() {
+                let t = measure(m, &bytes[mi], *c, &batches);
+                eprintln!("round {r}: {} / {}: {t:.2} tiles/s", c.name, m.id);
+                rates[ci][mi].push(t);
+            }
+        }
+    }
+    println!(
+        "embedding inference, {cores} cores, batch {BATCH}, {} timed tiles per measurement, \
+         median (best) of {rounds} rounds, tiles/s:",
+        timed * BATCH
+    );
+    println!("| session | f32 | int8 | int8 / f32 |");
+    println!("|---|---|---|---|");
+    for (c, r) in configs.iter().zip(rates.iter_mut()) {
+        let best = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
+        let (bf, bi) = (best(&r[0]), best(&r[1]));
+        let (f, i) = (median(&mut r[0]), median(&mut r[1]));
+        println!(
+            "| {} | {f:.2} ({bf:.2}) | {i:.2} ({bi:.2}) | {:.2}x |",
+            c.name,
+            i / f
+        );
+    }
+}
