@@ -97,6 +97,7 @@ if [ ! -f "$INT8" ] || [ "$(sha_of "$INT8")" != "$INT8_SHA" ]; then
         --only-binary=:all: --find-links .cache/wheels -r scripts/quantize-requirements.txt >>"$LOG" 2>&1 || {
         echo "setup: installing the pinned quantization packages failed (see $LOG)" >&2; exit 1; }
     "$VENV/bin/python" scripts/quantize_model.py models/vit_s_focus.onnx "$INT8" >>"$LOG" 2>&1 || {
+        rm -f "$INT8.part"
         echo "setup: quantizing $INT8 failed: $(tail -n1 "$LOG")" >&2; exit 1; }
     got=$(sha_of "$INT8")
     if [ "$got" != "$INT8_SHA" ]; then
