@@ -85,8 +85,8 @@ fn model_err(m: &Manifest, why: impl ToString) -> Error {
     }
 }
 
-/// The model bytes with every tensor of `wanted` fetchable (rewriting the graph's outputs
-/// when one is an intermediate tensor).
+/// The model bytes with exactly the tensors of `wanted` as outputs (rewriting the graph's
+/// outputs, and dropping the nodes that do not feed them, unless they are its outputs).
 fn with_tensors(bytes: Vec<u8>, wanted: &[&str], m: &Manifest) -> Result<Vec<u8>> {
     let (outputs, produced) =
         onnx::tensor_names(&bytes).ok_or_else(|| model_err(m, "is not an ONNX model"))?;
@@ -102,10 +102,22 @@ fn with_tensors(bytes: Vec<u8>, wanted: &[&str], m: &Manifest) -> Result<Vec<u8>
             ),
         ));
     }
-    if wanted.iter().all(|w| outputs.iter().any(|o| o == *w)) {
+    if outputs.len() == wanted.len() && wanted.iter().all(|w| outputs.iter().any(|o| o == *w)) {
         return Ok(bytes);
     }
     onnx::with_outputs(&bytes, wanted).ok_or_else(|| model_err(m, "is not an ONNX model"))
+}
+
+/// The ONNX Runtime session options skyfix runs models with (`cargo bench --bench embed`
+/// measures the alternatives): `threads` intra-op threads that sleep when idle instead of
+/// spinning (spinning threads took CPU from the batch reader and from other processes on
+/// two cores: 1.2x f32 and 1.5x int8 tiles/s without them, measured under load), and ONNX
+/// Runtime's default graph optimisation, all levels (basic or none were slower, extended
+/// the same).
+pub fn session_builder(threads: usize) -> ort::Result<ort::session::builder::SessionBuilder> {
+    Session::builder()?
+        .with_intra_threads(threads)?
+        .with_intra_op_spinning(false)
 }
 
 impl Embedder {
@@ -122,8 +134,7 @@ impl Embedder {
         } else {
             threads
         };
-        let session = Session::builder()
-            .and_then(|b| b.with_intra_threads(threads))
+        let session = session_builder(threads)
             .and_then(|b| b.commit_from_memory(&bytes))
             .map_err(|e| model_err(&manifest, format!("ONNX Runtime refused it: {e}")))?;
         let input = match &manifest.input {
