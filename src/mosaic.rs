@@ -326,6 +326,19 @@ pub fn warp_window(
     rgb_bands: [usize; 3],
     fill_rgb: Option<[u8; 3]>,
 ) -> Result<Window> {
+    with_sources(sources, |_, mut handles| {
+        let args = square_args(Some("EPSG:3857"), merc, size, resampling);
+        let out = gdal_warp(&mut handles, &args).map_err(|why| Error::mosaic(&sources[0], why))?;
+        read_window(&out, size, rgb_bands, fill_rgb)
+    })
+}
+
+/// Runs `f` with `sources` open (kept open per thread between calls): the first source's
+/// dataset and every source's handle, in order.
+fn with_sources<T>(
+    sources: &[PathBuf],
+    f: impl FnOnce(&Dataset, Vec<gdal_sys::GDALDatasetH>) -> Result<T>,
+) -> Result<T> {
     init_gdal();
     OPEN.with(|open| {
         let mut open = open.borrow_mut();
@@ -335,11 +348,8 @@ pub fn warp_window(
                 open.insert(p.clone(), ds);
             }
         }
-        let mut handles: Vec<gdal_sys::GDALDatasetH> =
-            sources.iter().map(|p| open[p].c_dataset()).collect();
-        let args = square_args(Some("EPSG:3857"), merc, size, resampling);
-        let out = gdal_warp(&mut handles, &args).map_err(|why| Error::mosaic(&sources[0], why))?;
-        read_window(&out, size, rgb_bands, fill_rgb)
+        let handles = sources.iter().map(|p| open[p].c_dataset()).collect();
+        f(&open[&sources[0]], handles)
     })
 }
 
@@ -359,16 +369,8 @@ pub fn warp_rotated(
     rgb_bands: [usize; 3],
     fill_rgb: Option<[u8; 3]>,
 ) -> Result<Window> {
-    init_gdal();
-    OPEN.with(|open| {
-        let mut open = open.borrow_mut();
-        for p in sources {
-            if !open.contains_key(p) {
-                let ds = Dataset::open(p).map_err(|e| Error::mosaic(p, gdal_msg(e)))?;
-                open.insert(p.clone(), ds);
-            }
-        }
-        let bands = open[&sources[0]].raster_count() + 1;
+    with_sources(sources, |first, mut handles| {
+        let bands = first.raster_count() + 1;
         let drv = gdal::DriverManager::get_driver_by_name("MEM")?;
         let mut dst = drv.create_with_band_type::<u8, _>("", size, size, bands)?;
         let ps = side / size as f64;
@@ -380,8 +382,6 @@ pub fn warp_rotated(
         dst.set_spatial_ref(&SpatialRef::from_epsg(3857)?)?;
         dst.rasterband(bands)?
             .set_color_interpretation(ColorInterpretation::AlphaBand)?;
-        let mut handles: Vec<gdal_sys::GDALDatasetH> =
-            sources.iter().map(|p| open[p].c_dataset()).collect();
         let args = vec![
             "-r".to_string(),
             resampling.gdal_name().into(),
