@@ -5,28 +5,6 @@ use std::path::Path;
 
 use crate::util::{self, Env};
 
-/// A small NAIP gallery (2009, zoom 16, 500 m grid), not embedded: enough for the cutter.
-fn small_gallery(env: &Env) -> String {
-    let db = env.path("g.sqlite");
-    env.ok(&[
-        "build",
-        "--db",
-        db.to_str().unwrap(),
-        "--mosaic",
-        &format!("{}@2009", util::naip(2009)),
-        "--zoom",
-        "16",
-        "--tile-px",
-        "256",
-        "--out-px",
-        "32",
-        "--spacing-m",
-        "500",
-        "--quiet",
-    ]);
-    db.display().to_string()
-}
-
 fn rows(csv: &Path) -> Vec<Vec<String>> {
     std::fs::read_to_string(csv)
         .unwrap()
@@ -71,7 +49,7 @@ fn gdalwarp_square(env: &Env, mosaic: &str, lat: f64, lon: f64, side_m: f64, px:
 #[test]
 fn cut_queries_writes_a_set_that_eval_reads() {
     let env = Env::new();
-    let db = small_gallery(&env);
+    let db = util::small_naip_gallery(&env, 2009, "16", "500");
     let m2020 = util::naip(2020);
     let cut = |out: &str, heading: &str, seed: &str| {
         env.json_lines(&[
@@ -157,7 +135,7 @@ fn cut_queries_writes_a_set_that_eval_reads() {
 #[test]
 fn cut_queries_bad_input_writes_nothing() {
     let env = Env::new();
-    let db = small_gallery(&env);
+    let db = util::small_naip_gallery(&env, 2009, "16", "500");
     let m2020 = util::naip(2020);
     let brighton = util::brighton_ortho();
     for (args, needle) in [
@@ -403,7 +381,7 @@ fn xbd_queries_from_another_sensor_and_year_are_found_after_adapt() {
 #[test]
 fn adapt_bad_input_changes_nothing() {
     let env = Env::new();
-    let db = small_gallery(&env);
+    let db = util::small_naip_gallery(&env, 2009, "16", "500");
     let state = util::db_state(Path::new(&db));
     for (args, needle) in [
         (vec!["--epochs", "1999"], "epochs '1999'"),

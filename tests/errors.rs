@@ -32,31 +32,10 @@ fn make_tif(path: &Path, georef: bool, value: u8, nodata: Option<f64>) {
     }
 }
 
-fn small_gallery(env: &Env) -> String {
-    let db = env.path("g.sqlite");
-    env.ok(&[
-        "build",
-        "--db",
-        db.to_str().unwrap(),
-        "--mosaic",
-        &format!("{}@2020", util::naip(2020)),
-        "--zoom",
-        "14",
-        "--tile-px",
-        "256",
-        "--out-px",
-        "32",
-        "--spacing-m",
-        "1000",
-        "--quiet",
-    ]);
-    db.display().to_string()
-}
-
 #[test]
 fn bad_mosaics_name_the_file_and_leave_the_db_alone() {
     let env = Env::new();
-    let db = small_gallery(&env);
+    let db = util::small_naip_gallery(&env, 2020, "14", "1000");
     let state = util::db_state(Path::new(&db));
 
     let nogeo = env.path("nogeo.tif");
@@ -148,7 +127,7 @@ fn a_file_that_is_not_a_skyfix_db_is_refused_untouched() {
     // Inspection of a missing gallery and of a missing tile.
     let out = env.fails(&["info", "--db", "nope.sqlite"]);
     one_error_line(&out, "nope.sqlite");
-    let db = small_gallery(&env);
+    let db = util::small_naip_gallery(&env, 2020, "14", "1000");
     let out = env.fails(&["tile", "--db", &db, "--id", "999999", "-o", "x.png"]);
     one_error_line(&out, "999999");
 }

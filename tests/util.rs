@@ -173,9 +173,37 @@ pub fn shared_gallery(name: &str, args: &[String]) -> PathBuf {
     db
 }
 
+/// A small gallery of the NAIP `year` mosaic (256 px tiles stored at 32 px, one scale) at
+/// `zoom` and `spacing_m`, not embedded, in `env` as g.sqlite.
+pub fn small_naip_gallery(env: &Env, year: u32, zoom: &str, spacing_m: &str) -> String {
+    let db = env.path("g.sqlite");
+    env.ok(&[
+        "build",
+        "--db",
+        db.to_str().unwrap(),
+        "--mosaic",
+        &format!("{}@{year}", naip(year)),
+        "--zoom",
+        zoom,
+        "--tile-px",
+        "256",
+        "--out-px",
+        "32",
+        "--spacing-m",
+        spacing_m,
+        "--quiet",
+    ]);
+    db.display().to_string()
+}
+
 /// The shared Brighton gallery: orthophoto, zoom 20, 256 px tiles at 0.75/1/1.25, 5 m
 /// grid, white collars as no-data, embedded with the default model.
 pub fn brighton_gallery() -> PathBuf {
+    brighton_gallery_with("default")
+}
+
+/// The shared Brighton gallery embedded with `model` (a `--model` value).
+pub fn brighton_gallery_with(model: &str) -> PathBuf {
     let args: Vec<String> = [
         "--mosaic",
         &format!("{}@2016", brighton_ortho()),
@@ -188,13 +216,17 @@ pub fn brighton_gallery() -> PathBuf {
         "--fill-rgb",
         "255,255,255",
         "--model",
-        "default",
+        model,
         "--quiet",
     ]
     .iter()
     .map(|s| s.to_string())
     .collect();
-    shared_gallery("brighton", &args)
+    let name = match model {
+        "default" => "brighton".to_string(),
+        m => format!("brighton-{m}"),
+    };
+    shared_gallery(&name, &args)
 }
 
 /// The Brighton drone photos (DJI_0018..29), in name order.
