@@ -5,7 +5,7 @@
 //! - with the photo's XMP heading and without it (4 headings tried);
 //! - retrieval only (`--no-refine`) and refined (the default budget);
 //! - for every model named in `SKYFIX_BENCH_MODELS` (comma-separated `--model` values,
-//!   default `default`), each embedding its own copy of the gallery.
+//!   default `default`), each with its own gallery (the tests' shared one for `default`).
 //!
 //! It prints p50 and p95 per stage (read, EXIF, decode, warp, embed, scan, fuse, re-rank,
 //! refine) and in total, and the same for the refinements that found nothing (their cost
@@ -16,25 +16,14 @@
 //!
 //! Not a test: it prints a report and asserts nothing about time.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::path::PathBuf;
 
 use skyfix::localize::{LocateOptions, Locator, Stages, Strategy};
 use skyfix::store::Store;
 
-fn data(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data")
-        .join(rel)
-}
-
-fn skyfix(args: &[&str]) {
-    let st = Command::new(env!("CARGO_BIN_EXE_skyfix"))
-        .args(args)
-        .status()
-        .expect("run skyfix");
-    assert!(st.success(), "skyfix {args:?} failed");
-}
+// The tests' harness: the same shared Brighton galleries and data paths.
+#[path = "../tests/util.rs"]
+mod util;
 
 /// p-th percentile (nearest rank) of `v`.
 fn pct(v: &mut [f64], p: f64) -> f64 {
@@ -74,36 +63,8 @@ fn main() {
         .and_then(|v| v.parse().ok())
         .unwrap_or(3);
     let models = std::env::var("SKYFIX_BENCH_MODELS").unwrap_or_else(|_| "default".into());
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/bench-locate");
-    std::fs::create_dir_all(&dir).unwrap();
-    let tiles = dir.join("brighton-tiles.sqlite");
-    if !tiles.exists() {
-        let tmp = dir.join("brighton-tiles.tmp.sqlite");
-        let _ = std::fs::remove_file(&tmp);
-        let mosaic = format!(
-            "{}@2016",
-            data("brighton_beach/ortho/webodm_fixture_orthophoto.tif").display()
-        );
-        skyfix(&[
-            "build",
-            "--db",
-            tmp.to_str().unwrap(),
-            "--mosaic",
-            &mosaic,
-            "--tile-px",
-            "256",
-            "--scales",
-            "0.75,1,1.25",
-            "--spacing-m",
-            "5",
-            "--fill-rgb",
-            "255,255,255",
-            "--quiet",
-        ]);
-        std::fs::rename(&tmp, &tiles).unwrap();
-    }
     let photos: Vec<PathBuf> = (19..=29)
-        .map(|i| data(&format!("brighton_beach/drone/DJI_00{i}.JPG")))
+        .map(|i| util::data(&format!("brighton_beach/drone/DJI_00{i}.JPG")))
         .collect();
     println!(
         "{} photos x {reps} runs, {} threads; ms p50/p95 per stage",
@@ -126,20 +87,7 @@ fn main() {
         "total"
     );
     for model in models.split(',') {
-        let db = dir.join(format!("brighton-{model}.sqlite"));
-        if !db.exists() {
-            let tmp = dir.join(format!("brighton-{model}.tmp.sqlite"));
-            std::fs::copy(&tiles, &tmp).unwrap();
-            skyfix(&[
-                "embed",
-                "--db",
-                tmp.to_str().unwrap(),
-                "--model",
-                model,
-                "--quiet",
-            ]);
-            std::fs::rename(&tmp, &db).unwrap();
-        }
+        let db = util::brighton_gallery_with(model);
         let store = Store::open_read(&db).unwrap();
         let mut loc = Locator::open(&store, None).unwrap();
         for heading in [true, false] {
