@@ -227,6 +227,11 @@ impl Store {
         probe(path)?;
         let mut conn = Connection::open(path)?;
         conn.busy_timeout(std::time::Duration::from_secs(30))?;
+        // Every write transaction takes the write lock when it begins: a deferred one that
+        // reads first and writes later meets a concurrent writer's commit with SQLITE_BUSY at
+        // once (its snapshot is stale, so the busy timeout cannot help), which is how two
+        // builds of one gallery failed with "database is locked".
+        conn.set_transaction_behavior(rusqlite::TransactionBehavior::Immediate);
         conn.pragma_update(None, "journal_mode", "WAL")?;
         conn.pragma_update(None, "synchronous", "NORMAL")?;
         conn.pragma_update(None, "foreign_keys", "ON")?;
