@@ -2,8 +2,14 @@
 //!
 //! 1. memory bandwidth: a parallel streaming read over the vector buffer itself;
 //! 2. exact kNN over N x 384 f32 (default N = 1,000,000; single query, k = 10) against the
-//!    bandwidth bound (bytes scanned / bandwidth);
-//!    and Q = 1, 16, 256 queries batched in one pass against Q single scans;
+//!    bandwidth bound (bytes scanned / bandwidth); the compact scan (int8 codes, then f32
+//!    for the rows the codes cannot rule out) against it, with the rows it read in f32 and
+//!    whether its top-10 equals the f32 scan's, on these random vectors and on N vectors
+//!    made from real tile embeddings (SKYFIX_BENCH_REAL=gallery.sqlite, default the locate
+//!    bench's Brighton gallery when it exists);
+//!    and Q = 1, 16, 256 queries batched in one pass against Q single scans (and, with
+//!    SKYFIX_BENCH_FAISS=1, faiss-cpu `IndexFlatIP` on the same vectors through
+//!    scripts/faiss_bench.sh);
 //! 3. the same exact search with sqlite-vec (`vec0`, crate 0.1.9) on the same vectors;
 //! 4. nearest-coordinate latency on N tiles (R*Tree in a real skyfix gallery);
 //! 5. embedding throughput of `skyfix embed` against the bare ONNX Runtime session on the
@@ -24,7 +30,7 @@ use rusqlite::{params, Connection};
 
 use skyfix::embed::{Embedder, Manifest};
 use skyfix::geo::BBox;
-use skyfix::index::{Filter, TileMeta, VectorIndex};
+use skyfix::index::{Filter, Hit, Scan, TileMeta, VectorIndex};
 use skyfix::store::embeddings::to_blob;
 use skyfix::store::writer::{GalleryWriter, NewEpoch, NewMosaic, NewTile, Record};
 use skyfix::store::{GalleryParams, TileFormat};
@@ -109,6 +115,7 @@ fn main() {
         };
         idx.push(t, v);
     }
+    idx.set_scan(Scan::Exact);
     let (knn_t, hits) = best_of(15, || idx.search(&q, 10, &Filter::default()).unwrap());
     let bound = bytes / bw;
     println!(
@@ -117,6 +124,11 @@ fn main() {
         bound * 1e3,
         knn_t / bound
     );
+
+    compact_report("random vectors", &mut idx, knn_t, &|i| {
+        vectors[(i * 7907 + 11) % n * DIM..][..DIM].to_vec()
+    });
+    idx.set_scan(Scan::Exact);
 
     // 2b. Batched: Q queries in one pass against Q single scans, same top-10.
     for nq in [1usize, 16, 256] {
@@ -148,6 +160,11 @@ fn main() {
             one_t / many_t
         );
     }
+
+    if std::env::var_os("SKYFIX_BENCH_FAISS").is_some() {
+        faiss_report(&vectors, &idx);
+    }
+    real_report(n);
 
     if std::env::var_os("SKYFIX_BENCH_KNN_ONLY").is_some() {
         return;
@@ -401,4 +418,158 @@ fn embedding(dir: &tempfile::TempDir) {
          process start and {load:.2} s model load {cmd_rate:.2} tiles/s",
         (bare_rate / pipe_rate - 1.0) * 100.0
     );
+}
+
+fn ids_of(h: &[Hit]) -> Vec<i64> {
+    h.iter().map(|h| h.id).collect()
+}
+
+/// The compact scan against the f32 scan (`exact_t`, measured before) on 100 queries.
+fn compact_report(
+    what: &str,
+    idx: &mut VectorIndex,
+    exact_t: f64,
+    query: &dyn Fn(usize) -> Vec<f32>,
+) {
+    let qs: Vec<Vec<f32>> = (0..100).map(query).collect();
+    idx.set_scan(Scan::Exact);
+    let exact: Vec<Vec<Hit>> = qs
+        .iter()
+        .map(|q| idx.search(q, 10, &Filter::default()).unwrap())
+        .collect();
+    idx.set_scan(Scan::Compact);
+    // The first compact search makes the codes; time it apart.
+    let t0 = Instant::now();
+    idx.search(&qs[0], 10, &Filter::default()).unwrap();
+    let first = t0.elapsed().as_secs_f64();
+    let (all_t, compact) = best_of(3, || {
+        qs.iter()
+            .map(|q| idx.search(q, 10, &Filter::default()).unwrap())
+            .collect::<Vec<_>>()
+    });
+    let same = exact
+        .iter()
+        .zip(&compact)
+        .filter(|(a, b)| ids_of(a) == ids_of(b))
+        .count();
+    let mut read: Vec<usize> = qs
+        .iter()
+        .map(|q| idx.compact_rescored(q, 10, &Filter::default()).unwrap())
+        .collect();
+    read.sort_unstable();
+    let per = all_t / qs.len() as f64;
+    println!(
+        "compact kNN k=10 ({what}, {} rows): {:.2} ms per query = {:.1}x the f32 scan; \
+         top-10 equal to the f32 scan's for {same}/{}; rows read in f32 median {} max {}; \
+         codes made in {:.2} s by the first search",
+        idx.len(),
+        per * 1e3,
+        exact_t / per,
+        qs.len(),
+        read[read.len() / 2],
+        read[read.len() - 1],
+        first
+    );
+}
+
+/// N vectors made from a real gallery's embeddings: each a random convex mix of two real
+/// tile vectors plus a little noise, normalised; queries are the real vectors themselves.
+fn real_report(n: usize) {
+    let path = std::env::var_os("SKYFIX_BENCH_REAL")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| "target/bench-locate/brighton-default.sqlite".into());
+    if !path.exists() {
+        println!(
+            "(no real gallery at {}: SKYFIX_BENCH_REAL=gallery.sqlite)",
+            path.display()
+        );
+        return;
+    }
+    let store = skyfix::store::Store::open_read(&path).unwrap();
+    let model = store.query_model(None).unwrap();
+    let real = VectorIndex::load(&store, &model).unwrap();
+    let dim = real.dim;
+    let m = real.len();
+    let mut r = xorshift(99);
+    let mut idx = VectorIndex::new("real", dim);
+    let mut v = vec![0f32; dim];
+    for i in 0..n {
+        let a = ((r() + 0.5) * m as f32) as usize % m;
+        let b = ((r() + 0.5) * m as f32) as usize % m;
+        let t = r() + 0.5;
+        for ((o, x), y) in v.iter_mut().zip(real.vector(a)).zip(real.vector(b)) {
+            *o = x * (1.0 - t) + y * t + 0.01 * r();
+        }
+        skyfix::embed::normalise(&mut v);
+        let tm = TileMeta {
+            id: i as i64 + 1,
+            lat: 46.0,
+            lon: -92.0,
+            epoch: "e",
+            scale: 1.0,
+        };
+        idx.push(tm, &v);
+    }
+    let q = real.vector(0).to_vec();
+    idx.set_scan(Scan::Exact);
+    let (exact_t, _) = best_of(7, || idx.search(&q, 10, &Filter::default()).unwrap());
+    println!(
+        "f32 exact kNN k=10 ({n} rows from {m} real {} embeddings of {}): {:.2} ms",
+        model.id,
+        path.display(),
+        exact_t * 1e3
+    );
+    compact_report("from real embeddings", &mut idx, exact_t, &|i| {
+        real.vector(i * 37 % m).to_vec()
+    });
+}
+
+/// faiss-cpu `IndexFlatIP` on the same vectors and queries (scripts/faiss_bench.sh), and
+/// whether its batched top-10 equals skyfix's.
+fn faiss_report(vectors: &[f32], idx: &VectorIndex) {
+    let n = vectors.len() / DIM;
+    let dir = std::path::Path::new("target/bench-faiss");
+    std::fs::create_dir_all(dir).unwrap();
+    let file = dir.join("vectors.f32");
+    let bytes: Vec<u8> = vectors.iter().flat_map(|x| x.to_le_bytes()).collect();
+    std::fs::write(&file, bytes).unwrap();
+    let out = dir.join("top10.json");
+    let threads = rayon::current_num_threads().to_string();
+    let status = std::process::Command::new("bash")
+        .args([
+            "scripts/faiss_bench.sh",
+            file.to_str().unwrap(),
+            &DIM.to_string(),
+        ])
+        .args(["--threads", &threads, "--out", out.to_str().unwrap()])
+        .status()
+        .unwrap();
+    std::fs::remove_file(&file).ok();
+    if !status.success() {
+        println!("faiss: scripts/faiss_bench.sh failed");
+        return;
+    }
+    let rep: serde_json::Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    let qs: Vec<Vec<f32>> = (0..256)
+        .map(|i| vectors[(i * 7907 + 11) % n * DIM..][..DIM].to_vec())
+        .collect();
+    let refs: Vec<&[f32]> = qs.iter().map(|q| q.as_slice()).collect();
+    let ours = idx.search_many(&refs, 10, &Filter::default()).unwrap();
+    let same = ours
+        .iter()
+        .zip(rep["Q256"].as_array().unwrap())
+        .filter(|(h, f)| {
+            let mut a: Vec<i64> = h.iter().map(|h| h.id - 1).collect();
+            let mut b: Vec<i64> = f
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_i64().unwrap())
+                .collect();
+            a.sort_unstable();
+            b.sort_unstable();
+            a == b
+        })
+        .count();
+    println!("faiss and skyfix batched top-10 sets equal for {same}/256 queries");
 }

@@ -9,6 +9,7 @@
 
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
+use std::sync::OnceLock;
 
 use rayon::prelude::*;
 use serde::Serialize;
@@ -49,6 +50,166 @@ pub struct VectorIndex {
     meta: Vec<RowMeta>,
     epochs: Vec<String>,
     vectors: Vec<f32>,
+    /// The same rows as int8 codes, for the compact scan: made by the first such scan.
+    codes: OnceLock<Codes>,
+    scan: Scan,
+}
+
+/// How [`VectorIndex::search`] reads the matrix.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Scan {
+    /// [`Scan::Compact`] from [`COMPACT_MIN_ROWS`] rows on, [`Scan::Exact`] below.
+    #[default]
+    Auto,
+    /// Every f32 row.
+    Exact,
+    /// The int8 codes, then the f32 rows of the candidates the codes cannot rule out.
+    Compact,
+}
+
+/// Rows from which [`Scan::Auto`] scans the codes: below it the f32 scan takes a few
+/// milliseconds at most and the second pass is not worth it.
+pub const COMPACT_MIN_ROWS: usize = 32_768;
+
+/// Every row as int8 codes of its difference from the gallery's mean vector, with a
+/// per-row scale (`x ≈ mean + scale · code`), and what bounds the error of a code's dot
+/// product: the norm of the row's difference from the mean and of its rounding residual.
+/// Embeddings of one kind of imagery share a large common part; coding only what differs
+/// makes the codes' steps, and so the bound, many times smaller.
+struct Codes {
+    mean: Vec<f32>,
+    codes: Vec<i8>,
+    scale: Vec<f32>,
+    norm: Vec<f32>,
+    resid: Vec<f32>,
+    /// ‖x‖ (the f32 kernel's rounding is relative to it).
+    xnorm: Vec<f32>,
+    /// Σ code (what the VNNI kernel's unsigned query adds).
+    sum: Vec<i32>,
+}
+
+impl Codes {
+    fn build(vectors: &[f32], dim: usize) -> Codes {
+        let n = vectors.len() / dim.max(1);
+        let sum = vectors
+            .par_chunks(CHUNK * dim)
+            .map(|block| {
+                let mut s = vec![0f64; dim];
+                for row in block.chunks_exact(dim) {
+                    if row.iter().all(|x| x.is_finite()) {
+                        s.iter_mut().zip(row).for_each(|(a, x)| *a += *x as f64);
+                    }
+                }
+                s
+            })
+            .reduce(
+                || vec![0f64; dim],
+                |mut a, b| {
+                    a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
+                    a
+                },
+            );
+        let mean: Vec<f32> = sum.iter().map(|s| (s / n.max(1) as f64) as f32).collect();
+        let mut codes = vec![0i8; n * dim];
+        let mut stats = vec![(0f32, 0f32, 0f32, 0f32); n];
+        codes
+            .par_chunks_mut(dim)
+            .zip(stats.par_iter_mut())
+            .zip(vectors.par_chunks(dim))
+            .for_each(|((c, st), v)| *st = Self::code(v, &mean, c));
+        let sum = codes
+            .par_chunks(dim.max(1))
+            .map(|c| c.iter().map(|x| *x as i32).sum())
+            .collect();
+        Codes {
+            mean,
+            codes,
+            scale: stats.iter().map(|s| s.0).collect(),
+            norm: stats.iter().map(|s| s.1).collect(),
+            resid: stats.iter().map(|s| s.2).collect(),
+            xnorm: stats.iter().map(|s| s.3).collect(),
+            sum,
+        }
+    }
+
+    /// Codes `v − mean` into `out`; returns (scale, ‖v − mean‖, ‖v − mean − scale·code‖,
+    /// ‖v‖).
+    /// A row with a non-finite value gets a NaN scale, so the compact scan skips it as the
+    /// exact scan skips its NaN score.
+    fn code(v: &[f32], mean: &[f32], out: &mut [i8]) -> (f32, f32, f32, f32) {
+        if !v.iter().all(|x| x.is_finite()) {
+            return (f32::NAN, 0.0, 0.0, 0.0);
+        }
+        let max = v
+            .iter()
+            .zip(mean)
+            .fold(0f32, |m, (x, mu)| m.max((x - mu).abs()));
+        let scale = if max > 0.0 { max / 127.0 } else { 0.0 };
+        let (mut norm, mut resid, mut xnorm) = (0f64, 0f64, 0f64);
+        for ((x, mu), o) in v.iter().zip(mean).zip(out.iter_mut()) {
+            let d = x - mu;
+            xnorm += (*x as f64).powi(2);
+            let c = if scale > 0.0 {
+                (d / scale).round().clamp(-127.0, 127.0)
+            } else {
+                0.0
+            };
+            *o = c as i8;
+            norm += (d as f64).powi(2);
+            resid += (d as f64 - c as f64 * scale as f64).powi(2);
+        }
+        (
+            scale,
+            norm.sqrt() as f32,
+            resid.sqrt() as f32,
+            xnorm.sqrt() as f32,
+        )
+    }
+}
+
+/// A query rounded to int8 levels for the compact scan (held as int16 for the widening
+/// kernels and offset to unsigned bytes for the VNNI one), with the norms that bound the
+/// rounding error.
+struct QueryCodes {
+    codes: Vec<i16>,
+    /// `codes + 128`.
+    unsigned: Vec<u8>,
+    scale: f32,
+    /// ‖q − scale·codes‖ and ‖scale·codes‖.
+    resid: f32,
+    norm: f32,
+    /// ‖q‖.
+    exact_norm: f32,
+}
+
+impl QueryCodes {
+    fn new(q: &[f32]) -> QueryCodes {
+        let max = q.iter().fold(0f32, |m, x| m.max(x.abs())) as f64;
+        let scale = if max > 0.0 { max / 127.0 } else { 0.0 };
+        let (mut resid, mut norm, mut exact) = (0f64, 0f64, 0f64);
+        let codes: Vec<i16> = q
+            .iter()
+            .map(|&x| {
+                let c = if scale > 0.0 {
+                    (x as f64 / scale).round().clamp(-127.0, 127.0)
+                } else {
+                    0.0
+                };
+                resid += (x as f64 - c * scale).powi(2);
+                norm += (c * scale).powi(2);
+                exact += (x as f64).powi(2);
+                c as i16
+            })
+            .collect();
+        QueryCodes {
+            unsigned: codes.iter().map(|c| (c + 128) as u8).collect(),
+            codes,
+            scale: scale as f32,
+            resid: resid.sqrt() as f32,
+            norm: norm.sqrt() as f32,
+            exact_norm: exact.sqrt() as f32,
+        }
+    }
 }
 
 /// A region restriction.
@@ -202,6 +363,106 @@ fn kernel() -> fn(&[f32], &[f32]) -> f32 {
     dot_lanes
 }
 
+/// Integer dot products of an int16 query with each `dim`-code row of `rows`, into `out`
+/// (exact: no rounding).
+fn idots_lanes(q: &QueryCodes, rows: &[i8], _sums: &[i32], out: &mut [i32]) {
+    let q = &q.codes[..];
+    let dim = q.len();
+    for (o, c) in out.iter_mut().zip(rows.chunks_exact(dim)) {
+        let mut acc = [0i32; 16];
+        let (cq, cc) = (q.chunks_exact(16), c.chunks_exact(16));
+        let (rq, rc) = (cq.remainder(), cc.remainder());
+        for (x, y) in cq.zip(cc) {
+            for i in 0..16 {
+                acc[i] += x[i] as i32 * y[i] as i32;
+            }
+        }
+        let tail: i32 = rq.iter().zip(rc).map(|(x, y)| *x as i32 * *y as i32).sum();
+        *o = acc.iter().sum::<i32>() + tail;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn idots_avx2(q: &QueryCodes, rows: &[i8], _sums: &[i32], out: &mut [i32]) {
+    use std::arch::x86_64::*;
+    let q = &q.codes[..];
+    let dim = q.len();
+    let body = dim - dim % 16;
+    for (o, c) in out.iter_mut().zip(rows.chunks_exact(dim)) {
+        let mut acc = _mm256_setzero_si256();
+        let mut i = 0;
+        while i < body {
+            // SAFETY: i + 16 <= body <= dim bounds both unaligned loads.
+            let cv = _mm256_cvtepi8_epi16(_mm_loadu_si128(c.as_ptr().add(i) as *const __m128i));
+            let qv = _mm256_loadu_si256(q.as_ptr().add(i) as *const __m256i);
+            acc = _mm256_add_epi32(acc, _mm256_madd_epi16(cv, qv));
+            i += 16;
+        }
+        let mut lanes = [0i32; 8];
+        _mm256_storeu_si256(lanes.as_mut_ptr() as *mut __m256i, acc);
+        let tail: i32 = (body..dim).map(|j| q[j] as i32 * c[j] as i32).sum();
+        *o = lanes.iter().sum::<i32>() + tail;
+    }
+}
+
+/// VNNI: `vpdpbusd` multiplies unsigned bytes by signed bytes, so the query goes in as
+/// `code + 128` and `128 · Σ code` of the row (`sums`) comes off again.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+unsafe fn idots_vnni(q: &QueryCodes, rows: &[i8], sums: &[i32], out: &mut [i32]) {
+    use std::arch::x86_64::*;
+    let (qu, qs) = (&q.unsigned[..], &q.codes[..]);
+    let dim = qu.len();
+    let body = dim - dim % 64;
+    for ((o, c), sum) in out.iter_mut().zip(rows.chunks_exact(dim)).zip(sums) {
+        let (mut a0, mut a1) = (_mm512_setzero_si512(), _mm512_setzero_si512());
+        let mut i = 0;
+        // Two accumulators, so consecutive multiply-adds do not wait on each other.
+        while i + 128 <= body {
+            // SAFETY: i + 128 <= body <= dim bounds the unaligned loads.
+            let c0 = _mm512_loadu_si512(c.as_ptr().add(i) as *const _);
+            let c1 = _mm512_loadu_si512(c.as_ptr().add(i + 64) as *const _);
+            let q0 = _mm512_loadu_si512(qu.as_ptr().add(i) as *const _);
+            let q1 = _mm512_loadu_si512(qu.as_ptr().add(i + 64) as *const _);
+            a0 = _mm512_dpbusd_epi32(a0, q0, c0);
+            a1 = _mm512_dpbusd_epi32(a1, q1, c1);
+            i += 128;
+        }
+        while i < body {
+            // SAFETY: i + 64 <= body <= dim.
+            let c0 = _mm512_loadu_si512(c.as_ptr().add(i) as *const _);
+            let q0 = _mm512_loadu_si512(qu.as_ptr().add(i) as *const _);
+            a0 = _mm512_dpbusd_epi32(a0, q0, c0);
+            i += 64;
+        }
+        let head_sum = sum - c[body..].iter().map(|x| *x as i32).sum::<i32>();
+        let tail: i32 = (body..dim).map(|j| qs[j] as i32 * c[j] as i32).sum();
+        *o = _mm512_reduce_add_epi32(_mm512_add_epi32(a0, a1)) - 128 * head_sum + tail;
+    }
+}
+
+/// The integer kernel for this CPU: AVX-512 VNNI, else AVX2, else the portable lanes.
+type IntKernel = fn(&QueryCodes, &[i8], &[i32], &mut [i32]);
+
+fn ikernel() -> IntKernel {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512bw")
+            && std::is_x86_feature_detected!("avx512f")
+            && std::is_x86_feature_detected!("avx512vnni")
+        {
+            // SAFETY: only returned after the CPU was seen to support AVX-512F, BW and VNNI.
+            return |q, c, s, o| unsafe { idots_vnni(q, c, s, o) };
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: only returned after the CPU was seen to support AVX2.
+            return |q, c, s, o| unsafe { idots_avx2(q, c, s, o) };
+        }
+    }
+    idots_lanes
+}
+
 impl VectorIndex {
     /// An empty index of `dim`-dimensional vectors.
     pub fn new(model: &str, dim: usize) -> VectorIndex {
@@ -212,7 +473,14 @@ impl VectorIndex {
             meta: Vec::new(),
             epochs: Vec::new(),
             vectors: Vec::new(),
+            codes: OnceLock::new(),
+            scan: Scan::Auto,
         }
+    }
+
+    /// How searches read the matrix from now on (the results are the same either way).
+    pub fn set_scan(&mut self, scan: Scan) {
+        self.scan = scan;
     }
 
     /// Appends a row; ids must ascend. `v` must have `dim` values.
@@ -221,6 +489,7 @@ impl VectorIndex {
         debug_assert!(self.ids.last().is_none_or(|&l| l < t.id), "ids ascend");
         self.push_meta(t);
         self.vectors.extend_from_slice(v);
+        self.codes = OnceLock::new();
     }
 
     fn push_meta(&mut self, t: TileMeta<'_>) {
@@ -339,9 +608,12 @@ impl VectorIndex {
         Ok(())
     }
 
-    /// Exact top-`k` rows by dot product with `q` among the rows `filter` keeps.
-    pub fn search(&self, q: &[f32], k: usize, filter: &Filter) -> Result<Vec<Hit>> {
-        self.check_query(q)?;
+    /// The checks every search makes, and the region's bounding box; `None` when there is
+    /// nothing to search for (`k` = 0).
+    fn prepare(&self, qs: &[&[f32]], k: usize, filter: &Filter) -> Result<Option<Prepared>> {
+        for q in qs {
+            self.check_query(q)?;
+        }
         if self.is_empty() {
             return Err(Error::NotFound(format!(
                 "the gallery of model {} is empty",
@@ -349,14 +621,39 @@ impl VectorIndex {
             )));
         }
         if k == 0 {
-            return Ok(Vec::new());
+            return Ok(None);
         }
-        let bbox = filter.region.map(|r| match r {
-            Region::Box(b) => b,
-            Region::Circle { lat, lon, radius_m } => geo::radius_bbox(lat, lon, radius_m),
-        });
-        let filtered =
-            filter.region.is_some() || !filter.epochs.is_empty() || !filter.scales.is_empty();
+        Ok(Some(Prepared {
+            bbox: filter.region.map(|r| match r {
+                Region::Box(b) => b,
+                Region::Circle { lat, lon, radius_m } => geo::radius_bbox(lat, lon, radius_m),
+            }),
+            filtered: filter.region.is_some()
+                || !filter.epochs.is_empty()
+                || !filter.scales.is_empty(),
+        }))
+    }
+
+    /// Exact top-`k` rows by dot product with `q` among the rows `filter` keeps. Large
+    /// galleries are read as int8 codes first ([`Scan`]); the result is the same.
+    pub fn search(&self, q: &[f32], k: usize, filter: &Filter) -> Result<Vec<Hit>> {
+        let Some(p) = self.prepare(&[q], k, filter)? else {
+            return Ok(Vec::new());
+        };
+        let compact = match self.scan {
+            Scan::Exact => false,
+            Scan::Compact => true,
+            // A k near the gallery's size leaves the codes nothing to rule out.
+            Scan::Auto => self.len() >= COMPACT_MIN_ROWS && k.saturating_mul(16) < self.len(),
+        };
+        Ok(if compact {
+            self.scan_compact(q, k, filter, &p).0
+        } else {
+            self.scan_exact(q, k, filter, &p)
+        })
+    }
+
+    fn scan_exact(&self, q: &[f32], k: usize, filter: &Filter, p: &Prepared) -> Vec<Hit> {
         let dim = self.dim;
         let dot = kernel();
         let heaps: Vec<TopK> = self
@@ -367,7 +664,7 @@ impl VectorIndex {
                 let base = ci * CHUNK;
                 let mut top = TopK::new(k);
                 for (i, row) in block.chunks_exact(dim).enumerate() {
-                    if filtered && !self.keep(base + i, filter, bbox.as_ref()) {
+                    if p.filtered && !self.keep(base + i, filter, p.bbox.as_ref()) {
                         continue;
                     }
                     let s = dot(q, row);
@@ -383,7 +680,110 @@ impl VectorIndex {
                 top
             })
             .collect();
-        Ok(merge(k, heaps))
+        merge(k, heaps)
+    }
+
+    /// The exact top-`k` through the int8 codes. A row's code dot product `a` is within
+    /// `b` of its true score, `b` = ‖q − q̂‖·‖x‖ + ‖q̂‖·‖x − x̂‖ (Cauchy–Schwarz) plus the f32
+    /// rounding of the exact kernel. The `k`-th best lower bound `a − b` over all rows is a
+    /// score that at least `k` rows reach, so a row whose upper bound `a + b` is below it
+    /// cannot be in the top `k`; every other row is a candidate and is scored with the
+    /// same f32 kernel as [`Scan::Exact`]. The hits, scores and tie order are therefore
+    /// those of the exact scan; only the rows read in f32 differ (their count is returned
+    /// with the hits).
+    fn scan_compact(
+        &self,
+        q: &[f32],
+        k: usize,
+        filter: &Filter,
+        p: &Prepared,
+    ) -> (Vec<Hit>, usize) {
+        let dim = self.dim;
+        let codes = self.codes.get_or_init(|| Codes::build(&self.vectors, dim));
+        let qc = QueryCodes::new(q);
+        let dot = kernel();
+        // q·x = q·mean + q·(x − mean): the first term is one f32 dot product per query.
+        let qmean = dot(q, &codes.mean);
+        let idots = ikernel();
+        // The f32 kernel's worst rounding relative to ‖q‖·‖x‖ (dim terms), taken twice so
+        // a row tied with the k-th exact score is never ruled out, and once for q·mean.
+        let gamma = (dim as f32 + 16.0) * f32::EPSILON * qc.exact_norm;
+        let mean_norm = codes.mean.iter().map(|m| m * m).sum::<f32>().sqrt();
+        let parts: Vec<(TopK, Vec<(usize, f32)>)> = codes
+            .codes
+            .par_chunks(CHUNK * dim)
+            .enumerate()
+            .map(|(ci, block)| {
+                let base = ci * CHUNK;
+                // Lower bounds (as hits, for their floor) and the rows not yet ruled out.
+                let mut lower = TopK::new(k);
+                let mut cands = Vec::new();
+                let mut dots = vec![0i32; block.len() / dim];
+                idots(&qc, block, &codes.sum[base..base + dots.len()], &mut dots);
+                for (i, &dot_i) in dots.iter().enumerate() {
+                    let r = base + i;
+                    if p.filtered && !self.keep(r, filter, p.bbox.as_ref()) {
+                        continue;
+                    }
+                    let d = qc.scale * codes.scale[r] * dot_i as f32;
+                    let a = qmean + d;
+                    if !a.is_finite() {
+                        continue;
+                    }
+                    let b = qc.resid * codes.norm[r]
+                        + qc.norm * codes.resid[r]
+                        + gamma * (2.0 * codes.xnorm[r] + mean_norm)
+                        + (qmean.abs() + d.abs()) * 4.0 * f32::EPSILON;
+                    if a + b < lower.floor() {
+                        continue;
+                    }
+                    cands.push((r, a + b));
+                    lower.push(Hit {
+                        row: r,
+                        id: self.ids[r],
+                        score: a - b,
+                    });
+                }
+                (lower, cands)
+            })
+            .collect();
+        // The k-th best lower bound over all chunks.
+        let mut lower = TopK::new(k);
+        for (l, _) in &parts {
+            for w in &l.heap {
+                lower.push(w.0);
+            }
+        }
+        let floor = lower.floor();
+        let mut top = TopK::new(k);
+        let mut rescored = 0;
+        for (_, cands) in parts {
+            for (r, upper) in cands {
+                if upper < floor {
+                    continue;
+                }
+                rescored += 1;
+                let s = dot(q, self.vector(r));
+                if s.is_nan() {
+                    continue;
+                }
+                top.push(Hit {
+                    row: r,
+                    id: self.ids[r],
+                    score: s,
+                });
+            }
+        }
+        (top.into_sorted(), rescored)
+    }
+
+    /// Rows the compact scan of `q` reads in f32 (for benchmarks: the rest of the work is
+    /// the scan of the codes).
+    pub fn compact_rescored(&self, q: &[f32], k: usize, filter: &Filter) -> Result<usize> {
+        Ok(match self.prepare(&[q], k, filter)? {
+            Some(p) => self.scan_compact(q, k, filter, &p).1,
+            None => 0,
+        })
     }
 
     /// [`Self::search`] for many queries in one pass over the matrix: each block of rows
@@ -391,27 +791,13 @@ impl VectorIndex {
     /// cache for every query instead of streaming the matrix once per query). Scores are
     /// the same dot products summed in another order (they may differ in the last bits).
     pub fn search_many(&self, qs: &[&[f32]], k: usize, filter: &Filter) -> Result<Vec<Vec<Hit>>> {
-        for q in qs {
-            self.check_query(q)?;
-        }
         if qs.len() <= 1 {
             return qs.iter().map(|q| self.search(q, k, filter)).collect();
         }
-        if self.is_empty() {
-            return Err(Error::NotFound(format!(
-                "the gallery of model {} is empty",
-                self.model
-            )));
-        }
-        if k == 0 {
+        let Some(p) = self.prepare(qs, k, filter)? else {
             return Ok(vec![Vec::new(); qs.len()]);
-        }
-        let bbox = filter.region.map(|r| match r {
-            Region::Box(b) => b,
-            Region::Circle { lat, lon, radius_m } => geo::radius_bbox(lat, lon, radius_m),
-        });
-        let filtered =
-            filter.region.is_some() || !filter.epochs.is_empty() || !filter.scales.is_empty();
+        };
+        let (bbox, filtered) = (p.bbox, p.filtered);
         let (dim, nq) = (self.dim, qs.len());
         // Queries as rows (nq x dim); a block of gallery rows read as its transpose (dim x
         // rows, column-major: the block's own memory), so the product is nq x rows.
@@ -467,6 +853,12 @@ impl VectorIndex {
         }
         Ok(per_query.into_iter().map(|h| merge(k, h)).collect())
     }
+}
+
+/// What [`VectorIndex::prepare`] found out about a search.
+struct Prepared {
+    bbox: Option<BBox>,
+    filtered: bool,
 }
 
 /// Scores one block of a batched search holds (rows x queries).
@@ -604,6 +996,114 @@ mod tests {
                 let slow = naive(&idx, &q, k, f);
                 assert!(!slow.is_empty());
                 same(&fast, &slow);
+            }
+        }
+    }
+
+    /// The CPU's integer kernel equals the portable one, bit for bit, at every dim (with
+    /// and without a tail past the vector width) and at the codes' extremes.
+    #[test]
+    fn integer_kernels_agree() {
+        let mut s = 9u64;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            s
+        };
+        for dim in [1usize, 15, 16, 63, 64, 100, 128, 129, 384, 1000] {
+            let q: Vec<f32> = (0..dim)
+                .map(|_| (next() % 2001) as f32 / 1000.0 - 1.0)
+                .collect();
+            let qc = QueryCodes::new(&q);
+            let mut rows: Vec<i8> = (0..dim * 7)
+                .map(|_| ((next() % 255) as i64 - 127) as i8)
+                .collect();
+            rows[..dim].fill(-127);
+            rows[dim..2 * dim].fill(127);
+            let sums: Vec<i32> = rows
+                .chunks_exact(dim)
+                .map(|c| c.iter().map(|x| *x as i32).sum())
+                .collect();
+            let (mut want, mut got) = (vec![0i32; 7], vec![0i32; 7]);
+            idots_lanes(&qc, &rows, &sums, &mut want);
+            ikernel()(&qc, &rows, &sums, &mut got);
+            assert_eq!(got, want, "dim {dim}");
+            let naive: Vec<i32> = rows
+                .chunks_exact(dim)
+                .map(|c| {
+                    c.iter()
+                        .zip(&qc.codes)
+                        .map(|(a, b)| *a as i32 * *b as i32)
+                        .sum()
+                })
+                .collect();
+            assert_eq!(want, naive, "dim {dim}");
+        }
+    }
+
+    /// The compact scan returns the exact scan's hits id for id and score for score: on
+    /// vectors full of true ties, on vectors that are all alike (scores crowded near the
+    /// top, the codes' worst case), with filters, with k past the kept rows, and on a
+    /// zero query.
+    #[test]
+    fn compact_scan_equals_exact_scan() {
+        let mut tied = random_index(20_001, 100, 11);
+        let mut alike = VectorIndex::new("t", 384);
+        let mut s = 3u64;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f32 / (1u64 << 53) as f32 - 0.5
+        };
+        let common: Vec<f32> = (0..384).map(|_| next()).collect();
+        for i in 0..9_000 {
+            let mut v: Vec<f32> = common.iter().map(|c| c + 0.5 * next()).collect();
+            crate::embed::normalise(&mut v);
+            let t = TileMeta {
+                id: i + 1,
+                lat: 46.0 + (i % 97) as f64 * 1e-4,
+                lon: -92.0,
+                epoch: "e",
+                scale: 1.0,
+            };
+            alike.push(t, &v);
+        }
+        let circle = Filter {
+            region: Some(Region::Circle {
+                lat: 46.005,
+                lon: -91.995,
+                radius_m: 150.0,
+            }),
+            ..Default::default()
+        };
+        // The naive reference sums in another order, so it agrees id for id only where every
+        // dot product is exact (the tied vectors); the alike ones are held to the exact scan.
+        for (idx, exact_in_any_order) in [(&mut tied, true), (&mut alike, false)] {
+            let qs = [
+                idx.vector(17).to_vec(),
+                idx.vector(idx.len() - 1).iter().map(|x| -x).collect(),
+                vec![0.0; idx.dim],
+            ];
+            for q in &qs {
+                for f in [&Filter::default(), &circle] {
+                    for k in [1, 10, 100, 100_000] {
+                        idx.set_scan(Scan::Exact);
+                        let exact = idx.search(q, k, f).unwrap();
+                        idx.set_scan(Scan::Compact);
+                        let compact = idx.search(q, k, f).unwrap();
+                        assert_eq!(compact, exact, "k {k}");
+                        if exact_in_any_order {
+                            same(&compact, &naive(idx, q, k, f));
+                        }
+                        // The codes rule out most rows for a small k.
+                        let read = idx.compact_rescored(q, k, f).unwrap();
+                        if k == 10 && f.region.is_none() && q[0] != 0.0 {
+                            assert!(read < idx.len() / 10, "{read} rows read in f32");
+                        }
+                    }
+                }
             }
         }
     }
