@@ -61,6 +61,10 @@ pub const MIGRATIONS: &[(&str, &str)] = &[
         "0005_epoch_skip_rules",
         include_str!("../../migrations/0005_epoch_skip_rules.sql"),
     ),
+    (
+        "0006_embeddings_rowid",
+        include_str!("../../migrations/0006_embeddings_rowid.sql"),
+    ),
 ];
 
 /// Latest schema version this build knows.
@@ -319,6 +323,37 @@ mod tests {
         drop(s);
         let again = Store::open_read(&db).unwrap();
         assert_eq!(again.file_schema_version().unwrap(), schema_version());
+    }
+
+    /// 384-d f32 vectors take about their own size in the file (schema 6): in the old
+    /// WITHOUT ROWID table each spilled to an overflow page and took 4.7 KB.
+    #[test]
+    fn vectors_are_stored_without_overflow_pages() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = dir.path().join("g.sqlite");
+        let s = Store::open_write(&db).unwrap();
+        s.conn.pragma_update(None, "foreign_keys", "OFF").unwrap();
+        let pages = |s: &Store| -> i64 {
+            s.conn
+                .query_row("PRAGMA page_count", [], |r| r.get(0))
+                .unwrap()
+        };
+        let before = pages(&s);
+        let v = crate::store::embeddings::to_blob(&[0.05f32; 384]);
+        for id in 1..=500i64 {
+            s.conn
+                .execute(
+                    "INSERT INTO embeddings (tile_id, model_id, vector) VALUES (?1, 'm', ?2)",
+                    rusqlite::params![id, v],
+                )
+                .unwrap();
+        }
+        let page: i64 = s
+            .conn
+            .query_row("PRAGMA page_size", [], |r| r.get(0))
+            .unwrap();
+        let per_vector = (pages(&s) - before) * page / 500;
+        assert!(per_vector < 2200, "{per_vector} bytes per 1536-byte vector");
     }
 
     /// A stored value no skyfix writes is an error naming the gallery, not a crash.
