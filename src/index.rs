@@ -79,13 +79,21 @@ pub const COMPACT_MIN_ROWS: usize = 32_768;
 struct Codes {
     mean: Vec<f32>,
     codes: Vec<i8>,
-    scale: Vec<f32>,
-    norm: Vec<f32>,
-    resid: Vec<f32>,
-    /// ‖x‖ (the f32 kernel's rounding is relative to it).
-    xnorm: Vec<f32>,
-    /// Σ code (what the VNNI kernel's unsigned query adds).
+    /// Per row, read in the same pass as its codes.
+    rows: Vec<RowCode>,
+    /// Σ code per row (what the VNNI kernel's unsigned query adds).
     sum: Vec<i32>,
+}
+
+/// A row's code scale and the norms its error bound needs.
+#[derive(Debug, Clone, Copy, Default)]
+struct RowCode {
+    scale: f32,
+    /// ‖x − mean‖ and ‖x − mean − scale·code‖.
+    norm: f32,
+    resid: f32,
+    /// ‖x‖ (the f32 kernel's rounding is relative to it).
+    xnorm: f32,
 }
 
 impl Codes {
@@ -111,10 +119,10 @@ impl Codes {
             );
         let mean: Vec<f32> = sum.iter().map(|s| (s / n.max(1) as f64) as f32).collect();
         let mut codes = vec![0i8; n * dim];
-        let mut stats = vec![(0f32, 0f32, 0f32, 0f32); n];
+        let mut rows = vec![RowCode::default(); n];
         codes
             .par_chunks_mut(dim)
-            .zip(stats.par_iter_mut())
+            .zip(rows.par_iter_mut())
             .zip(vectors.par_chunks(dim))
             .for_each(|((c, st), v)| *st = Self::code(v, &mean, c));
         let sum = codes
@@ -124,21 +132,20 @@ impl Codes {
         Codes {
             mean,
             codes,
-            scale: stats.iter().map(|s| s.0).collect(),
-            norm: stats.iter().map(|s| s.1).collect(),
-            resid: stats.iter().map(|s| s.2).collect(),
-            xnorm: stats.iter().map(|s| s.3).collect(),
+            rows,
             sum,
         }
     }
 
-    /// Codes `v − mean` into `out`; returns (scale, ‖v − mean‖, ‖v − mean − scale·code‖,
-    /// ‖v‖).
+    /// Codes `v − mean` into `out`.
     /// A row with a non-finite value gets a NaN scale, so the compact scan skips it as the
     /// exact scan skips its NaN score.
-    fn code(v: &[f32], mean: &[f32], out: &mut [i8]) -> (f32, f32, f32, f32) {
+    fn code(v: &[f32], mean: &[f32], out: &mut [i8]) -> RowCode {
         if !v.iter().all(|x| x.is_finite()) {
-            return (f32::NAN, 0.0, 0.0, 0.0);
+            return RowCode {
+                scale: f32::NAN,
+                ..RowCode::default()
+            };
         }
         let max = v
             .iter()
@@ -158,12 +165,12 @@ impl Codes {
             norm += (d as f64).powi(2);
             resid += (d as f64 - c as f64 * scale as f64).powi(2);
         }
-        (
+        RowCode {
             scale,
-            norm.sqrt() as f32,
-            resid.sqrt() as f32,
-            xnorm.sqrt() as f32,
-        )
+            norm: norm.sqrt() as f32,
+            resid: resid.sqrt() as f32,
+            xnorm: xnorm.sqrt() as f32,
+        }
     }
 }
 
@@ -715,26 +722,40 @@ impl VectorIndex {
             .enumerate()
             .map(|(ci, block)| {
                 let base = ci * CHUNK;
+                let n = block.len() / dim;
+                // The rows the filter keeps, and their code dot products: the whole block
+                // in one call, or row by row when a filter leaves out some.
+                let rows: Vec<usize> = if p.filtered {
+                    (base..base + n)
+                        .filter(|&r| self.keep(r, filter, p.bbox.as_ref()))
+                        .collect()
+                } else {
+                    Vec::new()
+                };
+                let mut dots = vec![0i32; if p.filtered { rows.len() } else { n }];
+                if p.filtered {
+                    for (o, &r) in dots.iter_mut().zip(&rows) {
+                        let c = &block[(r - base) * dim..][..dim];
+                        idots(&qc, c, &codes.sum[r..r + 1], std::slice::from_mut(o));
+                    }
+                } else {
+                    idots(&qc, block, &codes.sum[base..base + n], &mut dots);
+                }
                 // Lower bounds (as hits, for their floor) and the rows not yet ruled out.
                 let mut lower = TopK::new(k);
+                let mut floor = f32::NEG_INFINITY;
                 let mut cands = Vec::new();
-                let mut dots = vec![0i32; block.len() / dim];
-                idots(&qc, block, &codes.sum[base..base + dots.len()], &mut dots);
                 for (i, &dot_i) in dots.iter().enumerate() {
-                    let r = base + i;
-                    if p.filtered && !self.keep(r, filter, p.bbox.as_ref()) {
-                        continue;
-                    }
-                    let d = qc.scale * codes.scale[r] * dot_i as f32;
+                    let r = if p.filtered { rows[i] } else { base + i };
+                    let st = &codes.rows[r];
+                    let d = qc.scale * st.scale * dot_i as f32;
                     let a = qmean + d;
-                    if !a.is_finite() {
-                        continue;
-                    }
-                    let b = qc.resid * codes.norm[r]
-                        + qc.norm * codes.resid[r]
-                        + gamma * (2.0 * codes.xnorm[r] + mean_norm)
+                    let b = qc.resid * st.norm
+                        + qc.norm * st.resid
+                        + gamma * (2.0 * st.xnorm + mean_norm)
                         + (qmean.abs() + d.abs()) * 4.0 * f32::EPSILON;
-                    if a + b < lower.floor() {
+                    // Also false for a NaN (a row with a non-finite value).
+                    if !(a + b >= floor) {
                         continue;
                     }
                     cands.push((r, a + b));
@@ -743,6 +764,7 @@ impl VectorIndex {
                         id: self.ids[r],
                         score: a - b,
                     });
+                    floor = lower.floor();
                 }
                 (lower, cands)
             })
