@@ -754,11 +754,12 @@ impl VectorIndex {
                         + qc.norm * st.resid
                         + gamma * (2.0 * st.xnorm + mean_norm)
                         + (qmean.abs() + d.abs()) * 4.0 * f32::EPSILON;
-                    // Also false for a NaN (a row with a non-finite value).
-                    if !(a + b >= floor) {
+                    // A NaN (a row with a non-finite value) is ruled out too.
+                    let upper = a + b;
+                    if upper.is_nan() || upper < floor {
                         continue;
                     }
-                    cands.push((r, a + b));
+                    cands.push((r, upper));
                     lower.push(Hit {
                         row: r,
                         id: self.ids[r],
