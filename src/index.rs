@@ -1,6 +1,10 @@
 //! The in-memory vector matrix and the exact top-k scan (cosine = dot product of
 //! L2-normalised vectors), with region / epoch / scale filters.
 //!
+//! Large galleries are scanned through int8 codes first ([`Scan`]): a bound on each code
+//! score's error rules rows out, the rest are scored in f32, and the result is the exact
+//! scan's (see `scan_compact`).
+//!
 //! Vectors live in one contiguous `n x dim` f32 buffer. A query scans it in parallel chunks
 //! (rayon); each chunk keeps its best `k` in a bounded min-heap and the chunks' heaps are
 //! merged. The dot product is unrolled over 16 independent lanes so it vectorises, with an
@@ -66,6 +70,8 @@ pub enum Scan {
     /// The int8 codes, then the f32 rows of the candidates the codes cannot rule out.
     Compact,
 }
+
+crate::named_enum!(Scan { Auto => "auto", Exact => "exact", Compact => "compact" });
 
 /// Rows from which [`Scan::Auto`] scans the codes: below it the f32 scan takes a few
 /// milliseconds at most and the second pass is not worth it.

@@ -171,6 +171,26 @@ fn search_and_near_filters() {
         );
         assert!(d <= 15.0, "{d}");
     }
+    // The compact scan (int8 codes, then f32 for what they cannot rule out) returns the
+    // exact scan's hits on real embeddings, line for line, with and without a filter; a
+    // bad --scan is refused naming the flag.
+    for extra in [&[][..], &["--near", &near, "--radius-m", "40"][..]] {
+        let run = |scan: &str| {
+            let mut args = vec!["search", "--db", &db, "--tile", &id, "--k", "25"];
+            args.extend_from_slice(extra);
+            args.extend_from_slice(&["--scan", scan, "--json"]);
+            env.json_lines(&args)
+        };
+        let exact = run("exact");
+        assert_eq!(exact.len(), 25);
+        assert_eq!(run("compact"), exact);
+        assert_eq!(run("auto"), exact);
+    }
+    let bad = env.fails(&["search", "--db", &db, "--tile", &id, "--scan", "fast"]);
+    assert_eq!(bad.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("--scan"), "{err}");
+
     // Epoch filter on an epoch that does not exist: nothing.
     let none = env.json_lines(&[
         "search", "--db", &db, "--tile", &id, "--epoch", "1999", "--json",

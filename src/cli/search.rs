@@ -4,7 +4,7 @@ use serde::Serialize;
 
 use super::common::parse_latlon;
 use skyfix::geo::BBox;
-use skyfix::index::{Filter, Region, VectorIndex};
+use skyfix::index::{Filter, Region, Scan, VectorIndex};
 use skyfix::localize::query::embed_square;
 use skyfix::store::Store;
 use skyfix::{Error, Result};
@@ -46,6 +46,11 @@ pub struct Args {
     /// Manifest to load the gallery's model from (when its file moved).
     #[arg(long)]
     model: Option<PathBuf>,
+    /// How the vectors are read: `compact` (int8 codes, then f32 for the rows they cannot
+    /// rule out), `exact` (every f32 row) or `auto` (compact from 32768 vectors on). The
+    /// hits are the same; `exact` is there to check that.
+    #[arg(long, value_parser = super::named::<Scan>(), default_value = "auto")]
+    scan: Scan,
     /// One JSON object per hit.
     #[arg(long)]
     json: bool,
@@ -108,6 +113,8 @@ pub fn run(a: Args) -> Result<()> {
         (q, VectorIndex::load(&store, &model)?)
     };
     super::common::warn_partial(&store, &index)?;
+    let mut index = index;
+    index.set_scan(a.scan);
     let hits = index.search(&q, a.k, &filter)?;
     if !a.json {
         outln!(

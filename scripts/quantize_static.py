@@ -1,0 +1,189 @@
+"""Experiment: ONNX Runtime *static* (QDQ) int8 quantization of DINOv2-S, calibrated on real
+gallery tiles, as an alternative to scripts/quantize_model.py (dynamic).
+
+The model is first cut down (onnx.utils.Extractor) to the tensors skyfix reads (TENSORS,
+which become the graph outputs), optionally run through quant_pre_process, then quantized
+with quantize_static (QuantFormat.QDQ). Calibration tiles come from skyfix gallery SQLite
+files (table `tiles`, column `image`): `--n` tiles spread evenly over the galleries' ids
+(see calib_ids), pre-processed like skyfix does (src/embed/mod.rs: Catmull-Rom resize to
+224, /255, (x - mean) / std, NCHW float32, RGB).
+
+    python quantize_static.py SRC DST --calib G1.sqlite [--calib G2.sqlite] [--n 64]
+        [--method minmax|entropy|percentile] [--percentile 99.999] [--per-channel]
+        [--ops MatMul[,Conv,...]] [--const-matmul-only] [--activation-type QUInt8|QInt8]
+        [--weight-type QInt8|QUInt8] [--act-symmetric] [--no-preprocess]
+"""
+
+import argparse
+import io
+import os
+import sqlite3
+import sys
+import tempfile
+
+import numpy as np
+import onnx
+from PIL import Image
+
+TENSORS = [
+    "/backbone/layernorm/Add_1_output_0",
+    "/backbone/encoder/layer.5/Add_1_output_0",
+    "/backbone/encoder/layer.7/Add_1_output_0",
+]
+INPUT = "input_image"
+SIZE = 224
+MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+
+
+def open_ro(path):
+    return sqlite3.connect(f"file:{os.path.abspath(path)}?mode=ro", uri=True)
+
+
+def all_ids(path):
+    with open_ro(path) as c:
+        return [r[0] for r in c.execute("SELECT id FROM tiles ORDER BY id")]
+
+
+def calib_ids(path, m):
+    """`m` ids spread evenly over the gallery's ids (the middles of m equal slices)."""
+    ids = all_ids(path)
+    m = min(m, len(ids))
+    return [ids[(2 * i + 1) * len(ids) // (2 * m)] for i in range(m)]
+
+
+def load_tiles(path, ids):
+    """Pre-processed [len(ids), 3, 224, 224] float32, in the order of `ids`."""
+    out = np.empty((len(ids), 3, SIZE, SIZE), dtype=np.float32)
+    with open_ro(path) as c:
+        for k, i in enumerate(ids):
+            (blob,) = c.execute("SELECT image FROM tiles WHERE id = ?", (i,)).fetchone()
+            out[k] = preprocess(blob)
+    return out
+
+
+def preprocess(blob):
+    img = Image.open(io.BytesIO(blob)).convert("RGB")
+    if img.size != (SIZE, SIZE):
+        # PIL's BICUBIC is Catmull-Rom (a = -0.5), the filter skyfix resizes with.
+        img = img.resize((SIZE, SIZE), Image.BICUBIC)
+    x = np.asarray(img, dtype=np.float32) / 255.0
+    x = (x - MEAN) / STD
+    return x.transpose(2, 0, 1)
+
+
+def prune(src, dst):
+    """`src` cut down to the nodes that feed TENSORS, which become its outputs."""
+    m = onnx.load(src)
+    e = onnx.utils.Extractor(m)
+    sub = e.extract_model([i.name for i in m.graph.input], TENSORS)
+    onnx.save(sub, dst)
+
+
+def main() -> int:
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("src")
+    ap.add_argument("dst")
+    ap.add_argument("--calib", action="append", required=True, help="gallery .sqlite")
+    ap.add_argument("--n", type=int, default=64, help="calibration tiles in all")
+    ap.add_argument("--batch", type=int, default=8, help="calibration batch")
+    ap.add_argument("--method", default="minmax", choices=["minmax", "entropy", "percentile"])
+    ap.add_argument("--percentile", type=float, default=99.999)
+    ap.add_argument("--per-channel", action="store_true")
+    ap.add_argument("--ops", default="MatMul")
+    ap.add_argument(
+        "--const-matmul-only",
+        action="store_true",
+        help="leave MatMuls without a constant side (attention products) in f32",
+    )
+    ap.add_argument("--activation-type", default="QUInt8", choices=["QUInt8", "QInt8"])
+    ap.add_argument("--weight-type", default="QInt8", choices=["QUInt8", "QInt8"])
+    ap.add_argument("--act-symmetric", action="store_true")
+    ap.add_argument("--no-preprocess", action="store_true", help="skip quant_pre_process")
+    a = ap.parse_args()
+
+    per = [a.n // len(a.calib) + (k < a.n % len(a.calib)) for k in range(len(a.calib))]
+    data = np.concatenate([load_tiles(g, calib_ids(g, m)) for g, m in zip(a.calib, per)])
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self.i = 0
+
+        def get_next(self):
+            if self.i >= len(data):
+                return None
+            b = data[self.i : self.i + a.batch]
+            self.i += a.batch
+            return {INPUT: b}
+
+        def rewind(self):
+            self.i = 0
+
+    with tempfile.TemporaryDirectory() as tmp:
+        pruned = os.path.join(tmp, "pruned.onnx")
+        prune(a.src, pruned)
+        model_in = pruned
+        if not a.no_preprocess:
+            model_in = os.path.join(tmp, "pre.onnx")
+            quant_pre_process(pruned, model_in, skip_symbolic_shape=False)
+        m = onnx.load(model_in)
+        inits = {i.name for i in m.graph.initializer}
+        consts = inits | {o for n in m.graph.node if n.op_type == "Constant" for o in n.output}
+        exclude = []
+        if a.const_matmul_only:
+            exclude = [
+                n.name
+                for n in m.graph.node
+                if n.op_type == "MatMul" and not any(i in consts for i in n.input)
+            ]
+        del m
+        method = {
+            "minmax": CalibrationMethod.MinMax,
+            "entropy": CalibrationMethod.Entropy,
+            "percentile": CalibrationMethod.Percentile,
+        }[a.method]
+        extra = {
+            "ActivationSymmetric": a.act_symmetric,
+            "WeightSymmetric": True,
+            # histogram methods keep every calibrated tensor of every batch in memory
+            # unless collected in chunks
+            "CalibMaxIntermediateOutputs": 2,
+        }
+        if a.method == "percentile":
+            extra["CalibPercentile"] = a.percentile
+        part = a.dst + ".part"
+        quantize_static(
+            model_in,
+            part,
+            Reader(),
+            quant_format=QuantFormat.QDQ,
+            op_types_to_quantize=a.ops.split(","),
+            per_channel=a.per_channel,
+            activation_type=getattr(QuantType, a.activation_type),
+            weight_type=getattr(QuantType, a.weight_type),
+            nodes_to_exclude=exclude,
+            calibrate_method=method,
+            extra_options=extra,
+        )
+    model = onnx.load(part)
+    produced = {o for n in model.graph.node for o in n.output}
+    missing = [t for t in TENSORS if t not in produced]
+    if missing:
+        os.remove(part)
+        print(f"quantize_static: {a.dst} would lack tensor(s) {', '.join(missing)}", file=sys.stderr)
+        return 1
+    os.replace(part, a.dst)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
