@@ -1,5 +1,9 @@
 """Experiment: ONNX Runtime *static* (QDQ) int8 quantization of DINOv2-S, calibrated on real
-gallery tiles, as an alternative to scripts/quantize_model.py (dynamic).
+gallery tiles, as an alternative to scripts/quantize_model.py (dynamic). Not used by
+setup.sh: measured on this machine (README, "int8 model"), its best variant ran at the
+dynamic model's speed (1.87x against 1.83x f32 in one head-to-head, within noise) with a
+worse cosine to f32 (min 0.9909 against 0.9953), so the dynamic model stays. Needs
+onnxruntime 1.22, onnx 1.18 (scripts/quantize-requirements.txt) and Pillow.
 
 The model is first cut down (onnx.utils.Extractor) to the tensors skyfix reads (TENSORS,
 which become the graph outputs), optionally run through quant_pre_process, then quantized
@@ -11,7 +15,7 @@ files (table `tiles`, column `image`): `--n` tiles spread evenly over the galler
     python quantize_static.py SRC DST --calib G1.sqlite [--calib G2.sqlite] [--n 64]
         [--method minmax|entropy|percentile] [--percentile 99.999] [--per-channel]
         [--ops MatMul[,Conv,...]] [--const-matmul-only] [--activation-type QUInt8|QInt8]
-        [--weight-type QInt8|QUInt8] [--act-symmetric] [--no-preprocess]
+        [--weight-type QInt8|QUInt8] [--act-symmetric] [--no-output-q] [--no-preprocess]
 """
 
 import argparse
@@ -74,10 +78,42 @@ def preprocess(blob):
 
 def prune(src, dst):
     """`src` cut down to the nodes that feed TENSORS, which become its outputs."""
-    m = onnx.load(src)
+    m = onnx.shape_inference.infer_shapes(onnx.load(src))
+    known = {v.name for v in list(m.graph.value_info) + list(m.graph.output)}
+    # shape inference does not reach every tensor of this export; name the rest (float)
+    for t in TENSORS:
+        if t not in known:
+            m.graph.value_info.append(onnx.helper.make_tensor_value_info(t, onnx.TensorProto.FLOAT, None))
     e = onnx.utils.Extractor(m)
     sub = e.extract_model([i.name for i in m.graph.input], TENSORS)
     onnx.save(sub, dst)
+
+
+def histogram_per_batch():
+    """ORT 1.22's histogram calibrators (entropy, percentile) keep every calibrated tensor of
+    every batch in memory before building histograms (CalibMaxIntermediateOutputs only
+    works for MinMax, and there drops data): feed them one batch at a time instead; their
+    collector merges histograms across calls."""
+    from onnxruntime.quantization import calibrate
+
+    orig = calibrate.HistogramCalibrater.collect_data
+
+    class One(calibrate.CalibrationDataReader):
+        def __init__(self, b):
+            self.b = b
+
+        def get_next(self):
+            b, self.b = self.b, None
+            return b
+
+    def collect_data(self, reader):
+        while True:
+            b = reader.get_next()
+            if not b:
+                break
+            orig(self, One(b))
+
+    calibrate.HistogramCalibrater.collect_data = collect_data
 
 
 def main() -> int:
@@ -108,6 +144,11 @@ def main() -> int:
     ap.add_argument("--activation-type", default="QUInt8", choices=["QUInt8", "QInt8"])
     ap.add_argument("--weight-type", default="QInt8", choices=["QUInt8", "QInt8"])
     ap.add_argument("--act-symmetric", action="store_true")
+    ap.add_argument(
+        "--no-output-q",
+        action="store_true",
+        help="no Q/DQ on the outputs of the quantized op types (OpTypesToExcludeOutputQuantization)",
+    )
     ap.add_argument("--no-preprocess", action="store_true", help="skip quant_pre_process")
     a = ap.parse_args()
 
@@ -151,13 +192,11 @@ def main() -> int:
             "entropy": CalibrationMethod.Entropy,
             "percentile": CalibrationMethod.Percentile,
         }[a.method]
-        extra = {
-            "ActivationSymmetric": a.act_symmetric,
-            "WeightSymmetric": True,
-            # histogram methods keep every calibrated tensor of every batch in memory
-            # unless collected in chunks
-            "CalibMaxIntermediateOutputs": 2,
-        }
+        extra = {"ActivationSymmetric": a.act_symmetric, "WeightSymmetric": True}
+        if a.no_output_q:
+            extra["OpTypesToExcludeOutputQuantization"] = a.ops.split(",")
+        if a.method != "minmax":
+            histogram_per_batch()
         if a.method == "percentile":
             extra["CalibPercentile"] = a.percentile
         part = a.dst + ".part"
