@@ -13,6 +13,7 @@
 
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
+use std::sync::atomic::{AtomicUsize, Ordering as AtomicOrdering};
 use std::sync::OnceLock;
 
 use rayon::prelude::*;
@@ -57,12 +58,16 @@ pub struct VectorIndex {
     /// The same rows as int8 codes, for the compact scan: made by the first such scan.
     codes: OnceLock<Codes>,
     scan: Scan,
+    /// Full-gallery searches so far (what [`Scan::Auto`] waits on before making codes).
+    scans: AtomicUsize,
 }
 
 /// How [`VectorIndex::search`] reads the matrix.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Scan {
-    /// [`Scan::Compact`] from [`COMPACT_MIN_ROWS`] rows on, [`Scan::Exact`] below.
+    /// [`Scan::Compact`] from [`COMPACT_MIN_ROWS`] rows on, once the index has been
+    /// searched [`CODES_AFTER_SCANS`] times (making the codes costs about as much as 40
+    /// f32 scans, so a one-shot search does not pay for them); [`Scan::Exact`] before.
     #[default]
     Auto,
     /// Every f32 row.
@@ -76,6 +81,9 @@ crate::named_enum!(Scan { Auto => "auto", Exact => "exact", Compact => "compact"
 /// Rows from which [`Scan::Auto`] scans the codes: below it the f32 scan takes a few
 /// milliseconds at most and the second pass is not worth it.
 pub const COMPACT_MIN_ROWS: usize = 32_768;
+
+/// Searches after which [`Scan::Auto`] makes the codes (a server, a track, an evaluation).
+pub const CODES_AFTER_SCANS: usize = 32;
 
 /// Every row as int8 codes of its difference from the gallery's mean vector, with a
 /// per-row scale (`x ≈ mean + scale · code`), and what bounds the error of a code's dot
@@ -488,6 +496,7 @@ impl VectorIndex {
             vectors: Vec::new(),
             codes: OnceLock::new(),
             scan: Scan::Auto,
+            scans: AtomicUsize::new(0),
         }
     }
 
@@ -657,7 +666,13 @@ impl VectorIndex {
             Scan::Exact => false,
             Scan::Compact => true,
             // A k near the gallery's size leaves the codes nothing to rule out.
-            Scan::Auto => self.len() >= COMPACT_MIN_ROWS && k.saturating_mul(16) < self.len(),
+            Scan::Auto => {
+                self.len() >= COMPACT_MIN_ROWS
+                    && k.saturating_mul(16) < self.len()
+                    && (self.codes.get().is_some()
+                        || self.scans.fetch_add(1, AtomicOrdering::Relaxed) + 1
+                            >= CODES_AFTER_SCANS)
+            }
         };
         Ok(if compact {
             self.scan_compact(q, k, filter, &p).0
@@ -1027,6 +1042,30 @@ mod tests {
                 same(&fast, &slow);
             }
         }
+    }
+
+    /// Auto makes the codes only once a large index has been searched often enough to
+    /// pay for them, and the hits do not change when it switches.
+    #[test]
+    fn auto_makes_codes_after_enough_searches() {
+        let idx = random_index(COMPACT_MIN_ROWS + 5, 16, 21);
+        let q = idx.vector(3).to_vec();
+        let first = idx.search(&q, 10, &Filter::default()).unwrap();
+        for _ in 1..CODES_AFTER_SCANS - 1 {
+            assert_eq!(idx.search(&q, 10, &Filter::default()).unwrap(), first);
+        }
+        assert!(idx.codes.get().is_none(), "codes made too early");
+        assert_eq!(idx.search(&q, 10, &Filter::default()).unwrap(), first);
+        assert!(idx.codes.get().is_some(), "codes not made");
+        assert_eq!(idx.search(&q, 10, &Filter::default()).unwrap(), first);
+        // A k near the gallery's size stays exact and needs no codes.
+        let small = random_index(COMPACT_MIN_ROWS, 16, 22);
+        for _ in 0..CODES_AFTER_SCANS + 1 {
+            small
+                .search(&q, COMPACT_MIN_ROWS / 8, &Filter::default())
+                .unwrap();
+        }
+        assert!(small.codes.get().is_none());
     }
 
     /// The CPU's integer kernel equals the portable one, bit for bit, at every dim (with

@@ -47,8 +47,8 @@ pub struct Args {
     #[arg(long)]
     model: Option<PathBuf>,
     /// How the vectors are read: `compact` (int8 codes, then f32 for the rows they cannot
-    /// rule out), `exact` (every f32 row) or `auto` (compact from 32768 vectors on). The
-    /// hits are the same; `exact` is there to check that.
+    /// rule out), `exact` (every f32 row) or `auto` (exact for a one-shot search: making
+    /// the codes costs some 40 f32 scans). The hits are the same either way.
     #[arg(long, value_parser = super::named::<Scan>(), default_value = "auto")]
     scan: Scan,
     /// One JSON object per hit.
