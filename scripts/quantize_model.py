@@ -46,14 +46,20 @@ def main() -> int:
         per_channel=not a.per_tensor,
         weight_type=getattr(QuantType, a.weight_type),
     )
+    return keep_if_complete(part, a.dst, "quantize_model")
+
+
+def keep_if_complete(part: str, dst: str, prog: str) -> int:
+    """Renames the quantized `part` to `dst` when it still produces every tensor skyfix
+    reads (TENSORS); otherwise removes it and says which are missing (exit status 1)."""
     model = onnx.load(part)
     produced = {o for n in model.graph.node for o in n.output}
     missing = [t for t in TENSORS if t not in produced]
     if missing:
         os.remove(part)
-        print(f"quantize_model: {a.dst} would lack tensor(s) {', '.join(missing)}", file=sys.stderr)
+        print(f"{prog}: {dst} would lack tensor(s) {', '.join(missing)}", file=sys.stderr)
         return 1
-    os.replace(part, a.dst)
+    os.replace(part, dst)
     return 0
 
 

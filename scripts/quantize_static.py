@@ -29,11 +29,9 @@ import numpy as np
 import onnx
 from PIL import Image
 
-TENSORS = [
-    "/backbone/layernorm/Add_1_output_0",
-    "/backbone/encoder/layer.5/Add_1_output_0",
-    "/backbone/encoder/layer.7/Add_1_output_0",
-]
+# The tensors skyfix reads and the final check are quantize_model.py's (this folder).
+from quantize_model import TENSORS, keep_if_complete
+
 INPUT = "input_image"
 SIZE = 224
 MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
@@ -213,15 +211,7 @@ def main() -> int:
             calibrate_method=method,
             extra_options=extra,
         )
-    model = onnx.load(part)
-    produced = {o for n in model.graph.node for o in n.output}
-    missing = [t for t in TENSORS if t not in produced]
-    if missing:
-        os.remove(part)
-        print(f"quantize_static: {a.dst} would lack tensor(s) {', '.join(missing)}", file=sys.stderr)
-        return 1
-    os.replace(part, a.dst)
-    return 0
+    return keep_if_complete(part, a.dst, "quantize_static")
 
 
 if __name__ == "__main__":
