@@ -126,15 +126,13 @@ fn main() {
     );
 
     compact_report("random vectors", &mut idx, knn_t, &|i| {
-        vectors[(i * 7907 + 11) % n * DIM..][..DIM].to_vec()
+        query_row(&vectors, i)
     });
     idx.set_scan(Scan::Exact);
 
     // 2b. Batched: Q queries in one pass against Q single scans, same top-10.
     for nq in [1usize, 16, 256] {
-        let qs: Vec<Vec<f32>> = (0..nq)
-            .map(|i| vectors[(i * 7907 + 11) % n * DIM..][..DIM].to_vec())
-            .collect();
+        let qs: Vec<Vec<f32>> = (0..nq).map(|i| query_row(&vectors, i)).collect();
         let refs: Vec<&[f32]> = qs.iter().map(|q| q.as_slice()).collect();
         let reps = if nq >= 256 { 2 } else { 5 };
         let (one_t, singles) = best_of(reps, || {
@@ -148,10 +146,7 @@ fn main() {
         let same = singles
             .iter()
             .zip(&many)
-            .filter(|(a, b)| {
-                a.iter().map(|h| h.id).collect::<Vec<_>>()
-                    == b.iter().map(|h| h.id).collect::<Vec<_>>()
-            })
+            .filter(|(a, b)| ids_of(a) == ids_of(b))
             .count();
         println!(
             "batched kNN k=10, Q={nq}: {:.2} ms per query against {:.2} ms for Q single scans ({:.1}x); same top-10 for {same}/{nq}",
@@ -420,6 +415,13 @@ fn embedding(dir: &tempfile::TempDir) {
     );
 }
 
+/// The `i`-th query of the batched, compact and faiss measurements: a spread of rows
+/// (scripts/faiss_bench.py picks the same ones).
+fn query_row(vectors: &[f32], i: usize) -> Vec<f32> {
+    let n = vectors.len() / DIM;
+    vectors[(i * 7907 + 11) % n * DIM..][..DIM].to_vec()
+}
+
 fn ids_of(h: &[Hit]) -> Vec<i64> {
     h.iter().map(|h| h.id).collect()
 }
@@ -527,7 +529,6 @@ fn real_report(n: usize) {
 /// faiss-cpu `IndexFlatIP` on the same vectors and queries (scripts/faiss_bench.sh), and
 /// whether its batched top-10 equals skyfix's.
 fn faiss_report(vectors: &[f32], idx: &VectorIndex) {
-    let n = vectors.len() / DIM;
     let dir = std::path::Path::new("target/bench-faiss");
     std::fs::create_dir_all(dir).unwrap();
     let file = dir.join("vectors.f32");
@@ -550,9 +551,7 @@ fn faiss_report(vectors: &[f32], idx: &VectorIndex) {
         return;
     }
     let rep: serde_json::Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
-    let qs: Vec<Vec<f32>> = (0..256)
-        .map(|i| vectors[(i * 7907 + 11) % n * DIM..][..DIM].to_vec())
-        .collect();
+    let qs: Vec<Vec<f32>> = (0..256).map(|i| query_row(vectors, i)).collect();
     let refs: Vec<&[f32]> = qs.iter().map(|q| q.as_slice()).collect();
     let ours = idx.search_many(&refs, 10, &Filter::default()).unwrap();
     let same = ours

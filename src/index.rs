@@ -92,6 +92,8 @@ pub const CODES_AFTER_SCANS: usize = 32;
 /// makes the codes' steps, and so the bound, many times smaller.
 struct Codes {
     mean: Vec<f32>,
+    /// ‖mean‖ (the f32 rounding of q·mean is relative to it).
+    mean_norm: f32,
     codes: Vec<i8>,
     /// Per row, read in the same pass as its codes.
     rows: Vec<RowCode>,
@@ -134,16 +136,14 @@ impl Codes {
         let mean: Vec<f32> = sum.iter().map(|s| (s / n.max(1) as f64) as f32).collect();
         let mut codes = vec![0i8; n * dim];
         let mut rows = vec![RowCode::default(); n];
+        let mut sum = vec![0i32; n];
         codes
             .par_chunks_mut(dim)
-            .zip(rows.par_iter_mut())
+            .zip(rows.par_iter_mut().zip(sum.par_iter_mut()))
             .zip(vectors.par_chunks(dim))
-            .for_each(|((c, st), v)| *st = Self::code(v, &mean, c));
-        let sum = codes
-            .par_chunks(dim.max(1))
-            .map(|c| c.iter().map(|x| *x as i32).sum())
-            .collect();
+            .for_each(|((c, (st, sm)), v)| (*st, *sm) = Self::code(v, &mean, c));
         Codes {
+            mean_norm: mean.iter().map(|m| m * m).sum::<f32>().sqrt(),
             mean,
             codes,
             rows,
@@ -151,15 +151,16 @@ impl Codes {
         }
     }
 
-    /// Codes `v − mean` into `out`.
+    /// Codes `v − mean` into `out`; returns the row's record and Σ code.
     /// A row with a non-finite value gets a NaN scale, so the compact scan skips it as the
     /// exact scan skips its NaN score.
-    fn code(v: &[f32], mean: &[f32], out: &mut [i8]) -> RowCode {
+    fn code(v: &[f32], mean: &[f32], out: &mut [i8]) -> (RowCode, i32) {
         if !v.iter().all(|x| x.is_finite()) {
-            return RowCode {
+            let nan = RowCode {
                 scale: f32::NAN,
                 ..RowCode::default()
             };
+            return (nan, 0);
         }
         let max = v
             .iter()
@@ -167,6 +168,7 @@ impl Codes {
             .fold(0f32, |m, (x, mu)| m.max((x - mu).abs()));
         let scale = if max > 0.0 { max / 127.0 } else { 0.0 };
         let (mut norm, mut resid, mut xnorm) = (0f64, 0f64, 0f64);
+        let mut sum = 0i32;
         for ((x, mu), o) in v.iter().zip(mean).zip(out.iter_mut()) {
             let d = x - mu;
             xnorm += (*x as f64).powi(2);
@@ -176,15 +178,17 @@ impl Codes {
                 0.0
             };
             *o = c as i8;
+            sum += c as i32;
             norm += (d as f64).powi(2);
             resid += (d as f64 - c as f64 * scale as f64).powi(2);
         }
-        RowCode {
+        let row = RowCode {
             scale,
             norm: norm.sqrt() as f32,
             resid: resid.sqrt() as f32,
             xnorm: xnorm.sqrt() as f32,
-        }
+        };
+        (row, sum)
     }
 }
 
@@ -736,7 +740,6 @@ impl VectorIndex {
         // The f32 kernel's worst rounding relative to ‖q‖·‖x‖ (dim terms), taken twice so
         // a row tied with the k-th exact score is never ruled out, and once for q·mean.
         let gamma = (dim as f32 + 16.0) * f32::EPSILON * qc.exact_norm;
-        let mean_norm = codes.mean.iter().map(|m| m * m).sum::<f32>().sqrt();
         let parts: Vec<(TopK, Vec<(usize, f32)>)> = codes
             .codes
             .par_chunks(CHUNK * dim)
@@ -773,7 +776,7 @@ impl VectorIndex {
                     let a = qmean + d;
                     let b = qc.resid * st.norm
                         + qc.norm * st.resid
-                        + gamma * (2.0 * st.xnorm + mean_norm)
+                        + gamma * (2.0 * st.xnorm + codes.mean_norm)
                         + (qmean.abs() + d.abs()) * 4.0 * f32::EPSILON;
                     // A NaN (a row with a non-finite value) is ruled out too.
                     let upper = a + b;

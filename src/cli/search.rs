@@ -96,7 +96,7 @@ fn filter(a: &Args) -> Result<Filter> {
 pub fn run(a: Args) -> Result<()> {
     let filter = filter(&a)?;
     let store = Store::open_read(&a.db)?;
-    let (q, index) = if let Some(id) = a.tile {
+    let (q, mut index) = if let Some(id) = a.tile {
         let model = store.query_model(a.model_id.as_deref())?;
         let index = VectorIndex::load(&store, &model)?;
         let row = index.row_of(id).ok_or_else(|| {
@@ -113,7 +113,6 @@ pub fn run(a: Args) -> Result<()> {
         (q, VectorIndex::load(&store, &model)?)
     };
     super::common::warn_partial(&store, &index)?;
-    let mut index = index;
     index.set_scan(a.scan);
     let hits = index.search(&q, a.k, &filter)?;
     if !a.json {
