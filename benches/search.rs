@@ -143,13 +143,10 @@ fn main() {
         let (many_t, many) = best_of(reps, || {
             idx.search_many(&refs, 10, &Filter::default()).unwrap()
         });
-        let same = singles
-            .iter()
-            .zip(&many)
-            .filter(|(a, b)| ids_of(a) == ids_of(b))
-            .count();
+        // Ids, scores and order, bit for bit.
+        let same = singles.iter().zip(&many).filter(|(a, b)| a == b).count();
         println!(
-            "batched kNN k=10, Q={nq}: {:.2} ms per query against {:.2} ms for Q single scans ({:.1}x); same top-10 for {same}/{nq}",
+            "batched kNN k=10, Q={nq}: {:.2} ms per query against {:.2} ms for Q single scans ({:.1}x); hits identical to the single scans' for {same}/{nq}",
             many_t * 1e3 / nq as f64,
             one_t * 1e3 / nq as f64,
             one_t / many_t

@@ -57,6 +57,8 @@ pub struct VectorIndex {
     vectors: Vec<f32>,
     /// The same rows as int8 codes, for the compact scan: made by the first such scan.
     codes: OnceLock<Codes>,
+    /// Each row's L2 norm, for the bound of a batched search: made by the first one.
+    norms: OnceLock<Vec<f32>>,
     scan: Scan,
     /// Full-gallery searches so far (what [`Scan::Auto`] waits on before making codes).
     scans: AtomicUsize,
@@ -247,7 +249,7 @@ pub enum Region {
 }
 
 /// Which tiles a search may return.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct Filter {
     pub region: Option<Region>,
     pub epochs: Vec<String>,
@@ -376,6 +378,11 @@ unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
+/// The L2 norm of `v`, summed in f64.
+fn norm(v: &[f32]) -> f64 {
+    v.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt()
+}
+
 /// The dot-product kernel for this CPU, chosen once per search: AVX2+FMA when present.
 fn kernel() -> fn(&[f32], &[f32]) -> f32 {
     #[cfg(target_arch = "x86_64")]
@@ -499,6 +506,7 @@ impl VectorIndex {
             epochs: Vec::new(),
             vectors: Vec::new(),
             codes: OnceLock::new(),
+            norms: OnceLock::new(),
             scan: Scan::Auto,
             scans: AtomicUsize::new(0),
         }
@@ -516,6 +524,7 @@ impl VectorIndex {
         self.push_meta(t);
         self.vectors.extend_from_slice(v);
         self.codes = OnceLock::new();
+        self.norms = OnceLock::new();
     }
 
     fn push_meta(&mut self, t: TileMeta<'_>) {
@@ -835,8 +844,12 @@ impl VectorIndex {
 
     /// [`Self::search`] for many queries in one pass over the matrix: each block of rows
     /// is multiplied with all the queries at once (a matrix product, which keeps a block in
-    /// cache for every query instead of streaming the matrix once per query). Scores are
-    /// the same dot products summed in another order (they may differ in the last bits).
+    /// cache for every query instead of streaming the matrix once per query). The product
+    /// sums in another order than the single search, so its scores only bound the exact
+    /// ones: `|s̃ − s| ≤ γ·‖q‖·‖x‖` (γ covers the rounding of any order of `dim` products,
+    /// Higham's γₙ, for both). A row is scored again with the single search's kernel
+    /// unless `s̃ + γ·‖q‖·‖x‖` is below the `k`-th best exact score found so far, so the
+    /// hits, scores and tie order are those of one search each, bit for bit.
     pub fn search_many(&self, qs: &[&[f32]], k: usize, filter: &Filter) -> Result<Vec<Vec<Hit>>> {
         if qs.len() <= 1 {
             return qs.iter().map(|q| self.search(q, k, filter)).collect();
@@ -846,6 +859,18 @@ impl VectorIndex {
         };
         let (bbox, filtered) = (p.bbox, p.filtered);
         let (dim, nq) = (self.dim, qs.len());
+        let dot = kernel();
+        let norms = self.norms.get_or_init(|| {
+            self.vectors
+                .par_chunks(dim.max(1))
+                .map(|r| norm(r) as f32)
+                .collect()
+        });
+        // The bound per query, times ‖x‖ per row; the slack over dim·ε covers the rounding
+        // of s̃ ± bound and products in the subnormal range.
+        let gamma = (dim as f32 + 16.0) * f32::EPSILON;
+        let qbound: Vec<f32> = qs.iter().map(|q| gamma * norm(q) as f32).collect();
+        let tiny = (dim as f32 + 1.0) * f32::MIN_POSITIVE;
         // Queries as rows (nq x dim); a block of gallery rows read as its transpose (dim x
         // rows, column-major: the block's own memory), so the product is nq x rows.
         let qm = faer::Mat::<f32>::from_fn(nq, dim, |j, d| qs[j][d]);
@@ -854,47 +879,55 @@ impl VectorIndex {
             .vectors
             .par_chunks(block_rows * dim)
             .enumerate()
-            .map(|(ci, block)| {
-                let base = ci * block_rows;
-                let rows = block.len() / dim;
-                let keep: Vec<bool> = (0..rows)
-                    .map(|i| !filtered || self.keep(base + i, filter, bbox.as_ref()))
-                    .collect();
-                let mut tops: Vec<TopK> = (0..nq).map(|_| TopK::new(k)).collect();
-                if !keep.iter().any(|k| *k) {
-                    return tops;
-                }
-                let gt = faer::MatRef::from_column_major_slice(block, dim, rows);
-                let mut sc = faer::Mat::<f32>::zeros(nq, rows);
-                faer::linalg::matmul::matmul(
-                    sc.as_mut(),
-                    faer::Accum::Replace,
-                    qm.as_ref(),
-                    gt,
-                    1.0,
-                    faer::Par::Seq,
-                );
-                // Row by row: each row's scores for all queries are contiguous.
-                for i in (0..rows).filter(|&i| keep[i]) {
-                    let col = sc.col(i);
-                    for (j, top) in tops.iter_mut().enumerate() {
-                        let s = col[j];
-                        if s.is_nan() || s < top.floor() {
-                            continue;
-                        }
-                        top.push(Hit {
-                            row: base + i,
-                            id: self.ids[base + i],
-                            score: s,
-                        });
+            .fold(
+                || (0..nq).map(|_| TopK::new(k)).collect::<Vec<TopK>>(),
+                |mut tops, (ci, block)| {
+                    let base = ci * block_rows;
+                    let rows = block.len() / dim;
+                    let keep: Vec<bool> = (0..rows)
+                        .map(|i| !filtered || self.keep(base + i, filter, bbox.as_ref()))
+                        .collect();
+                    if !keep.iter().any(|k| *k) {
+                        return tops;
                     }
-                }
-                tops
-            })
+                    let gt = faer::MatRef::from_column_major_slice(block, dim, rows);
+                    let mut sc = faer::Mat::<f32>::zeros(nq, rows);
+                    faer::linalg::matmul::matmul(
+                        sc.as_mut(),
+                        faer::Accum::Replace,
+                        qm.as_ref(),
+                        gt,
+                        1.0,
+                        faer::Par::Seq,
+                    );
+                    // Row by row: each row's scores for all queries are contiguous.
+                    for i in (0..rows).filter(|&i| keep[i]) {
+                        let r = base + i;
+                        let col = sc.col(i);
+                        for (j, top) in tops.iter_mut().enumerate() {
+                            // A NaN (a row with a non-finite value) is left out, as by `search`.
+                            let upper = col[j] + qbound[j] * norms[r] + tiny;
+                            if upper.is_nan() || upper < top.floor() {
+                                continue;
+                            }
+                            let s = dot(qs[j], &block[i * dim..(i + 1) * dim]);
+                            if s.is_nan() || s < top.floor() {
+                                continue;
+                            }
+                            top.push(Hit {
+                                row: r,
+                                id: self.ids[r],
+                                score: s,
+                            });
+                        }
+                    }
+                    tops
+                },
+            )
             .collect();
         let mut per_query: Vec<Vec<TopK>> = (0..nq).map(|_| Vec::new()).collect();
-        for chunk in heaps {
-            for (j, t) in chunk.into_iter().enumerate() {
+        for part in heaps {
+            for (j, t) in part.into_iter().enumerate() {
                 per_query[j].push(t);
             }
         }
@@ -950,6 +983,33 @@ mod tests {
                 lon,
                 epoch: if i % 3 == 0 { "2020" } else { "2022" },
                 scale: [0.75, 1.0, 1.25][i % 3],
+            };
+            idx.push(t, &v);
+        }
+        idx
+    }
+
+    /// Unit vectors that are all alike (a common part plus noise): scores crowd near the
+    /// top and are not exact in f32, so only the same summation gives the same bits.
+    fn alike_index(n: usize, dim: usize, seed: u64) -> VectorIndex {
+        let mut idx = VectorIndex::new("t", dim);
+        let mut s = seed;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f32 / (1u64 << 53) as f32 - 0.5
+        };
+        let common: Vec<f32> = (0..dim).map(|_| next()).collect();
+        for i in 0..n {
+            let mut v: Vec<f32> = common.iter().map(|c| c + 0.5 * next()).collect();
+            crate::embed::normalise(&mut v);
+            let t = TileMeta {
+                id: i as i64 + 1,
+                lat: 46.0 + (i % 97) as f64 * 1e-4,
+                lon: -92.0,
+                epoch: "e",
+                scale: 1.0,
             };
             idx.push(t, &v);
         }
@@ -1120,27 +1180,7 @@ mod tests {
     #[test]
     fn compact_scan_equals_exact_scan() {
         let mut tied = random_index(20_001, 100, 11);
-        let mut alike = VectorIndex::new("t", 384);
-        let mut s = 3u64;
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 11) as f32 / (1u64 << 53) as f32 - 0.5
-        };
-        let common: Vec<f32> = (0..384).map(|_| next()).collect();
-        for i in 0..9_000 {
-            let mut v: Vec<f32> = common.iter().map(|c| c + 0.5 * next()).collect();
-            crate::embed::normalise(&mut v);
-            let t = TileMeta {
-                id: i + 1,
-                lat: 46.0 + (i % 97) as f64 * 1e-4,
-                lon: -92.0,
-                epoch: "e",
-                scale: 1.0,
-            };
-            alike.push(t, &v);
-        }
+        let mut alike = alike_index(9_000, 384, 3);
         let circle = Filter {
             region: Some(Region::Circle {
                 lat: 46.005,
@@ -1179,13 +1219,14 @@ mod tests {
         }
     }
 
-    /// A batch equals one search per query (the scores are exact, so id for id), with and
-    /// without filters, over several blocks and a ragged last one.
+    /// A batch equals one search per query, with and without filters, over several blocks
+    /// and a ragged last one: id for id against the naive sort where every score is exact,
+    /// and hit for hit (ids, scores to the bit, order) against single searches on vectors
+    /// whose scores the matrix product rounds differently.
     #[test]
     fn batched_search_equals_single_searches() {
-        let idx = random_index(20_001, 100, 5);
-        let qs: Vec<Vec<f32>> = (0..37).map(|i| idx.vector(i * 541).to_vec()).collect();
-        let refs: Vec<&[f32]> = qs.iter().map(|q| q.as_slice()).collect();
+        let tied = random_index(20_001, 100, 5);
+        let alike = alike_index(12_001, 384, 9);
         let filters = [
             Filter::default(),
             Filter {
@@ -1197,22 +1238,39 @@ mod tests {
                 scales: vec![1.0],
                 ..Default::default()
             },
+            Filter {
+                region: Some(Region::Circle {
+                    lat: 46.002,
+                    lon: -92.0,
+                    radius_m: 30.0,
+                }),
+                ..Default::default()
+            },
         ];
-        for f in &filters {
-            for k in [1, 10, 300] {
-                let many = idx.search_many(&refs, k, f).unwrap();
-                assert_eq!(many.len(), qs.len());
-                for (q, got) in qs.iter().zip(&many) {
-                    let want = naive(&idx, q, k, f);
-                    assert!(!want.is_empty());
-                    same(got, &want);
+        for (idx, exact) in [(&tied, true), (&alike, false)] {
+            let mut qs: Vec<Vec<f32>> = (0..37).map(|i| idx.vector(i * 317).to_vec()).collect();
+            qs.push(vec![0.0; idx.dim]);
+            let refs: Vec<&[f32]> = qs.iter().map(|q| q.as_slice()).collect();
+            for f in &filters {
+                for k in [1, 10, 300, 50_000] {
+                    let many = idx.search_many(&refs, k, f).unwrap();
+                    assert_eq!(many.len(), qs.len());
+                    for (q, got) in qs.iter().zip(&many) {
+                        assert_eq!(got, &idx.search(q, k, f).unwrap(), "k {k}");
+                        if exact {
+                            let want = naive(idx, q, k, f);
+                            assert!(want.is_empty() == got.is_empty());
+                            same(got, &want);
+                        }
+                    }
                 }
             }
         }
+        let refs: Vec<&[f32]> = (0..3).map(|i| tied.vector(i)).collect();
         let mut bad = refs.clone();
         let short = [0.0f32; 99];
         bad.push(&short);
-        assert!(idx.search_many(&bad, 5, &Filter::default()).is_err());
+        assert!(tied.search_many(&bad, 5, &Filter::default()).is_err());
     }
 
     #[test]
