@@ -6,6 +6,7 @@
 //! - graph optimisation: disabled, basic, extended, all (ONNX Runtime's default and skyfix's);
 //! - intra-op spinning: ONNX Runtime spins its idle threads by default, skyfix turns it off
 //!   (`skyfix::embed::session_builder`);
+//! - one image per run (what `locate` with a known heading does) against batches of 16;
 //! - the graph skyfix runs (only the nodes that feed the fetched tensor) against the whole
 //!   graph (the model's own saliency head too, as before skyfix pruned it).
 //!
@@ -37,6 +38,8 @@ struct Config {
     level: u8,
     spinning: bool,
     whole_graph: bool,
+    /// Images per `Session::run` (the same tiles are timed, in runs of this many).
+    batch: usize,
 }
 
 fn env_usize(name: &str, default: usize) -> usize {
@@ -70,10 +73,14 @@ fn measure(m: &Manifest, bytes: &[u8], c: Config, batches: &[Vec<f32>]) -> f64 {
     let mut s = b.commit_from_memory(&graph).unwrap();
     let input = s.inputs[0].name.clone();
     let side = m.input_size as i64;
+    let per = 3 * (side * side) as usize;
     let mut run = |px: &Vec<f32>| {
-        let t = Tensor::from_array(([BATCH as i64, 3, side, side], px.clone())).unwrap();
-        let out = s.run(ort::inputs![input.as_str() => t]).unwrap();
-        std::hint::black_box(out.len());
+        for part in px.chunks(per * c.batch) {
+            let n = (part.len() / per) as i64;
+            let t = Tensor::from_array(([n, 3, side, side], part.to_vec())).unwrap();
+            let out = s.run(ort::inputs![input.as_str() => t]).unwrap();
+            std::hint::black_box(out.len());
+        }
     };
     run(&batches[0]);
     let t0 = Instant::now();
@@ -148,9 +155,21 @@ fn main() {
         level: 3,
         spinning: false,
         whole_graph: false,
+        batch: BATCH,
     };
     let configs = [
         skyfix,
+        Config {
+            name: "one image per run (a query's latency)",
+            batch: 1,
+            ..skyfix
+        },
+        Config {
+            name: "one image per run, spinning on",
+            batch: 1,
+            spinning: true,
+            ..skyfix
+        },
         Config {
             name: "1 intra-op thread",
             threads: 1,
