@@ -326,6 +326,20 @@ impl EvalOptions {
     }
 }
 
+/// Queries prepared and ranked together: enough for the batched scans to pay, few
+/// enough that their photos stay small in memory.
+const EVAL_BATCH: usize = 32;
+
+/// A query read and prepared, waiting for its batch to be located.
+struct Job<'a> {
+    name: String,
+    p: crate::localize::query::Prepared,
+    prior: Option<Prior>,
+    lo: std::borrow::Cow<'a, LocateOptions>,
+    yaw: Option<f64>,
+    prepare_ms: f64,
+}
+
 /// How one evaluation judges and ranks: the hit rule, the gallery's classes, the options
 /// every query is located with.
 struct Judge<'a> {
@@ -363,9 +377,9 @@ impl Judge<'_> {
             .collect()
     }
 
-    /// Locates one query and scores its ranking; also returns its SDM@K curve.
-    fn row(&self, loc: &mut Locator, q: &Query) -> Result<(Row, Vec<f64>)> {
-        let name = q.path.display().to_string();
+    /// Reads and prepares one query as `locate` would, with the prior and options it is
+    /// located with.
+    fn prepare(&self, loc: &Locator, q: &Query) -> Result<Job<'_>> {
         let t = Instant::now();
         let prior = (self.o.strategy == Strategy::Neighbor).then_some(Prior {
             lat: q.lat,
@@ -380,14 +394,25 @@ impl Judge<'_> {
         }
         let p = loc.prepare(&q.path, &lo.query)?;
         let yaw = given.copied().or(p.meta.yaw_deg);
-        let full = loc.index.len();
-        let (fix, hits) = loc.locate_ranked(&name, &p, prior, &lo, full)?;
-        let ms = t.elapsed().as_secs_f64() * 1e3;
-        let ranked = self.ranked(loc, q, &hits);
+        Ok(Job {
+            name: q.path.display().to_string(),
+            p,
+            prior,
+            lo,
+            yaw,
+            prepare_ms: t.elapsed().as_secs_f64() * 1e3,
+        })
+    }
+
+    /// Scores a located query's ranking; also returns its SDM@K curve.
+    fn row(&self, loc: &Locator, q: &Query, job: Job, fix: Fix, hits: &[Hit]) -> (Row, Vec<f64>) {
+        let s = &fix.stages_ms;
+        let ms = job.prepare_ms + s.embed + s.scan + s.fuse + s.rerank + s.refine;
+        let ranked = self.ranked(loc, q, hits);
         let curve = (1..=self.o.depth)
             .map(|k| sdm_at(&positions(&ranked), q.lat, q.lon, k))
             .collect();
-        Ok((self.score(name, q, fix, yaw, ranked, ms), curve))
+        (self.score(job.name, q, fix, job.yaw, ranked, ms), curve)
     }
 
     /// The row of a located query.
@@ -481,18 +506,35 @@ pub fn evaluate(
     };
     let (mut rows, mut curves, mut failed) = (Vec::new(), Vec::new(), Vec::new());
     progress.start(queries.len() as u64);
-    for q in queries {
-        match judge.row(loc, q) {
-            Ok((row, curve)) => {
-                rows.push(row);
-                curves.push(curve);
+    let full = loc.index.len();
+    let failure = |q: &Query, e: Error| FailedQuery {
+        query: q.path.display().to_string(),
+        error: e.to_string(),
+    };
+    for batch in queries.chunks(EVAL_BATCH) {
+        let mut ready = Vec::new();
+        for q in batch {
+            match judge.prepare(loc, q) {
+                Ok(job) => ready.push((q, job)),
+                Err(e) => failed.push(failure(q, e)),
             }
-            Err(e) => failed.push(FailedQuery {
-                query: q.path.display().to_string(),
-                error: e.to_string(),
-            }),
         }
-        progress.advance(1);
+        let jobs: Vec<_> = ready
+            .iter()
+            .map(|(_, j)| (j.name.clone(), &j.p, j.prior, j.lo.as_ref()))
+            .collect();
+        let located = loc.locate_many_ranked(&jobs, full);
+        for ((q, job), r) in ready.into_iter().zip(located) {
+            match r {
+                Ok((fix, hits)) => {
+                    let (row, curve) = judge.row(loc, q, job, fix, &hits);
+                    rows.push(row);
+                    curves.push(curve);
+                }
+                Err(e) => failed.push(failure(q, e)),
+            }
+        }
+        progress.advance(batch.len() as u64);
     }
     progress.finish();
     let a = aggregate(&rows, o.depth, &curves);

@@ -281,9 +281,18 @@ struct Outcome {
 }
 
 /// The rankings of every variant (heading) of a query, and the search that made them.
+/// A query's variants embedded: their vectors and patch descriptors, and the time it took.
+struct Embedded {
+    vecs: Vec<Vec<f32>>,
+    patches: Vec<Option<crate::embed::Patches>>,
+    ms: f64,
+}
+
 struct Ranking {
     runs: Vec<Vec<Hit>>,
     search: Search,
+    /// The region the runs were searched in (the prior's circle, or none: everything).
+    region: Option<Region>,
 }
 
 /// Embeds the variants of a query [`validate::ROTATION_BATCH`] at a time: the model's
@@ -401,6 +410,15 @@ impl Locator {
         Ok(self.locate_ranked(name, p, prior, o, 0)?.0)
     }
 
+    /// What variant `i` of `p` is matched against: `region`, the asked epochs, its scale.
+    fn variant_filter(p: &Prepared, i: usize, region: Option<Region>, o: &LocateOptions) -> Filter {
+        Filter {
+            region,
+            epochs: o.epochs.clone(),
+            scales: p.variants[i].scale.into_iter().collect(),
+        }
+    }
+
     /// Top-`n` of every variant of `p` (one per heading tried), optionally in `region`.
     fn search_variants(
         &self,
@@ -410,26 +428,39 @@ impl Locator {
         n: usize,
         o: &LocateOptions,
     ) -> Result<Vec<Vec<Hit>>> {
-        // Variants matched against the same scales are ranked in one batched pass.
-        let mut runs: Vec<Vec<Hit>> = vec![Vec::new(); vecs.len()];
-        let mut done = vec![false; vecs.len()];
-        for i in 0..vecs.len() {
-            if done[i] {
-                continue;
-            }
-            let scale = p.variants[i].scale;
-            let group: Vec<usize> = (i..vecs.len())
-                .filter(|&j| p.variants[j].scale == scale)
+        Ok(self.search_all(&[(p, vecs, o)], region, n)?.remove(0))
+    }
+
+    /// [`Self::search_variants`] of many queries: variants matched against the same tiles
+    /// (scale and epochs) are ranked in one batched pass over the gallery, whichever query
+    /// they belong to; the hits are those of one search each, bit for bit.
+    fn search_all(
+        &self,
+        queries: &[(&Prepared, &[Vec<f32>], &LocateOptions)],
+        region: Option<Region>,
+        n: usize,
+    ) -> Result<Vec<Vec<Vec<Hit>>>> {
+        let mut runs: Vec<Vec<Vec<Hit>>> = queries
+            .iter()
+            .map(|(_, vecs, _)| vec![Vec::new(); vecs.len()])
+            .collect();
+        // Every (query, variant) with the filter it is searched with.
+        let mut todo: Vec<(usize, usize, Filter)> = queries
+            .iter()
+            .enumerate()
+            .flat_map(|(qi, (p, vecs, o))| {
+                (0..vecs.len()).map(move |vi| (qi, vi, Self::variant_filter(p, vi, region, o)))
+            })
+            .collect();
+        while let Some((_, _, f)) = todo.first().cloned() {
+            let (group, rest): (Vec<_>, Vec<_>) = todo.into_iter().partition(|t| t.2 == f);
+            todo = rest;
+            let qs: Vec<&[f32]> = group
+                .iter()
+                .map(|&(qi, vi, _)| queries[qi].1[vi].as_slice())
                 .collect();
-            let f = Filter {
-                region,
-                epochs: o.epochs.clone(),
-                scales: scale.into_iter().collect(),
-            };
-            let qs: Vec<&[f32]> = group.iter().map(|&j| vecs[j].as_slice()).collect();
-            for (j, hits) in group.into_iter().zip(self.index.search_many(&qs, n, &f)?) {
-                runs[j] = hits;
-                done[j] = true;
+            for ((qi, vi, _), hits) in group.into_iter().zip(self.index.search_many(&qs, n, &f)?) {
+                runs[qi][vi] = hits;
             }
         }
         Ok(runs)
@@ -460,6 +491,7 @@ impl Locator {
             Ok(Ranking {
                 runs: self.search_variants(p, vecs, None, n, o)?,
                 search,
+                region: None,
             })
         };
         match (want_neighbor, prior) {
@@ -474,6 +506,7 @@ impl Locator {
                     Ok(Ranking {
                         runs,
                         search: Search::Neighbor,
+                        region: Some(circle),
                     })
                 } else {
                     global(Search::GlobalFallback)
@@ -509,29 +542,177 @@ impl Locator {
         depth: usize,
     ) -> Result<(Fix, Vec<Hit>)> {
         o.validate()?;
-        let mut stages = Stages {
-            prep: p.stages,
-            ..Stages::default()
-        };
+        let e = self.embed_query(p)?;
         let mut t = std::time::Instant::now();
+        let ranking = self.rank(p, &e.vecs, prior.as_ref(), o, self.shallow_depth(&e, o))?;
+        let scan = query::lap(&mut t);
+        self.finish(name, p, e, ranking, prior, o, depth, scan)
+    }
+
+    /// [`Self::locate_ranked`] of many queries, each with its name, prepared photo, prior
+    /// and options, in that order; one result each. Each query is embedded alone, as
+    /// `locate` embeds it (the int8 model's activation scales are its batch's, so a
+    /// query's vector must not depend on the queries beside it); those without a prior
+    /// (a global search) are then ranked together, their variants in batched passes over
+    /// the gallery. Each fix and ranking is the one `locate_ranked` gives; a query's
+    /// `stages_ms.scan` is its share of the batched scan.
+    pub fn locate_many_ranked(
+        &mut self,
+        jobs: &[(String, &Prepared, Option<Prior>, &LocateOptions)],
+        depth: usize,
+    ) -> Vec<Result<(Fix, Vec<Hit>)>> {
+        let mut embedded: Vec<Option<Result<Embedded>>> = jobs
+            .iter()
+            .map(|(_, p, _, o)| Some(o.validate().and_then(|()| self.embed_query(p))))
+            .collect();
+        // The global searches, batched: jobs whose strategy searches everything at once.
+        let global: Vec<usize> = (0..jobs.len())
+            .filter(|&i| {
+                let (_, _, prior, o) = &jobs[i];
+                matches!(embedded[i], Some(Ok(_)))
+                    && Self::global_search(o, prior.as_ref()).is_some()
+            })
+            .collect();
+        let mut ranked: Vec<Option<Result<Ranking>>> = (0..jobs.len()).map(|_| None).collect();
+        let mut shared_scan = 0.0;
+        if !global.is_empty() {
+            let t = std::time::Instant::now();
+            let refs: Vec<&Embedded> = global
+                .iter()
+                .map(|&i| match &embedded[i] {
+                    Some(Ok(e)) => e,
+                    _ => unreachable!("only embedded jobs are searched"),
+                })
+                .collect();
+            // One depth for all (the deepest any of them needs): a top-n is a prefix of a
+            // deeper top-n, so each query sees what its own search would give.
+            let n = refs
+                .iter()
+                .zip(&global)
+                .map(|(e, &i)| self.shallow_depth(e, jobs[i].3))
+                .max()
+                .unwrap_or(1);
+            let queries: Vec<(&Prepared, &[Vec<f32>], &LocateOptions)> = global
+                .iter()
+                .zip(&refs)
+                .map(|(&i, e)| (jobs[i].1, e.vecs.as_slice(), jobs[i].3))
+                .collect();
+            match self.search_all(&queries, None, n) {
+                Ok(runs) => {
+                    for ((&i, e), mut runs) in global.iter().zip(&refs).zip(runs) {
+                        let own = self.shallow_depth(e, jobs[i].3);
+                        for r in &mut runs {
+                            r.truncate(own);
+                        }
+                        let search = Self::global_search(jobs[i].3, jobs[i].2.as_ref())
+                            .expect("a global job");
+                        ranked[i] = Some(Ok(Ranking {
+                            runs,
+                            search,
+                            region: None,
+                        }));
+                    }
+                }
+                Err(err) => {
+                    let why = err.to_string();
+                    for &i in &global {
+                        ranked[i] = Some(Err(Error::NotFound(why.clone())));
+                    }
+                }
+            }
+            shared_scan = t.elapsed().as_secs_f64() * 1e3 / global.len() as f64;
+        }
+        let mut out = Vec::with_capacity(jobs.len());
+        for (i, (name, p, prior, o)) in jobs.iter().enumerate() {
+            let e = match embedded[i].take().expect("each job once") {
+                Ok(e) => e,
+                Err(err) => {
+                    out.push(Err(err));
+                    continue;
+                }
+            };
+            let mut t = std::time::Instant::now();
+            let (ranking, scan) = match ranked[i].take() {
+                Some(r) => (r, shared_scan),
+                None => {
+                    let r = self.rank(p, &e.vecs, prior.as_ref(), o, self.shallow_depth(&e, o));
+                    (r, query::lap(&mut t))
+                }
+            };
+            out.push(ranking.and_then(|r| self.finish(name, p, e, r, *prior, o, depth, scan)));
+        }
+        out
+    }
+
+    /// Embeds every variant of `p` (one batch of up to [`validate::ROTATION_BATCH`]).
+    fn embed_query(&mut self, p: &Prepared) -> Result<Embedded> {
+        let t = std::time::Instant::now();
         let imgs: Vec<&image::RgbImage> = p.variants.iter().map(|v| &v.image).collect();
         let valid: Vec<Option<&[bool]>> = p.variants.iter().map(|v| v.valid.as_deref()).collect();
         let embedded = embed_in_batches(&mut self.embedder, &imgs, &valid)?;
-        stages.embed = query::lap(&mut t);
-        let (vecs, patches): (Vec<Vec<f32>>, Vec<Option<crate::embed::Patches>>) =
-            embedded.into_iter().map(|e| (e.global, e.patches)).unzip();
-        let k = o.k.max(1);
+        let (vecs, patches) = embedded.into_iter().map(|e| (e.global, e.patches)).unzip();
+        Ok(Embedded {
+            vecs,
+            patches,
+            ms: t.elapsed().as_secs_f64() * 1e3,
+        })
+    }
+
+    /// Whether this query's patches are verified.
+    fn reranking(&self, e: &Embedded, o: &LocateOptions) -> bool {
+        o.rerank.enabled && self.patches.is_some() && e.patches.iter().all(Option::is_some)
+    }
+
+    /// How deep each variant is ranked: the fused pool, and the verified shortlist. Only
+    /// the winning variant is ranked deeper, when a caller asks for it.
+    fn shallow_depth(&self, e: &Embedded, o: &LocateOptions) -> usize {
         // Beyond the k fused, more hits let the fusion see rival places.
+        let pool = o.k.max(1) * RIVAL_POOL;
+        pool.max(if self.reranking(e, o) {
+            o.rerank.shortlist
+        } else {
+            0
+        })
+    }
+
+    /// The kind of a search that goes straight to the whole gallery (no prior to search
+    /// around first), or `None` when a neighbour search comes first.
+    fn global_search(o: &LocateOptions, prior: Option<&Prior>) -> Option<Search> {
+        match (o.strategy, prior) {
+            (Strategy::Global, _) => Some(Search::Global),
+            (Strategy::Auto, None) => Some(Search::Global),
+            (Strategy::Neighbor, None) => Some(Search::GlobalFallback),
+            (_, Some(_)) => None,
+        }
+    }
+
+    /// The fix from a query's ranking: fusion, verification, refinement; the winning
+    /// variant's ranking, to `depth` tiles at least.
+    #[allow(clippy::too_many_arguments)]
+    fn finish(
+        &mut self,
+        name: &str,
+        p: &Prepared,
+        e: Embedded,
+        ranking: Ranking,
+        prior: Option<Prior>,
+        o: &LocateOptions,
+        depth: usize,
+        scan: f64,
+    ) -> Result<(Fix, Vec<Hit>)> {
+        let mut stages = Stages {
+            prep: p.stages,
+            embed: e.ms,
+            scan,
+            ..Stages::default()
+        };
+        let mut t = std::time::Instant::now();
+        let k = o.k.max(1);
         let pool = k * RIVAL_POOL;
-        let reranking =
-            o.rerank.enabled && self.patches.is_some() && patches.iter().all(Option::is_some);
-        let n = pool
-            .max(depth)
-            .max(if reranking { o.rerank.shortlist } else { 0 });
-        let ranking = self.rank(p, &vecs, prior.as_ref(), o, n)?;
-        stages.scan = query::lap(&mut t);
+        let reranking = self.reranking(&e, o);
+        let n = self.shallow_depth(&e, o);
         // The heading whose square scores best wins, unless verification says otherwise.
-        let (mut vi, best_hits) = ranking
+        let (mut vi, mut best_hits) = ranking
             .runs
             .iter()
             .enumerate()
@@ -541,6 +722,12 @@ impl Locator {
             .ok_or_else(|| {
                 Error::NotFound(format!("{name}: no gallery tile matches the filters"))
             })?;
+        if depth > n && best_hits.len() == n {
+            // Deeper, for the winner only: its first n hits are the same.
+            let f = Self::variant_filter(p, vi, ranking.region, o);
+            best_hits = self.index.search(&e.vecs[vi], depth, &f)?;
+            stages.scan += query::lap(&mut t);
+        }
         let fused = fuse(
             &self.index,
             &best_hits[..best_hits.len().min(pool)],
@@ -552,7 +739,7 @@ impl Locator {
         stages.fuse = query::lap(&mut t);
         let (hits, summary) = if reranking {
             let (hits, summary, winner) =
-                self.reranked(p, &ranking.runs, &patches, &best_hits, o)?;
+                self.reranked(p, &ranking.runs, &e.patches, &best_hits, o)?;
             if let Some(w) = winner {
                 vi = w;
             }
