@@ -153,6 +153,8 @@ fn main() {
         );
     }
 
+    eval_report(&idx, &vectors);
+
     if std::env::var_os("SKYFIX_BENCH_FAISS").is_some() {
         faiss_report(&vectors, &idx);
     }
@@ -417,6 +419,51 @@ fn embedding(dir: &tempfile::TempDir) {
 fn query_row(vectors: &[f32], i: usize) -> Vec<f32> {
     let n = vectors.len() / DIM;
     vectors[(i * 7907 + 11) % n * DIM..][..DIM].to_vec()
+}
+
+/// The ranking work of `skyfix eval --rotations 8` for 16 photos on this gallery: before,
+/// every heading ranked to the whole gallery one search at a time; now, the headings of
+/// all 16 ranked in one batched pass to the fused pool (k = 5 x 5), then the winning
+/// heading of each to the whole gallery. Same rankings (checked).
+fn eval_report(idx: &VectorIndex, vectors: &[f32]) {
+    let (photos, headings, full) = (16usize, 8usize, idx.len());
+    let qs: Vec<Vec<f32>> = (0..photos * headings)
+        .map(|i| query_row(vectors, 1000 + i))
+        .collect();
+    let f = Filter::default();
+    let best = |runs: &[Vec<Hit>]| {
+        (0..runs.len())
+            .max_by(|&a, &b| runs[a][0].score.total_cmp(&runs[b][0].score))
+            .unwrap()
+    };
+    let t0 = Instant::now();
+    // Each photo's winner and its whole ranking (the other headings' are dropped).
+    let before: Vec<(usize, Vec<Hit>)> = qs
+        .chunks(headings)
+        .map(|h| {
+            let mut runs: Vec<Vec<Hit>> =
+                h.iter().map(|q| idx.search(q, full, &f).unwrap()).collect();
+            let w = best(&runs);
+            (w, runs.swap_remove(w))
+        })
+        .collect();
+    let before_t = t0.elapsed().as_secs_f64();
+    let t0 = Instant::now();
+    let refs: Vec<&[f32]> = qs.iter().map(|q| q.as_slice()).collect();
+    let shallow = idx.search_many(&refs, 25, &f).unwrap();
+    let mut same = 0;
+    for (p, runs) in shallow.chunks(headings).enumerate() {
+        let w = best(runs);
+        let deep = idx.search(&qs[p * headings + w], full, &f).unwrap();
+        same += usize::from(w == before[p].0 && deep == before[p].1);
+    }
+    let after_t = t0.elapsed().as_secs_f64();
+    println!(
+        "eval ranking, {photos} photos x {headings} headings, whole-gallery rankings ({full} rows): {:.0} ms per photo before (each heading ranked to the end), {:.0} ms now (batched shallow pass, winner ranked to the end): {:.1}x; same winner and ranking for {same}/{photos}",
+        before_t * 1e3 / photos as f64,
+        after_t * 1e3 / photos as f64,
+        before_t / after_t
+    );
 }
 
 fn ids_of(h: &[Hit]) -> Vec<i64> {

@@ -27,6 +27,10 @@ use crate::store::{ModelRow, Store};
 /// Rows per parallel work unit.
 const CHUNK: usize = 8192;
 
+/// A search for `k` of at least 1/`FULL_SORT` of the rows sorts them all instead of
+/// keeping heaps.
+const FULL_SORT: usize = 8;
+
 /// Where a row's tile is (what filters and callers need).
 #[derive(Debug, Clone, Copy)]
 struct RowMeta {
@@ -697,6 +701,27 @@ impl VectorIndex {
     fn scan_exact(&self, q: &[f32], k: usize, filter: &Filter, p: &Prepared) -> Vec<Hit> {
         let dim = self.dim;
         let dot = kernel();
+        if k.saturating_mul(FULL_SORT) >= self.len() {
+            // A ranking of much of the gallery (eval's): every kept row scored, then one
+            // parallel sort, instead of heaps that keep nearly everything anyway.
+            let mut all: Vec<Hit> = self
+                .vectors
+                .par_chunks(dim)
+                .enumerate()
+                .filter(|(i, _)| !p.filtered || self.keep(*i, filter, p.bbox.as_ref()))
+                .filter_map(|(i, row)| {
+                    let s = dot(q, row);
+                    (!s.is_nan()).then(|| Hit {
+                        row: i,
+                        id: self.ids[i],
+                        score: s,
+                    })
+                })
+                .collect();
+            all.par_sort_unstable_by(|a, b| b.rank(a));
+            all.truncate(k);
+            return all;
+        }
         let heaps: Vec<TopK> = self
             .vectors
             .par_chunks(CHUNK * dim)
