@@ -77,25 +77,30 @@ fn exif_time(s: &str) -> Option<f64> {
 /// Value of a DJI XMP property, written either as an attribute (`drone-dji:K="v"`) or as
 /// an element (`<drone-dji:K>v</drone-dji:K>`).
 pub fn xmp_value(bytes: &[u8], key: &str) -> Option<f64> {
-    let text = String::from_utf8_lossy(bytes);
+    // Searched in the bytes (memchr's SIMD search): a copy of a full-size photo as text for
+    // each key cost milliseconds, seconds for a 10 MB one.
     let tag = format!("drone-dji:{key}");
-    let mut from = 0;
-    while let Some(pos) = text[from..].find(&tag) {
-        let at = from + pos + tag.len();
-        let rest = &text[at..];
-        let value = if let Some(r) = rest.strip_prefix("=\"") {
-            r.split('"').next()
-        } else if let Some(r) = rest.strip_prefix('>') {
-            r.split('<').next()
+    memchr::memmem::find_iter(bytes, tag.as_bytes()).find_map(|pos| {
+        let rest = &bytes[pos + tag.len()..];
+        let value = if let Some(r) = rest.strip_prefix(b"=\"") {
+            Some(until(r, b'"'))
+        } else if let Some(r) = rest.strip_prefix(b">") {
+            Some(until(r, b'<'))
         } else {
             None
         };
-        if let Some(v) = value.and_then(|v| v.trim().trim_start_matches('+').parse::<f64>().ok()) {
-            return Some(v);
-        }
-        from = at;
-    }
-    None
+        value
+            .and_then(|v| std::str::from_utf8(v).ok())
+            .and_then(|v| v.trim().trim_start_matches('+').parse::<f64>().ok())
+    })
+}
+
+/// `bytes` up to the first `end` (all of them when there is none).
+fn until(bytes: &[u8], end: u8) -> &[u8] {
+    bytes
+        .iter()
+        .position(|&c| c == end)
+        .map_or(bytes, |n| &bytes[..n])
 }
 
 /// Reads a photo's metadata from its bytes (missing or broken EXIF gives empty fields).
@@ -201,6 +206,22 @@ mod tests {
         let b = b"<drone-dji:GimbalYawDegree>+45.30</drone-dji:GimbalYawDegree>";
         assert_eq!(xmp_value(b, "GimbalYawDegree"), Some(45.3));
         assert_eq!(xmp_value(b, "FlightYawDegree"), None);
+        // A broken first occurrence is skipped; invalid UTF-8 around the value is harmless,
+        // inside it the value is unreadable; an unterminated value runs to the end.
+        let c = b"drone-dji:RelativeAltitude=\"x\" \xff\xfe drone-dji:RelativeAltitude=\"12.5\"";
+        assert_eq!(xmp_value(c, "RelativeAltitude"), Some(12.5));
+        assert_eq!(
+            xmp_value(b"drone-dji:GimbalYawDegree=\"1\xff\"", "GimbalYawDegree"),
+            None
+        );
+        assert_eq!(
+            xmp_value(b"drone-dji:GimbalYawDegree=\"-3", "GimbalYawDegree"),
+            Some(-3.0)
+        );
+        assert_eq!(
+            xmp_value(b"drone-dji:GimbalYawDegree", "GimbalYawDegree"),
+            None
+        );
     }
 
     #[test]
