@@ -542,3 +542,51 @@ fn eval_and_import_bad_input() {
     assert_eq!(util::db_state(&copy), before_copy, "gallery unchanged");
     assert_eq!(util::db_state(&db), before);
 }
+
+/// Eval's batched path gives each query what `locate_ranked` gives it alone: the same fix
+/// (timings aside) and the same ranking to the whole gallery, with the photo's heading
+/// and with four headings (variants of several queries in one batched pass).
+#[test]
+fn batched_ranking_equals_one_query_at_a_time() {
+    use skyfix::localize::{LocateOptions, Locator, Strategy};
+    let db = util::brighton_gallery();
+    let store = skyfix::store::Store::open_read(&db).unwrap();
+    let mut loc = Locator::open(&store, None).unwrap();
+    let photos = util::photos_in_footprint();
+    let full = loc.index.len();
+    for heading in [true, false] {
+        let mut o = LocateOptions {
+            strategy: Strategy::Global,
+            gps_prior: false,
+            ..LocateOptions::default()
+        };
+        o.query.use_heading = heading;
+        o.query.rotations = 4;
+        o.refine.enabled = false;
+        let prepared: Vec<_> = photos
+            .iter()
+            .map(|(p, _)| loc.prepare(p, &o.query).unwrap())
+            .collect();
+        let jobs: Vec<_> = photos
+            .iter()
+            .zip(&prepared)
+            .map(|((p, _), pr)| (p.display().to_string(), pr, None, &o))
+            .collect();
+        let many = loc.locate_many_ranked(&jobs, full);
+        assert_eq!(many.len(), jobs.len());
+        for ((name, pr, _, _), got) in jobs.iter().zip(many) {
+            let (mut fix, hits) = got.unwrap();
+            let (mut want, want_hits) = loc.locate_ranked(name, pr, None, &o, full).unwrap();
+            // Every tile of the scale the photo's footprint picks, beyond the fused pool.
+            assert!(hits.len() > 200, "{name}: {} hits", hits.len());
+            assert_eq!(hits, want_hits, "{name}");
+            fix.stages_ms = Default::default();
+            want.stages_ms = Default::default();
+            assert_eq!(
+                serde_json::to_value(&fix).unwrap(),
+                serde_json::to_value(&want).unwrap(),
+                "{name}"
+            );
+        }
+    }
+}
