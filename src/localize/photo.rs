@@ -82,12 +82,9 @@ pub fn xmp_value(bytes: &[u8], key: &str) -> Option<f64> {
     let tag = format!("drone-dji:{key}");
     memchr::memmem::find_iter(bytes, tag.as_bytes()).find_map(|pos| {
         let rest = &bytes[pos + tag.len()..];
-        let value = if let Some(r) = rest.strip_prefix(b"=\"") {
-            Some(until(r, b'"'))
-        } else if let Some(r) = rest.strip_prefix(b">") {
-            Some(until(r, b'<'))
-        } else {
-            None
+        let value = match rest.strip_prefix(b"=\"") {
+            Some(r) => Some(until(r, b'"')),
+            None => rest.strip_prefix(b">").map(|r| until(r, b'<')),
         };
         value
             .and_then(|v| std::str::from_utf8(v).ok())
