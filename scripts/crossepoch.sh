@@ -4,6 +4,8 @@
 # after `skyfix adapt`, north-up (heading known) and at random headings (8 tried).
 #
 #   bash scripts/crossepoch.sh [OUT_DIR]      # N=40 queries per set, SEED=7
+#   MODEL=dinov2-vits14-int8 bash scripts/crossepoch.sh   # the galleries embedded with
+#                                             # another model (default OUT_DIR target/crossepoch-MODEL)
 #
 # Writes OUT_DIR/<set>_<model>_<heading>.json (eval reports) and prints a Markdown table.
 set -euo pipefail
@@ -14,19 +16,24 @@ if [ -z "${SKYFIX:-}" ]; then
 fi
 S=${SKYFIX:-target/release/skyfix}
 D=../shared/data
-O=${1:-target/crossepoch}
+MODEL=${MODEL:-default}
+if [ "$MODEL" = default ]; then
+    O=${1:-target/crossepoch}
+else
+    O=${1:-target/crossepoch-$MODEL}
+fi
 N=${N:-40}
 SEED=${SEED:-7}
 mkdir -p "$O"
 
 naip() { ls "$D"/naip_nd/m_4709963_se_14_1_"$1"*.tif; }
 
-# gallery NAME ARGS...: built once with the default model, then copied and adapted.
+# gallery NAME ARGS...: built once with $MODEL, then copied and adapted.
 gallery() {
     local name=$1
     shift
     if [ ! -f "$O/$name.base.sqlite" ]; then
-        $S build --db "$O/$name.tmp.sqlite" "$@" --model default --quiet
+        $S build --db "$O/$name.tmp.sqlite" "$@" --model "$MODEL" --quiet
         mv "$O/$name.tmp.sqlite" "$O/$name.base.sqlite"
     fi
     if [ ! -f "$O/$name.adapted.sqlite" ]; then
@@ -76,9 +83,9 @@ evaluate naip2015 "$(naip 2015)" naip
 evaluate naip2020 "$(naip 2020)" naip
 evaluate xbd2011 "$D/xbd_joplin/joplin-tornado_00000000_post.tif" xbd
 
-python3 - "$O" <<'EOF'
+python3 - "$O" "$MODEL" <<'EOF'
 import json, sys, os
-o = sys.argv[1]
+o, model = sys.argv[1], sys.argv[2]
 sets = [("naip2015", "NAIP 2009+2010+2014 gallery, 2015 queries"),
         ("naip2020", "NAIP 2009+2010+2014 gallery, 2020 queries"),
         ("xbd2011", "xBD Joplin 2009 QuickBird gallery, 2011 WorldView-2 queries")]
@@ -90,7 +97,7 @@ for s, label in sets:
             r = json.load(open(os.path.join(o, f"{s}_{m}_{h}.json")))
             e = r["error_m"]
             print(f"| {label} | {'known (north-up)' if h == 'north' else 'random, 8 tried'} "
-                  f"| {'default' if m == 'base' else 'adapted'} "
+                  f"| {model if m == 'base' else model + ', adapted'} "
                   f"| {100 * r['recall']['1']:.1f}% | {100 * r['recall']['10']:.1f}% "
                   f"| {100 * r['refined_share']:.0f}% | {e['median']:.1f} m | {e['p90']:.1f} m "
                   f"| {r['ms_per_query']:.0f} |")
