@@ -280,7 +280,6 @@ struct Outcome {
     attempt: Option<refine::Attempt>,
 }
 
-/// The rankings of every variant (heading) of a query, and the search that made them.
 /// A query's variants embedded: their vectors and patch descriptors, and the time it took.
 struct Embedded {
     vecs: Vec<Vec<f32>>,
@@ -288,6 +287,7 @@ struct Embedded {
     ms: f64,
 }
 
+/// The rankings of every variant (heading) of a query, and the search that made them.
 struct Ranking {
     runs: Vec<Vec<Hit>>,
     search: Search,
@@ -573,7 +573,7 @@ impl Locator {
                     && Self::global_search(o, prior.as_ref()).is_some()
             })
             .collect();
-        let mut ranked: Vec<Option<Result<Ranking>>> = (0..jobs.len()).map(|_| None).collect();
+        let mut ranked: Vec<Option<Ranking>> = (0..jobs.len()).map(|_| None).collect();
         let mut shared_scan = 0.0;
         if !global.is_empty() {
             let t = std::time::Instant::now();
@@ -597,27 +597,20 @@ impl Locator {
                 .zip(&refs)
                 .map(|(&i, e)| (jobs[i].1, e.vecs.as_slice(), jobs[i].3))
                 .collect();
-            match self.search_all(&queries, None, n) {
-                Ok(runs) => {
-                    for ((&i, e), mut runs) in global.iter().zip(&refs).zip(runs) {
-                        let own = self.shallow_depth(e, jobs[i].3);
-                        for r in &mut runs {
-                            r.truncate(own);
-                        }
-                        let search = Self::global_search(jobs[i].3, jobs[i].2.as_ref())
-                            .expect("a global job");
-                        ranked[i] = Some(Ok(Ranking {
-                            runs,
-                            search,
-                            region: None,
-                        }));
+            // A batch that fails leaves each query to its own search (and its own error).
+            if let Ok(runs) = self.search_all(&queries, None, n) {
+                for ((&i, e), mut runs) in global.iter().zip(&refs).zip(runs) {
+                    let own = self.shallow_depth(e, jobs[i].3);
+                    for r in &mut runs {
+                        r.truncate(own);
                     }
-                }
-                Err(err) => {
-                    let why = err.to_string();
-                    for &i in &global {
-                        ranked[i] = Some(Err(Error::NotFound(why.clone())));
-                    }
+                    let search =
+                        Self::global_search(jobs[i].3, jobs[i].2.as_ref()).expect("a global job");
+                    ranked[i] = Some(Ranking {
+                        runs,
+                        search,
+                        region: None,
+                    });
                 }
             }
             shared_scan = t.elapsed().as_secs_f64() * 1e3 / global.len() as f64;
@@ -633,7 +626,7 @@ impl Locator {
             };
             let mut t = std::time::Instant::now();
             let (ranking, scan) = match ranked[i].take() {
-                Some(r) => (r, shared_scan),
+                Some(r) => (Ok(r), shared_scan),
                 None => {
                     let r = self.rank(p, &e.vecs, prior.as_ref(), o, self.shallow_depth(&e, o));
                     (r, query::lap(&mut t))
