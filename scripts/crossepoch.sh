@@ -28,7 +28,7 @@ mkdir -p "$O"
 
 naip() { ls "$D"/naip_nd/m_4709963_se_14_1_"$1"*.tif; }
 
-# gallery NAME ARGS...: built once with $MODEL, then copied and adapted.
+# gallery NAME ARGS...: built once with $MODEL, then copied and adapted (on the same backbone).
 gallery() {
     local name=$1
     shift
@@ -38,7 +38,7 @@ gallery() {
     fi
     if [ ! -f "$O/$name.adapted.sqlite" ]; then
         cp "$O/$name.base.sqlite" "$O/$name.tmp.sqlite"
-        $S adapt --db "$O/$name.tmp.sqlite" --json --quiet > "$O/$name.adapt.json"
+        $S adapt --db "$O/$name.tmp.sqlite" --model "$MODEL" --json --quiet > "$O/$name.adapt.json"
         mv "$O/$name.tmp.sqlite" "$O/$name.adapted.sqlite"
     fi
 }
