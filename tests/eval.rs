@@ -590,3 +590,57 @@ fn batched_ranking_equals_one_query_at_a_time() {
         }
     }
 }
+
+/// Queries that cannot be read are reported in query order with their reason, the
+/// others are evaluated, and the command ends with an error that counts them.
+#[test]
+fn unreadable_queries_are_listed_in_order() {
+    let env = Env::new();
+    let db = util::brighton_gallery();
+    let photos = util::photos_in_footprint();
+    std::fs::write(env.path("bad1.jpg"), b"not an image").unwrap();
+    std::fs::write(env.path("bad2.jpg"), b"").unwrap();
+    let mut csv = String::from("path,lat,lon\n");
+    let bad = |n: &str| format!("{},46.8,-92.1\n", env.path(n).display());
+    let good = |i: usize| {
+        format!(
+            "{},{},{}\n",
+            photos[i].0.display(),
+            photos[i].1 .0,
+            photos[i].1 .1
+        )
+    };
+    for line in [bad("bad1.jpg"), good(0), bad("bad2.jpg"), good(1)] {
+        csv.push_str(&line);
+    }
+    std::fs::write(env.path("q.csv"), csv).unwrap();
+    let (dbs, q) = (
+        db.display().to_string(),
+        env.path("q.csv").display().to_string(),
+    );
+    // The report is written, and the command says that some queries failed.
+    let out = env.fails(&[
+        "eval",
+        "--db",
+        &dbs,
+        "--queries",
+        &q,
+        "--no-refine",
+        "--json",
+        "e.json",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("2 of 4 queries could not be located"), "{err}");
+    let (a, b) = (err.find("bad1.jpg").unwrap(), err.find("bad2.jpg").unwrap());
+    assert!(a < b, "{err}");
+    let r = read_json(&env.path("e.json"));
+    assert_eq!(r["queries"], 4);
+    assert_eq!(r["evaluated"], 2);
+    let failed = r["failed"].as_array().unwrap();
+    assert_eq!(failed.len(), 2, "{r}");
+    assert!(failed[0]["query"].as_str().unwrap().ends_with("bad1.jpg"));
+    assert!(failed[1]["query"].as_str().unwrap().ends_with("bad2.jpg"));
+    assert!(failed
+        .iter()
+        .all(|f| !f["error"].as_str().unwrap().is_empty()));
+}

@@ -114,6 +114,19 @@ impl Server {
             .map(|l| serde_json::from_str(l).unwrap())
             .collect()
     }
+
+    /// The JSON lines once there are `n` of them: a line is printed beside the HTTP
+    /// answer, and the reader thread may see it a moment after the answer arrived.
+    fn lines_at_least(&self, n: usize) -> Vec<Value> {
+        let t0 = Instant::now();
+        loop {
+            let lines = self.lines();
+            if lines.len() >= n || t0.elapsed() > Duration::from_secs(30) {
+                return lines;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
 }
 
 impl Drop for Server {
@@ -213,7 +226,7 @@ fn serve_answers_like_locate_and_keeps_the_track_like_track() {
     }
     assert_eq!(answers[1]["prior"]["source"], "track");
     // The same objects were printed as JSON lines.
-    let lines = srv.lines();
+    let lines = srv.lines_at_least(3);
     assert_eq!(lines.len(), 3);
     assert_eq!(comparable(&lines[2]), comparable(&answers[2]));
     let h = srv.health();

@@ -512,28 +512,31 @@ pub fn evaluate(
         error: e.to_string(),
     };
     for batch in queries.chunks(EVAL_BATCH) {
-        let mut ready = Vec::new();
-        for q in batch {
+        // Failures are reported in query order, whichever step they come from.
+        let (mut ready, mut lost) = (Vec::new(), Vec::new());
+        for (i, q) in batch.iter().enumerate() {
             match judge.prepare(loc, q) {
-                Ok(job) => ready.push((q, job)),
-                Err(e) => failed.push(failure(q, e)),
+                Ok(job) => ready.push((i, q, job)),
+                Err(e) => lost.push((i, failure(q, e))),
             }
         }
         let jobs: Vec<_> = ready
             .iter()
-            .map(|(_, j)| (j.name.clone(), &j.p, j.prior, j.lo.as_ref()))
+            .map(|(_, _, j)| (j.name.clone(), &j.p, j.prior, j.lo.as_ref()))
             .collect();
         let located = loc.locate_many_ranked(&jobs, full);
-        for ((q, job), r) in ready.into_iter().zip(located) {
+        for ((i, q, job), r) in ready.into_iter().zip(located) {
             match r {
                 Ok((fix, hits)) => {
                     let (row, curve) = judge.row(loc, q, job, fix, &hits);
                     rows.push(row);
                     curves.push(curve);
                 }
-                Err(e) => failed.push(failure(q, e)),
+                Err(e) => lost.push((i, failure(q, e))),
             }
         }
+        lost.sort_by_key(|(i, _)| *i);
+        failed.extend(lost.into_iter().map(|(_, f)| f));
         progress.advance(batch.len() as u64);
     }
     progress.finish();
