@@ -382,6 +382,13 @@ unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
+/// The worst rounding of a `dim`-term f32 dot product in any summation order, relative to
+/// ‖q‖·‖x‖ (Higham's γₙ, with slack for the rounding of the bounds themselves): what the
+/// compact and the batched scans allow before they re-score a row exactly.
+fn rounding(dim: usize) -> f32 {
+    (dim as f32 + 16.0) * f32::EPSILON
+}
+
 /// The L2 norm of `v`, summed in f64.
 fn norm(v: &[f32]) -> f64 {
     v.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt()
@@ -773,7 +780,7 @@ impl VectorIndex {
         let idots = ikernel();
         // The f32 kernel's worst rounding relative to ‖q‖·‖x‖ (dim terms), taken twice so
         // a row tied with the k-th exact score is never ruled out, and once for q·mean.
-        let gamma = (dim as f32 + 16.0) * f32::EPSILON * qc.exact_norm;
+        let gamma = rounding(dim) * qc.exact_norm;
         let parts: Vec<(TopK, Vec<(usize, f32)>)> = codes
             .codes
             .par_chunks(CHUNK * dim)
@@ -893,7 +900,7 @@ impl VectorIndex {
         });
         // The bound per query, times ‖x‖ per row; the slack over dim·ε covers the rounding
         // of s̃ ± bound and products in the subnormal range.
-        let gamma = (dim as f32 + 16.0) * f32::EPSILON;
+        let gamma = rounding(dim);
         let qbound: Vec<f32> = qs.iter().map(|q| gamma * norm(q) as f32).collect();
         let tiny = (dim as f32 + 1.0) * f32::MIN_POSITIVE;
         // Queries as rows (nq x dim); a block of gallery rows read as its transpose (dim x
