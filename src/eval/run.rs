@@ -406,8 +406,7 @@ impl Judge<'_> {
 
     /// Scores a located query's ranking; also returns its SDM@K curve.
     fn row(&self, loc: &Locator, q: &Query, job: Job, fix: Fix, hits: &[Hit]) -> (Row, Vec<f64>) {
-        let s = &fix.stages_ms;
-        let ms = job.prepare_ms + s.embed + s.scan + s.fuse + s.rerank + s.refine;
+        let ms = job.prepare_ms + fix.stages_ms.located();
         let ranked = self.ranked(loc, q, hits);
         let curve = (1..=self.o.depth)
             .map(|k| sdm_at(&positions(&ranked), q.lat, q.lon, k))

@@ -230,15 +230,12 @@ pub struct Stages {
 impl Stages {
     pub fn total(&self) -> f64 {
         let p = &self.prep;
-        p.read
-            + p.exif
-            + p.decode
-            + p.warp
-            + self.embed
-            + self.scan
-            + self.fuse
-            + self.rerank
-            + self.refine
+        p.read + p.exif + p.decode + p.warp + self.located()
+    }
+
+    /// The stages after the photo was prepared: embedding to refinement.
+    pub fn located(&self) -> f64 {
+        self.embed + self.scan + self.fuse + self.rerank + self.refine
     }
 }
 
@@ -482,11 +479,6 @@ impl Locator {
                 .map(|h| h.score)
                 .fold(f32::NEG_INFINITY, f32::max)
         };
-        let want_neighbor = match o.strategy {
-            Strategy::Global => false,
-            Strategy::Neighbor => true,
-            Strategy::Auto => prior.is_some(),
-        };
         let global = |search| -> Result<Ranking> {
             Ok(Ranking {
                 runs: self.search_variants(p, vecs, None, n, o)?,
@@ -494,26 +486,24 @@ impl Locator {
                 region: None,
             })
         };
-        match (want_neighbor, prior) {
-            (true, Some(pr)) => {
-                let circle = Region::Circle {
-                    lat: pr.lat,
-                    lon: pr.lon,
-                    radius_m: pr.radius_m,
-                };
-                let runs = self.search_variants(p, vecs, Some(circle), n, o)?;
-                if top_score(&runs) >= o.min_score {
-                    Ok(Ranking {
-                        runs,
-                        search: Search::Neighbor,
-                        region: Some(circle),
-                    })
-                } else {
-                    global(Search::GlobalFallback)
-                }
-            }
-            (true, None) => global(Search::GlobalFallback),
-            (false, _) => global(Search::Global),
+        if let Some(search) = Self::global_search(o, prior) {
+            return global(search);
+        }
+        let pr = prior.expect("only a prior is searched around");
+        let circle = Region::Circle {
+            lat: pr.lat,
+            lon: pr.lon,
+            radius_m: pr.radius_m,
+        };
+        let runs = self.search_variants(p, vecs, Some(circle), n, o)?;
+        if top_score(&runs) >= o.min_score {
+            Ok(Ranking {
+                runs,
+                search: Search::Neighbor,
+                region: Some(circle),
+            })
+        } else {
+            global(Search::GlobalFallback)
         }
     }
 
@@ -561,63 +551,51 @@ impl Locator {
         jobs: &[(String, &Prepared, Option<Prior>, &LocateOptions)],
         depth: usize,
     ) -> Vec<Result<(Fix, Vec<Hit>)>> {
-        let mut embedded: Vec<Option<Result<Embedded>>> = jobs
+        let embedded: Vec<Result<Embedded>> = jobs
             .iter()
-            .map(|(_, p, _, o)| Some(o.validate().and_then(|()| self.embed_query(p))))
+            .map(|(_, p, _, o)| o.validate().and_then(|()| self.embed_query(p)))
             .collect();
-        // The global searches, batched: jobs whose strategy searches everything at once.
-        let global: Vec<usize> = (0..jobs.len())
-            .filter(|&i| {
-                let (_, _, prior, o) = &jobs[i];
-                matches!(embedded[i], Some(Ok(_)))
-                    && Self::global_search(o, prior.as_ref()).is_some()
+        // The global searches, batched: embedded jobs whose strategy searches everything
+        // at once, with the kind of search each reports.
+        let global: Vec<(usize, &Embedded, Search)> = jobs
+            .iter()
+            .zip(&embedded)
+            .enumerate()
+            .filter_map(|(i, ((_, _, prior, o), e))| {
+                Some((i, e.as_ref().ok()?, Self::global_search(o, prior.as_ref())?))
             })
             .collect();
-        let mut ranked: Vec<Option<Ranking>> = (0..jobs.len()).map(|_| None).collect();
-        let mut shared_scan = 0.0;
-        if !global.is_empty() {
-            let t = std::time::Instant::now();
-            let refs: Vec<&Embedded> = global
-                .iter()
-                .map(|&i| match &embedded[i] {
-                    Some(Ok(e)) => e,
-                    _ => unreachable!("only embedded jobs are searched"),
-                })
-                .collect();
-            // One depth for all (the deepest any of them needs): a top-n is a prefix of a
-            // deeper top-n, so each query sees what its own search would give.
-            let n = refs
-                .iter()
-                .zip(&global)
-                .map(|(e, &i)| self.shallow_depth(e, jobs[i].3))
-                .max()
-                .unwrap_or(1);
-            let queries: Vec<(&Prepared, &[Vec<f32>], &LocateOptions)> = global
-                .iter()
-                .zip(&refs)
-                .map(|(&i, e)| (jobs[i].1, e.vecs.as_slice(), jobs[i].3))
-                .collect();
-            // A batch that fails leaves each query to its own search (and its own error).
-            if let Ok(runs) = self.search_all(&queries, None, n) {
-                for ((&i, e), mut runs) in global.iter().zip(&refs).zip(runs) {
-                    let own = self.shallow_depth(e, jobs[i].3);
-                    for r in &mut runs {
-                        r.truncate(own);
-                    }
-                    let search =
-                        Self::global_search(jobs[i].3, jobs[i].2.as_ref()).expect("a global job");
-                    ranked[i] = Some(Ranking {
-                        runs,
-                        search,
-                        region: None,
-                    });
+        let mut ranked: Vec<Option<Ranking>> = jobs.iter().map(|_| None).collect();
+        let t = std::time::Instant::now();
+        // One depth for all (the deepest any of them needs): a top-n is a prefix of a
+        // deeper top-n, so each query sees what its own search would give.
+        let depths: Vec<usize> = global
+            .iter()
+            .map(|&(i, e, _)| self.shallow_depth(e, jobs[i].3))
+            .collect();
+        let queries: Vec<(&Prepared, &[Vec<f32>], &LocateOptions)> = global
+            .iter()
+            .map(|&(i, e, _)| (jobs[i].1, e.vecs.as_slice(), jobs[i].3))
+            .collect();
+        let n = depths.iter().copied().max().unwrap_or(0);
+        // A batch that fails leaves each query to its own search (and its own error); no
+        // queries, no search.
+        if let Ok(all) = self.search_all(&queries, None, n) {
+            for ((&(i, _, search), own), mut runs) in global.iter().zip(depths).zip(all) {
+                for r in &mut runs {
+                    r.truncate(own);
                 }
+                ranked[i] = Some(Ranking {
+                    runs,
+                    search,
+                    region: None,
+                });
             }
-            shared_scan = t.elapsed().as_secs_f64() * 1e3 / global.len() as f64;
         }
+        let shared_scan = t.elapsed().as_secs_f64() * 1e3 / global.len().max(1) as f64;
         let mut out = Vec::with_capacity(jobs.len());
-        for (i, (name, p, prior, o)) in jobs.iter().enumerate() {
-            let e = match embedded[i].take().expect("each job once") {
+        for ((i, (name, p, prior, o)), e) in jobs.iter().enumerate().zip(embedded) {
+            let e = match e {
                 Ok(e) => e,
                 Err(err) => {
                     out.push(Err(err));
