@@ -3,8 +3,9 @@
 //! 1. memory bandwidth: a parallel streaming read over the vector buffer itself;
 //! 2. exact kNN over N x 384 f32 (default N = 1,000,000; single query, k = 10) against the
 //!    bandwidth bound (bytes scanned / bandwidth); the compact scan (int8 codes, then f32
-//!    for the rows the codes cannot rule out) against it, with the rows it read in f32 and
-//!    whether its top-10 equals the f32 scan's, on these random vectors and on N vectors
+//!    for the rows the codes cannot rule out) against it, with the rows it read in f32 (and
+//!    past the head's first pass, where the vectors get one) and whether its top-10 equals
+//!    the f32 scan's, on these random vectors and on N vectors
 //!    made from real tile embeddings (SKYFIX_BENCH_REAL=gallery.sqlite, default the locate
 //!    bench's Brighton gallery when it exists);
 //!    and Q = 1, 16, 256 queries batched in one pass against Q single scans (and, with
@@ -498,16 +499,28 @@ fn compact_report(
         .zip(&compact)
         .filter(|(a, b)| ids_of(a) == ids_of(b))
         .count();
-    let mut read: Vec<usize> = qs
+    let stats: Vec<_> = qs
         .iter()
-        .map(|q| idx.compact_rescored(q, 10, &Filter::default()).unwrap())
+        .map(|q| idx.compact_stats(q, 10, &Filter::default()).unwrap())
         .collect();
+    let mut read: Vec<usize> = stats.iter().map(|s| s.rescored).collect();
     read.sort_unstable();
+    let mut past: Vec<usize> = stats.iter().filter_map(|s| s.head).collect();
+    past.sort_unstable();
+    let head = if past.is_empty() {
+        "no head (the variance is not concentrated)".to_string()
+    } else {
+        format!(
+            "rows past the head median {} max {}",
+            past[past.len() / 2],
+            past[past.len() - 1]
+        )
+    };
     let per = all_t / qs.len() as f64;
     println!(
         "compact kNN k=10 ({what}, {} rows): {:.2} ms per query = {:.1}x the f32 scan; \
-         top-10 equal to the f32 scan's for {same}/{}; rows read in f32 median {} max {}; \
-         codes made in {:.2} s by the first search",
+         top-10 equal to the f32 scan's for {same}/{}; {head}; rows read in f32 median {} \
+         max {}; codes made in {:.2} s by the first search",
         idx.len(),
         per * 1e3,
         exact_t / per,

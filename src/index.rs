@@ -3,7 +3,9 @@
 //!
 //! Large galleries are scanned through int8 codes first ([`Scan`]): a bound on each code
 //! score's error rules rows out, the rest are scored in f32, and the result is the exact
-//! scan's (see `scan_compact`).
+//! scan's (see `scan_compact`). Where the vectors vary mostly along a few directions (real
+//! embeddings do), a first pass over 64-byte codes of their principal components rules out
+//! most rows before the full codes are read (`head`).
 //!
 //! Vectors live in one contiguous `n x dim` f32 buffer. A query scans it in parallel chunks
 //! (rayon); each chunk keeps its best `k` in a bounded min-heap and the chunks' heaps are
@@ -13,7 +15,7 @@
 
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
-use std::sync::atomic::{AtomicUsize, Ordering as AtomicOrdering};
+use std::sync::atomic::{AtomicU32, AtomicUsize, Ordering as AtomicOrdering};
 use std::sync::OnceLock;
 
 use rayon::prelude::*;
@@ -23,6 +25,9 @@ use crate::error::{Error, Result};
 use crate::geo::{self, BBox};
 use crate::store::embeddings::decode_into;
 use crate::store::{ModelRow, Store};
+
+mod head;
+use head::Head;
 
 /// Rows per parallel work unit.
 const CHUNK: usize = 8192;
@@ -72,8 +77,9 @@ pub struct VectorIndex {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Scan {
     /// [`Scan::Compact`] from [`COMPACT_MIN_ROWS`] rows on, once the index has been
-    /// searched [`CODES_AFTER_SCANS`] times (making the codes costs about as much as 40
-    /// f32 scans, so a one-shot search does not pay for them); [`Scan::Exact`] before.
+    /// searched [`CODES_AFTER_SCANS`] times (making the codes costs about as much as 60
+    /// f32 scans, 100 with a head, so a one-shot search does not pay for them);
+    /// [`Scan::Exact`] before.
     #[default]
     Auto,
     /// Every f32 row.
@@ -105,6 +111,9 @@ struct Codes {
     rows: Vec<RowCode>,
     /// Σ code per row (what the VNNI kernel's unsigned query adds).
     sum: Vec<i32>,
+    /// The first pass over the strongest principal directions, where they hold most of
+    /// the variance (real embeddings; see `head`).
+    head: Option<Head>,
 }
 
 /// A row's code scale and the norms its error bound needs.
@@ -150,6 +159,7 @@ impl Codes {
             .for_each(|((c, (st, sm)), v)| (*st, *sm) = Self::code(v, &mean, c));
         Codes {
             mean_norm: mean.iter().map(|m| m * m).sum::<f32>().sqrt(),
+            head: Head::build(vectors, dim, &mean),
             mean,
             codes,
             rows,
@@ -757,120 +767,134 @@ impl VectorIndex {
     }
 
     /// The exact top-`k` through the int8 codes. A row's code dot product `a` is within
-    /// `b` of its true score, `b` = ‖q − q̂‖·‖x‖ + ‖q̂‖·‖x − x̂‖ (Cauchy–Schwarz) plus the f32
-    /// rounding of the exact kernel. The `k`-th best lower bound `a − b` over all rows is a
-    /// score that at least `k` rows reach, so a row whose upper bound `a + b` is below it
-    /// cannot be in the top `k`; every other row is a candidate and is scored with the
-    /// same f32 kernel as [`Scan::Exact`]. The hits, scores and tie order are therefore
-    /// those of the exact scan; only the rows read in f32 differ (their count is returned
-    /// with the hits).
+    /// `b` of its true score, `b` = ‖q − q̂‖·‖x − mean‖ + ‖q̂‖·‖x − x̂‖ (Cauchy–Schwarz) plus
+    /// the f32 rounding of the exact kernel. The `k`-th best lower bound `a − b` over all
+    /// rows is a score that at least `k` rows reach, so a row whose upper bound `a + b` is
+    /// below it cannot be in the top `k`; every other row is a candidate and is scored
+    /// with the same f32 kernel as [`Scan::Exact`]. The hits, scores and tie order are
+    /// therefore those of the exact scan; only the rows read in f32 differ.
+    ///
+    /// Where the codes have a head (the gallery varies mostly along a few directions), a
+    /// first pass of the same kind over its 64-byte codes rules out most rows, and only
+    /// the rest are read in the full codes.
     fn scan_compact(
         &self,
         q: &[f32],
         k: usize,
         filter: &Filter,
         p: &Prepared,
-    ) -> (Vec<Hit>, usize) {
+    ) -> (Vec<Hit>, CompactStats) {
         let dim = self.dim;
         let codes = self.codes.get_or_init(|| Codes::build(&self.vectors, dim));
-        let qc = QueryCodes::new(q);
         let dot = kernel();
         // q·x = q·mean + q·(x − mean): the first term is one f32 dot product per query.
         let qmean = dot(q, &codes.mean);
-        let idots = ikernel();
         // The f32 kernel's worst rounding relative to ‖q‖·‖x‖ (dim terms), taken twice so
         // a row tied with the k-th exact score is never ruled out, and once for q·mean.
+        let qc = QueryCodes::new(q);
         let gamma = rounding(dim) * qc.exact_norm;
-        let parts: Vec<(TopK, Vec<(usize, f32)>)> = codes
-            .codes
-            .par_chunks(CHUNK * dim)
-            .enumerate()
-            .map(|(ci, block)| {
-                let base = ci * CHUNK;
-                let n = block.len() / dim;
-                // The rows the filter keeps, and their code dot products: the whole block
-                // in one call, or row by row when a filter leaves out some.
-                let rows: Vec<usize> = if p.filtered {
-                    (base..base + n)
-                        .filter(|&r| self.keep(r, filter, p.bbox.as_ref()))
-                        .collect()
-                } else {
-                    Vec::new()
-                };
-                let mut dots = vec![0i32; if p.filtered { rows.len() } else { n }];
-                if p.filtered {
-                    for (o, &r) in dots.iter_mut().zip(&rows) {
-                        let c = &block[(r - base) * dim..][..dim];
-                        idots(&qc, c, &codes.sum[r..r + 1], std::slice::from_mut(o));
+        // A code estimate `d` of q·(x − mean) within `e`, for a row of norm `xnorm`: the
+        // estimate of q·x and its whole error bound.
+        let bound = |d: f32, e: f32, xnorm: f32| {
+            let b = e
+                + gamma * (2.0 * xnorm + codes.mean_norm)
+                + (qmean.abs() + d.abs()) * 4.0 * f32::EPSILON;
+            (qmean + d, b)
+        };
+        let keep = |r: usize| self.keep(r, filter, p.bbox.as_ref());
+        let ex = head::Exact {
+            qmean,
+            gamma,
+            mean_norm: codes.mean_norm,
+        };
+        let keep_ref: &(dyn Fn(usize) -> bool + Sync) = &keep;
+        let survivors: Option<Vec<usize>> = codes.head.as_ref().map(|h| {
+            let hq = h.query(q);
+            h.survivors(&hq, &ex, k, p.filtered.then_some(keep_ref))
+        });
+        let idots = ikernel();
+        let full = |r: usize, dt: i32| {
+            let st = &codes.rows[r];
+            let d = qc.scale * st.scale * dt as f32;
+            let (a, b) = bound(d, qc.resid * st.norm + qc.norm * st.resid, st.xnorm);
+            (r, a, b)
+        };
+        let sums = |r: usize, o: &[i32]| &codes.sum[r..r + o.len()];
+        let shared = SharedFloor::new();
+        let parts: Vec<Bounded> = match &survivors {
+            None => codes
+                .codes
+                .par_chunks(CHUNK * dim)
+                .enumerate()
+                .map(|(ci, block)| {
+                    let base = ci * CHUNK;
+                    let (rows, dots) =
+                        block_dots(block, dim, base, p.filtered, &keep, |r, c, o| {
+                            idots(&qc, c, sums(r, o), o)
+                        });
+                    bounded(
+                        k,
+                        &shared,
+                        rows_of(&rows, base, &dots).map(|(r, dt)| full(r, dt)),
+                    )
+                })
+                .collect(),
+            Some(rows) => rows
+                .par_chunks(SURVIVOR_CHUNK)
+                .map(|rs| {
+                    let mut dots = vec![0i32; rs.len()];
+                    for (i, (o, &r)) in dots.iter_mut().zip(rs).enumerate() {
+                        if let Some(&next) = rs.get(i + PREFETCH_AHEAD) {
+                            prefetch(&codes.codes[next * dim..][..dim]);
+                        }
+                        let o = std::slice::from_mut(o);
+                        idots(&qc, &codes.codes[r * dim..][..dim], sums(r, o), o);
                     }
-                } else {
-                    idots(&qc, block, &codes.sum[base..base + n], &mut dots);
-                }
-                // Lower bounds (as hits, for their floor) and the rows not yet ruled out.
-                let mut lower = TopK::new(k);
-                let mut floor = f32::NEG_INFINITY;
-                let mut cands = Vec::new();
-                for (i, &dot_i) in dots.iter().enumerate() {
-                    let r = if p.filtered { rows[i] } else { base + i };
-                    let st = &codes.rows[r];
-                    let d = qc.scale * st.scale * dot_i as f32;
-                    let a = qmean + d;
-                    let b = qc.resid * st.norm
-                        + qc.norm * st.resid
-                        + gamma * (2.0 * st.xnorm + codes.mean_norm)
-                        + (qmean.abs() + d.abs()) * 4.0 * f32::EPSILON;
-                    // A NaN (a row with a non-finite value) is ruled out too.
-                    let upper = a + b;
-                    if upper.is_nan() || upper < floor {
-                        continue;
+                    bounded(
+                        k,
+                        &shared,
+                        rs.iter().zip(&dots).map(|(&r, &dt)| full(r, dt)),
+                    )
+                })
+                .collect(),
+        };
+        // The candidates in f32, in parallel, each block's next rows fetched ahead.
+        let rows = candidates(k, parts);
+        let tops: Vec<TopK> = rows
+            .par_chunks(RESCORE_CHUNK)
+            .map(|rs| {
+                let mut top = TopK::new(k);
+                for (i, &r) in rs.iter().enumerate() {
+                    if let Some(&next) = rs.get(i + PREFETCH_AHEAD) {
+                        prefetch(self.vector(next));
                     }
-                    cands.push((r, upper));
-                    lower.push(Hit {
-                        row: r,
-                        id: self.ids[r],
-                        score: a - b,
-                    });
-                    floor = lower.floor();
+                    let s = dot(q, self.vector(r));
+                    if !s.is_nan() {
+                        top.push(Hit {
+                            row: r,
+                            id: self.ids[r],
+                            score: s,
+                        });
+                    }
                 }
-                (lower, cands)
+                top
             })
             .collect();
-        // The k-th best lower bound over all chunks.
-        let mut lower = TopK::new(k);
-        for (l, _) in &parts {
-            for w in &l.heap {
-                lower.push(w.0);
-            }
-        }
-        let floor = lower.floor();
-        let mut top = TopK::new(k);
-        let mut rescored = 0;
-        for (_, cands) in parts {
-            for (r, upper) in cands {
-                if upper < floor {
-                    continue;
-                }
-                rescored += 1;
-                let s = dot(q, self.vector(r));
-                if s.is_nan() {
-                    continue;
-                }
-                top.push(Hit {
-                    row: r,
-                    id: self.ids[r],
-                    score: s,
-                });
-            }
-        }
-        (top.into_sorted(), rescored)
+        let rescored = rows.len();
+        let hits = merge(k, tops);
+        let stats = CompactStats {
+            head: survivors.map(|s| s.len()),
+            rescored,
+        };
+        (hits, stats)
     }
 
-    /// Rows the compact scan of `q` reads in f32 (for benchmarks: the rest of the work is
-    /// the scan of the codes).
-    pub fn compact_rescored(&self, q: &[f32], k: usize, filter: &Filter) -> Result<usize> {
+    /// What the compact scan of `q` reads besides the first pass (for benchmarks and
+    /// tests): the rest of the work is the scan of the codes.
+    pub fn compact_stats(&self, q: &[f32], k: usize, filter: &Filter) -> Result<CompactStats> {
         Ok(match self.prepare(&[q], k, filter)? {
             Some(p) => self.scan_compact(q, k, filter, &p).1,
-            None => 0,
+            None => CompactStats::default(),
         })
     }
 
@@ -965,6 +989,198 @@ impl VectorIndex {
         }
         Ok(per_query.into_iter().map(|h| merge(k, h)).collect())
     }
+}
+
+/// What one compact search read beyond its first pass.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CompactStats {
+    /// Rows the head could not rule out (read in the full codes); `None` where the
+    /// gallery has no head and every row's full code is read.
+    pub head: Option<usize>,
+    /// Rows the codes could not rule out (read and scored in f32).
+    pub rescored: usize,
+}
+
+/// Rows of the head's survivors per parallel work unit.
+const SURVIVOR_CHUNK: usize = 1024;
+
+/// Candidates scored in f32 per parallel work unit.
+const RESCORE_CHUNK: usize = 64;
+
+/// How many rows ahead a pass over scattered rows asks for their memory.
+const PREFETCH_AHEAD: usize = 4;
+
+/// Asks the CPU to bring `v`'s cache lines in (a hint: no effect on results).
+#[inline]
+fn prefetch<T>(v: &[T]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        let bytes = std::mem::size_of_val(v);
+        let p = v.as_ptr() as *const i8;
+        for off in (0..bytes).step_by(64) {
+            // SAFETY: a prefetch never faults, and `off` stays inside `v` anyway.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(p.add(off)) };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = v;
+}
+
+/// The best `k`-th lower bound any chunk of one bound pass has found so far (each chunk's
+/// is a score that `k` rows reach, so every chunk may rule out rows below it), as an
+/// order-preserving key of the f32.
+struct SharedFloor(AtomicU32);
+
+impl SharedFloor {
+    fn new() -> SharedFloor {
+        SharedFloor(AtomicU32::new(Self::key(f32::NEG_INFINITY)))
+    }
+
+    fn key(f: f32) -> u32 {
+        let b = f.to_bits();
+        if b >> 31 == 1 {
+            !b
+        } else {
+            b | 1 << 31
+        }
+    }
+
+    #[inline]
+    fn get(&self) -> f32 {
+        let k = self.0.load(AtomicOrdering::Relaxed);
+        f32::from_bits(if k >> 31 == 1 { k & !(1 << 31) } else { !k })
+    }
+
+    fn raise(&self, f: f32) {
+        self.0.fetch_max(Self::key(f), AtomicOrdering::Relaxed);
+    }
+}
+
+/// One chunk of a bound pass: the `k` best lower bounds so far (only their floor is
+/// used) and the rows not ruled out yet, with their upper bounds.
+struct Bounded<'a> {
+    lower: TopK,
+    /// The higher of this chunk's floor and the pass's shared one when last looked at.
+    floor: f32,
+    cands: Vec<(usize, f32)>,
+    shared: &'a SharedFloor,
+}
+
+impl<'a> Bounded<'a> {
+    fn new(k: usize, shared: &'a SharedFloor) -> Bounded<'a> {
+        Bounded {
+            lower: TopK::new(k),
+            floor: shared.get(),
+            cands: Vec::new(),
+            shared,
+        }
+    }
+
+    /// The floor, raised to what other chunks have found meanwhile.
+    #[inline]
+    fn refresh(&mut self) -> f32 {
+        self.floor = self.floor.max(self.shared.get());
+        self.floor
+    }
+
+    /// Whether an upper bound can still reach the top `k` (a NaN cannot).
+    #[inline]
+    fn reaches(&self, upper: f32) -> bool {
+        upper >= self.floor
+    }
+
+    /// Row `r` with its bounds: a candidate unless its upper bound is below the floor.
+    #[inline]
+    fn offer(&mut self, r: usize, lower: f32, upper: f32) {
+        if !self.reaches(upper) {
+            return;
+        }
+        self.cands.push((r, upper));
+        // The row as its id: only the heap's floor is used, not its tie order.
+        self.lower.push(Hit {
+            row: r,
+            id: r as i64,
+            score: lower,
+        });
+        let f = self.lower.floor();
+        if f > self.floor {
+            self.shared.raise(f);
+            self.floor = f;
+        }
+    }
+}
+
+/// A bound pass over `(row, estimate, error bound)`.
+fn bounded<'a>(
+    k: usize,
+    shared: &'a SharedFloor,
+    items: impl Iterator<Item = (usize, f32, f32)>,
+) -> Bounded<'a> {
+    let mut pass = Bounded::new(k, shared);
+    for (r, a, b) in items {
+        pass.refresh();
+        pass.offer(r, a - b, a + b);
+    }
+    pass
+}
+
+/// The rows of all chunks whose upper bound reaches the `k`-th best lower bound over
+/// all of them (a score that at least `k` rows reach), in row order.
+fn candidates(k: usize, parts: Vec<Bounded<'_>>) -> Vec<usize> {
+    let mut lower = TopK::new(k);
+    for part in &parts {
+        for w in &part.lower.heap {
+            lower.push(w.0);
+        }
+    }
+    let floor = lower.floor();
+    parts
+        .into_iter()
+        .flat_map(|p| p.cands)
+        .filter(|(_, upper)| *upper >= floor)
+        .map(|(r, _)| r)
+        .collect()
+}
+
+/// The code dot products of a block's rows (`width` codes each, rows `base..`) that the
+/// filter keeps: the whole block in one call, or row by row (with their row numbers)
+/// when a filter is set. `dots(first row, codes, out)`.
+fn block_dots(
+    block: &[i8],
+    width: usize,
+    base: usize,
+    filtered: bool,
+    keep: &dyn Fn(usize) -> bool,
+    dots: impl Fn(usize, &[i8], &mut [i32]),
+) -> (Option<Vec<usize>>, Vec<i32>) {
+    let n = block.len() / width;
+    if !filtered {
+        let mut out = vec![0i32; n];
+        dots(base, block, &mut out);
+        return (None, out);
+    }
+    let rows: Vec<usize> = (base..base + n).filter(|&r| keep(r)).collect();
+    let mut out = vec![0i32; rows.len()];
+    for (o, &r) in out.iter_mut().zip(&rows) {
+        dots(
+            r,
+            &block[(r - base) * width..][..width],
+            std::slice::from_mut(o),
+        );
+    }
+    (Some(rows), out)
+}
+
+/// `(row, dot)` of [`block_dots`]'s answer.
+fn rows_of<'a>(
+    rows: &'a Option<Vec<usize>>,
+    base: usize,
+    dots: &'a [i32],
+) -> impl Iterator<Item = (usize, i32)> + 'a {
+    dots.iter()
+        .enumerate()
+        .map(move |(i, &d)| (rows.as_ref().map_or(base + i, |r| r[i]), d))
 }
 
 /// What [`VectorIndex::prepare`] found out about a search.
@@ -1205,6 +1421,143 @@ mod tests {
         }
     }
 
+    /// Unit vectors that vary along a few directions, as embeddings of one kind of imagery
+    /// do: a common part, `rank` strong directions with decaying weights, and small noise
+    /// in every dimension (which still orders near neighbours).
+    fn low_rank_index(n: usize, dim: usize, rank: usize, seed: u64) -> VectorIndex {
+        let mut s = seed;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f32 / (1u64 << 53) as f32 - 0.5
+        };
+        let common: Vec<f32> = (0..dim).map(|_| next()).collect();
+        let dirs: Vec<Vec<f32>> = (0..rank)
+            .map(|_| (0..dim).map(|_| next()).collect())
+            .collect();
+        let mut idx = VectorIndex::new("t", dim);
+        for i in 0..n {
+            let mut v: Vec<f32> = common.iter().map(|c| c + 0.03 * next()).collect();
+            for (j, d) in dirs.iter().enumerate() {
+                let a = next() * 1.5 / (j + 1) as f32;
+                v.iter_mut().zip(d).for_each(|(x, y)| *x += a * y);
+            }
+            crate::embed::normalise(&mut v);
+            let t = TileMeta {
+                id: i as i64 + 1,
+                lat: 46.0 + (i % 101) as f64 * 1e-4,
+                lon: -92.0,
+                epoch: if i % 4 == 0 { "2020" } else { "2022" },
+                scale: 1.0,
+            };
+            idx.push(t, &v);
+        }
+        idx
+    }
+
+    /// Where the variance lies along a few directions the codes get a head, and the scan
+    /// through it still returns the exact scan's hits (ids, scores to the bit, order): for
+    /// gallery rows, rows off the gallery's directions, a random direction, negated rows
+    /// and a zero query, with filters and k past the kept rows; the head rules out most
+    /// rows for the gallery's own kind of query.
+    #[test]
+    fn head_scan_equals_exact_scan() {
+        let mut idx = low_rank_index(20_000, 384, 12, 17);
+        let n = idx.len();
+        let mut s = 5u64;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f32 / (1u64 << 53) as f32 - 0.5
+        };
+        let random: Vec<f32> = (0..idx.dim).map(|_| next()).collect();
+        let nudged: Vec<f32> = idx.vector(77).iter().map(|x| x + 0.02 * next()).collect();
+        let qs = [
+            idx.vector(3).to_vec(),
+            idx.vector(12_345).to_vec(),
+            nudged,
+            random,
+            idx.vector(n - 1).iter().map(|x| -x).collect(),
+            vec![0.0; idx.dim],
+        ];
+        let circle = Filter {
+            region: Some(Region::Circle {
+                lat: 46.005,
+                lon: -92.0,
+                radius_m: 200.0,
+            }),
+            ..Default::default()
+        };
+        let epoch = Filter {
+            epochs: vec!["2020".into()],
+            ..Default::default()
+        };
+        for (qi, q) in qs.iter().enumerate() {
+            for f in [&Filter::default(), &circle, &epoch] {
+                for k in [1, 10, 100, 30_000] {
+                    idx.set_scan(Scan::Exact);
+                    let exact = idx.search(q, k, f).unwrap();
+                    idx.set_scan(Scan::Compact);
+                    let compact = idx.search(q, k, f).unwrap();
+                    assert_eq!(compact, exact, "query {qi} k {k} filter {f:?}");
+                    let st = idx.compact_stats(q, k, f).unwrap();
+                    assert!(st.head.is_some(), "no head");
+                    if k == 10 && qi < 3 && f.region.is_none() && f.epochs.is_empty() {
+                        let past = st.head.unwrap();
+                        assert!(past < n / 10, "query {qi}: {past} rows past the head");
+                        assert!(st.rescored < n / 100, "query {qi}: {} in f32", st.rescored);
+                    }
+                }
+            }
+        }
+    }
+
+    /// The head's portable bound pass lets through the same rows as the AVX-512 one (the
+    /// same bounds to the bit), so CPUs without it search the same way.
+    #[test]
+    fn head_passes_agree() {
+        let mut idx = low_rank_index(9_000, 256, 10, 29);
+        idx.set_scan(Scan::Compact);
+        let f = Filter {
+            epochs: vec!["2022".into()],
+            ..Default::default()
+        };
+        let qs: Vec<Vec<f32>> = [5, 4_321, 8_999]
+            .iter()
+            .map(|&r| idx.vector(r).to_vec())
+            .collect();
+        let simd: Vec<_> = qs
+            .iter()
+            .flat_map(|q| {
+                [
+                    idx.compact_stats(q, 10, &Filter::default()),
+                    idx.compact_stats(q, 7, &f),
+                ]
+            })
+            .map(|s| s.unwrap())
+            .collect();
+        let head = idx.codes.get_mut().unwrap().head.as_mut().expect("a head");
+        head.set_avx512(false);
+        let portable: Vec<_> = qs
+            .iter()
+            .flat_map(|q| {
+                [
+                    idx.compact_stats(q, 10, &Filter::default()),
+                    idx.compact_stats(q, 7, &f),
+                ]
+            })
+            .map(|s| s.unwrap())
+            .collect();
+        assert_eq!(simd, portable);
+        assert!(
+            simd.iter()
+                .all(|s| s.head.is_some_and(|h| h < idx.len() / 4)),
+            "{simd:?}"
+        );
+    }
+
     /// The compact scan returns the exact scan's hits id for id and score for score: on
     /// vectors full of true ties, on vectors that are all alike (scores crowded near the
     /// top, the codes' worst case), with filters, with k past the kept rows, and on a
@@ -1241,7 +1594,10 @@ mod tests {
                             same(&compact, &naive(idx, q, k, f));
                         }
                         // The codes rule out most rows for a small k.
-                        let read = idx.compact_rescored(q, k, f).unwrap();
+                        let st = idx.compact_stats(q, k, f).unwrap();
+                        // Neither kind of vector varies along a few directions.
+                        assert_eq!(st.head, None);
+                        let read = st.rescored;
                         if k == 10 && f.region.is_none() && q[0] != 0.0 {
                             assert!(read < idx.len() / 10, "{read} rows read in f32");
                         }
