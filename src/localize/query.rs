@@ -187,6 +187,7 @@ fn ground_sample(meta: &PhotoMeta, opts: &QueryOptions, width_px: f64) -> Option
 /// inside the rotated photo when the footprint is known (`gsd`), else the inscribed square.
 fn variant(
     img: &RgbImage,
+    reduced: &mut Vec<(u32, RgbImage)>,
     psi: f64,
     gsd: Option<f64>,
     scales: &[GalleryScale],
@@ -227,9 +228,23 @@ fn variant(
     let x0 = -(a * w / 2.0 + d * h / 2.0);
     let y0 = -(b * w / 2.0 + e * h / 2.0);
     let half = crop / 2.0;
+    // GDAL's cubic kernel widens with the downsampling (4 taps a side per step), so a
+    // photo many times finer than the square is first averaged in whole blocks of pixels,
+    // as a mosaic's overviews are for the gallery, and the cubic only does the rest (less
+    // than 2x). Same ground, same geotransform origin, f times the pixel steps.
+    let f = (crop / unit / f64::from(out_px)).floor().max(1.0) as u32;
+    let src = if f >= 2 {
+        if !reduced.iter().any(|(g, _)| *g == f) {
+            reduced.push((f, box_reduce(img, f)));
+        }
+        &reduced.iter().find(|(g, _)| *g == f).expect("just made").1
+    } else {
+        img
+    };
+    let k = f64::from(f);
     let win = mosaic::warp_image(
-        img,
-        [x0, a, d, y0, b, e],
+        src,
+        [x0, a * k, d * k, y0, b * k, e * k],
         [-half, -half, half, half],
         out_px as usize,
         Resampling::Cubic,
@@ -242,6 +257,37 @@ fn variant(
         ground_m: gsd.map(|_| crop),
         valid,
     })
+}
+
+/// `img` averaged over blocks of `f` x `f` pixels (rounded); the last row and column of
+/// blocks average the pixels they have, so the result covers the whole photo.
+fn box_reduce(img: &RgbImage, f: u32) -> RgbImage {
+    let (w, h) = (img.width(), img.height());
+    let (ow, oh) = (w.div_ceil(f), h.div_ceil(f));
+    let raw = img.as_raw();
+    let mut sums = vec![0u32; (ow * 3) as usize];
+    let mut out = Vec::with_capacity((ow * oh * 3) as usize);
+    for by in 0..oh {
+        sums.fill(0);
+        let rows = by * f..((by + 1) * f).min(h);
+        let nrows = rows.len() as u32;
+        for y in rows {
+            let line = &raw[(y * w * 3) as usize..][..(w * 3) as usize];
+            for (x, px) in line.chunks_exact(3).enumerate() {
+                let o = (x as u32 / f * 3) as usize;
+                for c in 0..3 {
+                    sums[o + c] += u32::from(px[c]);
+                }
+            }
+        }
+        for bx in 0..ow {
+            let n = nrows * (((bx + 1) * f).min(w) - bx * f);
+            for c in 0..3 {
+                out.push(((sums[(bx * 3) as usize + c] + n / 2) / n) as u8);
+            }
+        }
+    }
+    RgbImage::from_raw(ow, oh, out).expect("size matches")
 }
 
 /// Pixels outside the photo take the mean colour of those inside (no artificial edges for
@@ -330,9 +376,10 @@ pub fn prepare_image(
             (0..n).map(|i| i as f64 * 360.0 / n as f64).collect()
         }
     };
+    let mut reduced = Vec::new();
     let variants = headings
         .into_iter()
-        .map(|psi| variant(img, psi, gsd, scales, out_px, opts.circle))
+        .map(|psi| variant(img, &mut reduced, psi, gsd, scales, out_px, opts.circle))
         .collect::<Result<_>>()?;
     let (photo, photo_scale) = refinement_photo(img);
     let stages = PrepStages {
@@ -370,6 +417,66 @@ pub fn embed_square(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Block means, rounded, with the partial last row and column averaging what they have.
+    #[test]
+    fn box_reduce_averages_blocks() {
+        let img = RgbImage::from_fn(5, 3, |x, y| {
+            image::Rgb([(10 * x + y) as u8, 7, (x * y) as u8])
+        });
+        let r = box_reduce(&img, 2);
+        assert_eq!((r.width(), r.height()), (3, 2));
+        // Block (0,0): x 0-1, y 0-1 -> red 0, 1, 10, 11: mean 5.5 -> 6.
+        assert_eq!(r.get_pixel(0, 0).0, [6, 7, 0]);
+        // Block (2,0): x 4, y 0-1 -> red 40, 41 -> 41 (40.5 rounded up); blue 0, 4 -> 2.
+        assert_eq!(r.get_pixel(2, 0).0, [41, 7, 2]);
+        // Block (2,1): x 4, y 2 -> the pixel itself.
+        assert_eq!(r.get_pixel(2, 1).0, [42, 7, 8]);
+        // Block (1,1): x 2-3, y 2 -> red 22, 32 -> 27; blue 4, 6 -> 5.
+        assert_eq!(r.get_pixel(1, 1).0, [27, 7, 5]);
+    }
+
+    /// A photo many times finer than the square is averaged in blocks before the warp;
+    /// the square shows the same ground as a warp of the whole photo (a misplaced origin
+    /// or pixel step would move the bands by many pixels).
+    #[test]
+    fn reduced_photo_warps_to_the_same_square() {
+        let img = RgbImage::from_fn(900, 700, |x, y| {
+            let band = if y < 90 || x < 60 { 255 } else { 0 };
+            image::Rgb([band, (x / 4) as u8, (y / 3) as u8])
+        });
+        for heading in [0.0, 30.0, 90.0] {
+            let opts = QueryOptions {
+                heading_deg: Some(heading),
+                ..Default::default()
+            };
+            let p = prepare_image(&img, PhotoMeta::default(), &[], 100, &opts).unwrap();
+            let direct = {
+                let (s, c) = f64::to_radians(heading).sin_cos();
+                let side = 700.0 / (c.abs() + s.abs());
+                let (a, b, d, e) = (c, -s, -s, -c);
+                let x0 = -(a * 450.0 + d * 350.0);
+                let y0 = -(b * 450.0 + e * 350.0);
+                let h = side / 2.0;
+                mosaic::warp_image(
+                    &img,
+                    [x0, a, d, y0, b, e],
+                    [-h, -h, h, h],
+                    100,
+                    Resampling::Cubic,
+                )
+                .unwrap()
+            };
+            let got = p.variants[0].image.as_raw();
+            let diff: f64 = got
+                .iter()
+                .zip(&direct.rgb)
+                .map(|(a, b)| (f64::from(*a) - f64::from(*b)).abs())
+                .sum::<f64>()
+                / got.len() as f64;
+            assert!(diff < 4.0, "heading {heading}: mean difference {diff:.2}");
+        }
+    }
 
     /// A photo whose top edge faces east (heading 90): its top row must end up on the
     /// right-hand (east) side of the north-up square.
