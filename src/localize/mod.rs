@@ -372,7 +372,11 @@ impl Locator {
 
     /// Locates a photo. `prior` (the previous fix, for tracking) wins over `--near` and GPS.
     pub fn locate(&mut self, path: &Path, prior: Option<Prior>, o: &LocateOptions) -> Result<Fix> {
-        let prepared = self.prepare(path, &o.query)?;
+        let mut q = std::borrow::Cow::Borrowed(&o.query);
+        if !o.refine.enabled {
+            q.to_mut().refinement_photo = false;
+        }
+        let prepared = self.prepare(path, &q)?;
         let at = path.display();
         let found = prepared.meta.warnings.iter().map(|w| format!("{at}: {w}"));
         self.warnings.extend(found);

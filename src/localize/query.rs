@@ -50,6 +50,9 @@ pub struct QueryOptions {
     /// holds (for models that pool and verify inside the circle), rather than the smaller
     /// square that fits inside the turned photo.
     pub circle: bool,
+    /// Keep the photo for refinement ([`Prepared::photo`]); off when nothing will refine
+    /// it, which saves its copy or resize (58 / 112 ms for 2000 / 4000 px photos).
+    pub refinement_photo: bool,
 }
 
 impl Default for QueryOptions {
@@ -63,6 +66,7 @@ impl Default for QueryOptions {
             use_heading: true,
             use_footprint: true,
             circle: false,
+            refinement_photo: true,
         }
     }
 }
@@ -97,7 +101,8 @@ pub struct Prepared {
     /// The heading came from the photo (or the caller), not from trying rotations.
     pub heading_known: bool,
     /// The photo itself (upright, at most [`PHOTO_MAX_PX`] on its long side) for geometric
-    /// refinement, and its pixels per original pixel.
+    /// refinement, and its pixels per original pixel; empty (0 x 0) when prepared without
+    /// [`QueryOptions::refinement_photo`].
     pub photo: RgbImage,
     pub photo_scale: f64,
     /// Time each preparation step took.
@@ -381,7 +386,11 @@ pub fn prepare_image(
         .into_iter()
         .map(|psi| variant(img, &mut reduced, psi, gsd, scales, out_px, opts.circle))
         .collect::<Result<_>>()?;
-    let (photo, photo_scale) = refinement_photo(img);
+    let (photo, photo_scale) = if opts.refinement_photo {
+        refinement_photo(img)
+    } else {
+        (RgbImage::new(0, 0), 1.0)
+    };
     let stages = PrepStages {
         warp: t0.elapsed().as_secs_f64() * 1e3,
         ..PrepStages::default()
@@ -417,6 +426,36 @@ pub fn embed_square(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Without the refinement photo the squares are the same and the photo is empty.
+    #[test]
+    fn refinement_photo_is_left_out_on_request() {
+        let img = RgbImage::from_fn(2400, 1800, |x, y| {
+            image::Rgb([(x % 251) as u8, (y % 241) as u8, 9])
+        });
+        let with = prepare_image(
+            &img,
+            PhotoMeta::default(),
+            &[],
+            64,
+            &QueryOptions::default(),
+        )
+        .unwrap();
+        let opts = QueryOptions {
+            refinement_photo: false,
+            ..Default::default()
+        };
+        let without = prepare_image(&img, PhotoMeta::default(), &[], 64, &opts).unwrap();
+        assert_eq!(
+            (with.photo.width(), with.photo.height()),
+            (PHOTO_MAX_PX, 1200)
+        );
+        assert_eq!((without.photo.width(), without.photo.height()), (0, 0));
+        assert_eq!(with.variants.len(), without.variants.len());
+        for (a, b) in with.variants.iter().zip(&without.variants) {
+            assert_eq!(a.image, b.image);
+        }
+    }
 
     /// Block means, rounded, with the partial last row and column averaging what they have.
     #[test]

@@ -363,6 +363,11 @@ impl Refiner {
     /// The photo's side of the matching: scaled to the windows' resolution `res_m` when its
     /// footprint is known, greyed, with its features.
     fn photo_side(&mut self, p: &Prepared, res_m: f64) -> Result<PhotoSide> {
+        if p.photo.width() == 0 {
+            return Err(Error::Failed(
+                "the photo was prepared without its refinement copy (QueryOptions::refinement_photo)".into(),
+            ));
+        }
         let photo_gsd = p.gsd_m.map(|g| g / p.photo_scale);
         let long = f64::from(p.photo.width().max(p.photo.height()));
         let f = photo_gsd
