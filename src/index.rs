@@ -1237,17 +1237,22 @@ mod tests {
         idx
     }
 
-    /// Unit vectors that are all alike (a common part plus noise): scores crowd near the
-    /// top and are not exact in f32, so only the same summation gives the same bits.
-    fn alike_index(n: usize, dim: usize, seed: u64) -> VectorIndex {
-        let mut idx = VectorIndex::new("t", dim);
+    /// Deterministic pseudo-random f32 in [-0.5, 0.5) (xorshift).
+    fn centred(seed: u64) -> impl FnMut() -> f32 {
         let mut s = seed;
-        let mut next = || {
+        move || {
             s ^= s << 13;
             s ^= s >> 7;
             s ^= s << 17;
             (s >> 11) as f32 / (1u64 << 53) as f32 - 0.5
-        };
+        }
+    }
+
+    /// Unit vectors that are all alike (a common part plus noise): scores crowd near the
+    /// top and are not exact in f32, so only the same summation gives the same bits.
+    fn alike_index(n: usize, dim: usize, seed: u64) -> VectorIndex {
+        let mut idx = VectorIndex::new("t", dim);
+        let mut next = centred(seed);
         let common: Vec<f32> = (0..dim).map(|_| next()).collect();
         for i in 0..n {
             let mut v: Vec<f32> = common.iter().map(|c| c + 0.5 * next()).collect();
@@ -1425,13 +1430,7 @@ mod tests {
     /// do: a common part, `rank` strong directions with decaying weights, and small noise
     /// in every dimension (which still orders near neighbours).
     fn low_rank_index(n: usize, dim: usize, rank: usize, seed: u64) -> VectorIndex {
-        let mut s = seed;
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 11) as f32 / (1u64 << 53) as f32 - 0.5
-        };
+        let mut next = centred(seed);
         let common: Vec<f32> = (0..dim).map(|_| next()).collect();
         let dirs: Vec<Vec<f32>> = (0..rank)
             .map(|_| (0..dim).map(|_| next()).collect())
@@ -1465,13 +1464,7 @@ mod tests {
     fn head_scan_equals_exact_scan() {
         let mut idx = low_rank_index(20_000, 384, 12, 17);
         let n = idx.len();
-        let mut s = 5u64;
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 11) as f32 / (1u64 << 53) as f32 - 0.5
-        };
+        let mut next = centred(5);
         let random: Vec<f32> = (0..idx.dim).map(|_| next()).collect();
         let nudged: Vec<f32> = idx.vector(77).iter().map(|x| x + 0.02 * next()).collect();
         let qs = [
@@ -1528,28 +1521,21 @@ mod tests {
             .iter()
             .map(|&r| idx.vector(r).to_vec())
             .collect();
-        let simd: Vec<_> = qs
-            .iter()
-            .flat_map(|q| {
-                [
-                    idx.compact_stats(q, 10, &Filter::default()),
-                    idx.compact_stats(q, 7, &f),
-                ]
-            })
-            .map(|s| s.unwrap())
-            .collect();
+        let stats = |idx: &VectorIndex| -> Vec<CompactStats> {
+            qs.iter()
+                .flat_map(|q| {
+                    [
+                        idx.compact_stats(q, 10, &Filter::default()),
+                        idx.compact_stats(q, 7, &f),
+                    ]
+                })
+                .map(|s| s.unwrap())
+                .collect()
+        };
+        let simd = stats(&idx);
         let head = idx.codes.get_mut().unwrap().head.as_mut().expect("a head");
         head.set_avx512(false);
-        let portable: Vec<_> = qs
-            .iter()
-            .flat_map(|q| {
-                [
-                    idx.compact_stats(q, 10, &Filter::default()),
-                    idx.compact_stats(q, 7, &f),
-                ]
-            })
-            .map(|s| s.unwrap())
-            .collect();
+        let portable = stats(&idx);
         assert_eq!(simd, portable);
         assert!(
             simd.iter()

@@ -392,10 +392,7 @@ impl Judge<'_> {
         if let (Some(&h), true) = (given, self.o.headings_known) {
             lo.to_mut().query.heading_deg = Some(h);
         }
-        if !lo.refine.enabled {
-            lo.to_mut().query.refinement_photo = false;
-        }
-        let p = loc.prepare(&q.path, &lo.query)?;
+        let p = loc.prepare_for(&q.path, &lo)?;
         let yaw = given.copied().or(p.meta.yaw_deg);
         Ok(Job {
             name: q.path.display().to_string(),

@@ -370,13 +370,17 @@ impl Locator {
         query::prepare(path, &self.scales, self.params.out_px, &o)
     }
 
+    /// [`Self::prepare`] with `o`'s query options, without the refinement photo when `o`
+    /// will not refine.
+    pub fn prepare_for(&self, path: &Path, o: &LocateOptions) -> Result<Prepared> {
+        let mut q = o.query.clone();
+        q.refinement_photo &= o.refine.enabled;
+        self.prepare(path, &q)
+    }
+
     /// Locates a photo. `prior` (the previous fix, for tracking) wins over `--near` and GPS.
     pub fn locate(&mut self, path: &Path, prior: Option<Prior>, o: &LocateOptions) -> Result<Fix> {
-        let mut q = std::borrow::Cow::Borrowed(&o.query);
-        if !o.refine.enabled {
-            q.to_mut().refinement_photo = false;
-        }
-        let prepared = self.prepare(path, &q)?;
+        let prepared = self.prepare_for(path, o)?;
         let at = path.display();
         let found = prepared.meta.warnings.iter().map(|w| format!("{at}: {w}"));
         self.warnings.extend(found);

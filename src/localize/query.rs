@@ -239,10 +239,14 @@ fn variant(
     // than 2x). Same ground, same geotransform origin, f times the pixel steps.
     let f = (crop / unit / f64::from(out_px)).floor().max(1.0) as u32;
     let src = if f >= 2 {
-        if !reduced.iter().any(|(g, _)| *g == f) {
-            reduced.push((f, box_reduce(img, f)));
-        }
-        &reduced.iter().find(|(g, _)| *g == f).expect("just made").1
+        let i = reduced
+            .iter()
+            .position(|(g, _)| *g == f)
+            .unwrap_or_else(|| {
+                reduced.push((f, box_reduce(img, f)));
+                reduced.len() - 1
+            });
+        &reduced[i].1
     } else {
         img
     };
