@@ -8,7 +8,9 @@
 //!   (`skyfix::embed::session_builder`);
 //! - one image per run (what `locate` with a known heading does) against batches of 16;
 //! - the graph skyfix runs (only the nodes that feed the fetched tensor) against the whole
-//!   graph (the model's own saliency head too, as before skyfix pruned it).
+//!   graph (the model's own saliency head too, as before skyfix pruned it);
+//! - the input sizes the model fixes made constants (`onnx::with_static_dims`, what skyfix
+//!   runs) against left to run time, in batches and one image per run.
 //!
 //! Each measurement makes a session, warms it with one batch and times `SKYFIX_BENCH_BATCHES`
 //! more (default 2); rounds (`SKYFIX_BENCH_ROUNDS`, default 3) go through every
@@ -38,6 +40,8 @@ struct Config {
     level: u8,
     spinning: bool,
     whole_graph: bool,
+    /// The model's fixed input sizes made constants (`onnx::with_static_dims`).
+    static_dims: bool,
     /// Images per `Session::run` (the same tiles are timed, in runs of this many).
     batch: usize,
 }
@@ -56,7 +60,10 @@ fn measure(m: &Manifest, bytes: &[u8], c: Config, batches: &[Vec<f32>]) -> f64 {
         // Fetching the model's own output as well keeps the saliency head alive.
         tensors.push("output_importance");
     }
-    let graph = onnx::with_outputs(bytes, &tensors).expect("an ONNX model");
+    let mut graph = onnx::with_outputs(bytes, &tensors).expect("an ONNX model");
+    if c.static_dims {
+        graph = onnx::with_static_dims(&graph).unwrap_or(graph);
+    }
     let b = Session::builder()
         .unwrap()
         .with_intra_threads(c.threads)
@@ -150,11 +157,13 @@ fn main() {
         .collect();
 
     let skyfix = Config {
-        name: "skyfix: all cores, no spinning, optimisation all, fetched graph",
+        name:
+            "skyfix: all cores, no spinning, optimisation all, fetched graph, fixed sizes constant",
         threads: cores,
         level: 3,
         spinning: false,
         whole_graph: false,
+        static_dims: true,
         batch: BATCH,
     };
     let configs = [
@@ -162,6 +171,17 @@ fn main() {
         Config {
             name: "one image per run (a query's latency)",
             batch: 1,
+            ..skyfix
+        },
+        Config {
+            name: "fixed sizes left to run time (before)",
+            static_dims: false,
+            ..skyfix
+        },
+        Config {
+            name: "one image per run, fixed sizes left to run time (before)",
+            batch: 1,
+            static_dims: false,
             ..skyfix
         },
         Config {

@@ -510,3 +510,56 @@ fn int8_model_by_name_embeds_real_tiles_close_to_the_f32_model() {
         (Some(0), Some(tiles))
     );
 }
+
+/// The model's fixed input sizes made constants (`onnx::with_static_dims`, which lets ONNX
+/// Runtime compute the position embedding's bicubic resize once, at load) change no bit of
+/// either shipped model's output: two real photo crops in one batch, each model run on its
+/// graph with and without the rewrite.
+#[test]
+fn fixed_input_sizes_leave_the_shipped_models_outputs_bit_for_bit() {
+    use ort::value::Tensor;
+    use skyfix::embed::{init_runtime, onnx, preprocess_into, session_builder, Manifest};
+
+    init_runtime().unwrap();
+    let photo = image::open(util::data("brighton_beach/drone/DJI_0019.JPG"))
+        .unwrap()
+        .to_rgb8();
+    for name in ["default", "dinov2-vits14-int8"] {
+        let m = Manifest::from_arg(Some(Path::new(name))).unwrap();
+        let side = m.input_size as u32;
+        let per = 3 * (side * side) as usize;
+        let mut px = vec![0f32; 2 * per];
+        for (i, out) in px.chunks_mut(per).enumerate() {
+            let crop = image::imageops::crop_imm(&photo, 300 * i as u32, 200, 3 * side, 3 * side);
+            let img = image::imageops::resize(
+                &crop.to_image(),
+                side,
+                side,
+                image::imageops::FilterType::Triangle,
+            );
+            preprocess_into(&m, &img, out);
+        }
+        let bytes = std::fs::read(&m.model).unwrap();
+        let plain = onnx::with_output(&bytes, &m.output).unwrap();
+        let fixed = onnx::with_static_dims(&plain).expect("the shipped model fixes 224 x 224");
+        let run = |graph: &[u8]| -> Vec<f32> {
+            let mut s = session_builder(2)
+                .unwrap()
+                .commit_from_memory(graph)
+                .unwrap();
+            let input = s.inputs[0].name.clone();
+            let side = side as i64;
+            let t = Tensor::from_array(([2, 3, side, side], px.clone())).unwrap();
+            let out = s.run(ort::inputs![input.as_str() => t]).unwrap();
+            out[0].try_extract_tensor::<f32>().unwrap().1.to_vec()
+        };
+        let (a, b) = (run(&plain), run(&fixed));
+        assert_eq!(a.len(), 2 * 257 * 384, "{name}");
+        let differ = a
+            .iter()
+            .zip(&b)
+            .filter(|(x, y)| x.to_bits() != y.to_bits())
+            .count();
+        assert_eq!(differ, 0, "{name}: {differ} of {} values differ", a.len());
+    }
+}

@@ -86,7 +86,8 @@ fn model_err(m: &Manifest, why: impl ToString) -> Error {
 }
 
 /// The model bytes with exactly the tensors of `wanted` as outputs (rewriting the graph's
-/// outputs, and dropping the nodes that do not feed them, unless they are its outputs).
+/// outputs, and dropping the nodes that do not feed them, unless they are its outputs), and
+/// the sizes of its input that the model fixes as constants.
 fn with_tensors(bytes: Vec<u8>, wanted: &[&str], m: &Manifest) -> Result<Vec<u8>> {
     let (outputs, produced) =
         onnx::tensor_names(&bytes).ok_or_else(|| model_err(m, "is not an ONNX model"))?;
@@ -102,10 +103,16 @@ fn with_tensors(bytes: Vec<u8>, wanted: &[&str], m: &Manifest) -> Result<Vec<u8>
             ),
         ));
     }
-    if outputs.len() == wanted.len() && wanted.iter().all(|w| outputs.iter().any(|o| o == *w)) {
-        return Ok(bytes);
-    }
-    onnx::with_outputs(&bytes, wanted).ok_or_else(|| model_err(m, "is not an ONNX model"))
+    let bytes = if outputs.len() == wanted.len()
+        && wanted.iter().all(|w| outputs.iter().any(|o| o == *w))
+    {
+        bytes
+    } else {
+        onnx::with_outputs(&bytes, wanted).ok_or_else(|| model_err(m, "is not an ONNX model"))?
+    };
+    // Sizes the model fixes become constants, so what only they feed is computed at load
+    // (see `onnx::with_static_dims`: the same outputs, bit for bit).
+    Ok(onnx::with_static_dims(&bytes).unwrap_or(bytes))
 }
 
 /// The ONNX Runtime session options skyfix runs models with (`cargo bench --bench embed`

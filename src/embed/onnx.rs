@@ -210,6 +210,272 @@ pub fn with_outputs(model: &[u8], tensors: &[&str]) -> Option<Vec<u8>> {
     Some(out)
 }
 
+/// An int64 tensor: its dims and values.
+type Int64s = (Vec<u64>, Vec<i64>);
+
+/// The int64 values of a TensorProto that holds only int64s (`raw_data` or `int64_data`),
+/// with its dims; None for any other tensor.
+fn int64_tensor(t: &[u8]) -> Option<Int64s> {
+    let (mut dims, mut values, mut int64) = (Vec::new(), Vec::new(), false);
+    for f in fields(t)? {
+        match (f.number, f.wire) {
+            (1, 0) => dims.push(value(&f)?),
+            (1, 2) => dims.extend(packed_varints(f.payload)?),
+            (2, 0) => int64 = value(&f)? == 7,
+            (7, 0) => values.push(value(&f)? as i64),
+            (7, 2) => values.extend(packed_varints(f.payload)?.into_iter().map(|v| v as i64)),
+            (9, 2) => values.extend(
+                f.payload
+                    .chunks_exact(8)
+                    .map(|b| i64::from_le_bytes(b.try_into().expect("8 bytes"))),
+            ),
+            _ => {}
+        }
+    }
+    let count = dims.iter().try_fold(1u64, |a, &d| a.checked_mul(d))?;
+    (int64 && values.len() as u64 == count).then_some((dims, values))
+}
+
+/// The value of a varint field (wire type 0).
+fn value(f: &Field) -> Option<u64> {
+    let mut pos = 0;
+    varint(f.raw, &mut pos)?;
+    varint(f.raw, &mut pos)
+}
+
+fn packed_varints(b: &[u8]) -> Option<Vec<u64>> {
+    let (mut pos, mut out) = (0, Vec::new());
+    while pos < b.len() {
+        out.push(varint(b, &mut pos)?);
+    }
+    Some(out)
+}
+
+/// A TensorProto { dims, data_type INT64, raw_data }.
+fn put_int64_tensor(dims: &[u64], values: &[i64]) -> Vec<u8> {
+    let mut t = Vec::new();
+    for &d in dims {
+        put_varint(&mut t, 1 << 3);
+        put_varint(&mut t, d);
+    }
+    put_varint(&mut t, 2 << 3);
+    put_varint(&mut t, 7);
+    let raw: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+    put_bytes(&mut t, 9, &raw);
+    t
+}
+
+/// A node's op type, domain, name and whether it has attributes, beside its inputs/outputs.
+struct NodeHead<'a> {
+    op: &'a [u8],
+    domain: &'a [u8],
+    name: &'a [u8],
+    attributes: Vec<&'a [u8]>,
+}
+
+fn node_head(node: &[u8]) -> Option<NodeHead<'_>> {
+    let mut h = NodeHead {
+        op: b"",
+        domain: b"",
+        name: b"",
+        attributes: Vec::new(),
+    };
+    for f in fields(node)? {
+        match (f.number, f.wire) {
+            (3, 2) => h.name = f.payload,
+            (4, 2) => h.op = f.payload,
+            (5, 2) => h.attributes.push(f.payload),
+            (7, 2) => h.domain = f.payload,
+            _ => {}
+        }
+    }
+    Some(h)
+}
+
+/// The dims of a graph input's ValueInfoProto: Some(size) where fixed, None where symbolic
+/// or unknown; None overall when it is not a tensor with a shape.
+fn input_dims(value_info: &[u8]) -> Option<(Vec<u8>, Vec<Option<u64>>)> {
+    let vi = fields(value_info)?;
+    let name = vi
+        .iter()
+        .find(|f| f.number == 1 && f.wire == 2)?
+        .payload
+        .to_vec();
+    let type_proto = vi.iter().find(|f| f.number == 2 && f.wire == 2)?.payload;
+    let tensor = fields(type_proto)?
+        .into_iter()
+        .find(|f| f.number == 1 && f.wire == 2)?
+        .payload;
+    let shape = fields(tensor)?
+        .into_iter()
+        .find(|f| f.number == 2 && f.wire == 2)?
+        .payload;
+    let mut dims = Vec::new();
+    for d in fields(shape)?.into_iter().filter(|f| f.number == 1) {
+        let value = fields(d.payload)?
+            .into_iter()
+            .find(|f| f.number == 1 && f.wire == 0)
+            .and_then(|f| value(&f))
+            .filter(|&v| v > 0);
+        dims.push(value);
+    }
+    Some((name, dims))
+}
+
+/// The model with every `Gather` of a graph input's `Shape` at constant indices that name
+/// fixed dims of that input replaced by a `Constant` node of those sizes (same output, same
+/// name). ONNX Runtime refuses inputs whose fixed dims differ from the declared ones, so the
+/// value is the one the nodes would compute on every run; with it constant, ONNX Runtime's
+/// constant folding evaluates what follows from it once, at load. In the shipped DINOv2 that
+/// is the position embedding, resized from 37 x 37 to the input's 16 x 16 patches with a
+/// bicubic `Resize` on every run (about 20 ms of a one-image forward pass on two cores): its
+/// outputs are bit for bit the same. None when there is nothing to replace (or the bytes are
+/// not an ONNX model).
+pub fn with_static_dims(model: &[u8]) -> Option<Vec<u8>> {
+    let top = fields(model)?;
+    let graph = top.iter().find(|f| f.number == 7 && f.wire == 2)?;
+    let gf = fields(graph.payload)?;
+    // Graph inputs with their dims; an input that is also an initializer may be given any
+    // value of the initializer's shape, so it is left alone.
+    let initializer_names: Vec<&[u8]> = gf
+        .iter()
+        .filter(|g| g.number == 5 && g.wire == 2)
+        .filter_map(|g| {
+            fields(g.payload)?
+                .into_iter()
+                .find(|f| f.number == 8 && f.wire == 2)
+                .map(|f| f.payload)
+        })
+        .collect();
+    let inputs: Vec<(Vec<u8>, Vec<Option<u64>>)> = gf
+        .iter()
+        .filter(|g| g.number == 11 && g.wire == 2)
+        .filter_map(|g| input_dims(g.payload))
+        .filter(|(name, _)| !initializer_names.contains(&name.as_slice()))
+        .collect();
+    let nodes: Vec<&[u8]> = gf
+        .iter()
+        .filter(|g| g.number == 1 && g.wire == 2)
+        .map(|g| g.payload)
+        .collect();
+    let io: Vec<NodeIo> = nodes.iter().map(|n| node_io(n)).collect::<Option<_>>()?;
+    let heads: Vec<NodeHead> = nodes.iter().map(|n| node_head(n)).collect::<Option<_>>()?;
+    let standard = |h: &NodeHead| h.domain.is_empty() || h.domain == b"ai.onnx";
+    let producer = |t: &[u8]| io.iter().position(|n| n.outputs.iter().any(|o| o == t));
+    // int64 constants by tensor name: Constant nodes' `value` and initializers.
+    let constant = |t: &[u8]| -> Option<Int64s> {
+        if let Some(i) = producer(t) {
+            let h = &heads[i];
+            if h.op != b"Constant" || !standard(h) || h.attributes.len() != 1 {
+                return None;
+            }
+            let a = fields(h.attributes[0])?;
+            let named_value = a
+                .iter()
+                .any(|f| f.number == 1 && f.wire == 2 && f.payload == b"value");
+            let t = a.iter().find(|f| f.number == 5 && f.wire == 2)?;
+            return if named_value {
+                int64_tensor(t.payload)
+            } else {
+                None
+            };
+        }
+        gf.iter()
+            .filter(|g| g.number == 5 && g.wire == 2)
+            .find(|g| {
+                fields(g.payload).is_some_and(|f| {
+                    f.iter()
+                        .any(|x| x.number == 8 && x.wire == 2 && x.payload == t)
+                })
+            })
+            .and_then(|g| int64_tensor(g.payload))
+    };
+    let mut replaced: Vec<Option<Vec<u8>>> = vec![None; nodes.len()];
+    for (i, h) in heads.iter().enumerate() {
+        let n = &io[i];
+        if h.op != b"Gather" || !standard(h) || n.inputs.len() != 2 || n.outputs.len() != 1 {
+            continue;
+        }
+        // Only the default axis 0 (the only one a 1-D shape has) and no other attribute.
+        let axis_zero = h.attributes.iter().all(|a| {
+            fields(a).is_some_and(|f| {
+                let named_axis = f
+                    .iter()
+                    .any(|x| x.number == 1 && x.wire == 2 && x.payload == b"axis");
+                let value = f
+                    .iter()
+                    .find(|x| x.number == 3 && x.wire == 0)
+                    .and_then(|x| value(x));
+                named_axis && value.unwrap_or(0) == 0
+            })
+        });
+        let Some(s) = producer(&n.inputs[0]) else {
+            continue;
+        };
+        // A Shape without start/end attributes, of a graph input.
+        if !axis_zero || heads[s].op != b"Shape" || !standard(&heads[s]) {
+            continue;
+        }
+        if !heads[s].attributes.is_empty() || io[s].inputs.len() != 1 {
+            continue;
+        }
+        let Some((_, dims)) = inputs.iter().find(|(name, _)| *name == io[s].inputs[0]) else {
+            continue;
+        };
+        let Some((index_dims, indices)) = constant(&n.inputs[1]) else {
+            continue;
+        };
+        let rank = dims.len() as i64;
+        let sizes: Option<Vec<i64>> = indices
+            .iter()
+            .map(|&k| {
+                let k = if k < 0 { k + rank } else { k };
+                let d = dims.get(usize::try_from(k).ok()?).copied().flatten()?;
+                i64::try_from(d).ok()
+            })
+            .collect();
+        let Some(sizes) = sizes else {
+            continue;
+        };
+        // NodeProto { output, name, op_type "Constant", attribute { name "value", t, type TENSOR } }
+        let mut attribute = Vec::new();
+        put_bytes(&mut attribute, 1, b"value");
+        put_bytes(&mut attribute, 5, &put_int64_tensor(&index_dims, &sizes));
+        put_varint(&mut attribute, 20 << 3);
+        put_varint(&mut attribute, 4);
+        let mut node = Vec::new();
+        put_bytes(&mut node, 2, &n.outputs[0]);
+        put_bytes(&mut node, 3, h.name);
+        put_bytes(&mut node, 4, b"Constant");
+        put_bytes(&mut node, 5, &attribute);
+        replaced[i] = Some(node);
+    }
+    if replaced.iter().all(Option::is_none) {
+        return None;
+    }
+    let mut graph_bytes = Vec::with_capacity(graph.payload.len() + 64);
+    let mut next = replaced.into_iter();
+    for g in &gf {
+        if g.number == 1 && g.wire == 2 {
+            match next.next()? {
+                Some(node) => put_bytes(&mut graph_bytes, 1, &node),
+                None => graph_bytes.extend_from_slice(g.raw),
+            }
+        } else {
+            graph_bytes.extend_from_slice(g.raw);
+        }
+    }
+    let mut out = Vec::with_capacity(model.len() + 64);
+    for f in &top {
+        if f.number == 7 && f.wire == 2 {
+            put_bytes(&mut out, 7, &graph_bytes);
+        } else {
+            out.extend_from_slice(f.raw);
+        }
+    }
+    Some(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -301,5 +567,164 @@ mod tests {
         with_sub.push(node(&["b"], &["c"], true));
         let m = with_output(&model(&with_sub), "b").unwrap();
         assert_eq!(tensor_names(&m).unwrap().1, ["head", "b", "a", "c"]);
+    }
+
+    /// A NodeProto of `op` with inputs, outputs and raw AttributeProtos.
+    fn op_node(op: &str, inputs: &[&str], outputs: &[&str], attributes: &[Vec<u8>]) -> Vec<u8> {
+        let mut n = node(inputs, outputs, false);
+        put_bytes(&mut n, 3, format!("{op}_{}", outputs[0]).as_bytes());
+        put_bytes(&mut n, 4, op.as_bytes());
+        for a in attributes {
+            put_bytes(&mut n, 5, a);
+        }
+        n
+    }
+
+    fn int_attribute(name: &str, v: u64) -> Vec<u8> {
+        let mut a = Vec::new();
+        put_bytes(&mut a, 1, name.as_bytes());
+        put_varint(&mut a, 3 << 3);
+        put_varint(&mut a, v);
+        a
+    }
+
+    fn value_attribute(dims: &[u64], values: &[i64]) -> Vec<u8> {
+        let mut a = Vec::new();
+        put_bytes(&mut a, 1, b"value");
+        put_bytes(&mut a, 5, &put_int64_tensor(dims, values));
+        a
+    }
+
+    /// ValueInfoProto of a float tensor whose dims are sizes (Some) or symbols (None).
+    fn input(name: &str, dims: &[Option<u64>]) -> Vec<u8> {
+        let mut shape = Vec::new();
+        for d in dims {
+            let mut dim = Vec::new();
+            match d {
+                Some(v) => {
+                    put_varint(&mut dim, 1 << 3);
+                    put_varint(&mut dim, *v);
+                }
+                None => put_bytes(&mut dim, 2, b"N"),
+            }
+            put_bytes(&mut shape, 1, &dim);
+        }
+        let mut tensor = vec![0x08, 0x01];
+        put_bytes(&mut tensor, 2, &shape);
+        let mut type_proto = Vec::new();
+        put_bytes(&mut type_proto, 1, &tensor);
+        let mut vi = Vec::new();
+        put_bytes(&mut vi, 1, name.as_bytes());
+        put_bytes(&mut vi, 2, &type_proto);
+        vi
+    }
+
+    /// Each node's (op type, first output, int64 `value` if a Constant).
+    fn listing(model: &[u8]) -> Vec<(String, String, Option<Int64s>)> {
+        let graph = fields(model)
+            .unwrap()
+            .into_iter()
+            .find(|f| f.number == 7)
+            .unwrap();
+        fields(graph.payload)
+            .unwrap()
+            .into_iter()
+            .filter(|g| g.number == 1)
+            .map(|g| {
+                let h = node_head(g.payload).unwrap();
+                let io = node_io(g.payload).unwrap();
+                let value = h.attributes.first().and_then(|a| {
+                    let t = fields(a)?.into_iter().find(|f| f.number == 5)?;
+                    int64_tensor(t.payload)
+                });
+                (
+                    String::from_utf8_lossy(h.op).into_owned(),
+                    String::from_utf8_lossy(&io.outputs[0]).into_owned(),
+                    value.filter(|_| h.op == b"Constant"),
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn fixed_input_sizes_become_constants() {
+        // x [N, 3, 224, N'], w an initializer that is also an input [N, 5].
+        let mut index_init = put_int64_tensor(&[], &[1]);
+        put_bytes(&mut index_init, 8, b"one");
+        let mut w_init = put_int64_tensor(&[1, 5], &[0; 5]);
+        put_bytes(&mut w_init, 8, b"w");
+        let nodes = [
+            op_node("Shape", &["x"], &["s"], &[]),
+            op_node("Constant", &[], &["i2"], &[value_attribute(&[], &[2])]),
+            op_node("Constant", &[], &["i0"], &[value_attribute(&[], &[0])]),
+            op_node("Constant", &[], &["i3"], &[value_attribute(&[], &[3])]),
+            op_node(
+                "Constant",
+                &[],
+                &["neg"],
+                &[value_attribute(&[2], &[-2, 1])],
+            ),
+            op_node("Gather", &["s", "i2"], &["h"], &[]),
+            op_node("Gather", &["s", "i0"], &["batch"], &[]),
+            op_node("Gather", &["s", "i3"], &["width"], &[]),
+            op_node(
+                "Gather",
+                &["s", "neg"],
+                &["hc"],
+                &[int_attribute("axis", 0)],
+            ),
+            op_node("Gather", &["s", "one"], &["c"], &[]),
+            op_node(
+                "Gather",
+                &["s", "i2"],
+                &["axis1"],
+                &[int_attribute("axis", 1)],
+            ),
+            op_node("Shape", &["x"], &["tail"], &[int_attribute("start", 2)]),
+            op_node("Gather", &["tail", "i0"], &["from_tail"], &[]),
+            op_node("Shape", &["w"], &["ws"], &[]),
+            op_node("Gather", &["ws", "one"], &["wc"], &[]),
+        ];
+        let mut graph = Vec::new();
+        for n in &nodes {
+            put_bytes(&mut graph, 1, n);
+        }
+        put_bytes(&mut graph, 5, &index_init);
+        put_bytes(&mut graph, 5, &w_init);
+        put_bytes(
+            &mut graph,
+            11,
+            &input("x", &[None, Some(3), Some(224), None]),
+        );
+        put_bytes(&mut graph, 11, &input("w", &[Some(1), Some(5)]));
+        let mut vi = Vec::new();
+        put_bytes(&mut vi, 1, b"h");
+        put_bytes(&mut graph, 12, &vi);
+        let mut m = vec![0x08, 0x07];
+        put_bytes(&mut m, 7, &graph);
+
+        let before = listing(&m);
+        let after = listing(&with_static_dims(&m).expect("something to replace"));
+        assert_eq!(before.len(), after.len());
+        let changed: Vec<_> = before
+            .iter()
+            .zip(&after)
+            .filter(|(b, a)| b != a)
+            .map(|(_, a)| (a.1.as_str(), a.0.as_str(), a.2.clone().unwrap()))
+            .collect();
+        assert_eq!(
+            changed,
+            [
+                ("h", "Constant", (vec![], vec![224])),
+                ("hc", "Constant", (vec![2], vec![224, 3])),
+                ("c", "Constant", (vec![], vec![3])),
+            ],
+            "the symbolic sizes, another axis, a Shape with a start and an overridable input stay"
+        );
+        // The rest of the model is left as it was.
+        assert_eq!(&with_static_dims(&m).unwrap()[..2], &[0x08, 0x07]);
+        // Nothing to replace: None.
+        assert!(with_static_dims(&model(&[node(&["x"], &["head"], false)])).is_none());
+        assert!(with_static_dims(b"\xff\xff\xff").is_none());
     }
 }
