@@ -394,7 +394,9 @@ pub fn warp_rotated(
 
 /// Warps an in-memory RGB image placed on a plane by `geo_transform` (GDAL's six
 /// coefficients, any rotation) into the north-up square `bounds` of that plane, `size` px.
-/// Used for query photos: their plane is local ground metres around the camera's nadir.
+/// Query photos' plane is local ground metres around the camera's nadir; their squares
+/// come from [`warp_affine`], the same resampling without GDAL's warper (this is its
+/// reference in the tests).
 pub fn warp_image(
     img: &image::RgbImage,
     geo_transform: [f64; 6],
@@ -420,6 +422,153 @@ pub fn warp_image(
         why,
     })?;
     read_window(&out, size, [1, 2, 3], None)
+}
+
+/// GDAL's cubic kernel (Keys, a = -0.5).
+fn cubic(x: f32) -> f32 {
+    let x = x.abs();
+    if x < 1.0 {
+        (1.5 * x - 2.5) * x * x + 1.0
+    } else if x < 2.0 {
+        ((-0.5 * x + 2.5) * x - 4.0) * x + 2.0
+    } else {
+        0.0
+    }
+}
+
+/// The source pixels and normalised cubic weights of one output sample at source
+/// coordinate `c` (pixel `k` centred at `k + 0.5`), the kernel widened `s >= 1` times; taps
+/// outside `0..n` are left out and the rest renormalised. Writes into `taps`/`weights`.
+fn cubic_taps(c: f64, s: f64, n: usize, taps: &mut Vec<usize>, weights: &mut Vec<f32>) {
+    taps.clear();
+    weights.clear();
+    let centre = c - 0.5;
+    let radius = 2.0 * s;
+    let first = (centre - radius).floor() as i64 + 1;
+    let last = (centre + radius).ceil() as i64 - 1;
+    let mut sum = 0f32;
+    for k in first.max(0)..=last.min(n as i64 - 1) {
+        let w = cubic(((k as f64 - centre) / s) as f32);
+        if w != 0.0 {
+            taps.push(k as usize);
+            weights.push(w);
+            sum += w;
+        }
+    }
+    if sum != 0.0 {
+        weights.iter_mut().for_each(|w| *w /= sum);
+    }
+}
+
+/// How many times GDAL's warper widens its cubic kernel along the photo's columns and rows
+/// for a `size` px square over `bounds`: GDAL's scale is the square's size over the photo
+/// window it reads (the corners' bounding box in photo pixels, outward to whole pixels and
+/// cut to the photo); below 0.95 on either axis the kernel is widened by its inverse where
+/// it is under 1, otherwise it keeps 4 taps.
+fn gdal_kernel_widening(
+    to_photo: &impl Fn(f64, f64) -> (f64, f64),
+    bounds: [f64; 4],
+    size: usize,
+    w: usize,
+    h: usize,
+) -> (f64, f64) {
+    let [minx, miny, maxx, maxy] = bounds;
+    let corners =
+        [(minx, miny), (minx, maxy), (maxx, miny), (maxx, maxy)].map(|(x, y)| to_photo(x, y));
+    let extent = |v: [f64; 4], n: usize| {
+        let lo = v
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min)
+            .floor()
+            .clamp(0.0, n as f64);
+        let hi = v
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max)
+            .ceil()
+            .clamp(0.0, n as f64);
+        (hi - lo).max(1.0)
+    };
+    let xs = size as f64 / extent(corners.map(|c| c.0), w);
+    let ys = size as f64 / extent(corners.map(|c| c.1), h);
+    if xs >= 0.95 && ys >= 0.95 {
+        return (1.0, 1.0);
+    }
+    ((1.0 / xs).max(1.0), (1.0 / ys).max(1.0))
+}
+
+/// [`warp_image`]'s square, resampled here instead of by GDAL, with GDAL's cubic kernel
+/// and the kernel width GDAL's warper gives it, about 5x faster on two cores (about 20 ms a
+/// turned square of Brighton's photos through GDAL). The width is GDAL's reading of the
+/// scale: the square's size over the photo window it covers (the bounding box of the
+/// turned square, cut to the photo), the kernel widened by its inverse along each photo
+/// axis below 0.95 (GDAL's 4-tap formula above). Turned squares get a wider kernel than the
+/// map's true scale asks for (1.41x at 45 degrees), as they did from GDAL: a true-scale
+/// kernel made sharper turned squares but refined fewer Brighton photos (README, query
+/// warp), so the squares stay GDAL's. A pixel is valid where its centre falls on the photo
+/// (GDAL's `-dstalpha`); taps off the photo are left out. Rows run in parallel.
+pub fn warp_affine(
+    img: &image::RgbImage,
+    geo_transform: [f64; 6],
+    bounds: [f64; 4],
+    size: usize,
+) -> Result<Window> {
+    use rayon::prelude::*;
+    let [x0, a, d, y0, b, e] = geo_transform;
+    let det = a * e - d * b;
+    if !det.is_finite() || det == 0.0 || size == 0 {
+        return Err(Error::Image {
+            path: PathBuf::from("<query>"),
+            why: format!("the photo's geotransform {geo_transform:?} cannot be inverted"),
+        });
+    }
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let [minx, miny, maxx, maxy] = bounds;
+    let (dx, dy) = ((maxx - minx) / size as f64, (maxy - miny) / size as f64);
+    // Plane (X, Y) -> photo (p, l): the inverse of X = x0 + p a + l d, Y = y0 + p b + l e.
+    let to_photo = |x: f64, y: f64| {
+        let (u, v) = (x - x0, y - y0);
+        ((e * u - d * v) / det, (a * v - b * u) / det)
+    };
+    let (sx, sy) = gdal_kernel_widening(&to_photo, bounds, size, w, h);
+    let raw = img.as_raw();
+    let mut rgb = vec![0u8; size * size * 3];
+    let mut valid = vec![false; size * size];
+    rgb.par_chunks_mut(size * 3)
+        .zip(valid.par_chunks_mut(size))
+        .enumerate()
+        .for_each(|(j, (out, ok))| {
+            let (mut xt, mut xw, mut yt, mut yw) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+            let y = maxy - (j as f64 + 0.5) * dy;
+            for i in 0..size {
+                let (p, l) = to_photo(minx + (i as f64 + 0.5) * dx, y);
+                if !(p >= 0.0 && p < w as f64 && l >= 0.0 && l < h as f64) {
+                    continue;
+                }
+                ok[i] = true;
+                cubic_taps(p, sx, w, &mut xt, &mut xw);
+                cubic_taps(l, sy, h, &mut yt, &mut yw);
+                let mut acc = [0f32; 3];
+                for (&row, &wy) in yt.iter().zip(&yw) {
+                    let line = &raw[row * w * 3..][..w * 3];
+                    let mut r = [0f32; 3];
+                    for (&col, &wx) in xt.iter().zip(&xw) {
+                        let px = &line[col * 3..col * 3 + 3];
+                        r[0] += wx * f32::from(px[0]);
+                        r[1] += wx * f32::from(px[1]);
+                        r[2] += wx * f32::from(px[2]);
+                    }
+                    for c in 0..3 {
+                        acc[c] += wy * r[c];
+                    }
+                }
+                for c in 0..3 {
+                    out[3 * i + c] = acc[c].round().clamp(0.0, 255.0) as u8;
+                }
+            }
+        });
+    Ok(Window { size, rgb, valid })
 }
 
 /// gdalwarp arguments for a `size` x `size` in-memory square over `bounds` (in `t_srs`, or
@@ -546,5 +695,74 @@ fn last_cpl_error(default: &str) -> String {
         default.to_string()
     } else {
         msg
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A photo-like test image: smooth gradients under fine xorshift texture.
+    fn textured(w: u32, h: u32) -> image::RgbImage {
+        let mut state = 0x2545_f491_u32;
+        image::RgbImage::from_fn(w, h, |x, y| {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            let t = (state % 96) as u8;
+            image::Rgb([
+                t + (x % 160) as u8,
+                t + (y % 160) as u8,
+                t + ((x + y) % 160) as u8,
+            ])
+        })
+    }
+
+    /// Geotransform placing a `w` x `h` photo's centre at (0, 0), 1 unit a pixel, top edge
+    /// facing `psi` degrees (as the query squares are made).
+    fn turned(w: f64, h: f64, psi: f64) -> [f64; 6] {
+        let (s, c) = psi.to_radians().sin_cos();
+        let (a, b, d, e) = (c, -s, -s, -c);
+        [-(a * w + d * h) / 2.0, a, d, -(b * w + e * h) / 2.0, b, e]
+    }
+
+    /// The own resampling is GDAL's cubic warp to the rounding, north up and turned, at 1x
+    /// and at 1.47x downsampling, and past the photo's edge, mask included (a pixel is valid
+    /// where its centre is on the photo).
+    #[test]
+    fn affine_warp_is_gdals_cubic() {
+        init_gdal();
+        let img = textured(420, 300);
+        let mut worst = (0.0f64, 0);
+        for psi in [0.0, 17.0, 45.0, 120.0] {
+            let gt = turned(420.0, 300.0, psi);
+            for side in [120.0, 176.4, 320.0] {
+                let h = side / 2.0;
+                let bounds = [-h, -h, h, h];
+                let own = warp_affine(&img, gt, bounds, 120).unwrap();
+                let gdal = warp_image(&img, gt, bounds, 120, Resampling::Cubic).unwrap();
+                assert_eq!(own.valid, gdal.valid, "psi {psi} side {side}");
+                let diffs: Vec<i32> = (0..own.rgb.len())
+                    .filter(|&i| own.valid[i / 3])
+                    .map(|i| (i32::from(own.rgb[i]) - i32::from(gdal.rgb[i])).abs())
+                    .collect();
+                let mean = diffs.iter().sum::<i32>() as f64 / diffs.len() as f64;
+                let max = diffs.iter().copied().max().unwrap();
+                eprintln!("psi {psi} side {side}: mean {mean:.3} max {max}");
+                worst = (worst.0.max(mean), worst.1.max(max));
+            }
+        }
+        assert!(
+            worst.0 < 0.25 && worst.1 <= 1,
+            "mean {:.3}, max {}",
+            worst.0,
+            worst.1
+        );
+        let wide = [-160.0, -160.0, 160.0, 160.0];
+        let own = warp_affine(&img, turned(420.0, 300.0, 45.0), wide, 120).unwrap();
+        let invalid = own.valid.iter().filter(|v| !**v).count();
+        assert!(invalid > 1000, "{invalid} pixels off the photo");
+        // A geotransform that cannot be inverted is an error, not a square.
+        assert!(warp_affine(&img, [0.0; 6], wide, 120).is_err());
     }
 }

@@ -526,7 +526,7 @@ fn fixed_input_sizes_leave_the_shipped_models_outputs_bit_for_bit() {
         .to_rgb8();
     for name in ["default", "dinov2-vits14-int8"] {
         let m = Manifest::from_arg(Some(Path::new(name))).unwrap();
-        let side = m.input_size as u32;
+        let side = m.input_size;
         let per = 3 * (side * side) as usize;
         let mut px = vec![0f32; 2 * per];
         for (i, out) in px.chunks_mut(per).enumerate() {

@@ -23,7 +23,7 @@ use serde::Serialize;
 use super::photo::{self, PhotoMeta};
 use crate::error::{Error, Result};
 use crate::imagery;
-use crate::mosaic::{self, Resampling};
+use crate::mosaic;
 
 /// Width of the 35 mm frame's equivalent for a 4:3 sensor: 43.27 mm diagonal x 4/5.
 const FRAME_WIDTH_4_3_MM: f64 = 34.62;
@@ -233,10 +233,11 @@ fn variant(
     let x0 = -(a * w / 2.0 + d * h / 2.0);
     let y0 = -(b * w / 2.0 + e * h / 2.0);
     let half = crop / 2.0;
-    // GDAL's cubic kernel widens with the downsampling (4 taps a side per step), so a
+    // The cubic kernel widens with the downsampling (4 taps a side per step), so a
     // photo many times finer than the square is first averaged in whole blocks of pixels,
     // as a mosaic's overviews are for the gallery, and the cubic only does the rest (less
-    // than 2x). Same ground, same geotransform origin, f times the pixel steps.
+    // than 2x; `mosaic::warp_affine`, GDAL's kernel and width). Same ground, same
+    // geotransform origin, f times the pixel steps.
     let f = (crop / unit / f64::from(out_px)).floor().max(1.0) as u32;
     let src = if f >= 2 {
         let i = reduced
@@ -251,12 +252,11 @@ fn variant(
         img
     };
     let k = f64::from(f);
-    let win = mosaic::warp_image(
+    let win = mosaic::warp_affine(
         src,
         [x0, a * k, d * k, y0, b * k, e * k],
         [-half, -half, half, half],
         out_px as usize,
-        Resampling::Cubic,
     )?;
     let (rgb, valid) = fill_invalid(win.rgb, win.valid);
     Ok(Variant {
@@ -501,14 +501,7 @@ mod tests {
                 let x0 = -(a * 450.0 + d * 350.0);
                 let y0 = -(b * 450.0 + e * 350.0);
                 let h = side / 2.0;
-                mosaic::warp_image(
-                    &img,
-                    [x0, a, d, y0, b, e],
-                    [-h, -h, h, h],
-                    100,
-                    Resampling::Cubic,
-                )
-                .unwrap()
+                mosaic::warp_affine(&img, [x0, a, d, y0, b, e], [-h, -h, h, h], 100).unwrap()
             };
             let got = p.variants[0].image.as_raw();
             let diff: f64 = got
