@@ -476,19 +476,13 @@ fn gdal_kernel_widening(
     let corners =
         [(minx, miny), (minx, maxy), (maxx, miny), (maxx, maxy)].map(|(x, y)| to_photo(x, y));
     let extent = |v: [f64; 4], n: usize| {
-        let lo = v
+        let (lo, hi) = v
             .iter()
-            .copied()
-            .fold(f64::INFINITY, f64::min)
-            .floor()
-            .clamp(0.0, n as f64);
-        let hi = v
-            .iter()
-            .copied()
-            .fold(f64::NEG_INFINITY, f64::max)
-            .ceil()
-            .clamp(0.0, n as f64);
-        (hi - lo).max(1.0)
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| {
+                (lo.min(x), hi.max(x))
+            });
+        let n = n as f64;
+        (hi.ceil().clamp(0.0, n) - lo.floor().clamp(0.0, n)).max(1.0)
     };
     let xs = size as f64 / extent(corners.map(|c| c.0), w);
     let ys = size as f64 / extent(corners.map(|c| c.1), h);

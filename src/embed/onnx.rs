@@ -322,6 +322,14 @@ fn input_dims(value_info: &[u8]) -> Option<(Vec<u8>, Vec<Option<u64>>)> {
     Some((name, dims))
 }
 
+/// An AttributeProto's fields when its name (field 1) is `name`.
+fn attribute_named<'a>(attribute: &'a [u8], name: &[u8]) -> Option<Vec<Field<'a>>> {
+    let f = fields(attribute)?;
+    f.iter()
+        .any(|x| x.number == 1 && x.wire == 2 && x.payload == name)
+        .then_some(f)
+}
+
 /// The model with every `Gather` of a graph input's `Shape` at constant indices that name
 /// fixed dims of that input replaced by a `Constant` node of those sizes (same output, same
 /// name). ONNX Runtime refuses inputs whose fixed dims differ from the declared ones, so the
@@ -335,23 +343,24 @@ pub fn with_static_dims(model: &[u8]) -> Option<Vec<u8>> {
     let top = fields(model)?;
     let graph = top.iter().find(|f| f.number == 7 && f.wire == 2)?;
     let gf = fields(graph.payload)?;
-    // Graph inputs with their dims; an input that is also an initializer may be given any
-    // value of the initializer's shape, so it is left alone.
-    let initializer_names: Vec<&[u8]> = gf
+    // Initializers by name, read once: index constants, and inputs they back.
+    let initializers: Vec<(&[u8], &[u8])> = gf
         .iter()
         .filter(|g| g.number == 5 && g.wire == 2)
         .filter_map(|g| {
-            fields(g.payload)?
+            let name = fields(g.payload)?
                 .into_iter()
-                .find(|f| f.number == 8 && f.wire == 2)
-                .map(|f| f.payload)
+                .find(|f| f.number == 8 && f.wire == 2)?;
+            Some((name.payload, g.payload))
         })
         .collect();
+    // Graph inputs with their dims; an input that is also an initializer may be given any
+    // value of the initializer's shape, so it is left alone.
     let inputs: Vec<(Vec<u8>, Vec<Option<u64>>)> = gf
         .iter()
         .filter(|g| g.number == 11 && g.wire == 2)
         .filter_map(|g| input_dims(g.payload))
-        .filter(|(name, _)| !initializer_names.contains(&name.as_slice()))
+        .filter(|(name, _)| !initializers.iter().any(|(n, _)| *n == name.as_slice()))
         .collect();
     let nodes: Vec<&[u8]> = gf
         .iter()
@@ -369,26 +378,12 @@ pub fn with_static_dims(model: &[u8]) -> Option<Vec<u8>> {
             if h.op != b"Constant" || !standard(h) || h.attributes.len() != 1 {
                 return None;
             }
-            let a = fields(h.attributes[0])?;
-            let named_value = a
-                .iter()
-                .any(|f| f.number == 1 && f.wire == 2 && f.payload == b"value");
+            let a = attribute_named(h.attributes[0], b"value")?;
             let t = a.iter().find(|f| f.number == 5 && f.wire == 2)?;
-            return if named_value {
-                int64_tensor(t.payload)
-            } else {
-                None
-            };
+            return int64_tensor(t.payload);
         }
-        gf.iter()
-            .filter(|g| g.number == 5 && g.wire == 2)
-            .find(|g| {
-                fields(g.payload).is_some_and(|f| {
-                    f.iter()
-                        .any(|x| x.number == 8 && x.wire == 2 && x.payload == t)
-                })
-            })
-            .and_then(|g| int64_tensor(g.payload))
+        let (_, tensor) = initializers.iter().find(|(n, _)| *n == t)?;
+        int64_tensor(tensor)
     };
     let mut replaced: Vec<Option<Vec<u8>>> = vec![None; nodes.len()];
     for (i, h) in heads.iter().enumerate() {
@@ -398,15 +393,9 @@ pub fn with_static_dims(model: &[u8]) -> Option<Vec<u8>> {
         }
         // Only the default axis 0 (the only one a 1-D shape has) and no other attribute.
         let axis_zero = h.attributes.iter().all(|a| {
-            fields(a).is_some_and(|f| {
-                let named_axis = f
-                    .iter()
-                    .any(|x| x.number == 1 && x.wire == 2 && x.payload == b"axis");
-                let value = f
-                    .iter()
-                    .find(|x| x.number == 3 && x.wire == 0)
-                    .and_then(|x| value(x));
-                named_axis && value.unwrap_or(0) == 0
+            attribute_named(a, b"axis").is_some_and(|f| {
+                let axis = f.iter().find(|x| x.number == 3 && x.wire == 0);
+                axis.and_then(value).unwrap_or(0) == 0
             })
         });
         let Some(s) = producer(&n.inputs[0]) else {
