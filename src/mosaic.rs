@@ -436,28 +436,86 @@ fn cubic(x: f32) -> f32 {
     }
 }
 
-/// The source pixels and normalised cubic weights of one output sample at source
-/// coordinate `c` (pixel `k` centred at `k + 0.5`), the kernel widened `s >= 1` times; taps
-/// outside `0..n` are left out and the rest renormalised. Writes into `taps`/`weights`.
-fn cubic_taps(c: f64, s: f64, n: usize, taps: &mut Vec<usize>, weights: &mut Vec<f32>) {
-    taps.clear();
+/// The first source pixel and the normalised cubic weights of one output sample at source
+/// coordinate `c` (pixel `k` centred at `k + 0.5`), the kernel widened `s >= 1` times
+/// (`inv_s` = 1 / s): the taps are the pixels `first..first + weights.len()`; those outside
+/// `0..n` are left out and the rest renormalised. Writes into `weights`.
+#[inline(always)]
+fn cubic_taps(c: f64, s: f64, inv_s: f64, n: usize, weights: &mut Vec<f32>) -> usize {
     weights.clear();
     let centre = c - 0.5;
     let radius = 2.0 * s;
-    let first = (centre - radius).floor() as i64 + 1;
-    let last = (centre + radius).ceil() as i64 - 1;
+    let first = ((centre - radius).floor() as i64 + 1).max(0);
+    let last = ((centre + radius).ceil() as i64 - 1).min(n as i64 - 1);
     let mut sum = 0f32;
-    for k in first.max(0)..=last.min(n as i64 - 1) {
-        let w = cubic(((k as f64 - centre) / s) as f32);
-        if w != 0.0 {
-            taps.push(k as usize);
-            weights.push(w);
-            sum += w;
-        }
+    for k in first..=last {
+        let w = cubic(((k as f64 - centre) * inv_s) as f32);
+        weights.push(w);
+        sum += w;
     }
     if sum != 0.0 {
-        weights.iter_mut().for_each(|w| *w /= sum);
+        let inv = 1.0 / sum;
+        weights.iter_mut().for_each(|w| *w *= inv);
     }
+    first as usize
+}
+
+/// A row of [`warp_affine`]'s square: output pixel `i` samples the photo (`raw`, `w` x `h`
+/// RGB) at `at(i)`, with [`cubic_taps`] widened `sx`, `sy` times.
+#[inline(always)]
+fn warp_row(
+    raw: &[u8],
+    (w, h): (usize, usize),
+    at: impl Fn(usize) -> (f64, f64),
+    (sx, sy): (f64, f64),
+    out: &mut [u8],
+    ok: &mut [bool],
+) {
+    let (isx, isy) = (1.0 / sx, 1.0 / sy);
+    let (mut xw, mut yw, mut col) = (Vec::new(), Vec::new(), Vec::<f32>::new());
+    for (i, ok) in ok.iter_mut().enumerate() {
+        let (p, l) = at(i);
+        if !(p >= 0.0 && p < w as f64 && l >= 0.0 && l < h as f64) {
+            continue;
+        }
+        *ok = true;
+        let x0 = cubic_taps(p, sx, isx, w, &mut xw);
+        let y0 = cubic_taps(l, sy, isy, h, &mut yw);
+        // The rows first, over the contiguous bytes they span (vectorised; the order of
+        // the sums is the same whatever the vector width), then a pixel at a time.
+        let len = xw.len() * 3;
+        col.clear();
+        col.resize(len, 0.0);
+        for (k, &wy) in yw.iter().enumerate() {
+            let line = &raw[((y0 + k) * w + x0) * 3..][..len];
+            for (c, &v) in col.iter_mut().zip(line) {
+                *c += wy * f32::from(v);
+            }
+        }
+        let mut acc = [0f32; 3];
+        for (px, &wx) in col.chunks_exact(3).zip(&xw) {
+            acc[0] += wx * px[0];
+            acc[1] += wx * px[1];
+            acc[2] += wx * px[2];
+        }
+        for (o, v) in out[3 * i..3 * i + 3].iter_mut().zip(acc) {
+            *o = v.round().clamp(0.0, 255.0) as u8;
+        }
+    }
+}
+
+/// [`warp_row`] compiled for AVX2 (vector sums, inline rounding).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,sse4.1")]
+fn warp_row_avx2(
+    raw: &[u8],
+    dims: (usize, usize),
+    at: impl Fn(usize) -> (f64, f64),
+    widen: (f64, f64),
+    out: &mut [u8],
+    ok: &mut [bool],
+) {
+    warp_row(raw, dims, at, widen, out, ok)
 }
 
 /// How many times GDAL's warper widens its cubic kernel along the photo's columns and rows
@@ -529,38 +587,20 @@ pub fn warp_affine(
     let raw = img.as_raw();
     let mut rgb = vec![0u8; size * size * 3];
     let mut valid = vec![false; size * size];
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("sse4.1");
     rgb.par_chunks_mut(size * 3)
         .zip(valid.par_chunks_mut(size))
         .enumerate()
         .for_each(|(j, (out, ok))| {
-            let (mut xt, mut xw, mut yt, mut yw) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
             let y = maxy - (j as f64 + 0.5) * dy;
-            for i in 0..size {
-                let (p, l) = to_photo(minx + (i as f64 + 0.5) * dx, y);
-                if !(p >= 0.0 && p < w as f64 && l >= 0.0 && l < h as f64) {
-                    continue;
-                }
-                ok[i] = true;
-                cubic_taps(p, sx, w, &mut xt, &mut xw);
-                cubic_taps(l, sy, h, &mut yt, &mut yw);
-                let mut acc = [0f32; 3];
-                for (&row, &wy) in yt.iter().zip(&yw) {
-                    let line = &raw[row * w * 3..][..w * 3];
-                    let mut r = [0f32; 3];
-                    for (&col, &wx) in xt.iter().zip(&xw) {
-                        let px = &line[col * 3..col * 3 + 3];
-                        r[0] += wx * f32::from(px[0]);
-                        r[1] += wx * f32::from(px[1]);
-                        r[2] += wx * f32::from(px[2]);
-                    }
-                    for c in 0..3 {
-                        acc[c] += wy * r[c];
-                    }
-                }
-                for c in 0..3 {
-                    out[3 * i + c] = acc[c].round().clamp(0.0, 255.0) as u8;
-                }
+            let at = |i: usize| to_photo(minx + (i as f64 + 0.5) * dx, y);
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: the CPU has AVX2 and SSE4.1 (checked above).
+                return unsafe { warp_row_avx2(raw, (w, h), at, (sx, sy), out, ok) };
             }
+            warp_row(raw, (w, h), at, (sx, sy), out, ok)
         });
     Ok(Window { size, rgb, valid })
 }
@@ -723,6 +763,30 @@ mod tests {
     /// The own resampling is GDAL's cubic warp to the rounding, north up and turned, at 1x
     /// and at 1.47x downsampling, and past the photo's edge, mask included (a pixel is valid
     /// where its centre is on the photo).
+    /// The AVX2 build of a warp row gives the portable one's bytes exactly (the sums run in
+    /// the same order whatever the vector width), at 1x to 3.5x, on and off the photo.
+    #[test]
+    fn warp_rows_agree_across_instruction_sets() {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("sse4.1") {
+            let img = textured(420, 300);
+            for (k, widen) in [(1.0, 1.0), (1.47, 1.47), (3.5, 2.2)]
+                .into_iter()
+                .enumerate()
+            {
+                let at = |i: usize| (-5.0 + i as f64 * 1.71, 20.0 + i as f64 * (0.93 + k as f64));
+                let (mut a, mut b) = (vec![0u8; 3 * 300], vec![0u8; 3 * 300]);
+                let (mut va, mut vb) = (vec![false; 300], vec![false; 300]);
+                warp_row(img.as_raw(), (420, 300), at, widen, &mut a, &mut va);
+                // SAFETY: the CPU has AVX2 and SSE4.1 (checked above).
+                unsafe { warp_row_avx2(img.as_raw(), (420, 300), at, widen, &mut b, &mut vb) };
+                assert_eq!(va, vb);
+                assert_eq!(a, b, "widened {widen:?}");
+                assert!(va.iter().any(|v| *v) && va.iter().any(|v| !*v));
+            }
+        }
+    }
+
     #[test]
     fn affine_warp_is_gdals_cubic() {
         init_gdal();
