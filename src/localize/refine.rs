@@ -24,6 +24,7 @@ use std::time::Instant;
 use image::{GrayImage, RgbImage};
 use opencv::core::{self, DMatch, KeyPoint, Mat, Point2f, Ptr, Vector};
 use opencv::prelude::*;
+use rayon::prelude::*;
 use serde::Serialize;
 
 use super::query::Prepared;
@@ -33,6 +34,9 @@ use crate::mosaic::{self, Resampling};
 
 /// Lowe's ratio: a match is kept when its distance is below this share of the second best.
 const RATIO: f32 = 0.85;
+/// Photo features matched per matrix product (their dot products with a window's 2,000
+/// features fill 1 MB).
+const MATCH_BLOCK: usize = 128;
 /// Windows are sampled at twice the mosaic's resolution (or the gallery zoom's, if coarser):
 /// SIFT's finest octave then sees the mosaic's own detail. On Brighton (0.5 m/px) this
 /// refined 7 of 11 photos against 3 of 11 at the mosaic's resolution and 4 of 11 at 0.4x.
@@ -291,24 +295,44 @@ impl Refiner {
         detect(&mut self.sift, g, mask)
     }
 
-    /// Photo-to-window point pairs that pass Lowe's ratio test.
+    /// Photo-to-window point pairs that pass Lowe's ratio test: through one matrix product
+    /// ([`ratio_matches`]) when the descriptors allow it exactly, else OpenCV's matcher.
     fn pairs(&self, q: &Features, w: &Features) -> Result<(Vector<Point2f>, Vector<Point2f>)> {
+        let d = q.desc.cols().max(0) as usize;
+        let exact = match (q.desc.data_typed::<f32>(), w.desc.data_typed::<f32>()) {
+            (Ok(a), Ok(b)) if d > 0 && w.desc.cols() == q.desc.cols() => ratio_matches(a, b, d),
+            _ => None,
+        };
+        let m = match exact {
+            Some(m) => m,
+            None => self.knn_pairs(q, w)?,
+        };
+        let (mut src, mut dst) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
+        for (i, j) in m {
+            src.push(q.kp.get(i).map_err(cv)?.pt());
+            dst.push(w.kp.get(j).map_err(cv)?.pt());
+        }
+        Ok((src, dst))
+    }
+
+    /// (photo, window) feature indices that pass Lowe's ratio test among the two nearest
+    /// (OpenCV's brute-force L2 matcher).
+    fn knn_pairs(&self, q: &Features, w: &Features) -> Result<Vec<(usize, usize)>> {
         let mut knn = Vector::<Vector<DMatch>>::new();
         self.matcher
             .knn_train_match(&q.desc, &w.desc, &mut knn, 2, &Mat::default(), false)
             .map_err(cv)?;
-        let (mut src, mut dst) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
+        let mut out = Vec::new();
         for m in knn.iter() {
             if m.len() < 2 {
                 continue;
             }
             let (a, b) = (m.get(0).map_err(cv)?, m.get(1).map_err(cv)?);
             if a.distance < RATIO * b.distance {
-                src.push(q.kp.get(a.query_idx as usize).map_err(cv)?.pt());
-                dst.push(w.kp.get(a.train_idx as usize).map_err(cv)?.pt());
+                out.push((a.query_idx as usize, a.train_idx as usize));
             }
         }
-        Ok((src, dst))
+        Ok(out)
     }
 
     /// Detects, describes and matches features of `a` in `b` and fits the transform from
@@ -383,11 +407,12 @@ impl Refiner {
         let gray = image::DynamicImage::ImageRgb8(small).to_luma8();
         Ok(PhotoSide {
             features: self.features(&gray, None)?,
-            dense: detect(&mut self.sift_dense, &gray, None)?,
+            dense: None,
             centre: (
                 f64::from(gray.width()) / 2.0,
                 f64::from(gray.height()) / 2.0,
             ),
+            gray,
             f,
             sx,
             gsd: photo_gsd,
@@ -496,6 +521,7 @@ impl Refiner {
         g: Guide,
     ) -> Result<(usize, Option<Refinement>)> {
         let (win, w) = (&cw.win, &cw.features);
+        let dense = q.dense.as_ref().expect("made before guided matching");
         let scale = gsd / q.f / win.res_m;
         let (s, c) = g.heading_deg.to_radians().sin_cos();
         let (wc, hc) = (f64::from(win.px.0) / 2.0, f64::from(win.px.1) / 2.0);
@@ -504,7 +530,7 @@ impl Refiner {
             (wc + c * dx - s * dy, hc + s * dx + c * dy)
         };
         let radius = g.radius_m / win.res_m;
-        let (src, dst) = guided_pairs(&q.dense, w, &predict, radius)?;
+        let (src, dst) = guided_pairs(dense, w, &predict, radius)?;
         if src.len() < o.min_inliers.max(4) {
             return Ok((0, None));
         }
@@ -539,7 +565,7 @@ impl Refiner {
             .and_then(|t| self.sources(&t.epoch))
             .map_or(0.0, |s| s.2);
         let res_m = geo::ground_res(lat0, zoom).max(src_res * SOURCE_OVERSAMPLE);
-        let q = self.photo_side(p, res_m)?;
+        let mut q = self.photo_side(p, res_m)?;
         let mut tried: Vec<(f64, f64, f64)> = Vec::new();
         let mut best: Option<Refinement> = None;
         let (mut best_inliers, mut cached, mut stopped) = (0, 0, None);
@@ -566,6 +592,9 @@ impl Refiner {
             let guided = t.guide.zip(q.gsd);
             let hit = self.window_features(t, side_m, zoom, o, tile_image, guided.is_some())?;
             cached += usize::from(hit);
+            if guided.is_some() && q.dense.is_none() {
+                q.dense = Some(detect(&mut self.sift_dense, &q.gray, None)?);
+            }
             let c = &self.cache.back().expect("just used").1;
             let (inliers, r) = match guided {
                 Some((g, gsd)) => self.verify_guided(&q, c, gsd, t, p, o, g)?,
@@ -711,6 +740,82 @@ fn detect(
     Ok(Features { kp, desc })
 }
 
+/// Lowe's ratio-test matches (query row, window row) of the descriptors `q` in `w` (rows
+/// of `d` values): the pairs OpenCV's brute-force L2 matcher with k = 2 and [`RATIO`]
+/// gives, in the same order, from one matrix product `w qᵀ` (`|q - w|² = |q|² + |w|² -
+/// 2 q·w`) instead of a distance loop per pair. OpenCV's SIFT descriptors are whole
+/// numbers in 0..=255 stored as floats, so while `2 d max²` stays below 2²⁴ every product,
+/// sum and difference is a whole number that f32 holds exactly, in any order of summation:
+/// the squared distances, their square roots and so the ratio test are OpenCV's bit for
+/// bit. None when the values do not allow that (another descriptor): the caller then
+/// runs OpenCV's matcher.
+fn ratio_matches(q: &[f32], w: &[f32], d: usize) -> Option<Vec<(usize, usize)>> {
+    let whole = |v: &[f32]| {
+        v.iter().try_fold(0f32, |m, &x| {
+            (x >= 0.0 && x.fract() == 0.0).then(|| m.max(x))
+        })
+    };
+    let max = whole(q)?.max(whole(w)?);
+    if !q.len().is_multiple_of(d)
+        || !w.len().is_multiple_of(d)
+        || 2.0 * d as f64 * f64::from(max).powi(2) >= f64::from(1u32 << 24)
+    {
+        return None;
+    }
+    let nw = w.len() / d;
+    if nw < 2 {
+        return Some(Vec::new());
+    }
+    let norms = |v: &[f32]| -> Vec<f32> {
+        v.chunks_exact(d)
+            .map(|r| r.iter().map(|x| x * x).sum())
+            .collect()
+    };
+    let (qn, wn) = (norms(q), norms(w));
+    let wm = faer::MatRef::from_column_major_slice(w, d, nw);
+    // Blocks of queries, in parallel: a block's dot products (column i: query i with every
+    // window row) stay in cache while they are scanned.
+    let out: Vec<Vec<(usize, usize)>> = q
+        .par_chunks(MATCH_BLOCK * d)
+        .enumerate()
+        .map(|(bi, block)| {
+            let nb = block.len() / d;
+            let mut dots = faer::Mat::<f32>::zeros(nw, nb);
+            faer::linalg::matmul::matmul(
+                dots.as_mut(),
+                faer::Accum::Replace,
+                wm.transpose(),
+                faer::MatRef::from_column_major_slice(block, d, nb),
+                1.0,
+                faer::Par::Seq,
+            );
+            let mut out = Vec::new();
+            for k in 0..nb {
+                let i = bi * MATCH_BLOCK + k;
+                // The two smallest of |w|² - 2 q·w; an equal second makes the ratio test
+                // fail, whichever of the two OpenCV would have listed first.
+                let (mut best, mut second) = ((f32::INFINITY, 0usize), f32::INFINITY);
+                for (j, (&dot, &wj)) in dots.col(k).iter().zip(&wn).enumerate() {
+                    let e = wj - 2.0 * dot;
+                    if e < second {
+                        if e < best.0 {
+                            second = best.0;
+                            best = (e, j);
+                        } else {
+                            second = e;
+                        }
+                    }
+                }
+                if (best.0 + qn[i]).sqrt() < RATIO * (second + qn[i]).sqrt() {
+                    out.push((i, best.1));
+                }
+            }
+            out
+        })
+        .collect();
+    Some(out.concat())
+}
+
 /// Photo-to-window point pairs for guided matching: each photo feature's best window
 /// feature among those within `radius` px of `predict(photo point)`, kept when it passes
 /// the ratio test among them (or is alone there).
@@ -771,8 +876,11 @@ fn guided_pairs(
 /// The photo's side of the matching (see [`Refiner::photo_side`]).
 struct PhotoSide {
     features: Features,
-    /// The denser features for guided matching.
-    dense: Features,
+    /// The denser features for guided matching, made for the first guided window (a
+    /// photo's second SIFT pass, as long as the first: only when a guide asks for it).
+    dense: Option<Features>,
+    /// The scaled photo, grey, that both sets of features come from.
+    gray: GrayImage,
     /// Centre of the scaled photo, pixels.
     centre: (f64, f64),
     /// Scale from the prepared photo to the scaled one.
@@ -899,6 +1007,46 @@ pub fn fit(src: &Vector<Point2f>, dst: &Vector<Point2f>, similarity: bool) -> Re
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The matrix-product matcher gives OpenCV's brute-force ratio-test pairs exactly, on
+    /// SIFT features of two overlapping real drone photos (and of a photo with itself, where
+    /// every distance ties at zero somewhere); descriptors that are not whole numbers are
+    /// left to OpenCV.
+    #[test]
+    fn ratio_matches_are_opencvs() {
+        let grey = |name: &str| {
+            let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../shared/data/brighton_beach/drone")
+                .join(name);
+            let img = image::open(path).unwrap().to_luma8();
+            image::imageops::resize(&img, 500, 281, image::imageops::FilterType::Triangle)
+        };
+        let mut r = Refiner::new(HashMap::new()).unwrap();
+        let (a, b) = (grey("DJI_0019.JPG"), grey("DJI_0020.JPG"));
+        let (fa, fb) = (r.features(&a, None).unwrap(), r.features(&b, None).unwrap());
+        let fd = detect(&mut r.sift_dense, &b, None).unwrap();
+        let mut seen = 0;
+        for (q, w) in [(&fa, &fb), (&fb, &fa), (&fa, &fa), (&fa, &fd)] {
+            let (dq, dw) = (
+                q.desc.data_typed::<f32>().unwrap(),
+                w.desc.data_typed::<f32>().unwrap(),
+            );
+            let fast = ratio_matches(dq, dw, 128).expect("SIFT descriptors are whole numbers");
+            assert_eq!(fast, r.knn_pairs(q, w).unwrap());
+            seen += fast.len();
+        }
+        assert!(seen > 500, "{seen} matches");
+        let halved: Vec<f32> = fa
+            .desc
+            .data_typed::<f32>()
+            .unwrap()
+            .iter()
+            .map(|v| v * 0.5 + 0.25)
+            .collect();
+        assert!(ratio_matches(&halved, fb.desc.data_typed::<f32>().unwrap(), 128).is_none());
+        let big = vec![300f32; 256];
+        assert!(ratio_matches(&big, &big, 128).is_none());
+    }
 
     /// A real aerial image warped by a known rotation, scale and shift: SIFT + matching +
     /// RANSAC recover the transform to within a pixel and a degree.
