@@ -326,8 +326,26 @@ pub fn warp_window(
     rgb_bands: [usize; 3],
     fill_rgb: Option<[u8; 3]>,
 ) -> Result<Window> {
+    warp_window_threads(sources, merc, size, resampling, rgb_bands, fill_rgb, 1)
+}
+
+/// [`warp_window`] with GDAL's warper computing on `threads` threads (its `NUM_THREADS`
+/// option: the same pixels), for one large window wanted at once; callers that cut many
+/// windows in parallel keep one each.
+pub fn warp_window_threads(
+    sources: &[PathBuf],
+    merc: [f64; 4],
+    size: usize,
+    resampling: Resampling,
+    rgb_bands: [usize; 3],
+    fill_rgb: Option<[u8; 3]>,
+    threads: usize,
+) -> Result<Window> {
     with_sources(sources, |_, mut handles| {
-        let args = square_args(Some("EPSG:3857"), merc, size, resampling);
+        let mut args = square_args(Some("EPSG:3857"), merc, size, resampling);
+        if threads > 1 {
+            args.extend(["-wo".into(), format!("NUM_THREADS={threads}")]);
+        }
         let out = gdal_warp(&mut handles, &args).map_err(|why| Error::mosaic(&sources[0], why))?;
         read_window(&out, size, rgb_bands, fill_rgb)
     })
@@ -763,6 +781,32 @@ mod tests {
     /// The own resampling is GDAL's cubic warp to the rounding, north up and turned, at 1x
     /// and at 1.47x downsampling, and past the photo's edge, mask included (a pixel is valid
     /// where its centre is on the photo).
+    /// GDAL's warper on several threads cuts the same window as on one (a real mosaic,
+    /// reprojected to Web Mercator, cubic, past its edge).
+    #[test]
+    fn threaded_window_is_the_same() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../shared/data/brighton_beach/ortho/webodm_fixture_orthophoto.tif");
+        let (x, y) = crate::geo::to_mercator(46.84265, -91.993808);
+        let half = 90.0;
+        let merc = [x - half, y - half, x + half, y + half];
+        let one = warp_window(
+            std::slice::from_ref(&path),
+            merc,
+            383,
+            Resampling::Cubic,
+            [1, 2, 3],
+            None,
+        )
+        .unwrap();
+        let two =
+            warp_window_threads(&[path], merc, 383, Resampling::Cubic, [1, 2, 3], None, 2).unwrap();
+        assert_eq!(one.valid, two.valid);
+        assert_eq!(one.rgb, two.rgb);
+        let valid = one.valid.iter().filter(|v| **v).count();
+        assert!(valid > 1000 && valid < 383 * 383, "{valid} valid pixels");
+    }
+
     /// The AVX2 build of a warp row gives the portable one's bytes exactly (the sums run in
     /// the same order whatever the vector width), at 1x to 3.5x, on and off the photo.
     #[test]

@@ -679,8 +679,16 @@ impl Refiner {
                 let px = ((side_m / res).round() as u32).clamp(64, o.max_window_px);
                 let half = side_m / 2.0 * scale;
                 let merc = [x - half, y - half, x + half, y + half];
-                let w =
-                    mosaic::warp_window(&paths, merc, px as usize, Resampling::Cubic, bands, None)?;
+                // One window, wanted now: GDAL's warper on all the threads.
+                let w = mosaic::warp_window_threads(
+                    &paths,
+                    merc,
+                    px as usize,
+                    Resampling::Cubic,
+                    bands,
+                    None,
+                    rayon::current_num_threads(),
+                )?;
                 let rgb = RgbImage::from_raw(px, px, w.rgb).expect("window size");
                 let mask = GrayImage::from_fn(px, px, |i, j| {
                     image::Luma([if w.valid[(j * px + i) as usize] {
