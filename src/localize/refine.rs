@@ -295,7 +295,7 @@ impl Refiner {
         detect(&mut self.sift, g, mask)
     }
 
-    /// Photo-to-window point pairs that pass Lowe's ratio test: through one matrix product
+    /// Photo-to-window point pairs that pass Lowe's ratio test: through matrix products
     /// ([`ratio_matches`]) when the descriptors allow it exactly, else OpenCV's matcher.
     fn pairs(&self, q: &Features, w: &Features) -> Result<(Vector<Point2f>, Vector<Point2f>)> {
         let d = q.desc.cols().max(0) as usize;
@@ -750,8 +750,8 @@ fn detect(
 
 /// Lowe's ratio-test matches (query row, window row) of the descriptors `q` in `w` (rows
 /// of `d` values): the pairs OpenCV's brute-force L2 matcher with k = 2 and [`RATIO`]
-/// gives, in the same order, from one matrix product `w qᵀ` (`|q - w|² = |q|² + |w|² -
-/// 2 q·w`) instead of a distance loop per pair. OpenCV's SIFT descriptors are whole
+/// gives, in the same order, from matrix products `w qᵀ` over blocks of [`MATCH_BLOCK`]
+/// rows of `q` (`|q - w|² = |q|² + |w|² - 2 q·w`) instead of a distance loop per pair. OpenCV's SIFT descriptors are whole
 /// numbers in 0..=255 stored as floats, so while `2 d max²` stays below 2²⁴ every product,
 /// sum and difference is a whole number that f32 holds exactly, in any order of summation:
 /// the squared distances, their square roots and so the ratio test are OpenCV's bit for
