@@ -514,7 +514,7 @@ fn int8_model_by_name_embeds_real_tiles_close_to_the_f32_model() {
 /// The model's fixed input sizes made constants (`onnx::with_static_dims`, which lets ONNX
 /// Runtime compute the position embedding's bicubic resize once, at load) change no bit of
 /// either shipped model's output: two real photo crops in one batch, each model run on its
-/// graph with and without the rewrite.
+/// graph with and without the rewrite; the one-pass rewrite makes the same bytes.
 #[test]
 fn fixed_input_sizes_leave_the_shipped_models_outputs_bit_for_bit() {
     use ort::value::Tensor;
@@ -542,6 +542,15 @@ fn fixed_input_sizes_leave_the_shipped_models_outputs_bit_for_bit() {
         let bytes = std::fs::read(&m.model).unwrap();
         let plain = onnx::with_output(&bytes, &m.output).unwrap();
         let fixed = onnx::with_static_dims(&plain).expect("the shipped model fixes 224 x 224");
+        // The one-pass rewrite skyfix loads models with gives the two passes' bytes, and
+        // finds nothing more to do on its own result.
+        let once = onnx::with_outputs_and_static_dims(&bytes, Some(&[m.output.as_str()])).unwrap();
+        assert!(
+            once.as_ref() == fixed.as_slice(),
+            "{name}: one pass differs"
+        );
+        let again = onnx::with_outputs_and_static_dims(&fixed, None).unwrap();
+        assert!(matches!(again, std::borrow::Cow::Borrowed(_)), "{name}");
         let run = |graph: &[u8]| -> Vec<f32> {
             let mut s = session_builder(2)
                 .unwrap()

@@ -87,10 +87,16 @@ fn model_err(m: &Manifest, why: impl ToString) -> Error {
 
 /// The model bytes with exactly the tensors of `wanted` as outputs (rewriting the graph's
 /// outputs, and dropping the nodes that do not feed them, unless they are its outputs), and
-/// the sizes of its input that the model fixes as constants.
-fn with_tensors(bytes: Vec<u8>, wanted: &[&str], m: &Manifest) -> Result<Vec<u8>> {
+/// the sizes of its input that the model fixes as constants (see `onnx::with_static_dims`:
+/// the same outputs, bit for bit), so what only they feed is computed at load. One pass,
+/// one copy of the bytes (`onnx::with_outputs_and_static_dims`).
+fn with_tensors<'a>(
+    bytes: &'a [u8],
+    wanted: &[&str],
+    m: &Manifest,
+) -> Result<std::borrow::Cow<'a, [u8]>> {
     let (outputs, produced) =
-        onnx::tensor_names(&bytes).ok_or_else(|| model_err(m, "is not an ONNX model"))?;
+        onnx::tensor_names(bytes).ok_or_else(|| model_err(m, "is not an ONNX model"))?;
     if let Some(w) = wanted
         .iter()
         .find(|w| !outputs.iter().any(|o| o == *w) && !produced.iter().any(|p| p == *w))
@@ -103,16 +109,10 @@ fn with_tensors(bytes: Vec<u8>, wanted: &[&str], m: &Manifest) -> Result<Vec<u8>
             ),
         ));
     }
-    let bytes = if outputs.len() == wanted.len()
-        && wanted.iter().all(|w| outputs.iter().any(|o| o == *w))
-    {
-        bytes
-    } else {
-        onnx::with_outputs(&bytes, wanted).ok_or_else(|| model_err(m, "is not an ONNX model"))?
-    };
-    // Sizes the model fixes become constants, so what only they feed is computed at load
-    // (see `onnx::with_static_dims`: the same outputs, bit for bit).
-    Ok(onnx::with_static_dims(&bytes).unwrap_or(bytes))
+    let same =
+        outputs.len() == wanted.len() && wanted.iter().all(|w| outputs.iter().any(|o| o == *w));
+    onnx::with_outputs_and_static_dims(bytes, (!same).then_some(wanted))
+        .ok_or_else(|| model_err(m, "is not an ONNX model"))
 }
 
 /// The ONNX Runtime session options skyfix runs models with (`cargo bench --bench embed`
@@ -132,8 +132,6 @@ impl Embedder {
     pub fn new(manifest: Manifest, threads: usize) -> Result<Embedder> {
         init_runtime()?;
         let bytes = crate::input::read(&manifest.model, crate::input::ONNX)?;
-        let file_sha256 = format!("{:x}", Sha256::digest(&bytes));
-        let bytes = with_tensors(bytes, &manifest.tensors(), &manifest)?;
         let threads = if threads == 0 {
             std::thread::available_parallelism()
                 .map(|n| n.get())
@@ -141,9 +139,22 @@ impl Embedder {
         } else {
             threads
         };
-        let session = session_builder(threads)
-            .and_then(|b| b.commit_from_memory(&bytes))
-            .map_err(|e| model_err(&manifest, format!("ONNX Runtime refused it: {e}")))?;
+        // The file's sha256 (its identity) on a thread of its own while the graph is
+        // rewritten and ONNX Runtime builds the session (mostly on one thread): 81 ms of an
+        // f32 model's load on this machine.
+        let (file_sha256, session) = std::thread::scope(|s| {
+            let sha = s.spawn(|| format!("{:x}", Sha256::digest(&bytes)));
+            let session = with_tensors(&bytes, &manifest.tensors(), &manifest).and_then(|model| {
+                session_builder(threads)
+                    .and_then(|b| b.commit_from_memory(&model))
+                    .map_err(|e| model_err(&manifest, format!("ONNX Runtime refused it: {e}")))
+            });
+            (
+                sha.join().expect("the sha256 thread does not panic"),
+                session,
+            )
+        });
+        let session = session?;
         let input = match &manifest.input {
             Some(i) => {
                 if !session.inputs.iter().any(|x| &x.name == i) {

@@ -143,16 +143,15 @@ fn node_io(node: &[u8]) -> Option<NodeIo> {
     Some(io)
 }
 
-/// Which of `nodes` (NodeProto payloads) feed `tensors`: all of them when one holds a
+/// Which nodes (their inputs and outputs, `io`) feed `tensors`: all of them when one holds a
 /// subgraph. Iterated to a fixed point, so node order does not matter.
-fn live_nodes(nodes: &[&[u8]], tensors: &[&str]) -> Option<Vec<bool>> {
-    let io: Vec<NodeIo> = nodes.iter().map(|n| node_io(n)).collect::<Option<_>>()?;
+fn live_nodes(io: &[NodeIo], tensors: &[&str]) -> Vec<bool> {
     if io.iter().any(|n| n.subgraph) {
-        return Some(vec![true; nodes.len()]);
+        return vec![true; io.len()];
     }
     let mut needed: std::collections::HashSet<&[u8]> =
         tensors.iter().map(|t| t.as_bytes()).collect();
-    let mut live = vec![false; nodes.len()];
+    let mut live = vec![false; io.len()];
     loop {
         let mut changed = false;
         for (i, n) in io.iter().enumerate().rev() {
@@ -163,7 +162,7 @@ fn live_nodes(nodes: &[&[u8]], tensors: &[&str]) -> Option<Vec<bool>> {
             }
         }
         if !changed {
-            return Some(live);
+            return live;
         }
     }
 }
@@ -171,31 +170,62 @@ fn live_nodes(nodes: &[&[u8]], tensors: &[&str]) -> Option<Vec<bool>> {
 /// The model with `tensors` as its (float) graph outputs, in that order, and without the
 /// nodes that do not feed them. None if the bytes are not an ONNX model.
 pub fn with_outputs(model: &[u8], tensors: &[&str]) -> Option<Vec<u8>> {
-    let mut out = Vec::with_capacity(model.len() + 64);
-    for f in fields(model)? {
+    rewrite(model, Some(tensors), false)?
+}
+
+/// [`with_outputs`] (when `outputs` is given) and [`with_static_dims`] in one pass over the
+/// model, copying its bytes once (each alone copies them; the model is most of them, its
+/// weights). None if the bytes are not an ONNX model; the bytes unchanged (borrowed) when
+/// there is nothing to do.
+pub fn with_outputs_and_static_dims<'a>(
+    model: &'a [u8],
+    outputs: Option<&[&str]>,
+) -> Option<std::borrow::Cow<'a, [u8]>> {
+    Some(match rewrite(model, outputs, true)? {
+        Some(m) => std::borrow::Cow::Owned(m),
+        None => std::borrow::Cow::Borrowed(model),
+    })
+}
+
+/// The inputs and outputs of a graph's nodes (its fields `gf`), in order.
+fn graph_io(gf: &[Field]) -> Option<Vec<NodeIo>> {
+    gf.iter()
+        .filter(|g| g.number == 1 && g.wire == 2)
+        .map(|g| node_io(g.payload))
+        .collect()
+}
+
+/// The model rewritten in one pass: with `outputs` as its graph outputs and only the nodes
+/// that feed them (when given), and the nodes [`constant_dims`] finds replaced (when
+/// `static_dims`). The graph is written straight into the new model (its length first), so
+/// the bytes are copied once. None if the bytes are not an ONNX model; Some(None) when there
+/// is nothing to change (no `outputs`, no node to replace).
+fn rewrite(model: &[u8], outputs: Option<&[&str]>, static_dims: bool) -> Option<Option<Vec<u8>>> {
+    let top = fields(model)?;
+    top.iter().find(|f| f.number == 7 && f.wire == 2)?;
+    let mut out = Vec::with_capacity(model.len() + 256);
+    for f in &top {
         if f.number != 7 || f.wire != 2 {
             out.extend_from_slice(f.raw);
             continue;
         }
         let gf = fields(f.payload)?;
-        let nodes: Vec<&[u8]> = gf
-            .iter()
-            .filter(|g| g.number == 1 && g.wire == 2)
-            .map(|g| g.payload)
-            .collect();
-        let mut live = live_nodes(&nodes, tensors)?.into_iter();
-        let mut graph = Vec::with_capacity(f.payload.len() + 64);
-        for g in gf {
-            let keep = match (g.number, g.wire) {
-                (12, _) => false,
-                (1, 2) => live.next()?,
-                _ => true,
-            };
-            if keep {
-                graph.extend_from_slice(g.raw);
-            }
+        let io = graph_io(&gf)?;
+        let live = match outputs {
+            Some(t) => live_nodes(&io, t),
+            None => vec![true; io.len()],
+        };
+        // A graph the analysis cannot read gets no constants (its outputs are still set).
+        let replaced = if static_dims {
+            constant_dims(&gf, &io).unwrap_or_else(|| vec![None; io.len()])
+        } else {
+            vec![None; io.len()]
+        };
+        if outputs.is_none() && replaced.iter().all(Option::is_none) {
+            return Some(None);
         }
-        for tensor in tensors {
+        let mut new_outputs = Vec::new();
+        for tensor in outputs.unwrap_or_default() {
             // TypeProto.Tensor { elem_type (1) = FLOAT (1) }
             let tensor_type = [0x08, 0x01];
             let mut type_proto = Vec::new();
@@ -203,11 +233,40 @@ pub fn with_outputs(model: &[u8], tensors: &[&str]) -> Option<Vec<u8>> {
             let mut value_info = Vec::new();
             put_bytes(&mut value_info, 1, tensor.as_bytes());
             put_bytes(&mut value_info, 2, &type_proto);
-            put_bytes(&mut graph, 12, &value_info);
+            put_bytes(&mut new_outputs, 12, &value_info);
         }
-        put_bytes(&mut out, 7, &graph);
+        // The graph's fields as they will be written: kept verbatim, replaced, or left out.
+        let mut node = 0;
+        let mut pieces: Vec<std::borrow::Cow<[u8]>> = Vec::with_capacity(gf.len() + 1);
+        for g in &gf {
+            match (g.number, g.wire) {
+                (12, _) if outputs.is_some() => {}
+                (1, 2) => {
+                    let i = node;
+                    node += 1;
+                    if !live[i] {
+                        continue;
+                    }
+                    match &replaced[i] {
+                        Some(n) => {
+                            let mut b = Vec::with_capacity(n.len() + 8);
+                            put_bytes(&mut b, 1, n);
+                            pieces.push(b.into());
+                        }
+                        None => pieces.push(g.raw.into()),
+                    }
+                }
+                _ => pieces.push(g.raw.into()),
+            }
+        }
+        pieces.push(new_outputs.into());
+        put_varint(&mut out, (7 << 3) | 2);
+        put_varint(&mut out, pieces.iter().map(|p| p.len() as u64).sum());
+        for p in &pieces {
+            out.extend_from_slice(p);
+        }
     }
-    Some(out)
+    Some(Some(out))
 }
 
 /// An int64 tensor: its dims and values.
@@ -340,9 +399,17 @@ fn attribute_named<'a>(attribute: &'a [u8], name: &[u8]) -> Option<Vec<Field<'a>
 /// outputs are bit for bit the same. None when there is nothing to replace (or the bytes are
 /// not an ONNX model).
 pub fn with_static_dims(model: &[u8]) -> Option<Vec<u8>> {
-    let top = fields(model)?;
-    let graph = top.iter().find(|f| f.number == 7 && f.wire == 2)?;
-    let gf = fields(graph.payload)?;
+    match with_outputs_and_static_dims(model, None)? {
+        std::borrow::Cow::Owned(m) => Some(m),
+        std::borrow::Cow::Borrowed(_) => None,
+    }
+}
+
+/// For each node of a graph (its fields `gf`, its nodes' `io`): the `Constant` node that
+/// replaces it when it is a `Gather` of a graph input's `Shape` at constant indices naming
+/// fixed dims (see [`with_static_dims`]), else None. None overall if the graph cannot be
+/// read.
+fn constant_dims(gf: &[Field], io: &[NodeIo]) -> Option<Vec<Option<Vec<u8>>>> {
     // Initializers by name, read once: index constants, and inputs they back.
     let initializers: Vec<(&[u8], &[u8])> = gf
         .iter()
@@ -367,7 +434,6 @@ pub fn with_static_dims(model: &[u8]) -> Option<Vec<u8>> {
         .filter(|g| g.number == 1 && g.wire == 2)
         .map(|g| g.payload)
         .collect();
-    let io: Vec<NodeIo> = nodes.iter().map(|n| node_io(n)).collect::<Option<_>>()?;
     let heads: Vec<NodeHead> = nodes.iter().map(|n| node_head(n)).collect::<Option<_>>()?;
     let standard = |h: &NodeHead| h.domain.is_empty() || h.domain == b"ai.onnx";
     let producer = |t: &[u8]| io.iter().position(|n| n.outputs.iter().any(|o| o == t));
@@ -439,30 +505,7 @@ pub fn with_static_dims(model: &[u8]) -> Option<Vec<u8>> {
         put_bytes(&mut node, 5, &attribute);
         replaced[i] = Some(node);
     }
-    if replaced.iter().all(Option::is_none) {
-        return None;
-    }
-    let mut graph_bytes = Vec::with_capacity(graph.payload.len() + 64);
-    let mut next = replaced.into_iter();
-    for g in &gf {
-        if g.number == 1 && g.wire == 2 {
-            match next.next()? {
-                Some(node) => put_bytes(&mut graph_bytes, 1, &node),
-                None => graph_bytes.extend_from_slice(g.raw),
-            }
-        } else {
-            graph_bytes.extend_from_slice(g.raw);
-        }
-    }
-    let mut out = Vec::with_capacity(model.len() + 64);
-    for f in &top {
-        if f.number == 7 && f.wire == 2 {
-            put_bytes(&mut out, 7, &graph_bytes);
-        } else {
-            out.extend_from_slice(f.raw);
-        }
-    }
-    Some(out)
+    Some(replaced)
 }
 
 #[cfg(test)]
@@ -712,6 +755,21 @@ mod tests {
         );
         // The rest of the model is left as it was.
         assert_eq!(&with_static_dims(&m).unwrap()[..2], &[0x08, 0x07]);
+        // One pass with new outputs: the bytes of the two passes; the nodes that feed
+        // neither output are gone (Gathers of them replaced or not).
+        for outputs in [&["h", "c"][..], &["batch"][..], &["wc"][..]] {
+            let two = with_outputs(&m, outputs).unwrap();
+            let two = with_static_dims(&two).unwrap_or(two);
+            let once = with_outputs_and_static_dims(&m, Some(outputs)).unwrap();
+            assert_eq!(once.as_ref(), two.as_slice(), "{outputs:?}");
+            assert!(listing(&once).len() < nodes.len(), "{outputs:?}");
+        }
+        let m2 = with_static_dims(&m).unwrap();
+        assert!(matches!(
+            with_outputs_and_static_dims(&m2, None).unwrap(),
+            std::borrow::Cow::Borrowed(_)
+        ));
+        assert!(with_outputs_and_static_dims(b"\xff\xff\xff", None).is_none());
         // Nothing to replace: None.
         assert!(with_static_dims(&model(&[node(&["x"], &["head"], false)])).is_none());
         assert!(with_static_dims(b"\xff\xff\xff").is_none());
