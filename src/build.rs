@@ -590,6 +590,7 @@ fn cut_cell(
         params.resampling,
         plan.mosaics[0].rgb_bands,
         o.fill_rgb,
+        1, // tiles are cut in parallel, one thread each
     )?;
     let nodata = win.nodata_fraction();
     if nodata > o.max_nodata {

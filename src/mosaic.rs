@@ -317,22 +317,11 @@ pub fn close_thread_datasets() {
 
 /// Cuts the Web Mercator square `merc` = [min_x, min_y, max_x, max_y] from `sources` (later
 /// sources drawn over earlier ones) into `size` x `size` pixels with `resampling`.
-/// `rgb_bands` picks the colour bands; `fill_rgb` marks a colour as no-data.
+/// `rgb_bands` picks the colour bands; `fill_rgb` marks a colour as no-data. GDAL's warper
+/// computes on `threads` threads (its `NUM_THREADS` option: the same pixels): all of them
+/// for one large window wanted at once, one for callers that cut many windows in parallel.
+#[allow(clippy::too_many_arguments)]
 pub fn warp_window(
-    sources: &[PathBuf],
-    merc: [f64; 4],
-    size: usize,
-    resampling: Resampling,
-    rgb_bands: [usize; 3],
-    fill_rgb: Option<[u8; 3]>,
-) -> Result<Window> {
-    warp_window_threads(sources, merc, size, resampling, rgb_bands, fill_rgb, 1)
-}
-
-/// [`warp_window`] with GDAL's warper computing on `threads` threads (its `NUM_THREADS`
-/// option: the same pixels), for one large window wanted at once; callers that cut many
-/// windows in parallel keep one each.
-pub fn warp_window_threads(
     sources: &[PathBuf],
     merc: [f64; 4],
     size: usize,
@@ -522,6 +511,12 @@ fn warp_row(
     }
 }
 
+/// Whether [`warp_row_avx2`] can run on this CPU.
+#[cfg(target_arch = "x86_64")]
+fn has_avx2_rows() -> bool {
+    std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("sse4.1")
+}
+
 /// [`warp_row`] compiled for AVX2 (vector sums, inline rounding).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,sse4.1")]
@@ -606,7 +601,7 @@ pub fn warp_affine(
     let mut rgb = vec![0u8; size * size * 3];
     let mut valid = vec![false; size * size];
     #[cfg(target_arch = "x86_64")]
-    let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("sse4.1");
+    let avx2 = has_avx2_rows();
     rgb.par_chunks_mut(size * 3)
         .zip(valid.par_chunks_mut(size))
         .enumerate()
@@ -778,9 +773,6 @@ mod tests {
         [-(a * w + d * h) / 2.0, a, d, -(b * w + e * h) / 2.0, b, e]
     }
 
-    /// The own resampling is GDAL's cubic warp to the rounding, north up and turned, at 1x
-    /// and at 1.47x downsampling, and past the photo's edge, mask included (a pixel is valid
-    /// where its centre is on the photo).
     /// GDAL's warper on several threads cuts the same window as on one (a real mosaic,
     /// reprojected to Web Mercator, cubic, past its edge).
     #[test]
@@ -790,17 +782,19 @@ mod tests {
         let (x, y) = crate::geo::to_mercator(46.84265, -91.993808);
         let half = 90.0;
         let merc = [x - half, y - half, x + half, y + half];
-        let one = warp_window(
-            std::slice::from_ref(&path),
-            merc,
-            383,
-            Resampling::Cubic,
-            [1, 2, 3],
-            None,
-        )
-        .unwrap();
-        let two =
-            warp_window_threads(&[path], merc, 383, Resampling::Cubic, [1, 2, 3], None, 2).unwrap();
+        let cut = |threads| {
+            warp_window(
+                std::slice::from_ref(&path),
+                merc,
+                383,
+                Resampling::Cubic,
+                [1, 2, 3],
+                None,
+                threads,
+            )
+            .unwrap()
+        };
+        let (one, two) = (cut(1), cut(2));
         assert_eq!(one.valid, two.valid);
         assert_eq!(one.rgb, two.rgb);
         let valid = one.valid.iter().filter(|v| **v).count();
@@ -812,7 +806,7 @@ mod tests {
     #[test]
     fn warp_rows_agree_across_instruction_sets() {
         #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("sse4.1") {
+        if has_avx2_rows() {
             let img = textured(420, 300);
             for (k, widen) in [(1.0, 1.0), (1.47, 1.47), (3.5, 2.2)]
                 .into_iter()
@@ -831,6 +825,9 @@ mod tests {
         }
     }
 
+    /// The own resampling is GDAL's cubic warp to the rounding, north up and turned, at 1x
+    /// and at 1.47x downsampling, and past the photo's edge, mask included (a pixel is valid
+    /// where its centre is on the photo).
     #[test]
     fn affine_warp_is_gdals_cubic() {
         init_gdal();

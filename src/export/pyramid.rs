@@ -198,6 +198,7 @@ fn base_tile(
         resampling,
         sources[0].rgb_bands,
         None,
+        1, // tiles are cut in parallel, one thread each
     )?;
     let mut img = RgbaImage::new(TILE_PX, TILE_PX);
     for (i, p) in img.pixels_mut().enumerate() {

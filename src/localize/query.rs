@@ -118,7 +118,7 @@ pub struct PrepStages {
     pub exif: f64,
     /// Decoding, orientation and the content check.
     pub decode: f64,
-    /// Cutting the north-up squares (GDAL warps) and the refinement photo.
+    /// Cutting the north-up squares (`mosaic::warp_affine`) and the refinement photo.
     pub warp: f64,
 }
 

@@ -680,7 +680,7 @@ impl Refiner {
                 let half = side_m / 2.0 * scale;
                 let merc = [x - half, y - half, x + half, y + half];
                 // One window, wanted now: GDAL's warper on all the threads.
-                let w = mosaic::warp_window_threads(
+                let w = mosaic::warp_window(
                     &paths,
                     merc,
                     px as usize,
