@@ -385,7 +385,7 @@ impl Refiner {
     }
 
     /// The photo's side of the matching: scaled to the windows' resolution `res_m` when its
-    /// footprint is known, greyed, with its features.
+    /// footprint is known, greyed; its features are made when a window first needs them.
     fn photo_side(&mut self, p: &Prepared, res_m: f64) -> Result<PhotoSide> {
         if p.photo.width() == 0 {
             return Err(Error::Failed(
@@ -406,7 +406,7 @@ impl Refiner {
         let sx = f64::from(small.width()) / f64::from(p.photo.width());
         let gray = image::DynamicImage::ImageRgb8(small).to_luma8();
         Ok(PhotoSide {
-            features: self.features(&gray, None)?,
+            features: None,
             dense: None,
             centre: (
                 f64::from(gray.width()) / 2.0,
@@ -435,10 +435,11 @@ impl Refiner {
         o: &RefineOptions,
     ) -> Result<(usize, Option<Refinement>)> {
         let (win, w) = (&c.win, &c.features);
-        if q.features.kp.len() < 2 || w.kp.len() < 2 {
+        let qf = q.features.as_ref().expect("made before unguided matching");
+        if qf.kp.len() < 2 || w.kp.len() < 2 {
             return Ok((0, None));
         }
-        let (src, dst) = self.pairs(&q.features, w)?;
+        let (src, dst) = self.pairs(qf, w)?;
         if src.len() < o.min_inliers.max(4) {
             return Ok((0, None));
         }
@@ -592,8 +593,13 @@ impl Refiner {
             let guided = t.guide.zip(q.gsd);
             let hit = self.window_features(t, side_m, zoom, o, tile_image, guided.is_some())?;
             cached += usize::from(hit);
+            // Each set of photo features is made for the first window that matches with it: a
+            // guided window decides alone, so a guided refinement never needs the sparse set.
             if guided.is_some() && q.dense.is_none() {
                 q.dense = Some(detect(&mut self.sift_dense, &q.gray, None)?);
+            }
+            if guided.is_none() && q.features.is_none() {
+                q.features = Some(self.features(&q.gray, None)?);
             }
             let c = &self.cache.back().expect("just used").1;
             let (inliers, r) = match guided {
@@ -883,9 +889,10 @@ fn guided_pairs(
 
 /// The photo's side of the matching (see [`Refiner::photo_side`]).
 struct PhotoSide {
-    features: Features,
-    /// The denser features for guided matching, made for the first guided window (a
-    /// photo's second SIFT pass, as long as the first: only when a guide asks for it).
+    /// The features of unguided matching, made for the first unguided window.
+    features: Option<Features>,
+    /// The denser features for guided matching, made for the first guided window (only
+    /// when a guide asks for them).
     dense: Option<Features>,
     /// The scaled photo, grey, that both sets of features come from.
     gray: GrayImage,
