@@ -230,8 +230,11 @@ struct CachedWindow {
     features: Features,
 }
 
-/// Key of a cached window: tile, side in centimetres, dense features.
-type WindowKey = (i64, i64, bool);
+/// Key of a cached window: tile, centre (latitude and longitude in 1e-7 degrees, about a
+/// centimetre), side in centimetres, dense features. A guided window is centred on its
+/// guide's position, not the tile's, and guided matching predicts where features lie from
+/// the window's centre: a window cut for one guide is no window for another on the same tile.
+type WindowKey = (i64, i64, i64, i64, bool);
 
 /// SIFT and a matcher, plus the mosaics of each epoch (opened lazily).
 pub struct Refiner {
@@ -647,7 +650,13 @@ impl Refiner {
         tile_image: &mut dyn FnMut(i64) -> Result<RgbImage>,
         dense: bool,
     ) -> Result<bool> {
-        let key = (t.id, (side_m * 100.0).round() as i64, dense);
+        let key = (
+            t.id,
+            (t.lat * 1e7).round() as i64,
+            (t.lon * 1e7).round() as i64,
+            (side_m * 100.0).round() as i64,
+            dense,
+        );
         if let Some(i) = self.cache.iter().position(|(k, _)| *k == key) {
             let e = self.cache.remove(i).expect("found");
             self.cache.push_back(e);
@@ -1061,6 +1070,53 @@ mod tests {
         assert!(ratio_matches(&halved, fb.desc.data_typed::<f32>().unwrap(), 128).is_none());
         let big = vec![300f32; 256];
         assert!(ratio_matches(&big, &big, 128).is_none());
+    }
+
+    /// A guided window is cut around its guide's position: a second guide on the same tile
+    /// at another place gets a window of its own (not the first one's, from the cache), and
+    /// the same place again is a cache hit.
+    #[test]
+    fn guided_windows_are_cached_by_their_centre() {
+        let ortho = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../shared/data/brighton_beach/ortho/webodm_fixture_orthophoto.tif");
+        let mut r = Refiner::new(HashMap::from([("2016".to_string(), vec![ortho])])).unwrap();
+        let target = |lat: f64| Target {
+            id: 7,
+            lat,
+            lon: -91.99381,
+            width_m: 26.1,
+            epoch: "2016".into(),
+            guide: Some(Guide {
+                heading_deg: 0.0,
+                radius_m: 5.0,
+            }),
+        };
+        // The orthophoto's centre, and 11 m north of it.
+        let (a, b) = (target(46.84265), target(46.84275));
+        let o = RefineOptions::default();
+        let mut no_tiles =
+            |id: i64| -> Result<RgbImage> { panic!("tile {id} read: the mosaic is there") };
+        let mut cut = |r: &mut Refiner, t: &Target| {
+            let hit = r
+                .window_features(t, 60.0, 20, &o, &mut no_tiles, true)
+                .unwrap();
+            let m = r.cache.back().unwrap().1.win.merc;
+            let (x, y) = geo::to_mercator(t.lat, t.lon);
+            assert!(
+                ((m[0] + m[2]) / 2.0 - x).abs() < 1e-6 && ((m[1] + m[3]) / 2.0 - y).abs() < 1e-6
+            );
+            hit
+        };
+        assert!(!cut(&mut r, &a));
+        assert!(
+            !cut(&mut r, &b),
+            "another guided position on the same tile is another window"
+        );
+        assert!(
+            cut(&mut r, &b),
+            "the same position again comes from the cache"
+        );
+        assert!(cut(&mut r, &a));
     }
 
     /// A real aerial image warped by a known rotation, scale and shift: SIFT + matching +
