@@ -1,10 +1,11 @@
 //! Mosaics: GDAL datasets of georeferenced imagery, their footprints, and warped window reads.
 //!
-//! All reprojection and resampling is GDAL's: a tile is cut with `GDALWarp` (the library form
-//! of `gdalwarp`) into an in-memory dataset in EPSG:3857 with the tile's exact Mercator bounds
-//! and output size, so a tile equals `gdalwarp -t_srs EPSG:3857 -te ... -ts N N -r cubic
-//! -dstalpha` of the same square. Sources are read block by block by GDAL, so memory does not
-//! grow with the mosaic's size.
+//! A gallery tile is cut with `GDALWarp` (the library form of `gdalwarp`) into an in-memory
+//! dataset in EPSG:3857 with the tile's exact Mercator bounds and output size, so a tile
+//! equals `gdalwarp -t_srs EPSG:3857 -te ... -ts N N -r cubic -dstalpha` of the same square.
+//! Refinement windows and query squares are GDAL's too, resampled here where that gives
+//! GDAL's pixels to the rounding ([`cut_window`], [`warp_affine`]), faster. Sources are read
+//! block by block by GDAL, so memory does not grow with the mosaic's size.
 
 use std::cell::RefCell;
 use std::collections::HashMap;
@@ -313,6 +314,7 @@ thread_local! {
 /// Drops this thread's cached GDAL handles.
 pub fn close_thread_datasets() {
     OPEN.with(|o| o.borrow_mut().clear());
+    GRIDS.with(|g| g.borrow_mut().clear());
 }
 
 /// Cuts the Web Mercator square `merc` = [min_x, min_y, max_x, max_y] from `sources` (later
@@ -330,7 +332,8 @@ pub fn warp_window(
     fill_rgb: Option<[u8; 3]>,
     threads: usize,
 ) -> Result<Window> {
-    with_sources(sources, |_, mut handles| {
+    with_sources(sources, |ds| {
+        let mut handles = handles_of(ds);
         let mut args = square_args(Some("EPSG:3857"), merc, size, resampling);
         if threads > 1 {
             args.extend(["-wo".into(), format!("NUM_THREADS={threads}")]);
@@ -340,12 +343,8 @@ pub fn warp_window(
     })
 }
 
-/// Runs `f` with `sources` open (kept open per thread between calls): the first source's
-/// dataset and every source's handle, in order.
-fn with_sources<T>(
-    sources: &[PathBuf],
-    f: impl FnOnce(&Dataset, Vec<gdal_sys::GDALDatasetH>) -> Result<T>,
-) -> Result<T> {
+/// Runs `f` with `sources` open (kept open per thread between calls), in order.
+fn with_sources<T>(sources: &[PathBuf], f: impl FnOnce(&[&Dataset]) -> Result<T>) -> Result<T> {
     init_gdal();
     OPEN.with(|open| {
         let mut open = open.borrow_mut();
@@ -355,9 +354,14 @@ fn with_sources<T>(
                 open.insert(p.clone(), ds);
             }
         }
-        let handles = sources.iter().map(|p| open[p].c_dataset()).collect();
-        f(&open[&sources[0]], handles)
+        let ds: Vec<&Dataset> = sources.iter().map(|p| &open[p]).collect();
+        f(&ds)
     })
+}
+
+/// The GDAL handles of open datasets, for `GDALWarp`.
+fn handles_of(ds: &[&Dataset]) -> Vec<gdal_sys::GDALDatasetH> {
+    ds.iter().map(|d| d.c_dataset()).collect()
 }
 
 /// Cuts a square of `size` x `size` pixels from `sources`, centred at Web Mercator `centre`,
@@ -376,8 +380,9 @@ pub fn warp_rotated(
     rgb_bands: [usize; 3],
     fill_rgb: Option<[u8; 3]>,
 ) -> Result<Window> {
-    with_sources(sources, |first, mut handles| {
-        let bands = first.raster_count() + 1;
+    with_sources(sources, |ds| {
+        let mut handles = handles_of(ds);
+        let bands = ds[0].raster_count() + 1;
         let drv = gdal::DriverManager::get_driver_by_name("MEM")?;
         let mut dst = drv.create_with_band_type::<u8, _>("", size, size, bands)?;
         let ps = side / size as f64;
@@ -531,36 +536,31 @@ fn warp_row_avx2(
     warp_row(raw, dims, at, widen, out, ok)
 }
 
-/// How many times GDAL's warper widens its cubic kernel along the photo's columns and rows
-/// for a `size` px square over `bounds`: GDAL's scale is the square's size over the photo
-/// window it reads (the corners' bounding box in photo pixels, outward to whole pixels and
-/// cut to the photo); below 0.95 on either axis the kernel is widened by its inverse where
-/// it is under 1, otherwise it keeps 4 taps.
-fn gdal_kernel_widening(
-    to_photo: &impl Fn(f64, f64) -> (f64, f64),
-    bounds: [f64; 4],
-    size: usize,
-    w: usize,
-    h: usize,
-) -> (f64, f64) {
-    let [minx, miny, maxx, maxy] = bounds;
-    let corners =
-        [(minx, miny), (minx, maxy), (maxx, miny), (maxx, maxy)].map(|(x, y)| to_photo(x, y));
-    let extent = |v: [f64; 4], n: usize| {
-        let (lo, hi) = v
-            .iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| {
-                (lo.min(x), hi.max(x))
-            });
-        let n = n as f64;
-        (hi.ceil().clamp(0.0, n) - lo.floor().clamp(0.0, n)).max(1.0)
-    };
-    let xs = size as f64 / extent(corners.map(|c| c.0), w);
-    let ys = size as f64 / extent(corners.map(|c| c.1), h);
+/// How many times GDAL's warper widens its cubic kernel along the source's columns and
+/// rows for a `size` px square whose corners fall on source pixel coordinates `corners`:
+/// GDAL's scale is the square's size over the source window it reads (the corners'
+/// bounding box, outward to whole pixels and cut to the `w` x `h` source); below 0.95 on
+/// either axis the kernel is widened by its inverse where it is under 1, otherwise it
+/// keeps 4 taps.
+fn gdal_kernel_widening(corners: [(f64, f64); 4], size: usize, w: usize, h: usize) -> (f64, f64) {
+    let xs = size as f64 / source_extent(corners.map(|c| c.0), w);
+    let ys = size as f64 / source_extent(corners.map(|c| c.1), h);
     if xs >= 0.95 && ys >= 0.95 {
         return (1.0, 1.0);
     }
     ((1.0 / xs).max(1.0), (1.0 / ys).max(1.0))
+}
+
+/// The whole source pixels spanned by coordinates `v` along an axis of `n` pixels, cut to
+/// the source (at least 1).
+fn source_extent(v: [f64; 4], n: usize) -> f64 {
+    let (lo, hi) = v
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| {
+            (lo.min(x), hi.max(x))
+        });
+    let n = n as f64;
+    (hi.ceil().clamp(0.0, n) - lo.floor().clamp(0.0, n)).max(1.0)
 }
 
 /// [`warp_image`]'s square, resampled here instead of by GDAL, with GDAL's cubic kernel
@@ -579,7 +579,6 @@ pub fn warp_affine(
     bounds: [f64; 4],
     size: usize,
 ) -> Result<Window> {
-    use rayon::prelude::*;
     let [x0, a, d, y0, b, e] = geo_transform;
     let det = a * e - d * b;
     if !det.is_finite() || det == 0.0 || size == 0 {
@@ -596,8 +595,29 @@ pub fn warp_affine(
         let (u, v) = (x - x0, y - y0);
         ((e * u - d * v) / det, (a * v - b * u) / det)
     };
-    let (sx, sy) = gdal_kernel_widening(&to_photo, bounds, size, w, h);
-    let raw = img.as_raw();
+    let corners =
+        [(minx, miny), (minx, maxy), (maxx, miny), (maxx, maxy)].map(|(x, y)| to_photo(x, y));
+    let (sx, sy) = gdal_kernel_widening(corners, size, w, h);
+    Ok(resample_square(
+        img.as_raw(),
+        (w, h),
+        size,
+        (sx, sy),
+        |i, j| to_photo(minx + (i as f64 + 0.5) * dx, maxy - (j as f64 + 0.5) * dy),
+    ))
+}
+
+/// A `size` px square whose pixel (column `i`, row `j`) samples the RGB image `raw` (`w` x
+/// `h`) at `at(i, j)` with [`cubic_taps`] widened `widen` times, valid where that point is
+/// on the image; rows run in parallel.
+fn resample_square(
+    raw: &[u8],
+    (w, h): (usize, usize),
+    size: usize,
+    widen: (f64, f64),
+    at: impl Fn(usize, usize) -> (f64, f64) + Sync,
+) -> Window {
+    use rayon::prelude::*;
     let mut rgb = vec![0u8; size * size * 3];
     let mut valid = vec![false; size * size];
     #[cfg(target_arch = "x86_64")]
@@ -606,16 +626,365 @@ pub fn warp_affine(
         .zip(valid.par_chunks_mut(size))
         .enumerate()
         .for_each(|(j, (out, ok))| {
-            let y = maxy - (j as f64 + 0.5) * dy;
-            let at = |i: usize| to_photo(minx + (i as f64 + 0.5) * dx, y);
+            let at = |i: usize| at(i, j);
             #[cfg(target_arch = "x86_64")]
             if avx2 {
                 // SAFETY: the CPU has AVX2 and SSE4.1 (checked above).
-                return unsafe { warp_row_avx2(raw, (w, h), at, (sx, sy), out, ok) };
+                return unsafe { warp_row_avx2(raw, (w, h), at, widen, out, ok) };
             }
-            warp_row(raw, (w, h), at, (sx, sy), out, ok)
+            warp_row(raw, (w, h), at, widen, out, ok)
         });
-    Ok(Window { size, rgb, valid })
+    Window { size, rgb, valid }
+}
+
+/// How far a source's map from a window may stray from the affine map [`cut_window`]
+/// resamples with, in source pixels (GDAL's own approximation allows 0.125).
+const AFFINE_TOLERANCE_PX: f64 = 0.05;
+
+/// Downsampling from which GDAL's warper may read a source's overview instead of the
+/// source (it takes an overview from about 1.9x for a 2x one): [`cut_window`] leaves such
+/// windows to GDAL.
+const OVERVIEW_DOWNSAMPLING: f64 = 1.5;
+
+/// Most source pixels with no-data in a colour band under a window that [`cut_window`]
+/// resamples itself (single dark pixels of 8-bit imagery with no-data 0); more are an edge
+/// of no-data, left to GDAL.
+const MAX_HOLES: usize = 1024;
+
+/// What [`cut_window`] needs of a source, made once per thread beside its dataset.
+struct SourceGrid {
+    /// Web Mercator to the source's CRS.
+    from_merc: CoordTransform,
+    /// The source CRS to source pixels (the inverse geotransform).
+    inv_gt: [f64; 6],
+    size: (usize, usize),
+    /// Each band's no-data value, by band number - 1.
+    nodata: Vec<Option<f64>>,
+    /// A colour band has a mask beyond no-data values (an alpha band, a mask file).
+    masked: bool,
+    overviews: bool,
+}
+
+thread_local! {
+    static GRIDS: RefCell<HashMap<PathBuf, std::rc::Rc<SourceGrid>>> = RefCell::new(HashMap::new());
+}
+
+impl SourceGrid {
+    fn of(path: &Path, ds: &Dataset, rgb_bands: [usize; 3]) -> Result<std::rc::Rc<SourceGrid>> {
+        if let Some(g) = GRIDS.with(|g| g.borrow().get(path).cloned()) {
+            return Ok(g);
+        }
+        let mut src = ds.spatial_ref()?;
+        src.set_axis_mapping_strategy(AxisMappingStrategy::TraditionalGisOrder);
+        let mut merc = SpatialRef::from_epsg(3857)?;
+        merc.set_axis_mapping_strategy(AxisMappingStrategy::TraditionalGisOrder);
+        let gt = ds.geo_transform()?;
+        let mut inv_gt = [0.0; 6];
+        // SAFETY: both arrays hold the six coefficients GDALInvGeoTransform reads and writes.
+        if unsafe { gdal_sys::GDALInvGeoTransform(gt.as_ptr() as *mut f64, inv_gt.as_mut_ptr()) }
+            == 0
+        {
+            return Err(Error::mosaic(path, "its geotransform cannot be inverted"));
+        }
+        let mut nodata = Vec::with_capacity(ds.raster_count());
+        let mut overviews = false;
+        for b in 1..=ds.raster_count() {
+            let band = ds.rasterband(b)?;
+            nodata.push(band.no_data_value());
+            overviews |= band.overview_count()? > 0;
+        }
+        let mut masked = false;
+        for &b in &rgb_bands {
+            let f = ds.rasterband(b)?.mask_flags()?;
+            masked |= !(f.is_all_valid() || (f.is_nodata() && !f.is_alpha()));
+        }
+        let g = std::rc::Rc::new(SourceGrid {
+            from_merc: CoordTransform::new(&merc, &src)?,
+            inv_gt,
+            size: ds.raster_size(),
+            nodata,
+            masked,
+            overviews,
+        });
+        GRIDS.with(|c| c.borrow_mut().insert(path.to_path_buf(), g.clone()));
+        Ok(g)
+    }
+
+    /// The map from a `size` px square over Web Mercator `merc` (column, row, from its top
+    /// left corner) to source pixels, as `[p0, p_col, p_row, l0, l_col, l_row]`, when it is
+    /// affine within [`AFFINE_TOLERANCE_PX`] over a 5 x 5 grid of the square.
+    fn affine(&self, merc: [f64; 4], size: usize) -> Option<[f64; 6]> {
+        let [minx, miny, maxx, maxy] = merc;
+        let n = size as f64;
+        let steps: Vec<f64> = (0..5).map(|k| n * f64::from(k) / 4.0).collect();
+        let grid: Vec<(f64, f64)> = steps
+            .iter()
+            .flat_map(|&v| steps.iter().map(move |&u| (u, v)))
+            .collect();
+        let mut xs: Vec<f64> = grid
+            .iter()
+            .map(|(u, _)| minx + u / n * (maxx - minx))
+            .collect();
+        let mut ys: Vec<f64> = grid
+            .iter()
+            .map(|(_, v)| maxy - v / n * (maxy - miny))
+            .collect();
+        self.from_merc
+            .transform_coords(&mut xs, &mut ys, &mut [])
+            .ok()?;
+        let g = &self.inv_gt;
+        let px: Vec<(f64, f64)> = xs
+            .iter()
+            .zip(&ys)
+            .map(|(&x, &y)| (g[0] + g[1] * x + g[2] * y, g[3] + g[4] * x + g[5] * y))
+            .collect();
+        // Corners: (0, 0) is grid point 0, (n, 0) point 4, (0, n) point 20.
+        let (o, c, r) = (px[0], px[4], px[20]);
+        let a = [
+            o.0,
+            (c.0 - o.0) / n,
+            (r.0 - o.0) / n,
+            o.1,
+            (c.1 - o.1) / n,
+            (r.1 - o.1) / n,
+        ];
+        let fits = grid.iter().zip(&px).all(|(&(u, v), &(p, l))| {
+            let (ap, al) = (a[0] + a[1] * u + a[2] * v, a[3] + a[4] * u + a[5] * v);
+            (ap - p).abs() <= AFFINE_TOLERANCE_PX && (al - l).abs() <= AFFINE_TOLERANCE_PX
+        });
+        (fits && a.iter().all(|v| v.is_finite())).then_some(a)
+    }
+}
+
+/// [`warp_window`] with cubic resampling, computed by skyfix's own rows where they give
+/// GDAL's pixels, else by GDAL's warper. The own rows are [`warp_affine`]'s (GDAL's cubic
+/// kernel, widened as GDAL widens it), taken when one source alone lies under the window,
+/// its map from the window is affine to `AFFINE_TOLERANCE_PX` (0.05 px) (the case over windows
+/// of kilometres in any projected or geographic CRS), no alpha band or mask below full
+/// lies under the window's kernels, and GDAL would not read an overview instead. Up to
+/// `MAX_HOLES` source pixels holding a colour band's no-data value are left out of that
+/// band's sums (`fill_holes`), as GDAL leaves them. A pixel is valid where its centre
+/// falls on the source, as from GDAL. Several times faster than GDAL's warper, most where GDAL widens
+/// its kernel (windows coarser than their source), which it computes per tap.
+pub fn cut_window(
+    sources: &[PathBuf],
+    merc: [f64; 4],
+    size: usize,
+    rgb_bands: [usize; 3],
+    fill_rgb: Option<[u8; 3]>,
+    threads: usize,
+) -> Result<Window> {
+    match own_window(sources, merc, size, rgb_bands, fill_rgb)? {
+        Some(w) => Ok(w),
+        None => warp_window(
+            sources,
+            merc,
+            size,
+            Resampling::Cubic,
+            rgb_bands,
+            fill_rgb,
+            threads,
+        ),
+    }
+}
+
+/// [`cut_window`]'s own resampling, or None where it is left to GDAL.
+fn own_window(
+    sources: &[PathBuf],
+    merc: [f64; 4],
+    size: usize,
+    rgb_bands: [usize; 3],
+    fill_rgb: Option<[u8; 3]>,
+) -> Result<Option<Window>> {
+    if size == 0 {
+        return Ok(None);
+    }
+    with_sources(sources, |ds| {
+        let mut under = None;
+        for (path, d) in sources.iter().zip(ds) {
+            // A source whose CRS or bands cannot be read here is GDAL's to cut (or refuse).
+            let Ok(grid) = SourceGrid::of(path, d, rgb_bands) else {
+                return Ok(None);
+            };
+            let Some(a) = grid.affine(merc, size) else {
+                return Ok(None);
+            };
+            // The bounding box of the pixel centres, in source pixels.
+            let n = size as f64 - 0.5;
+            let centres = [(0.5, 0.5), (n, 0.5), (0.5, n), (n, n)]
+                .map(|(u, v)| (a[0] + a[1] * u + a[2] * v, a[3] + a[4] * u + a[5] * v));
+            let (w, h) = (grid.size.0 as f64, grid.size.1 as f64);
+            let lo_p = centres.iter().map(|c| c.0).fold(f64::INFINITY, f64::min);
+            let hi_p = centres
+                .iter()
+                .map(|c| c.0)
+                .fold(f64::NEG_INFINITY, f64::max);
+            let lo_l = centres.iter().map(|c| c.1).fold(f64::INFINITY, f64::min);
+            let hi_l = centres
+                .iter()
+                .map(|c| c.1)
+                .fold(f64::NEG_INFINITY, f64::max);
+            if hi_p < 0.0 || lo_p >= w || hi_l < 0.0 || lo_l >= h {
+                continue;
+            }
+            if under.is_some() {
+                // Two sources under one window: GDAL draws one over the other.
+                return Ok(None);
+            }
+            under = Some((d, grid, a, [lo_p, hi_p, lo_l, hi_l]));
+        }
+        let Some((d, grid, a, [lo_p, hi_p, lo_l, hi_l])) = under else {
+            return Ok(None);
+        };
+        let (w, h) = grid.size;
+        let n = size as f64;
+        let corners = [(0.0, 0.0), (n, 0.0), (0.0, n), (n, n)]
+            .map(|(u, v)| (a[0] + a[1] * u + a[2] * v, a[3] + a[4] * u + a[5] * v));
+        let shrink_x = source_extent(corners.map(|c| c.0), w) / n;
+        let shrink_y = source_extent(corners.map(|c| c.1), h) / n;
+        if grid.masked || (grid.overviews && shrink_x.max(shrink_y) > OVERVIEW_DOWNSAMPLING) {
+            return Ok(None);
+        }
+        let widen = gdal_kernel_widening(corners, size, w, h);
+        // The source pixels under the kernels of every window pixel on the source.
+        let span = |lo: f64, hi: f64, s: f64, len: usize| {
+            let m = (2.0 * s).ceil() + 2.0;
+            let a = ((lo.floor() - m).max(0.0) as usize).min(len);
+            let b = ((hi.ceil() + m + 1.0).max(0.0) as usize).min(len);
+            (a, b - a)
+        };
+        let (x0, rw) = span(lo_p, hi_p, widen.0, w);
+        let (y0, rh) = span(lo_l, hi_l, widen.1, h);
+        if rw == 0 || rh == 0 {
+            return Ok(None);
+        }
+        let read = |b: usize| -> Result<Vec<u8>> {
+            let mut buf = vec![0u8; rw * rh];
+            d.rasterband(b)?.read_into_slice(
+                (x0 as isize, y0 as isize),
+                (rw, rh),
+                (rw, rh),
+                &mut buf,
+                None,
+            )?;
+            Ok(buf)
+        };
+        let [r, g, b] = rgb_bands.map(read);
+        let (r, g, b) = (&r?, &g?, &b?);
+        // Source pixels holding a colour band's no-data value (bit c for channel c): GDAL
+        // leaves them out of that band's sums, as [`fill_holes`] does.
+        let mut bits = vec![0u8; rw * rh];
+        for (c, band) in [r, g, b].into_iter().enumerate() {
+            if let Some(nd) = grid.nodata[rgb_bands[c] - 1] {
+                for (bit, &v) in bits.iter_mut().zip(band) {
+                    *bit |= u8::from(f64::from(v) == nd) << c;
+                }
+            }
+        }
+        let holes: Vec<usize> = (0..bits.len()).filter(|&i| bits[i] != 0).collect();
+        if holes.len() > MAX_HOLES {
+            // An edge of no-data: GDAL's to cut.
+            return Ok(None);
+        }
+        let raw: Vec<u8> = (0..rw * rh).flat_map(|i| [r[i], g[i], b[i]]).collect();
+        let (fx, fy) = (x0 as f64, y0 as f64);
+        let at = |i: usize, j: usize| {
+            let (u, v) = (i as f64 + 0.5, j as f64 + 0.5);
+            (
+                a[0] + a[1] * u + a[2] * v - fx,
+                a[3] + a[4] * u + a[5] * v - fy,
+            )
+        };
+        let mut win = resample_square(&raw, (rw, rh), size, widen, at);
+        if !holes.is_empty() && !fill_holes(&mut win, &raw, (rw, rh), &bits, &holes, widen, at) {
+            return Ok(None);
+        }
+        if fill_rgb.is_some() {
+            for (ok, px) in win.valid.iter_mut().zip(win.rgb.chunks_exact(3)) {
+                *ok &= !is_fill([px[0], px[1], px[2]], fill_rgb);
+            }
+        }
+        Ok(Some(win))
+    })
+}
+
+/// Recomputes, channel by channel, the pixels of `win` whose kernels reach a source pixel
+/// with no-data in that channel (`holes`, indices into `bits`: channel `c` is bit `c`), as
+/// GDAL's warper sums a band with no-data: those taps left out, the rest renormalised.
+/// `raw` is the `w` x `h` RGB source that `at` maps the window's pixels onto, affinely.
+/// False where a pixel's kernel holds no valid tap in a channel (GDAL writes nothing there).
+fn fill_holes(
+    win: &mut Window,
+    raw: &[u8],
+    (w, h): (usize, usize),
+    bits: &[u8],
+    holes: &[usize],
+    (sx, sy): (f64, f64),
+    at: impl Fn(usize, usize) -> (f64, f64),
+) -> bool {
+    let size = win.size;
+    // Source -> window pixel coordinates: the inverse of `at`.
+    let o = at(0, 0);
+    let (c, r) = (at(1, 0), at(0, 1));
+    let (m00, m01, m10, m11) = (c.0 - o.0, r.0 - o.0, c.1 - o.1, r.1 - o.1);
+    let det = m00 * m11 - m01 * m10;
+    let to_window = |p: f64, l: f64| {
+        let (dp, dl) = (p - o.0, l - o.1);
+        ((m11 * dp - m01 * dl) / det, (m00 * dl - m10 * dp) / det)
+    };
+    let (isx, isy) = (1.0 / sx, 1.0 / sy);
+    let (mut xw, mut yw) = (Vec::new(), Vec::new());
+    for &hole in holes {
+        let (hx, hy) = ((hole % w) as f64 + 0.5, (hole / w) as f64 + 0.5);
+        let (rx, ry) = (2.0 * sx + 1.0, 2.0 * sy + 1.0);
+        let reach = [(-rx, -ry), (rx, -ry), (-rx, ry), (rx, ry)]
+            .map(|(dx, dy)| to_window(hx + dx, hy + dy));
+        let span = |v: [f64; 4]| {
+            let lo = v
+                .iter()
+                .copied()
+                .fold(f64::INFINITY, f64::min)
+                .floor()
+                .max(0.0) as usize;
+            let hi = (v.iter().copied().fold(f64::NEG_INFINITY, f64::max).ceil() + 1.0)
+                .clamp(0.0, size as f64) as usize;
+            lo.min(size)..hi
+        };
+        for j in span(reach.map(|p| p.1)) {
+            for i in span(reach.map(|p| p.0)) {
+                let k = j * size + i;
+                if !win.valid[k] {
+                    continue;
+                }
+                let (p, l) = at(i, j);
+                let x0 = cubic_taps(p, sx, isx, w, &mut xw);
+                let y0 = cubic_taps(l, sy, isy, h, &mut yw);
+                let (hx, hy) = (hole % w, hole / w);
+                if !(x0..x0 + xw.len()).contains(&hx) || !(y0..y0 + yw.len()).contains(&hy) {
+                    continue;
+                }
+                for ch in 0..3 {
+                    let mut sum = 0f64;
+                    let mut weight = 0f64;
+                    for (dy, &wy) in yw.iter().enumerate() {
+                        let row = (y0 + dy) * w + x0;
+                        for (dx, &wx) in xw.iter().enumerate() {
+                            if bits[row + dx] >> ch & 1 == 0 {
+                                let ww = f64::from(wx) * f64::from(wy);
+                                sum += ww * f64::from(raw[3 * (row + dx) + ch]);
+                                weight += ww;
+                            }
+                        }
+                    }
+                    if weight < 1e-6 {
+                        return false;
+                    }
+                    win.rgb[3 * k + ch] = (sum / weight).round().clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+    }
+    true
 }
 
 /// gdalwarp arguments for a `size` x `size` in-memory square over `bounds` (in `t_srs`, or
@@ -771,6 +1140,83 @@ mod tests {
         let (s, c) = psi.to_radians().sin_cos();
         let (a, b, d, e) = (c, -s, -s, -c);
         [-(a * w + d * h) / 2.0, a, d, -(b * w + e * h) / 2.0, b, e]
+    }
+
+    /// The own window resampling against GDAL's warper on real mosaics: each case is (file,
+    /// centre, side m, px, whether the own rows take it). The xBD windows hold single pixels
+    /// of value 0 (its no-data value) in one band or in all three, which GDAL leaves out of
+    /// that band's sums (left in, they are off by up to 78 levels).
+    #[test]
+    fn own_windows_are_gdals_cubic() {
+        init_gdal();
+        let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
+        let xbd = data.join("xbd_joplin/joplin-tornado_00000000_pre.tif");
+        let naip = data.join("naip_nd/m_4709963_se_14_1_20090818.tif");
+        let hro = data.join("colorado_hro/201404_13SED190110_201404_0x1500m_CL_1.tif");
+        let brighton = data.join("brighton_beach/ortho/webodm_fixture_orthophoto.tif");
+        let centre = |p: &Path| {
+            let b = inspect(p, None).unwrap().bbox;
+            ((b.min_lat + b.max_lat) / 2.0, (b.min_lon + b.max_lon) / 2.0)
+        };
+        let cases = [
+            // EPSG:4326 with no-data 0, a little coarser than the source (GDAL widens the
+            // kernel, as for xBD's refinement windows).
+            (&xbd, centre(&xbd), 277.0, 581, true),
+            (&xbd, centre(&xbd), 150.0, 300, true),
+            // NAD83 / UTM, no-data 0 and overviews, finer than the 5 m source.
+            (&naip, centre(&naip), 900.0, 300, true),
+            // UTM without a mask, twice coarser than the source, past its edges.
+            (&hro, centre(&hro), 60.0, 200, true),
+            (&hro, centre(&hro), 40.0, 120, true),
+            // An alpha band with transparent corners: GDAL's.
+            (&brighton, centre(&brighton), 90.0, 383, false),
+        ];
+        let mut worst = (0.0f64, 0);
+        for (path, (lat, lon), side, px, own) in cases {
+            let (x, y) = crate::geo::to_mercator(lat, lon);
+            let half = side / 2.0 / lat.to_radians().cos();
+            let merc = [x - half, y - half, x + half, y + half];
+            let sources = std::slice::from_ref(path);
+            let mine = own_window(sources, merc, px, [1, 2, 3], None).unwrap();
+            assert_eq!(mine.is_some(), own, "{} {side} m", path.display());
+            let gdal =
+                warp_window(sources, merc, px, Resampling::Cubic, [1, 2, 3], None, 1).unwrap();
+            let cut = cut_window(sources, merc, px, [1, 2, 3], None, 1).unwrap();
+            let Some(mine) = mine else {
+                assert_eq!(cut.rgb, gdal.rgb);
+                assert_eq!(cut.valid, gdal.valid);
+                continue;
+            };
+            assert_eq!(cut.rgb, mine.rgb);
+            assert_eq!(mine.valid, gdal.valid, "{} {side} m", path.display());
+            let diffs: Vec<i32> = (0..mine.rgb.len())
+                .filter(|&i| mine.valid[i / 3])
+                .map(|i| (i32::from(mine.rgb[i]) - i32::from(gdal.rgb[i])).abs())
+                .collect();
+            assert!(!diffs.is_empty());
+            let mean = diffs.iter().sum::<i32>() as f64 / diffs.len() as f64;
+            let max = diffs.iter().copied().max().unwrap();
+            eprintln!(
+                "{} {side} m {px} px: mean {mean:.3} max {max}",
+                path.display()
+            );
+            worst = (worst.0.max(mean), worst.1.max(max));
+        }
+        // To the rounding but on NAIP (GDAL's 4-tap sums with no-data differ by up to 3
+        // levels on about 70 of its 270,000 values).
+        assert!(
+            worst.0 < 0.1 && worst.1 <= 3,
+            "mean {:.3}, max {}",
+            worst.0,
+            worst.1
+        );
+        // Two sources under one window are GDAL's to draw.
+        let (x, y) = crate::geo::to_mercator(centre(&xbd).0, centre(&xbd).1);
+        let merc = [x - 100.0, y - 100.0, x + 100.0, y + 100.0];
+        let twice = [xbd.clone(), xbd.clone()];
+        assert!(own_window(&twice, merc, 200, [1, 2, 3], None)
+            .unwrap()
+            .is_none());
     }
 
     /// GDAL's warper on several threads cuts the same window as on one (a real mosaic,

@@ -30,7 +30,7 @@ use serde::Serialize;
 use super::query::Prepared;
 use crate::error::{Error, Result};
 use crate::geo;
-use crate::mosaic::{self, Resampling};
+use crate::mosaic;
 
 /// Lowe's ratio: a match is kept when its distance is below this share of the second best.
 const RATIO: f32 = 0.85;
@@ -694,12 +694,12 @@ impl Refiner {
                 let px = ((side_m / res).round() as u32).clamp(64, o.max_window_px);
                 let half = side_m / 2.0 * scale;
                 let merc = [x - half, y - half, x + half, y + half];
-                // One window, wanted now: GDAL's warper on all the threads.
-                let w = mosaic::warp_window(
+                // One window, wanted now: on all the threads (GDAL's warper where it is cut
+                // by GDAL).
+                let w = mosaic::cut_window(
                     &paths,
                     merc,
                     px as usize,
-                    Resampling::Cubic,
                     bands,
                     None,
                     rayon::current_num_threads(),
