@@ -551,14 +551,18 @@ fn gdal_kernel_widening(corners: [(f64, f64); 4], size: usize, w: usize, h: usiz
     ((1.0 / xs).max(1.0), (1.0 / ys).max(1.0))
 }
 
+/// The least and the greatest of `v`.
+fn min_max(v: [f64; 4]) -> (f64, f64) {
+    v.iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| {
+            (lo.min(x), hi.max(x))
+        })
+}
+
 /// The whole source pixels spanned by coordinates `v` along an axis of `n` pixels, cut to
 /// the source (at least 1).
 fn source_extent(v: [f64; 4], n: usize) -> f64 {
-    let (lo, hi) = v
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| {
-            (lo.min(x), hi.max(x))
-        });
+    let (lo, hi) = min_max(v);
     let n = n as f64;
     (hi.ceil().clamp(0.0, n) - lo.floor().clamp(0.0, n)).max(1.0)
 }
@@ -814,16 +818,8 @@ fn own_window(
             let centres = [(0.5, 0.5), (n, 0.5), (0.5, n), (n, n)]
                 .map(|(u, v)| (a[0] + a[1] * u + a[2] * v, a[3] + a[4] * u + a[5] * v));
             let (w, h) = (grid.size.0 as f64, grid.size.1 as f64);
-            let lo_p = centres.iter().map(|c| c.0).fold(f64::INFINITY, f64::min);
-            let hi_p = centres
-                .iter()
-                .map(|c| c.0)
-                .fold(f64::NEG_INFINITY, f64::max);
-            let lo_l = centres.iter().map(|c| c.1).fold(f64::INFINITY, f64::min);
-            let hi_l = centres
-                .iter()
-                .map(|c| c.1)
-                .fold(f64::NEG_INFINITY, f64::max);
+            let (lo_p, hi_p) = min_max(centres.map(|c| c.0));
+            let (lo_l, hi_l) = min_max(centres.map(|c| c.1));
             if hi_p < 0.0 || lo_p >= w || hi_l < 0.0 || lo_l >= h {
                 continue;
             }
@@ -935,19 +931,15 @@ fn fill_holes(
     let (isx, isy) = (1.0 / sx, 1.0 / sy);
     let (mut xw, mut yw) = (Vec::new(), Vec::new());
     for &hole in holes {
-        let (hx, hy) = ((hole % w) as f64 + 0.5, (hole / w) as f64 + 0.5);
+        let (hx, hy) = (hole % w, hole / w);
+        let (cx, cy) = (hx as f64 + 0.5, hy as f64 + 0.5);
         let (rx, ry) = (2.0 * sx + 1.0, 2.0 * sy + 1.0);
         let reach = [(-rx, -ry), (rx, -ry), (-rx, ry), (rx, ry)]
-            .map(|(dx, dy)| to_window(hx + dx, hy + dy));
+            .map(|(dx, dy)| to_window(cx + dx, cy + dy));
         let span = |v: [f64; 4]| {
-            let lo = v
-                .iter()
-                .copied()
-                .fold(f64::INFINITY, f64::min)
-                .floor()
-                .max(0.0) as usize;
-            let hi = (v.iter().copied().fold(f64::NEG_INFINITY, f64::max).ceil() + 1.0)
-                .clamp(0.0, size as f64) as usize;
+            let (lo, hi) = min_max(v);
+            let lo = lo.floor().max(0.0) as usize;
+            let hi = (hi.ceil() + 1.0).clamp(0.0, size as f64) as usize;
             lo.min(size)..hi
         };
         for j in span(reach.map(|p| p.1)) {
@@ -959,7 +951,6 @@ fn fill_holes(
                 let (p, l) = at(i, j);
                 let x0 = cubic_taps(p, sx, isx, w, &mut xw);
                 let y0 = cubic_taps(l, sy, isy, h, &mut yw);
-                let (hx, hy) = (hole % w, hole / w);
                 if !(x0..x0 + xw.len()).contains(&hx) || !(y0..y0 + yw.len()).contains(&hy) {
                     continue;
                 }
@@ -1142,6 +1133,18 @@ mod tests {
         [-(a * w + d * h) / 2.0, a, d, -(b * w + e * h) / 2.0, b, e]
     }
 
+    /// The mean and the largest difference, in levels, between two windows' colour values
+    /// over `a`'s valid pixels (there must be some).
+    fn level_diffs(a: &Window, b: &Window) -> (f64, i32) {
+        let diffs: Vec<i32> = (0..a.rgb.len())
+            .filter(|&i| a.valid[i / 3])
+            .map(|i| (i32::from(a.rgb[i]) - i32::from(b.rgb[i])).abs())
+            .collect();
+        assert!(!diffs.is_empty(), "no valid pixels");
+        let mean = diffs.iter().sum::<i32>() as f64 / diffs.len() as f64;
+        (mean, diffs.iter().copied().max().unwrap())
+    }
+
     /// The own window resampling against GDAL's warper on real mosaics: each case is (file,
     /// centre, side m, px, whether the own rows take it). The xBD windows hold single pixels
     /// of value 0 (its no-data value) in one band or in all three, which GDAL leaves out of
@@ -1189,13 +1192,7 @@ mod tests {
             };
             assert_eq!(cut.rgb, mine.rgb);
             assert_eq!(mine.valid, gdal.valid, "{} {side} m", path.display());
-            let diffs: Vec<i32> = (0..mine.rgb.len())
-                .filter(|&i| mine.valid[i / 3])
-                .map(|i| (i32::from(mine.rgb[i]) - i32::from(gdal.rgb[i])).abs())
-                .collect();
-            assert!(!diffs.is_empty());
-            let mean = diffs.iter().sum::<i32>() as f64 / diffs.len() as f64;
-            let max = diffs.iter().copied().max().unwrap();
+            let (mean, max) = level_diffs(&mine, &gdal);
             eprintln!(
                 "{} {side} m {px} px: mean {mean:.3} max {max}",
                 path.display()
@@ -1287,12 +1284,7 @@ mod tests {
                 let own = warp_affine(&img, gt, bounds, 120).unwrap();
                 let gdal = warp_image(&img, gt, bounds, 120, Resampling::Cubic).unwrap();
                 assert_eq!(own.valid, gdal.valid, "psi {psi} side {side}");
-                let diffs: Vec<i32> = (0..own.rgb.len())
-                    .filter(|&i| own.valid[i / 3])
-                    .map(|i| (i32::from(own.rgb[i]) - i32::from(gdal.rgb[i])).abs())
-                    .collect();
-                let mean = diffs.iter().sum::<i32>() as f64 / diffs.len() as f64;
-                let max = diffs.iter().copied().max().unwrap();
+                let (mean, max) = level_diffs(&own, &gdal);
                 eprintln!("psi {psi} side {side}: mean {mean:.3} max {max}");
                 worst = (worst.0.max(mean), worst.1.max(max));
             }
