@@ -33,6 +33,21 @@ pub fn ground_res(lat: f64, zoom: u8) -> f64 {
     mercator_res(zoom) * lat.to_radians().cos()
 }
 
+/// Whether the plane vector `(dx, dy)` is at most `r` long: `dx.hypot(dy) <= r`, decided
+/// by the squared sum where it lies farther from `r^2` than its rounding can reach (a few
+/// units in the last place; `r^2` a normal number, so an underflowing sum is still exact
+/// enough), by `hypot` itself in the narrow band around `r` and for every other input
+/// (negative or no-number `r`, overflowing sums). The same answer as `hypot` always,
+/// without its cost in the loops that test every match against a fit.
+pub fn within(dx: f64, dy: f64, r: f64) -> bool {
+    let (d2, r2) = (dx * dx + dy * dy, r * r);
+    if r > 0.0 && r2.is_normal() && (d2 - r2).abs() > 1e-9 * r2 {
+        d2 < r2
+    } else {
+        dx.hypot(dy) <= r
+    }
+}
+
 /// (lat, lon) in degrees -> Web Mercator (x, y) in metres.
 pub fn to_mercator(lat: f64, lon: f64) -> (f64, f64) {
     let x = EARTH_RADIUS_M * lon.to_radians();
@@ -195,6 +210,47 @@ mod tests {
         (-33.8688, 151.2093), // Sydney
         (0.0, 0.0),
     ];
+
+    /// `within` gives `hypot`'s answer: random vectors, vectors on and one unit in the last
+    /// place either side of the radius, tiny, huge, negative, infinite and no-number values.
+    #[test]
+    fn within_is_hypots_answer() {
+        let mut s = 0x9e37_79b9_7f4a_7c15_u64;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut cases = vec![
+            (0.0, 0.0, 0.0),
+            (1.0, 0.0, -1.0),
+            (f64::NAN, 0.0, 1.0),
+            (0.0, 0.0, f64::NAN),
+            (f64::INFINITY, 0.0, 1e300),
+            (1e200, 1e200, 1e200),
+            (1e-170, 0.0, 1e-160),
+            (1e-200, 1e-200, 1e-201),
+            (1e-160, 0.0, 1e-160),
+        ];
+        for _ in 0..20_000 {
+            let (a, r) = (next() * std::f64::consts::TAU, next() * 500.0 + 1e-3);
+            let (x, y) = (r * a.cos(), r * a.sin());
+            let h = x.hypot(y);
+            for d in [h, h.next_up(), h.next_down(), r, r.next_up(), r.next_down()] {
+                cases.push((x, y, d));
+            }
+            let scale = next() * 3.0;
+            cases.push((x * scale, -y * scale, r));
+        }
+        for (dx, dy, r) in cases {
+            assert_eq!(
+                within(dx, dy, r),
+                dx.hypot(dy) <= r,
+                "({dx:e}, {dy:e}) against {r:e}"
+            );
+        }
+    }
 
     /// Our closed-form Web Mercator against GDAL/PROJ's EPSG:4326 -> EPSG:3857.
     #[test]

@@ -873,7 +873,7 @@ fn guided_pairs(
             for gy in cy - 1..=cy + 1 {
                 for &j in grid.get(&(gx, gy)).map_or(&[][..], |v| v.as_slice()) {
                     let p = wpts[j];
-                    if (f64::from(p.x) - px).hypot(f64::from(p.y) - py) > radius {
+                    if !geo::within(f64::from(p.x) - px, f64::from(p.y) - py, radius) {
                         continue;
                     }
                     let wd = w.desc.at_row::<f32>(j as i32).map_err(cv)?;

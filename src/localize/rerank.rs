@@ -17,7 +17,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use super::verify::{verify, Verification, VerifyOptions};
+use super::verify::{verify, Prepared, Verification, VerifyOptions};
 use crate::embed::Patches;
 use crate::error::Result;
 use crate::geo;
@@ -174,11 +174,16 @@ pub fn rerank(
         .iter()
         .map(|c| Ok(cache.get(c.hit.id)?.cloned()))
         .collect::<Result<_>>()?;
+    // Each variant's query patches made ready once, for all its candidates.
+    let prepared: Vec<Option<Prepared>> = query
+        .iter()
+        .map(|q| q.as_ref().map(Prepared::new))
+        .collect();
     let mut checked: Vec<(Candidate, Option<Verification>)> = cands
         .into_par_iter()
         .zip(stored.into_par_iter())
         .map(|(c, p)| {
-            let v = match (&query[c.variant], p) {
+            let v = match (&prepared[c.variant], p) {
                 (Some(q), Some(p)) => verify(q, &p, opts),
                 _ => None,
             };

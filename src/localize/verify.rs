@@ -17,6 +17,7 @@
 //!    a contrario RANSAC). No threshold is tuned to a dataset.
 
 use crate::embed::tokens::patch_xy;
+use crate::geo;
 use crate::store::embeddings::Patches;
 
 /// Inlier tolerance, patches.
@@ -72,11 +73,19 @@ pub struct Similarity {
 
 impl Similarity {
     pub fn map(&self, x: f64, y: f64) -> (f64, f64) {
+        self.mapping()(x, y)
+    }
+
+    /// [`Similarity::map`] with the rotation's sine and cosine worked out once, for mapping
+    /// many points (the same values).
+    fn mapping(&self) -> impl Fn(f64, f64) -> (f64, f64) + '_ {
         let (s, c) = self.theta_deg.to_radians().sin_cos();
-        (
-            self.scale * (c * x - s * y) + self.tx,
-            self.scale * (s * x + c * y) + self.ty,
-        )
+        move |x, y| {
+            (
+                self.scale * (c * x - s * y) + self.tx,
+                self.scale * (s * x + c * y) + self.ty,
+            )
+        }
     }
 }
 
@@ -100,21 +109,47 @@ impl Verification {
     }
 }
 
+/// A query's patch descriptors made ready for verifying many candidates (a shortlist):
+/// converted to the matrix product's f32 values once, with which rows hold a descriptor.
+pub struct Prepared<'a> {
+    pub patches: &'a Patches,
+    values: Vec<f32>,
+    valid: Vec<bool>,
+}
+
+impl<'a> Prepared<'a> {
+    pub fn new(q: &'a Patches) -> Prepared<'a> {
+        Prepared {
+            patches: q,
+            values: as_f32(q),
+            valid: q
+                .data
+                .chunks_exact(q.dim.max(1))
+                .map(|a| a.iter().any(|v| *v != 0))
+                .collect(),
+        }
+    }
+}
+
+/// Patch descriptors as f32 values, in their order (one patch's descriptor after another).
+/// int8 descriptors as f32: |x y| <= 127^2 and d <= 1024 keep every sum below 2^24, so their
+/// matrix product is exact (the same as integer dot products) in any order.
+fn as_f32(p: &Patches) -> Vec<f32> {
+    p.data.iter().map(|&v| f32::from(v)).collect()
+}
+
 /// Mutual nearest neighbours: (query index, candidate index) pairs, the [`MAX_MATCHES`]
 /// most similar.
-pub fn mutual_matches(q: &Patches, c: &Patches) -> Vec<(usize, usize)> {
-    let d = q.dim;
-    let (nq, nc) = (q.data.len() / d, c.data.len() / d);
-    // int8 descriptors as f32: |x y| <= 127^2 and d <= 1024 keep every sum below 2^24,
-    // so the matrix product is exact (the same as integer dot products) in any order.
-    let qm = faer::Mat::<f32>::from_fn(nq, d, |i, k| f32::from(q.data[i * d + k]));
-    let cm = faer::Mat::<f32>::from_fn(nc, d, |j, k| f32::from(c.data[j * d + k]));
-    let sim = &qm * cm.transpose();
-    let valid: Vec<bool> = q
-        .data
-        .chunks_exact(d)
-        .map(|a| a.iter().any(|v| *v != 0))
-        .collect();
+pub fn mutual_matches(q: &Prepared, c: &Patches) -> Vec<(usize, usize)> {
+    let d = c.dim.max(1);
+    let (nq, nc) = (q.valid.len(), c.data.len() / d);
+    let cv = as_f32(c);
+    // Rows of descriptors: the query's as a row-major nq x d matrix, the candidate's as a
+    // column-major d x nc one (its transpose), both views of the values as stored.
+    let qm = faer::MatRef::from_row_major_slice(&q.values, nq, d);
+    let cm = faer::MatRef::from_column_major_slice(&cv, d, nc);
+    let sim = qm * cm;
+    let valid = &q.valid;
     let mut best_q = vec![(f32::NEG_INFINITY, 0usize); nq];
     let mut best_c = vec![(f32::NEG_INFINITY, 0usize); nc];
     for (j, bc) in best_c.iter_mut().enumerate() {
@@ -140,6 +175,12 @@ pub fn mutual_matches(q: &Patches, c: &Patches) -> Vec<(usize, usize)> {
 
 /// A match as (query position, candidate position) on the patch grids.
 type PointPair = ((f64, f64), (f64, f64));
+
+/// Whether `map` takes the match's query point within [`TOLERANCE`] of its candidate point.
+fn fits(map: &impl Fn(f64, f64) -> (f64, f64), p: &PointPair) -> bool {
+    let (x, y) = map(p.0 .0, p.0 .1);
+    geo::within(x - p.1 .0, y - p.1 .1, TOLERANCE)
+}
 
 /// The similarity through two point pairs, if they are distinct.
 fn from_two(a: PointPair, b: PointPair) -> Option<Similarity> {
@@ -223,8 +264,8 @@ fn angle_ok(theta: f64, max: f64) -> bool {
 
 /// Verifies candidate `c` against query `q` (see the module docs); None when there are too
 /// few matches to fit anything.
-pub fn verify(q: &Patches, c: &Patches, o: &VerifyOptions) -> Option<Verification> {
-    if q.dim != c.dim || q.dim == 0 {
+pub fn verify(q: &Prepared, c: &Patches, o: &VerifyOptions) -> Option<Verification> {
+    if q.patches.dim != c.dim || c.dim == 0 {
         return None;
     }
     let matches = mutual_matches(q, c);
@@ -232,7 +273,7 @@ pub fn verify(q: &Patches, c: &Patches, o: &VerifyOptions) -> Option<Verificatio
     if m < 3 {
         return None;
     }
-    let (pq, pc) = (patch_xy(q.grid), patch_xy(c.grid));
+    let (pq, pc) = (patch_xy(q.patches.grid), patch_xy(c.grid));
     let pts: Vec<PointPair> = matches
         .iter()
         .map(|&(i, j)| {
@@ -245,42 +286,49 @@ pub fn verify(q: &Patches, c: &Patches, o: &VerifyOptions) -> Option<Verificatio
     let plausible = |s: &Similarity| {
         (o.scale.0..=o.scale.1).contains(&s.scale) && angle_ok(s.theta_deg, o.max_angle_deg)
     };
+    let count = |s: &Similarity| {
+        let map = s.mapping();
+        pts.iter().filter(|p| fits(&map, p)).count()
+    };
     let inliers = |s: &Similarity| -> Vec<usize> {
-        (0..m)
-            .filter(|&i| {
-                let (x, y) = s.map(pts[i].0 .0, pts[i].0 .1);
-                (x - pts[i].1 .0).hypot(y - pts[i].1 .1) <= TOLERANCE
-            })
-            .collect()
+        let map = s.mapping();
+        (0..m).filter(|&i| fits(&map, &pts[i])).collect()
     };
     let all_pairs = m * (m - 1) / 2;
     let step = (all_pairs / MAX_HYPOTHESES).max(1);
-    let mut best: Option<(Vec<usize>, Similarity)> = None;
+    // Hypotheses are ranked by their inlier count; the inliers of the best alone are listed.
+    let mut best: Option<(usize, Similarity)> = None;
     for h in (0..all_pairs).step_by(step) {
         let (a, b) = pair_of(h, m);
         let Some(s) = from_two(pts[a], pts[b]).filter(|s| plausible(s)) else {
             continue;
         };
-        let inl = inliers(&s);
-        if best.as_ref().is_none_or(|(bi, _)| inl.len() > bi.len()) {
-            best = Some((inl, s));
+        let k = count(&s);
+        if best.is_none_or(|(bk, _)| k > bk) {
+            best = Some((k, s));
         }
     }
-    let (mut inl, mut fit) = best?;
+    let mut fit = best?.1;
+    let mut inl = inliers(&fit);
     for _ in 0..REFINE_STEPS {
         let chosen: Vec<_> = inl.iter().map(|&i| pts[i]).collect();
         match least_squares(&chosen).filter(|s| plausible(s)) {
-            Some(s) if inliers(&s).len() >= inl.len() => {
+            Some(s) => {
+                let next = inliers(&s);
+                if next.len() < inl.len() {
+                    break;
+                }
                 fit = s;
-                inl = inliers(&s);
+                inl = next;
             }
-            _ => break,
+            None => break,
         }
     }
+    let map = fit.mapping();
     let rms = (inl
         .iter()
         .map(|&i| {
-            let (x, y) = fit.map(pts[i].0 .0, pts[i].0 .1);
+            let (x, y) = map(pts[i].0 .0, pts[i].0 .1);
             (x - pts[i].1 .0).powi(2) + (y - pts[i].1 .1).powi(2)
         })
         .sum::<f64>()
@@ -372,7 +420,7 @@ mod tests {
     fn a_turned_copy_is_verified_with_its_rotation() {
         let c = grid(16, 32, 5);
         let q = turned(&c);
-        let v = verify(&q, &c, &VerifyOptions::default()).unwrap();
+        let v = verify(&Prepared::new(&q), &c, &VerifyOptions::default()).unwrap();
         assert_eq!(v.matches, MAX_MATCHES);
         assert_eq!(v.inliers, MAX_MATCHES);
         assert!(v.verified());
@@ -387,13 +435,13 @@ mod tests {
             max_angle_deg: 20.0,
             ..Default::default()
         };
-        assert!(verify(&q, &c, &small).is_none_or(|v| !v.verified()));
+        assert!(verify(&Prepared::new(&q), &c, &small).is_none_or(|v| !v.verified()));
     }
 
     #[test]
     fn unrelated_images_are_not_verified() {
         let (q, c) = (grid(16, 32, 1), grid(16, 32, 2));
-        let v = verify(&q, &c, &VerifyOptions::default());
+        let v = verify(&Prepared::new(&q), &c, &VerifyOptions::default());
         assert!(v.is_none_or(|v| !v.verified()), "{v:?}");
     }
 
