@@ -664,7 +664,8 @@ struct SourceGrid {
     size: (usize, usize),
     /// Each band's no-data value, by band number - 1.
     nodata: Vec<Option<f64>>,
-    /// A colour band has a mask beyond no-data values (an alpha band, a mask file).
+    /// A colour band has a mask beyond its own no-data value (an alpha band, a mask file,
+    /// a per-dataset NODATA_VALUES without a band no-data value).
     masked: bool,
     overviews: bool,
 }
@@ -700,7 +701,11 @@ impl SourceGrid {
         let mut masked = false;
         for &b in &rgb_bands {
             let f = ds.rasterband(b)?.mask_flags()?;
-            masked |= !(f.is_all_valid() || (f.is_nodata() && !f.is_alpha()));
+            // GDAL's warper leaves out a band's own no-data value, and applies a mask (an
+            // alpha band, a mask file, a per-dataset NODATA_VALUES: a pixel missing where
+            // all bands hold their value) only where the band has no no-data value of its own.
+            let own_nodata = nodata[b - 1].is_some();
+            masked |= !(f.is_all_valid() || (f.is_nodata() && !f.is_alpha() && own_nodata));
         }
         let g = std::rc::Rc::new(SourceGrid {
             from_merc: CoordTransform::new(&merc, &src)?,
@@ -1207,6 +1212,43 @@ mod tests {
             worst.0,
             worst.1
         );
+        // GDAL's per-dataset no-data (NODATA_VALUES: a pixel missing where every band holds
+        // its value), here the colour of a pixel under the window, is GDAL's to apply.
+        let dir = tempfile::tempdir().unwrap();
+        let copy = dir.path().join("nodata_values.tif");
+        let hro_ds = Dataset::open(&hro).unwrap();
+        let (w, h) = hro_ds.raster_size();
+        let rgb = [1, 2, 3].map(|b| {
+            hro_ds
+                .rasterband(b)
+                .unwrap()
+                .read_as::<u8>((w as isize / 2, h as isize / 2), (1, 1), (1, 1), None)
+                .unwrap()
+                .data()[0]
+        });
+        use gdal::Metadata;
+        let driver = gdal::DriverManager::get_driver_by_name("GTiff").unwrap();
+        let mut c = hro_ds
+            .create_copy(&driver, &copy, &Default::default())
+            .unwrap();
+        let values = format!("{} {} {}", rgb[0], rgb[1], rgb[2]);
+        c.set_metadata_item("NODATA_VALUES", &values, "").unwrap();
+        drop(c);
+        let (lat, lon) = centre(&hro);
+        let (x, y) = crate::geo::to_mercator(lat, lon);
+        let half = 20.0 / lat.to_radians().cos();
+        let merc = [x - half, y - half, x + half, y + half];
+        let sources = std::slice::from_ref(&copy);
+        assert!(own_window(sources, merc, 120, [1, 2, 3], None)
+            .unwrap()
+            .is_none());
+        let gdal = warp_window(sources, merc, 120, Resampling::Cubic, [1, 2, 3], None, 1).unwrap();
+        assert!(
+            gdal.valid.iter().any(|v| !v),
+            "NODATA_VALUES {values} masks nothing"
+        );
+        let cut = cut_window(sources, merc, 120, [1, 2, 3], None, 1).unwrap();
+        assert_eq!((cut.rgb, cut.valid), (gdal.rgb, gdal.valid));
         // Two sources under one window are GDAL's to draw.
         let (x, y) = crate::geo::to_mercator(centre(&xbd).0, centre(&xbd).1);
         let merc = [x - 100.0, y - 100.0, x + 100.0, y + 100.0];
