@@ -641,6 +641,126 @@ fn resample_square(
     Window { size, rgb, valid }
 }
 
+/// [`resample_square`] for a map that keeps the axes (column `i` samples source column
+/// `ps[i]` in every row, row `j` source row `ls[j]` in every column, `ps` and `ls` of
+/// `size` each): the same pixels bit for bit, computed a row at a time. A pixel's cubic sum
+/// in [`warp_row`] is its kernel's source rows summed first (for each source column under
+/// it, in the order of the rows), then those column sums across; here each output row's
+/// column sums are made once for every source column its pixels reach, in the same order
+/// with the same operations, and each pixel sums its own columns of them across. The taps
+/// and weights of a column are worked out once for the whole square, not once per pixel.
+fn resample_separable(
+    raw: &[u8],
+    (w, h): (usize, usize),
+    size: usize,
+    (sx, sy): (f64, f64),
+    ps: &[f64],
+    ls: &[f64],
+) -> Window {
+    use rayon::prelude::*;
+    let (isx, isy) = (1.0 / sx, 1.0 / sy);
+    let on = |c: f64, n: usize| c >= 0.0 && c < n as f64;
+    // Each on-source column's first tap and weights.
+    let cols: Vec<Option<(usize, Vec<f32>)>> = ps
+        .iter()
+        .map(|&p| {
+            on(p, w).then(|| {
+                let mut xw = Vec::new();
+                let x0 = cubic_taps(p, sx, isx, w, &mut xw);
+                (x0, xw)
+            })
+        })
+        .collect();
+    // The source columns any pixel of a row reaches.
+    let reach = cols
+        .iter()
+        .flatten()
+        .fold(None, |r: Option<(usize, usize)>, (x0, xw)| {
+            let (a, b) = (*x0, x0 + xw.len());
+            Some(r.map_or((a, b), |(lo, hi)| (lo.min(a), hi.max(b))))
+        });
+    let mut rgb = vec![0u8; size * size * 3];
+    let mut valid = vec![false; size * size];
+    let Some((lo, hi)) = reach else {
+        return Window { size, rgb, valid };
+    };
+    let row = Row {
+        raw,
+        w,
+        h,
+        sy,
+        isy,
+        cols: &cols,
+        reach: (lo, hi),
+    };
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = has_avx2_rows();
+    rgb.par_chunks_mut(size * 3)
+        .zip(valid.par_chunks_mut(size))
+        .zip(ls.par_iter())
+        .for_each(|((out, ok), &l)| {
+            if !on(l, h) {
+                return;
+            }
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: the CPU has AVX2 and SSE4.1 (checked above).
+                return unsafe { separable_row_avx2(&row, l, out, ok) };
+            }
+            separable_row(&row, l, out, ok)
+        });
+    Window { size, rgb, valid }
+}
+
+/// What every row of [`resample_separable`] shares.
+struct Row<'a> {
+    raw: &'a [u8],
+    w: usize,
+    h: usize,
+    sy: f64,
+    isy: f64,
+    /// Each output column's first source column and weights (None: off the source).
+    cols: &'a [Option<(usize, Vec<f32>)>],
+    /// The source columns the columns reach.
+    reach: (usize, usize),
+}
+
+/// One output row of [`resample_separable`], at source row `l`.
+#[inline(always)]
+fn separable_row(r: &Row, l: f64, out: &mut [u8], ok: &mut [bool]) {
+    let (lo, hi) = r.reach;
+    let mut yw = Vec::new();
+    let y0 = cubic_taps(l, r.sy, r.isy, r.h, &mut yw);
+    let mut sums = vec![0f32; (hi - lo) * 3];
+    for (k, &wy) in yw.iter().enumerate() {
+        let line = &r.raw[((y0 + k) * r.w + lo) * 3..][..(hi - lo) * 3];
+        for (c, &v) in sums.iter_mut().zip(line) {
+            *c += wy * f32::from(v);
+        }
+    }
+    for (i, col) in r.cols.iter().enumerate() {
+        let Some((x0, xw)) = col else { continue };
+        ok[i] = true;
+        let mut acc = [0f32; 3];
+        let span = &sums[(x0 - lo) * 3..][..xw.len() * 3];
+        for (px, &wx) in span.chunks_exact(3).zip(xw) {
+            acc[0] += wx * px[0];
+            acc[1] += wx * px[1];
+            acc[2] += wx * px[2];
+        }
+        for (o, v) in out[3 * i..3 * i + 3].iter_mut().zip(acc) {
+            *o = v.round().clamp(0.0, 255.0) as u8;
+        }
+    }
+}
+
+/// [`separable_row`] compiled for AVX2 (vector sums, inline rounding).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,sse4.1")]
+fn separable_row_avx2(r: &Row, l: f64, out: &mut [u8], ok: &mut [bool]) {
+    separable_row(r, l, out, ok)
+}
+
 /// How far a source's map from a window may stray from the affine map [`cut_window`]
 /// resamples with, in source pixels (GDAL's own approximation allows 0.125).
 const AFFINE_TOLERANCE_PX: f64 = 0.05;
@@ -887,7 +1007,10 @@ fn own_window(
             // An edge of no-data: GDAL's to cut.
             return Ok(None);
         }
-        let raw: Vec<u8> = (0..rw * rh).flat_map(|i| [r[i], g[i], b[i]]).collect();
+        let mut raw = vec![0u8; rw * rh * 3];
+        for (((px, &r), &g), &b) in raw.chunks_exact_mut(3).zip(r).zip(g).zip(b) {
+            px.copy_from_slice(&[r, g, b]);
+        }
         let (fx, fy) = (x0 as f64, y0 as f64);
         let at = |i: usize, j: usize| {
             let (u, v) = (i as f64 + 0.5, j as f64 + 0.5);
@@ -896,7 +1019,15 @@ fn own_window(
                 a[3] + a[4] * u + a[5] * v - fy,
             )
         };
-        let mut win = resample_square(&raw, (rw, rh), size, widen, at);
+        // A map that keeps the axes (a source in Web Mercator or geographic coordinates,
+        // north up) is resampled a row at a time, to the same pixels.
+        let mut win = if a[2] == 0.0 && a[4] == 0.0 {
+            let ps: Vec<f64> = (0..size).map(|i| at(i, 0).0).collect();
+            let ls: Vec<f64> = (0..size).map(|j| at(0, j).1).collect();
+            resample_separable(&raw, (rw, rh), size, widen, &ps, &ls)
+        } else {
+            resample_square(&raw, (rw, rh), size, widen, at)
+        };
         if !holes.is_empty() && !fill_holes(&mut win, &raw, (rw, rh), &bits, &holes, widen, at) {
             return Ok(None);
         }
@@ -1308,6 +1439,38 @@ mod tests {
                 assert!(va.iter().any(|v| *v) && va.iter().any(|v| !*v));
             }
         }
+    }
+
+    /// A map that keeps the axes is resampled a row at a time to the same pixels, bit for
+    /// bit, as a pixel at a time: up- and downsampled, widened kernels, past every edge.
+    #[test]
+    fn separable_rows_are_the_pixelwise_rows() {
+        let img = textured(420, 300);
+        let size = 150;
+        for (origin, step, widen) in [
+            ((0.3, 0.7), (1.0, 1.0), (1.0, 1.0)),
+            ((-20.0, -15.5), (3.1, 2.4), (3.1, 2.4)),
+            ((100.25, 40.0), (0.61, 0.83), (1.0, 1.0)),
+            ((-3.0, 250.0), (2.2, 1.0), (2.3, 1.0)),
+        ] {
+            let at = |i: usize, j: usize| {
+                (
+                    origin.0 + (i as f64 + 0.5) * step.0,
+                    origin.1 + (j as f64 + 0.5) * step.1,
+                )
+            };
+            let ps: Vec<f64> = (0..size).map(|i| at(i, 0).0).collect();
+            let ls: Vec<f64> = (0..size).map(|j| at(0, j).1).collect();
+            let rows = resample_separable(img.as_raw(), (420, 300), size, widen, &ps, &ls);
+            let pixels = resample_square(img.as_raw(), (420, 300), size, widen, at);
+            assert_eq!(rows.valid, pixels.valid, "{origin:?} {step:?}");
+            assert_eq!(rows.rgb, pixels.rgb, "{origin:?} {step:?}");
+            assert!(rows.valid.iter().any(|v| *v));
+        }
+        // Wholly off the source: nothing valid.
+        let off = vec![-5.0; size];
+        let w = resample_separable(img.as_raw(), (420, 300), size, (1.0, 1.0), &off, &off);
+        assert!(w.valid.iter().all(|v| !v) && w.rgb.iter().all(|v| *v == 0));
     }
 
     /// The own resampling is GDAL's cubic warp to the rounding, north up and turned, at 1x
