@@ -495,24 +495,36 @@ fn warp_row(
         let y0 = cubic_taps(l, sy, isy, h, &mut yw);
         // The rows first, over the contiguous bytes they span (vectorised; the order of
         // the sums is the same whatever the vector width), then a pixel at a time.
-        let len = xw.len() * 3;
         col.clear();
-        col.resize(len, 0.0);
-        for (k, &wy) in yw.iter().enumerate() {
-            let line = &raw[((y0 + k) * w + x0) * 3..][..len];
-            for (c, &v) in col.iter_mut().zip(line) {
-                *c += wy * f32::from(v);
-            }
+        col.resize(xw.len() * 3, 0.0);
+        sum_down(raw, w, x0, (y0, &yw), &mut col);
+        sum_across(&col, &xw, &mut out[3 * i..3 * i + 3]);
+    }
+}
+
+/// Adds the RGB source rows `y0..` weighted by `yw`, each from source column `x0` on, to
+/// `sums` (`sums.len() / 3` columns), row after row.
+#[inline(always)]
+fn sum_down(raw: &[u8], w: usize, x0: usize, (y0, yw): (usize, &[f32]), sums: &mut [f32]) {
+    for (k, &wy) in yw.iter().enumerate() {
+        let line = &raw[((y0 + k) * w + x0) * 3..][..sums.len()];
+        for (c, &v) in sums.iter_mut().zip(line) {
+            *c += wy * f32::from(v);
         }
-        let mut acc = [0f32; 3];
-        for (px, &wx) in col.chunks_exact(3).zip(&xw) {
-            acc[0] += wx * px[0];
-            acc[1] += wx * px[1];
-            acc[2] += wx * px[2];
-        }
-        for (o, v) in out[3 * i..3 * i + 3].iter_mut().zip(acc) {
-            *o = v.round().clamp(0.0, 255.0) as u8;
-        }
+    }
+}
+
+/// One RGB pixel from its kernel's column sums (`cols`, RGB) weighted by `xw`, rounded.
+#[inline(always)]
+fn sum_across(cols: &[f32], xw: &[f32], out: &mut [u8]) {
+    let mut acc = [0f32; 3];
+    for (px, &wx) in cols.chunks_exact(3).zip(xw) {
+        acc[0] += wx * px[0];
+        acc[1] += wx * px[1];
+        acc[2] += wx * px[2];
+    }
+    for (o, v) in out.iter_mut().zip(acc) {
+        *o = v.round().clamp(0.0, 255.0) as u8;
     }
 }
 
@@ -732,25 +744,12 @@ fn separable_row(r: &Row, l: f64, out: &mut [u8], ok: &mut [bool]) {
     let mut yw = Vec::new();
     let y0 = cubic_taps(l, r.sy, r.isy, r.h, &mut yw);
     let mut sums = vec![0f32; (hi - lo) * 3];
-    for (k, &wy) in yw.iter().enumerate() {
-        let line = &r.raw[((y0 + k) * r.w + lo) * 3..][..(hi - lo) * 3];
-        for (c, &v) in sums.iter_mut().zip(line) {
-            *c += wy * f32::from(v);
-        }
-    }
+    sum_down(r.raw, r.w, lo, (y0, &yw), &mut sums);
     for (i, col) in r.cols.iter().enumerate() {
         let Some((x0, xw)) = col else { continue };
         ok[i] = true;
-        let mut acc = [0f32; 3];
         let span = &sums[(x0 - lo) * 3..][..xw.len() * 3];
-        for (px, &wx) in span.chunks_exact(3).zip(xw) {
-            acc[0] += wx * px[0];
-            acc[1] += wx * px[1];
-            acc[2] += wx * px[2];
-        }
-        for (o, v) in out[3 * i..3 * i + 3].iter_mut().zip(acc) {
-            *o = v.round().clamp(0.0, 255.0) as u8;
-        }
+        sum_across(span, xw, &mut out[3 * i..3 * i + 3]);
     }
 }
 
