@@ -16,7 +16,6 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::time::Instant;
 
 use rayon::prelude::*;
 use skyfix::localize::verify::{self, Prepared, VerifyOptions};
@@ -26,10 +25,8 @@ use skyfix::store::Store;
 #[path = "../tests/util.rs"]
 mod util;
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
+#[path = "timing.rs"]
+mod timing;
 
 /// The adapted xBD gallery, built and adapted once per skyfix build.
 fn gallery() -> PathBuf {
@@ -127,18 +124,20 @@ fn main() {
          median of {reps}, {threads} threads",
         db.display()
     );
+    // (ms a query, the outcome's checksum); the first run warms up and gives the checksum.
     let time = |f: &(dyn Fn() -> u64 + Sync)| {
         let check = f();
-        let ms = median(
-            (0..reps)
-                .map(|_| {
-                    let t = Instant::now();
-                    std::hint::black_box(f());
-                    t.elapsed().as_secs_f64() * 1e3
-                })
-                .collect(),
-        );
-        (ms / queries as f64, check)
+        (timing::median_ms(reps, f) / queries as f64, check)
+    };
+    // `per` summed over every (query, candidate) of every shortlist, the query prepared once.
+    let shortlists = |per: &(dyn Fn(&Prepared, &Patches) -> u64 + Sync)| -> u64 {
+        cases
+            .par_iter()
+            .map(|(q, cs)| {
+                let pq = Prepared::new(&all[*q]);
+                cs.par_iter().map(|&c| per(&pq, &all[c])).sum::<u64>()
+            })
+            .sum()
     };
     // Baseline: the bare f32 product of a query's and a candidate's patch matrices.
     let f32s =
@@ -154,30 +153,12 @@ fn main() {
             })
             .sum()
     });
-    let (mutual, matches) = time(&|| {
-        cases
-            .par_iter()
-            .map(|(q, cs)| {
-                let pq = Prepared::new(&all[*q]);
-                cs.par_iter()
-                    .map(|&c| verify::mutual_matches(&pq, &all[c]).len() as u64)
-                    .sum::<u64>()
-            })
-            .sum()
-    });
+    let (mutual, matches) = time(&|| shortlists(&|q, c| verify::mutual_matches(q, c).len() as u64));
     let (whole, outcome) = time(&|| {
-        cases
-            .par_iter()
-            .map(|(q, cs)| {
-                let pq = Prepared::new(&all[*q]);
-                cs.par_iter()
-                    .map(|&c| {
-                        verify::verify(&pq, &all[c], &o)
-                            .map_or(0, |v| (v.inliers as u64) << 1 | u64::from(v.verified()))
-                    })
-                    .sum::<u64>()
-            })
-            .sum()
+        shortlists(&|q, c| {
+            verify::verify(q, c, &o)
+                .map_or(0, |v| (v.inliers as u64) << 1 | u64::from(v.verified()))
+        })
     });
     println!("| per query of {shortlist} candidates | ms | / bare f32 products |");
     println!("|---|---|---|");

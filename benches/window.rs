@@ -8,14 +8,11 @@
 //! Not a test: it asserts nothing about time; it prints a report (median of the reps, ms).
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use skyfix::mosaic::{self, Resampling};
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
+#[path = "timing.rs"]
+mod timing;
 
 fn main() {
     let reps: usize = std::env::var("SKYFIX_BENCH_REPS")
@@ -63,15 +60,7 @@ fn main() {
         let sources = std::slice::from_ref(&path);
         let time = |f: &dyn Fn() -> mosaic::Window| {
             f();
-            median(
-                (0..reps)
-                    .map(|_| {
-                        let t = Instant::now();
-                        std::hint::black_box(f());
-                        t.elapsed().as_secs_f64() * 1e3
-                    })
-                    .collect(),
-            )
+            timing::median_ms(reps, f)
         };
         let gdal = time(&|| {
             mosaic::warp_window(
@@ -85,8 +74,18 @@ fn main() {
             )
             .unwrap()
         });
-        let own =
-            time(&|| mosaic::cut_window(sources, merc, px, [1, 2, 3], None, threads).unwrap());
+        let own = time(&|| {
+            mosaic::cut_window(
+                sources,
+                merc,
+                px,
+                Resampling::Cubic,
+                [1, 2, 3],
+                None,
+                threads,
+            )
+            .unwrap()
+        });
         println!("| {label} | {gdal:.1} | {own:.1} | {:.2}x |", gdal / own);
     }
 }

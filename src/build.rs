@@ -583,26 +583,15 @@ fn cut_cell(
     if sources.is_empty() {
         return Ok(skipped(1.0));
     }
-    // Tiles are cut in parallel, one thread each.
-    let win = match params.resampling {
-        Resampling::Cubic => mosaic::cut_window(
-            &sources,
-            fp.merc,
-            params.out_px as usize,
-            plan.mosaics[0].rgb_bands,
-            o.fill_rgb,
-            1,
-        ),
-        r => mosaic::warp_window(
-            &sources,
-            fp.merc,
-            params.out_px as usize,
-            r,
-            plan.mosaics[0].rgb_bands,
-            o.fill_rgb,
-            1,
-        ),
-    }?;
+    let win = mosaic::cut_window(
+        &sources,
+        fp.merc,
+        params.out_px as usize,
+        params.resampling,
+        plan.mosaics[0].rgb_bands,
+        o.fill_rgb,
+        1, // tiles are cut in parallel, one thread each
+    )?;
     let nodata = win.nodata_fraction();
     if nodata > o.max_nodata {
         return Ok(skipped(nodata));

@@ -1,11 +1,11 @@
 //! Mosaics: GDAL datasets of georeferenced imagery, their footprints, and warped window reads.
 //!
-//! A gallery tile is cut with `GDALWarp` (the library form of `gdalwarp`) into an in-memory
-//! dataset in EPSG:3857 with the tile's exact Mercator bounds and output size, so a tile
-//! equals `gdalwarp -t_srs EPSG:3857 -te ... -ts N N -r cubic -dstalpha` of the same square.
-//! Refinement windows and query squares are GDAL's too, resampled here where that gives
-//! GDAL's pixels to the rounding ([`cut_window`], [`warp_affine`]), faster. Sources are read
-//! block by block by GDAL, so memory does not grow with the mosaic's size.
+//! A gallery tile is `GDALWarp`'s (the library form of `gdalwarp`) cut into an in-memory
+//! dataset in EPSG:3857 with the tile's exact Mercator bounds and output size: a tile equals
+//! `gdalwarp -t_srs EPSG:3857 -te ... -ts N N -r cubic -dstalpha` of the same square, to the
+//! rounding where skyfix resamples it itself ([`cut_window`], which gallery tiles and
+//! refinement windows are cut by; [`warp_affine`] for query squares), faster. Sources are
+//! read block by block by GDAL, so memory does not grow with the mosaic's size.
 
 use std::cell::RefCell;
 use std::collections::HashMap;
@@ -614,26 +614,37 @@ pub fn warp_affine(
     let corners =
         [(minx, miny), (minx, maxy), (maxx, miny), (maxx, maxy)].map(|(x, y)| to_photo(x, y));
     let (sx, sy) = gdal_kernel_widening(corners, size, w, h);
+    // An unturned photo (no cross terms) keeps the axes: its p depends on X alone, l on Y.
     Ok(resample_square(
         img.as_raw(),
         (w, h),
         size,
         (sx, sy),
         |i, j| to_photo(minx + (i as f64 + 0.5) * dx, maxy - (j as f64 + 0.5) * dy),
+        b == 0.0 && d == 0.0,
     ))
 }
 
 /// A `size` px square whose pixel (column `i`, row `j`) samples the RGB image `raw` (`w` x
 /// `h`) at `at(i, j)` with [`cubic_taps`] widened `widen` times, valid where that point is
-/// on the image; rows run in parallel.
+/// on the image; rows run in parallel. `keeps_axes`: the map's column coordinate depends on
+/// `i` alone and its row coordinate on `j` alone, to the bit (an affine map whose cross
+/// terms are zero), so the square is resampled a row at a time ([`resample_separable`], the
+/// same pixels).
 fn resample_square(
     raw: &[u8],
     (w, h): (usize, usize),
     size: usize,
     widen: (f64, f64),
     at: impl Fn(usize, usize) -> (f64, f64) + Sync,
+    keeps_axes: bool,
 ) -> Window {
     use rayon::prelude::*;
+    if keeps_axes {
+        let ps: Vec<f64> = (0..size).map(|i| at(i, 0).0).collect();
+        let ls: Vec<f64> = (0..size).map(|j| at(0, j).1).collect();
+        return resample_separable(raw, (w, h), size, widen, &ps, &ls);
+    }
     let mut rgb = vec![0u8; size * size * 3];
     let mut valid = vec![false; size * size];
     #[cfg(target_arch = "x86_64")]
@@ -884,8 +895,8 @@ impl SourceGrid {
     }
 }
 
-/// [`warp_window`] with cubic resampling, computed by skyfix's own rows where they give
-/// GDAL's pixels, else by GDAL's warper. The own rows are [`warp_affine`]'s (GDAL's cubic
+/// [`warp_window`], computed by skyfix's own rows where they give GDAL's pixels (cubic
+/// resampling), else by GDAL's warper. The own rows are [`warp_affine`]'s (GDAL's cubic
 /// kernel, widened as GDAL widens it), taken when one source alone lies under the window,
 /// its map from the window is affine to `AFFINE_TOLERANCE_PX` (0.05 px) (the case over windows
 /// of kilometres in any projected or geographic CRS), no alpha band or mask below full
@@ -898,22 +909,19 @@ pub fn cut_window(
     sources: &[PathBuf],
     merc: [f64; 4],
     size: usize,
+    resampling: Resampling,
     rgb_bands: [usize; 3],
     fill_rgb: Option<[u8; 3]>,
     threads: usize,
 ) -> Result<Window> {
-    match own_window(sources, merc, size, rgb_bands, fill_rgb)? {
-        Some(w) => Ok(w),
-        None => warp_window(
-            sources,
-            merc,
-            size,
-            Resampling::Cubic,
-            rgb_bands,
-            fill_rgb,
-            threads,
-        ),
+    if resampling == Resampling::Cubic {
+        if let Some(w) = own_window(sources, merc, size, rgb_bands, fill_rgb)? {
+            return Ok(w);
+        }
     }
+    warp_window(
+        sources, merc, size, resampling, rgb_bands, fill_rgb, threads,
+    )
 }
 
 /// [`cut_window`]'s own resampling, or None where it is left to GDAL.
@@ -1018,15 +1026,9 @@ fn own_window(
                 a[3] + a[4] * u + a[5] * v - fy,
             )
         };
-        // A map that keeps the axes (a source in Web Mercator or geographic coordinates,
-        // north up) is resampled a row at a time, to the same pixels.
-        let mut win = if a[2] == 0.0 && a[4] == 0.0 {
-            let ps: Vec<f64> = (0..size).map(|i| at(i, 0).0).collect();
-            let ls: Vec<f64> = (0..size).map(|j| at(0, j).1).collect();
-            resample_separable(&raw, (rw, rh), size, widen, &ps, &ls)
-        } else {
-            resample_square(&raw, (rw, rh), size, widen, at)
-        };
+        // A source in Web Mercator or geographic coordinates, north up, keeps the axes.
+        let keeps_axes = a[2] == 0.0 && a[4] == 0.0;
+        let mut win = resample_square(&raw, (rw, rh), size, widen, at, keeps_axes);
         if !holes.is_empty() && !fill_holes(&mut win, &raw, (rw, rh), &bits, &holes, widen, at) {
             return Ok(None);
         }
@@ -1319,7 +1321,7 @@ mod tests {
             assert_eq!(mine.is_some(), own, "{} {side} m", path.display());
             let gdal =
                 warp_window(sources, merc, px, Resampling::Cubic, [1, 2, 3], None, 1).unwrap();
-            let cut = cut_window(sources, merc, px, [1, 2, 3], None, 1).unwrap();
+            let cut = cut_window(sources, merc, px, Resampling::Cubic, [1, 2, 3], None, 1).unwrap();
             let Some(mine) = mine else {
                 assert_eq!(cut.rgb, gdal.rgb);
                 assert_eq!(cut.valid, gdal.valid);
@@ -1377,7 +1379,7 @@ mod tests {
             gdal.valid.iter().any(|v| !v),
             "NODATA_VALUES {values} masks nothing"
         );
-        let cut = cut_window(sources, merc, 120, [1, 2, 3], None, 1).unwrap();
+        let cut = cut_window(sources, merc, 120, Resampling::Cubic, [1, 2, 3], None, 1).unwrap();
         assert_eq!((cut.rgb, cut.valid), (gdal.rgb, gdal.valid));
         // Two sources under one window are GDAL's to draw.
         let (x, y) = crate::geo::to_mercator(centre(&xbd).0, centre(&xbd).1);
@@ -1461,7 +1463,7 @@ mod tests {
             let ps: Vec<f64> = (0..size).map(|i| at(i, 0).0).collect();
             let ls: Vec<f64> = (0..size).map(|j| at(0, j).1).collect();
             let rows = resample_separable(img.as_raw(), (420, 300), size, widen, &ps, &ls);
-            let pixels = resample_square(img.as_raw(), (420, 300), size, widen, at);
+            let pixels = resample_square(img.as_raw(), (420, 300), size, widen, at, false);
             assert_eq!(rows.valid, pixels.valid, "{origin:?} {step:?}");
             assert_eq!(rows.rgb, pixels.rgb, "{origin:?} {step:?}");
             assert!(rows.valid.iter().any(|v| *v));

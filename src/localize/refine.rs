@@ -30,7 +30,7 @@ use serde::Serialize;
 use super::query::Prepared;
 use crate::error::{Error, Result};
 use crate::geo;
-use crate::mosaic;
+use crate::mosaic::{self, Resampling};
 
 /// Lowe's ratio: a match is kept when its distance is below this share of the second best.
 const RATIO: f32 = 0.85;
@@ -700,6 +700,7 @@ impl Refiner {
                     &paths,
                     merc,
                     px as usize,
+                    Resampling::Cubic,
                     bands,
                     None,
                     rayon::current_num_threads(),
