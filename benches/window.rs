@@ -14,6 +14,17 @@ use skyfix::mosaic::{self, Resampling};
 #[path = "timing.rs"]
 mod timing;
 
+/// `mosaic::warp_window` and `mosaic::cut_window`.
+type Cut = fn(
+    &[PathBuf],
+    [f64; 4],
+    usize,
+    Resampling,
+    [usize; 3],
+    Option<[u8; 3]>,
+    usize,
+) -> skyfix::Result<mosaic::Window>;
+
 fn main() {
     let reps: usize = std::env::var("SKYFIX_BENCH_REPS")
         .ok()
@@ -58,34 +69,24 @@ fn main() {
         let half = side / 2.0 / lat.to_radians().cos();
         let merc = [x - half, y - half, x + half, y + half];
         let sources = std::slice::from_ref(&path);
-        let time = |f: &dyn Fn() -> mosaic::Window| {
+        // Both cuts take the same arguments: the window of this case, cubic, on `threads`.
+        let time = |cut: Cut| {
+            let f = || {
+                cut(
+                    sources,
+                    merc,
+                    px,
+                    Resampling::Cubic,
+                    [1, 2, 3],
+                    None,
+                    threads,
+                )
+                .unwrap()
+            };
             f();
             timing::median_ms(reps, f)
         };
-        let gdal = time(&|| {
-            mosaic::warp_window(
-                sources,
-                merc,
-                px,
-                Resampling::Cubic,
-                [1, 2, 3],
-                None,
-                threads,
-            )
-            .unwrap()
-        });
-        let own = time(&|| {
-            mosaic::cut_window(
-                sources,
-                merc,
-                px,
-                Resampling::Cubic,
-                [1, 2, 3],
-                None,
-                threads,
-            )
-            .unwrap()
-        });
+        let (gdal, own) = (time(mosaic::warp_window), time(mosaic::cut_window));
         println!("| {label} | {gdal:.1} | {own:.1} | {:.2}x |", gdal / own);
     }
 }
