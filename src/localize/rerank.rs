@@ -12,6 +12,7 @@
 //! the quantisation of a patch.
 
 use std::collections::HashMap;
+use std::sync::Arc;
 use std::time::Instant;
 
 use rayon::prelude::*;
@@ -114,11 +115,20 @@ pub fn shortlist(runs: &[Vec<Hit>], n: usize) -> Vec<Candidate> {
     v
 }
 
-/// Stored patch descriptors, read from the gallery once each.
+/// Bytes of patch descriptors a [`PatchCache`] keeps: about 1,300 tiles of DINOv2-S
+/// (16 x 16 x 384 bytes each), the shortlists of a dozen queries. A `track`, `serve` or an
+/// eval meets the same tiles again from one photo to the next, and a long one meets many.
+pub const PATCH_CACHE_BYTES: usize = 128 << 20;
+
+/// What an entry without descriptors (a tile stored without patches) counts for.
+const NO_PATCHES_BYTES: usize = 64;
+
+/// Stored patch descriptors, read from the gallery once while they are among the most
+/// recently used ([`PATCH_CACHE_BYTES`] of them). Shared, not copied, with each query.
 pub struct PatchCache {
     model: String,
     store: Store,
-    cache: HashMap<i64, Option<Patches>>,
+    recent: Recent<Option<Arc<Patches>>>,
 }
 
 impl PatchCache {
@@ -126,17 +136,70 @@ impl PatchCache {
         PatchCache {
             model: model.to_string(),
             store,
-            cache: HashMap::new(),
+            recent: Recent::new(PATCH_CACHE_BYTES),
         }
     }
 
     /// The patches of tile `id`, if stored.
-    pub fn get(&mut self, id: i64) -> Result<Option<&Patches>> {
-        if !self.cache.contains_key(&id) {
-            let p = self.store.patches(&self.model, id)?;
-            self.cache.insert(id, p);
+    pub fn get(&mut self, id: i64) -> Result<Option<Arc<Patches>>> {
+        let (store, model) = (&self.store, self.model.as_str());
+        self.recent.get_or_load(id, || {
+            let p = store.patches(model, id)?.map(Arc::new);
+            let bytes = p.as_ref().map_or(NO_PATCHES_BYTES, |p| p.data.len());
+            Ok((p, bytes))
+        })
+    }
+}
+
+/// Values by tile id, the least recently used dropped once they weigh more than a budget.
+struct Recent<V> {
+    /// Value, its last use (a tick of `clock`) and its weight in bytes.
+    map: HashMap<i64, (V, u64, usize)>,
+    clock: u64,
+    bytes: usize,
+    budget: usize,
+}
+
+impl<V: Clone> Recent<V> {
+    fn new(budget: usize) -> Recent<V> {
+        Recent {
+            map: HashMap::new(),
+            clock: 0,
+            bytes: 0,
+            budget,
         }
-        Ok(self.cache[&id].as_ref())
+    }
+
+    /// The value of `id`, loaded (with its weight) when not held.
+    fn get_or_load(&mut self, id: i64, load: impl FnOnce() -> Result<(V, usize)>) -> Result<V> {
+        self.clock += 1;
+        if let Some(e) = self.map.get_mut(&id) {
+            e.1 = self.clock;
+            return Ok(e.0.clone());
+        }
+        let (v, bytes) = load()?;
+        self.map.insert(id, (v.clone(), self.clock, bytes));
+        self.bytes += bytes;
+        if self.bytes > self.budget {
+            self.shrink();
+        }
+        Ok(v)
+    }
+
+    /// Drops the least recently used values down to three quarters of the budget, so that
+    /// a sort of the entries happens once per quarter budget loaded, not on every load.
+    fn shrink(&mut self) {
+        let mut by_use: Vec<(u64, i64, usize)> =
+            self.map.iter().map(|(id, e)| (e.1, *id, e.2)).collect();
+        by_use.sort_unstable();
+        let keep = self.budget / 4 * 3;
+        for (_, id, bytes) in by_use {
+            if self.bytes <= keep {
+                break;
+            }
+            self.map.remove(&id);
+            self.bytes -= bytes;
+        }
     }
 }
 
@@ -170,9 +233,9 @@ pub fn rerank(
 ) -> Result<Reranked> {
     let t0 = Instant::now();
     // Read every candidate's patches first (one connection), then verify in parallel.
-    let stored: Vec<Option<Patches>> = cands
+    let stored: Vec<Option<Arc<Patches>>> = cands
         .iter()
-        .map(|c| Ok(cache.get(c.hit.id)?.cloned()))
+        .map(|c| cache.get(c.hit.id))
         .collect::<Result<_>>()?;
     // Each variant's query patches made ready once, for all its candidates.
     let prepared: Vec<Option<Prepared>> = query
@@ -308,5 +371,74 @@ fn position(
         log_nfa: v.log_nfa,
         scale: v.fit.scale,
         patch_m: pm,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::error::Error;
+
+    /// Loads through `r`, counting loads; each value weighs `w` bytes.
+    fn get(r: &mut Recent<i64>, id: i64, w: usize, loads: &mut usize) -> i64 {
+        r.get_or_load(id, || {
+            *loads += 1;
+            Ok((id * 10, w))
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn recent_loads_each_once_within_its_budget() {
+        let mut r = Recent::new(1000);
+        let mut loads = 0;
+        for round in 0..3 {
+            for id in 0..10 {
+                assert_eq!(get(&mut r, id, 100, &mut loads), id * 10, "round {round}");
+            }
+        }
+        assert_eq!(loads, 10);
+        assert_eq!((r.map.len(), r.bytes), (10, 1000));
+    }
+
+    #[test]
+    fn recent_drops_the_least_recently_used_beyond_its_budget() {
+        let mut r = Recent::new(1000);
+        let mut loads = 0;
+        for id in 0..10 {
+            get(&mut r, id, 100, &mut loads);
+        }
+        // Tiles 0 and 1 used again: 2..=4 are now the least recently used.
+        get(&mut r, 0, 100, &mut loads);
+        get(&mut r, 1, 100, &mut loads);
+        assert_eq!(loads, 10);
+        get(&mut r, 10, 100, &mut loads);
+        assert!(r.bytes <= 750, "{} bytes held", r.bytes);
+        for gone in 2..=4 {
+            assert!(!r.map.contains_key(&gone), "tile {gone} kept");
+        }
+        for kept in [0, 1, 8, 9, 10] {
+            assert!(r.map.contains_key(&kept), "tile {kept} dropped");
+        }
+        // A dropped tile is read again when asked for.
+        get(&mut r, 2, 100, &mut loads);
+        assert_eq!(loads, 12);
+        // Over many loads the weight held never passes the budget.
+        for id in 100..1000 {
+            get(&mut r, id, 1 + id as usize % 97, &mut loads);
+            assert!(r.bytes <= 1000, "{} bytes held", r.bytes);
+            assert_eq!(r.bytes, r.map.values().map(|e| e.2).sum::<usize>());
+        }
+    }
+
+    #[test]
+    fn recent_keeps_nothing_of_a_failed_load() {
+        let mut r: Recent<i64> = Recent::new(1000);
+        let e = r.get_or_load(7, || Err(Error::Failed("unreadable".into())));
+        assert!(e.is_err());
+        assert!(r.map.is_empty() && r.bytes == 0);
+        let mut loads = 0;
+        assert_eq!(get(&mut r, 7, 100, &mut loads), 70);
+        assert_eq!(loads, 1);
     }
 }
