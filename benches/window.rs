@@ -52,7 +52,7 @@ fn main() {
             120,
         ),
         (
-            "Brighton orthophoto (alpha band: GDAL's in both), 90 m at 0.23 m",
+            "Brighton orthophoto (alpha band, opaque under the window), 90 m at 0.23 m",
             data.join("brighton_beach/ortho/webodm_fixture_orthophoto.tif"),
             90.0,
             383,

@@ -794,10 +794,20 @@ struct SourceGrid {
     size: (usize, usize),
     /// Each band's no-data value, by band number - 1.
     nodata: Vec<Option<f64>>,
-    /// A colour band has a mask beyond its own no-data value (an alpha band, a mask file,
-    /// a per-dataset NODATA_VALUES without a band no-data value).
-    masked: bool,
+    /// The masks GDAL's warper applies beyond the colour bands' own no-data values.
+    masks: Vec<MaskRead>,
     overviews: bool,
+}
+
+/// A mask band of a source that GDAL's warper applies (0 missing, 255 valid, an alpha
+/// band's values in between weighing a pixel in).
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum MaskRead {
+    /// The last band, an alpha band: gdalwarp takes it as the source's alpha.
+    Alpha(usize),
+    /// GDAL's mask of a colour band (a mask file, a per-dataset NODATA_VALUES without a band
+    /// no-data value).
+    Of(usize),
 }
 
 thread_local! {
@@ -828,21 +838,34 @@ impl SourceGrid {
             nodata.push(band.no_data_value());
             overviews |= band.overview_count()? > 0;
         }
-        let mut masked = false;
+        let mut masks = Vec::new();
+        let last = ds.raster_count();
+        if last > 0 && ds.rasterband(last)?.color_interpretation() == ColorInterpretation::AlphaBand
+        {
+            masks.push(MaskRead::Alpha(last));
+        }
         for &b in &rgb_bands {
             let f = ds.rasterband(b)?.mask_flags()?;
-            // GDAL's warper leaves out a band's own no-data value, and applies a mask (an
-            // alpha band, a mask file, a per-dataset NODATA_VALUES: a pixel missing where
-            // all bands hold their value) only where the band has no no-data value of its own.
+            // GDAL's warper leaves out a band's own no-data value, and applies a mask (a
+            // mask file, a per-dataset NODATA_VALUES: a pixel missing where all bands hold
+            // their value) only where the band has no no-data value of its own.
             let own_nodata = nodata[b - 1].is_some();
-            masked |= !(f.is_all_valid() || (f.is_nodata() && !f.is_alpha() && own_nodata));
+            let ignored = f.is_all_valid() || (f.is_nodata() && own_nodata);
+            // An alpha mask is the alpha band, read as such.
+            let alpha = f.is_alpha() && masks.first().is_some_and(|m| *m == MaskRead::Alpha(last));
+            if !ignored && !alpha {
+                masks.push(MaskRead::Of(b));
+                if f.is_per_dataset() {
+                    break;
+                }
+            }
         }
         let g = std::rc::Rc::new(SourceGrid {
             from_merc: CoordTransform::new(&merc, &src)?,
             inv_gt,
             size: ds.raster_size(),
             nodata,
-            masked,
+            masks,
             overviews,
         });
         GRIDS.with(|c| c.borrow_mut().insert(path.to_path_buf(), g.clone()));
@@ -900,7 +923,9 @@ impl SourceGrid {
 /// kernel, widened as GDAL widens it), taken when one source alone lies under the window,
 /// its map from the window is affine to `AFFINE_TOLERANCE_PX` (0.05 px) (the case over windows
 /// of kilometres in any projected or geographic CRS), no alpha band or mask below full
-/// lies under the window's kernels, and GDAL would not read an overview instead. Up to
+/// lies under the window's kernels (on a source with either, the kernels lie within it:
+/// read there, a fully valid mask leaves GDAL's pixels as they are without it), and GDAL
+/// would not read an overview instead. Up to
 /// `MAX_HOLES` source pixels holding a colour band's no-data value are left out of that
 /// band's sums (`fill_holes`), as GDAL leaves them. A pixel is valid where its centre
 /// falls on the source, as from GDAL. Several times faster than GDAL's warper, most where GDAL widens
@@ -970,21 +995,47 @@ fn own_window(
             .map(|(u, v)| (a[0] + a[1] * u + a[2] * v, a[3] + a[4] * u + a[5] * v));
         let shrink_x = source_extent(corners.map(|c| c.0), w) / n;
         let shrink_y = source_extent(corners.map(|c| c.1), h) / n;
-        if grid.masked || (grid.overviews && shrink_x.max(shrink_y) > OVERVIEW_DOWNSAMPLING) {
+        if grid.overviews && shrink_x.max(shrink_y) > OVERVIEW_DOWNSAMPLING {
             return Ok(None);
         }
         let widen = gdal_kernel_widening(corners, size, w, h);
-        // The source pixels under the kernels of every window pixel on the source.
+        // The source pixels under the kernels of every window pixel on the source, and
+        // whether the source's edges cut them short.
         let span = |lo: f64, hi: f64, s: f64, len: usize| {
             let m = (2.0 * s).ceil() + 2.0;
-            let a = ((lo.floor() - m).max(0.0) as usize).min(len);
-            let b = ((hi.ceil() + m + 1.0).max(0.0) as usize).min(len);
-            (a, b - a)
+            let (a, b) = (lo.floor() - m, hi.ceil() + m + 1.0);
+            let clipped = a < 0.0 || b > len as f64;
+            let a = (a.max(0.0) as usize).min(len);
+            let b = (b.max(0.0) as usize).min(len);
+            (a, b - a, clipped)
         };
-        let (x0, rw) = span(lo_p, hi_p, widen.0, w);
-        let (y0, rh) = span(lo_l, hi_l, widen.1, h);
+        let (x0, rw, clipped_x) = span(lo_p, hi_p, widen.0, w);
+        let (y0, rh, clipped_y) = span(lo_l, hi_l, widen.1, h);
         if rw == 0 || rh == 0 {
             return Ok(None);
+        }
+        // A mask GDAL applies leaves the pixels as they are where it is fully valid under
+        // every kernel, within the source; anywhere else it is GDAL's to apply.
+        if !grid.masks.is_empty() {
+            if clipped_x || clipped_y {
+                return Ok(None);
+            }
+            let mut buf = vec![0u8; rw * rh];
+            let window = (x0 as isize, y0 as isize);
+            for &m in &grid.masks {
+                let colour;
+                let band = match m {
+                    MaskRead::Alpha(b) => d.rasterband(b)?,
+                    MaskRead::Of(b) => {
+                        colour = d.rasterband(b)?;
+                        colour.open_mask_band()?
+                    }
+                };
+                band.read_into_slice(window, (rw, rh), (rw, rh), &mut buf, None)?;
+                if buf.iter().any(|&v| v != 255) {
+                    return Ok(None);
+                }
+            }
         }
         let read = |b: usize| -> Result<Vec<u8>> {
             let mut buf = vec![0u8; rw * rh];
@@ -1308,8 +1359,11 @@ mod tests {
             // UTM without a mask, twice coarser than the source, past its edges.
             (&hro, centre(&hro), 60.0, 200, true),
             (&hro, centre(&hro), 40.0, 120, true),
-            // An alpha band with transparent corners: GDAL's.
-            (&brighton, centre(&brighton), 90.0, 383, false),
+            // An alpha band: opaque under every kernel (upsampled, as refinement windows
+            // are), the own rows'; with transparent corners under the window, GDAL's.
+            (&brighton, centre(&brighton), 30.0, 383, true),
+            (&brighton, centre(&brighton), 90.0, 383, true),
+            (&brighton, centre(&brighton), 104.0, 383, false),
         ];
         let mut worst = (0.0f64, 0);
         for (path, (lat, lon), side, px, own) in cases {
@@ -1366,21 +1420,73 @@ mod tests {
         let values = format!("{} {} {}", rgb[0], rgb[1], rgb[2]);
         c.set_metadata_item("NODATA_VALUES", &values, "").unwrap();
         drop(c);
+        // An alpha band, opaque but for the same pixel, transparent.
+        let alpha = dir.path().join("alpha.tif");
+        let mut c = driver
+            .create_with_band_type::<u8, _>(&alpha, w, h, 4)
+            .unwrap();
+        c.set_geo_transform(&hro_ds.geo_transform().unwrap()).unwrap();
+        c.set_spatial_ref(&hro_ds.spatial_ref().unwrap()).unwrap();
+        for b in 1..=3 {
+            let mut buf = hro_ds
+                .rasterband(b)
+                .unwrap()
+                .read_as::<u8>((0, 0), (w, h), (w, h), None)
+                .unwrap();
+            c.rasterband(b).unwrap().write((0, 0), (w, h), &mut buf).unwrap();
+        }
+        let mut opacity = vec![255u8; w * h];
+        opacity[(h / 2) * w + w / 2] = 0;
+        let mut band = c.rasterband(4).unwrap();
+        band.set_color_interpretation(ColorInterpretation::AlphaBand)
+            .unwrap();
+        band.write((0, 0), (w, h), &mut gdal::raster::Buffer::new((w, h), opacity))
+            .unwrap();
+        drop(c);
+        // 6 m windows (0.1 m a pixel) over that pixel, and 10 m west of it.
         let (lat, lon) = centre(&hro);
         let (x, y) = crate::geo::to_mercator(lat, lon);
-        let half = 20.0 / lat.to_radians().cos();
-        let merc = [x - half, y - half, x + half, y + half];
-        let sources = std::slice::from_ref(&copy);
-        assert!(own_window(sources, merc, 120, [1, 2, 3], None)
-            .unwrap()
-            .is_none());
-        let gdal = warp_window(sources, merc, 120, Resampling::Cubic, [1, 2, 3], None, 1).unwrap();
-        assert!(
-            gdal.valid.iter().any(|v| !v),
-            "NODATA_VALUES {values} masks nothing"
-        );
-        let cut = cut_window(sources, merc, 120, Resampling::Cubic, [1, 2, 3], None, 1).unwrap();
-        assert_eq!((cut.rgb, cut.valid), (gdal.rgb, gdal.valid));
+        let half = 3.0 / lat.to_radians().cos();
+        let over = [x - half, y - half, x + half, y + half];
+        let west = [over[0] - 3.0 * half, over[1], over[2] - 3.0 * half, over[3]];
+        for copy in [&copy, &alpha] {
+            let sources = std::slice::from_ref(copy);
+            let cuts = |merc| {
+                let gdal =
+                    warp_window(sources, merc, 60, Resampling::Cubic, [1, 2, 3], None, 1).unwrap();
+                let cut =
+                    cut_window(sources, merc, 60, Resampling::Cubic, [1, 2, 3], None, 1).unwrap();
+                (own_window(sources, merc, 60, [1, 2, 3], None).unwrap(), gdal, cut)
+            };
+            // The masked pixel under the kernels: GDAL's to apply.
+            let (mine, gdal, cut) = cuts(over);
+            assert!(mine.is_none(), "{}: own rows over the mask", copy.display());
+            let unmasked = cut_window(
+                std::slice::from_ref(&hro),
+                over,
+                60,
+                Resampling::Cubic,
+                [1, 2, 3],
+                None,
+                1,
+            )
+            .unwrap();
+            assert!(
+                gdal.rgb != unmasked.rgb || gdal.valid != unmasked.valid,
+                "{}: the mask changes nothing",
+                copy.display()
+            );
+            assert_eq!((cut.rgb, cut.valid), (gdal.rgb, gdal.valid));
+            // Fully valid under every kernel: the own rows', GDAL's pixels.
+            let (mine, gdal, cut) = cuts(west);
+            let mine = mine.unwrap_or_else(|| panic!("{}: GDAL's west", copy.display()));
+            assert_eq!((&cut.rgb, &cut.valid), (&mine.rgb, &mine.valid));
+            assert!(gdal.valid.iter().all(|v| *v));
+            assert_eq!(mine.valid, gdal.valid);
+            let (mean, max) = level_diffs(&mine, &gdal);
+            eprintln!("{} west: mean {mean:.3} max {max}", copy.display());
+            assert!(mean < 0.1 && max <= 3, "{}: mean {mean:.3}, max {max}", copy.display());
+        }
         // Two sources under one window are GDAL's to draw.
         let (x, y) = crate::geo::to_mercator(centre(&xbd).0, centre(&xbd).1);
         let merc = [x - 100.0, y - 100.0, x + 100.0, y + 100.0];
