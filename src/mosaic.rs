@@ -1425,7 +1425,8 @@ mod tests {
         let mut c = driver
             .create_with_band_type::<u8, _>(&alpha, w, h, 4)
             .unwrap();
-        c.set_geo_transform(&hro_ds.geo_transform().unwrap()).unwrap();
+        c.set_geo_transform(&hro_ds.geo_transform().unwrap())
+            .unwrap();
         c.set_spatial_ref(&hro_ds.spatial_ref().unwrap()).unwrap();
         for b in 1..=3 {
             let mut buf = hro_ds
@@ -1433,15 +1434,22 @@ mod tests {
                 .unwrap()
                 .read_as::<u8>((0, 0), (w, h), (w, h), None)
                 .unwrap();
-            c.rasterband(b).unwrap().write((0, 0), (w, h), &mut buf).unwrap();
+            c.rasterband(b)
+                .unwrap()
+                .write((0, 0), (w, h), &mut buf)
+                .unwrap();
         }
         let mut opacity = vec![255u8; w * h];
         opacity[(h / 2) * w + w / 2] = 0;
         let mut band = c.rasterband(4).unwrap();
         band.set_color_interpretation(ColorInterpretation::AlphaBand)
             .unwrap();
-        band.write((0, 0), (w, h), &mut gdal::raster::Buffer::new((w, h), opacity))
-            .unwrap();
+        band.write(
+            (0, 0),
+            (w, h),
+            &mut gdal::raster::Buffer::new((w, h), opacity),
+        )
+        .unwrap();
         drop(c);
         // 6 m windows (0.1 m a pixel) over that pixel, and 10 m west of it.
         let (lat, lon) = centre(&hro);
@@ -1456,7 +1464,11 @@ mod tests {
                     warp_window(sources, merc, 60, Resampling::Cubic, [1, 2, 3], None, 1).unwrap();
                 let cut =
                     cut_window(sources, merc, 60, Resampling::Cubic, [1, 2, 3], None, 1).unwrap();
-                (own_window(sources, merc, 60, [1, 2, 3], None).unwrap(), gdal, cut)
+                (
+                    own_window(sources, merc, 60, [1, 2, 3], None).unwrap(),
+                    gdal,
+                    cut,
+                )
             };
             // The masked pixel under the kernels: GDAL's to apply.
             let (mine, gdal, cut) = cuts(over);
@@ -1485,7 +1497,11 @@ mod tests {
             assert_eq!(mine.valid, gdal.valid);
             let (mean, max) = level_diffs(&mine, &gdal);
             eprintln!("{} west: mean {mean:.3} max {max}", copy.display());
-            assert!(mean < 0.1 && max <= 3, "{}: mean {mean:.3}, max {max}", copy.display());
+            assert!(
+                mean < 0.1 && max <= 3,
+                "{}: mean {mean:.3}, max {max}",
+                copy.display()
+            );
         }
         // Two sources under one window are GDAL's to draw.
         let (x, y) = crate::geo::to_mercator(centre(&xbd).0, centre(&xbd).1);
