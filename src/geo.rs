@@ -215,13 +215,8 @@ mod tests {
     /// place either side of the radius, tiny, huge, negative, infinite and no-number values.
     #[test]
     fn within_is_hypots_answer() {
-        let mut s = 0x9e37_79b9_7f4a_7c15_u64;
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut r = crate::testutil::XorShift(0x9e37_79b9_7f4a_7c15);
+        let mut next = || r.unit();
         let mut cases = vec![
             (0.0, 0.0, 0.0),
             (1.0, 0.0, -1.0),

@@ -1211,13 +1211,8 @@ mod tests {
     /// every dot product is exact in f32 whatever the summation order, so equal scores are
     /// true ties (and there are many), and fast and naive must agree id for id.
     fn random_index(n: usize, dim: usize, seed: u64) -> VectorIndex {
-        let mut s = seed;
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut r = crate::testutil::XorShift(seed);
+        let mut next = || r.unit();
         let mut idx = VectorIndex::new("t", dim);
         for i in 0..n {
             let v: Vec<f32> = (0..dim)
@@ -1239,13 +1234,8 @@ mod tests {
 
     /// Deterministic pseudo-random f32 in [-0.5, 0.5) (xorshift).
     fn centred(seed: u64) -> impl FnMut() -> f32 {
-        let mut s = seed;
-        move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 11) as f32 / (1u64 << 53) as f32 - 0.5
-        }
+        let mut r = crate::testutil::XorShift(seed);
+        move || (r.next_u64() >> 11) as f32 / (1u64 << 53) as f32 - 0.5
     }
 
     /// Unit vectors that are all alike (a common part plus noise): scores crowd near the
@@ -1388,13 +1378,8 @@ mod tests {
     /// and without a tail past the vector width) and at the codes' extremes.
     #[test]
     fn integer_kernels_agree() {
-        let mut s = 9u64;
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            s
-        };
+        let mut r = crate::testutil::XorShift(9);
+        let mut next = || r.next_u64();
         for dim in [1usize, 15, 16, 63, 64, 100, 128, 129, 384, 1000] {
             let q: Vec<f32> = (0..dim)
                 .map(|_| (next() % 2001) as f32 / 1000.0 - 1.0)

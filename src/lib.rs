@@ -48,6 +48,8 @@ pub mod progress;
 #[cfg(feature = "serve")]
 pub mod serve;
 pub mod store;
+#[cfg(test)]
+mod testutil;
 pub mod value;
 
 pub use error::{Error, Result};

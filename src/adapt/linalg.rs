@@ -219,13 +219,8 @@ mod tests {
     use super::*;
 
     fn xorshift(seed: u64) -> impl FnMut() -> f64 {
-        let mut s = seed;
-        move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-        }
+        let mut r = crate::testutil::XorShift(seed);
+        move || r.unit() - 0.5
     }
 
     #[test]

@@ -163,13 +163,8 @@ mod tests {
         let got = sdm_at(&l, q.0, q.1, 2);
         assert!((got - want).abs() < 1e-9, "{got} vs {want}");
         // Against the reference on a pseudo-random ranking, K = 1, 3, 5, 10, and K > n.
-        let mut s = 7u64;
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rng = crate::testutil::XorShift(7);
+        let mut next = || rng.unit();
         let pts: Vec<(f64, f64)> = (0..8)
             .map(|_| (q.0 + (next() - 0.5) * 1e-3, q.1 + (next() - 0.5) * 1e-3))
             .collect();

@@ -563,13 +563,8 @@ mod tests {
     /// of the rows as coded, at the codes' extremes.
     #[test]
     fn group_kernels_agree() {
-        let mut s = 21u64;
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            s
-        };
+        let mut r = crate::testutil::XorShift(21);
+        let mut next = || r.next_u64();
         let groups = 3;
         let mut rows: Vec<[i8; HEAD_DIM]> = (0..groups * GROUP)
             .map(|_| std::array::from_fn(|_| ((next() % 255) as i64 - 127) as i8))

@@ -1204,13 +1204,8 @@ mod tests {
     fn fit_recovers_a_known_similarity() {
         let (theta, s, tx, ty) = (37f64.to_radians(), 1.3, 40.0, -12.0);
         let (mut src, mut dst) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
-        let mut seed = 11u64;
-        let mut rnd = || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut r = crate::testutil::XorShift(11);
+        let mut rnd = || r.unit();
         for i in 0..200 {
             let (x, y) = (rnd() * 400.0, rnd() * 300.0);
             let (mut u, mut v) = (

@@ -364,16 +364,11 @@ mod tests {
 
     /// Random unit descriptors on a g x g grid.
     fn grid(g: usize, dim: usize, seed: u64) -> Patches {
-        let mut s = seed;
+        let mut r = crate::testutil::XorShift(seed);
         let mut data = Vec::with_capacity(g * g * dim);
         for _ in 0..g * g {
             let mut v: Vec<f32> = (0..dim)
-                .map(|_| {
-                    s ^= s << 13;
-                    s ^= s >> 7;
-                    s ^= s << 17;
-                    (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-                })
+                .map(|_| (r.next_u64() >> 40) as f32 / (1u64 << 24) as f32 - 0.5)
                 .collect();
             crate::embed::tokens::normalise(&mut v);
             data.extend(v.iter().map(|x| (x * 127.0).round() as i8));
