@@ -1360,7 +1360,7 @@ mod tests {
             (&hro, centre(&hro), 60.0, 200, true),
             (&hro, centre(&hro), 40.0, 120, true),
             // An alpha band: opaque under every kernel (upsampled, as refinement windows
-            // are), the own rows'; with transparent corners under the window, GDAL's.
+            // are), the own rows'; reaching the transparent edges of the source, GDAL's.
             (&brighton, centre(&brighton), 30.0, 383, true),
             (&brighton, centre(&brighton), 90.0, 383, true),
             (&brighton, centre(&brighton), 104.0, 383, false),
