@@ -14,17 +14,6 @@ use skyfix::mosaic::{self, Resampling};
 #[path = "timing.rs"]
 mod timing;
 
-/// `mosaic::warp_window` and `mosaic::cut_window`.
-type Cut = fn(
-    &[PathBuf],
-    [f64; 4],
-    usize,
-    Resampling,
-    [usize; 3],
-    Option<[u8; 3]>,
-    usize,
-) -> skyfix::Result<mosaic::Window>;
-
 fn main() {
     let reps: usize = std::env::var("SKYFIX_BENCH_REPS")
         .ok()
@@ -70,7 +59,7 @@ fn main() {
         let merc = [x - half, y - half, x + half, y + half];
         let sources = std::slice::from_ref(&path);
         // Both cuts take the same arguments: the window of this case, cubic, on `threads`.
-        let time = |cut: Cut| {
+        let time = |cut: mosaic::Cut| {
             let f = || {
                 cut(
                     sources,

@@ -918,6 +918,18 @@ impl SourceGrid {
     }
 }
 
+/// The arguments and result [`warp_window`] and [`cut_window`] share (sources, Web Mercator
+/// bounds, size, resampling, colour bands, fill colour, threads), for code that takes either.
+pub type Cut = fn(
+    &[PathBuf],
+    [f64; 4],
+    usize,
+    Resampling,
+    [usize; 3],
+    Option<[u8; 3]>,
+    usize,
+) -> Result<Window>;
+
 /// [`warp_window`], computed by skyfix's own rows where they give GDAL's pixels (cubic
 /// resampling), else by GDAL's warper. The own rows are [`warp_affine`]'s (GDAL's cubic
 /// kernel, widened as GDAL widens it), taken when one source alone lies under the window,
@@ -1457,32 +1469,23 @@ mod tests {
         let half = 3.0 / lat.to_radians().cos();
         let over = [x - half, y - half, x + half, y + half];
         let west = [over[0] - 3.0 * half, over[1], over[2] - 3.0 * half, over[3]];
+        // A 60 px cubic window of `sources` by `warp_window` or `cut_window`.
+        let cubic = |cut: Cut, sources: &[PathBuf], merc| {
+            cut(sources, merc, 60, Resampling::Cubic, [1, 2, 3], None, 1).unwrap()
+        };
         for copy in [&copy, &alpha] {
             let sources = std::slice::from_ref(copy);
             let cuts = |merc| {
-                let gdal =
-                    warp_window(sources, merc, 60, Resampling::Cubic, [1, 2, 3], None, 1).unwrap();
-                let cut =
-                    cut_window(sources, merc, 60, Resampling::Cubic, [1, 2, 3], None, 1).unwrap();
                 (
                     own_window(sources, merc, 60, [1, 2, 3], None).unwrap(),
-                    gdal,
-                    cut,
+                    cubic(warp_window, sources, merc),
+                    cubic(cut_window, sources, merc),
                 )
             };
             // The masked pixel under the kernels: GDAL's to apply.
             let (mine, gdal, cut) = cuts(over);
             assert!(mine.is_none(), "{}: own rows over the mask", copy.display());
-            let unmasked = cut_window(
-                std::slice::from_ref(&hro),
-                over,
-                60,
-                Resampling::Cubic,
-                [1, 2, 3],
-                None,
-                1,
-            )
-            .unwrap();
+            let unmasked = cubic(cut_window, std::slice::from_ref(&hro), over);
             assert!(
                 gdal.rgb != unmasked.rgb || gdal.valid != unmasked.valid,
                 "{}: the mask changes nothing",
