@@ -1,12 +1,13 @@
 //! Inference throughput of the f32 and the int8 DINOv2-S, and the ONNX Runtime session
 //! options that matter for them, side by side in one run on the same real tiles (Brighton
-//! orthophoto, 256 px tiles resized to 224, batches of 16):
+//! orthophoto, 256 px tiles resized to 224, in batches of `skyfix embed`'s default):
 //!
+//! - batches of 8 (the default) against 16 (the default before);
 //! - intra-op threads: one vs all cores (what skyfix uses);
 //! - graph optimisation: disabled, basic, extended, all (ONNX Runtime's default and skyfix's);
 //! - intra-op spinning: ONNX Runtime spins its idle threads by default, skyfix turns it off
 //!   (`skyfix::embed::session_builder`);
-//! - one image per run (what `locate` with a known heading does) against batches of 16;
+//! - one image per run (what `locate` with a known heading does) against batches;
 //! - the graph skyfix runs (only the nodes that feed the fetched tensor) against the whole
 //!   graph (the model's own saliency head too, as before skyfix pruned it);
 //! - the input sizes the model fixes made constants (`onnx::with_static_dims`, what skyfix
@@ -15,7 +16,9 @@
 //! Each measurement makes a session, warms it with one batch and times `SKYFIX_BENCH_BATCHES`
 //! more (default 2); rounds (`SKYFIX_BENCH_ROUNDS`, default 3) go through every
 //! configuration in turn, so a change of load on this shared machine hits all of them alike.
-//! The median over rounds is reported with the best.
+//! The median over rounds is reported with the best. `SKYFIX_BENCH_CONFIGS=N` measures only
+//! the first N configurations (1: skyfix's own session), for comparing model files quickly
+//! (`SKYFIX_MODELS` names another models folder).
 //!
 //!     cargo bench --bench embed
 //!
@@ -164,10 +167,15 @@ fn main() {
         spinning: false,
         whole_graph: false,
         static_dims: true,
-        batch: BATCH,
+        batch: skyfix::embed::gallery::DEFAULT_BATCH,
     };
     let configs = [
         skyfix,
+        Config {
+            name: "batches of 16 (skyfix embed's default before)",
+            batch: 16,
+            ..skyfix
+        },
         Config {
             name: "one image per run (a query's latency)",
             batch: 1,
@@ -221,6 +229,8 @@ fn main() {
             ..skyfix
         },
     ];
+    let configs =
+        &configs[..env_usize("SKYFIX_BENCH_CONFIGS", configs.len()).clamp(1, configs.len())];
     // rates[config][model] over rounds
     let mut rates = vec![[Vec::new(), Vec::new()]; configs.len()];
     for r in 0..rounds {
@@ -233,8 +243,9 @@ fn main() {
         }
     }
     println!(
-        "embedding inference, {cores} cores, batch {BATCH}, {} timed tiles per measurement, \
-         median (best) of {rounds} rounds, tiles/s:",
+        "embedding inference, {cores} cores, batches of {} (skyfix embed's default) unless \
+         named, {} timed tiles per measurement, median (best) of {rounds} rounds, tiles/s:",
+        skyfix.batch,
         timed * BATCH
     );
     println!("| session | f32 | int8 | int8 / f32 |");

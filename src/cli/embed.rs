@@ -14,7 +14,7 @@ pub struct Args {
     #[arg(long)]
     model: Option<PathBuf>,
     /// Tiles per inference batch.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = gallery::DEFAULT_BATCH)]
     batch: usize,
     /// No progress bar.
     #[arg(long, short)]
