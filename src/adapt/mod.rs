@@ -37,7 +37,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::embed::fitted::{Fitted, FittedOn, Matrix, Whitening};
-use crate::embed::gallery::{embed_fitted, EmbedReport};
+use crate::embed::gallery::{embed_fitted, EmbedReport, MAX_BATCH};
 use crate::embed::tokens::{self, layer_norm};
 use crate::embed::{Embedder, Manifest, Pooling};
 use crate::error::{Error, Result};
@@ -154,7 +154,7 @@ fn check(o: &AdaptOptions) -> Result<()> {
     within("patch-dim", o.patch_dim, 8, 4096)?;
     within("sample", o.sample, 16, 100_000)?;
     within("views", o.views, 1, 16)?;
-    within("batch", o.batch, 1, 256)?;
+    within("batch", o.batch, 1, MAX_BATCH)?;
     if let Some(id) = &o.id {
         if id.trim().is_empty() || id == &o.base.id {
             return Err(Error::invalid(

@@ -73,7 +73,14 @@ pub fn after(
     quiet: bool,
 ) -> Result<Option<gallery::EmbedReport>> {
     manifest
-        .map(|m| gallery::embed_gallery(db, m, 16, &super::progress_bar(quiet, "embed")))
+        .map(|m| {
+            gallery::embed_gallery(
+                db,
+                m,
+                gallery::DEFAULT_BATCH,
+                &super::progress_bar(quiet, "embed"),
+            )
+        })
         .transpose()
 }
 

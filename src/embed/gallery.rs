@@ -23,10 +23,11 @@ use crate::store::Store;
 /// Most tiles per inference batch (`--batch`).
 pub const MAX_BATCH: usize = 256;
 
-/// Tiles per inference batch unless `--batch` says otherwise. On the 2-core AVX-512/AMX
-/// machine the int8 model embeds 7-17% more tiles a second in batches of 8 than of 16
-/// (probably because a smaller batch's activations stay in the cores' 2 MB caches), f32
-/// the same within noise and bit for bit; batches of 2 or 4 are slower again
+/// Tiles per inference batch of `skyfix embed` unless `--batch` says otherwise, and of the
+/// embedding `build --model` and `import --model` run after their tiles. On the 2-core
+/// AVX-512/AMX machine the int8 model embeds 7-17% more tiles a second in batches of 8
+/// than of 16 (probably because a smaller batch's activations stay in the cores' 2 MB
+/// caches), f32 the same within noise and bit for bit; batches of 2 or 4 are slower again
 /// (`cargo bench --bench embed`, README "int8 model").
 pub const DEFAULT_BATCH: usize = 8;
 
