@@ -69,13 +69,15 @@ PY
     echo "setup: $dest ready" >&2
 done
 
-# The int8 model (models/dinov2-vits14-int8.toml): made once from the default model by ONNX
-# Runtime's own dynamic quantization (scripts/quantize_model.py) in a throw-away venv whose
+# The int8 model (models/dinov2-vits14-int8.toml): made once from the default model, smoothed
+# with the committed power-of-two scales of models/dinov2-vits14-int8.smooth.json (SmoothQuant;
+# scripts/smooth_scales.py made them), by ONNX Runtime's own dynamic quantization
+# (scripts/quantize_model.py) in a throw-away venv whose
 # packages are pinned with hashes (scripts/quantize-requirements.txt: CPython 3.11 wheels,
 # Debian 12's python3). The same versions make the same bytes, so the output's sha256 is
 # checked like a download's.
 INT8=models/vit_s_focus_int8.onnx
-INT8_SHA=827c2c79ba3779e4f3a621004135e68aaa8a1c22b1a90527e92fb7227cc72f44
+INT8_SHA=eb429a36e1ecc4fea95b4ef0700d9943c82e5274bc99699350a0cabd6c67d852
 sha_of() { sha256sum "$1" | cut -d' ' -f1; }
 if [ ! -f "$INT8" ] || [ "$(sha_of "$INT8")" != "$INT8_SHA" ]; then
     rm -f "$INT8"
@@ -96,7 +98,8 @@ if [ ! -f "$INT8" ] || [ "$(sha_of "$INT8")" != "$INT8_SHA" ]; then
     "$VENV/bin/python" -m pip install -q --disable-pip-version-check --require-hashes --no-deps \
         --only-binary=:all: --find-links .cache/wheels -r scripts/quantize-requirements.txt >>"$LOG" 2>&1 || {
         echo "setup: installing the pinned quantization packages failed (see $LOG)" >&2; exit 1; }
-    "$VENV/bin/python" scripts/quantize_model.py models/vit_s_focus.onnx "$INT8" >>"$LOG" 2>&1 || {
+    "$VENV/bin/python" scripts/quantize_model.py models/vit_s_focus.onnx "$INT8" \
+        --smooth models/dinov2-vits14-int8.smooth.json >>"$LOG" 2>&1 || {
         rm -f "$INT8.part"
         echo "setup: quantizing $INT8 failed: $(tail -n1 "$LOG")" >&2; exit 1; }
     got=$(sha_of "$INT8")

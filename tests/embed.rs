@@ -376,8 +376,9 @@ fn model_mismatch_and_missing_embeddings_are_clear_errors() {
 }
 
 /// The int8 model, picked by its shipped name, embeds the same real tiles to nearly the
-/// f32 default's vectors (measured on these 17 Brighton tiles: cosine min 0.9986, mean
-/// 0.9994; 76 tiles of a 10 m grid: 0.9946 and 0.9992);
+/// f32 default's vectors (measured on these 17 Brighton tiles: cosine min 0.9994, mean
+/// 0.9997; without the smoothing of scripts/quantize_model.py --smooth 0.9986 and 0.9994,
+/// which the mean's floor refuses);
 /// the file is the one setup.sh pins; an unknown name is a one-line error.
 #[test]
 fn int8_model_by_name_embeds_real_tiles_close_to_the_f32_model() {
@@ -483,7 +484,7 @@ fn int8_model_by_name_embeds_real_tiles_close_to_the_f32_model() {
     let min = cos.iter().copied().fold(f32::INFINITY, f32::min);
     let mean = cos.iter().sum::<f32>() / cos.len() as f32;
     eprintln!("int8 vs f32 on {tiles} Brighton tiles: cosine min {min:.4}, mean {mean:.4}");
-    assert!(min > 0.995 && mean > 0.998, "min {min}, mean {mean}");
+    assert!(min > 0.998 && mean > 0.9995, "min {min}, mean {mean}");
     // Another model all the same: not the f32 vectors.
     assert!(
         cos.iter().any(|&c| c < 0.99999),
