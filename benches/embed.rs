@@ -33,6 +33,8 @@ use ort::value::Tensor;
 
 use skyfix::embed::{onnx, preprocess_into, Manifest};
 
+/// Tiles of each timed group (one warm-up group, then `SKYFIX_BENCH_BATCHES`); a
+/// configuration runs a group in its own `batch`es.
 const BATCH: usize = 16;
 
 #[derive(Clone, Copy)]

@@ -33,6 +33,7 @@ import tempfile
 
 import numpy as np
 import onnx
+import onnxruntime as ort
 from onnx import numpy_helper
 from onnxruntime.quantization import QuantType, quantize_dynamic
 
@@ -62,6 +63,17 @@ def smoothed_inputs(layer: int) -> dict:
     }
 
 
+def dense_weights(model: onnx.ModelProto) -> dict:
+    """Activation tensor -> names of the constant weights of the MatMuls (dense layers) that
+    read it."""
+    init = {i.name for i in model.graph.initializer}
+    out = {}
+    for nd in model.graph.node:
+        if nd.op_type == "MatMul" and nd.input[1] in init:
+            out.setdefault(nd.input[0], []).append(nd.input[1])
+    return out
+
+
 def smooth(model: onnx.ModelProto, exponents: dict) -> None:
     """Divides each smoothed activation channel j by 2^e_j and multiplies the rows j of the
     weights that read it by 2^e_j (`exponents`: key of `smoothed_inputs` -> list of e_j), in
@@ -71,6 +83,7 @@ def smooth(model: onnx.ModelProto, exponents: dict) -> None:
     for nd in model.graph.node:
         for i in nd.input:
             users.setdefault(i, []).append(nd)
+    dense = dense_weights(model)
 
     def array(name):
         if len(users.get(name, [])) != 1:
@@ -80,17 +93,14 @@ def smooth(model: onnx.ModelProto, exponents: dict) -> None:
     def put(name, a):
         init[name].CopyFrom(numpy_helper.from_array(a.astype(np.float32), name))
 
-    def dense_weights(tensor):
-        ws = [nd.input[1] for nd in users.get(tensor, []) if nd.op_type == "MatMul" and nd.input[1] in init]
-        if not ws:
-            raise ValueError(f"no dense layer reads {tensor}")
-        return ws
-
     for layer in range(LAYERS):
-        for key, (tensor, norm) in smoothed_inputs(layer).items():
+        inputs = smoothed_inputs(layer)
+        for key, (tensor, norm) in inputs.items():
             e = np.asarray(exponents[key], dtype=np.float64)
             s = np.exp2(e)
-            for w in dense_weights(tensor):
+            if tensor not in dense:
+                raise ValueError(f"no dense layer reads {tensor}")
+            for w in dense[tensor]:
                 a = array(w)
                 if a.shape[0] != len(s):
                     raise ValueError(f"{w} has {a.shape[0]} input channels, {key} has {len(s)} scales")
@@ -100,7 +110,7 @@ def smooth(model: onnx.ModelProto, exponents: dict) -> None:
                     put(t, array(t) / s.astype(np.float32))
             else:
                 # The attention output's channels are the value projection's.
-                v = [nd for nd in users[smoothed_inputs(layer)[f"layer.{layer}.norm1"][0]]
+                v = [nd for nd in users[inputs[f"layer.{layer}.norm1"][0]]
                      if nd.name.endswith("/attention/attention/value/MatMul")]
                 if len(v) != 1:
                     raise ValueError(f"block {layer} has no single value projection")
@@ -117,31 +127,26 @@ def load_exponents(path: str) -> dict:
 def quantize(src: str, dst: str, exponents=None, per_channel=True, weight_type="QUInt8") -> None:
     """Dynamic int8 quantization of every MatMul with a constant weight, after `smooth` when
     `exponents` are given."""
-    if exponents is None:
-        quantize_dynamic(src, dst, op_types_to_quantize=["MatMul"], per_channel=per_channel,
-                         weight_type=getattr(QuantType, weight_type))
-        return
-    model = onnx.load(src)
-    before = f32_output(model)
-    smooth(model, exponents)
-    after = f32_output(model)
-    # The rewrite keeps the f32 function (the scales are powers of two: only the order of the
-    # fused kernels' sums may differ).
-    err = float(np.abs(after - before).max() / np.abs(before).max())
-    if err > 1e-4:
-        raise ValueError(f"smoothing changed the f32 model's output by {err:.2e} (relative)")
     with tempfile.TemporaryDirectory(dir=os.path.dirname(os.path.abspath(dst))) as d:
-        tmp = os.path.join(d, "smoothed.onnx")
-        onnx.save(model, tmp)
-        del model
-        quantize_dynamic(tmp, dst, op_types_to_quantize=["MatMul"], per_channel=per_channel,
+        if exponents is not None:
+            model = onnx.load(src)
+            before = f32_output(model)
+            smooth(model, exponents)
+            after = f32_output(model)
+            # The rewrite keeps the f32 function (the scales are powers of two: only the order
+            # of the fused kernels' sums may differ).
+            err = float(np.abs(after - before).max() / np.abs(before).max())
+            if err > 1e-4:
+                raise ValueError(f"smoothing changed the f32 model's output by {err:.2e} (relative)")
+            src = os.path.join(d, "smoothed.onnx")
+            onnx.save(model, src)
+            del model
+        quantize_dynamic(src, dst, op_types_to_quantize=["MatMul"], per_channel=per_channel,
                          weight_type=getattr(QuantType, weight_type))
 
 
 def f32_output(model: onnx.ModelProto) -> np.ndarray:
     """The backbone's output (TENSORS[0]) for one fixed pseudo-random image."""
-    import onnxruntime as ort
-
     m = onnx.ModelProto()
     m.CopyFrom(model)
     m.graph.output.append(onnx.helper.make_tensor_value_info(TENSORS[0], onnx.TensorProto.FLOAT, None))

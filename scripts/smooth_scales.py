@@ -41,7 +41,7 @@ import onnxruntime as ort
 from PIL import Image
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from quantize_model import LAYERS, TENSORS, quantize, smoothed_inputs  # noqa: E402
+from quantize_model import LAYERS, TENSORS, dense_weights, quantize, smoothed_inputs  # noqa: E402
 
 ALPHAS = [0.4, 0.5, 0.6, 0.7, 0.8]
 OUTPUT = TENSORS[0]
@@ -97,13 +97,9 @@ def activation_max(model_path: str, x: np.ndarray) -> dict:
 
 def weight_max(model: onnx.ModelProto) -> dict:
     """Per-input-channel max |weight| over the dense layers that read each smoothed tensor."""
-    init = {i.name: onnx.numpy_helper.to_array(i) for i in model.graph.initializer}
-    out = {}
-    for nd in model.graph.node:
-        if nd.op_type == "MatMul" and nd.input[1] in init:
-            a = np.abs(init[nd.input[1]]).max(1)
-            out[nd.input[0]] = np.maximum(out[nd.input[0]], a) if nd.input[0] in out else a
-    return out
+    init = {i.name: i for i in model.graph.initializer}
+    return {t: np.max([np.abs(onnx.numpy_helper.to_array(init[w])).max(1) for w in ws], axis=0)
+            for t, ws in dense_weights(model).items()}
 
 
 def exponents(xmax: dict, wmax: dict, alpha: float) -> dict:
@@ -157,10 +153,9 @@ def main() -> int:
                         "tiles_per_gallery": a.calibrate, "held_out_per_gallery": a.held_out,
                         "seed": a.seed, "onnxruntime": ort.__version__},
         "held_out": [{k: t[k] for k in ("alpha", "mean_cos_error", "min_cos")} for t in trials],
-        "exponents": best["exponents"],
     }
-    # One line per smoothed tensor.
-    e = doc.pop("exponents")
+    # The exponents last, one line per smoothed tensor.
+    e = best["exponents"]
     text = json.dumps(doc, indent=1)[:-2] + ',\n "exponents": {\n' + ",\n".join(
         f"  {json.dumps(k)}: {json.dumps(v, separators=(',', ':'))}" for k, v in e.items()) + "\n }\n}\n"
     assert json.loads(text)["exponents"] == e
