@@ -1,11 +1,14 @@
 //! Latency of `locate`, stage by stage, on the real Brighton photos (the README's gallery:
 //! orthophoto, zoom 20, 256 px tiles at 0.75/1/1.25, 5 m grid), in one process with the
-//! model and gallery loaded once, as `serve` and `track` run it:
+//! model and gallery loaded once per row (its first round finds no window cached, later
+//! rounds do), as `serve` and `track` run it:
 //!
 //! - with the photo's XMP heading and without it (4 headings tried);
 //! - retrieval only (`--no-refine`) and refined (the default budget);
 //! - for every model named in `SKYFIX_BENCH_MODELS` (comma-separated `--model` values,
-//!   default `default`), each with its own gallery (the tests' shared one for `default`).
+//!   default `default`), each with its own gallery (the tests' shared one for `default`);
+//! - refined again on a copy of that gallery with its refinement features stored
+//!   (`skyfix features`, made before the clock starts): windows read, not cut and described.
 //!
 //! It prints p50 and p95 per stage (read, EXIF, decode, warp, embed, scan, fuse, re-rank,
 //! refine) and in total, and the same for the refinements that found nothing (their cost
@@ -16,7 +19,7 @@
 //!
 //! Not a test: it prints a report and asserts nothing about time.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use skyfix::localize::{LocateOptions, Locator, Stages, Strategy};
 use skyfix::store::Store;
@@ -88,38 +91,69 @@ fn main() {
     );
     for model in models.split(',') {
         let db = util::brighton_gallery_with(model);
-        let store = Store::open_read(&db).unwrap();
-        let mut loc = Locator::open(&store, None).unwrap();
         for heading in [true, false] {
             for refine in [false, true] {
-                let mut o = LocateOptions {
-                    strategy: Strategy::Global,
-                    gps_prior: false,
-                    ..LocateOptions::default()
-                };
-                o.query.use_heading = heading;
-                o.refine.enabled = refine;
-                let mut runs = Vec::new();
-                let mut failed = Vec::new();
-                for _ in 0..reps {
-                    for p in &photos {
-                        let fix = loc.locate(p, None, &o).unwrap();
-                        if refine && !fix.refined {
-                            failed.push(fix.stages_ms);
-                        }
-                        runs.push(fix.stages_ms);
-                    }
-                }
-                let label = format!(
-                    "{model}, {}, {}",
-                    if heading { "XMP heading" } else { "4 headings" },
-                    if refine { "refined" } else { "retrieval only" }
-                );
-                report(&label, &runs);
-                if refine {
-                    report(&format!("{label}: not refined"), &failed);
-                }
+                run(&db, model, "", heading, refine, reps, &photos);
             }
         }
+        // The same gallery with its refinement features stored.
+        let dir = tempfile::tempdir().unwrap();
+        let copy = dir.path().join("features.sqlite");
+        util::copy_gallery(&db, &copy);
+        skyfix::localize::refine::make_features(&copy, &[], false, &skyfix::progress::Quiet)
+            .unwrap();
+        for heading in [true, false] {
+            run(
+                &copy,
+                model,
+                ", stored features",
+                heading,
+                true,
+                reps,
+                &photos,
+            );
+        }
+    }
+}
+
+/// Locates every photo `reps` times with one locator (its window cache warm after the first
+/// round) and prints the report row.
+fn run(
+    db: &Path,
+    model: &str,
+    what: &str,
+    heading: bool,
+    refine: bool,
+    reps: usize,
+    photos: &[PathBuf],
+) {
+    let store = Store::open_read(db).unwrap();
+    let mut loc = Locator::open(&store, None).unwrap();
+    let mut o = LocateOptions {
+        strategy: Strategy::Global,
+        gps_prior: false,
+        ..LocateOptions::default()
+    };
+    o.query.use_heading = heading;
+    o.refine.enabled = refine;
+    let mut runs = Vec::new();
+    let mut failed = Vec::new();
+    for _ in 0..reps {
+        for p in photos {
+            let fix = loc.locate(p, None, &o).unwrap();
+            if refine && !fix.refined {
+                failed.push(fix.stages_ms);
+            }
+            runs.push(fix.stages_ms);
+        }
+    }
+    let label = format!(
+        "{model}, {}, {}{what}",
+        if heading { "XMP heading" } else { "4 headings" },
+        if refine { "refined" } else { "retrieval only" }
+    );
+    report(&label, &runs);
+    if refine {
+        report(&format!("{label}: not refined"), &failed);
     }
 }

@@ -13,6 +13,8 @@ DB="$OUT/brighton.sqlite"
 $SKYFIX build --db "$DB" --mosaic "$DATA/ortho/webodm_fixture_orthophoto.tif@2016" \
     --zoom 20 --tile-px 256 --scales 0.75,1,1.25 --spacing-m 5 --fill-rgb 255,255,255 \
     --model default
+# Refinement features, made once: locate reads them instead of describing windows.
+$SKYFIX features --db "$DB"
 $SKYFIX info --db "$DB"
 echo
 echo "Positions of the drone photos from the gallery alone (EXIF GPS ignored):"

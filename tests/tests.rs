@@ -9,6 +9,7 @@ mod embed;
 mod errors;
 mod eval;
 mod export;
+mod features;
 mod locate;
 mod reliability;
 mod serve;

@@ -84,10 +84,11 @@ pub fn run(a: Args) -> Result<()> {
         let mb = r.bytes as f64 / 1e6;
         match r.format {
             Format::Gallery => outln!(
-                "{}: {} tiles, {} embeddings, {mb:.1} MB",
+                "{}: {} tiles, {} embeddings, {} feature blocks, {mb:.1} MB",
                 r.out,
                 r.tiles,
-                r.embeddings.unwrap_or(0)
+                r.embeddings.unwrap_or(0),
+                r.feature_blocks.unwrap_or(0)
             )?,
             _ => outln!(
                 "{}: {} tiles of epoch {}, zoom {}-{}, {mb:.1} MB, {:.1} s",

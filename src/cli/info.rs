@@ -84,6 +84,21 @@ pub fn run(a: Args) -> Result<()> {
         for m in &e.mosaics {
             outln!("  mosaic {} ({}, {}x{})", m.path, m.srs, m.width, m.height)?;
         }
+        if let Some(f) = &e.features {
+            outln!(
+                "  features {} in {} of {} blocks ({:.1} MB, {:.3} m/px Web Mercator){}",
+                f.features,
+                f.stored_blocks,
+                f.blocks,
+                f.bytes as f64 / 1e6,
+                f.merc_px,
+                if f.complete {
+                    ""
+                } else {
+                    ", incomplete: rerun skyfix features"
+                }
+            )?;
+        }
         for sc in &e.scales {
             outln!(
                 "  scale {:<6} {:>8} tiles {:>8} skipped",

@@ -17,6 +17,7 @@ mod cut;
 mod embed;
 mod eval;
 mod export;
+mod features;
 mod geotag;
 mod import;
 mod info;
@@ -57,6 +58,9 @@ pub enum Command {
     Tile(tile::Args),
     /// Compute the embeddings a gallery is missing (resumable).
     Embed(embed::Args),
+    /// Make the refinement features of a gallery's epochs from their mosaics (resumable):
+    /// refinement then reads them instead of cutting and describing windows.
+    Features(features::Args),
     /// Fit an embedding to the region on the gallery's own epochs (cross-epoch search).
     Adapt(adapt::Args),
     /// Nearest-feature lookup: the tiles most similar to an image or a tile.
@@ -88,6 +92,7 @@ pub fn run(cli: Cli) -> Result<()> {
         cli.command,
         Command::Build(_)
             | Command::Embed(_)
+            | Command::Features(_)
             | Command::Import(_)
             | Command::Export(_)
             | Command::CutQueries(_)
@@ -103,6 +108,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Tiles(a) => tiles::run(a),
         Command::Tile(a) => tile::run(a),
         Command::Embed(a) => embed::run(a),
+        Command::Features(a) => features::run(a),
         Command::Adapt(a) => adapt::run(a),
         Command::Search(a) => search::run(a),
         Command::Near(a) => near::run(a),
@@ -127,6 +133,7 @@ impl Command {
             Command::Tiles(a) => &a.db,
             Command::Tile(a) => &a.db,
             Command::Embed(a) => &a.db,
+            Command::Features(a) => &a.db,
             Command::Search(a) => &a.db,
             Command::Near(a) => &a.db,
             Command::Locate(a) => &a.q.db,

@@ -83,6 +83,8 @@ pub struct ExportReport {
     pub per_zoom: Vec<ZoomCount>,
     /// Gallery format: embeddings copied.
     pub embeddings: Option<u64>,
+    /// Gallery format: blocks of refinement features copied (`skyfix features`).
+    pub feature_blocks: Option<u64>,
     /// W, S, E, N of what was written, degrees.
     pub bounds: [f64; 4],
     /// Size on disk.
@@ -158,6 +160,7 @@ fn export_gallery(
         tiles: c.tiles,
         per_zoom: Vec::new(),
         embeddings: Some(c.embeddings),
+        feature_blocks: Some(c.feature_blocks),
         bounds: bounds.wsen(),
         bytes: size_of(&o.out),
         seconds: t0.elapsed().as_secs_f64(),
@@ -405,6 +408,7 @@ fn export_map(
             .map(|&(zoom, tiles)| ZoomCount { zoom, tiles })
             .collect(),
         embeddings: None,
+        feature_blocks: None,
         bounds: bounds.wsen(),
         bytes: size_of(&o.out),
         seconds: t0.elapsed().as_secs_f64(),

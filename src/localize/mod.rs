@@ -910,7 +910,8 @@ impl Locator {
             })
             .collect();
         if self.refiner.is_none() {
-            self.refiner = Some(refine::Refiner::new(self.epoch_mosaics.clone())?);
+            let stored = refine::StoredFeatures::open(&self.db)?;
+            self.refiner = Some(refine::Refiner::new(self.epoch_mosaics.clone(), stored)?);
         }
         let (db, tiles) = (&self.db, &mut self.tiles);
         let mut tile_image = |id: i64| -> Result<image::RgbImage> {

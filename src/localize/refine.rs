@@ -3,7 +3,9 @@
 //! For each of the top `candidates` hits (skipping those already inside a window tried), a
 //! north-up window around the tile is cut from its epoch's mosaics at the gallery zoom's
 //! ground resolution or twice the mosaic's, whichever is coarser, `window_factor` tile widths
-//! (and at least 1.3 photo footprints) wide, or the stored tile when the mosaic is gone.
+//! (and at least 1.3 photo footprints) wide, or the stored tile when the mosaic is gone. A
+//! gallery with refinement features (`skyfix features`, [`stored`]) gives the window's
+//! features from them instead: made once per gallery, at the windows' resolution.
 //! OpenCV's SIFT detects and describes features in the photo (scaled to the same
 //! ground resolution when its footprint is known) and in the window, a brute-force L2
 //! matcher with Lowe's ratio test (0.85) pairs them, and a RANSAC fit maps photo pixels to
@@ -31,6 +33,9 @@ use super::query::Prepared;
 use crate::error::{Error, Result};
 use crate::geo;
 use crate::mosaic::{self, Resampling};
+
+mod stored;
+pub use stored::{make_features, EpochFeatures, FeaturesReport, StoredFeatures};
 
 /// Lowe's ratio: a match is kept when its distance is below this share of the second best.
 const RATIO: f32 = 0.85;
@@ -202,6 +207,8 @@ pub struct Attempt {
     pub windows: usize,
     /// Windows whose features came from the cache (an earlier photo's).
     pub cached_windows: usize,
+    /// Windows whose features came from the gallery's stored ones (`skyfix features`).
+    pub stored_windows: usize,
     /// Best inlier count seen.
     pub best_inliers: usize,
     pub ms: f64,
@@ -216,6 +223,7 @@ impl Attempt {
         Attempt {
             windows: 0,
             cached_windows: 0,
+            stored_windows: 0,
             best_inliers: 0,
             ms: 0.0,
             stopped: None,
@@ -247,6 +255,8 @@ pub struct Refiner {
     epoch_paths: HashMap<String, Vec<PathBuf>>,
     /// The last windows used, most recent at the back.
     cache: VecDeque<(WindowKey, CachedWindow)>,
+    /// The gallery's stored features, whose epochs' windows come from them.
+    stored: Option<StoredFeatures>,
 }
 
 fn cv(e: opencv::Error) -> Error {
@@ -268,8 +278,12 @@ struct Features {
 }
 
 impl Refiner {
-    /// `epoch_paths`: each epoch's mosaic files as recorded in the gallery.
-    pub fn new(epoch_paths: HashMap<String, Vec<PathBuf>>) -> Result<Refiner> {
+    /// `epoch_paths`: each epoch's mosaic files as recorded in the gallery; `stored`: the
+    /// gallery's stored features, used instead of the mosaics for the epochs they cover.
+    pub fn new(
+        epoch_paths: HashMap<String, Vec<PathBuf>>,
+        stored: Option<StoredFeatures>,
+    ) -> Result<Refiner> {
         Ok(Refiner {
             sift: opencv::features2d::SIFT::create(
                 SIFT_FEATURES,
@@ -291,6 +305,7 @@ impl Refiner {
             mosaics: HashMap::new(),
             epoch_paths,
             cache: VecDeque::new(),
+            stored,
         })
     }
 
@@ -564,15 +579,25 @@ impl Refiner {
     ) -> Result<Attempt> {
         let t0 = Instant::now();
         let lat0 = targets.first().map(|t| t.lat).unwrap_or(0.0);
-        let src_res = targets
+        // The windows' resolution: the stored features' (where the mosaic may be gone), else
+        // the zoom's or twice the mosaic's.
+        let stored_res = targets
             .first()
-            .and_then(|t| self.sources(&t.epoch))
-            .map_or(0.0, |s| s.2);
-        let res_m = geo::ground_res(lat0, zoom).max(src_res * SOURCE_OVERSAMPLE);
+            .and_then(|t| self.stored.as_ref().and_then(|s| s.res_m(&t.epoch, lat0)));
+        let res_m = match stored_res {
+            Some(r) => r,
+            None => {
+                let src_res = targets
+                    .first()
+                    .and_then(|t| self.sources(&t.epoch))
+                    .map_or(0.0, |s| s.2);
+                geo::ground_res(lat0, zoom).max(src_res * SOURCE_OVERSAMPLE)
+            }
+        };
         let mut q = self.photo_side(p, res_m)?;
         let mut tried: Vec<(f64, f64, f64)> = Vec::new();
         let mut best: Option<Refinement> = None;
-        let (mut best_inliers, mut cached, mut stopped) = (0, 0, None);
+        let (mut best_inliers, mut cached, mut from_store, mut stopped) = (0, 0, 0, None);
         // The slowest window so far predicts the next one's cost.
         let mut window_ms: f64 = 0.0;
         for t in targets.iter().take(o.candidates) {
@@ -594,8 +619,9 @@ impl Refiner {
             tried.push((t.lat, t.lon, side_m));
             // Guided matching needs the footprint (it predicts where features go).
             let guided = t.guide.zip(q.gsd);
-            let hit = self.window_features(t, side_m, zoom, o, tile_image, guided.is_some())?;
-            cached += usize::from(hit);
+            let source = self.window_features(t, side_m, zoom, o, tile_image, guided.is_some())?;
+            cached += usize::from(source == WindowSource::Cache);
+            from_store += usize::from(source == WindowSource::Stored);
             // Each set of photo features is made for the first window that matches with it: a
             // guided window decides alone, so a guided refinement never needs the sparse set.
             if guided.is_some() && q.dense.is_none() {
@@ -631,6 +657,7 @@ impl Refiner {
         Ok(Attempt {
             windows: tried.len(),
             cached_windows: cached,
+            stored_windows: from_store,
             best_inliers,
             ms: t0.elapsed().as_secs_f64() * 1e3,
             stopped,
@@ -639,8 +666,9 @@ impl Refiner {
     }
 
     /// Puts a candidate's window with its features (sparse SIFT, or the dense one of guided
-    /// matching) at the back of the cache, from the cache itself when an earlier photo used
-    /// it (then true).
+    /// matching) at the back of the cache: from the cache itself when an earlier photo used
+    /// it, else from the stored features when the gallery has its epoch's, else cut from the
+    /// mosaic (or the stored tile) and described.
     fn window_features(
         &mut self,
         t: &Target,
@@ -649,7 +677,7 @@ impl Refiner {
         o: &RefineOptions,
         tile_image: &mut dyn FnMut(i64) -> Result<RgbImage>,
         dense: bool,
-    ) -> Result<bool> {
+    ) -> Result<WindowSource> {
         let key = (
             t.id,
             (t.lat * 1e7).round() as i64,
@@ -660,20 +688,28 @@ impl Refiner {
         if let Some(i) = self.cache.iter().position(|(k, _)| *k == key) {
             let e = self.cache.remove(i).expect("found");
             self.cache.push_back(e);
-            return Ok(true);
+            return Ok(WindowSource::Cache);
         }
-        let (win, gray, mask) = self.window(t, side_m, zoom, o, tile_image)?;
-        let sift = if dense {
-            &mut self.sift_dense
-        } else {
-            &mut self.sift
+        let (win, features, source) = match self.stored.as_mut().filter(|s| s.has(&t.epoch)) {
+            Some(s) => {
+                let (win, f) = s.window(&t.epoch, t.lat, t.lon, side_m, dense)?;
+                (win, f, WindowSource::Stored)
+            }
+            None => {
+                let (win, gray, mask) = self.window(t, side_m, zoom, o, tile_image)?;
+                let sift = if dense {
+                    &mut self.sift_dense
+                } else {
+                    &mut self.sift
+                };
+                (win, detect(sift, &gray, Some(&mask))?, WindowSource::Cut)
+            }
         };
-        let features = detect(sift, &gray, Some(&mask))?;
         if self.cache.len() == WINDOW_CACHE {
             self.cache.pop_front();
         }
         self.cache.push_back((key, CachedWindow { win, features }));
-        Ok(false)
+        Ok(source)
     }
 
     /// The north-up window around a candidate, grey with its validity mask.
@@ -737,6 +773,17 @@ impl Refiner {
             }
         }
     }
+}
+
+/// Where a window's features came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum WindowSource {
+    /// The cache: an earlier photo used the window.
+    Cache,
+    /// The gallery's stored features.
+    Stored,
+    /// Cut from the mosaic (or the stored tile) and described now.
+    Cut,
 }
 
 /// A window side rounded up to the next step of [`WINDOW_STEP`]: photos of a flight whose
@@ -1046,7 +1093,7 @@ mod tests {
             let img = image::open(path).unwrap().to_luma8();
             image::imageops::resize(&img, 500, 281, image::imageops::FilterType::Triangle)
         };
-        let mut r = Refiner::new(HashMap::new()).unwrap();
+        let mut r = Refiner::new(HashMap::new(), None).unwrap();
         let (a, b) = (grey("DJI_0019.JPG"), grey("DJI_0020.JPG"));
         let (fa, fb) = (r.features(&a, None).unwrap(), r.features(&b, None).unwrap());
         let fd = detect(&mut r.sift_dense, &b, None).unwrap();
@@ -1080,7 +1127,7 @@ mod tests {
     fn guided_windows_are_cached_by_their_centre() {
         let ortho = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../shared/data/brighton_beach/ortho/webodm_fixture_orthophoto.tif");
-        let mut r = Refiner::new(HashMap::from([("2016".to_string(), vec![ortho])])).unwrap();
+        let mut r = Refiner::new(HashMap::from([("2016".to_string(), vec![ortho])]), None).unwrap();
         let target = |lat: f64| Target {
             id: 7,
             lat,
@@ -1100,7 +1147,8 @@ mod tests {
         let mut cut = |r: &mut Refiner, t: &Target| {
             let hit = r
                 .window_features(t, 60.0, 20, &o, &mut no_tiles, true)
-                .unwrap();
+                .unwrap()
+                == WindowSource::Cache;
             let m = r.cache.back().unwrap().1.win.merc;
             let (x, y) = geo::to_mercator(t.lat, t.lon);
             assert!(
@@ -1161,7 +1209,7 @@ mod tests {
         .unwrap();
         let b =
             GrayImage::from_raw(w as u32, h as u32, dst.data_bytes().unwrap().to_vec()).unwrap();
-        let mut r = Refiner::new(HashMap::new()).unwrap();
+        let mut r = Refiner::new(HashMap::new(), None).unwrap();
         let f = r.match_images(&a, &b, true).unwrap().expect("a fit");
         assert!(f.inliers >= 50, "{} inliers", f.inliers);
         let m = |r: i32, c: i32| *m.at_2d::<f64>(r, c).unwrap();

@@ -1,6 +1,7 @@
 //! A part of a gallery copied into a new one: the chosen tiles (every epoch and scale they
 //! have), their epochs, mosaics, footprints, embeddings and patch descriptors (with the
-//! transforms of adapted models), with the source's parameters,
+//! transforms of adapted models), the refinement features their windows reach, with the
+//! source's parameters,
 //! models and tile ids, so queries inside the part give the source gallery's answers.
 
 use std::path::Path;
@@ -15,6 +16,8 @@ use crate::error::Result;
 pub struct Copied {
     pub tiles: u64,
     pub embeddings: u64,
+    /// Blocks of refinement features.
+    pub feature_blocks: u64,
 }
 
 /// Every column of each copied table, so the copy does not depend on column order.
@@ -62,6 +65,7 @@ pub fn copy_tiles(src: &Store, keep: &[i64], dst: &Path) -> Result<Copied> {
         }
     }
     tx.execute_batch(COPY_SQL)?;
+    let feature_blocks = super::features::copy_features(&tx)?;
     let embeddings: i64 = tx.query_row("SELECT count(*) FROM main.embeddings", [], |r| r.get(0))?;
     tx.commit()?;
     out.conn.execute_batch("DETACH DATABASE src")?;
@@ -69,5 +73,6 @@ pub fn copy_tiles(src: &Store, keep: &[i64], dst: &Path) -> Result<Copied> {
     Ok(Copied {
         tiles: keep.len() as u64,
         embeddings: embeddings as u64,
+        feature_blocks,
     })
 }

@@ -39,6 +39,23 @@ pub struct EpochSummary {
     pub skipped: i64,
     pub scales: Vec<ScaleCount>,
     pub mosaics: Vec<MosaicRow>,
+    /// Its refinement features (`skyfix features`), when made.
+    pub features: Option<EpochFeatureSummary>,
+}
+
+/// An epoch's refinement features as `skyfix info` reports them.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpochFeatureSummary {
+    /// Web Mercator metres per pixel of the grid (ground metres: times the cosine of the
+    /// latitude).
+    pub merc_px: f64,
+    /// Blocks of the grid, and how many are stored.
+    pub blocks: u64,
+    pub stored_blocks: u64,
+    pub features: u64,
+    pub bytes: u64,
+    /// Every block of the grid is stored: refinement uses them.
+    pub complete: bool,
 }
 
 /// What `skyfix info` reports.
@@ -145,9 +162,24 @@ impl Store {
         let rows: Vec<(i64, String, String)> = st
             .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?
             .collect::<rusqlite::Result<_>>()?;
+        let grids = self.feature_grids()?;
         let mut out = Vec::with_capacity(rows.len());
         for (id, label, created_at) in rows {
             let scales = self.scale_counts(id)?;
+            let features = match grids.iter().find(|g| g.epoch_id == id) {
+                Some(g) => {
+                    let c = self.feature_counts(id)?;
+                    Some(EpochFeatureSummary {
+                        merc_px: g.merc_px,
+                        blocks: g.block_count(),
+                        stored_blocks: c.blocks,
+                        features: c.features,
+                        bytes: c.bytes,
+                        complete: g.complete,
+                    })
+                }
+                None => None,
+            };
             out.push(EpochSummary {
                 epoch: label,
                 created_at,
@@ -155,6 +187,7 @@ impl Store {
                 skipped: scales.iter().map(|s| s.skipped).sum(),
                 scales,
                 mosaics: self.mosaics_of(id)?,
+                features,
             });
         }
         Ok(out)

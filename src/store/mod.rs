@@ -10,6 +10,7 @@
 //! - [`embeddings`]: models, the vector blob codec, embedding writes and the vector loader;
 //! - [`spatial`]: nearest-coordinate lookups through the R*Tree;
 //! - [`writer`]: the one gallery writer (`build` and `import` share it);
+//! - [`features`]: refinement features, each epoch's grid and blocks;
 //! - [`copy`]: a region of a gallery copied into a new one (onboard galleries);
 //! - [`containers`]: the MBTiles and GeoPackage files `export` writes.
 //!
@@ -19,6 +20,7 @@ pub mod containers;
 pub mod copy;
 pub mod embeddings;
 pub mod epochs;
+pub mod features;
 pub mod params;
 pub mod spatial;
 pub mod tiles;
@@ -64,6 +66,10 @@ pub const MIGRATIONS: &[(&str, &str)] = &[
     (
         "0006_embeddings_rowid",
         include_str!("../../migrations/0006_embeddings_rowid.sql"),
+    ),
+    (
+        "0007_refine_features",
+        include_str!("../../migrations/0007_refine_features.sql"),
     ),
 ];
 

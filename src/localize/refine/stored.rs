@@ -1,0 +1,605 @@
+//! Stored refinement features (`skyfix features`): the SIFT features of each epoch's mosaic,
+//! made once on a north-up Web Mercator pixel grid at the resolution refinement windows are
+//! cut at, in square blocks of [`BLOCK_PX`] (each detected with [`MARGIN_PX`] of context
+//! around it, keeping the features of its core).
+//!
+//! A refinement then takes a candidate's window from the blocks it covers: the features
+//! inside the window, the strongest first, as many as detecting in the window itself keeps
+//! (the sparse set: those the sparse detector's contrast threshold passes). That replaces
+//! cutting the window from the mosaic and describing it, most of a cold refinement's time,
+//! and works in a gallery copied without its mosaics. The features are those of one detector
+//! (the guided one: contrast 0.01, no count limit), whose set holds the sparse detector's: in
+//! OpenCV's SIFT a point's response is its contrast, and the sparse detector keeps the points
+//! of contrast at least its threshold over the layers.
+
+use std::collections::{HashMap, VecDeque};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use opencv::core::{KeyPoint, Mat, Vector, CV_32F};
+use opencv::prelude::*;
+use serde::Serialize;
+
+use super::{
+    cv, detect, Features, Win, GUIDED_CONTRAST, GUIDED_FEATURES, SIFT_CONTRAST, SIFT_EDGE,
+    SIFT_FEATURES, SIFT_LAYERS, SIFT_SIGMA, SOURCE_OVERSAMPLE,
+};
+use crate::error::{Error, Result};
+use crate::geo;
+use crate::interrupt;
+use crate::mosaic::{self, Resampling};
+use crate::progress::Progress;
+use crate::store::features::{BlockRow, FeatureGrid};
+use crate::store::Store;
+
+/// Side of a block's core, grid pixels.
+pub const BLOCK_PX: u32 = 512;
+/// Context cut around a block's core for the detector, pixels: the blur of SIFT's first
+/// octaves and most descriptors' support (a window cut for one candidate has none beyond its
+/// edge).
+pub const MARGIN_PX: u32 = 64;
+/// Bytes of one stored feature: x, y, response (f32) and 128 descriptor bytes.
+const RECORD: usize = 12 + 128;
+/// Decoded blocks a refiner keeps.
+const BLOCK_CACHE: usize = 16;
+
+/// The detector settings a grid records: features made by other settings are not reused.
+pub fn detector() -> String {
+    format!(
+        "opencv-sift layers={SIFT_LAYERS} contrast={GUIDED_CONTRAST} edge={SIFT_EDGE} \
+         sigma={SIFT_SIGMA} cubic"
+    )
+}
+
+/// One stored feature: position in block-core pixels (0 at the core's north-west corner,
+/// pixel edges), response, descriptor.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Stored {
+    x: f32,
+    y: f32,
+    response: f32,
+    desc: [u8; 128],
+}
+
+fn encode(v: &[Stored]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(v.len() * RECORD);
+    for f in v {
+        out.extend_from_slice(&f.x.to_le_bytes());
+        out.extend_from_slice(&f.y.to_le_bytes());
+        out.extend_from_slice(&f.response.to_le_bytes());
+        out.extend_from_slice(&f.desc);
+    }
+    out
+}
+
+fn decode(count: u32, data: &[u8]) -> Option<Vec<Stored>> {
+    if data.len() != count as usize * RECORD {
+        return None;
+    }
+    let f = |b: &[u8]| f32::from_le_bytes(b.try_into().expect("4 bytes"));
+    Some(
+        data.chunks_exact(RECORD)
+            .map(|r| Stored {
+                x: f(&r[0..4]),
+                y: f(&r[4..8]),
+                response: f(&r[8..12]),
+                desc: r[12..].try_into().expect("128 bytes"),
+            })
+            .collect(),
+    )
+}
+
+/// Grid pixels of a Web Mercator point: x east of x = 0, y south of y = 0.
+fn grid_px(g: &FeatureGrid, mx: f64, my: f64) -> (f64, f64) {
+    (mx / g.merc_px, -my / g.merc_px)
+}
+
+/// Mercator bbox (min_x, min_y, max_x, max_y) of block (bx, by) with `margin` pixels.
+fn block_merc(g: &FeatureGrid, bx: i64, by: i64, margin: f64) -> [f64; 4] {
+    let b = f64::from(g.block_px);
+    let (x0, y0) = (bx as f64 * b - margin, by as f64 * b - margin);
+    let (x1, y1) = ((bx + 1) as f64 * b + margin, (by + 1) as f64 * b + margin);
+    [
+        x0 * g.merc_px,
+        -y1 * g.merc_px,
+        x1 * g.merc_px,
+        -y0 * g.merc_px,
+    ]
+}
+
+/// The features of one block's core, from its mosaics.
+fn make_block(
+    g: &FeatureGrid,
+    sources: &[PathBuf],
+    bands: [usize; 3],
+    sift: &mut opencv::core::Ptr<opencv::features2d::SIFT>,
+    bx: i64,
+    by: i64,
+) -> Result<Vec<Stored>> {
+    let m = f64::from(g.margin_px);
+    let size = (g.block_px + 2 * g.margin_px) as usize;
+    let w = mosaic::cut_window(
+        sources,
+        block_merc(g, bx, by, m),
+        size,
+        Resampling::Cubic,
+        bands,
+        None,
+        rayon::current_num_threads(),
+    )?;
+    if !w.valid.iter().any(|v| *v) {
+        return Ok(Vec::new());
+    }
+    let side = size as u32;
+    let rgb = image::RgbImage::from_raw(side, side, w.rgb).expect("window size");
+    let gray = image::DynamicImage::ImageRgb8(rgb).to_luma8();
+    let mask = image::GrayImage::from_fn(side, side, |i, j| {
+        image::Luma([if w.valid[(j * side + i) as usize] {
+            255
+        } else {
+            0
+        }])
+    });
+    let f = detect(sift, &gray, Some(&mask))?;
+    let b = g.block_px as f32;
+    let mut out = Vec::new();
+    for (i, k) in f.kp.iter().enumerate() {
+        // OpenCV puts pixel centres on whole numbers; stored positions are edge-based.
+        let (x, y) = (k.pt().x + 0.5 - m as f32, k.pt().y + 0.5 - m as f32);
+        if !(0.0..b).contains(&x) || !(0.0..b).contains(&y) {
+            continue;
+        }
+        let row = f.desc.at_row::<f32>(i as i32).map_err(cv)?;
+        let mut desc = [0u8; 128];
+        for (d, v) in desc.iter_mut().zip(row) {
+            *d = v.clamp(0.0, 255.0).round() as u8;
+        }
+        out.push(Stored {
+            x,
+            y,
+            response: k.response(),
+            desc,
+        });
+    }
+    Ok(out)
+}
+
+/// The detector of stored features: the guided one without a count limit.
+fn block_detector() -> Result<opencv::core::Ptr<opencv::features2d::SIFT>> {
+    opencv::features2d::SIFT::create(0, SIFT_LAYERS, GUIDED_CONTRAST, SIFT_EDGE, SIFT_SIGMA)
+        .map_err(cv)
+}
+
+/// What `skyfix features --json` prints for one epoch.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpochFeatures {
+    pub epoch: String,
+    /// Ground metres per grid pixel at the epoch's tiles.
+    pub res_m: f64,
+    /// Blocks of the grid.
+    pub blocks: u64,
+    /// Blocks this run made.
+    pub made: u64,
+    /// Blocks that were already stored.
+    pub existing: u64,
+    /// Features stored for the epoch, and their bytes.
+    pub features: u64,
+    pub bytes: u64,
+}
+
+/// What `skyfix features --json` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct FeaturesReport {
+    pub db: String,
+    pub epochs: Vec<EpochFeatures>,
+    pub seconds: f64,
+    /// Blocks made per second by this run.
+    pub blocks_per_s: f64,
+}
+
+/// One epoch's plan: its grid, mosaics and colour bands.
+struct Plan {
+    grid: FeatureGrid,
+    sources: Vec<PathBuf>,
+    bands: [usize; 3],
+    res_m: f64,
+}
+
+/// The grid of an epoch: the windows' resolution (the gallery zoom's, or twice the mosaic's
+/// where that is coarser), blocks over the epoch's tiles widened by the largest window a
+/// candidate gets (`window_factor` widths of its widest tile, or `max_window_px` pixels),
+/// inside its mosaics.
+fn plan_epoch(store: &Store, label: &str, zoom: u8, paths: &[PathBuf]) -> Result<Plan> {
+    let db = &store.path;
+    let id = store
+        .epoch_id(label)?
+        .ok_or_else(|| Error::invalid("--epoch", label, "no such epoch in the gallery"))?;
+    if paths.is_empty() {
+        return Err(Error::gallery(
+            db,
+            format!("epoch {label} has no georeferenced mosaic to make features from"),
+        ));
+    }
+    let infos: Vec<mosaic::MosaicInfo> = paths
+        .iter()
+        .map(|p| mosaic::inspect(p, None))
+        .collect::<Result<_>>()?;
+    let (tiles, widest) = store
+        .epoch_tile_extent(id)?
+        .ok_or_else(|| Error::gallery(db, format!("epoch {label} has no tiles")))?;
+    let lat = (tiles.min_lat + tiles.max_lat) / 2.0;
+    // Ground metres per source pixel across the middle of each footprint, as refinement
+    // measures it.
+    let src_res = infos
+        .iter()
+        .map(|i| {
+            let la = (i.bbox.min_lat + i.bbox.max_lat) / 2.0;
+            geo::distance_m(la, i.bbox.min_lon, la, i.bbox.max_lon) / i.width as f64
+        })
+        .fold(0.0, f64::max);
+    let res_m = geo::ground_res(lat, zoom).max(src_res * SOURCE_OVERSAMPLE);
+    let merc_px = res_m / lat.to_radians().cos();
+    let o = super::RefineOptions::default();
+    let margin_m = (o.window_factor * widest / 2.0).max(f64::from(o.max_window_px) / 2.0 * res_m);
+    let mut grid = FeatureGrid {
+        epoch_id: id,
+        epoch: label.to_string(),
+        merc_px,
+        block_px: BLOCK_PX,
+        margin_px: MARGIN_PX,
+        margin_m,
+        detector: detector(),
+        blocks: [0, 0, -1, -1],
+        complete: false,
+    };
+    let area = grid.reach(&tiles);
+    // Only where some mosaic is.
+    let mut cover = [
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    ];
+    for i in &infos {
+        let (x0, y0) = geo::to_mercator(i.bbox.min_lat, i.bbox.min_lon);
+        let (x1, y1) = geo::to_mercator(i.bbox.max_lat, i.bbox.max_lon);
+        cover = [
+            cover[0].min(x0),
+            cover[1].min(y0),
+            cover[2].max(x1),
+            cover[3].max(y1),
+        ];
+    }
+    grid.blocks = grid.blocks_of([
+        area[0].max(cover[0]),
+        area[1].max(cover[1]),
+        area[2].min(cover[2]),
+        area[3].min(cover[3]),
+    ]);
+    Ok(Plan {
+        grid,
+        sources: paths.to_vec(),
+        bands: infos[0].rgb_bands,
+        res_m,
+    })
+}
+
+/// Makes the refinement features of the gallery at `db`: of the epochs `epochs`, or of
+/// every epoch with a georeferenced mosaic when empty. Resumable: blocks already stored are
+/// kept, each block is committed on its own, and an interrupted run stops after the block
+/// it is committing. Features made by other settings (another detector, resolution or
+/// layout) are refused unless `replace`, which makes them anew. Everything is checked
+/// (epochs, mosaics, settings) before the gallery is written.
+pub fn make_features(
+    db: &Path,
+    epochs: &[String],
+    replace: bool,
+    progress: &dyn Progress,
+) -> Result<FeaturesReport> {
+    let t0 = Instant::now();
+    if !Store::check(db)? {
+        return Err(Error::NotSkyfixDb {
+            path: db.to_path_buf(),
+            why: "no such gallery (build one with skyfix build)".into(),
+        });
+    }
+    let plans = {
+        let store = Store::open_read(db)?;
+        let summary = store.summary()?;
+        let params = summary
+            .params
+            .ok_or_else(|| Error::gallery(db, "has no tiles (build it first)"))?;
+        let mosaics = summary.epoch_mosaics();
+        let labels: Vec<String> = if epochs.is_empty() {
+            let mut v: Vec<String> = summary
+                .epochs
+                .iter()
+                .filter(|e| mosaics.get(&e.epoch).is_some_and(|p| !p.is_empty()))
+                .map(|e| e.epoch.clone())
+                .collect();
+            if v.is_empty() {
+                return Err(Error::gallery(
+                    db,
+                    "has no epoch with a georeferenced mosaic to make features from",
+                ));
+            }
+            v.dedup();
+            v
+        } else {
+            epochs.to_vec()
+        };
+        let stored = store.feature_grids()?;
+        let mut plans = Vec::new();
+        for label in &labels {
+            let paths = mosaics.get(label).cloned().unwrap_or_default();
+            let plan = plan_epoch(&store, label, params.zoom, &paths)?;
+            if let Some(old) = stored.iter().find(|g| g.epoch_id == plan.grid.epoch_id) {
+                if !replace && !old.same_settings(&plan.grid) {
+                    return Err(Error::gallery(
+                        db,
+                        format!(
+                            "epoch {label} holds features made with other settings ({} at {:.3} m/px; \
+                             now {} at {:.3}): rerun with --replace to make them anew",
+                            old.detector, old.merc_px, plan.grid.detector, plan.grid.merc_px
+                        ),
+                    ));
+                }
+            }
+            plans.push(plan);
+        }
+        plans
+    };
+    let mut store = Store::open_write(db)?;
+    let mut todo = Vec::new();
+    let mut total = 0u64;
+    for p in &plans {
+        store.set_feature_grid(&p.grid)?;
+        if replace {
+            store.clear_feature_blocks(p.grid.epoch_id)?;
+        }
+        let done = store.feature_blocks_done(p.grid.epoch_id)?;
+        let [x0, y0, x1, y1] = p.grid.blocks;
+        let mut left = Vec::new();
+        for by in y0..=y1 {
+            for bx in x0..=x1 {
+                if !done.contains(&(bx, by)) {
+                    left.push((bx, by));
+                }
+            }
+        }
+        total += left.len() as u64;
+        let existing = p.grid.block_count() - left.len() as u64;
+        todo.push((left, existing));
+    }
+    progress.start(total);
+    let mut sift = block_detector()?;
+    let mut made_all = 0u64;
+    let mut out = Vec::new();
+    for (p, (left, existing)) in plans.iter().zip(todo) {
+        let id = p.grid.epoch_id;
+        if left.is_empty() {
+            store.write_feature_blocks(id, &[], true)?;
+        }
+        for (i, &(bx, by)) in left.iter().enumerate() {
+            let feats = make_block(&p.grid, &p.sources, p.bands, &mut sift, bx, by)?;
+            let row: BlockRow = (bx, by, feats.len() as u32, encode(&feats));
+            store.write_feature_blocks(id, &[row], i + 1 == left.len())?;
+            made_all += 1;
+            progress.advance(1);
+            interrupt::check()?;
+        }
+        let c = store.feature_counts(id)?;
+        out.push(EpochFeatures {
+            epoch: p.grid.epoch.clone(),
+            res_m: p.res_m,
+            blocks: p.grid.block_count(),
+            made: left.len() as u64,
+            existing,
+            features: c.features,
+            bytes: c.bytes,
+        });
+    }
+    progress.finish();
+    let seconds = t0.elapsed().as_secs_f64();
+    Ok(FeaturesReport {
+        db: db.display().to_string(),
+        epochs: out,
+        seconds,
+        blocks_per_s: if seconds > 0.0 {
+            made_all as f64 / seconds
+        } else {
+            0.0
+        },
+    })
+}
+
+/// A decoded block's key: epoch id, bx, by.
+type BlockKey = (i64, i64, i64);
+
+/// The stored features a refiner reads: the complete grids of a gallery and its blocks,
+/// decoded on first use.
+pub struct StoredFeatures {
+    store: Store,
+    /// Epoch label -> its grid.
+    grids: HashMap<String, FeatureGrid>,
+    /// Decoded blocks by (epoch id, bx, by), most recent at the back.
+    blocks: VecDeque<(BlockKey, Arc<Vec<Stored>>)>,
+}
+
+impl StoredFeatures {
+    /// The gallery's complete feature grids; None when it has none.
+    pub fn open(db: &Path) -> Result<Option<StoredFeatures>> {
+        let store = Store::open_read(db)?;
+        let grids: HashMap<String, FeatureGrid> = store
+            .feature_grids()?
+            .into_iter()
+            .filter(|g| g.complete && g.detector == detector())
+            .map(|g| (g.epoch.clone(), g))
+            .collect();
+        Ok((!grids.is_empty()).then_some(StoredFeatures {
+            store,
+            grids,
+            blocks: VecDeque::new(),
+        }))
+    }
+
+    /// Whether an epoch's windows come from here.
+    pub fn has(&self, epoch: &str) -> bool {
+        self.grids.contains_key(epoch)
+    }
+
+    /// Ground metres per pixel of an epoch's windows at latitude `lat`, when they come from
+    /// here.
+    pub fn res_m(&self, epoch: &str, lat: f64) -> Option<f64> {
+        self.grids
+            .get(epoch)
+            .map(|g| g.merc_px * lat.to_radians().cos())
+    }
+
+    fn block(&mut self, g: &FeatureGrid, bx: i64, by: i64) -> Result<Arc<Vec<Stored>>> {
+        let key = (g.epoch_id, bx, by);
+        if let Some(i) = self.blocks.iter().position(|(k, _)| *k == key) {
+            let e = self.blocks.remove(i).expect("found");
+            let v = e.1.clone();
+            self.blocks.push_back(e);
+            return Ok(v);
+        }
+        let v = match self.store.feature_block(g.epoch_id, bx, by)? {
+            Some((n, data)) => decode(n, &data).ok_or_else(|| {
+                Error::gallery(
+                    &self.store.path,
+                    format!("features of epoch {} block {bx},{by} are corrupt", g.epoch),
+                )
+            })?,
+            // Outside the grid's range: nothing was made there.
+            None => Vec::new(),
+        };
+        let v = Arc::new(v);
+        if self.blocks.len() == BLOCK_CACHE {
+            self.blocks.pop_front();
+        }
+        self.blocks.push_back((key, v.clone()));
+        Ok(v)
+    }
+
+    /// The window of side `side_m` ground metres centred on (lat, lon) of `epoch`, with its
+    /// features: all stored ones inside it for `dense`, else those the sparse detector keeps;
+    /// the strongest first, as many as the detector would keep.
+    pub(super) fn window(
+        &mut self,
+        epoch: &str,
+        lat: f64,
+        lon: f64,
+        side_m: f64,
+        dense: bool,
+    ) -> Result<(Win, Features)> {
+        let g = self.grids[epoch].clone();
+        let cos = lat.to_radians().cos();
+        let half = side_m / 2.0 / cos;
+        let (x, y) = geo::to_mercator(lat, lon);
+        let merc = [x - half, y - half, x + half, y + half];
+        let (gx0, gy0) = grid_px(&g, merc[0], merc[3]);
+        let (gx1, gy1) = grid_px(&g, merc[2], merc[1]);
+        let b = f64::from(g.block_px);
+        let min_response = if dense {
+            0.0
+        } else {
+            (SIFT_CONTRAST / f64::from(SIFT_LAYERS)) as f32
+        };
+        let mut picked: Vec<(f32, f32, f32, [u8; 128])> = Vec::new();
+        for by in (gy0 / b).floor() as i64..=(gy1 / b).floor() as i64 {
+            for bx in (gx0 / b).floor() as i64..=(gx1 / b).floor() as i64 {
+                let feats = self.block(&g, bx, by)?;
+                // Window pixels as a window cut for the candidate numbers them: OpenCV's,
+                // with pixel centres on whole numbers.
+                let (ox, oy) = (bx as f64 * b - gx0 - 0.5, by as f64 * b - gy0 - 0.5);
+                for f in feats.iter() {
+                    let (u, v) = (ox + f64::from(f.x), oy + f64::from(f.y));
+                    if f.response >= min_response
+                        && (-0.5..gx1 - gx0 - 0.5).contains(&u)
+                        && (-0.5..gy1 - gy0 - 0.5).contains(&v)
+                    {
+                        picked.push((u as f32, v as f32, f.response, f.desc));
+                    }
+                }
+            }
+        }
+        let keep = if dense {
+            GUIDED_FEATURES
+        } else {
+            SIFT_FEATURES
+        } as usize;
+        picked.sort_by(|a, b| b.2.total_cmp(&a.2));
+        picked.truncate(keep);
+        let mut kp = Vector::<KeyPoint>::with_capacity(picked.len());
+        let mut desc = Mat::new_rows_cols_with_default(
+            picked.len() as i32,
+            128,
+            CV_32F,
+            opencv::core::Scalar::all(0.0),
+        )
+        .map_err(cv)?;
+        for (i, (u, v, r, d)) in picked.iter().enumerate() {
+            kp.push(KeyPoint::new_coords(*u, *v, 1.0, -1.0, *r, 0, -1).map_err(cv)?);
+            let row = desc.at_row_mut::<f32>(i as i32).map_err(cv)?;
+            for (o, x) in row.iter_mut().zip(d) {
+                *o = f32::from(*x);
+            }
+        }
+        let px = (gx1 - gx0).round().max(1.0) as u32;
+        let win = Win {
+            px: (px, px),
+            merc,
+            merc_px: g.merc_px,
+            res_m: g.merc_px * cos,
+        };
+        Ok((win, Features { kp, desc }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn records_round_trip_and_bad_lengths_are_refused() {
+        let v: Vec<Stored> = (0..3)
+            .map(|i| Stored {
+                x: i as f32 * 1.5,
+                y: 511.75 - i as f32,
+                response: 0.01 * i as f32,
+                desc: [i as u8 * 7; 128],
+            })
+            .collect();
+        let data = encode(&v);
+        assert_eq!(data.len(), 3 * RECORD);
+        assert_eq!(decode(3, &data).unwrap(), v);
+        assert!(decode(2, &data).is_none());
+        assert!(decode(3, &data[..data.len() - 1]).is_none());
+    }
+
+    #[test]
+    fn blocks_tile_the_grid_without_gaps() {
+        let g = FeatureGrid {
+            epoch_id: 1,
+            epoch: "e".into(),
+            merc_px: 0.25,
+            block_px: BLOCK_PX,
+            margin_px: MARGIN_PX,
+            margin_m: 0.0,
+            detector: detector(),
+            blocks: [0, 0, 0, 0],
+            complete: true,
+        };
+        let a = block_merc(&g, 10, -3, 0.0);
+        let right = block_merc(&g, 11, -3, 0.0);
+        let below = block_merc(&g, 10, -2, 0.0);
+        assert!((a[2] - right[0]).abs() < 1e-9);
+        // Rows run south: the block below ends where this one begins.
+        assert!((a[1] - below[3]).abs() < 1e-9);
+        assert!((a[2] - a[0] - 0.25 * f64::from(BLOCK_PX)).abs() < 1e-9);
+        let (px, py) = grid_px(&g, a[0], a[3]);
+        assert_eq!((px.round(), py.round()), (10.0 * 512.0, -3.0 * 512.0));
+    }
+}
