@@ -212,9 +212,20 @@ struct Plan {
 /// inside its mosaics.
 fn plan_epoch(store: &Store, label: &str, zoom: u8, paths: &[PathBuf]) -> Result<Plan> {
     let db = &store.path;
-    let id = store
-        .epoch_id(label)?
-        .ok_or_else(|| Error::invalid("--epoch", label, "no such epoch in the gallery"))?;
+    let id = store.epoch_id(label)?.ok_or_else(|| {
+        let labels: Vec<String> = store
+            .epochs()
+            .map(|v| v.into_iter().map(|e| e.epoch).collect())
+            .unwrap_or_default();
+        Error::invalid(
+            "--epoch",
+            label,
+            format!(
+                "no such epoch in the gallery (it has {})",
+                labels.join(", ")
+            ),
+        )
+    })?;
     if paths.is_empty() {
         return Err(Error::gallery(
             db,
@@ -312,7 +323,7 @@ pub fn make_features(
             .ok_or_else(|| Error::gallery(db, "has no tiles (build it first)"))?;
         let mosaics = summary.epoch_mosaics();
         let labels: Vec<String> = if epochs.is_empty() {
-            let mut v: Vec<String> = summary
+            let v: Vec<String> = summary
                 .epochs
                 .iter()
                 .filter(|e| mosaics.get(&e.epoch).is_some_and(|p| !p.is_empty()))
@@ -324,10 +335,16 @@ pub fn make_features(
                     "has no epoch with a georeferenced mosaic to make features from",
                 ));
             }
-            v.dedup();
             v
         } else {
-            epochs.to_vec()
+            // Each epoch once, in the order given.
+            let mut v: Vec<String> = Vec::new();
+            for e in epochs {
+                if !v.contains(e) {
+                    v.push(e.clone());
+                }
+            }
+            v
         };
         let stored = store.feature_grids()?;
         let mut plans = Vec::new();
