@@ -196,7 +196,10 @@ fn bad_epochs_missing_mosaics_and_other_settings_are_refused() {
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("'1999'") && err.contains("--epoch"), "{err}");
-    assert!(err.contains("it has 2016"), "the epochs there are named: {err}");
+    assert!(
+        err.contains("it has 2016"),
+        "the epochs there are named: {err}"
+    );
     assert_eq!(util::db_state(Path::new(&db)), state);
 
     // The mosaic is gone: named, nothing written.

@@ -1,6 +1,6 @@
 //! Refinement features (`skyfix features`): each epoch's grid and its blocks of SIFT
 //! features. The codec of a block lives with the stage that makes and reads them
-//! (`localize::features`); this module stores and fetches the bytes.
+//! (`localize::refine::stored`); this module stores and fetches the bytes.
 
 use std::collections::HashSet;
 
