@@ -118,6 +118,7 @@ fn stored_features_refine_like_cut_windows_and_resume() {
     assert_eq!(f["complete"], true, "{info}");
     assert_eq!(f["stored_blocks"].as_u64().unwrap(), n);
     assert_eq!(f["features"], e["features"]);
+    assert!((f["res_m"].as_f64().unwrap() - e["res_m"].as_f64().unwrap()).abs() < 1e-3);
 
     // A tile added to the epoch makes the grid incomplete until features are made again
     // (its blocks stay; here the range is the same, so nothing is made).

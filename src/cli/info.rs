@@ -86,12 +86,12 @@ pub fn run(a: Args) -> Result<()> {
         }
         if let Some(f) = &e.features {
             outln!(
-                "  features {} in {} of {} blocks ({:.1} MB, {:.3} m/px Web Mercator){}",
+                "  features {} in {} of {} blocks ({:.1} MB, {:.3} m/px){}",
                 f.features,
                 f.stored_blocks,
                 f.blocks,
                 f.bytes as f64 / 1e6,
-                f.merc_px,
+                f.res_m,
                 if f.complete {
                     ""
                 } else {

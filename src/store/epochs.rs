@@ -46,9 +46,10 @@ pub struct EpochSummary {
 /// An epoch's refinement features as `skyfix info` reports them.
 #[derive(Debug, Clone, Serialize)]
 pub struct EpochFeatureSummary {
-    /// Web Mercator metres per pixel of the grid (ground metres: times the cosine of the
-    /// latitude).
+    /// Web Mercator metres per pixel of the grid.
     pub merc_px: f64,
+    /// Ground metres per pixel at the middle of the epoch's tiles.
+    pub res_m: f64,
     /// Blocks of the grid, and how many are stored.
     pub blocks: u64,
     pub stored_blocks: u64,
@@ -169,8 +170,12 @@ impl Store {
             let features = match grids.iter().find(|g| g.epoch_id == id) {
                 Some(g) => {
                     let c = self.feature_counts(id)?;
+                    let lat = self
+                        .epoch_tile_extent(id)?
+                        .map_or(0.0, |(b, _)| (b.min_lat + b.max_lat) / 2.0);
                     Some(EpochFeatureSummary {
                         merc_px: g.merc_px,
+                        res_m: g.merc_px * lat.to_radians().cos(),
                         blocks: g.block_count(),
                         stored_blocks: c.blocks,
                         features: c.features,
