@@ -90,8 +90,10 @@ fn stored_features_refine_like_cut_windows_and_resume() {
     let first = blocks(&db);
     assert_eq!(first.len() as u64, n);
 
-    // A second run makes nothing and changes nothing.
+    // A second run makes nothing and changes nothing, not a byte.
+    let state = util::db_state(Path::new(&db));
     let again = features(&env, &db, &[]);
+    assert_eq!(util::db_state(Path::new(&db)), state);
     assert_eq!(again["epochs"][0]["made"], 0);
     assert_eq!(again["epochs"][0]["existing"].as_u64().unwrap(), n);
     assert_eq!(blocks(&db), first);
@@ -120,13 +122,14 @@ fn stored_features_refine_like_cut_windows_and_resume() {
     assert_eq!(f["features"], e["features"]);
     assert!((f["res_m"].as_f64().unwrap() - e["res_m"].as_f64().unwrap()).abs() < 1e-3);
 
-    // A tile added to the epoch makes the grid incomplete until features are made again
-    // (its blocks stay; here the range is the same, so nothing is made).
+    // A tile added to the epoch, 200 m north of the others, makes the grid incomplete until
+    // features are made again: the same grid (its resolution comes from the mosaic, not
+    // from where the tiles are), its blocks kept, the new ones made.
     {
         let c = rusqlite::Connection::open(&db).unwrap();
         c.execute_batch(
-            "CREATE TEMP TABLE t AS SELECT * FROM tiles LIMIT 1;
-             UPDATE temp.t SET id = NULL, row = row + 100000;
+            "CREATE TEMP TABLE t AS SELECT * FROM tiles ORDER BY lat DESC LIMIT 1;
+             UPDATE temp.t SET id = NULL, row = row + 100000, lat = lat + 0.0018;
              INSERT INTO tiles SELECT * FROM temp.t;",
         )
         .unwrap();
@@ -134,7 +137,12 @@ fn stored_features_refine_like_cut_windows_and_resume() {
     let info = &env.json_lines(&["info", "--db", &db, "--json"])[0];
     assert_eq!(info["epochs"][0]["features"]["complete"], false, "{info}");
     let grown = features(&env, &db, &[]);
-    assert_eq!(grown["epochs"][0]["made"], 0, "{grown}");
+    let g = &grown["epochs"][0];
+    let more = g["blocks"].as_u64().unwrap();
+    assert!(more > n, "{grown}");
+    assert_eq!(g["existing"].as_u64().unwrap(), n, "{grown}");
+    assert_eq!(g["made"].as_u64().unwrap(), more - n, "{grown}");
+    assert!((g["res_m"].as_f64().unwrap() - e["res_m"].as_f64().unwrap()).abs() < 1e-3);
     let info = &env.json_lines(&["info", "--db", &db, "--json"])[0];
     assert_eq!(info["epochs"][0]["features"]["complete"], true, "{info}");
     sql(&db, "DELETE FROM tiles WHERE row >= 100000");

@@ -690,7 +690,15 @@ impl Refiner {
             self.cache.push_back(e);
             return Ok(WindowSource::Cache);
         }
-        let (win, features, source) = match self.stored.as_mut().filter(|s| s.has(&t.epoch)) {
+        // Stored features where they cover the window, or where there is no mosaic to cut
+        // it from (then what they cover of it).
+        let use_stored = match &self.stored {
+            Some(s) if s.has(&t.epoch) => {
+                s.covers(&t.epoch, t.lat, t.lon, side_m) || self.sources(&t.epoch).is_none()
+            }
+            _ => false,
+        };
+        let (win, features, source) = match self.stored.as_mut().filter(|_| use_stored) {
             Some(s) => {
                 let (win, f) = s.window(&t.epoch, t.lat, t.lon, side_m, dense)?;
                 (win, f, WindowSource::Stored)

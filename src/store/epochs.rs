@@ -169,7 +169,7 @@ impl Store {
             let scales = self.scale_counts(id)?;
             let features = match grids.iter().find(|g| g.epoch_id == id) {
                 Some(g) => {
-                    let c = self.feature_counts(id)?;
+                    let c = self.feature_counts(g)?;
                     let lat = self
                         .epoch_tile_extent(id)?
                         .map_or(0.0, |(b, _)| (b.min_lat + b.max_lat) / 2.0);

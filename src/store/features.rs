@@ -254,12 +254,19 @@ impl Store {
             .optional()?)
     }
 
-    /// Blocks, features and bytes stored for an epoch.
-    pub fn feature_counts(&self, epoch_id: i64) -> Result<FeatureCounts> {
+    /// Blocks, features and bytes stored for an epoch inside its grid's range.
+    pub fn feature_counts(&self, g: &FeatureGrid) -> Result<FeatureCounts> {
         Ok(self.conn.query_row(
             "SELECT count(*), coalesce(sum(count), 0), coalesce(sum(length(data)), 0)
-             FROM feature_blocks WHERE epoch_id = ?1",
-            [epoch_id],
+             FROM feature_blocks WHERE epoch_id = ?1 AND bx BETWEEN ?2 AND ?4
+             AND by BETWEEN ?3 AND ?5",
+            params![
+                g.epoch_id,
+                g.blocks[0],
+                g.blocks[1],
+                g.blocks[2],
+                g.blocks[3]
+            ],
             |r| {
                 Ok(FeatureCounts {
                     blocks: r.get::<_, i64>(0)? as u64,

@@ -12,7 +12,7 @@
 //! OpenCV's SIFT a point's response is its contrast, and the sparse detector keeps the points
 //! of contrast at least its threshold over the layers.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::{HashMap, HashSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
@@ -93,6 +93,17 @@ fn decode(count: u32, data: &[u8]) -> Option<Vec<Stored>> {
 /// Grid pixels of a Web Mercator point: x east of x = 0, y south of y = 0.
 fn grid_px(g: &FeatureGrid, mx: f64, my: f64) -> (f64, f64) {
     (mx / g.merc_px, -my / g.merc_px)
+}
+
+/// The Web Mercator box of the window of side `side_m` ground metres centred on (lat, lon),
+/// and its corners in grid pixels: x0, y0 (north-west), x1, y1 (south-east).
+fn window_box(g: &FeatureGrid, lat: f64, lon: f64, side_m: f64) -> ([f64; 4], [f64; 4]) {
+    let half = side_m / 2.0 / lat.to_radians().cos();
+    let (x, y) = geo::to_mercator(lat, lon);
+    let merc = [x - half, y - half, x + half, y + half];
+    let (gx0, gy0) = grid_px(g, merc[0], merc[3]);
+    let (gx1, gy1) = grid_px(g, merc[2], merc[1]);
+    (merc, [gx0, gy0, gx1, gy1])
 }
 
 /// Mercator bbox (min_x, min_y, max_x, max_y) of block (bx, by) with `margin` pixels.
@@ -204,12 +215,13 @@ struct Plan {
     sources: Vec<PathBuf>,
     bands: [usize; 3],
     res_m: f64,
+    /// Web Mercator box of the mosaics: blocks outside it are empty without a cut.
+    cover: [f64; 4],
 }
 
 /// The grid of an epoch: the windows' resolution (the gallery zoom's, or twice the mosaic's
-/// where that is coarser), blocks over the epoch's tiles widened by the largest window a
-/// candidate gets (`window_factor` widths of its widest tile, or `max_window_px` pixels),
-/// inside its mosaics.
+/// where that is coarser), blocks over the epoch's tiles widened by half the window of its
+/// widest tile (`window_factor` widths) or of `max_window_px` pixels, whichever is wider.
 fn plan_epoch(store: &Store, label: &str, zoom: u8, paths: &[PathBuf]) -> Result<Plan> {
     let db = &store.path;
     let id = store.epoch_id(label)?.ok_or_else(|| {
@@ -249,23 +261,7 @@ fn plan_epoch(store: &Store, label: &str, zoom: u8, paths: &[PathBuf]) -> Result
             geo::distance_m(la, i.bbox.min_lon, la, i.bbox.max_lon) / i.width as f64
         })
         .fold(0.0, f64::max);
-    let res_m = geo::ground_res(lat, zoom).max(src_res * SOURCE_OVERSAMPLE);
-    let merc_px = res_m / lat.to_radians().cos();
-    let o = super::RefineOptions::default();
-    let margin_m = (o.window_factor * widest / 2.0).max(f64::from(o.max_window_px) / 2.0 * res_m);
-    let mut grid = FeatureGrid {
-        epoch_id: id,
-        epoch: label.to_string(),
-        merc_px,
-        block_px: BLOCK_PX,
-        margin_px: MARGIN_PX,
-        margin_m,
-        detector: detector(),
-        blocks: [0, 0, -1, -1],
-        complete: false,
-    };
-    let area = grid.reach(&tiles);
-    // Only where some mosaic is.
+    // Where some mosaic is.
     let mut cover = [
         f64::INFINITY,
         f64::INFINITY,
@@ -282,17 +278,35 @@ fn plan_epoch(store: &Store, label: &str, zoom: u8, paths: &[PathBuf]) -> Result
             cover[3].max(y1),
         ];
     }
-    grid.blocks = grid.blocks_of([
-        area[0].max(cover[0]),
-        area[1].max(cover[1]),
-        area[2].min(cover[2]),
-        area[3].min(cover[3]),
-    ]);
+    // The zoom's Web Mercator resolution, or twice the mosaics' at their middle: a grid
+    // that does not move when the epoch's tiles grow.
+    let mosaic_lat = geo::from_mercator(0.0, (cover[1] + cover[3]) / 2.0).0;
+    let merc_px =
+        geo::mercator_res(zoom).max(src_res * SOURCE_OVERSAMPLE / mosaic_lat.to_radians().cos());
+    let res_m = merc_px * lat.to_radians().cos();
+    let o = super::RefineOptions::default();
+    // Half the window of the widest tile, or of the most pixels a cut window has; a larger
+    // window (a larger photo footprint) beyond the range is cut from the mosaic.
+    let margin_m = (super::window_side(o.window_factor * widest) / 2.0)
+        .max(f64::from(o.max_window_px) / 2.0 * res_m);
+    let mut grid = FeatureGrid {
+        epoch_id: id,
+        epoch: label.to_string(),
+        merc_px,
+        block_px: BLOCK_PX,
+        margin_px: MARGIN_PX,
+        margin_m,
+        detector: detector(),
+        blocks: [0, 0, -1, -1],
+        complete: false,
+    };
+    grid.blocks = grid.blocks_of(grid.reach(&tiles));
     Ok(Plan {
         grid,
         sources: paths.to_vec(),
         bands: infos[0].rgb_bands,
         res_m,
+        cover,
     })
 }
 
@@ -351,7 +365,8 @@ pub fn make_features(
         for label in &labels {
             let paths = mosaics.get(label).cloned().unwrap_or_default();
             let plan = plan_epoch(&store, label, params.zoom, &paths)?;
-            if let Some(old) = stored.iter().find(|g| g.epoch_id == plan.grid.epoch_id) {
+            let old = stored.iter().find(|g| g.epoch_id == plan.grid.epoch_id);
+            if let Some(old) = old {
                 if !replace && !old.same_settings(&plan.grid) {
                     return Err(Error::gallery(
                         db,
@@ -363,56 +378,67 @@ pub fn make_features(
                     ));
                 }
             }
-            plans.push(plan);
+            // The blocks to make: all of them anew with --replace, else those not stored.
+            let done = if replace {
+                HashSet::new()
+            } else {
+                store.feature_blocks_done(plan.grid.epoch_id)?
+            };
+            let [x0, y0, x1, y1] = plan.grid.blocks;
+            let left: Vec<(i64, i64)> = (y0..=y1)
+                .flat_map(|by| (x0..=x1).map(move |bx| (bx, by)))
+                .filter(|b| !done.contains(b))
+                .collect();
+            // Nothing to write: the same grid, complete, every block there.
+            let current = left.is_empty()
+                && old.is_some_and(|o| {
+                    o.complete && o.same_settings(&plan.grid) && o.blocks == plan.grid.blocks
+                });
+            plans.push((plan, left, current));
         }
         plans
     };
     let mut store = Store::open_write(db)?;
-    let mut todo = Vec::new();
-    let mut total = 0u64;
-    for p in &plans {
-        store.set_feature_grid(&p.grid)?;
-        if replace {
-            store.clear_feature_blocks(p.grid.epoch_id)?;
-        }
-        let done = store.feature_blocks_done(p.grid.epoch_id)?;
-        let [x0, y0, x1, y1] = p.grid.blocks;
-        let mut left = Vec::new();
-        for by in y0..=y1 {
-            for bx in x0..=x1 {
-                if !done.contains(&(bx, by)) {
-                    left.push((bx, by));
-                }
-            }
-        }
-        total += left.len() as u64;
-        let existing = p.grid.block_count() - left.len() as u64;
-        todo.push((left, existing));
-    }
-    progress.start(total);
+    progress.start(plans.iter().map(|p| p.1.len() as u64).sum());
     let mut sift = block_detector()?;
     let mut made_all = 0u64;
     let mut out = Vec::new();
-    for (p, (left, existing)) in plans.iter().zip(todo) {
+    for (p, left, current) in &plans {
         let id = p.grid.epoch_id;
-        if left.is_empty() {
-            store.write_feature_blocks(id, &[], true)?;
+        // Each epoch's grid is set when its turn comes: a run stopped before it leaves it
+        // as it was.
+        if !current {
+            store.set_feature_grid(&p.grid)?;
+            if replace {
+                store.clear_feature_blocks(id)?;
+            }
+            if left.is_empty() {
+                store.write_feature_blocks(id, &[], true)?;
+            }
         }
         for (i, &(bx, by)) in left.iter().enumerate() {
-            let feats = make_block(&p.grid, &p.sources, p.bands, &mut sift, bx, by)?;
+            let outside = {
+                let m = block_merc(&p.grid, bx, by, 0.0);
+                m[2] <= p.cover[0] || m[0] >= p.cover[2] || m[3] <= p.cover[1] || m[1] >= p.cover[3]
+            };
+            let feats = if outside {
+                Vec::new()
+            } else {
+                make_block(&p.grid, &p.sources, p.bands, &mut sift, bx, by)?
+            };
             let row: BlockRow = (bx, by, feats.len() as u32, encode(&feats));
             store.write_feature_blocks(id, &[row], i + 1 == left.len())?;
             made_all += 1;
             progress.advance(1);
             interrupt::check()?;
         }
-        let c = store.feature_counts(id)?;
+        let c = store.feature_counts(&p.grid)?;
         out.push(EpochFeatures {
             epoch: p.grid.epoch.clone(),
             res_m: p.res_m,
             blocks: p.grid.block_count(),
             made: left.len() as u64,
-            existing,
+            existing: p.grid.block_count() - left.len() as u64,
             features: c.features,
             bytes: c.bytes,
         });
@@ -474,6 +500,21 @@ impl StoredFeatures {
             .map(|g| g.merc_px * lat.to_radians().cos())
     }
 
+    /// Whether the window of side `side_m` centred on (lat, lon) lies inside the blocks an
+    /// epoch's grid made (a window beyond them, for a photo footprint wider than the grid's
+    /// margin, is better cut from the mosaic).
+    pub fn covers(&self, epoch: &str, lat: f64, lon: f64, side_m: f64) -> bool {
+        self.grids.get(epoch).is_some_and(|g| {
+            let (_, [gx0, gy0, gx1, gy1]) = window_box(g, lat, lon, side_m);
+            let b = f64::from(g.block_px);
+            let [x0, y0, x1, y1] = g.blocks;
+            (gx0 / b).floor() as i64 >= x0
+                && (gy0 / b).floor() as i64 >= y0
+                && (gx1 / b).floor() as i64 <= x1
+                && (gy1 / b).floor() as i64 <= y1
+        })
+    }
+
     fn block(&mut self, g: &FeatureGrid, bx: i64, by: i64) -> Result<Arc<Vec<Stored>>> {
         let key = (g.epoch_id, bx, by);
         if let Some(i) = self.blocks.iter().position(|(k, _)| *k == key) {
@@ -513,11 +554,7 @@ impl StoredFeatures {
     ) -> Result<(Win, Features)> {
         let g = self.grids[epoch].clone();
         let cos = lat.to_radians().cos();
-        let half = side_m / 2.0 / cos;
-        let (x, y) = geo::to_mercator(lat, lon);
-        let merc = [x - half, y - half, x + half, y + half];
-        let (gx0, gy0) = grid_px(&g, merc[0], merc[3]);
-        let (gx1, gy1) = grid_px(&g, merc[2], merc[1]);
+        let (merc, [gx0, gy0, gx1, gy1]) = window_box(&g, lat, lon, side_m);
         let b = f64::from(g.block_px);
         let min_response = if dense {
             0.0
