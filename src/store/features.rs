@@ -59,6 +59,13 @@ impl FeatureGrid {
         ]
     }
 
+    /// Epoch id and block range (bx0, by0, bx1, by1) as the parameters ?1..?5 of a query on
+    /// the blocks in range (`bx BETWEEN ?2 AND ?4 AND by BETWEEN ?3 AND ?5`).
+    fn range_params(&self) -> [i64; 5] {
+        let [x0, y0, x1, y1] = self.blocks;
+        [self.epoch_id, x0, y0, x1, y1]
+    }
+
     /// The same grid made by the same settings (resolution, layout, detector): its blocks
     /// can be kept. The range may differ (a gallery that grew).
     pub fn same_settings(&self, o: &FeatureGrid) -> bool {
@@ -260,13 +267,7 @@ impl Store {
             "SELECT count(*), coalesce(sum(count), 0), coalesce(sum(length(data)), 0)
              FROM feature_blocks WHERE epoch_id = ?1 AND bx BETWEEN ?2 AND ?4
              AND by BETWEEN ?3 AND ?5",
-            params![
-                g.epoch_id,
-                g.blocks[0],
-                g.blocks[1],
-                g.blocks[2],
-                g.blocks[3]
-            ],
+            g.range_params(),
             |r| {
                 Ok(FeatureCounts {
                     blocks: r.get::<_, i64>(0)? as u64,
@@ -314,13 +315,7 @@ pub(super) fn copy_features(tx: &rusqlite::Transaction) -> Result<u64> {
             "INSERT INTO main.feature_blocks (epoch_id, bx, by, count, data)
              SELECT epoch_id, bx, by, count, data FROM src.feature_blocks
              WHERE epoch_id = ?1 AND bx BETWEEN ?2 AND ?4 AND by BETWEEN ?3 AND ?5",
-            params![
-                g.epoch_id,
-                g.blocks[0],
-                g.blocks[1],
-                g.blocks[2],
-                g.blocks[3]
-            ],
+            g.range_params(),
         )? as u64;
     }
     Ok(copied)
