@@ -749,21 +749,14 @@ impl Refiner {
                     None,
                     rayon::current_num_threads(),
                 )?;
-                let rgb = RgbImage::from_raw(px, px, w.rgb).expect("window size");
-                let mask = GrayImage::from_fn(px, px, |i, j| {
-                    image::Luma([if w.valid[(j * px + i) as usize] {
-                        255
-                    } else {
-                        0
-                    }])
-                });
+                let (gray, mask) = gray_and_mask(w);
                 let win = Win {
                     px: (px, px),
                     merc,
                     merc_px: 2.0 * half / f64::from(px),
                     res_m: side_m / f64::from(px),
                 };
-                Ok((win, image::DynamicImage::ImageRgb8(rgb).to_luma8(), mask))
+                Ok((win, gray, mask))
             }
             None => {
                 // The mosaic is gone (an onboard gallery): the stored tile, no margin.
@@ -781,6 +774,21 @@ impl Refiner {
             }
         }
     }
+}
+
+/// A cut window grey, with its validity mask (255 where the pixel came from valid source
+/// data), the two images SIFT detects in.
+fn gray_and_mask(w: mosaic::Window) -> (GrayImage, GrayImage) {
+    let side = w.size as u32;
+    let mask = GrayImage::from_fn(side, side, |i, j| {
+        image::Luma([if w.valid[(j * side + i) as usize] {
+            255
+        } else {
+            0
+        }])
+    });
+    let rgb = RgbImage::from_raw(side, side, w.rgb).expect("window size");
+    (image::DynamicImage::ImageRgb8(rgb).to_luma8(), mask)
 }
 
 /// Where a window's features came from.

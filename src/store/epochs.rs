@@ -48,7 +48,7 @@ pub struct EpochSummary {
 pub struct EpochFeatureSummary {
     /// Web Mercator metres per pixel of the grid.
     pub merc_px: f64,
-    /// Ground metres per pixel at the middle of the epoch's tiles.
+    /// Ground metres per pixel at the middle of the grid.
     pub res_m: f64,
     /// Blocks of the grid, and how many are stored.
     pub blocks: u64,
@@ -170,12 +170,9 @@ impl Store {
             let features = match grids.iter().find(|g| g.epoch_id == id) {
                 Some(g) => {
                     let c = self.feature_counts(g)?;
-                    let lat = self
-                        .epoch_tile_extent(id)?
-                        .map_or(0.0, |(b, _)| (b.min_lat + b.max_lat) / 2.0);
                     Some(EpochFeatureSummary {
                         merc_px: g.merc_px,
-                        res_m: g.merc_px * lat.to_radians().cos(),
+                        res_m: g.res_m(),
                         blocks: g.block_count(),
                         stored_blocks: c.blocks,
                         features: c.features,

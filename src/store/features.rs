@@ -34,6 +34,13 @@ impl FeatureGrid {
         ((x1 - x0 + 1).max(0) * (y1 - y0 + 1).max(0)) as u64
     }
 
+    /// Ground metres per grid pixel at the middle of its block range.
+    pub fn res_m(&self) -> f64 {
+        let b = f64::from(self.block_px) * self.merc_px;
+        let y = -(self.blocks[1] + self.blocks[3] + 1) as f64 / 2.0 * b;
+        self.merc_px * crate::geo::from_mercator(0.0, y).0.to_radians().cos()
+    }
+
     /// The Web Mercator box (min_x, min_y, max_x, max_y) a grid covers for tiles whose
     /// centres lie in `tiles`: the box widened by `margin_m` ground metres.
     pub fn reach(&self, tiles: &crate::geo::BBox) -> [f64; 4] {

@@ -22,8 +22,8 @@ use opencv::prelude::*;
 use serde::Serialize;
 
 use super::{
-    cv, detect, Features, Win, GUIDED_CONTRAST, GUIDED_FEATURES, SIFT_CONTRAST, SIFT_EDGE,
-    SIFT_FEATURES, SIFT_LAYERS, SIFT_SIGMA, SOURCE_OVERSAMPLE,
+    cv, detect, gray_and_mask, Features, Win, GUIDED_CONTRAST, GUIDED_FEATURES, SIFT_CONTRAST,
+    SIFT_EDGE, SIFT_FEATURES, SIFT_LAYERS, SIFT_SIGMA, SOURCE_OVERSAMPLE,
 };
 use crate::error::{Error, Result};
 use crate::geo;
@@ -142,16 +142,7 @@ fn make_block(
     if !w.valid.iter().any(|v| *v) {
         return Ok(Vec::new());
     }
-    let side = size as u32;
-    let rgb = image::RgbImage::from_raw(side, side, w.rgb).expect("window size");
-    let gray = image::DynamicImage::ImageRgb8(rgb).to_luma8();
-    let mask = image::GrayImage::from_fn(side, side, |i, j| {
-        image::Luma([if w.valid[(j * side + i) as usize] {
-            255
-        } else {
-            0
-        }])
-    });
+    let (gray, mask) = gray_and_mask(w);
     let f = detect(sift, &gray, Some(&mask))?;
     let b = g.block_px as f32;
     let mut out = Vec::new();
@@ -505,13 +496,9 @@ impl StoredFeatures {
     /// margin, is better cut from the mosaic).
     pub fn covers(&self, epoch: &str, lat: f64, lon: f64, side_m: f64) -> bool {
         self.grids.get(epoch).is_some_and(|g| {
-            let (_, [gx0, gy0, gx1, gy1]) = window_box(g, lat, lon, side_m);
-            let b = f64::from(g.block_px);
+            let [a0, b0, a1, b1] = g.blocks_of(window_box(g, lat, lon, side_m).0);
             let [x0, y0, x1, y1] = g.blocks;
-            (gx0 / b).floor() as i64 >= x0
-                && (gy0 / b).floor() as i64 >= y0
-                && (gx1 / b).floor() as i64 <= x1
-                && (gy1 / b).floor() as i64 <= y1
+            a0 >= x0 && b0 >= y0 && a1 <= x1 && b1 <= y1
         })
     }
 
@@ -562,8 +549,9 @@ impl StoredFeatures {
             (SIFT_CONTRAST / f64::from(SIFT_LAYERS)) as f32
         };
         let mut picked: Vec<(f32, f32, f32, [u8; 128])> = Vec::new();
-        for by in (gy0 / b).floor() as i64..=(gy1 / b).floor() as i64 {
-            for bx in (gx0 / b).floor() as i64..=(gx1 / b).floor() as i64 {
+        let [bx0, by0, bx1, by1] = g.blocks_of(merc);
+        for by in by0..=by1 {
+            for bx in bx0..=bx1 {
                 let feats = self.block(&g, bx, by)?;
                 // Window pixels as a window cut for the candidate numbers them: OpenCV's,
                 // with pixel centres on whole numbers.
