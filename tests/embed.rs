@@ -381,7 +381,7 @@ fn model_mismatch_and_missing_embeddings_are_clear_errors() {
 /// which the mean's floor refuses);
 /// the file is the one setup.sh pins; an unknown name is a one-line error.
 #[test]
-fn int8_model_by_name_embeds_real_tiles_close_to_the_f32_model() {
+fn int8_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model() {
     let env = Env::new();
     // The Brighton orthophoto on a 20 m grid, one scale: few tiles, so the test stays fast.
     let db = env.path("g.sqlite").display().to_string();
@@ -413,7 +413,7 @@ fn int8_model_by_name_embeds_real_tiles_close_to_the_f32_model() {
     assert!(
         err.starts_with("error: ")
             && err.contains("'dinov2-vitl14'")
-            && err.contains("dinov2-vits14, dinov2-vits14-int8"),
+            && err.contains("dinov2-vits14, dinov2-vits14-bf16, dinov2-vits14-int8"),
         "{err}"
     );
     assert_eq!(
@@ -458,38 +458,45 @@ fn int8_model_by_name_embeds_real_tiles_close_to_the_f32_model() {
     assert_eq!(int8["embedded"], tiles);
 
     // Tile by tile, the int8 vector against the f32 one.
-    let c = rusqlite::Connection::open(&db).unwrap();
-    let mut st = c
-        .prepare(
-            "SELECT a.vector, b.vector FROM embeddings a JOIN embeddings b USING (tile_id)
-             WHERE a.model_id = 'dinov2-vits14-mean' AND b.model_id = 'dinov2-vits14-int8'",
-        )
-        .unwrap();
-    let floats = |b: Vec<u8>| -> Vec<f32> {
-        b.chunks(4)
-            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-            .collect()
-    };
-    let cos: Vec<f32> = st
-        .query_map([], |r| {
-            Ok((r.get::<_, Vec<u8>>(0)?, r.get::<_, Vec<u8>>(1)?))
-        })
-        .unwrap()
-        .map(|r| {
-            let (a, b) = r.unwrap();
-            floats(a).iter().zip(floats(b)).map(|(x, y)| x * y).sum()
-        })
-        .collect();
+    let cos = cosines_to_f32(&db, "dinov2-vits14-int8");
     assert_eq!(cos.len() as i64, tiles);
-    let min = cos.iter().copied().fold(f32::INFINITY, f32::min);
-    let mean = cos.iter().sum::<f32>() / cos.len() as f32;
-    eprintln!("int8 vs f32 on {tiles} Brighton tiles: cosine min {min:.4}, mean {mean:.4}");
-    assert!(min > 0.998 && mean > 0.9995, "min {min}, mean {mean}");
+    let (min, err) = min_and_mean_error(&cos);
+    eprintln!("int8 vs f32 on {tiles} Brighton tiles: cosine min {min:.4}, mean error {err:.2e}");
+    assert!(min > 0.998 && err < 5e-4, "min {min}, mean error {err}");
     // Another model all the same: not the f32 vectors.
     assert!(
         cos.iter().any(|&c| c < 0.99999),
         "int8 gave the f32 vectors"
     );
+
+    // The bf16 model: the f32 file through OpenVINO, far closer to f32 than int8 is.
+    let rep: Value = serde_json::from_str(
+        env.ok(&[
+            "embed",
+            "--db",
+            &db,
+            "--model",
+            "dinov2-vits14-bf16",
+            "--quiet",
+            "--json",
+        ])
+        .trim(),
+    )
+    .unwrap();
+    assert_eq!(rep["model"], "dinov2-vits14-bf16");
+    assert_eq!(rep["embedded"], tiles);
+    let bf16 = cosines_to_f32(&db, "dinov2-vits14-bf16");
+    assert_eq!(bf16.len() as i64, tiles);
+    let (bmin, berr) = min_and_mean_error(&bf16);
+    eprintln!("bf16 vs f32 on {tiles} Brighton tiles: cosine min {bmin:.5}, mean error {berr:.2e}");
+    assert!(bmin > 0.999 && berr < 1e-4, "min {bmin}, mean error {berr}");
+    assert!(berr < err / 4.0, "bf16 error {berr} against int8 {err}");
+    // Where the CPU has bf16 units, OpenVINO uses them: not the f32 vectors (elsewhere it
+    // runs the graph in f32, so the vectors may be f32's).
+    let cpu = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    if cpu.contains("amx_bf16") || cpu.contains("avx512_bf16") {
+        assert!(berr > 1e-7, "bf16 gave the f32 vectors (mean error {berr})");
+    }
 
     // A bare name that is a manifest file where skyfix runs still loads that file.
     let mine = env.path("mine");
@@ -510,6 +517,38 @@ fn int8_model_by_name_embeds_real_tiles_close_to_the_f32_model() {
         (rep["embedded"].as_i64(), rep["existing"].as_i64()),
         (Some(0), Some(tiles))
     );
+}
+
+/// Cosine of each tile's `model` vector with its f32 default one, in gallery `db`.
+fn cosines_to_f32(db: &str, model: &str) -> Vec<f32> {
+    let c = rusqlite::Connection::open(db).unwrap();
+    let mut st = c
+        .prepare(
+            "SELECT a.vector, b.vector FROM embeddings a JOIN embeddings b USING (tile_id)
+             WHERE a.model_id = 'dinov2-vits14-mean' AND b.model_id = ?1",
+        )
+        .unwrap();
+    let floats = |b: Vec<u8>| -> Vec<f32> {
+        b.chunks(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    };
+    st.query_map([model], |r| {
+        Ok((r.get::<_, Vec<u8>>(0)?, r.get::<_, Vec<u8>>(1)?))
+    })
+    .unwrap()
+    .map(|r| {
+        let (a, b) = r.unwrap();
+        floats(a).iter().zip(floats(b)).map(|(x, y)| x * y).sum()
+    })
+    .collect()
+}
+
+/// The smallest cosine and the mean of `1 - cosine`.
+fn min_and_mean_error(cos: &[f32]) -> (f32, f32) {
+    let min = cos.iter().copied().fold(f32::INFINITY, f32::min);
+    let err = cos.iter().map(|c| 1.0 - c).sum::<f32>() / cos.len() as f32;
+    (min, err)
 }
 
 /// The model's fixed input sizes made constants (`onnx::with_static_dims`, which lets ONNX

@@ -16,6 +16,7 @@
 //! circle = true                   # pool only the patches inside the inscribed circle
 //! patch_output = "..."            # tokens kept as patch descriptors for verification
 //! transform = "<sha256>"          # a transform fitted by `skyfix adapt`, stored in the gallery
+//! precision = "bf16"              # run the f32 graph in bfloat16 (OpenVINO, AMX / AVX-512 BF16)
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -44,6 +45,17 @@ pub enum Pooling {
     Vlad,
     /// The output is already `[B, D]`.
     None,
+}
+
+/// The arithmetic a model's f32 graph runs in, when not as the file says.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// bfloat16 products with f32 accumulation: the graph runs on ONNX Runtime's OpenVINO
+    /// execution provider (shipped beside the library by `scripts/setup.sh`) with OpenVINO's
+    /// bf16 inference precision, which uses AMX or AVX-512 BF16 where the CPU has them; on a
+    /// CPU without them OpenVINO runs the graph in f32.
+    Bf16,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -83,6 +95,10 @@ pub struct Manifest {
     /// sha256 of the fitted transform this model applies (stored in the gallery).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub transform: Option<String>,
+    /// Run the graph at a lower precision than its own (see [`Precision`]); its vectors are
+    /// a model of their own (its own `id`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub precision: Option<Precision>,
 }
 
 fn is_false(b: &bool) -> bool {
@@ -306,13 +322,27 @@ mod tests {
         same.id = default.id.clone();
         same.model = default.model.clone();
         assert_eq!(same.to_toml(), default.to_toml());
+        // The bf16 model is the default's file run at another precision, and says so in the
+        // manifest a gallery stores.
+        let bf16 = Manifest::shipped_in(&dir, "dinov2-vits14-bf16").unwrap();
+        assert_eq!(bf16.id, "dinov2-vits14-bf16");
+        assert_eq!(bf16.precision, Some(Precision::Bf16));
+        assert!(bf16.to_toml().contains("precision = \"bf16\""));
+        let again = Manifest::parse(&bf16.to_toml(), &dir, Path::new("x")).unwrap();
+        assert_eq!(again.precision, Some(Precision::Bf16));
+        let mut same = bf16.clone();
+        same.id = default.id.clone();
+        same.precision = None;
+        assert_eq!(same.to_toml(), default.to_toml());
+        assert_eq!(default.precision, None);
 
         let e = Manifest::shipped_in(&dir, "dinov2-vitl14").unwrap_err();
         assert_eq!(e.exit_code(), 2, "a bad value");
         let e = e.to_string();
         assert!(!e.contains('\n'), "one line: {e}");
         assert!(
-            e.contains("dinov2-vitl14") && e.contains("dinov2-vits14, dinov2-vits14-int8"),
+            e.contains("dinov2-vitl14")
+                && e.contains("dinov2-vits14, dinov2-vits14-bf16, dinov2-vits14-int8"),
             "{e}"
         );
         let empty = tempfile::tempdir().unwrap();
@@ -353,6 +383,10 @@ mod tests {
             (
                 "id='x'\nmodel='m.onnx'\ninput_size=224\nmean=[0,0,0]\nstd=[1,1,1]\noutput='o'\npooling='max'\ndim=3",
                 "unknown variant `max`",
+            ),
+            (
+                "id='x'\nmodel='m.onnx'\ninput_size=224\nmean=[0,0,0]\nstd=[1,1,1]\noutput='o'\npooling='cls'\ndim=3\nprecision='fp8'",
+                "unknown variant `fp8`",
             ),
         ] {
             let e = Manifest::parse(text, base, Path::new("bad.toml")).unwrap_err();

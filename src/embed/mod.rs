@@ -21,7 +21,7 @@ use sha2::{Digest, Sha256};
 
 use crate::error::{Error, Result};
 pub use fitted::{Fitted, Matrix};
-pub use manifest::{ChannelOrder, Manifest, Pooling};
+pub use manifest::{ChannelOrder, Manifest, Pooling, Precision};
 
 static ORT_INIT: OnceLock<std::result::Result<(), String>> = OnceLock::new();
 
@@ -127,6 +127,40 @@ pub fn session_builder(threads: usize) -> ort::Result<ort::session::builder::Ses
         .with_intra_op_spinning(false)
 }
 
+/// [`session_builder`] for a manifest: with `precision = "bf16"`, the graph goes to ONNX
+/// Runtime's OpenVINO execution provider on the CPU with OpenVINO's bf16 inference precision
+/// and the same number of threads (a provider that cannot be registered is an error, not a
+/// silent fall-back to f32). The provider's `precision` must be `ACCURACY` for OpenVINO's own
+/// `INFERENCE_PRECISION_HINT` to be kept (its `FP32` sets f32 over it, and the provider
+/// accepts nothing else on a CPU). On a CPU with AMX and AVX-512 BF16, 78-83 tiles/s against
+/// 17-18 for the f32 graph on the CPU provider (batches of 8, cosine to the f32 vectors at
+/// least 0.9998; README, "bf16 model").
+pub fn model_session_builder(
+    m: &Manifest,
+    threads: usize,
+) -> ort::Result<ort::session::builder::SessionBuilder> {
+    let b = session_builder(threads)?;
+    match m.precision {
+        None => Ok(b),
+        Some(Precision::Bf16) => {
+            use ort::execution_providers::{
+                ArbitrarilyConfigurableExecutionProvider, OpenVINOExecutionProvider,
+            };
+            let ep = OpenVINOExecutionProvider::default()
+                .with_device_type("CPU")
+                .with_num_threads(threads)
+                .with_precision("ACCURACY")
+                .with_arbitrary_config(
+                    "load_config",
+                    r#"{"CPU":{"INFERENCE_PRECISION_HINT":"bf16"}}"#,
+                )
+                .build()
+                .error_on_failure();
+            b.with_execution_providers([ep])
+        }
+    }
+}
+
 impl Embedder {
     /// Loads the manifest's model with `threads` intra-op threads (0 = all cores).
     pub fn new(manifest: Manifest, threads: usize) -> Result<Embedder> {
@@ -145,7 +179,7 @@ impl Embedder {
         let (file_sha256, session) = std::thread::scope(|s| {
             let sha = s.spawn(|| format!("{:x}", Sha256::digest(&bytes)));
             let session = with_tensors(&bytes, &manifest.tensors(), &manifest).and_then(|model| {
-                session_builder(threads)
+                model_session_builder(&manifest, threads)
                     .and_then(|b| b.commit_from_memory(&model))
                     .map_err(|e| model_err(&manifest, format!("ONNX Runtime refused it: {e}")))
             });
@@ -616,6 +650,7 @@ mod tests {
             circle: false,
             patch_output: None,
             transform: None,
+            precision: None,
         }
     }
 
