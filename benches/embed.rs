@@ -1,6 +1,9 @@
-//! Inference throughput of the f32 and the int8 DINOv2-S, and the ONNX Runtime session
+//! Inference throughput of the f32, int8 and bf16 DINOv2-S, and the ONNX Runtime session
 //! options that matter for them, side by side in one run on the same real tiles (Brighton
-//! orthophoto, 256 px tiles resized to 224, in batches of `skyfix embed`'s default):
+//! orthophoto, 256 px tiles resized to 224, in batches of `skyfix embed`'s default). The bf16
+//! model runs on the OpenVINO execution provider (`skyfix::embed::model_session_builder`),
+//! so the CPU provider's options (optimisation levels, spinning) do not apply to it and are
+//! not measured for it:
 //!
 //! - batches of 8 (the default) against 16 (the default before);
 //! - intra-op threads: one vs all cores (what skyfix uses);
@@ -49,6 +52,8 @@ struct Config {
     static_dims: bool,
     /// Images per `Session::run` (the same tiles are timed, in runs of this many).
     batch: usize,
+    /// Measured for the bf16 model too (not an option of the CPU provider alone).
+    bf16: bool,
 }
 
 fn env_usize(name: &str, default: usize) -> usize {
@@ -69,9 +74,11 @@ fn measure(m: &Manifest, bytes: &[u8], c: Config, batches: &[Vec<f32>]) -> f64 {
     if c.static_dims {
         graph = onnx::with_static_dims(&graph).unwrap_or(graph);
     }
-    let b = Session::builder()
-        .unwrap()
-        .with_intra_threads(c.threads)
+    let b = match m.precision {
+        None => Session::builder().unwrap().with_intra_threads(c.threads),
+        Some(_) => skyfix::embed::model_session_builder(m, c.threads),
+    };
+    let b = b
         .unwrap()
         .with_intra_op_spinning(c.spinning)
         .unwrap()
@@ -144,6 +151,7 @@ fn main() {
     let models = [
         Manifest::from_arg(Some(Path::new("default"))).unwrap(),
         Manifest::from_arg(Some(Path::new("dinov2-vits14-int8"))).unwrap(),
+        Manifest::from_arg(Some(Path::new("dinov2-vits14-bf16"))).unwrap(),
     ];
     let per = 3 * (models[0].input_size as usize).pow(2);
     let batches: Vec<Vec<f32>> = imgs[..n_tiles]
@@ -170,6 +178,11 @@ fn main() {
         whole_graph: false,
         static_dims: true,
         batch: skyfix::embed::gallery::DEFAULT_BATCH,
+        bf16: true,
+    };
+    let cpu_only = Config {
+        bf16: false,
+        ..skyfix
     };
     let configs = [
         skyfix,
@@ -198,7 +211,7 @@ fn main() {
             name: "one image per run, spinning on",
             batch: 1,
             spinning: true,
-            ..skyfix
+            ..cpu_only
         },
         Config {
             name: "1 intra-op thread",
@@ -208,22 +221,22 @@ fn main() {
         Config {
             name: "optimisation extended",
             level: 2,
-            ..skyfix
+            ..cpu_only
         },
         Config {
             name: "optimisation basic",
             level: 1,
-            ..skyfix
+            ..cpu_only
         },
         Config {
             name: "optimisation disabled",
             level: 0,
-            ..skyfix
+            ..cpu_only
         },
         Config {
             name: "intra-op spinning on (ONNX Runtime's default)",
             spinning: true,
-            ..skyfix
+            ..cpu_only
         },
         Config {
             name: "whole graph (saliency head too)",
@@ -234,10 +247,13 @@ fn main() {
     let configs =
         &configs[..env_usize("SKYFIX_BENCH_CONFIGS", configs.len()).clamp(1, configs.len())];
     // rates[config][model] over rounds
-    let mut rates = vec![[Vec::new(), Vec::new()]; configs.len()];
+    let mut rates = vec![[Vec::new(), Vec::new(), Vec::new()]; configs.len()];
     for r in 0..rounds {
         for (ci, c) in configs.iter().enumerate() {
             for (mi, m) in models.iter().enumerate() {
+                if m.precision.is_some() && !c.bf16 {
+                    continue;
+                }
                 let t = measure(m, &bytes[mi], *c, &batches);
                 eprintln!("round {r}: {} / {}: {t:.2} tiles/s", c.name, m.id);
                 rates[ci][mi].push(t);
@@ -250,16 +266,42 @@ fn main() {
         skyfix.batch,
         timed * BATCH
     );
-    println!("| session | f32 | int8 | int8 / f32 |");
-    println!("|---|---|---|---|");
+    println!("| session | f32 | int8 | bf16 | int8 / f32 | bf16 / f32 |");
+    println!("|---|---|---|---|---|---|");
     for (c, r) in configs.iter().zip(rates.iter_mut()) {
         let best = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
-        let (bf, bi) = (best(&r[0]), best(&r[1]));
-        let (f, i) = (median(&mut r[0]), median(&mut r[1]));
+        let cells: Vec<(f64, f64)> = r
+            .iter_mut()
+            .map(|v| {
+                if v.is_empty() {
+                    (0.0, 0.0)
+                } else {
+                    (median(v), best(v))
+                }
+            })
+            .collect();
+        let cell = |(m, b): (f64, f64)| {
+            if b > 0.0 {
+                format!("{m:.2} ({b:.2})")
+            } else {
+                "n/a".to_string()
+            }
+        };
+        let ratio = |(m, b): (f64, f64)| {
+            if b > 0.0 {
+                format!("{:.2}x", m / cells[0].0)
+            } else {
+                "n/a".to_string()
+            }
+        };
         println!(
-            "| {} | {f:.2} ({bf:.2}) | {i:.2} ({bi:.2}) | {:.2}x |",
+            "| {} | {} | {} | {} | {} | {} |",
             c.name,
-            i / f
+            cell(cells[0]),
+            cell(cells[1]),
+            cell(cells[2]),
+            ratio(cells[1]),
+            ratio(cells[2])
         );
     }
 }

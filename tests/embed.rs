@@ -612,3 +612,83 @@ fn fixed_input_sizes_leave_the_shipped_models_outputs_bit_for_bit() {
         assert_eq!(differ, 0, "{name}: {differ} of {} values differ", a.len());
     }
 }
+
+/// A manifest's `precision = "bf16"` runs its graph on ONNX Runtime's OpenVINO provider (the
+/// toy model here, close to its f32 vectors); a library without that provider beside it is
+/// one clear line naming the provider and the set-up, and leaves the gallery as it was.
+#[test]
+fn bf16_precision_runs_on_openvino_and_its_absence_is_one_line() {
+    let env = Env::new();
+    let t = util::toy();
+    let db = env.path("g.sqlite");
+    util::copy_gallery(&util::toy_gallery(), &db);
+    let db = db.display().to_string();
+    let bf16 = env.path("toy-bf16.toml");
+    std::fs::write(
+        &bf16,
+        util::toy_manifest(
+            &t.onnx,
+            &[("id", "\"toy-bf16\""), ("precision", "\"bf16\"")],
+        ),
+    )
+    .unwrap();
+    let bf16 = bf16.display().to_string();
+
+    // The ONNX Runtime library alone in a folder: no OpenVINO provider beside it.
+    let lone = env.path("lone");
+    std::fs::create_dir(&lone).unwrap();
+    let lib = lone.join("libonnxruntime.so");
+    std::fs::copy(skyfix::embed::manifest::ort_library(), &lib).unwrap();
+    let state = util::db_state(Path::new(&db));
+    let out = env
+        .cmd(&["embed", "--db", &db, "--model", &bf16, "--quiet"])
+        .env("ORT_DYLIB_PATH", &lib)
+        .env_remove("ORT_LOG")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(
+        err.starts_with("error: ")
+            && err.contains("bf16")
+            && err.contains("OpenVINO")
+            && err.contains("scripts/setup.sh"),
+        "{err}"
+    );
+    assert_eq!(util::db_state(Path::new(&db)), state, "gallery unchanged");
+
+    // With the shipped library it embeds, and its vectors are the f32 ones within bf16's
+    // rounding.
+    let rep: Value = serde_json::from_str(
+        env.ok(&["embed", "--db", &db, "--model", &bf16, "--quiet", "--json"])
+            .trim(),
+    )
+    .unwrap();
+    let tiles = count(&db, "SELECT count(*) FROM tiles");
+    assert_eq!(
+        (rep["model"].as_str(), rep["embedded"].as_i64()),
+        (Some("toy-bf16"), Some(tiles))
+    );
+    let c = rusqlite::Connection::open(&db).unwrap();
+    let pairs: Vec<(Vec<u8>, Vec<u8>)> = c
+        .prepare(
+            "SELECT a.vector, b.vector FROM embeddings a JOIN embeddings b USING (tile_id)
+             WHERE a.model_id = 'toy' AND b.model_id = 'toy-bf16'",
+        )
+        .unwrap()
+        .query_map([], |r| Ok((r.get(0)?, r.get(1)?)))
+        .unwrap()
+        .map(|r| r.unwrap())
+        .collect();
+    assert_eq!(pairs.len() as i64, tiles);
+    for (a, b) in pairs {
+        let f = |b: &[u8]| -> Vec<f32> {
+            b.chunks(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect()
+        };
+        let cos: f32 = f(&a).iter().zip(f(&b)).map(|(x, y)| x * y).sum();
+        assert!(cos > 0.999, "cosine {cos}");
+    }
+}

@@ -58,6 +58,15 @@ pub enum Precision {
     Bf16,
 }
 
+impl Precision {
+    /// The name a manifest gives it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::Bf16 => "bf16",
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ChannelOrder {

@@ -39,8 +39,15 @@ pub fn init_runtime() -> Result<()> {
             ort::init_from(lib.display().to_string())
                 .with_name("skyfix")
                 .commit()
-                .map(|_| ())
-                .map_err(|e| format!("cannot load ONNX Runtime: {e}"))
+                .map_err(|e| format!("cannot load ONNX Runtime: {e}"))?;
+            // ONNX Runtime's own log repeats, over several lines, the errors skyfix reports
+            // in one: only fatal ones unless `ORT_LOG` (error, warning, info, verbose) asks.
+            if std::env::var_os("ORT_LOG").is_none() {
+                if let Ok(env) = ort::environment::get_environment() {
+                    env.set_log_level(ort::logging::LogLevel::Fatal);
+                }
+            }
+            Ok(())
         })
         .clone()
         .map_err(|why| Error::Model { path: lib, why })
@@ -179,8 +186,20 @@ impl Embedder {
         let (file_sha256, session) = std::thread::scope(|s| {
             let sha = s.spawn(|| format!("{:x}", Sha256::digest(&bytes)));
             let session = with_tensors(&bytes, &manifest.tensors(), &manifest).and_then(|model| {
-                model_session_builder(&manifest, threads)
-                    .and_then(|b| b.commit_from_memory(&model))
+                let builder = model_session_builder(&manifest, threads).map_err(|e| {
+                    let why = match manifest.precision {
+                        Some(p) => format!(
+                            "its {} precision needs ONNX Runtime's OpenVINO execution provider \
+                             beside {} (run scripts/setup.sh): {e}",
+                            p.name(),
+                            manifest::ort_library().display()
+                        ),
+                        None => format!("ONNX Runtime refused its session options: {e}"),
+                    };
+                    model_err(&manifest, why)
+                })?;
+                builder
+                    .commit_from_memory(&model)
                     .map_err(|e| model_err(&manifest, format!("ONNX Runtime refused it: {e}")))
             });
             (
