@@ -422,19 +422,7 @@ fn int8_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model() {
         "refused: gallery unchanged"
     );
 
-    let rep: Value = serde_json::from_str(
-        env.ok(&[
-            "embed",
-            "--db",
-            &db,
-            "--model",
-            "dinov2-vits14-int8",
-            "--quiet",
-            "--json",
-        ])
-        .trim(),
-    )
-    .unwrap();
+    let rep = embed_json(&env, &db, "dinov2-vits14-int8");
     assert_eq!(rep["model"], "dinov2-vits14-int8");
     let tiles = count(&db, "SELECT count(*) FROM tiles");
     assert_eq!(rep["embedded"], tiles);
@@ -470,19 +458,7 @@ fn int8_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model() {
     );
 
     // The bf16 model: the f32 file through OpenVINO, far closer to f32 than int8 is.
-    let rep: Value = serde_json::from_str(
-        env.ok(&[
-            "embed",
-            "--db",
-            &db,
-            "--model",
-            "dinov2-vits14-bf16",
-            "--quiet",
-            "--json",
-        ])
-        .trim(),
-    )
-    .unwrap();
+    let rep = embed_json(&env, &db, "dinov2-vits14-bf16");
     assert_eq!(rep["model"], "dinov2-vits14-bf16");
     assert_eq!(rep["embedded"], tiles);
     let bf16 = cosines_to_f32(&db, "dinov2-vits14-bf16");
@@ -508,24 +484,34 @@ fn int8_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model() {
     .unwrap()
     .replace("vit_s_focus_int8.onnx", model.to_str().unwrap());
     std::fs::write(&mine, text).unwrap();
-    let rep: Value = serde_json::from_str(
-        env.ok(&["embed", "--db", &db, "--model", "mine", "--quiet", "--json"])
-            .trim(),
-    )
-    .unwrap();
+    let rep = embed_json(&env, &db, "mine");
     assert_eq!(
         (rep["embedded"].as_i64(), rep["existing"].as_i64()),
         (Some(0), Some(tiles))
     );
 }
 
+/// `skyfix embed --db DB --model MODEL --quiet --json`, its report.
+fn embed_json(env: &Env, db: &str, model: &str) -> Value {
+    serde_json::from_str(
+        env.ok(&["embed", "--db", db, "--model", model, "--quiet", "--json"])
+            .trim(),
+    )
+    .unwrap()
+}
+
 /// Cosine of each tile's `model` vector with its f32 default one, in gallery `db`.
 fn cosines_to_f32(db: &str, model: &str) -> Vec<f32> {
+    cosines(db, "dinov2-vits14-mean", model)
+}
+
+/// Cosine of each tile's vectors of models `a` and `b`, in gallery `db`.
+fn cosines(db: &str, a: &str, b: &str) -> Vec<f32> {
     let c = rusqlite::Connection::open(db).unwrap();
     let mut st = c
         .prepare(
             "SELECT a.vector, b.vector FROM embeddings a JOIN embeddings b USING (tile_id)
-             WHERE a.model_id = 'dinov2-vits14-mean' AND b.model_id = ?1",
+             WHERE a.model_id = ?1 AND b.model_id = ?2",
         )
         .unwrap();
     let floats = |b: Vec<u8>| -> Vec<f32> {
@@ -533,7 +519,7 @@ fn cosines_to_f32(db: &str, model: &str) -> Vec<f32> {
             .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
             .collect()
     };
-    st.query_map([model], |r| {
+    st.query_map([a, b], |r| {
         Ok((r.get::<_, Vec<u8>>(0)?, r.get::<_, Vec<u8>>(1)?))
     })
     .unwrap()
@@ -660,35 +646,15 @@ fn bf16_precision_runs_on_openvino_and_its_absence_is_one_line() {
 
     // With the shipped library it embeds, and its vectors are the f32 ones within bf16's
     // rounding.
-    let rep: Value = serde_json::from_str(
-        env.ok(&["embed", "--db", &db, "--model", &bf16, "--quiet", "--json"])
-            .trim(),
-    )
-    .unwrap();
+    let rep = embed_json(&env, &db, &bf16);
     let tiles = count(&db, "SELECT count(*) FROM tiles");
     assert_eq!(
         (rep["model"].as_str(), rep["embedded"].as_i64()),
         (Some("toy-bf16"), Some(tiles))
     );
-    let c = rusqlite::Connection::open(&db).unwrap();
-    let pairs: Vec<(Vec<u8>, Vec<u8>)> = c
-        .prepare(
-            "SELECT a.vector, b.vector FROM embeddings a JOIN embeddings b USING (tile_id)
-             WHERE a.model_id = 'toy' AND b.model_id = 'toy-bf16'",
-        )
-        .unwrap()
-        .query_map([], |r| Ok((r.get(0)?, r.get(1)?)))
-        .unwrap()
-        .map(|r| r.unwrap())
-        .collect();
-    assert_eq!(pairs.len() as i64, tiles);
-    for (a, b) in pairs {
-        let f = |b: &[u8]| -> Vec<f32> {
-            b.chunks(4)
-                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-                .collect()
-        };
-        let cos: f32 = f(&a).iter().zip(f(&b)).map(|(x, y)| x * y).sum();
-        assert!(cos > 0.999, "cosine {cos}");
+    let cos = cosines(&db, "toy", "toy-bf16");
+    assert_eq!(cos.len() as i64, tiles);
+    for c in cos {
+        assert!(c > 0.999, "cosine {c}");
     }
 }
