@@ -1,9 +1,9 @@
-//! Inference throughput of the f32, int8 and bf16 DINOv2-S, and the ONNX Runtime session
-//! options that matter for them, side by side in one run on the same real tiles (Brighton
-//! orthophoto, 256 px tiles resized to 224, in batches of `skyfix embed`'s default). The bf16
-//! model runs on the OpenVINO execution provider (`skyfix::embed::model_session_builder`),
-//! so the CPU provider's options (optimisation levels, spinning) do not apply to it and are
-//! not measured for it:
+//! Inference throughput of the f32, int8 (dynamic), static int8 and bf16 DINOv2-S, and the
+//! ONNX Runtime session options that matter for them, side by side in one run on the same
+//! real tiles (Brighton orthophoto, 256 px tiles resized to 224, in batches of `skyfix
+//! embed`'s default). The static int8 and bf16 models run on the OpenVINO execution provider
+//! (`skyfix::embed::model_session_builder`), so the CPU provider's options (optimisation
+//! levels, spinning) do not apply to them and are not measured for them:
 //!
 //! - batches of 8 (the default) against 16 (the default before);
 //! - intra-op threads: one vs all cores (what skyfix uses);
@@ -34,7 +34,7 @@ use ort::session::builder::GraphOptimizationLevel;
 use ort::session::Session;
 use ort::value::Tensor;
 
-use skyfix::embed::{onnx, preprocess_into, Manifest};
+use skyfix::embed::{onnx, preprocess_into, Manifest, Provider};
 
 /// Tiles of each timed group (one warm-up group, then `SKYFIX_BENCH_BATCHES`); a
 /// configuration runs a group in its own `batch`es.
@@ -52,8 +52,8 @@ struct Config {
     static_dims: bool,
     /// Images per `Session::run` (the same tiles are timed, in runs of this many).
     batch: usize,
-    /// Measured for the bf16 model too (not an option of the CPU provider alone).
-    bf16: bool,
+    /// Measured for the models on OpenVINO too (not an option of the CPU provider alone).
+    openvino: bool,
 }
 
 fn env_usize(name: &str, default: usize) -> usize {
@@ -74,9 +74,9 @@ fn measure(m: &Manifest, bytes: &[u8], c: Config, batches: &[Vec<f32>]) -> f64 {
     if c.static_dims {
         graph = onnx::with_static_dims(&graph).unwrap_or(graph);
     }
-    let b = match m.precision {
-        None => Session::builder().unwrap().with_intra_threads(c.threads),
-        Some(_) => skyfix::embed::model_session_builder(m, c.threads),
+    let b = match m.runs_on() {
+        Provider::Cpu => Session::builder().unwrap().with_intra_threads(c.threads),
+        Provider::Openvino => skyfix::embed::model_session_builder(m, c.threads),
     };
     let b = b
         .unwrap()
@@ -148,25 +148,28 @@ fn main() {
     let n_tiles = (timed + 1) * BATCH;
     assert!(imgs.len() >= n_tiles, "{} tiles", imgs.len());
 
+    // (column, model); the first is the reference of the ratios.
     let models = [
-        Manifest::from_arg(Some(Path::new("default"))).unwrap(),
-        Manifest::from_arg(Some(Path::new("dinov2-vits14-int8"))).unwrap(),
-        Manifest::from_arg(Some(Path::new("dinov2-vits14-bf16"))).unwrap(),
-    ];
-    let per = 3 * (models[0].input_size as usize).pow(2);
+        ("f32", "default"),
+        ("int8", "dinov2-vits14-int8"),
+        ("int8 static", "dinov2-vits14-int8-static"),
+        ("bf16", "dinov2-vits14-bf16"),
+    ]
+    .map(|(col, name)| (col, Manifest::from_arg(Some(Path::new(name))).unwrap()));
+    let per = 3 * (models[0].1.input_size as usize).pow(2);
     let batches: Vec<Vec<f32>> = imgs[..n_tiles]
         .chunks(BATCH)
         .map(|c| {
             let mut px = vec![0f32; per * BATCH];
             for (img, out) in c.iter().zip(px.chunks_mut(per)) {
-                preprocess_into(&models[0], img, out);
+                preprocess_into(&models[0].1, img, out);
             }
             px
         })
         .collect();
     let bytes: Vec<Vec<u8>> = models
         .iter()
-        .map(|m| std::fs::read(&m.model).unwrap())
+        .map(|(_, m)| std::fs::read(&m.model).unwrap())
         .collect();
 
     let skyfix = Config {
@@ -178,10 +181,10 @@ fn main() {
         whole_graph: false,
         static_dims: true,
         batch: skyfix::embed::gallery::DEFAULT_BATCH,
-        bf16: true,
+        openvino: true,
     };
     let cpu_only = Config {
-        bf16: false,
+        openvino: false,
         ..skyfix
     };
     let configs = [
@@ -247,11 +250,11 @@ fn main() {
     let configs =
         &configs[..env_usize("SKYFIX_BENCH_CONFIGS", configs.len()).clamp(1, configs.len())];
     // rates[config][model] over rounds
-    let mut rates = vec![[Vec::new(), Vec::new(), Vec::new()]; configs.len()];
+    let mut rates = vec![vec![Vec::new(); models.len()]; configs.len()];
     for r in 0..rounds {
         for (ci, c) in configs.iter().enumerate() {
-            for (mi, m) in models.iter().enumerate() {
-                if m.precision.is_some() && !c.bf16 {
+            for (mi, (_, m)) in models.iter().enumerate() {
+                if m.runs_on() == Provider::Openvino && !c.openvino {
                     continue;
                 }
                 let t = measure(m, &bytes[mi], *c, &batches);
@@ -266,8 +269,17 @@ fn main() {
         skyfix.batch,
         timed * BATCH
     );
-    println!("| session | f32 | int8 | bf16 | int8 / f32 | bf16 / f32 |");
-    println!("|---|---|---|---|---|---|");
+    let cols: Vec<&str> = models.iter().map(|(c, _)| *c).collect();
+    println!(
+        "| session | {} | {} |",
+        cols.join(" | "),
+        cols[1..]
+            .iter()
+            .map(|c| format!("{c} / {}", cols[0]))
+            .collect::<Vec<_>>()
+            .join(" | ")
+    );
+    println!("|---{}|", "|---".repeat(2 * cols.len() - 1));
     for (c, r) in configs.iter().zip(rates.iter_mut()) {
         let best = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
         let cells: Vec<(f64, f64)> = r
@@ -295,13 +307,18 @@ fn main() {
             }
         };
         println!(
-            "| {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} |",
             c.name,
-            cell(cells[0]),
-            cell(cells[1]),
-            cell(cells[2]),
-            ratio(cells[1]),
-            ratio(cells[2])
+            cells
+                .iter()
+                .map(|&x| cell(x))
+                .collect::<Vec<_>>()
+                .join(" | "),
+            cells[1..]
+                .iter()
+                .map(|&x| ratio(x))
+                .collect::<Vec<_>>()
+                .join(" | ")
         );
     }
 }

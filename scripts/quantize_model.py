@@ -129,20 +129,26 @@ def quantize(src: str, dst: str, exponents=None, per_channel=True, weight_type="
     `exponents` are given."""
     with tempfile.TemporaryDirectory(dir=os.path.dirname(os.path.abspath(dst))) as d:
         if exponents is not None:
-            model = onnx.load(src)
-            before = f32_output(model)
-            smooth(model, exponents)
-            after = f32_output(model)
-            # The rewrite keeps the f32 function (the scales are powers of two: only the order
-            # of the fused kernels' sums may differ).
-            err = float(np.abs(after - before).max() / np.abs(before).max())
-            if err > 1e-4:
-                raise ValueError(f"smoothing changed the f32 model's output by {err:.2e} (relative)")
-            src = os.path.join(d, "smoothed.onnx")
-            onnx.save(model, src)
-            del model
+            src = smoothed_file(src, exponents, d)
         quantize_dynamic(src, dst, op_types_to_quantize=["MatMul"], per_channel=per_channel,
                          weight_type=getattr(QuantType, weight_type))
+
+
+def smoothed_file(src: str, exponents: dict, folder: str) -> str:
+    """`src` smoothed (`smooth`) and saved in `folder`; returns the new file's path. Raises
+    ValueError when the rewrite changed the f32 model's output on a fixed image."""
+    model = onnx.load(src)
+    before = f32_output(model)
+    smooth(model, exponents)
+    after = f32_output(model)
+    # The rewrite keeps the f32 function (the scales are powers of two: only the order of the
+    # fused kernels' sums may differ).
+    err = float(np.abs(after - before).max() / np.abs(before).max())
+    if err > 1e-4:
+        raise ValueError(f"smoothing changed the f32 model's output by {err:.2e} (relative)")
+    path = os.path.join(folder, "smoothed.onnx")
+    onnx.save(model, path)
+    return path
 
 
 def f32_output(model: onnx.ModelProto) -> np.ndarray:

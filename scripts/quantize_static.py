@@ -1,18 +1,36 @@
-"""Experiment: ONNX Runtime *static* (QDQ) int8 quantization of DINOv2-S, calibrated on real
-gallery tiles, as an alternative to scripts/quantize_model.py (dynamic). Not used by
-setup.sh: measured on this machine (README, "int8 model"), its best variant ran at the
-dynamic model's speed (1.87x against 1.83x f32 in one head-to-head, within noise) with a
-worse cosine to f32 (min 0.9909 against 0.9953), so the dynamic model stays. Needs
-onnxruntime 1.22, onnx 1.18 (scripts/quantize-requirements.txt) and Pillow.
+"""ONNX Runtime *static* (QDQ) int8 quantization of DINOv2-S, calibrated on real gallery
+tiles: makes the `dinov2-vits14-int8-static` model (models/dinov2-vits14-int8-static.toml),
+whose quantized products OpenVINO runs in int8 (AMX / AVX-512 VNNI) and the rest in f32.
 
-The model is first cut down (onnx.utils.Extractor) to the tensors skyfix reads (TENSORS,
-which become the graph outputs), optionally run through quant_pre_process, then quantized
-with quantize_static (QuantFormat.QDQ). Calibration tiles come from skyfix gallery SQLite
-files (table `tiles`, column `image`): `--n` tiles spread evenly over the galleries' ids
-(see calib_ids), pre-processed like skyfix does (src/embed/mod.rs: Catmull-Rom resize to
-224, /255, (x - mean) / std, NCHW float32, RGB).
+Two uses:
+- **Calibration** (by hand, once; the result is committed): `--calib` galleries give the
+  activation ranges, and `--write-ranges FILE` saves the scale and zero point chosen for
+  every quantized activation (models/dinov2-vits14-int8-static.ranges.json).
+- **Set-up** (scripts/setup.sh): `--ranges FILE` quantizes with those committed scales
+  (ONNX Runtime's TensorQuantOverrides) and no calibration data, so the file's bytes do not
+  depend on the machine's floating point and setup can check its sha256.
 
-    python quantize_static.py SRC DST --calib G1.sqlite [--calib G2.sqlite] [--n 64]
+The model is first smoothed (`--smooth`, the int8 model's committed power-of-two SmoothQuant
+scales, exact in f32; quantize_model.py), cut down (onnx.utils.Extractor) to the tensors
+skyfix reads (TENSORS, which become the graph outputs), optionally run through
+quant_pre_process, then quantized with quantize_static (QuantFormat.QDQ). Calibration tiles
+come from skyfix gallery SQLite files (table `tiles`, column `image`): `--n` tiles spread
+evenly over the galleries' ids (see calib_ids), pre-processed like skyfix does
+(src/embed/mod.rs: Catmull-Rom resize to 224, /255, (x - mean) / std, NCHW float32, RGB).
+Needs onnxruntime 1.22, onnx 1.18 (scripts/quantize-requirements.txt), and Pillow to
+calibrate.
+
+The shipped model was calibrated with (galleries of scripts/smooth_scales.py's docstring,
+none of Brighton or NAIP, the sets that measure accuracy):
+
+    python quantize_static.py models/vit_s_focus.onnx /tmp/q.onnx \
+        --smooth models/dinov2-vits14-int8.smooth.json \
+        --calib xbd2009.sqlite --calib xbd2011.sqlite --calib colorado.sqlite --n 64 \
+        --method entropy --per-channel --no-output-q --const-matmul-only --no-preprocess \
+        --write-ranges models/dinov2-vits14-int8-static.ranges.json
+
+    python quantize_static.py SRC DST (--calib G1.sqlite [--calib G2.sqlite] | --ranges FILE)
+        [--smooth FILE] [--write-ranges FILE] [--n 64]
         [--method minmax|entropy|percentile] [--percentile 99.999] [--per-channel]
         [--ops MatMul[,Conv,...]] [--const-matmul-only] [--activation-type QUInt8|QInt8]
         [--weight-type QInt8|QUInt8] [--act-symmetric] [--no-output-q] [--no-preprocess]
@@ -20,6 +38,7 @@ files (table `tiles`, column `image`): `--n` tiles spread evenly over the galler
 
 import argparse
 import io
+import json
 import os
 import sqlite3
 import sys
@@ -27,10 +46,8 @@ import tempfile
 
 import numpy as np
 import onnx
-from PIL import Image
-
 # The tensors skyfix reads and the final check are quantize_model.py's (this folder).
-from quantize_model import TENSORS, keep_if_complete
+from quantize_model import TENSORS, keep_if_complete, load_exponents, smoothed_file
 
 INPUT = "input_image"
 SIZE = 224
@@ -65,6 +82,8 @@ def load_tiles(path, ids):
 
 
 def preprocess(blob):
+    from PIL import Image
+
     img = Image.open(io.BytesIO(blob)).convert("RGB")
     if img.size != (SIZE, SIZE):
         # PIL's BICUBIC is Catmull-Rom (a = -0.5), the filter skyfix resizes with.
@@ -127,7 +146,11 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("src")
     ap.add_argument("dst")
-    ap.add_argument("--calib", action="append", required=True, help="gallery .sqlite")
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--calib", action="append", help="gallery .sqlite")
+    src.add_argument("--ranges", metavar="FILE", help="committed activation scales (--write-ranges)")
+    ap.add_argument("--write-ranges", metavar="FILE", help="save the activation scales chosen")
+    ap.add_argument("--smooth", metavar="FILE", help="smoothing exponents (scripts/smooth_scales.py)")
     ap.add_argument("--n", type=int, default=64, help="calibration tiles in all")
     ap.add_argument("--batch", type=int, default=8, help="calibration batch")
     ap.add_argument("--method", default="minmax", choices=["minmax", "entropy", "percentile"])
@@ -150,8 +173,16 @@ def main() -> int:
     ap.add_argument("--no-preprocess", action="store_true", help="skip quant_pre_process")
     a = ap.parse_args()
 
-    per = [a.n // len(a.calib) + (k < a.n % len(a.calib)) for k in range(len(a.calib))]
-    data = np.concatenate([load_tiles(g, calib_ids(g, m)) for g, m in zip(a.calib, per)])
+    overrides = {}
+    if a.ranges:
+        # Every activation's scale is given: the calibration pass (still run by quantize_static)
+        # decides nothing, so one fixed pseudo-random image feeds it.
+        overrides = read_ranges(a.ranges, a.activation_type)
+        data = np.random.default_rng(0).standard_normal((1, 3, SIZE, SIZE), dtype=np.float32)
+        a.method = "minmax"
+    else:
+        per = [a.n // len(a.calib) + (k < a.n % len(a.calib)) for k in range(len(a.calib))]
+        data = np.concatenate([load_tiles(g, calib_ids(g, m)) for g, m in zip(a.calib, per)])
 
     class Reader(CalibrationDataReader):
         def __init__(self):
@@ -168,8 +199,11 @@ def main() -> int:
             self.i = 0
 
     with tempfile.TemporaryDirectory() as tmp:
+        source = a.src
+        if a.smooth:
+            source = smoothed_file(a.src, load_exponents(a.smooth), tmp)
         pruned = os.path.join(tmp, "pruned.onnx")
-        prune(a.src, pruned)
+        prune(source, pruned)
         model_in = pruned
         if not a.no_preprocess:
             model_in = os.path.join(tmp, "pre.onnx")
@@ -191,6 +225,8 @@ def main() -> int:
             "percentile": CalibrationMethod.Percentile,
         }[a.method]
         extra = {"ActivationSymmetric": a.act_symmetric, "WeightSymmetric": True}
+        if overrides:
+            extra["TensorQuantOverrides"] = overrides
         if a.no_output_q:
             extra["OpTypesToExcludeOutputQuantization"] = a.ops.split(",")
         if a.method != "minmax":
@@ -211,7 +247,50 @@ def main() -> int:
             calibrate_method=method,
             extra_options=extra,
         )
+        if overrides:
+            missing = sorted(set(overrides) - set(activation_ranges(part)))
+            if missing:
+                os.remove(part)
+                print(f"quantize_static: {a.ranges} names tensors the model does not quantize: "
+                      f"{', '.join(missing[:3])}", file=sys.stderr)
+                return 1
+        if a.write_ranges:
+            write_ranges(part, a.write_ranges)
     return keep_if_complete(part, a.dst, "quantize_static")
+
+
+def activation_ranges(path):
+    """Activation tensor -> (scale, zero point) of every QuantizeLinear of a non-constant
+    tensor in the QDQ model `path`."""
+    from onnx import numpy_helper
+
+    m = onnx.load(path)
+    init = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}
+    return {
+        n.input[0]: (float(init[n.input[1]]), int(init[n.input[2]]))
+        for n in m.graph.node
+        if n.op_type == "QuantizeLinear" and n.input[0] not in init
+    }
+
+
+def write_ranges(model, path):
+    """Saves `activation_ranges(model)` as JSON: {"scales": {tensor: [scale, zero point]}}
+    (the float32 scales as exact doubles)."""
+    r = sorted(activation_ranges(model).items())
+    lines = [f"  {json.dumps(k)}: {json.dumps(list(v))}" for k, v in r]
+    with open(path, "w") as f:
+        f.write('{"scales": {\n' + ",\n".join(lines) + "\n}}\n")
+
+
+def read_ranges(path, activation_type):
+    """`write_ranges`'s file as ONNX Runtime TensorQuantOverrides."""
+    zp = np.uint8 if activation_type == "QUInt8" else np.int8
+    with open(path) as f:
+        scales = json.load(f)["scales"]
+    return {
+        t: [{"scale": np.array(s, dtype=np.float32), "zero_point": np.array(z, dtype=zp)}]
+        for t, (s, z) in scales.items()
+    }
 
 
 if __name__ == "__main__":

@@ -86,45 +86,60 @@ PY
     echo "setup: $name $version ready ($(echo $pairs | wc -w) files)" >&2
 done
 
-# The int8 model (models/dinov2-vits14-int8.toml): made once from the default model, smoothed
-# with the committed power-of-two scales of models/dinov2-vits14-int8.smooth.json (SmoothQuant;
-# scripts/smooth_scales.py made them), by ONNX Runtime's own dynamic quantization
-# (scripts/quantize_model.py) in a throw-away venv whose
-# packages are pinned with hashes (scripts/quantize-requirements.txt: CPython 3.11 wheels,
-# Debian 12's python3). The same versions make the same bytes, so the output's sha256 is
-# checked like a download's.
+# The int8 models, made once from the default model by ONNX Runtime's own quantization tools
+# in a throw-away venv whose packages are pinned with hashes (scripts/quantize-requirements.txt:
+# CPython 3.11 wheels, Debian 12's python3). Both are first smoothed with the committed
+# power-of-two scales of models/dinov2-vits14-int8.smooth.json (SmoothQuant;
+# scripts/smooth_scales.py made them).
+# - models/dinov2-vits14-int8.toml: dynamic quantization (scripts/quantize_model.py).
+# - models/dinov2-vits14-int8-static.toml: static QDQ quantization (scripts/quantize_static.py)
+#   with the committed activation scales of models/dinov2-vits14-int8-static.ranges.json, so
+#   no calibration data is needed here.
+# The same versions make the same bytes, so each output's sha256 is checked like a download's.
 INT8=models/vit_s_focus_int8.onnx
 INT8_SHA=eb429a36e1ecc4fea95b4ef0700d9943c82e5274bc99699350a0cabd6c67d852
+STATIC=models/vit_s_focus_int8_static.onnx
+STATIC_SHA=86cb5ff5d0feee76692855720b7630c55ca275f6021c0172128d41952c2045d9
+SMOOTH=models/dinov2-vits14-int8.smooth.json
+VENV=.cache/quantize-venv
+LOG=.cache/quantize.log
 sha_of() { sha256sum "$1" | cut -d' ' -f1; }
-if [ ! -f "$INT8" ] || [ "$(sha_of "$INT8")" != "$INT8_SHA" ]; then
-    rm -f "$INT8"
-    VENV=.cache/quantize-venv
-    LOG=.cache/quantize.log
-    : > "$LOG"
+# quantized FILE SHA SCRIPT ARGS...: makes FILE with `python SCRIPT models/vit_s_focus.onnx FILE
+# ARGS...` in the venv, unless it is there with SHA.
+quantized() {
+    local file=$1 sha=$2 script=$3
+    shift 3
+    [ -f "$file" ] && [ "$(sha_of "$file")" = "$sha" ] && return 0
+    rm -f "$file"
     if [ ! -x "$VENV/bin/python" ]; then
+        : > "$LOG"
         rm -rf "$VENV"
         "$PY" -m venv "$VENV" >>"$LOG" 2>&1 || {
             echo "setup: $PY cannot make a venv in $VENV (see $LOG)" >&2; exit 1; }
+        if ! "$VENV/bin/python" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))'; then
+            echo "setup: the int8 models need CPython 3.11 (the pinned wheels'); $VENV has $("$VENV/bin/python" -V 2>&1)" >&2
+            rm -rf "$VENV"
+            exit 1
+        fi
+        "$VENV/bin/python" -m pip install -q --disable-pip-version-check --require-hashes --no-deps \
+            --only-binary=:all: --find-links .cache/wheels -r scripts/quantize-requirements.txt >>"$LOG" 2>&1 || {
+            echo "setup: installing the pinned quantization packages failed (see $LOG)" >&2; exit 1; }
     fi
-    if ! "$VENV/bin/python" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))'; then
-        echo "setup: the int8 model needs CPython 3.11 (the pinned wheels'); $VENV has $("$VENV/bin/python" -V 2>&1)" >&2
-        rm -rf "$VENV"
+    echo "setup: quantizing the model to $file (onnxruntime 1.22.0, onnx 1.18.0)" >&2
+    "$VENV/bin/python" "$script" models/vit_s_focus.onnx "$file" "$@" >>"$LOG" 2>&1 || {
+        rm -f "$file.part"
+        echo "setup: quantizing $file failed: $(tail -n1 "$LOG")" >&2; exit 1; }
+    local got
+    got=$(sha_of "$file")
+    if [ "$got" != "$sha" ]; then
+        rm -f "$file"
+        echo "setup: $file came out with sha256 $got, expected $sha (not the pinned quantization)" >&2
         exit 1
     fi
-    echo "setup: quantizing the model to int8 (onnxruntime 1.22.0, onnx 1.18.0)" >&2
-    "$VENV/bin/python" -m pip install -q --disable-pip-version-check --require-hashes --no-deps \
-        --only-binary=:all: --find-links .cache/wheels -r scripts/quantize-requirements.txt >>"$LOG" 2>&1 || {
-        echo "setup: installing the pinned quantization packages failed (see $LOG)" >&2; exit 1; }
-    "$VENV/bin/python" scripts/quantize_model.py models/vit_s_focus.onnx "$INT8" \
-        --smooth models/dinov2-vits14-int8.smooth.json >>"$LOG" 2>&1 || {
-        rm -f "$INT8.part"
-        echo "setup: quantizing $INT8 failed: $(tail -n1 "$LOG")" >&2; exit 1; }
-    got=$(sha_of "$INT8")
-    if [ "$got" != "$INT8_SHA" ]; then
-        rm -f "$INT8"
-        echo "setup: $INT8 came out with sha256 $got, expected $INT8_SHA (not the pinned quantization)" >&2
-        exit 1
-    fi
-    rm -rf "$VENV"
-    echo "setup: $INT8 ready" >&2
-fi
+    echo "setup: $file ready" >&2
+}
+quantized "$INT8" "$INT8_SHA" scripts/quantize_model.py --smooth "$SMOOTH"
+quantized "$STATIC" "$STATIC_SHA" scripts/quantize_static.py --smooth "$SMOOTH" \
+    --ranges models/dinov2-vits14-int8-static.ranges.json \
+    --per-channel --no-output-q --const-matmul-only --no-preprocess
+rm -rf "$VENV"

@@ -378,10 +378,10 @@ fn model_mismatch_and_missing_embeddings_are_clear_errors() {
 /// The int8 model, picked by its shipped name, embeds the same real tiles to nearly the
 /// f32 default's vectors (measured on these 17 Brighton tiles: cosine min 0.9994, mean
 /// 0.9997; without the smoothing of scripts/quantize_model.py --smooth 0.9986 and 0.9994,
-/// which the mean's floor refuses);
-/// the file is the one setup.sh pins; an unknown name is a one-line error.
+/// which the mean's floor refuses), and so do the static int8 model (on OpenVINO) and the
+/// bf16 one; the int8 files are the ones setup.sh pins; an unknown name is a one-line error.
 #[test]
-fn int8_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model() {
+fn int8_static_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model() {
     let env = Env::new();
     // The Brighton orthophoto on a 20 m grid, one scale: few tiles, so the test stays fast.
     let db = env.path("g.sqlite").display().to_string();
@@ -456,6 +456,37 @@ fn int8_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model() {
         cos.iter().any(|&c| c < 0.99999),
         "int8 gave the f32 vectors"
     );
+
+    // The static int8 model on OpenVINO: as close to f32 as the dynamic one (measured on
+    // these tiles: see the message), its file the one setup pins.
+    let rep = embed_json(&env, &db, "dinov2-vits14-int8-static");
+    assert_eq!(rep["model"], "dinov2-vits14-int8-static");
+    assert_eq!(rep["embedded"], tiles);
+    let pinned = setup
+        .lines()
+        .find_map(|l| l.strip_prefix("STATIC_SHA="))
+        .expect("setup.sh pins STATIC_SHA");
+    let info: Value =
+        serde_json::from_str(env.ok(&["info", "--db", &db, "--json"]).trim()).unwrap();
+    let recorded = info["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["id"] == "dinov2-vits14-int8-static")
+        .expect("static int8 model recorded");
+    assert_eq!(recorded["file_sha256"], pinned);
+    let stat = cosines_to_f32(&db, "dinov2-vits14-int8-static");
+    assert_eq!(stat.len() as i64, tiles);
+    let (smin, serr) = min_and_mean_error(&stat);
+    eprintln!(
+        "static int8 vs f32 on {tiles} Brighton tiles: cosine min {smin:.4}, mean error {serr:.2e}"
+    );
+    assert!(smin > 0.997 && serr < 1e-3, "min {smin}, mean error {serr}");
+    assert!(
+        serr < 2.0 * err,
+        "static error {serr} against dynamic {err}"
+    );
+    assert!(serr > 1e-6, "the static int8 model gave the f32 vectors");
 
     // The bf16 model: the f32 file through OpenVINO, far closer to f32 than int8 is.
     let rep = embed_json(&env, &db, "dinov2-vits14-bf16");
@@ -599,62 +630,78 @@ fn fixed_input_sizes_leave_the_shipped_models_outputs_bit_for_bit() {
     }
 }
 
-/// A manifest's `precision = "bf16"` runs its graph on ONNX Runtime's OpenVINO provider (the
-/// toy model here, close to its f32 vectors); a library without that provider beside it is
-/// one clear line naming the provider and the set-up, and leaves the gallery as it was.
+/// A manifest's `precision = "bf16"`, or `provider = "openvino"` alone, runs its graph on ONNX
+/// Runtime's OpenVINO provider (the toy model here: within bf16's rounding of its f32
+/// vectors, or at f32 within float rounding of them); a library without that provider beside
+/// it is one clear line naming what needs it and the set-up, and leaves the gallery as it
+/// was.
 #[test]
-fn bf16_precision_runs_on_openvino_and_its_absence_is_one_line() {
+fn openvino_manifests_run_there_and_its_absence_is_one_line() {
     let env = Env::new();
     let t = util::toy();
     let db = env.path("g.sqlite");
     util::copy_gallery(&util::toy_gallery(), &db);
     let db = db.display().to_string();
-    let bf16 = env.path("toy-bf16.toml");
-    std::fs::write(
-        &bf16,
-        util::toy_manifest(
-            &t.onnx,
-            &[("id", "\"toy-bf16\""), ("precision", "\"bf16\"")],
-        ),
-    )
-    .unwrap();
-    let bf16 = bf16.display().to_string();
-
     // The ONNX Runtime library alone in a folder: no OpenVINO provider beside it.
     let lone = env.path("lone");
     std::fs::create_dir(&lone).unwrap();
     let lib = lone.join("libonnxruntime.so");
     std::fs::copy(skyfix::embed::manifest::ort_library(), &lib).unwrap();
-    let state = util::db_state(Path::new(&db));
-    let out = env
-        .cmd(&["embed", "--db", &db, "--model", &bf16, "--quiet"])
-        .env("ORT_DYLIB_PATH", &lib)
-        .env_remove("ORT_LOG")
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(1));
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(err.lines().count(), 1, "{err}");
-    assert!(
-        err.starts_with("error: ")
-            && err.contains("bf16")
-            && err.contains("OpenVINO")
-            && err.contains("scripts/setup.sh"),
-        "{err}"
-    );
-    assert_eq!(util::db_state(Path::new(&db)), state, "gallery unchanged");
-
-    // With the shipped library it embeds, and its vectors are the f32 ones within bf16's
-    // rounding.
-    let rep = embed_json(&env, &db, &bf16);
     let tiles = count(&db, "SELECT count(*) FROM tiles");
-    assert_eq!(
-        (rep["model"].as_str(), rep["embedded"].as_i64()),
-        (Some("toy-bf16"), Some(tiles))
-    );
-    let cos = cosines(&db, "toy", "toy-bf16");
-    assert_eq!(cos.len() as i64, tiles);
-    for c in cos {
-        assert!(c > 0.999, "cosine {c}");
+
+    // (id, manifest field, what the error names, least cosine to the CPU provider's vectors)
+    for (id, field, named, least) in [
+        (
+            "toy-bf16",
+            ("precision", "\"bf16\""),
+            "bf16 precision",
+            0.999,
+        ),
+        (
+            "toy-ov",
+            ("provider", "\"openvino\""),
+            "provider openvino",
+            0.99999,
+        ),
+    ] {
+        let manifest = env.path(&format!("{id}.toml"));
+        let quoted = format!("\"{id}\"");
+        std::fs::write(
+            &manifest,
+            util::toy_manifest(&t.onnx, &[("id", quoted.as_str()), field]),
+        )
+        .unwrap();
+        let manifest = manifest.display().to_string();
+
+        let state = util::db_state(Path::new(&db));
+        let out = env
+            .cmd(&["embed", "--db", &db, "--model", &manifest, "--quiet"])
+            .env("ORT_DYLIB_PATH", &lib)
+            .env_remove("ORT_LOG")
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(1), "{id}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(err.lines().count(), 1, "{err}");
+        assert!(
+            err.starts_with("error: ")
+                && err.contains(named)
+                && err.contains("OpenVINO")
+                && err.contains("scripts/setup.sh"),
+            "{err}"
+        );
+        assert_eq!(util::db_state(Path::new(&db)), state, "gallery unchanged");
+
+        // With the shipped library it embeds.
+        let rep = embed_json(&env, &db, &manifest);
+        assert_eq!(
+            (rep["model"].as_str(), rep["embedded"].as_i64()),
+            (Some(id), Some(tiles))
+        );
+        let cos = cosines(&db, "toy", id);
+        assert_eq!(cos.len() as i64, tiles);
+        for c in cos {
+            assert!(c > least, "{id}: cosine {c}");
+        }
     }
 }

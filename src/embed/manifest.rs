@@ -17,6 +17,7 @@
 //! patch_output = "..."            # tokens kept as patch descriptors for verification
 //! transform = "<sha256>"          # a transform fitted by `skyfix adapt`, stored in the gallery
 //! precision = "bf16"              # run the f32 graph in bfloat16 (OpenVINO, AMX / AVX-512 BF16)
+//! provider = "openvino"           # run the graph on ONNX Runtime's OpenVINO provider (cpu by default)
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -67,6 +68,29 @@ impl Precision {
     }
 }
 
+/// The ONNX Runtime execution provider a model's graph runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Provider {
+    /// ONNX Runtime's own CPU provider, the default.
+    Cpu,
+    /// ONNX Runtime's OpenVINO execution provider on the CPU (shipped beside the library by
+    /// `scripts/setup.sh`), at f32 unless `precision` says otherwise. OpenVINO runs the
+    /// quantized (QDQ) products of a statically quantized graph in int8, on AMX or AVX-512
+    /// VNNI where the CPU has them, and the rest in f32.
+    Openvino,
+}
+
+impl Provider {
+    /// The name a manifest gives it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Provider::Cpu => "cpu",
+            Provider::Openvino => "openvino",
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ChannelOrder {
@@ -108,6 +132,11 @@ pub struct Manifest {
     /// a model of their own (its own `id`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub precision: Option<Precision>,
+    /// The execution provider (see [`Provider`]); unset, the CPU provider, or OpenVINO when
+    /// `precision` is set (bf16 runs only there). Not part of the model's identity: the
+    /// file and its pre- and post-processing are.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub provider: Option<Provider>,
 }
 
 fn is_false(b: &bool) -> bool {
@@ -150,7 +179,23 @@ impl Manifest {
         if m.mean.iter().any(|v| !v.is_finite()) {
             return Err(bad("mean values must be finite numbers".into()));
         }
+        if let (Some(p), Some(Provider::Cpu)) = (m.precision, m.provider) {
+            return Err(bad(format!(
+                "precision {} runs only on provider openvino, not cpu",
+                p.name()
+            )));
+        }
         Ok(m)
+    }
+
+    /// The execution provider the graph runs on: `provider`, else OpenVINO for a
+    /// `precision`, else the CPU provider.
+    pub fn runs_on(&self) -> Provider {
+        match (self.provider, self.precision) {
+            (Some(p), _) => p,
+            (None, Some(_)) => Provider::Openvino,
+            (None, None) => Provider::Cpu,
+        }
     }
 
     /// Reads a manifest file.
@@ -344,6 +389,24 @@ mod tests {
         same.precision = None;
         assert_eq!(same.to_toml(), default.to_toml());
         assert_eq!(default.precision, None);
+        assert_eq!(bf16.runs_on(), Provider::Openvino);
+        assert_eq!(default.runs_on(), Provider::Cpu);
+        // The static int8 model: its own file, run on OpenVINO at f32 (its quantized
+        // products in int8), the rest the default's.
+        let stat = Manifest::shipped_in(&dir, "dinov2-vits14-int8-static").unwrap();
+        assert_eq!(stat.model, dir.join("vit_s_focus_int8_static.onnx"));
+        assert_eq!(
+            (stat.provider, stat.precision, stat.runs_on()),
+            (Some(Provider::Openvino), None, Provider::Openvino)
+        );
+        assert!(stat.to_toml().contains("provider = \"openvino\""));
+        let again = Manifest::parse(&stat.to_toml(), &dir, Path::new("x")).unwrap();
+        assert_eq!(again.provider, Some(Provider::Openvino));
+        let mut same = stat.clone();
+        same.id = default.id.clone();
+        same.model = default.model.clone();
+        same.provider = None;
+        assert_eq!(same.to_toml(), default.to_toml());
 
         let e = Manifest::shipped_in(&dir, "dinov2-vitl14").unwrap_err();
         assert_eq!(e.exit_code(), 2, "a bad value");
@@ -396,6 +459,14 @@ mod tests {
             (
                 "id='x'\nmodel='m.onnx'\ninput_size=224\nmean=[0,0,0]\nstd=[1,1,1]\noutput='o'\npooling='cls'\ndim=3\nprecision='fp8'",
                 "unknown variant `fp8`",
+            ),
+            (
+                "id='x'\nmodel='m.onnx'\ninput_size=224\nmean=[0,0,0]\nstd=[1,1,1]\noutput='o'\npooling='cls'\ndim=3\nprovider='cuda'",
+                "unknown variant `cuda`",
+            ),
+            (
+                "id='x'\nmodel='m.onnx'\ninput_size=224\nmean=[0,0,0]\nstd=[1,1,1]\noutput='o'\npooling='cls'\ndim=3\nprecision='bf16'\nprovider='cpu'",
+                "precision bf16 runs only on provider openvino",
             ),
         ] {
             let e = Manifest::parse(text, base, Path::new("bad.toml")).unwrap_err();

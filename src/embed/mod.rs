@@ -21,7 +21,7 @@ use sha2::{Digest, Sha256};
 
 use crate::error::{Error, Result};
 pub use fitted::{Fitted, Matrix};
-pub use manifest::{ChannelOrder, Manifest, Pooling, Precision};
+pub use manifest::{ChannelOrder, Manifest, Pooling, Precision, Provider};
 
 static ORT_INIT: OnceLock<std::result::Result<(), String>> = OnceLock::new();
 
@@ -134,38 +134,40 @@ pub fn session_builder(threads: usize) -> ort::Result<ort::session::builder::Ses
         .with_intra_op_spinning(false)
 }
 
-/// [`session_builder`] for a manifest: with `precision = "bf16"`, the graph goes to ONNX
-/// Runtime's OpenVINO execution provider on the CPU with OpenVINO's bf16 inference precision
-/// and the same number of threads (a provider that cannot be registered is an error, not a
-/// silent fall-back to f32). The provider's `precision` must be `ACCURACY` for OpenVINO's own
-/// `INFERENCE_PRECISION_HINT` to be kept (its `FP32` sets f32 over it, and the provider
-/// accepts nothing else on a CPU). On a CPU with AMX and AVX-512 BF16, 78-83 tiles/s against
-/// 17-18 for the f32 graph on the CPU provider (batches of 8, cosine to the f32 vectors at
-/// least 0.9998; README, "bf16 model").
+/// [`session_builder`] for a manifest. A manifest that runs on OpenVINO ([`Manifest::runs_on`])
+/// sends its graph to ONNX Runtime's OpenVINO execution provider on the CPU with the same
+/// number of threads (a provider that cannot be registered is an error, not a silent
+/// fall-back to the CPU provider):
+/// - `precision = "bf16"`: OpenVINO's bf16 inference precision. The provider's `precision`
+///   must be `ACCURACY` for OpenVINO's own `INFERENCE_PRECISION_HINT` to be kept (its `FP32`
+///   sets f32 over it, and the provider accepts nothing else on a CPU). On a CPU with AMX and
+///   AVX-512 BF16, 78-83 tiles/s against 17-18 for the f32 graph on the CPU provider
+///   (batches of 8, cosine to the f32 vectors at least 0.9998; README, "bf16 model").
+/// - no precision: `FP32`, OpenVINO's f32 inference precision, under which it still runs
+///   a QDQ graph's quantized products in int8 (the static int8 model: about 62 tiles/s on
+///   the same CPU; README, "Static int8 model").
 pub fn model_session_builder(
     m: &Manifest,
     threads: usize,
 ) -> ort::Result<ort::session::builder::SessionBuilder> {
     let b = session_builder(threads)?;
-    match m.precision {
-        None => Ok(b),
-        Some(Precision::Bf16) => {
-            use ort::execution_providers::{
-                ArbitrarilyConfigurableExecutionProvider, OpenVINOExecutionProvider,
-            };
-            let ep = OpenVINOExecutionProvider::default()
-                .with_device_type("CPU")
-                .with_num_threads(threads)
-                .with_precision("ACCURACY")
-                .with_arbitrary_config(
-                    "load_config",
-                    r#"{"CPU":{"INFERENCE_PRECISION_HINT":"bf16"}}"#,
-                )
-                .build()
-                .error_on_failure();
-            b.with_execution_providers([ep])
-        }
+    if m.runs_on() == Provider::Cpu {
+        return Ok(b);
     }
+    use ort::execution_providers::{
+        ArbitrarilyConfigurableExecutionProvider, OpenVINOExecutionProvider,
+    };
+    let ep = OpenVINOExecutionProvider::default()
+        .with_device_type("CPU")
+        .with_num_threads(threads);
+    let ep = match m.precision {
+        Some(Precision::Bf16) => ep.with_precision("ACCURACY").with_arbitrary_config(
+            "load_config",
+            r#"{"CPU":{"INFERENCE_PRECISION_HINT":"bf16"}}"#,
+        ),
+        None => ep.with_precision("FP32"),
+    };
+    b.with_execution_providers([ep.build().error_on_failure()])
 }
 
 impl Embedder {
@@ -187,11 +189,15 @@ impl Embedder {
             let sha = s.spawn(|| format!("{:x}", Sha256::digest(&bytes)));
             let session = with_tensors(&bytes, &manifest.tensors(), &manifest).and_then(|model| {
                 let builder = model_session_builder(&manifest, threads).map_err(|e| {
-                    let why = match manifest.precision {
-                        Some(p) => format!(
-                            "its {} precision needs ONNX Runtime's OpenVINO execution provider \
-                             beside {} (run scripts/setup.sh): {e}",
-                            p.name(),
+                    let needs = match (manifest.precision, manifest.runs_on()) {
+                        (Some(p), _) => Some(format!("its {} precision", p.name())),
+                        (None, Provider::Openvino) => Some("its provider openvino".to_string()),
+                        (None, Provider::Cpu) => None,
+                    };
+                    let why = match needs {
+                        Some(what) => format!(
+                            "{what} needs ONNX Runtime's OpenVINO execution provider beside {} \
+                             (run scripts/setup.sh): {e}",
                             manifest::ort_library().display()
                         ),
                         None => format!("ONNX Runtime refused its session options: {e}"),
@@ -670,6 +676,7 @@ mod tests {
             patch_output: None,
             transform: None,
             precision: None,
+            provider: None,
         }
     }
 
