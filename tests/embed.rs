@@ -458,8 +458,8 @@ fn int8_static_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model()
     );
 
     // The static int8 model on OpenVINO: about as close to f32 as the dynamic one (measured
-    // on these tiles: cosine min 0.9982, mean error 5.2e-4 against 3.1e-4; on 96 held-out
-    // xBD / Colorado tiles 5.3e-4 against 5.1e-4), its file the one setup pins.
+    // on these tiles: cosine min 0.9982, mean error 5.2e-4 against 3.1e-4; on all 854
+    // Brighton tiles of scripts/int8.sh 5.9e-4 against 4.8e-4), its file the one setup pins.
     let rep = embed_json(&env, &db, "dinov2-vits14-int8-static");
     assert_eq!(rep["model"], "dinov2-vits14-int8-static");
     assert_eq!(rep["embedded"], tiles);
