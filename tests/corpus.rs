@@ -401,7 +401,8 @@ fn bad_numbers_through_every_command() {
 }
 
 /// Manifests that do not fit their model (pooling, dim, output, input size, NaN std, a
-/// device as the model file) and manifests that reuse an id with other pre-processing: each
+/// device as the model file) and manifests that reuse an id with other pre-processing or
+/// another execution provider: each
 /// fails before anything is written, naming the manifest, model or field.
 #[test]
 fn bad_manifests_change_nothing() {
@@ -457,6 +458,15 @@ fn bad_manifests_change_nothing() {
         (
             bad("same-input.toml", &t.onnx, &[("input", "\"nope\"")]),
             "nope",
+        ),
+        // The same file on another execution provider gives other vectors.
+        (
+            bad(
+                "same-provider.toml",
+                &t.onnx,
+                &[("provider", "\"openvino\"")],
+            ),
+            "provider",
         ),
     ];
     let d = Some(db.as_path());

@@ -1,7 +1,8 @@
 //! A model's identity is everything that changes its vectors: the ONNX file (sha256), the
 //! input it is fed, the pre-processing (input size, channel order, mean, std), the output
 //! tensor, the pooling, token normalisation and mask, the patch tensor, the fitted
-//! transform (`skyfix adapt`) and the dimension. One id in a gallery is one vector space, so a
+//! transform (`skyfix adapt`), the dimension, and the precision and execution provider the
+//! graph runs with (the same file gives other vectors at bf16, or on OpenVINO). One id in a gallery is one vector space, so a
 //! manifest under a stored id must agree on all of it; a difference is refused naming the
 //! field. A manifest is also tried on one real forward pass before anything is written, so
 //! a pooling, dim or output that does not fit the model (or a non-finite output) fails
@@ -16,7 +17,7 @@ use crate::error::{Error, Result};
 use crate::store::{ModelRow, Store};
 
 /// The fields that make a model's vectors, beside the file, in the order they are compared.
-fn fields(m: &Manifest, input: &str) -> [(&'static str, String); 12] {
+fn fields(m: &Manifest, input: &str) -> [(&'static str, String); 14] {
     [
         ("dim", m.dim.to_string()),
         ("pooling", format!("{:?}", m.pooling).to_lowercase()),
@@ -33,6 +34,11 @@ fn fields(m: &Manifest, input: &str) -> [(&'static str, String); 12] {
         ("circle", m.circle.to_string()),
         ("patch_output", m.patch_output.clone().unwrap_or_default()),
         ("transform", m.transform.clone().unwrap_or_default()),
+        (
+            "precision",
+            m.precision.map(|p| p.name()).unwrap_or_default().into(),
+        ),
+        ("provider", m.runs_on().name().into()),
     ]
 }
 

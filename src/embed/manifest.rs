@@ -133,8 +133,8 @@ pub struct Manifest {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub precision: Option<Precision>,
     /// The execution provider (see [`Provider`]); unset, the CPU provider, or OpenVINO when
-    /// `precision` is set (bf16 runs only there). Not part of the model's identity: the
-    /// file and its pre- and post-processing are.
+    /// `precision` is set (bf16 runs only there). Part of the model's identity, like the
+    /// precision: the same file gives other vectors on another provider.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub provider: Option<Provider>,
 }

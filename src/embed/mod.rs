@@ -191,7 +191,9 @@ impl Embedder {
                 let builder = model_session_builder(&manifest, threads).map_err(|e| {
                     let needs = match (manifest.precision, manifest.runs_on()) {
                         (Some(p), _) => Some(format!("its {} precision", p.name())),
-                        (None, Provider::Openvino) => Some("its provider openvino".to_string()),
+                        (None, p @ Provider::Openvino) => {
+                            Some(format!("its provider {}", p.name()))
+                        }
                         (None, Provider::Cpu) => None,
                     };
                     let why = match needs {
