@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# f32 against int8 and bf16 DINOv2-S, side by side in one run, behind the README's tables:
+# f32 against the int8 (dynamic), static int8 and bf16 DINOv2-S, side by side in one run,
+# behind the README's tables:
 # `skyfix embed` tiles/s on the same galleries (Brighton, then NAIP, the models in turn, the
 # order rotated every round, so a change in the load of this shared machine hits all alike), Brighton
 # retrieval and refined median error (the drone folder, truth = EXIF GPS; refinement with
@@ -8,7 +9,8 @@
 # at random headings with 8 tried).
 #
 #   bash scripts/int8.sh [OUT_DIR]          # N=200 NAIP queries, SEED=7, ROUNDS=2
-#   TAGS="f32 bf16" bash scripts/int8.sh    # f32 and the bf16 model only (f32 comes first)
+#   TAGS="f32 bf16" bash scripts/int8.sh    # f32 and the bf16 model only (f32 comes first;
+#                                           # a tag T is the model dinov2-vits14-T)
 #
 # Writes OUT_DIR/*.json (embed and eval reports) and prints a Markdown table.
 set -euo pipefail
@@ -23,7 +25,7 @@ O=${1:-target/int8}
 N=${N:-200}
 SEED=${SEED:-7}
 ROUNDS=${ROUNDS:-2}
-read -r -a TAGS <<<"${TAGS:-f32 int8 bf16}"
+read -r -a TAGS <<<"${TAGS:-f32 int8 int8-static bf16}"
 [ "${TAGS[0]}" = f32 ] || { echo "int8.sh: TAGS must start with f32 (the reference)" >&2; exit 2; }
 mkdir -p "$O"
 NAIP2009=$(ls "$D"/naip_nd/m_4709963_se_14_1_2009*.tif)
