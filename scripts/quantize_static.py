@@ -26,7 +26,7 @@ none of Brighton or NAIP, the sets that measure accuracy):
     python quantize_static.py models/vit_s_focus.onnx /tmp/q.onnx \
         --smooth models/dinov2-vits14-int8.smooth.json \
         --calib xbd2009.sqlite --calib xbd2011.sqlite --calib colorado.sqlite --n 64 \
-        --method entropy --per-channel --no-output-q --const-matmul-only --no-preprocess \
+        --method minmax --per-channel --no-output-q --const-matmul-only --no-preprocess \
         --write-ranges models/dinov2-vits14-int8-static.ranges.json
 
     python quantize_static.py SRC DST (--calib G1.sqlite [--calib G2.sqlite] | --ranges FILE)

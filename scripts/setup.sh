@@ -99,7 +99,7 @@ done
 INT8=models/vit_s_focus_int8.onnx
 INT8_SHA=eb429a36e1ecc4fea95b4ef0700d9943c82e5274bc99699350a0cabd6c67d852
 STATIC=models/vit_s_focus_int8_static.onnx
-STATIC_SHA=86cb5ff5d0feee76692855720b7630c55ca275f6021c0172128d41952c2045d9
+STATIC_SHA=0063e1a4b297ad6d24f07d45c181d5d8b8b03881b9f9e44dc097a12966620f98
 SMOOTH=models/dinov2-vits14-int8.smooth.json
 VENV=.cache/quantize-venv
 LOG=.cache/quantize.log
