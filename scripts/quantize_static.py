@@ -248,12 +248,16 @@ def main() -> int:
             extra_options=extra,
         )
         if overrides:
-            missing = sorted(set(overrides) - set(activation_ranges(part)))
-            if missing:
-                os.remove(part)
-                print(f"quantize_static: {a.ranges} names tensors the model does not quantize: "
-                      f"{', '.join(missing[:3])}", file=sys.stderr)
-                return 1
+            # Every quantized activation has a committed scale, and every committed scale a
+            # quantized activation (one without would have been calibrated on the dummy image).
+            made = set(activation_ranges(part))
+            for names, what in ((set(overrides) - made, "names tensors the model does not quantize"),
+                                (made - set(overrides), "has no scale for quantized tensors")):
+                if names:
+                    os.remove(part)
+                    print(f"quantize_static: {a.ranges} {what}: {', '.join(sorted(names)[:3])}",
+                          file=sys.stderr)
+                    return 1
         if a.write_ranges:
             write_ranges(part, a.write_ranges)
     return keep_if_complete(part, a.dst, "quantize_static")
