@@ -428,21 +428,8 @@ fn int8_static_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model()
     assert_eq!(rep["embedded"], tiles);
 
     // The int8 file is the one scripts/setup.sh makes and pins.
-    let setup =
-        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/setup.sh")).unwrap();
-    let pinned = setup
-        .lines()
-        .find_map(|l| l.strip_prefix("INT8_SHA="))
-        .expect("setup.sh pins INT8_SHA");
-    let info: Value =
-        serde_json::from_str(env.ok(&["info", "--db", &db, "--json"]).trim()).unwrap();
-    let int8 = info["models"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|m| m["id"] == "dinov2-vits14-int8")
-        .expect("int8 model recorded");
-    assert_eq!(int8["file_sha256"], pinned);
+    let int8 = recorded_model(&env, &db, "dinov2-vits14-int8");
+    assert_eq!(int8["file_sha256"], pinned_sha("INT8_SHA"));
     assert_eq!(int8["embedded"], tiles);
 
     // Tile by tile, the int8 vector against the f32 one.
@@ -464,19 +451,8 @@ fn int8_static_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model()
     let rep = embed_json(&env, &db, "dinov2-vits14-int8-static");
     assert_eq!(rep["model"], "dinov2-vits14-int8-static");
     assert_eq!(rep["embedded"], tiles);
-    let pinned = setup
-        .lines()
-        .find_map(|l| l.strip_prefix("STATIC_SHA="))
-        .expect("setup.sh pins STATIC_SHA");
-    let info: Value =
-        serde_json::from_str(env.ok(&["info", "--db", &db, "--json"]).trim()).unwrap();
-    let recorded = info["models"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|m| m["id"] == "dinov2-vits14-int8-static")
-        .expect("static int8 model recorded");
-    assert_eq!(recorded["file_sha256"], pinned);
+    let recorded = recorded_model(&env, &db, "dinov2-vits14-int8-static");
+    assert_eq!(recorded["file_sha256"], pinned_sha("STATIC_SHA"));
     let stat = cosines_to_f32(&db, "dinov2-vits14-int8-static");
     assert_eq!(stat.len() as i64, tiles);
     let (smin, serr) = min_and_mean_error(&stat);
@@ -522,6 +498,30 @@ fn int8_static_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model()
         (rep["embedded"].as_i64(), rep["existing"].as_i64()),
         (Some(0), Some(tiles))
     );
+}
+
+/// The sha256 that scripts/setup.sh pins in its line `VAR=...`.
+fn pinned_sha(var: &str) -> String {
+    let setup =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/setup.sh")).unwrap();
+    let prefix = format!("{var}=");
+    setup
+        .lines()
+        .find_map(|l| l.strip_prefix(prefix.as_str()))
+        .unwrap_or_else(|| panic!("setup.sh pins {var}"))
+        .to_string()
+}
+
+/// Model `id`'s entry in `skyfix info --db DB --json`.
+fn recorded_model(env: &Env, db: &str, id: &str) -> Value {
+    let info: Value = serde_json::from_str(env.ok(&["info", "--db", db, "--json"]).trim()).unwrap();
+    info["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["id"] == id)
+        .unwrap_or_else(|| panic!("model {id} recorded"))
+        .clone()
 }
 
 /// `skyfix embed --db DB --model MODEL --quiet --json`, its report.
