@@ -31,7 +31,6 @@ use std::path::Path;
 use std::time::Instant;
 
 use ort::session::builder::GraphOptimizationLevel;
-use ort::session::Session;
 use ort::value::Tensor;
 
 use skyfix::embed::{onnx, preprocess_into, Manifest, Provider};
@@ -74,11 +73,8 @@ fn measure(m: &Manifest, bytes: &[u8], c: Config, batches: &[Vec<f32>]) -> f64 {
     if c.static_dims {
         graph = onnx::with_static_dims(&graph).unwrap_or(graph);
     }
-    let b = match m.runs_on() {
-        Provider::Cpu => Session::builder().unwrap().with_intra_threads(c.threads),
-        Provider::Openvino => skyfix::embed::model_session_builder(m, c.threads),
-    };
-    let b = b
+    // skyfix's own builder (its provider and threads); the spinning is set again below.
+    let b = skyfix::embed::model_session_builder(m, c.threads)
         .unwrap()
         .with_intra_op_spinning(c.spinning)
         .unwrap()
