@@ -55,7 +55,8 @@ pub enum Precision {
     /// bfloat16 products with f32 accumulation: the graph runs on ONNX Runtime's OpenVINO
     /// execution provider (shipped beside the library by `scripts/setup.sh`) with OpenVINO's
     /// bf16 inference precision, which uses AMX or AVX-512 BF16 where the CPU has them; on a
-    /// CPU without them OpenVINO runs the graph in f32.
+    /// CPU without them (where OpenVINO would emulate bf16, far slower than f32) skyfix runs
+    /// the graph at f32 and says so once on stderr.
     Bf16,
 }
 
@@ -405,6 +406,17 @@ mod tests {
         let mut same = stat.clone();
         same.id = default.id.clone();
         same.model = default.model.clone();
+        same.provider = None;
+        assert_eq!(same.to_toml(), default.to_toml());
+
+        // The OpenVINO f32 model: the default's file and precision on OpenVINO.
+        let ov = Manifest::shipped_in(&dir, "dinov2-vits14-openvino").unwrap();
+        assert_eq!(
+            (ov.provider, ov.precision, ov.runs_on()),
+            (Some(Provider::Openvino), None, Provider::Openvino)
+        );
+        let mut same = ov.clone();
+        same.id = default.id.clone();
         same.provider = None;
         assert_eq!(same.to_toml(), default.to_toml());
 

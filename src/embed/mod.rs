@@ -146,6 +146,11 @@ pub fn session_builder(threads: usize) -> ort::Result<ort::session::builder::Ses
 /// - no precision: `FP32`, OpenVINO's f32 inference precision, under which it still runs
 ///   a QDQ graph's quantized products in int8 (the static int8 model: about 62 tiles/s on
 ///   the same CPU; README, "Static int8 model").
+///
+/// On a CPU without native bf16 ([`native_bf16`]) a bf16 manifest runs at `FP32` too, with
+/// one warning on stderr: OpenVINO emulates bf16 there, 0.11 tiles/s against 9.3 for f32 on
+/// an Ice Lake Xeon (AVX-512 VNNI, no AVX-512 BF16), and f32 gives the bf16 vectors within
+/// their rounding (cosine at least 0.9998), so a bf16 gallery stays usable on such a CPU.
 pub fn model_session_builder(
     m: &Manifest,
     threads: usize,
@@ -160,14 +165,49 @@ pub fn model_session_builder(
     let ep = OpenVINOExecutionProvider::default()
         .with_device_type("CPU")
         .with_num_threads(threads);
-    let ep = match m.precision {
+    let precision = inference_precision(m.precision, native_bf16());
+    let ep = match precision {
         Some(Precision::Bf16) => ep.with_precision("ACCURACY").with_arbitrary_config(
             "load_config",
             r#"{"CPU":{"INFERENCE_PRECISION_HINT":"bf16"}}"#,
         ),
         None => ep.with_precision("FP32"),
     };
-    b.with_execution_providers([ep.build().error_on_failure()])
+    let b = b.with_execution_providers([ep.build().error_on_failure()])?;
+    if m.precision.is_some() && precision.is_none() {
+        static WARNED: std::sync::Once = std::sync::Once::new();
+        WARNED.call_once(|| {
+            eprintln!(
+                "warning: model {}: this CPU has no bf16 instructions (AVX-512 BF16 or AMX): \
+                 it runs at f32 (the same vectors within bf16 rounding, at f32 speed; \
+                 OpenVINO's emulated bf16 is about 80x slower)",
+                m.id
+            )
+        });
+    }
+    Ok(b)
+}
+
+/// The precision OpenVINO is asked for: the manifest's, except bf16 on a CPU without native
+/// bf16, which runs at f32 (see [`model_session_builder`]).
+fn inference_precision(wanted: Option<Precision>, native_bf16: bool) -> Option<Precision> {
+    wanted.filter(|p| match p {
+        Precision::Bf16 => native_bf16,
+    })
+}
+
+/// Whether this CPU has bf16 products in hardware: AVX-512 BF16 (every CPU with AMX has it
+/// too). OpenVINO uses them, or AMX, for a bf16 inference precision and emulates bf16 on
+/// any other CPU.
+pub fn native_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 impl Embedder {
@@ -660,6 +700,15 @@ pub fn query_embedder(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn bf16_runs_at_bf16_only_where_the_cpu_has_it() {
+        let bf16 = Some(Precision::Bf16);
+        assert_eq!(inference_precision(bf16, true), bf16);
+        assert_eq!(inference_precision(bf16, false), None);
+        assert_eq!(inference_precision(None, true), None);
+        assert_eq!(inference_precision(None, false), None);
+    }
 
     fn manifest(pooling: Pooling, dim: usize) -> Manifest {
         Manifest {
