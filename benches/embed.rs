@@ -1,7 +1,8 @@
-//! Inference throughput of the f32, int8 (dynamic), static int8 and bf16 DINOv2-S, and the
-//! ONNX Runtime session options that matter for them, side by side in one run on the same
-//! real tiles (Brighton orthophoto, 256 px tiles resized to 224, in batches of `skyfix
-//! embed`'s default). The static int8 and bf16 models run on the OpenVINO execution provider
+//! Inference throughput of the f32, int8 (dynamic), static int8, bf16 and OpenVINO f32
+//! DINOv2-S, and the ONNX Runtime session options that matter for them, side by side in one
+//! run on the same real tiles (Brighton orthophoto, 256 px tiles resized to 224, in batches
+//! of `skyfix embed`'s default). The static int8, bf16 and OpenVINO f32 models run on the
+//! OpenVINO execution provider
 //! (`skyfix::embed::model_session_builder`), so the CPU provider's options (optimisation
 //! levels, spinning) do not apply to them and are not measured for them:
 //!
@@ -150,6 +151,7 @@ fn main() {
         ("int8", "dinov2-vits14-int8"),
         ("int8 static", "dinov2-vits14-int8-static"),
         ("bf16", "dinov2-vits14-bf16"),
+        ("f32 openvino", "dinov2-vits14-openvino"),
     ]
     .map(|(col, name)| (col, Manifest::from_arg(Some(Path::new(name))).unwrap()));
     let per = 3 * (models[0].1.input_size as usize).pow(2);

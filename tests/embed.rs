@@ -466,8 +466,37 @@ fn int8_static_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model()
     );
     assert!(serr > 1e-6, "the static int8 model gave the f32 vectors");
 
-    // The bf16 model: the f32 file through OpenVINO, far closer to f32 than int8 is.
-    let rep = embed_json(&env, &db, "dinov2-vits14-bf16");
+    // The bf16 model: the f32 file through OpenVINO, far closer to f32 than int8 is. On a CPU
+    // without bf16 instructions it runs at f32 (OpenVINO would emulate bf16, about 80x
+    // slower) and says so once on stderr; elsewhere stderr stays empty.
+    let cpu = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let native = cpu.contains("avx512_bf16");
+    assert_eq!(native, skyfix::embed::native_bf16());
+    let out = env
+        .cmd(&[
+            "embed",
+            "--db",
+            &db,
+            "--model",
+            "dinov2-vits14-bf16",
+            "--quiet",
+            "--json",
+        ])
+        .env_remove("ORT_LOG")
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let said = String::from_utf8_lossy(&out.stderr);
+    if native {
+        assert_eq!(said, "", "bf16 on a CPU with bf16 instructions");
+    } else {
+        assert_eq!(said.lines().count(), 1, "{said}");
+        assert!(
+            said.starts_with("warning: model dinov2-vits14-bf16: ") && said.contains("runs at f32"),
+            "{said}"
+        );
+    }
+    let rep: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(rep["model"], "dinov2-vits14-bf16");
     assert_eq!(rep["embedded"], tiles);
     let bf16 = cosines_to_f32(&db, "dinov2-vits14-bf16");
@@ -476,12 +505,26 @@ fn int8_static_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model()
     eprintln!("bf16 vs f32 on {tiles} Brighton tiles: cosine min {bmin:.5}, mean error {berr:.2e}");
     assert!(bmin > 0.999 && berr < 1e-4, "min {bmin}, mean error {berr}");
     assert!(berr < err / 4.0, "bf16 error {berr} against int8 {err}");
-    // Where the CPU has bf16 units, OpenVINO uses them: not the f32 vectors (elsewhere it
-    // runs the graph in f32, so the vectors may be f32's).
-    let cpu = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    if cpu.contains("amx_bf16") || cpu.contains("avx512_bf16") {
+    // Where the CPU has bf16 units, OpenVINO uses them: not the f32 vectors (elsewhere the
+    // graph runs in f32, so the vectors are f32's within rounding).
+    if native {
         assert!(berr > 1e-7, "bf16 gave the f32 vectors (mean error {berr})");
+    } else {
+        assert!(berr < 1e-5, "bf16 at f32: mean error {berr}");
     }
+
+    // The f32 file and precision on OpenVINO: the f32 vectors within f32 rounding (its sums
+    // run in another order).
+    let rep = embed_json(&env, &db, "dinov2-vits14-openvino");
+    assert_eq!(rep["embedded"], tiles);
+    let ov = cosines_to_f32(&db, "dinov2-vits14-openvino");
+    assert_eq!(ov.len() as i64, tiles);
+    let (omin, oerr) = min_and_mean_error(&ov);
+    eprintln!("OpenVINO f32 vs f32 on {tiles} Brighton tiles: cosine min {omin:.6}, mean error {oerr:.2e}");
+    assert!(
+        omin > 0.9999 && oerr < 1e-5,
+        "min {omin}, mean error {oerr}"
+    );
 
     // A bare name that is a manifest file where skyfix runs still loads that file.
     let mine = env.path("mine");
