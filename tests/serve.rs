@@ -234,6 +234,8 @@ fn serve_answers_like_locate_and_keeps_the_track_like_track() {
     assert_eq!(h["frames"]["out"], 3);
     assert_eq!(h["frames"]["dropped"], 0);
     assert_eq!(h["gallery"]["tiles"], 854);
+    // The model ran on its query shapes before the first photo came.
+    assert!(f(&h["model"]["warmup_ms"]) > 0.0, "{}", h["model"]);
     assert!(f(&h["last_fix_age_s"]) < 600.0);
     let (status, metrics) = srv.request("GET", "/metrics", b"");
     assert_eq!(status, 200);

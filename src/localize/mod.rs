@@ -623,6 +623,29 @@ impl Locator {
         out
     }
 
+    /// Runs the model once on a blank image for each batch size a query makes: one image (a
+    /// known heading), and the batches of `rotations` headings (up to
+    /// [`validate::ROTATION_BATCH`] at a time). A runtime that compiles a shape when it
+    /// first meets it (OpenVINO: about 100 ms more on the first photo for the static int8
+    /// model, `cargo bench --bench locate`) then does it before the first real photo, as
+    /// `serve` wants. Returns the time taken, ms.
+    pub fn warm_up(&mut self, rotations: usize) -> Result<f64> {
+        let t = std::time::Instant::now();
+        let s = self.embedder.manifest.input_size;
+        let img = image::RgbImage::from_pixel(s, s, image::Rgb([128, 128, 128]));
+        let batch = validate::ROTATION_BATCH;
+        let mut sizes = vec![1, rotations.clamp(1, batch)];
+        if rotations > batch && !rotations.is_multiple_of(batch) {
+            sizes.push(rotations % batch);
+        }
+        sizes.sort_unstable();
+        sizes.dedup();
+        for n in sizes {
+            self.embedder.embed_masked(&vec![&img; n], &[])?;
+        }
+        Ok(t.elapsed().as_secs_f64() * 1e3)
+    }
+
     /// Embeds every variant of `p` (one batch of up to [`validate::ROTATION_BATCH`]).
     fn embed_query(&mut self, p: &Prepared) -> Result<Embedded> {
         let t = std::time::Instant::now();

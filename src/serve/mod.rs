@@ -271,7 +271,7 @@ impl Shared {
 
 /// Runs the server until Ctrl-C (then [`Error::Interrupted`]): HTTP and the watched folder
 /// on threads of their own, frames located on this one.
-pub fn run(loc: Locator, opts: ServeOptions, report: Arc<dyn Report>) -> Result<()> {
+pub fn run(mut loc: Locator, opts: ServeOptions, report: Arc<dyn Report>) -> Result<()> {
     opts.track.validate()?;
     crate::value::count("max-upload-mib", (opts.max_upload >> 20) as usize, 1, 256)?;
     let listener = match &opts.http {
@@ -283,6 +283,8 @@ pub fn run(loc: Locator, opts: ServeOptions, report: Arc<dyn Report>) -> Result<
     };
     let watcher = opts.watch.as_deref().map(watch::Watcher::new).transpose()?;
     let link = opts.mavlink.clone().map(mavlink::Link::open).transpose()?;
+    // The model meets its query shapes before the first photo does.
+    let warmup_ms = loc.warm_up(opts.track.locate.query.rotations)?;
     let uploads = std::env::temp_dir().join(format!("skyfix-serve-{}", std::process::id()));
     std::fs::create_dir_all(&uploads).map_err(|e| Error::Output {
         path: uploads.clone(),
@@ -291,7 +293,7 @@ pub fn run(loc: Locator, opts: ServeOptions, report: Arc<dyn Report>) -> Result<
     let shared = Arc::new(Shared {
         queue: queue::Latest::default(),
         stats: Mutex::new(Stats::default()),
-        about: about(&loc),
+        about: about(&loc, warmup_ms),
         report,
         base: opts.track.locate.clone(),
         uploads: uploads.clone(),
@@ -326,14 +328,15 @@ pub fn run(loc: Locator, opts: ServeOptions, report: Arc<dyn Report>) -> Result<
     Err(Error::Interrupted)
 }
 
-/// The gallery and model served, for `/health`.
-fn about(loc: &Locator) -> serde_json::Value {
+/// The gallery and model served, for `/health` (`warmup_ms`: [`Locator::warm_up`]'s time).
+fn about(loc: &Locator, warmup_ms: f64) -> serde_json::Value {
     let mut epochs: Vec<&String> = loc.epoch_mosaics.keys().collect();
     epochs.sort();
     json!({
         "gallery": {"path": loc.db, "tiles": loc.index.len(), "zoom": loc.params.zoom,
                     "spacing_m": loc.params.spacing_m, "epochs": epochs},
-        "model": {"id": loc.index.model, "dim": loc.embedder.manifest.dim},
+        "model": {"id": loc.index.model, "dim": loc.embedder.manifest.dim,
+                  "warmup_ms": warmup_ms},
     })
 }
 
