@@ -2,9 +2,9 @@
 //! DINOv2-S, and the ONNX Runtime session options that matter for them, side by side in one
 //! run on the same real tiles (Brighton orthophoto, 256 px tiles resized to 224, in batches
 //! of `skyfix embed`'s default). The static int8, bf16 and OpenVINO f32 models run on the
-//! OpenVINO execution provider
-//! (`skyfix::embed::model_session_builder`), so the CPU provider's options (optimisation
-//! levels, spinning) do not apply to them and are not measured for them:
+//! OpenVINO execution provider (`skyfix::embed::model_session_builder`), so the CPU
+//! provider's options (optimisation levels, spinning) do not apply to them and are not
+//! measured for them:
 //!
 //! - batches of 8 (the default) against 16 (the default before);
 //! - intra-op threads: one vs all cores (what skyfix uses);

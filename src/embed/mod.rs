@@ -202,7 +202,7 @@ fn inference_precision(wanted: Option<Precision>, native_bf16: bool) -> Option<P
 pub fn native_bf16() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx512bf16")
+        std::is_x86_feature_detected!("avx512bf16")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
