@@ -282,6 +282,59 @@ fn refinement_keeps_its_budget_and_reuses_windows() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("refine-budget-ms"));
 }
 
+/// A candidate's window that cuts part of the photo off gives a weak fit: refinement then
+/// centres one more window where that fit put the photo and matches there as guided by it.
+/// DJI_0023's first candidate lies 33 m off, and its window's fit (15 inliers, README) is
+/// below `--min-inliers 20`; the re-centred window's is not, and lands within metres of the
+/// EXIF GPS.
+#[test]
+fn a_weak_fit_gets_a_window_centred_on_it() {
+    let env = Env::new();
+    let db = util::brighton_gallery();
+    let photo = &util::brighton_photos()[5];
+    let p = photo.display().to_string();
+    let r = &env.json_lines(&[
+        "locate",
+        "--db",
+        db.to_str().unwrap(),
+        "--no-gps-prior",
+        "--refine-candidates",
+        "1",
+        "--min-inliers",
+        "20",
+        "--json",
+        &p,
+    ])[0];
+    let a = &r["refinement"];
+    assert_eq!(a["recentred"], true, "{a}");
+    assert_eq!(a["windows"], 2, "{a}");
+    assert_eq!(r["refined"], true, "{r}");
+    assert!(a["result"]["inliers"].as_u64().unwrap() >= 20, "{a}");
+    let (lat, lon) = util::gdal_gps(photo);
+    let e = skyfix::geo::distance_m(
+        lat,
+        lon,
+        r["lat"].as_f64().unwrap(),
+        r["lon"].as_f64().unwrap(),
+    );
+    // Measured: 0.7 m.
+    assert!(e < 3.0, "{e:.1} m from the EXIF GPS");
+    // A first window whose fit passes is the only one.
+    let r = &env.json_lines(&[
+        "locate",
+        "--db",
+        db.to_str().unwrap(),
+        "--no-gps-prior",
+        "--refine-candidates",
+        "1",
+        "--json",
+        &p,
+    ])[0];
+    assert_eq!(r["refinement"]["recentred"], false, "{r}");
+    assert_eq!(r["refinement"]["windows"], 1, "{r}");
+    assert_eq!(r["refined"], true, "{r}");
+}
+
 #[test]
 fn locate_formats_and_bad_images() {
     let env = Env::new();

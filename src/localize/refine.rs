@@ -80,6 +80,12 @@ const SIFT_SIGMA: f64 = 1.6;
 const SIGMA_FLOOR_PX: f64 = 0.5;
 const SIGMA_RMS_GAIN: f64 = 2.0;
 
+/// A fit below `min_inliers` with at least this many inliers places the photo well enough
+/// to centre one more window on when no candidate's window gave a good fit (chance fits
+/// have 6-8).
+const RECENTRE_FLOOR: usize = 10;
+/// The guide of that window: its radius in standard errors of the weak fit.
+const RECENTRE_SIGMAS: f64 = 3.0;
 /// A fit with this many times `min_inliers` is clearly beyond chance (chance fits have 6-8
 /// inliers on every set measured): the candidates after it are not tried.
 const CLEAR_FIT_FACTOR: usize = 2;
@@ -214,6 +220,9 @@ pub struct Attempt {
     pub ms: f64,
     /// Why it stopped early; null when every candidate was tried.
     pub stopped: Option<Stop>,
+    /// Whether a window was centred where the best sub-threshold fit put the photo (tried
+    /// when no candidate's own window gave an accepted fit).
+    pub recentred: bool,
     pub result: Option<Refinement>,
 }
 
@@ -227,6 +236,7 @@ impl Attempt {
             best_inliers: 0,
             ms: 0.0,
             stopped: None,
+            recentred: false,
             result: None,
         }
     }
@@ -451,24 +461,56 @@ impl Refiner {
         t: &Target,
         p: &Prepared,
         o: &RefineOptions,
-    ) -> Result<(usize, Option<Refinement>)> {
+    ) -> Result<(usize, Option<Refinement>, Option<Placement>)> {
         let (win, w) = (&c.win, &c.features);
         let qf = q.features.as_ref().expect("made before unguided matching");
         if qf.kp.len() < 2 || w.kp.len() < 2 {
-            return Ok((0, None));
+            return Ok((0, None, None));
         }
         let (src, dst) = self.pairs(qf, w)?;
-        if src.len() < o.min_inliers.max(4) {
-            return Ok((0, None));
+        if src.len() < RECENTRE_FLOOR.min(o.min_inliers).max(4) {
+            return Ok((0, None, None));
         }
         let Some(fit) = fit(&src, &dst, q.nadir)? else {
-            return Ok((0, None));
+            return Ok((0, None, None));
         };
         if fit.inliers < o.min_inliers {
-            return Ok((fit.inliers, None));
+            // Where this fit puts the photo, if it is a plausible placement: a window centred
+            // there may hold what this one cut off.
+            let near = (fit.inliers >= RECENTRE_FLOOR)
+                .then(|| self.placement(q, win, &fit))
+                .flatten();
+            return Ok((fit.inliers, None, near));
         }
         let n = src.len();
-        Ok(self.accept(q, win, t, p, o, fit, n))
+        let (inliers, r) = self.accept(q, win, t, p, o, fit, n);
+        Ok((inliers, r, None))
+    }
+
+    /// Where a weak fit puts the photo, when its scale is plausible and the photo's centre
+    /// falls inside the window; with the footprint known, a guide for matching there: the
+    /// fit's heading, and a radius of `RECENTRE_SIGMAS` of its standard error plus what its
+    /// scale's departure from the footprint's moves the photo's corners (guided matching
+    /// predicts at the footprint's scale).
+    fn placement(&self, q: &PhotoSide, win: &Win, fit: &Fit) -> Option<Placement> {
+        let (u, v) = fit.map(q.centre.0, q.centre.1);
+        let inside =
+            (0.0..f64::from(win.px.0)).contains(&u) && (0.0..f64::from(win.px.1)).contains(&v);
+        if !inside || !plausible_scale(q, win, fit.scale) {
+            return None;
+        }
+        let (lat, lon, heading_deg) = pose(q, win, fit);
+        let guide = q.gsd.map(|g| {
+            let expected = g / q.f / win.res_m;
+            let corner_m =
+                f64::from(q.gray.width()).hypot(f64::from(q.gray.height())) / 2.0 * g / q.f;
+            Guide {
+                heading_deg,
+                radius_m: RECENTRE_SIGMAS * fit_sigma_m(win, fit)
+                    + (fit.scale / expected - 1.0).abs() * corner_m,
+            }
+        });
+        Some(Placement { lat, lon, guide })
     }
 
     /// The refinement a fit gives, when its scale is plausible (window px per small-photo
@@ -484,28 +526,16 @@ impl Refiner {
         fit: Fit,
         matches: usize,
     ) -> (usize, Option<Refinement>) {
-        let plausible = match q.gsd {
-            Some(g) => {
-                let expected = g / q.f / win.res_m;
-                (expected / SCALE_TOLERANCE..=expected * SCALE_TOLERANCE).contains(&fit.scale)
-            }
-            None => SCALE_RANGE_UNKNOWN.contains(&fit.scale),
-        };
-        if fit.inliers < o.min_inliers || !plausible {
+        if fit.inliers < o.min_inliers || !plausible_scale(q, win, fit.scale) {
             return (fit.inliers, None);
         }
-        let (cx, cy) = q.centre;
-        let (u, v) = fit.map(cx, cy);
-        let (u_up, v_up) = fit.map(cx, cy - 10.0);
-        let (mx, my) = (win.merc[0] + u * win.merc_px, win.merc[3] - v * win.merc_px);
-        let (lat, lon) = geo::from_mercator(mx, my);
+        let (lat, lon, heading_deg) = pose(q, win, &fit);
         let gsd = fit.scale * win.res_m * q.sx;
         let r = Refinement {
             lat,
             lon,
-            heading_deg: (u_up - u).atan2(-(v_up - v)).to_degrees().rem_euclid(360.0),
-            sigma_m: win.res_m
-                * (SIGMA_FLOOR_PX + SIGMA_RMS_GAIN * fit.rms_px / (fit.inliers as f64).sqrt()),
+            heading_deg,
+            sigma_m: fit_sigma_m(win, &fit),
             tile_id: t.id,
             inliers: fit.inliers,
             matches,
@@ -600,15 +630,44 @@ impl Refiner {
         let (mut best_inliers, mut cached, mut from_store, mut stopped) = (0, 0, 0, None);
         // The slowest window so far predicts the next one's cost.
         let mut window_ms: f64 = 0.0;
-        for t in targets.iter().take(o.candidates) {
-            let side_m = window_side(
+        let mut list: Vec<Target> = targets.iter().take(o.candidates).cloned().collect();
+        // The best sub-threshold placement: (inliers, where, the candidate it came from).
+        let mut near: Option<(usize, Placement, usize)> = None;
+        let (mut pushed, mut recentred) = (false, false);
+        let mut i = 0;
+        let side_of = |t: &Target, q: &PhotoSide| {
+            window_side(
                 (t.width_m * o.window_factor)
                     .max(q.footprint_long.map_or(0.0, |l| FOOTPRINT_MARGIN * l)),
-            );
-            let seen = tried.iter().any(|&(la, lo, s)| {
-                geo::distance_m(la, lo, t.lat, t.lon) < TRIED_OVERLAP * s.min(side_m)
-            });
-            if seen {
+            )
+        };
+        loop {
+            if i == list.len() {
+                // Nothing fitted well enough: one more window, centred where the best weak
+                // fit put the photo, so that all of the photo can match (the window of a
+                // candidate tile tens of metres off cuts part of it off), and matched as
+                // guided by that fit where the footprint is known (denser features, each
+                // paired only near where the fit puts it).
+                let Some((_, pl, from)) = near.take().filter(|_| best.is_none()) else {
+                    break;
+                };
+                let t = &list[from];
+                let side_m = side_of(t, &q);
+                // Unguided (the footprint unknown), only where no window was tried.
+                let seen = pl.guide.is_none() && near_tried(&tried, pl.lat, pl.lon, side_m);
+                if seen || !self.can_centre(&t.epoch, pl.lat, pl.lon, side_m) {
+                    break;
+                }
+                let mut r = t.clone();
+                (r.lat, r.lon, r.guide) = (pl.lat, pl.lon, pl.guide);
+                list.push(r);
+                pushed = true;
+            }
+            let t = &list[i];
+            i += 1;
+            let side_m = side_of(t, &q);
+            // A guided window matches differently from the unguided one it lies in.
+            if t.guide.is_none() && near_tried(&tried, t.lat, t.lon, side_m) {
                 continue;
             }
             let elapsed = t0.elapsed().as_secs_f64() * 1e3;
@@ -617,6 +676,8 @@ impl Refiner {
                 break;
             }
             tried.push((t.lat, t.lon, side_m));
+            // The re-centred window is the last one.
+            recentred = pushed;
             // Guided matching needs the footprint (it predicts where features go).
             let guided = t.guide.zip(q.gsd);
             let source = self.window_features(t, side_m, zoom, o, tile_image, guided.is_some())?;
@@ -631,10 +692,18 @@ impl Refiner {
                 q.features = Some(self.features(&q.gray, None)?);
             }
             let c = &self.cache.back().expect("just used").1;
-            let (inliers, r) = match guided {
-                Some((g, gsd)) => self.verify_guided(&q, c, gsd, t, p, o, g)?,
+            let (inliers, r, placed) = match guided {
+                Some((g, gsd)) => {
+                    let (n, r) = self.verify_guided(&q, c, gsd, t, p, o, g)?;
+                    (n, r, None)
+                }
                 None => self.verify(&q, c, t, p, o)?,
             };
+            if let Some(at) = placed {
+                if near.as_ref().is_none_or(|(n, _, _)| inliers > *n) {
+                    near = Some((inliers, at, i - 1));
+                }
+            }
             window_ms = window_ms.max(t0.elapsed().as_secs_f64() * 1e3 - elapsed);
             best_inliers = best_inliers.max(inliers);
             if let Some(r) = r {
@@ -661,6 +730,7 @@ impl Refiner {
             best_inliers,
             ms: t0.elapsed().as_secs_f64() * 1e3,
             stopped,
+            recentred,
             result: best,
         })
     }
@@ -720,6 +790,16 @@ impl Refiner {
         Ok(source)
     }
 
+    /// Whether a window can be centred anywhere near a candidate of `epoch`: its mosaic is
+    /// there, or stored features cover the window (an onboard gallery's stored tile is fixed).
+    fn can_centre(&mut self, epoch: &str, lat: f64, lon: f64, side_m: f64) -> bool {
+        self.sources(epoch).is_some()
+            || self
+                .stored
+                .as_ref()
+                .is_some_and(|s| s.has(epoch) && s.covers(epoch, lat, lon, side_m))
+    }
+
     /// The north-up window around a candidate, grey with its validity mask.
     fn window(
         &mut self,
@@ -773,6 +853,50 @@ impl Refiner {
                 Ok((win, image::DynamicImage::ImageRgb8(img).to_luma8(), mask))
             }
         }
+    }
+}
+
+/// Where a weak fit puts the photo, and how to match it there.
+struct Placement {
+    lat: f64,
+    lon: f64,
+    guide: Option<Guide>,
+}
+
+/// Whether a window of side `side_m` centred at (`lat`, `lon`) would repeat a tried one
+/// (centre, side): its centre within `TRIED_OVERLAP` of the smaller side of the other's.
+fn near_tried(tried: &[(f64, f64, f64)], lat: f64, lon: f64, side_m: f64) -> bool {
+    tried
+        .iter()
+        .any(|&(la, lo, s)| geo::distance_m(la, lo, lat, lon) < TRIED_OVERLAP * s.min(side_m))
+}
+
+/// Where a fit puts the photo: its centre's latitude and longitude, and the heading of its
+/// up direction (degrees clockwise from north).
+fn pose(q: &PhotoSide, win: &Win, fit: &Fit) -> (f64, f64, f64) {
+    let (cx, cy) = q.centre;
+    let (u, v) = fit.map(cx, cy);
+    let (u_up, v_up) = fit.map(cx, cy - 10.0);
+    let (mx, my) = (win.merc[0] + u * win.merc_px, win.merc[3] - v * win.merc_px);
+    let (lat, lon) = geo::from_mercator(mx, my);
+    let heading = (u_up - u).atan2(-(v_up - v)).to_degrees().rem_euclid(360.0);
+    (lat, lon, heading)
+}
+
+/// A fit's position uncertainty, 1-sigma per axis, metres.
+fn fit_sigma_m(win: &Win, fit: &Fit) -> f64 {
+    win.res_m * (SIGMA_FLOOR_PX + SIGMA_RMS_GAIN * fit.rms_px / (fit.inliers as f64).sqrt())
+}
+
+/// Whether a fit's scale (window px per small-photo px) is the one the footprint predicts,
+/// within the tolerance, or within the broad range when the footprint is unknown.
+fn plausible_scale(q: &PhotoSide, win: &Win, scale: f64) -> bool {
+    match q.gsd {
+        Some(g) => {
+            let expected = g / q.f / win.res_m;
+            (expected / SCALE_TOLERANCE..=expected * SCALE_TOLERANCE).contains(&scale)
+        }
+        None => SCALE_RANGE_UNKNOWN.contains(&scale),
     }
 }
 
