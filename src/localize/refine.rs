@@ -18,6 +18,11 @@
 //! to `heading_deg` (clockwise from north), and its scale to the ground sample distance and
 //! footprint. Uncertainty, 1-sigma per axis: `res * (0.5 + 2 * rms / sqrt(inliers))`, with
 //! `rms` the inliers' reprojection residual in window pixels and `res` metres per pixel.
+//!
+//! When no candidate's fit is accepted, the best weak one (at least `RECENTRE_FLOOR`
+//! inliers, a plausible scale, the photo's centre inside its window) gets one more window
+//! centred where it puts the photo, matched as guided by it where the footprint is known:
+//! a candidate tens of metres off cuts part of the photo off at its window's edge.
 
 use std::collections::{HashMap, VecDeque};
 use std::path::PathBuf;
