@@ -293,18 +293,22 @@ fn a_weak_fit_gets_a_window_centred_on_it() {
     let db = util::brighton_gallery();
     let photo = &util::brighton_photos()[5];
     let p = photo.display().to_string();
-    let r = &env.json_lines(&[
-        "locate",
-        "--db",
-        db.to_str().unwrap(),
-        "--no-gps-prior",
-        "--refine-candidates",
-        "1",
-        "--min-inliers",
-        "20",
-        "--json",
-        &p,
-    ])[0];
+    // One candidate, no GPS prior, and `extra`.
+    let locate = |extra: &[&str]| {
+        let mut args = vec![
+            "locate",
+            "--db",
+            db.to_str().unwrap(),
+            "--no-gps-prior",
+            "--refine-candidates",
+            "1",
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        args.push(&p);
+        env.json_lines(&args).remove(0)
+    };
+    let r = &locate(&["--min-inliers", "20"]);
     let a = &r["refinement"];
     assert_eq!(a["recentred"], true, "{a}");
     assert_eq!(a["windows"], 2, "{a}");
@@ -320,16 +324,7 @@ fn a_weak_fit_gets_a_window_centred_on_it() {
     // Measured: 0.7 m.
     assert!(e < 3.0, "{e:.1} m from the EXIF GPS");
     // A first window whose fit passes is the only one.
-    let r = &env.json_lines(&[
-        "locate",
-        "--db",
-        db.to_str().unwrap(),
-        "--no-gps-prior",
-        "--refine-candidates",
-        "1",
-        "--json",
-        &p,
-    ])[0];
+    let r = &locate(&[]);
     assert_eq!(r["refinement"]["recentred"], false, "{r}");
     assert_eq!(r["refinement"]["windows"], 1, "{r}");
     assert_eq!(r["refined"], true, "{r}");
