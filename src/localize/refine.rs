@@ -636,9 +636,11 @@ impl Refiner {
         // The slowest window so far predicts the next one's cost.
         let mut window_ms: f64 = 0.0;
         let mut list: Vec<Target> = targets.iter().take(o.candidates).cloned().collect();
+        // The candidates; a target after them is the re-centred one.
+        let candidates = list.len();
         // The best sub-threshold placement: (inliers, where, the candidate it came from).
         let mut near: Option<(usize, Placement, usize)> = None;
-        let (mut pushed, mut recentred) = (false, false);
+        let mut recentred = false;
         let mut i = 0;
         let side_of = |t: &Target, q: &PhotoSide| {
             window_side(
@@ -666,7 +668,6 @@ impl Refiner {
                 let mut r = t.clone();
                 (r.lat, r.lon, r.guide) = (pl.lat, pl.lon, pl.guide);
                 list.push(r);
-                pushed = true;
             }
             let t = &list[i];
             i += 1;
@@ -681,8 +682,7 @@ impl Refiner {
                 break;
             }
             tried.push((t.lat, t.lon, side_m));
-            // The re-centred window is the last one.
-            recentred = pushed;
+            recentred = i > candidates;
             // Guided matching needs the footprint (it predicts where features go).
             let guided = t.guide.zip(q.gsd);
             let source = self.window_features(t, side_m, zoom, o, tile_image, guided.is_some())?;
