@@ -44,6 +44,10 @@ mkdir -p "$O"
 
 # adapted SEED: the name of the gallery adapted with that seed.
 adapted() { if [ "$1" = 1 ]; then echo adapted; else echo "adapted-s$1"; fi; }
+# The galleries evaluated: base (unless BASE=0), then one adapted per seed.
+GALLERIES=()
+[ "${BASE:-1}" = 0 ] || GALLERIES=(base)
+for s in $SEEDS; do GALLERIES+=("$(adapted "$s")"); done
 
 naip() { ls "$D"/naip_nd/m_4709963_se_14_1_"$1"*.tif; }
 
@@ -82,9 +86,6 @@ queries() {
 evaluate() {
     local set=$1 mosaic=$2 g=$3
     case " $SETS " in *" $set "*) ;; *) return 0 ;; esac
-    local models=() seed
-    [ "${BASE:-1}" = 0 ] || models=(base)
-    for seed in $SEEDS; do models+=("$(adapted "$seed")"); done
     for heading in $HEADINGS; do
         local dir
         dir=$(queries "$set" "$mosaic" "$g" "$heading")
@@ -92,7 +93,7 @@ evaluate() {
         fp=$(sed -n 's/.*"footprint_m": *\([0-9.]*\).*/\1/p' "$dir/cut.json")
         local mode=(--known-headings)
         [ "$heading" = random ] && mode=(--rotations 8)
-        for model in "${models[@]}"; do
+        for model in "${GALLERIES[@]}"; do
             local out="$O/${set}_${model}_${heading}.json"
             [ -f "$out" ] || $S eval --db "$O/$g.$model.sqlite" --queries "$dir/queries.csv" \
                 --headings "$dir/headings.csv" --footprint-m "$fp" "${mode[@]}" \
@@ -115,11 +116,10 @@ evaluate naip2015 "$(naip 2015)" naip
 evaluate naip2020 "$(naip 2020)" naip
 evaluate xbd2011 "$D/xbd_joplin/joplin-tornado_00000000_post.tif" xbd
 
-python3 - "$O" "$MODEL" "$SETS" "$HEADINGS" "$SEEDS" <<'EOF'
+python3 - "$O" "$MODEL" "$SETS" "$HEADINGS" "${GALLERIES[*]}" <<'EOF'
 import json, sys, os
 o, model = sys.argv[1], sys.argv[2]
-sets_on, headings, seeds = sys.argv[3].split(), sys.argv[4].split(), sys.argv[5].split()
-fitted = ["adapted" if s == "1" else f"adapted-s{s}" for s in seeds]
+sets_on, headings, galleries = sys.argv[3].split(), sys.argv[4].split(), sys.argv[5].split()
 sets = [("naip2015", "NAIP 2009+2010+2014 gallery, 2015 queries"),
         ("naip2020", "NAIP 2009+2010+2014 gallery, 2020 queries"),
         ("xbd2011", "xBD Joplin 2009 QuickBird gallery, 2011 WorldView-2 queries")]
@@ -127,9 +127,7 @@ print("| queries | heading | model | R@1 | R@10 | refined | median fix error | p
 print("|---|---|---|---|---|---|---|---|---|")
 for s, label in [(s, label) for s, label in sets if s in sets_on]:
     for h in headings:
-        for m in ["base"] + fitted:
-            if not os.path.exists(os.path.join(o, f"{s}_{m}_{h}.json")):
-                continue  # BASE=0
+        for m in galleries:
             r = json.load(open(os.path.join(o, f"{s}_{m}_{h}.json")))
             e = r["error_m"]
             print(f"| {label} | {'known (north-up)' if h == 'north' else 'random, 8 tried'} "
