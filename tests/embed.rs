@@ -466,10 +466,62 @@ fn int8_static_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model()
     );
     assert!(serr > 1e-6, "the static int8 model gave the f32 vectors");
 
+    // Its int8 products are fast with AVX-512 or AVX-VNNI; with AVX2 alone OpenVINO runs
+    // them slower than f32, and skyfix says so once on stderr (the model still runs). Capping
+    // OpenVINO's instructions as oneDNN does (ONEDNN_MAX_CPU_ISA) gives that case on any CPU.
+    let cpu = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let flag = |f: &str| cpu.split_whitespace().any(|w| w == f);
+    let fast_int8 = flag("avx512bw") || flag("avx_vnni");
+    assert_eq!(fast_int8, skyfix::embed::Int8Isa::cpu().fast());
+    let static_embed = |cap: Option<&str>| {
+        let mut c = env.cmd(&[
+            "embed",
+            "--db",
+            &db,
+            "--model",
+            "dinov2-vits14-int8-static",
+            "--quiet",
+            "--json",
+        ]);
+        c.env_remove("ORT_LOG").env_remove("ONEDNN_MAX_CPU_ISA");
+        if let Some(cap) = cap {
+            c.env("ONEDNN_MAX_CPU_ISA", cap);
+        }
+        let out = c.output().unwrap();
+        assert!(out.status.success(), "{cap:?}");
+        let rep: Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(rep["embedded"], 0, "all embedded above");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let slow = |said: &str, why: &str| {
+        assert_eq!(said.lines().count(), 1, "{said}");
+        assert!(
+            said.starts_with("warning: model dinov2-vits14-int8-static: ")
+                && said.contains(why)
+                && said.contains("slower than f32"),
+            "{said}"
+        );
+    };
+    let said = static_embed(None);
+    if fast_int8 {
+        assert_eq!(said, "", "static int8 on a CPU with AVX-512 or AVX-VNNI");
+    } else {
+        slow(&said, "this CPU has neither AVX-512 nor AVX-VNNI");
+    }
+    let said = static_embed(Some("AVX2"));
+    if fast_int8 {
+        slow(
+            &said,
+            "ONEDNN_MAX_CPU_ISA=AVX2 keeps OpenVINO from AVX-512 and AVX-VNNI",
+        );
+    } else {
+        slow(&said, "this CPU has neither AVX-512 nor AVX-VNNI");
+    }
+    assert_eq!(static_embed(Some("AVX512_CORE")), static_embed(None));
+
     // The bf16 model: the f32 file through OpenVINO, far closer to f32 than int8 is. On a CPU
     // without bf16 instructions it runs at f32 (OpenVINO would emulate bf16, about 80x
     // slower) and says so once on stderr; elsewhere stderr stays empty.
-    let cpu = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let native = cpu.contains("avx512_bf16");
     assert_eq!(native, skyfix::embed::native_bf16());
     let out = env

@@ -210,6 +210,85 @@ pub fn native_bf16() -> bool {
     }
 }
 
+/// The instructions OpenVINO's int8 products are fast with, on this CPU: AVX-512 or
+/// AVX-VNNI. With neither (AVX2 alone) OpenVINO runs a quantized (QDQ) graph slower than the
+/// f32 graph. Measured with `ONEDNN_MAX_CPU_ISA` on an Ice Lake Xeon (`cargo bench --bench
+/// embed`, the static int8 model against the f32 file on OpenVINO, median of 5 rounds): 2.43x
+/// with AVX-512 VNNI, 1.54x with AVX-512 alone, **0.67x** with AVX2 alone.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Int8Isa {
+    pub avx512: bool,
+    pub avx_vnni: bool,
+}
+
+impl Int8Isa {
+    /// This CPU's.
+    pub fn cpu() -> Int8Isa {
+        #[cfg(target_arch = "x86_64")]
+        {
+            Int8Isa {
+                avx512: std::is_x86_feature_detected!("avx512bw"),
+                avx_vnni: std::is_x86_feature_detected!("avxvnni"),
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            Int8Isa {
+                avx512: false,
+                avx_vnni: false,
+            }
+        }
+    }
+
+    /// What OpenVINO may use of them under `ONEDNN_MAX_CPU_ISA` (oneDNN's cap on its
+    /// instruction sets, which OpenVINO's CPU plugin keeps to): `AVX2` and below leave
+    /// neither, `AVX2_VNNI*` AVX-VNNI alone; any other value (`AVX512*`, `AVX10*`, `ALL`,
+    /// `DEFAULT`, unset) caps neither.
+    pub fn capped(self, cap: Option<&str>) -> Int8Isa {
+        let cap = cap.unwrap_or("").trim().to_ascii_uppercase();
+        let (avx512, avx_vnni) = match cap.as_str() {
+            "SSE41" | "AVX" | "AVX2" => (false, false),
+            c if c.starts_with("AVX2_VNNI") => (false, true),
+            _ => (true, true),
+        };
+        Int8Isa {
+            avx512: self.avx512 && avx512,
+            avx_vnni: self.avx_vnni && avx_vnni,
+        }
+    }
+
+    /// Whether int8 products are faster than f32 ones with these instructions.
+    pub fn fast(self) -> bool {
+        self.avx512 || self.avx_vnni
+    }
+}
+
+/// One warning on stderr when a quantized (QDQ) graph is sent to OpenVINO on a CPU where its
+/// int8 products are slower than f32 ([`Int8Isa`]): the model still runs (its vectors are its
+/// own, and a gallery embedded with it stays usable), at less than the f32 model's speed.
+fn warn_slow_int8(m: &Manifest, model: &[u8]) {
+    let cpu = Int8Isa::cpu();
+    let cap = std::env::var("ONEDNN_MAX_CPU_ISA").ok();
+    if cpu.capped(cap.as_deref()).fast() || !onnx::has_op(model, "DequantizeLinear") {
+        return;
+    }
+    let why = match cap {
+        Some(c) if cpu.fast() => {
+            format!("ONEDNN_MAX_CPU_ISA={c} keeps OpenVINO from AVX-512 and AVX-VNNI")
+        }
+        _ => "this CPU has neither AVX-512 nor AVX-VNNI".into(),
+    };
+    static WARNED: std::sync::Once = std::sync::Once::new();
+    WARNED.call_once(|| {
+        eprintln!(
+            "warning: model {}: {why}: OpenVINO runs its int8 products slower than f32 there \
+             (with AVX2 alone it ran at 0.67x the f32 file on OpenVINO, \
+             `--model dinov2-vits14-openvino`)",
+            m.id
+        )
+    });
+}
+
 impl Embedder {
     /// Loads the manifest's model with `threads` intra-op threads (0 = all cores).
     pub fn new(manifest: Manifest, threads: usize) -> Result<Embedder> {
@@ -256,6 +335,9 @@ impl Embedder {
             )
         });
         let session = session?;
+        if manifest.runs_on() == Provider::Openvino {
+            warn_slow_int8(&manifest, &bytes);
+        }
         let input = match &manifest.input {
             Some(i) => {
                 if !session.inputs.iter().any(|x| &x.name == i) {
@@ -708,6 +790,36 @@ mod tests {
         assert_eq!(inference_precision(bf16, false), None);
         assert_eq!(inference_precision(None, true), None);
         assert_eq!(inference_precision(None, false), None);
+    }
+
+    #[test]
+    fn int8_is_fast_with_avx512_or_avx_vnni_under_onednns_cap() {
+        let isa = |avx512, avx_vnni| Int8Isa { avx512, avx_vnni };
+        let (both, none) = (isa(true, true), isa(false, false));
+        assert!(both.fast() && isa(true, false).fast() && isa(false, true).fast());
+        assert!(!none.fast());
+        for cap in [
+            None,
+            Some("ALL"),
+            Some("default"),
+            Some("AVX512_CORE_AMX"),
+            Some("x"),
+        ] {
+            assert_eq!(both.capped(cap), both, "{cap:?}");
+        }
+        for cap in ["AVX2", "avx2", " AVX ", "SSE41"] {
+            assert_eq!(both.capped(Some(cap)), none, "{cap}");
+        }
+        assert_eq!(both.capped(Some("AVX2_VNNI")), isa(false, true));
+        assert_eq!(both.capped(Some("AVX2_VNNI_2")), isa(false, true));
+        assert_eq!(both.capped(Some("AVX512_CORE")), both);
+        assert_eq!(both.capped(Some("AVX10_1_512")), both);
+        // A cap adds nothing the CPU lacks.
+        assert_eq!(none.capped(Some("ALL")), none);
+        assert_eq!(
+            isa(false, true).capped(Some("AVX512_CORE")),
+            isa(false, true)
+        );
     }
 
     fn manifest(pooling: Pooling, dim: usize) -> Manifest {

@@ -107,6 +107,22 @@ pub fn tensor_names(model: &[u8]) -> Option<(Vec<String>, Vec<String>)> {
     Some((outputs, produced))
 }
 
+/// Whether a node of the model's graph (not of a subgraph) runs the operator `op` (of any
+/// domain), e.g. `DequantizeLinear` in a statically quantized (QDQ) graph. False if the bytes
+/// are not an ONNX model.
+pub fn has_op(model: &[u8], op: &str) -> bool {
+    let Some(graph) =
+        fields(model).and_then(|f| f.into_iter().find(|f| f.number == 7 && f.wire == 2))
+    else {
+        return false;
+    };
+    fields(graph.payload).is_some_and(|gf| {
+        gf.iter()
+            .filter(|g| g.number == 1 && g.wire == 2)
+            .any(|g| node_head(g.payload).is_some_and(|h| h.op == op.as_bytes()))
+    })
+}
+
 /// The model with `tensor` as its only (float) graph output. None if the bytes are not an
 /// ONNX model.
 pub fn with_output(model: &[u8], tensor: &str) -> Option<Vec<u8>> {
@@ -599,6 +615,19 @@ mod tests {
         with_sub.push(node(&["b"], &["c"], true));
         let m = with_output(&model(&with_sub), "b").unwrap();
         assert_eq!(tensor_names(&m).unwrap().1, ["head", "b", "a", "c"]);
+    }
+
+    #[test]
+    fn finds_an_operator_among_the_graphs_nodes() {
+        let m = model(&[
+            op_node("MatMul", &["x", "w"], &["y"], &[]),
+            op_node("DequantizeLinear", &["q", "s"], &["w"], &[]),
+        ]);
+        assert!(has_op(&m, "DequantizeLinear"));
+        assert!(has_op(&m, "MatMul"));
+        assert!(!has_op(&m, "QuantizeLinear"), "a name is matched whole");
+        assert!(!has_op(&model(&[node(&["x"], &["a"], false)]), "MatMul"));
+        assert!(!has_op(b"not a model", "MatMul"));
     }
 
     /// A NodeProto of `op` with inputs, outputs and raw AttributeProtos.
