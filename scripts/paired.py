@@ -12,7 +12,11 @@ two-sided sign test on those changes, and each side's median fix error (the refi
 verified or fused position's; the retrieval estimate's under NO_REFINE=1) with a 95%
 bootstrap interval of their difference (a median of a few hundred errors moves by tenths
 of a metre with the draw of queries). Then, per set and heading, the mean over the adapt
-fits (galleries adapted, adapted-s2, ...) and the pooled test.
+fits (galleries adapted, adapted-s2, ...) and the pooled test. The two reports of a pair must
+hold the same places (each query's true position): another N or SEED stops it with one line.
+A query in one report only is left out of the pair and counted: it failed on the other side
+(listed in that report's `failed`), or the other run cut fewer queries (`cut-queries` with
+the same SEED draws the same first places).
 """
 import json
 import math
@@ -24,9 +28,12 @@ from collections import defaultdict
 
 
 def load(path):
-    """query (file name) -> (whether its top-1 result is a hit, its fix error in metres)."""
+    """query (file name) -> (whether its top-1 result is a hit, its fix error in metres, its
+    true position)."""
     r = json.load(open(path))
-    return {os.path.basename(q["query"]): (q["recall"]["1"] > 0, q["error_m"]) for q in r["rows"]}
+    return {os.path.basename(q["query"]): (q["recall"]["1"] > 0, q["error_m"],
+                                           (q["truth"]["lat"], q["truth"]["lon"]))
+            for q in r["rows"]}
 
 
 def median(v):
@@ -63,17 +70,18 @@ def main(a_dir, b_dir):
     # (set, gallery kind, heading) -> fits, queries, hits A, hits B, lost, found, median gaps
     pooled = defaultdict(lambda: [0, 0, 0, 0, 0, 0, 0.0])
     print(f"| report | queries | R@1 {os.path.basename(a_dir)} | R@1 {os.path.basename(b_dir)} "
-          "| B - A | B lost / found | sign test p | median fix error A / B | B - A (95% interval) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "| B - A | B lost / found | sign test p | median fix error A / B | B - A (95% interval) "
+          "| left out |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for f in sorted(os.listdir(a_dir)):
         m = name.match(f)
         if not m or not os.path.exists(os.path.join(b_dir, f)):
             continue
         a, b = load(os.path.join(a_dir, f)), load(os.path.join(b_dir, f))
-        if set(a) != set(b):
-            sys.exit(f"{f}: the two folders' queries differ (another N or SEED, or a query that "
-                     "failed on one side only)")
-        queries = sorted(a)
+        queries = sorted(set(a) & set(b))
+        if any(a[q][2] != b[q][2] for q in queries):
+            sys.exit(f"{f}: the two folders' queries are other places (another N or SEED)")
+        left_out = len(set(a) ^ set(b))
         n = len(queries)
         ra, rb = sum(a[q][0] for q in queries), sum(b[q][0] for q in queries)
         lost = sum(a[q][0] and not b[q][0] for q in queries)
@@ -82,7 +90,8 @@ def main(a_dir, b_dir):
         print(f"| {f[:-5]} | {n} | {100 * ra / n:.1f}% | {100 * rb / n:.1f}% "
               f"| {100 * (rb - ra) / n:+.1f} | {lost} / {found} | {sign_p(lost, found):.2f} "
               f"| {median([a[q][1] for q in queries]):.2f} / "
-              f"{median([b[q][1] for q in queries]):.2f} m | {gap:+.2f} ({lo:+.2f}, {hi:+.2f}) m |")
+              f"{median([b[q][1] for q in queries]):.2f} m | {gap:+.2f} ({lo:+.2f}, {hi:+.2f}) m "
+              f"| {left_out} |")
         key = (m.group(1), "base" if m.group(2) == "base" else "adapted", m.group(3))
         for i, v in enumerate((1, n, ra, rb, lost, found, gap)):
             pooled[key][i] += v
