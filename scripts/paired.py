@@ -5,7 +5,7 @@ the README's seed tables.
     python3 scripts/paired.py target/xe-f32 target/xe-static
 
 A and B are `scripts/crossepoch.sh` output folders, run on the same query sets (the same
-N and SEED: `cut-queries` draws the same places from the same gallery area). For every eval
+SEED: `cut-queries` draws the same places from the same gallery area). For every eval
 report <set>_<gallery>_<heading>.json found in both it prints each side's R@1, the queries
 B loses (A's top-1 tile is a hit, B's is not) and finds (the other way round), and the exact
 two-sided sign test on those changes, and each side's median fix error (the refined,
@@ -13,7 +13,7 @@ verified or fused position's; the retrieval estimate's under NO_REFINE=1) with a
 bootstrap interval of their difference (a median of a few hundred errors moves by tenths
 of a metre with the draw of queries). Then, per set and heading, the mean over the adapt
 fits (galleries adapted, adapted-s2, ...) and the pooled test. The two reports of a pair must
-hold the same places (each query's true position): another N or SEED stops it with one line.
+hold the same places (each query's true position): another SEED stops it with one line.
 A query in one report only is left out of the pair and counted: it failed on the other side
 (listed in that report's `failed`), or the other run cut fewer queries (`cut-queries` with
 the same SEED draws the same first places).
@@ -80,7 +80,7 @@ def main(a_dir, b_dir):
         a, b = load(os.path.join(a_dir, f)), load(os.path.join(b_dir, f))
         queries = sorted(set(a) & set(b))
         if any(a[q][2] != b[q][2] for q in queries):
-            sys.exit(f"{f}: the two folders' queries are other places (another N or SEED)")
+            sys.exit(f"{f}: the two folders' queries are other places (another SEED or gallery)")
         left_out = len(set(a) ^ set(b))
         n = len(queries)
         ra, rb = sum(a[q][0] for q in queries), sum(b[q][0] for q in queries)
