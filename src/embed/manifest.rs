@@ -149,14 +149,18 @@ fn rgb() -> ChannelOrder {
 }
 
 impl Manifest {
-    /// Parses manifest text; a relative `model` is taken relative to `base`.
+    /// Parses manifest text; a relative `model` is taken relative to `base`, and made
+    /// absolute against the working directory when `base` is relative too (a gallery stores
+    /// the manifest, so a path relative to where one command ran would name another file, or
+    /// none, where the next one runs: `SKYFIX_MODELS=models-dir` or `--model ./m.toml`).
     pub fn parse(text: &str, base: &Path, origin: &Path) -> Result<Manifest> {
         let mut m: Manifest = toml::from_str(text).map_err(|e| Error::Model {
             path: origin.to_path_buf(),
             why: format!("bad manifest: {}", e.message()),
         })?;
         if m.model.is_relative() {
-            m.model = base.join(&m.model);
+            let joined = base.join(&m.model);
+            m.model = std::path::absolute(&joined).unwrap_or(joined);
         }
         let bad = |why: String| Error::Model {
             path: origin.to_path_buf(),
@@ -353,6 +357,17 @@ mod tests {
         assert_eq!(
             again.model, m.model,
             "stored manifests keep absolute model paths"
+        );
+        // A relative folder (a relative SKYFIX_MODELS, `--model ./m.toml`) gives an absolute
+        // model path all the same: the gallery stores it, and later commands run elsewhere.
+        let rel =
+            Manifest::parse(DEFAULT_MANIFEST, Path::new("some/models"), Path::new("x")).unwrap();
+        assert!(rel.model.is_absolute(), "{}", rel.model.display());
+        assert_eq!(
+            rel.model,
+            std::env::current_dir()
+                .unwrap()
+                .join("some/models/vit_s_focus.onnx")
         );
     }
 
