@@ -535,6 +535,7 @@ fn int8_static_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model()
             "--json",
         ])
         .env_remove("ORT_LOG")
+        .env_remove("ONEDNN_MAX_CPU_ISA")
         .output()
         .unwrap();
     assert!(out.status.success());
@@ -564,6 +565,39 @@ fn int8_static_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model()
     } else {
         assert!(berr < 1e-5, "bf16 at f32: mean error {berr}");
     }
+    // Under an ONEDNN_MAX_CPU_ISA below AVX512_CORE_BF16 OpenVINO may not use them either:
+    // the model runs at f32 with one warning, on any CPU (naming the cap where the CPU has
+    // bf16 instructions).
+    let out = env
+        .cmd(&[
+            "embed",
+            "--db",
+            &db,
+            "--model",
+            "dinov2-vits14-bf16",
+            "--quiet",
+            "--json",
+        ])
+        .env_remove("ORT_LOG")
+        .env("ONEDNN_MAX_CPU_ISA", "AVX512_CORE_VNNI")
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let rep: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(rep["embedded"], 0, "all embedded above");
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(said.lines().count(), 1, "{said}");
+    let why = if native {
+        "ONEDNN_MAX_CPU_ISA=AVX512_CORE_VNNI keeps OpenVINO from this CPU's bf16 instructions"
+    } else {
+        "this CPU has no bf16 instructions"
+    };
+    assert!(
+        said.starts_with("warning: model dinov2-vits14-bf16: ")
+            && said.contains(why)
+            && said.contains("runs at f32"),
+        "{said}"
+    );
 
     // The f32 file and precision on OpenVINO: the f32 vectors within f32 rounding (its sums
     // run in another order).

@@ -147,7 +147,8 @@ pub fn session_builder(threads: usize) -> ort::Result<ort::session::builder::Ses
 ///   a QDQ graph's quantized products in int8 (the static int8 model: about 62 tiles/s on
 ///   the same CPU; README, "Static int8 model").
 ///
-/// On a CPU without native bf16 ([`native_bf16`]) a bf16 manifest runs at `FP32` too, with
+/// On a CPU without native bf16 ([`native_bf16`]), or under an `ONEDNN_MAX_CPU_ISA` that
+/// keeps OpenVINO from it ([`bf16_capped`]), a bf16 manifest runs at `FP32` too, with
 /// one warning on stderr: OpenVINO emulates bf16 there, 0.11 tiles/s against 9.3 for f32 on
 /// an Ice Lake Xeon (AVX-512 VNNI, no AVX-512 BF16), and f32 gives the bf16 vectors within
 /// their rounding (cosine at least 0.9998), so a bf16 gallery stays usable on such a CPU.
@@ -165,7 +166,9 @@ pub fn model_session_builder(
     let ep = OpenVINOExecutionProvider::default()
         .with_device_type("CPU")
         .with_num_threads(threads);
-    let precision = inference_precision(m.precision, native_bf16());
+    let cap = std::env::var("ONEDNN_MAX_CPU_ISA").ok();
+    let native = native_bf16();
+    let precision = inference_precision(m.precision, bf16_capped(native, cap.as_deref()));
     let ep = match precision {
         Some(Precision::Bf16) => ep.with_precision("ACCURACY").with_arbitrary_config(
             "load_config",
@@ -176,11 +179,16 @@ pub fn model_session_builder(
     let b = b.with_execution_providers([ep.build().error_on_failure()])?;
     if m.precision.is_some() && precision.is_none() {
         static WARNED: std::sync::Once = std::sync::Once::new();
+        let why = match cap {
+            Some(c) if native => {
+                format!("ONEDNN_MAX_CPU_ISA={c} keeps OpenVINO from this CPU's bf16 instructions")
+            }
+            _ => "this CPU has no bf16 instructions (AVX-512 BF16 or AMX)".into(),
+        };
         WARNED.call_once(|| {
             eprintln!(
-                "warning: model {}: this CPU has no bf16 instructions (AVX-512 BF16 or AMX): \
-                 it runs at f32 (the same vectors within bf16 rounding, at f32 speed; \
-                 OpenVINO's emulated bf16 is about 80x slower)",
+                "warning: model {}: {why}: it runs at f32 (the same vectors within bf16 \
+                 rounding, at f32 speed; OpenVINO's emulated bf16 is about 80x slower)",
                 m.id
             )
         });
@@ -208,6 +216,22 @@ pub fn native_bf16() -> bool {
     {
         false
     }
+}
+
+/// Whether OpenVINO may use the CPU's bf16 instructions (`native`, [`native_bf16`]) under
+/// `ONEDNN_MAX_CPU_ISA` (oneDNN's cap, which OpenVINO's CPU plugin keeps to; see
+/// [`Int8Isa::capped`]): not under a cap below `AVX512_CORE_BF16` (`SSE41` to
+/// `AVX512_CORE_VNNI`), where oneDNN takes the CPU as one without them. Whether OpenVINO then
+/// emulates bf16 (as on a CPU without it, about 80x slower) or turns to f32 by itself is not
+/// measured (no CPU with bf16 here); skyfix runs such a manifest at f32 either way, which is
+/// what OpenVINO's own fall-back would give.
+pub fn bf16_capped(native: bool, cap: Option<&str>) -> bool {
+    let cap = cap.unwrap_or("").trim().to_ascii_uppercase();
+    let below = matches!(
+        cap.as_str(),
+        "SSE41" | "AVX" | "AVX2" | "AVX512_CORE" | "AVX512_CORE_VNNI"
+    ) || cap.starts_with("AVX2_VNNI");
+    native && !below
 }
 
 /// The instructions OpenVINO's int8 products are fast with, on this CPU: AVX-512 or
@@ -790,6 +814,31 @@ mod tests {
         assert_eq!(inference_precision(bf16, false), None);
         assert_eq!(inference_precision(None, true), None);
         assert_eq!(inference_precision(None, false), None);
+    }
+
+    #[test]
+    fn bf16_is_used_only_where_onednns_cap_leaves_it() {
+        for cap in [
+            None,
+            Some("ALL"),
+            Some("default"),
+            Some("AVX512_CORE_BF16"),
+            Some("avx512_core_amx"),
+            Some("AVX10_1_512"),
+        ] {
+            assert!(bf16_capped(true, cap), "{cap:?}");
+            assert!(!bf16_capped(false, cap), "{cap:?}: a cap adds nothing");
+        }
+        for cap in [
+            "SSE41",
+            "AVX2",
+            " avx2_vnni ",
+            "AVX2_VNNI_2",
+            "AVX512_CORE",
+            "AVX512_CORE_VNNI",
+        ] {
+            assert!(!bf16_capped(true, Some(cap)), "{cap}");
+        }
     }
 
     #[test]
