@@ -473,25 +473,23 @@ fn int8_static_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model()
     let flag = |f: &str| cpu.split_whitespace().any(|w| w == f);
     let fast_int8 = flag("avx512bw") || flag("avx_vnni");
     assert_eq!(fast_int8, skyfix::embed::Int8Isa::cpu().fast());
-    let static_embed = |cap: Option<&str>| {
-        let mut c = env.cmd(&[
-            "embed",
-            "--db",
-            &db,
-            "--model",
-            "dinov2-vits14-int8-static",
-            "--quiet",
-            "--json",
-        ]);
+    // `skyfix embed --model MODEL` under ONEDNN_MAX_CPU_ISA=cap (unset for None): its report
+    // and what it said on stderr.
+    let embed_capped = |model: &str, cap: Option<&str>| {
+        let mut c = env.cmd(&["embed", "--db", &db, "--model", model, "--quiet", "--json"]);
         c.env_remove("ORT_LOG").env_remove("ONEDNN_MAX_CPU_ISA");
         if let Some(cap) = cap {
             c.env("ONEDNN_MAX_CPU_ISA", cap);
         }
         let out = c.output().unwrap();
-        assert!(out.status.success(), "{cap:?}");
+        assert!(out.status.success(), "{model} {cap:?}");
         let rep: Value = serde_json::from_slice(&out.stdout).unwrap();
+        (rep, String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    let static_embed = |cap: Option<&str>| {
+        let (rep, said) = embed_capped("dinov2-vits14-int8-static", cap);
         assert_eq!(rep["embedded"], 0, "all embedded above");
-        String::from_utf8_lossy(&out.stderr).into_owned()
+        said
     };
     let slow = |said: &str, why: &str| {
         assert_eq!(said.lines().count(), 1, "{said}");
@@ -524,22 +522,7 @@ fn int8_static_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model()
     // slower) and says so once on stderr; elsewhere stderr stays empty.
     let native = cpu.contains("avx512_bf16");
     assert_eq!(native, skyfix::embed::native_bf16());
-    let out = env
-        .cmd(&[
-            "embed",
-            "--db",
-            &db,
-            "--model",
-            "dinov2-vits14-bf16",
-            "--quiet",
-            "--json",
-        ])
-        .env_remove("ORT_LOG")
-        .env_remove("ONEDNN_MAX_CPU_ISA")
-        .output()
-        .unwrap();
-    assert!(out.status.success());
-    let said = String::from_utf8_lossy(&out.stderr);
+    let (rep, said) = embed_capped("dinov2-vits14-bf16", None);
     if native {
         assert_eq!(said, "", "bf16 on a CPU with bf16 instructions");
     } else {
@@ -549,7 +532,6 @@ fn int8_static_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model()
             "{said}"
         );
     }
-    let rep: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(rep["model"], "dinov2-vits14-bf16");
     assert_eq!(rep["embedded"], tiles);
     let bf16 = cosines_to_f32(&db, "dinov2-vits14-bf16");
@@ -568,24 +550,8 @@ fn int8_static_and_bf16_models_by_name_embed_real_tiles_close_to_the_f32_model()
     // Under an ONEDNN_MAX_CPU_ISA below AVX512_CORE_BF16 OpenVINO may not use them either:
     // the model runs at f32 with one warning, on any CPU (naming the cap where the CPU has
     // bf16 instructions).
-    let out = env
-        .cmd(&[
-            "embed",
-            "--db",
-            &db,
-            "--model",
-            "dinov2-vits14-bf16",
-            "--quiet",
-            "--json",
-        ])
-        .env_remove("ORT_LOG")
-        .env("ONEDNN_MAX_CPU_ISA", "AVX512_CORE_VNNI")
-        .output()
-        .unwrap();
-    assert!(out.status.success());
-    let rep: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let (rep, said) = embed_capped("dinov2-vits14-bf16", Some("AVX512_CORE_VNNI"));
     assert_eq!(rep["embedded"], 0, "all embedded above");
-    let said = String::from_utf8_lossy(&out.stderr);
     assert_eq!(said.lines().count(), 1, "{said}");
     let why = if native {
         "ONEDNN_MAX_CPU_ISA=AVX512_CORE_VNNI keeps OpenVINO from this CPU's bf16 instructions"

@@ -179,13 +179,13 @@ pub fn model_session_builder(
     let b = b.with_execution_providers([ep.build().error_on_failure()])?;
     if m.precision.is_some() && precision.is_none() {
         static WARNED: std::sync::Once = std::sync::Once::new();
-        let why = match cap {
-            Some(c) if native => {
-                format!("ONEDNN_MAX_CPU_ISA={c} keeps OpenVINO from this CPU's bf16 instructions")
-            }
-            _ => "this CPU has no bf16 instructions (AVX-512 BF16 or AMX)".into(),
-        };
         WARNED.call_once(|| {
+            let why = match cap {
+                Some(c) if native => format!(
+                    "ONEDNN_MAX_CPU_ISA={c} keeps OpenVINO from this CPU's bf16 instructions"
+                ),
+                _ => "this CPU has no bf16 instructions (AVX-512 BF16 or AMX)".into(),
+            };
             eprintln!(
                 "warning: model {}: {why}: it runs at f32 (the same vectors within bf16 \
                  rounding, at f32 speed; OpenVINO's emulated bf16 is about 80x slower)",
@@ -226,12 +226,34 @@ pub fn native_bf16() -> bool {
 /// measured (no CPU with bf16 here); skyfix runs such a manifest at f32 either way, which is
 /// what OpenVINO's own fall-back would give.
 pub fn bf16_capped(native: bool, cap: Option<&str>) -> bool {
-    let cap = cap.unwrap_or("").trim().to_ascii_uppercase();
-    let below = matches!(
-        cap.as_str(),
-        "SSE41" | "AVX" | "AVX2" | "AVX512_CORE" | "AVX512_CORE_VNNI"
-    ) || cap.starts_with("AVX2_VNNI");
-    native && !below
+    native && OnednnCap::parse(cap) == OnednnCap::None
+}
+
+/// How far an `ONEDNN_MAX_CPU_ISA` value caps what skyfix looks at: each level leaves what
+/// the ones below it leave and more. One reading of the variable for [`Int8Isa::capped`]
+/// and [`bf16_capped`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+enum OnednnCap {
+    /// `SSE41`, `AVX`, `AVX2`: neither AVX-512 nor AVX-VNNI.
+    Avx2,
+    /// `AVX2_VNNI*`: AVX-VNNI, no AVX-512.
+    Avx2Vnni,
+    /// `AVX512_CORE`, `AVX512_CORE_VNNI`: AVX-512 (and AVX-VNNI), no bf16.
+    Avx512,
+    /// Anything else (`AVX512_CORE_BF16` and above, `AVX10*`, `ALL`, `DEFAULT`, unset).
+    None,
+}
+
+impl OnednnCap {
+    fn parse(cap: Option<&str>) -> OnednnCap {
+        let cap = cap.unwrap_or("").trim().to_ascii_uppercase();
+        match cap.as_str() {
+            "SSE41" | "AVX" | "AVX2" => OnednnCap::Avx2,
+            c if c.starts_with("AVX2_VNNI") => OnednnCap::Avx2Vnni,
+            "AVX512_CORE" | "AVX512_CORE_VNNI" => OnednnCap::Avx512,
+            _ => OnednnCap::None,
+        }
+    }
 }
 
 /// The instructions OpenVINO's int8 products are fast with, on this CPU: AVX-512 or
@@ -269,15 +291,10 @@ impl Int8Isa {
     /// neither, `AVX2_VNNI*` AVX-VNNI alone; any other value (`AVX512*`, `AVX10*`, `ALL`,
     /// `DEFAULT`, unset) caps neither.
     pub fn capped(self, cap: Option<&str>) -> Int8Isa {
-        let cap = cap.unwrap_or("").trim().to_ascii_uppercase();
-        let (avx512, avx_vnni) = match cap.as_str() {
-            "SSE41" | "AVX" | "AVX2" => (false, false),
-            c if c.starts_with("AVX2_VNNI") => (false, true),
-            _ => (true, true),
-        };
+        let cap = OnednnCap::parse(cap);
         Int8Isa {
-            avx512: self.avx512 && avx512,
-            avx_vnni: self.avx_vnni && avx_vnni,
+            avx512: self.avx512 && cap >= OnednnCap::Avx512,
+            avx_vnni: self.avx_vnni && cap >= OnednnCap::Avx2Vnni,
         }
     }
 
