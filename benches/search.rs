@@ -253,6 +253,7 @@ fn main() {
             },
         }],
         skip_rule: None,
+        map_accuracy_m: None,
     };
     let (mut writer, ids) = GalleryWriter::open(&gdb, &params, None, &[epoch]).unwrap();
     // A 20 m grid near 46.8 N, like a zoom-20 gallery.

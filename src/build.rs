@@ -20,6 +20,7 @@ use crate::imagery::encode_tile;
 use crate::interrupt;
 use crate::mosaic::{self, MosaicInfo, Resampling};
 use crate::progress::Progress;
+use crate::store::epochs::check_map_accuracy;
 use crate::store::params::{check_out_px, check_spacing, check_tile_px, check_zoom};
 use crate::store::writer::{GalleryWriter, NewEpoch, NewMosaic, NewTile, Record, SkipRule};
 use crate::store::{GalleryParams, Store, TileFormat};
@@ -62,6 +63,36 @@ impl MosaicSpec {
     }
 }
 
+/// One `--map-accuracy-m`: how accurately the imagery of this build's epochs (or of one) is
+/// georeferenced, as the radius holding 95% of its position errors (CE95), metres.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapAccuracySpec {
+    /// The epoch it is stated for; None: every epoch of the build.
+    pub epoch: Option<String>,
+    pub ce95_m: f64,
+}
+
+impl MapAccuracySpec {
+    /// Parses `M` (every epoch) or `EPOCH=M` (that epoch); the range is checked with the
+    /// other options.
+    pub fn parse(s: &str) -> Result<Self> {
+        let bad = || {
+            Error::invalid(
+                "map-accuracy-m",
+                s.escape_debug(),
+                "expected M or EPOCH=M (metres, 95% of errors)",
+            )
+        };
+        let (epoch, m) = match s.rsplit_once('=') {
+            Some((e, _)) if e.trim().is_empty() => return Err(bad()),
+            Some((e, m)) => (Some(e.to_string()), m),
+            None => (None, s),
+        };
+        let ce95_m = m.trim().parse::<f64>().map_err(|_| bad())?;
+        Ok(MapAccuracySpec { epoch, ce95_m })
+    }
+}
+
 /// What to build. `None` means: the gallery's value, or the default for a new gallery.
 #[derive(Debug, Clone)]
 pub struct BuildOptions {
@@ -78,6 +109,10 @@ pub struct BuildOptions {
     pub max_nodata: f64,
     /// A colour that also counts as no-data (e.g. white collars).
     pub fill_rgb: Option<[u8; 3]>,
+    /// Stated map accuracies (`--map-accuracy-m`), recorded with the epochs: an epoch's own
+    /// one wins over one for every epoch, a later one over an earlier; an epoch without
+    /// one keeps what the gallery stores.
+    pub map_accuracy: Vec<MapAccuracySpec>,
     /// Cells per transaction.
     pub batch: usize,
 }
@@ -96,6 +131,7 @@ impl BuildOptions {
             resampling: None,
             max_nodata: 0.3,
             fill_rgb: None,
+            map_accuracy: Vec::new(),
             batch: 64,
         }
     }
@@ -162,7 +198,40 @@ fn validate(o: &BuildOptions) -> Result<()> {
         Bound::Incl(1.0),
     )?;
     value::count("batch", o.batch, 1, MAX_BATCH)?;
+    for a in &o.map_accuracy {
+        check_map_accuracy(a.ce95_m)?;
+        if let Some(e) = a
+            .epoch
+            .as_ref()
+            .filter(|e| !o.mosaics.iter().any(|m| &m.epoch == *e))
+        {
+            let mut epochs: Vec<&str> = o.mosaics.iter().map(|m| m.epoch.as_str()).collect();
+            epochs.sort_unstable();
+            epochs.dedup();
+            return Err(Error::invalid(
+                "map-accuracy-m",
+                format!("{}={}", e.escape_debug(), a.ce95_m),
+                format!(
+                    "epoch {} is not built by this run (its --mosaic epochs: {})",
+                    e.escape_debug(),
+                    epochs.join(", ")
+                ),
+            ));
+        }
+    }
     Ok(())
+}
+
+/// The map accuracy this build states for epoch `label`, if any.
+fn map_accuracy_of(o: &BuildOptions, label: &str) -> Option<f64> {
+    let last = |own: bool| {
+        o.map_accuracy
+            .iter()
+            .rev()
+            .find(|a| a.epoch.as_deref().map_or(!own, |e| own && e == label))
+            .map(|a| a.ce95_m)
+    };
+    last(true).or_else(|| last(false))
 }
 
 /// The options with each scale once (`1,1,1.0` is one scale), in the order given.
@@ -339,7 +408,8 @@ fn count_cells(plans: &[EpochPlan], params: &GalleryParams) -> Result<Vec<u64>> 
     Ok(counts)
 }
 
-/// The epochs and mosaics as the gallery records them, with this build's skip rule.
+/// The epochs and mosaics as the gallery records them, with this build's skip rule and
+/// stated map accuracies.
 fn new_epochs(plans: &[EpochPlan], o: &BuildOptions) -> Vec<NewEpoch> {
     plans
         .iter()
@@ -360,6 +430,7 @@ fn new_epochs(plans: &[EpochPlan], o: &BuildOptions) -> Vec<NewEpoch> {
                 max_nodata: o.max_nodata,
                 fill_rgb: o.fill_rgb,
             }),
+            map_accuracy_m: map_accuracy_of(o, &p.label),
         })
         .collect()
 }
@@ -618,4 +689,45 @@ fn cut_cell(
         bbox: fp.bbox,
         class: None,
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn map_accuracy_flags() {
+        let spec = |s: &str| MapAccuracySpec::parse(s).unwrap();
+        assert_eq!(
+            spec("6"),
+            MapAccuracySpec {
+                epoch: None,
+                ce95_m: 6.0
+            }
+        );
+        assert_eq!(spec("2009=3").epoch.as_deref(), Some("2009"));
+        assert_eq!(spec("a=b=2.5").epoch.as_deref(), Some("a=b"));
+        for bad in ["", "x", "=3", "2009=", "2009=x"] {
+            assert!(MapAccuracySpec::parse(bad).is_err(), "{bad}");
+        }
+        let mosaic = |e: &str| MosaicSpec {
+            path: "m.tif".into(),
+            epoch: e.into(),
+        };
+        let mut o = BuildOptions::new("g.sqlite", vec![mosaic("2009"), mosaic("2020")]);
+        o.map_accuracy = vec![spec("2009=3"), spec("6"), spec("8")];
+        assert_eq!(
+            map_accuracy_of(&o, "2009"),
+            Some(3.0),
+            "the epoch's own wins"
+        );
+        assert_eq!(map_accuracy_of(&o, "2020"), Some(8.0), "the later one wins");
+        assert!(validate(&o).is_ok());
+        o.map_accuracy.push(spec("2011=5"));
+        let e = validate(&o).unwrap_err();
+        assert_eq!(e.exit_code(), 2);
+        assert!(e.to_string().contains("2011=5"), "{e}");
+        o.map_accuracy = Vec::new();
+        assert_eq!(map_accuracy_of(&o, "2009"), None);
+    }
 }

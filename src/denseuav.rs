@@ -386,6 +386,7 @@ fn import_epochs(o: &ImportOptions, images: &[SatImage]) -> Result<Vec<NewEpoch>
         label: label.clone(),
         mosaics: Vec::new(),
         skip_rule: None,
+        map_accuracy_m: None,
     });
     for img in images {
         let (w, h) = img.dims;

@@ -543,3 +543,125 @@ fn ctrl_c_stops_build_and_embed_cleanly_and_both_resume() {
     assert_eq!(rep["existing"].as_i64().unwrap(), kept);
     assert_eq!(util::count_rows(&small, "embeddings"), total);
 }
+
+/// The epochs of `info --json`, by label.
+fn info_epochs(env: &Env, db: &str) -> BTreeMap<String, Value> {
+    let info = &env.json_lines(&["info", "--db", db, "--json"])[0];
+    info["epochs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| (e["epoch"].as_str().unwrap().to_string(), e.clone()))
+        .collect()
+}
+
+/// `--map-accuracy-m`: `M` for every epoch of the build, `EPOCH=M` for one (it wins), kept
+/// by a later build without the flag and replaced by one with it; `info` shows it.
+#[test]
+fn map_accuracy_is_recorded_per_epoch() {
+    let env = Env::new();
+    let db = env.path("g.sqlite");
+    let dbs = db.to_str().unwrap();
+    let (m2009, m2020) = (
+        format!("{}@2009", util::naip(2009)),
+        format!("{}@2020", util::naip(2020)),
+    );
+    let small = [
+        "--zoom",
+        "14",
+        "--tile-px",
+        "256",
+        "--out-px",
+        "32",
+        "--spacing-m",
+        "1000",
+        "--quiet",
+    ];
+    let build = |extra: &[&str]| {
+        let mut a = vec!["build", "--db", dbs];
+        a.extend(small);
+        a.extend(extra);
+        env.ok(&a);
+    };
+    build(&[
+        "--mosaic",
+        &m2009,
+        "--mosaic",
+        &m2020,
+        "--map-accuracy-m",
+        "6",
+        "--map-accuracy-m",
+        "2009=3",
+    ]);
+    let ce95 = skyfix::store::CE95_PER_SIGMA;
+    let e = info_epochs(&env, dbs);
+    assert_eq!(e["2009"]["map_accuracy_m"], 3.0, "{}", e["2009"]);
+    assert_eq!(e["2020"]["map_accuracy_m"], 6.0, "{}", e["2020"]);
+    let sigma = |e: &Value| e["map_sigma_m"].as_f64().unwrap();
+    assert!((sigma(&e["2009"]) - 3.0 / ce95).abs() < 1e-12);
+    assert!((sigma(&e["2020"]) - 6.0 / ce95).abs() < 1e-12);
+    let text = env.ok(&["info", "--db", dbs]);
+    assert!(text.contains("  map accuracy 3 m (95%)"), "{text}");
+    assert!(text.contains("  map accuracy 6 m (95%)"), "{text}");
+
+    // A build without the flag keeps what is stored; one with it replaces its epoch's only.
+    build(&["--mosaic", &m2020]);
+    assert_eq!(info_epochs(&env, dbs)["2020"]["map_accuracy_m"], 6.0);
+    build(&["--mosaic", &m2020, "--map-accuracy-m", "2020=4.5"]);
+    let e = info_epochs(&env, dbs);
+    assert_eq!(e["2020"]["map_accuracy_m"], 4.5);
+    assert_eq!(e["2009"]["map_accuracy_m"], 3.0);
+
+    // Bad values: exit code 2, one error line naming the flag, the gallery byte-identical.
+    let state = util::db_state(&db);
+    for (v, needle) in [
+        ("-1", "map-accuracy-m '-1'"),
+        ("nan", "map-accuracy-m 'NaN'"),
+        ("0", "map-accuracy-m '0'"),
+        ("inf", "map-accuracy-m 'inf'"),
+        ("10001", "map-accuracy-m '10001'"),
+        ("2020=-3", "map-accuracy-m '-3'"),
+        ("2011=5", "epoch 2011 is not built by this run"),
+        ("six", "map-accuracy-m 'six'"),
+        ("=5", "map-accuracy-m '=5'"),
+    ] {
+        let mut a = vec!["build", "--db", dbs];
+        a.extend(small);
+        a.extend(["--mosaic", &m2020, "--map-accuracy-m", v]);
+        let out = env.fails(&a);
+        let err = String::from_utf8_lossy(&out.stderr);
+        let lines: Vec<&str> = err.lines().collect();
+        assert_eq!(out.status.code(), Some(2), "{v}: {err}");
+        assert_eq!(lines.len(), 1, "{v}: {err}");
+        assert!(
+            lines[0].starts_with("error: ") && lines[0].contains(needle),
+            "{v}: {err}"
+        );
+        assert_eq!(util::db_state(&db), state, "{v}: the gallery changed");
+    }
+}
+
+/// A gallery made before map accuracies were recorded (the schema-2 fixture) reads as not
+/// stated, the default assumed.
+#[test]
+fn an_old_gallery_states_no_map_accuracy() {
+    let env = Env::new();
+    let db = env.path("old.sqlite");
+    rusqlite::Connection::open(&db)
+        .unwrap()
+        .execute_batch(include_str!("../fixtures/gallery_v2.sql"))
+        .unwrap();
+    let dbs = db.to_str().unwrap();
+    let e = &info_epochs(&env, dbs)["2016"];
+    assert!(e["map_accuracy_m"].is_null(), "{e}");
+    let want = skyfix::store::DEFAULT_MAP_ACCURACY_M / skyfix::store::CE95_PER_SIGMA;
+    assert!(
+        (e["map_sigma_m"].as_f64().unwrap() - want).abs() < 1e-12,
+        "{e}"
+    );
+    let text = env.ok(&["info", "--db", dbs]);
+    assert!(
+        text.contains("  map accuracy not stated (15 m assumed)"),
+        "{text}"
+    );
+}

@@ -660,3 +660,90 @@ fn ctrl_c_stops_an_export_and_leaves_nothing_behind() {
         .collect();
     assert!(left.is_empty(), "left behind: {left:?}");
 }
+
+/// Each export carries how accurately its epoch is georeferenced: the MBTiles
+/// `skyfix_map_accuracy` metadata row, the GeoPackage's `gpkg_contents.description`, and
+/// the onboard gallery's epochs.
+#[test]
+fn exports_carry_the_map_accuracy() {
+    let env = Env::new();
+    let db = env.path("g.sqlite");
+    let dbs = db.display().to_string();
+    env.ok(&[
+        "build",
+        "--db",
+        &dbs,
+        "--mosaic",
+        &format!("{}@2009", util::naip(2009)),
+        "--mosaic",
+        &format!("{}@2020", util::naip(2020)),
+        "--map-accuracy-m",
+        "2009=6",
+        "--zoom",
+        "14",
+        "--tile-px",
+        "256",
+        "--out-px",
+        "32",
+        "--spacing-m",
+        "1000",
+        "--quiet",
+    ]);
+    let export = |format: &str, epoch: &str, out: &str| {
+        env.ok(&[
+            "export", "--db", &dbs, WORLD, "--format", format, "--epoch", epoch, "--zoom", "12-13",
+            "-o", out, "-q",
+        ]);
+    };
+    let sqlite3 = |file: &str, sql: &str| -> Value {
+        let out = Command::new("sqlite3")
+            .arg(env.path(file))
+            .arg(sql)
+            .output()
+            .expect("run sqlite3");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let text = String::from_utf8(out.stdout).unwrap();
+        serde_json::from_str(text.trim()).unwrap_or_else(|e| panic!("{text}: {e}"))
+    };
+    export("mbtiles", "2009", "a.mbtiles");
+    let meta = sqlite3(
+        "a.mbtiles",
+        "SELECT value FROM metadata WHERE name = 'skyfix_map_accuracy'",
+    );
+    assert_eq!(
+        meta,
+        serde_json::json!({"2009": {"ce95_m": 6.0, "stated": true}})
+    );
+    export("gpkg", "2020", "b.gpkg");
+    let desc = sqlite3("b.gpkg", "SELECT description FROM gpkg_contents");
+    assert_eq!(
+        desc,
+        serde_json::json!({"2020": {"ce95_m": null, "stated": false}})
+    );
+    env.ok(&[
+        "export", "--db", &dbs, WORLD, "--format", "gallery", "-o", "c.sqlite", "-q",
+    ]);
+    let info = &env.json_lines(&["info", "--db", "c.sqlite", "--json"])[0];
+    let stated: Vec<(String, Value)> = info["epochs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| {
+            (
+                e["epoch"].as_str().unwrap().into(),
+                e["map_accuracy_m"].clone(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        stated,
+        [
+            ("2009".into(), Value::from(6.0)),
+            ("2020".into(), Value::Null)
+        ]
+    );
+}

@@ -1,6 +1,6 @@
 use std::path::PathBuf;
 
-use skyfix::build::{self, BuildOptions, MosaicSpec};
+use skyfix::build::{self, BuildOptions, MapAccuracySpec, MosaicSpec};
 use skyfix::mosaic::Resampling;
 use skyfix::store::TileFormat;
 use skyfix::{Error, Result};
@@ -41,6 +41,16 @@ pub struct Args {
     /// A colour that also counts as no-data, R,G,B (e.g. 255,255,255 for white collars).
     #[arg(long, value_name = "R,G,B")]
     fill_rgb: Option<String>,
+    /// How accurately the mosaics are georeferenced: the radius holding 95% of position
+    /// errors (CE95), metres. `M` for every epoch of this build, `EPOCH=M` for one (wins
+    /// over `M`); repeatable. Recorded with the epoch (default: what the gallery has, or not
+    /// stated).
+    #[arg(
+        long = "map-accuracy-m",
+        value_name = "M|EPOCH=M",
+        allow_hyphen_values = true
+    )]
+    map_accuracy_m: Vec<String>,
     /// Also embed the tiles with this model: `default`, a shipped model's name
     /// (`dinov2-vits14-int8`) or a manifest path.
     #[arg(long)]
@@ -84,6 +94,11 @@ pub fn run(a: Args) -> Result<()> {
     o.resampling = a.resampling;
     o.max_nodata = a.max_nodata;
     o.fill_rgb = a.fill_rgb.as_deref().map(parse_rgb).transpose()?;
+    o.map_accuracy = a
+        .map_accuracy_m
+        .iter()
+        .map(|s| MapAccuracySpec::parse(s))
+        .collect::<Result<_>>()?;
     o.batch = a.batch;
     // Load the model first, so a bad manifest fails before any tile is cut.
     let manifest = super::embed::model_for(a.model.as_deref(), &a.db)?;

@@ -84,6 +84,13 @@ pub fn run(a: Args) -> Result<()> {
         for m in &e.mosaics {
             outln!("  mosaic {} ({}, {}x{})", m.path, m.srs, m.width, m.height)?;
         }
+        match e.map_accuracy_m {
+            Some(m) => outln!("  map accuracy {m} m (95%)")?,
+            None => outln!(
+                "  map accuracy not stated ({} m assumed)",
+                skyfix::store::DEFAULT_MAP_ACCURACY_M
+            )?,
+        }
         if let Some(f) = &e.features {
             outln!(
                 "  features {} in {} of {} blocks ({:.1} MB, {:.3} m/px){}",

@@ -4,6 +4,10 @@
 //!   mosaics (see [`pyramid`]) from `--zoom MIN-MAX` (default: build zoom - 4 to build zoom);
 //! - `gallery`: a skyfix database with the tiles and embeddings inside the area.
 //!
+//! Map formats record how accurately the epoch's imagery is georeferenced, as the gallery
+//! states it ([`map_accuracy_json`]): MBTiles in the `skyfix_map_accuracy` metadata row,
+//! GeoPackage in the tile table's `gpkg_contents.description`.
+//!
 //! Everything is validated before any output exists; the output is written under a temporary
 //! name beside OUT and renamed at the end, so a failure leaves nothing half-written; an
 //! existing OUT is replaced only with `--force`.
@@ -167,6 +171,23 @@ fn export_gallery(
     })
 }
 
+/// `{"EPOCH": {"ce95_m": M, "stated": true}}` for each epoch (`"ce95_m": null, "stated":
+/// false` where the gallery does not state it): how accurately its imagery is georeferenced,
+/// the radius holding 95% of position errors, metres.
+pub fn map_accuracy_json(epochs: &[&EpochSummary]) -> String {
+    let map: serde_json::Map<String, serde_json::Value> = epochs
+        .iter()
+        .map(|e| {
+            let v = serde_json::json!({
+                "ce95_m": e.map_accuracy_m,
+                "stated": e.map_accuracy_m.is_some(),
+            });
+            (e.epoch.clone(), v)
+        })
+        .collect();
+    serde_json::Value::Object(map).to_string()
+}
+
 /// The epoch whose mosaics map formats draw: `--epoch`, or the only one.
 fn pick_epoch<'a>(summary: &'a Summary, o: &ExportOptions) -> Result<&'a EpochSummary> {
     let labels: Vec<&str> = summary.epochs.iter().map(|e| e.epoch.as_str()).collect();
@@ -288,6 +309,7 @@ impl MapPlan<'_> {
             ("minzoom", zmin.to_string()),
             ("maxzoom", zmax.to_string()),
             ("type", "baselayer".into()),
+            ("skyfix_map_accuracy", map_accuracy_json(&[self.epoch])),
             ("version", "1".into()),
             (
                 "description",
@@ -318,6 +340,7 @@ impl MapPlan<'_> {
         let zooms: Vec<u8> = (self.zooms.0..=self.zooms.1).collect();
         s.finish(
             &format!("{} ({})", self.name, self.epoch.epoch),
+            &map_accuracy_json(&[self.epoch]),
             [x0, y0, x1, y1],
             &zooms,
             pyramid::TILE_PX,

@@ -137,11 +137,12 @@ impl Gpkg {
         })
     }
 
-    /// Records the contents (bounds in EPSG:3857 metres), the tile matrix set and one tile
-    /// matrix per zoom, and closes the file.
+    /// Records the contents (`description` its text, bounds in EPSG:3857 metres), the tile
+    /// matrix set and one tile matrix per zoom, and closes the file.
     pub fn finish(
         self,
         identifier: &str,
+        description: &str,
         merc: [f64; 4],
         zooms: &[u8],
         tile_px: u32,
@@ -150,8 +151,16 @@ impl Gpkg {
         self.conn.execute(
             "INSERT INTO gpkg_contents (table_name, data_type, identifier, description,
                                         min_x, min_y, max_x, max_y, srs_id)
-             VALUES (?1, 'tiles', ?2, 'skyfix export', ?3, ?4, ?5, ?6, 3857)",
-            params![self.table, identifier, merc[0], merc[1], merc[2], merc[3]],
+             VALUES (?1, 'tiles', ?2, ?3, ?4, ?5, ?6, ?7, 3857)",
+            params![
+                self.table,
+                identifier,
+                description,
+                merc[0],
+                merc[1],
+                merc[2],
+                merc[3]
+            ],
         )?;
         self.conn.execute(
             "INSERT INTO gpkg_tile_matrix_set VALUES (?1, 3857, ?2, ?3, ?4, ?5)",

@@ -1,8 +1,8 @@
 //! A part of a gallery copied into a new one: the chosen tiles (every epoch and scale they
-//! have), their epochs, mosaics, footprints, embeddings and patch descriptors (with the
-//! transforms of adapted models), the refinement features their windows reach, with the
-//! source's parameters,
-//! models and tile ids, so queries inside the part give the source gallery's answers.
+//! have), their epochs (with their skip rules and map accuracies), mosaics, footprints,
+//! embeddings and patch descriptors (with the transforms of adapted models), the refinement
+//! features their windows reach, with the source's parameters, models and tile ids, so
+//! queries inside the part give the source gallery's answers.
 
 use std::path::Path;
 
@@ -23,8 +23,8 @@ pub struct Copied {
 /// Every column of each copied table, so the copy does not depend on column order.
 const COPY_SQL: &str = "
     INSERT INTO main.gallery (key, value) SELECT key, value FROM src.gallery;
-    INSERT INTO main.epochs (id, label, created_at, max_nodata, fill_rgb)
-      SELECT id, label, created_at, max_nodata, fill_rgb FROM src.epochs
+    INSERT INTO main.epochs (id, label, created_at, max_nodata, fill_rgb, map_accuracy_m)
+      SELECT id, label, created_at, max_nodata, fill_rgb, map_accuracy_m FROM src.epochs
       WHERE id IN (SELECT epoch_id FROM src.tiles WHERE id IN (SELECT id FROM temp.keep));
     INSERT INTO main.mosaics (id, epoch_id, path, srs, width, height, min_lat, min_lon, max_lat, max_lon)
       SELECT id, epoch_id, path, srs, width, height, min_lat, min_lon, max_lat, max_lon FROM src.mosaics

@@ -1,13 +1,70 @@
-//! Epochs and their mosaics, and the summary of a gallery that `skyfix info` prints.
+//! Epochs and their mosaics, how accurately each epoch's imagery is georeferenced, and the
+//! summary of a gallery that `skyfix info` prints.
 
+use std::collections::HashMap;
 use std::path::PathBuf;
 
 use rusqlite::OptionalExtension;
 use serde::Serialize;
 
 use super::{schema_version, GalleryParams, ModelRow, Store};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::geo::BBox;
+use crate::value::{self, Bound};
+
+/// The CE95 (metres) assumed for an epoch whose map accuracy was not stated: conservative
+/// for orthophotos and NAIP (spec: 6 m at 95%), typical of global satellite basemaps, which
+/// are off by a few to tens of metres.
+pub const DEFAULT_MAP_ACCURACY_M: f64 = 15.0;
+
+/// CE95 per per-axis sigma, sqrt(-2 ln 0.05): for a circular normal error with per-axis
+/// standard deviation s, 95% of errors lie within 2.4477 s.
+pub const CE95_PER_SIGMA: f64 = 2.447_746_830_680_816;
+
+/// Largest map accuracy (CE95, metres) a build may state (`--map-accuracy-m`).
+pub const MAX_MAP_ACCURACY_M: f64 = 10_000.0;
+
+/// Refuses a map accuracy (CE95, metres) that is not finite, > 0 and <=
+/// [`MAX_MAP_ACCURACY_M`] (`--map-accuracy-m`).
+pub fn check_map_accuracy(ce95_m: f64) -> Result<f64> {
+    value::number(
+        "map-accuracy-m",
+        ce95_m,
+        Bound::Excl(0.0),
+        Bound::Incl(MAX_MAP_ACCURACY_M),
+    )
+}
+
+/// How accurately an epoch's imagery is georeferenced: the horizontal radius holding 95% of
+/// its position errors (NSSDA's Accuracy_r, CE95), metres; [`DEFAULT_MAP_ACCURACY_M`] where
+/// the gallery does not state it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct MapAccuracy {
+    pub ce95_m: f64,
+    /// The gallery states it (false: the default is assumed).
+    pub stated: bool,
+}
+
+impl MapAccuracy {
+    /// From the epoch's `map_accuracy_m` column: NULL is the default, not stated.
+    pub fn from_column(map_accuracy_m: Option<f64>) -> MapAccuracy {
+        match map_accuracy_m {
+            Some(ce95_m) => MapAccuracy {
+                ce95_m,
+                stated: true,
+            },
+            None => MapAccuracy {
+                ce95_m: DEFAULT_MAP_ACCURACY_M,
+                stated: false,
+            },
+        }
+    }
+
+    /// The per-axis standard deviation, metres, of a circular normal error with this CE95.
+    pub fn sigma_m(&self) -> f64 {
+        self.ce95_m / CE95_PER_SIGMA
+    }
+}
 
 #[derive(Debug, Clone, Serialize)]
 pub struct MosaicRow {
@@ -39,6 +96,12 @@ pub struct EpochSummary {
     pub skipped: i64,
     pub scales: Vec<ScaleCount>,
     pub mosaics: Vec<MosaicRow>,
+    /// How accurately its imagery is georeferenced (CE95, metres), as stored; None: not
+    /// stated.
+    pub map_accuracy_m: Option<f64>,
+    /// The per-axis sigma (metres) that accuracy stands for, from
+    /// [`DEFAULT_MAP_ACCURACY_M`] when not stated.
+    pub map_sigma_m: f64,
     /// Its refinement features (`skyfix features`), when made.
     pub features: Option<EpochFeatureSummary>,
 }
@@ -155,17 +218,49 @@ impl Store {
         Ok(rows)
     }
 
+    /// A stored map accuracy checked like `--map-accuracy-m`: a value no skyfix writes is
+    /// an error naming the gallery.
+    fn checked_map_accuracy(&self, label: &str, m: Option<f64>) -> Result<Option<f64>> {
+        if let Some(v) = m {
+            check_map_accuracy(v).map_err(|_| {
+                Error::gallery(
+                    &self.path,
+                    format!("corrupt map accuracy of epoch {label}: {v} m"),
+                )
+            })?;
+        }
+        Ok(m)
+    }
+
+    /// Every epoch's map accuracy, by label ([`DEFAULT_MAP_ACCURACY_M`], not stated, where
+    /// the gallery does not state it).
+    pub fn map_accuracy(&self) -> Result<HashMap<String, MapAccuracy>> {
+        let mut st = self
+            .conn
+            .prepare_cached("SELECT label, map_accuracy_m FROM epochs")?;
+        let rows: Vec<(String, Option<f64>)> = st
+            .query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?
+            .collect::<rusqlite::Result<_>>()?;
+        rows.into_iter()
+            .map(|(label, m)| {
+                let a = MapAccuracy::from_column(self.checked_map_accuracy(&label, m)?);
+                Ok((label, a))
+            })
+            .collect()
+    }
+
     /// Every epoch with its mosaics and per-scale counts, by label.
     pub fn epochs(&self) -> Result<Vec<EpochSummary>> {
         let mut st = self
             .conn
-            .prepare("SELECT id, label, created_at FROM epochs ORDER BY label")?;
-        let rows: Vec<(i64, String, String)> = st
-            .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?
+            .prepare("SELECT id, label, created_at, map_accuracy_m FROM epochs ORDER BY label")?;
+        let rows: Vec<(i64, String, String, Option<f64>)> = st
+            .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?)))?
             .collect::<rusqlite::Result<_>>()?;
         let grids = self.feature_grids()?;
         let mut out = Vec::with_capacity(rows.len());
-        for (id, label, created_at) in rows {
+        for (id, label, created_at, map_accuracy_m) in rows {
+            let map_accuracy_m = self.checked_map_accuracy(&label, map_accuracy_m)?;
             let scales = self.scale_counts(id)?;
             let features = match grids.iter().find(|g| g.epoch_id == id) {
                 Some(g) => {
@@ -189,6 +284,8 @@ impl Store {
                 skipped: scales.iter().map(|s| s.skipped).sum(),
                 scales,
                 mosaics: self.mosaics_of(id)?,
+                map_accuracy_m,
+                map_sigma_m: MapAccuracy::from_column(map_accuracy_m).sigma_m(),
                 features,
             });
         }
@@ -236,5 +333,27 @@ impl Store {
             centres_bbox,
             footprint_bbox: self.footprint()?,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn map_accuracy_ce95_and_sigma() {
+        assert!((CE95_PER_SIGMA - (-2.0 * 0.05f64.ln()).sqrt()).abs() < 1e-15);
+        // 95% of a circular normal (Rayleigh radius) lies within CE95_PER_SIGMA sigmas.
+        let p = 1.0 - (-CE95_PER_SIGMA * CE95_PER_SIGMA / 2.0).exp();
+        assert!((p - 0.95).abs() < 1e-12, "{p}");
+        let none = MapAccuracy::from_column(None);
+        assert_eq!((none.ce95_m, none.stated), (DEFAULT_MAP_ACCURACY_M, false));
+        let six = MapAccuracy::from_column(Some(6.0));
+        assert!(six.stated);
+        assert!((six.sigma_m() - 6.0 / 2.447_746_830_680_816).abs() < 1e-12);
+        assert!(check_map_accuracy(MAX_MAP_ACCURACY_M).is_ok());
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY, 10_000.5] {
+            assert_eq!(check_map_accuracy(bad).unwrap_err().exit_code(), 2, "{bad}");
+        }
     }
 }

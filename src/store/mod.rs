@@ -5,7 +5,8 @@
 //! submodules are split by what they own:
 //!
 //! - [`params`]: the gallery's fixed parameters (zoom, grid, tile sizes) and their validation;
-//! - [`epochs`]: epochs, their mosaics, and the summary `skyfix info` prints;
+//! - [`epochs`]: epochs, their mosaics, the accuracy of their georeferencing, and the
+//!   summary `skyfix info` prints;
 //! - [`tiles`]: tile listings, images and the metadata queries need;
 //! - [`embeddings`]: models, the vector blob codec, embedding writes and the vector loader;
 //! - [`spatial`]: nearest-coordinate lookups through the R*Tree;
@@ -33,7 +34,10 @@ use rusqlite::{Connection, OpenFlags};
 use crate::error::{Error, Result};
 
 pub use embeddings::ModelRow;
-pub use epochs::{EpochSummary, MosaicRow, ScaleCount, Summary};
+pub use epochs::{
+    EpochSummary, MapAccuracy, MosaicRow, ScaleCount, Summary, CE95_PER_SIGMA,
+    DEFAULT_MAP_ACCURACY_M, MAX_MAP_ACCURACY_M,
+};
 pub use params::{GalleryParams, TileFormat};
 pub use spatial::NearTile;
 pub use tiles::{TileFilter, TileRow};
@@ -70,6 +74,10 @@ pub const MIGRATIONS: &[(&str, &str)] = &[
     (
         "0007_refine_features",
         include_str!("../../migrations/0007_refine_features.sql"),
+    ),
+    (
+        "0008_map_accuracy",
+        include_str!("../../migrations/0008_map_accuracy.sql"),
     ),
 ];
 
@@ -309,6 +317,11 @@ mod tests {
         let summary = s.summary().unwrap();
         assert_eq!(summary.tiles, 2);
         assert_eq!(summary.epochs[0].epoch, "2016");
+        assert_eq!(summary.epochs[0].map_accuracy_m, None, "not stated");
+        assert_eq!(
+            s.map_accuracy().unwrap()["2016"],
+            MapAccuracy::from_column(None)
+        );
         let p = summary.params.unwrap();
         assert_eq!((p.zoom, p.format), (20, TileFormat::Png));
         assert!(
@@ -390,5 +403,20 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("corrupt gallery parameter"), "{e}");
+        c.execute_batch(
+            "UPDATE gallery SET value = '256' WHERE key = 'out_px';
+             UPDATE epochs SET map_accuracy_m = -1",
+        )
+        .unwrap();
+        let s = Store::open_read(&db).unwrap();
+        for e in [
+            s.summary().unwrap_err().to_string(),
+            s.map_accuracy().unwrap_err().to_string(),
+        ] {
+            assert!(
+                e.contains("bad.sqlite") && e.contains("corrupt map accuracy of epoch 2016"),
+                "{e}"
+            );
+        }
     }
 }

@@ -77,6 +77,9 @@ pub struct NewEpoch {
     pub mosaics: Vec<NewMosaic>,
     /// The build's skip rule (None for pre-cut imports, which skip nothing).
     pub skip_rule: Option<SkipRule>,
+    /// How accurately its imagery is georeferenced (CE95, metres), when the build states
+    /// it: it replaces a stored value; None leaves the stored one (or NULL) alone.
+    pub map_accuracy_m: Option<f64>,
 }
 
 /// Ids of the registered epochs and of each epoch's mosaics, in the order given.
@@ -95,8 +98,9 @@ pub struct GalleryWriter {
 
 impl GalleryWriter {
     /// Opens (or creates) the gallery at `db` and registers, in one transaction, the
-    /// parameters (a new gallery only; `source` marks pre-cut imports), the epochs and their
-    /// mosaics. A new gallery whose registration fails is removed again.
+    /// parameters (a new gallery only; `source` marks pre-cut imports), the epochs (with
+    /// their skip rules and stated map accuracies) and their mosaics. A new gallery whose
+    /// registration fails is removed again.
     pub fn open(
         db: &Path,
         params: &GalleryParams,
@@ -314,6 +318,12 @@ fn register(
         })?;
         if let Some(rule) = e.skip_rule {
             record_skip_rule(&tx, &path, eid, &e.label, rule)?;
+        }
+        if let Some(m) = e.map_accuracy_m {
+            tx.execute(
+                "UPDATE epochs SET map_accuracy_m = ?1 WHERE id = ?2",
+                params![m, eid],
+            )?;
         }
         let mut ids = Vec::with_capacity(e.mosaics.len());
         for m in &e.mosaics {
