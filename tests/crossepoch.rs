@@ -199,6 +199,60 @@ fn summary(report: &serde_json::Value) -> (f64, f64, f64) {
     )
 }
 
+/// Fixes of `kind` in `reports`, with every stated sigma and protection level multiplied
+/// by `scale` (1: as stated): their count, the shares within 2 and 3 sigma, and the share
+/// whose error exceeds the protection level while integrity is ok (misleading).
+fn calibration_of(
+    reports: &[&serde_json::Value],
+    kind: &str,
+    scale: f64,
+) -> (usize, f64, f64, f64) {
+    let rows: Vec<&serde_json::Value> = reports
+        .iter()
+        .flat_map(|r| r["rows"].as_array().unwrap())
+        .filter(|r| r["accuracy"]["fix_kind"] == kind)
+        .collect();
+    let n = rows.len() as f64;
+    let z = |r: &serde_json::Value| r["checked"]["normalized"].as_f64().unwrap() / scale;
+    let within = |k: f64| rows.iter().filter(|r| z(r) <= k).count() as f64 / n;
+    let misleading = rows
+        .iter()
+        .filter(|r| r["accuracy"]["integrity"] == "ok")
+        .filter(|r| {
+            r["error_m"].as_f64().unwrap() > scale * r["checked"]["protection_m"].as_f64().unwrap()
+        })
+        .count() as f64
+        / n;
+    (rows.len(), within(2.0), within(3.0), misleading)
+}
+
+/// The refined fixes of `reports` hold regression floors of their calibration (below the
+/// 86.5% / 98.9% a circular normal puts within 2 / 3 sigma: docs/measurements/2026-12-22-
+/// accuracy.md has what these sets measure) and are misleading at most `max_mi`; the same
+/// fixes made overconfident on purpose (sigmas halved) fail the same floors.
+fn assert_calibrated(reports: &[&serde_json::Value], within2: f64, within3: f64, max_mi: f64) {
+    let (n, w2, w3, mi) = calibration_of(reports, "refined", 1.0);
+    eprintln!(
+        "refined: {n} fixes, within 2 sigma {w2:.2}, within 3 sigma {w3:.2}, misleading {mi:.3}"
+    );
+    assert!(n >= 10, "{n} refined fixes");
+    assert!(
+        w2 >= within2 && w3 >= within3,
+        "within 2/3 sigma {w2:.2}/{w3:.2}"
+    );
+    assert!(mi <= max_mi, "misleading {mi:.3}");
+    let (_, w2, w3, mi) = calibration_of(reports, "refined", 0.5);
+    assert!(
+        w2 < within2 || w3 < within3 || mi > max_mi,
+        "halved sigmas pass too: {w2:.2}/{w3:.2}, misleading {mi:.3}"
+    );
+    // The report's own figures are the rows'.
+    let g = &reports[0]["calibration"]["refined"];
+    let (_, w2, w3, _) = calibration_of(&reports[..1], "refined", 1.0);
+    assert!((g["within_2_sigma"].as_f64().unwrap() - w2).abs() < 1e-9);
+    assert!((g["within_3_sigma"].as_f64().unwrap() - w3).abs() < 1e-9);
+}
+
 /// Cuts `n` queries from `mosaic` into `dir` and evaluates them against `db`: north-up with
 /// the heading known, or at random headings the localizer must find (8 tried).
 #[allow(clippy::too_many_arguments)]
@@ -324,6 +378,7 @@ fn naip_queries_from_another_year_are_found_after_adapt() {
         .filter_map(|r| r["heading_error_deg"].as_f64())
         .collect();
     assert!(!good.is_empty() && util::median(&good) < 5.0, "{good:?}");
+    assert_calibrated(&[&north, &rot], 0.45, 0.75, 0.15);
 }
 
 /// xBD Joplin: a 2009 QuickBird gallery (one epoch: VLAD on its own vocabulary), queries
@@ -365,6 +420,7 @@ fn xbd_queries_from_another_sensor_and_year_are_found_after_adapt() {
     let (r1, med, _) = summary(&rot);
     eprintln!("xbd 2011 random heading: R@1 {r1:.2}, median {med:.1} m");
     assert!(r1 >= 0.25, "R@1 {r1}");
+    assert_calibrated(&[&north, &rot], 0.45, 0.75, 0.15);
     // A rerun resumes: nothing fitted again, nothing embedded again.
     let again = env
         .json_lines(&["adapt", "--db", dbs, "--json", "-q"])

@@ -168,6 +168,8 @@ fn brighton_eval_is_consistent_and_matches_locate() {
         out.contains("R@1 ") && out.contains("fix error: median"),
         "{out}"
     );
+    // A CSV's truth is checked against the fit's sigma unless --sigma says otherwise.
+    assert!(out.contains("calibration (fit sigma) all: "), "{out}");
     let r = read_json(&env.path("e.json"));
     assert_eq!(r["queries"].as_u64().unwrap() as usize, n);
     assert_eq!(r["evaluated"].as_u64().unwrap() as usize, n);
@@ -222,7 +224,26 @@ fn brighton_eval_is_consistent_and_matches_locate() {
     assert!(md.contains("| R@1 |") && md.contains("| SDM@10 |"), "{md}");
     assert!(md.contains("(plots/sdm_curve.png)") && md.contains("(plots/map.png)"));
     assert_eq!(md.matches(".JPG |").count(), n, "one table row per query");
-    for name in ["sdm_curve.png", "error_cdf.png", "map.png"] {
+    assert!(
+        md.contains("## Calibration") && md.contains("| all |"),
+        "{md}"
+    );
+    // The calibration counts every located query once, each in its kind.
+    let c = &r["calibration"];
+    let kinds: u64 = ["refined", "verified", "retrieval"]
+        .iter()
+        .filter_map(|k| c[k]["fixes"].as_u64())
+        .sum();
+    assert_eq!(
+        (c["all"]["fixes"].as_u64(), kinds),
+        (Some(n as u64), n as u64)
+    );
+    for name in [
+        "sdm_curve.png",
+        "error_cdf.png",
+        "map.png",
+        "reliability.png",
+    ] {
         let img = image::open(env.path("r/plots").join(name))
             .unwrap()
             .to_rgb8();

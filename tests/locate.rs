@@ -381,9 +381,9 @@ fn locate_formats_and_bad_images() {
     let mut lines = csv.lines();
     assert_eq!(
         lines.next().unwrap(),
-        "image,lat,lon,error_m,score,strategy,heading_deg,scale,refined"
+        "image,lat,lon,error_m,score,strategy,heading_deg,scale,refined,integrity,protection_m"
     );
-    assert_eq!(lines.next().unwrap().split(',').count(), 9);
+    assert_eq!(lines.next().unwrap().split(',').count(), 11);
 
     // A gallery without embeddings: a clear error.
     let bare = env.path("bare.sqlite");

@@ -370,7 +370,8 @@ fn serve_sends_gps_input_and_heartbeats_over_udp() {
         assert_eq!(g.lon, (f(&fix["lon"]) * 1e7).round() as i32);
         assert!((f64::from(g.horiz_accuracy) - f(&fix["error_m"])).abs() < 1e-3);
         let refined = fix["refined"] == true;
-        let want = if refined {
+        // A 3D fix only when the evidence supports it: refined and integrity ok.
+        let want = if refined && fix["integrity"] == "ok" {
             GpsFixType::GPS_FIX_TYPE_3D_FIX
         } else {
             GpsFixType::GPS_FIX_TYPE_2D_FIX
@@ -480,7 +481,8 @@ fn serve_sends_gps_input_and_heartbeats_over_udp() {
         assert!((f64::from(o.pose_covariance[0]) - var).abs() < 1e-3 * var.max(1.0));
         assert!((f64::from(o.pose_covariance[6]) - var).abs() < 1e-3 * var.max(1.0));
         assert!(o.z.is_nan() && o.q[0].is_nan());
-        assert_eq!(o.quality, if fix["refined"] == true { 100 } else { 1 });
+        let trusted = fix["refined"] == true && fix["integrity"] == "ok";
+        assert_eq!(o.quality, if trusted { 100 } else { 1 });
     }
 }
 

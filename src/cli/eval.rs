@@ -2,6 +2,7 @@ use std::path::PathBuf;
 
 use super::common::{PrepArgs, RefineArgs};
 use super::output::all_located;
+use skyfix::eval::calibration::SigmaCheck;
 use skyfix::eval::run::{AtK, EvalOptions, EvalReport};
 use skyfix::eval::{plot, queries, report, run};
 use skyfix::localize::{LocateOptions, Locator, Strategy};
@@ -55,6 +56,15 @@ pub struct Args {
     /// Manifest to load the gallery's model from (when its file moved).
     #[arg(long)]
     model: Option<PathBuf>,
+    /// Which sigma the calibration checks: fit (the fit's own: queries cut from imagery,
+    /// whose truth is in a map's frame) or total (with the map's term: photos with GNSS
+    /// truth); by default total for a folder of photos, fit otherwise.
+    #[arg(long, value_parser = super::named::<SigmaCheck>())]
+    sigma: Option<SigmaCheck>,
+    /// The truth's own per-axis 1-sigma, metres, combined with each fix's in the
+    /// calibration (a consumer drone's GNSS is off by metres; 0 for cut queries).
+    #[arg(long, default_value_t = 0.0, value_name = "M")]
+    truth_sigma_m: f64,
     /// Write the report as JSON (aggregates and per-query rows) to this file, `-` for stdout.
     #[arg(long, value_name = "OUT.json")]
     json: Option<PathBuf>,
@@ -115,11 +125,32 @@ fn summary(r: &EvalReport) -> Result<()> {
     } else {
         outln!("refined {:.0}% of queries", r.refined_share * 100.0)?;
     }
+    calibration_lines(r)?;
     outln!(
         "{:.0} ms per query ({:.0} ms of it refining)",
         r.ms_per_query,
         r.refine_ms_per_query
     )?;
+    Ok(())
+}
+
+/// One line per kind of fix: the shares within 1/2/3 sigma, availability, misleading rate.
+fn calibration_lines(r: &EvalReport) -> Result<()> {
+    let c = &r.calibration;
+    for (name, g) in c.groups() {
+        let Some(g) = g else { continue };
+        outln!(
+            "calibration ({} sigma) {name}: {} fixes, within 1/2/3 sigma {:.0}/{:.0}/{:.0}% \
+             (stated 39/86/99), integrity ok {:.0}%, misleading {:.1}%",
+            c.sigma,
+            g.fixes,
+            g.within_1_sigma * 100.0,
+            g.within_2_sigma * 100.0,
+            g.within_3_sigma * 100.0,
+            g.availability * 100.0,
+            g.misleading * 100.0
+        )?;
+    }
     Ok(())
 }
 
@@ -148,6 +179,14 @@ fn options(a: &Args) -> Result<EvalOptions> {
             None => Default::default(),
         },
         headings_known: a.known_headings,
+        sigma: a
+            .sigma
+            .unwrap_or(if std::path::Path::new(&a.queries).is_dir() {
+                SigmaCheck::Total
+            } else {
+                SigmaCheck::Fit
+            }),
+        truth_sigma_m: a.truth_sigma_m,
     };
     o.validate()?;
     Ok(o)

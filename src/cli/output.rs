@@ -32,11 +32,14 @@ pub fn feature(f: &Fix) -> serde_json::Value {
         "properties": {
             "image": f.image, "error_m": f.error_m, "score": f.score, "strategy": f.strategy,
             "heading_deg": f.heading_deg, "scale": f.scale, "refined": f.refined,
+            "integrity": f.accuracy.integrity, "protection_m": f.accuracy.protection_m,
+            "fit_sigma_m": f.accuracy.fit_sigma_m, "map_sigma_m": f.accuracy.map_sigma_m,
         }
     })
 }
 
-pub const CSV_HEADER: &str = "image,lat,lon,error_m,score,strategy,heading_deg,scale,refined";
+pub const CSV_HEADER: &str =
+    "image,lat,lon,error_m,score,strategy,heading_deg,scale,refined,integrity,protection_m";
 
 pub fn csv_row(f: &Fix) -> String {
     let q = |s: &str| {
@@ -47,7 +50,7 @@ pub fn csv_row(f: &Fix) -> String {
         }
     };
     format!(
-        "{},{:.8},{:.8},{:.2},{:.5},{},{},{},{}",
+        "{},{:.8},{:.8},{:.2},{:.5},{},{},{},{},{},{:.2}",
         q(&f.image),
         f.lat,
         f.lon,
@@ -56,7 +59,9 @@ pub fn csv_row(f: &Fix) -> String {
         f.strategy,
         f.heading_deg.map(|h| format!("{h:.1}")).unwrap_or_default(),
         f.scale.map(|s| s.to_string()).unwrap_or_default(),
-        f.refined
+        f.refined,
+        f.accuracy.integrity,
+        f.accuracy.protection_m
     )
 }
 

@@ -1,5 +1,6 @@
 //! PNG plots of an evaluation (plotters, drawn into a buffer and encoded by `image`):
-//! the SDM@K curve, the error CDFs, and a map of truth vs estimate over the gallery.
+//! the SDM@K curve, the error CDFs, a map of truth vs estimate over the gallery, and the
+//! reliability of the stated sigmas.
 //!
 //! Labels need a TrueType font: `SKYFIX_FONT`, else DejaVu Sans or Liberation Sans from the
 //! usual system folders (Debian: `fonts-dejavu-core`).
@@ -154,6 +155,60 @@ pub fn error_cdf(r: &EvalReport, path: &Path) -> Result<()> {
     })
 }
 
+/// Observed share of fixes within k sigma against the stated model's, per kind of fix:
+/// a calibrated localizer lies on the diagonal, an overconfident one below it.
+pub fn reliability(r: &EvalReport, path: &Path) -> Result<()> {
+    let c = &r.calibration;
+    // Okabe-Ito colours, told apart with colour-blindness too.
+    let colours = [
+        RGBColor(0, 0, 0),
+        RGBColor(0, 114, 178),
+        RGBColor(230, 159, 0),
+        RGBColor(0, 158, 115),
+    ];
+    png(path, |root| {
+        let mut ch = ChartBuilder::on(root)
+            .caption(
+                format!("Reliability ({} sigma, {} queries)", c.sigma, r.evaluated),
+                ("sans-serif", 22),
+            )
+            .margin(16)
+            .x_label_area_size(44)
+            .y_label_area_size(56)
+            .build_cartesian_2d(0f64..1f64, 0f64..1f64)?;
+        ch.configure_mesh()
+            .x_desc("stated share within k sigma")
+            .y_desc("observed share")
+            .label_style(("sans-serif", 15))
+            .draw()?;
+        ch.draw_series(LineSeries::new(
+            [(0.0, 0.0), (1.0, 1.0)],
+            RGBColor(150, 150, 150).stroke_width(1),
+        ))?;
+        for ((name, g), colour) in c.groups().into_iter().zip(colours) {
+            let Some(g) = g else { continue };
+            let pts: Vec<(f64, f64)> = std::iter::once((0.0, 0.0))
+                .chain(g.reliability.iter().map(|p| (p.stated, p.observed)))
+                .collect();
+            ch.draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))?
+                .label(format!("{name} ({})", g.fixes))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+            ch.draw_series(
+                pts.into_iter()
+                    .skip(1)
+                    .map(|p| Circle::new(p, 3, colour.filled())),
+            )?;
+        }
+        ch.configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .label_font(("sans-serif", 15))
+            .border_style(BLACK)
+            .background_style(WHITE.mix(0.9))
+            .draw()?;
+        Ok(())
+    })
+}
+
 /// The box around every query's truth (the map's frame when the gallery has no footprint).
 fn truth_box(r: &EvalReport) -> BBox {
     let lats = || r.rows.iter().map(|x| x.truth.lat);
@@ -264,9 +319,11 @@ pub fn all(
         dir.join("sdm_curve.png"),
         dir.join("error_cdf.png"),
         dir.join("map.png"),
+        dir.join("reliability.png"),
     ];
     sdm_curve(r, &files[0])?;
     error_cdf(r, &files[1])?;
     map(r, centres, footprint, &files[2])?;
+    reliability(r, &files[3])?;
     Ok(files.to_vec())
 }

@@ -79,11 +79,39 @@ pub fn markdown(r: &EvalReport, plots: &[String]) -> String {
         "| time per query | {:.0} ms ({:.0} ms refining) |",
         r.ms_per_query, r.refine_ms_per_query
     );
+    calibration_table(&mut o, r);
     for p in plots {
         let _ = writeln!(o, "\n![{p}]({p})");
     }
     queries_table(&mut o, r);
     o
+}
+
+/// The calibration per kind of fix against the stated model.
+fn calibration_table(o: &mut String, r: &EvalReport) {
+    let c = &r.calibration;
+    let _ = writeln!(
+        o,
+        "\n## Calibration\n\nThe {} sigma checked (truth sigma {} m); a circular normal puts \
+         39.3% / 86.5% / 98.9% within 1 / 2 / 3 sigma.\n\n\
+         | fixes | n | within 1 sigma | within 2 sigma | within 3 sigma | largest error/sigma | integrity ok | misleading |\n\
+         |---|---|---|---|---|---|---|---|",
+        c.sigma, c.truth_sigma_m
+    );
+    for (name, g) in c.groups() {
+        let Some(g) = g else { continue };
+        let _ = writeln!(
+            o,
+            "| {name} | {} | {} | {} | {} | {:.1} | {} | {} |",
+            g.fixes,
+            pct(g.within_1_sigma),
+            pct(g.within_2_sigma),
+            pct(g.within_3_sigma),
+            g.max_normalized,
+            pct(g.availability),
+            pct(g.misleading)
+        );
+    }
 }
 
 /// One line per query, then the failures.

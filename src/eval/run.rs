@@ -17,11 +17,13 @@ use std::time::Instant;
 use serde::ser::SerializeMap;
 use serde::{Serialize, Serializer};
 
+use super::calibration::{calibration, Calibration, Checked, Sample, SigmaCheck};
 use super::queries::Query;
 use super::{average_precision, ma_at, recall_at, sdm_at, sdm_m_at, Ranked};
 use crate::error::{Error, Result};
 use crate::geo;
 use crate::index::Hit;
+use crate::localize::accuracy::Accuracy;
 use crate::localize::{Fix, LocateOptions, Locator, Prior, PriorSource, Search, Strategy};
 use crate::progress::Progress;
 use crate::store::Store;
@@ -91,6 +93,10 @@ pub struct EvalOptions {
     /// Give those headings to the localizer (as `--heading-deg`), instead of letting it
     /// find them.
     pub headings_known: bool,
+    /// Which sigma the calibration checks (see [`super::calibration`]).
+    pub sigma: SigmaCheck,
+    /// The truth's own per-axis sigma, metres (0 for queries cut from imagery).
+    pub truth_sigma_m: f64,
 }
 
 /// One ranked result of a query.
@@ -138,8 +144,14 @@ pub struct Row {
     pub fused: Estimate,
     /// Distance from the truth to the estimate (refined when refinement succeeded), metres.
     pub error_m: f64,
+    /// The estimate's accuracy and integrity as the localizer stated them.
+    pub accuracy: Accuracy,
+    /// Its sigma and protection level as checked against this truth.
+    pub checked: Checked,
     /// The estimate came from geometric refinement.
     pub refined: bool,
+    /// The refinement's fit (the evidence its sigma came from), when refined.
+    pub refinement: Option<crate::localize::refine::Refinement>,
     /// What the re-ranking by patch verification found (models with patch descriptors).
     pub rerank: Option<crate::localize::rerank::RerankSummary>,
     /// Distance from the truth to the retrieval-only (fused) estimate, metres.
@@ -239,6 +251,8 @@ pub struct EvalReport {
     pub heading_error_deg: Option<Stats>,
     /// MA@K of the retrieval-only estimate.
     pub ma_retrieval: AtK,
+    /// Whether the stated sigmas and protection levels hold, per kind of fix.
+    pub calibration: Calibration,
     pub refine_ms_per_query: f64,
     pub ms_per_query: f64,
     pub rows: Vec<Row>,
@@ -319,6 +333,13 @@ impl EvalOptions {
         }
         value::positive("sdm-m-scale", self.sdm_m_scale)?;
         value::positive("radius-m", self.radius_m)?;
+        if !(self.truth_sigma_m.is_finite() && self.truth_sigma_m >= 0.0) {
+            return Err(Error::invalid(
+                "truth-sigma-m",
+                self.truth_sigma_m,
+                "must be a finite number >= 0",
+            ));
+        }
         if let Some(h) = self.hit_m {
             value::positive("hit-m", h)?;
         }
@@ -427,6 +448,7 @@ impl Judge<'_> {
         let list = positions(&ranked);
         let at =
             |ks: &[usize], f: &dyn Fn(usize) -> f64| AtK(ks.iter().map(|&k| (k, f(k))).collect());
+        let error_m = geo::distance_m(q.lat, q.lon, fix.lat, fix.lon);
         Row {
             query: name,
             truth: Truth {
@@ -436,8 +458,14 @@ impl Judge<'_> {
             },
             hits: ranked.iter().filter(|r| r.hit).count(),
             top1_error_m: ranked[0].distance_m,
-            error_m: geo::distance_m(q.lat, q.lon, fix.lat, fix.lon),
+            error_m,
+            checked: self
+                .o
+                .sigma
+                .check(&fix.accuracy, self.o.truth_sigma_m, error_m),
+            accuracy: fix.accuracy.clone(),
             refined: fix.refined,
+            refinement: fix.refinement.as_ref().and_then(|a| a.result.clone()),
             rerank: fix.rerank.clone(),
             retrieval_error_m: geo::distance_m(q.lat, q.lon, fix.retrieval.lat, fix.retrieval.lon),
             heading_error_deg: match (fix.refined, fix.heading_deg, yaw) {
@@ -540,6 +568,10 @@ pub fn evaluate(
     }
     progress.finish();
     let a = aggregate(&rows, o.depth, &curves);
+    let samples: Vec<Sample> = rows
+        .iter()
+        .map(|r| Sample::of(&r.accuracy, o.sigma, o.truth_sigma_m, r.error_m))
+        .collect();
     Ok(EvalReport {
         db: store.path.display().to_string(),
         model: loc.index.model.clone(),
@@ -576,6 +608,7 @@ pub fn evaluate(
         refined_share: a.refined_share,
         heading_error_deg: a.heading_error_deg,
         ma_retrieval: a.ma_retrieval,
+        calibration: calibration(&samples, o.sigma, o.truth_sigma_m),
         refine_ms_per_query: mean(rows.iter().map(|r| r.refine_ms)),
         ms_per_query: mean(rows.iter().map(|r| r.ms)),
         rows,

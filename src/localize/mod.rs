@@ -16,6 +16,7 @@
 //! against the photo (SIFT, RANSAC); a verified fit replaces the fused position, heading and
 //! uncertainty (`refined: true`), the fused one stays in `retrieval`.
 
+pub mod accuracy;
 pub mod fuse;
 pub mod photo;
 pub mod query;
@@ -181,8 +182,12 @@ pub struct Fix {
     pub image: String,
     pub lat: f64,
     pub lon: f64,
-    /// Estimated 1-sigma horizontal uncertainty per axis, metres.
+    /// Estimated 1-sigma horizontal uncertainty per axis, metres: the fit's calibrated sigma
+    /// and the map's own, in quadrature (see [`accuracy`]).
     pub error_m: f64,
+    /// How far off the fix may be, and whether the evidence supports it.
+    #[serde(flatten)]
+    pub accuracy: accuracy::Accuracy,
     /// Best cosine similarity.
     pub score: f32,
     /// What was actually run: `global`, `neighbor` or `global-fallback`.
@@ -257,6 +262,8 @@ pub struct Locator {
     pub db: PathBuf,
     /// Each epoch's mosaic files.
     pub epoch_mosaics: HashMap<String, Vec<PathBuf>>,
+    /// Each epoch's map sigma (per axis, metres; the default where none was stated).
+    pub map_sigma_m: HashMap<String, f64>,
     refiner: Option<refine::Refiner>,
     tiles: Option<Store>,
     /// Patch descriptors of the gallery's tiles (models that keep them).
@@ -355,6 +362,11 @@ impl Locator {
             scales: gallery_scales(store, &params)?,
             db: store.path.clone(),
             epoch_mosaics: summary.epoch_mosaics(),
+            map_sigma_m: store
+                .map_accuracy()?
+                .into_iter()
+                .map(|(e, a)| (e, a.sigma_m()))
+                .collect(),
             refiner: None,
             tiles: None,
             patches,
@@ -854,16 +866,35 @@ impl Locator {
             _ => None,
         };
         let fused = out.fused;
-        let (lat, lon, error_m) = match (&refined, &fitted) {
+        let (lat, lon, unrefined_sigma) = match (&refined, &fitted) {
             (Some(r), _) => (r.lat, r.lon, r.sigma_m),
             (None, Some(b)) => (b.lat, b.lon, b.sigma_m),
             _ => (fused.lat, fused.lon, fused.sigma_m),
         };
+        // The map term of the epoch whose imagery placed the fix.
+        let tile = refined
+            .as_ref()
+            .map(|r| r.tile_id)
+            .or(fitted.as_ref().map(|b| b.tile_id));
+        let epoch = tile
+            .and_then(|id| hits.iter().find(|h| h.id == id))
+            .unwrap_or(&hits[0]);
+        let map_sigma_m = self.map_sigma(self.index.hit(epoch.row).epoch);
+        let accuracy = accuracy::assess(&accuracy::Evidence {
+            refined: refined.as_ref(),
+            rerank: out.rerank.as_ref(),
+            unrefined: (lat, lon, unrefined_sigma),
+            retrieval: (fused.lat, fused.lon, fused.sigma_m),
+            spacing_m: self.params.spacing_m,
+            map_sigma_m,
+        });
+        let retrieval_sigma = accuracy::retrieval_sigma(fused.sigma_m, self.params.spacing_m);
         Fix {
             image: name.to_string(),
             lat,
             lon,
-            error_m,
+            error_m: accuracy.sigma_m,
+            accuracy,
             score: hits[0].score,
             strategy: out.search,
             heading_deg,
@@ -878,12 +909,19 @@ impl Locator {
             retrieval: RetrievalFix {
                 lat: fused.lat,
                 lon: fused.lon,
-                error_m: fused.sigma_m,
+                error_m: retrieval_sigma.hypot(map_sigma_m),
             },
             rerank: out.rerank,
             refinement: out.attempt,
             stages_ms: Stages::default(),
         }
+    }
+
+    /// The map's sigma of `epoch` (per axis, metres).
+    fn map_sigma(&self, epoch: &str) -> f64 {
+        self.map_sigma_m.get(epoch).copied().unwrap_or_else(|| {
+            crate::store::epochs::DEFAULT_MAP_ACCURACY_M / crate::store::epochs::CE95_PER_SIGMA
+        })
     }
 
     /// A hit as a reported candidate.

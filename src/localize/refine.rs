@@ -99,6 +99,10 @@ const CLEAR_FIT_FACTOR: usize = 2;
 const WINDOW_CACHE: usize = 24;
 /// Window sides are rounded up to a power of this factor.
 const WINDOW_STEP: f64 = 1.1;
+/// Another window's fit is a rival place when it puts the photo farther than this many of
+/// the winner's sigmas and this many window pixels from the winner's position.
+const RIVAL_SIGMAS: f64 = 5.0;
+const RIVAL_PX: f64 = 20.0;
 
 /// Options of the refinement.
 #[derive(Debug, Clone)]
@@ -182,6 +186,15 @@ pub struct Refinement {
     pub footprint_m: f64,
     /// The transform fitted.
     pub model: FitModel,
+    /// Ground metres per window pixel (the scale of `rms_px`).
+    pub res_m: f64,
+    /// Matched as guided by a prior placement (a verified patch fit or a weak fit).
+    pub guided: bool,
+    /// Photo corners the fit maps outside its window (0-4): a fit at the window's edge.
+    pub corners_out: usize,
+    /// Most inliers of a fit in another window that puts the photo elsewhere (farther than
+    /// `RIVAL_SIGMAS` of this fit's sigma and `RIVAL_PX` window pixels): a rival place.
+    pub rival_inliers: usize,
 }
 
 /// The transform a refinement fits from photo to window pixels.
@@ -466,30 +479,42 @@ impl Refiner {
         t: &Target,
         p: &Prepared,
         o: &RefineOptions,
-    ) -> Result<(usize, Option<Refinement>, Option<Placement>)> {
+    ) -> Result<WindowFit> {
         let (win, w) = (&c.win, &c.features);
         let qf = q.features.as_ref().expect("made before unguided matching");
         if qf.kp.len() < 2 || w.kp.len() < 2 {
-            return Ok((0, None, None));
+            return Ok(WindowFit::none());
         }
         let (src, dst) = self.pairs(qf, w)?;
         if src.len() < RECENTRE_FLOOR.min(o.min_inliers).max(4) {
-            return Ok((0, None, None));
+            return Ok(WindowFit::none());
         }
         let Some(fit) = fit(&src, &dst, q.nadir)? else {
-            return Ok((0, None, None));
+            return Ok(WindowFit::none());
         };
+        let (lat, lon, _) = pose(q, win, &fit);
+        let at = Some((lat, lon));
         if fit.inliers < o.min_inliers {
             // Where this fit puts the photo, if it is a plausible placement: a window centred
             // there may hold what this one cut off.
-            let near = (fit.inliers >= RECENTRE_FLOOR)
+            let placement = (fit.inliers >= RECENTRE_FLOOR)
                 .then(|| self.placement(q, win, &fit))
                 .flatten();
-            return Ok((fit.inliers, None, near));
+            return Ok(WindowFit {
+                inliers: fit.inliers,
+                refinement: None,
+                placement,
+                at,
+            });
         }
         let n = src.len();
-        let (inliers, r) = self.accept(q, win, t, p, o, fit, n);
-        Ok((inliers, r, None))
+        let (inliers, refinement) = self.accept(q, win, t, p, o, fit, n, false);
+        Ok(WindowFit {
+            inliers,
+            refinement,
+            placement: None,
+            at,
+        })
     }
 
     /// Where a weak fit puts the photo, when its scale is plausible and the photo's centre
@@ -530,6 +555,7 @@ impl Refiner {
         o: &RefineOptions,
         fit: Fit,
         matches: usize,
+        guided: bool,
     ) -> (usize, Option<Refinement>) {
         if fit.inliers < o.min_inliers || !plausible_scale(q, win, fit.scale) {
             return (fit.inliers, None);
@@ -552,6 +578,10 @@ impl Refiner {
             } else {
                 FitModel::Homography
             },
+            res_m: win.res_m,
+            guided,
+            corners_out: corners_out(q, win, &fit),
+            rival_inliers: 0,
         };
         (fit.inliers, Some(r))
     }
@@ -573,7 +603,7 @@ impl Refiner {
         p: &Prepared,
         o: &RefineOptions,
         g: Guide,
-    ) -> Result<(usize, Option<Refinement>)> {
+    ) -> Result<WindowFit> {
         let (win, w) = (&cw.win, &cw.features);
         let dense = q.dense.as_ref().expect("made before guided matching");
         let scale = gsd / q.f / win.res_m;
@@ -586,20 +616,33 @@ impl Refiner {
         let radius = g.radius_m / win.res_m;
         let (src, dst) = guided_pairs(dense, w, &predict, radius)?;
         if src.len() < o.min_inliers.max(4) {
-            return Ok((0, None));
+            return Ok(WindowFit::none());
         }
         let Some(fit) = fit(&src, &dst, q.nadir)? else {
-            return Ok((0, None));
+            return Ok(WindowFit::none());
         };
+        let (lat, lon, _) = pose(q, win, &fit);
+        let at = Some((lat, lon));
         // A wrong pair lies within the RANSAC threshold of the fit by chance with
         // probability (t / r)^2: the fit must hold GUIDED_SIGMAS standard deviations more.
         let n = src.len() as f64;
         let chance = (RANSAC_PX / radius).powi(2).min(1.0);
         let needed = n * chance + GUIDED_SIGMAS * (n * chance * (1.0 - chance)).sqrt();
         if (fit.inliers as f64) < needed {
-            return Ok((fit.inliers, None));
+            return Ok(WindowFit {
+                inliers: fit.inliers,
+                refinement: None,
+                placement: None,
+                at,
+            });
         }
-        Ok(self.accept(q, win, t, p, o, fit, src.len()))
+        let (inliers, refinement) = self.accept(q, win, t, p, o, fit, src.len(), true);
+        Ok(WindowFit {
+            inliers,
+            refinement,
+            placement: None,
+            at,
+        })
     }
 
     /// Verifies `targets` (best first) against the prepared photo; the candidate with the
@@ -641,6 +684,8 @@ impl Refiner {
         // The best sub-threshold placement: (inliers, where, the candidate it came from).
         let mut near: Option<(usize, Placement, usize)> = None;
         let mut recentred = false;
+        // Every window's fit: (inliers, where it puts the photo), for the rival place.
+        let mut seen: Vec<(usize, (f64, f64))> = Vec::new();
         let mut i = 0;
         let side_of = |t: &Target, q: &PhotoSide| {
             window_side(
@@ -697,13 +742,14 @@ impl Refiner {
                 q.features = Some(self.features(&q.gray, None)?);
             }
             let c = &self.cache.back().expect("just used").1;
-            let (inliers, r, placed) = match guided {
-                Some((g, gsd)) => {
-                    let (n, r) = self.verify_guided(&q, c, gsd, t, p, o, g)?;
-                    (n, r, None)
-                }
+            let wf = match guided {
+                Some((g, gsd)) => self.verify_guided(&q, c, gsd, t, p, o, g)?,
                 None => self.verify(&q, c, t, p, o)?,
             };
+            let (inliers, r, placed) = (wf.inliers, wf.refinement, wf.placement);
+            if let Some(at) = wf.at {
+                seen.push((inliers, at));
+            }
             if let Some(at) = placed {
                 if near.as_ref().is_none_or(|(n, _, _)| inliers > *n) {
                     near = Some((inliers, at, i - 1));
@@ -727,6 +773,9 @@ impl Refiner {
                 stopped = Some(Stop::ClearFit);
                 break;
             }
+        }
+        if let Some(b) = best.as_mut() {
+            b.rival_inliers = rival_inliers(b, &seen);
         }
         Ok(Attempt {
             windows: tried.len(),
@@ -859,6 +908,51 @@ impl Refiner {
             }
         }
     }
+}
+
+/// What matching the photo against one window found: the fit's inliers (0 without one),
+/// its refinement when accepted, a placement for a re-centred window (weak fits), and where
+/// the fit puts the photo.
+struct WindowFit {
+    inliers: usize,
+    refinement: Option<Refinement>,
+    placement: Option<Placement>,
+    at: Option<(f64, f64)>,
+}
+
+impl WindowFit {
+    fn none() -> WindowFit {
+        WindowFit {
+            inliers: 0,
+            refinement: None,
+            placement: None,
+            at: None,
+        }
+    }
+}
+
+/// Most inliers among the fits of `seen` that put the photo at a rival place: farther from
+/// `best` than `RIVAL_SIGMAS` of its sigma and `RIVAL_PX` window pixels.
+fn rival_inliers(best: &Refinement, seen: &[(usize, (f64, f64))]) -> usize {
+    let far = (RIVAL_SIGMAS * best.sigma_m).max(RIVAL_PX * best.res_m);
+    seen.iter()
+        .filter(|(_, (la, lo))| geo::distance_m(best.lat, best.lon, *la, *lo) > far)
+        .map(|(n, _)| *n)
+        .max()
+        .unwrap_or(0)
+}
+
+/// How many of the photo's corners a fit maps outside its window.
+fn corners_out(q: &PhotoSide, win: &Win, fit: &Fit) -> usize {
+    let (w, h) = (f64::from(q.gray.width()), f64::from(q.gray.height()));
+    let (ww, wh) = (f64::from(win.px.0), f64::from(win.px.1));
+    [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)]
+        .iter()
+        .filter(|&&(x, y)| {
+            let (u, v) = fit.map(x, y);
+            !((0.0..=ww).contains(&u) && (0.0..=wh).contains(&v))
+        })
+        .count()
 }
 
 /// Where a weak fit puts the photo, and how to match it there.

@@ -46,8 +46,8 @@ impl Default for TrackOptions {
 pub struct TrackFix {
     pub frame: usize,
     pub time_s: Option<f64>,
-    /// The photo's own fix (retrieval and fusion). Its `lat`/`lon`/`error_m` are replaced by
-    /// the track's filtered estimate; the raw fix is in `measured`.
+    /// The photo's own fix (retrieval and fusion). Its `lat`/`lon`/`error_m` (and the fit's
+    /// sigma) are replaced by the track's filtered estimate; the raw fix is in `measured`.
     #[serde(flatten)]
     pub fix: Fix,
     /// The retrieval fix of this photo alone: (lat, lon, 1-sigma).
@@ -252,7 +252,8 @@ impl Tracker {
             geo::metres_per_deg_lon(org.0),
         );
         let (zx, zy) = ((fix.lon - org.1) * mx, (fix.lat - org.0) * my);
-        let r = fix.error_m.max(MIN_SIGMA_M).powi(2);
+        // The map's error is common to every fix of a flight: the filter weighs the fits'.
+        let r = fix.accuracy.fit_sigma_m.max(MIN_SIGMA_M).powi(2);
         let (mut rejected, mut lost) = (false, false);
         match pred {
             None => {
@@ -377,7 +378,8 @@ impl Track {
         let measured = (fix.lat, fix.lon, fix.error_m);
         let r = self.tracker.update(&fix, plan.time_s, plan.pred, o);
         let mut fix = fix;
-        (fix.lat, fix.lon, fix.error_m) = (r.lat, r.lon, r.sigma_m);
+        fix.accuracy = fix.accuracy.tracked(r.sigma_m, r.rejected);
+        (fix.lat, fix.lon, fix.error_m) = (r.lat, r.lon, fix.accuracy.sigma_m);
         let truth_error_m = f
             .truth
             .map(|(la, lo)| geo::distance_m(la, lo, r.lat, r.lon));
@@ -398,6 +400,7 @@ impl Track {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::localize::accuracy::{Accuracy, Source};
     use crate::localize::{HeadingSource, RetrievalFix, Search};
 
     const LAT0: f64 = 46.0;
@@ -411,6 +414,7 @@ mod tests {
             lat: LAT0,
             lon,
             error_m: err,
+            accuracy: Accuracy::stated(Source::Retrieval, err, 0.0),
             score: 0.9,
             strategy: Search::Global,
             heading_deg: None,

@@ -4,18 +4,20 @@
 //!
 //! - ArduPilot (`GPS1_TYPE` or `GPS2_TYPE` = 14, MAVLink): `GPS_INPUT` (232). Position in
 //!   degE7, `horiz_accuracy` = the fix's `error_m`, `hdop` derived from it, fix type 3 (3D)
-//!   only for a refined fix (2 otherwise, which ArduPilot's EKF does not fuse), `yaw` (cdeg,
+//!   only for a refined fix whose integrity is ok (2 otherwise, which ArduPilot's EKF does
+//!   not fuse), `yaw` (cdeg,
 //!   36000 = north) only when the heading was measured by the refinement, GPS week and
 //!   millisecond of the photo's arrival; altitude, velocities and their accuracies, and
 //!   VDOP are flagged as ignored: skyfix does not measure them.
 //! - PX4 with auxiliary global position fusion (`EKF2_AGP_CTRL`): `GLOBAL_POSITION_SENSOR`
-//!   (296), source `VISION`, `eph` = `error_m`, a retrieval fix flagged `UNHEALTHY`,
+//!   (296), source `VISION`, `eph` = `error_m`, a retrieval or suspect fix flagged `UNHEALTHY`,
 //!   altitudes NaN, `processing_time` from arrival to sending.
 //! - PX4 through external vision (`EKF2_EV_CTRL`): `ODOMETRY` (331) in `LOCAL_NED` metres
 //!   from the first fix, which is sent once before it as `SET_GPS_GLOBAL_ORIGIN` (48), so
 //!   the EKF's local frame is the one the positions are in; the position variance is
 //!   `error_m` squared, everything else (height, attitude, velocity) NaN, and `quality` is
-//!   100 for a refined fix, 1 for a retrieval fix (`EKF2_EV_QMIN` 2 fuses refined fixes only).
+//!   100 for a refined fix whose integrity is ok, 1 for any other (`EKF2_EV_QMIN` 2 fuses
+//!   trusted fixes only).
 
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
@@ -128,7 +130,7 @@ pub fn gps_input(fix: &Fix, gps_id: u8, arrived: SystemTime) -> GPS_INPUT_DATA {
         ignore_flags: ignore,
         time_week: week,
         gps_id,
-        fix_type: if fix.refined {
+        fix_type: if fix.accuracy.trusted() {
             GpsFixType::GPS_FIX_TYPE_3D_FIX
         } else {
             GpsFixType::GPS_FIX_TYPE_2D_FIX
@@ -159,7 +161,7 @@ pub fn global_position(
         target_component: 0,
         id,
         source: GlobalPositionSrc::GLOBAL_POSITION_SRC_VISION,
-        flags: if fix.refined {
+        flags: if fix.accuracy.trusted() {
             GlobalPositionFlags::empty()
         } else {
             GlobalPositionFlags::GLOBAL_POSITION_UNHEALTHY
@@ -214,7 +216,7 @@ pub fn odometry(fix: &Fix, origin: (f64, f64), arrived: SystemTime) -> ODOMETRY_
         child_frame_id: MavFrame::MAV_FRAME_BODY_FRD,
         reset_counter: 0,
         estimator_type: MavEstimatorType::MAV_ESTIMATOR_TYPE_VISION,
-        quality: if fix.refined { 100 } else { 1 },
+        quality: if fix.accuracy.trusted() { 100 } else { 1 },
     }
 }
 
@@ -329,6 +331,11 @@ mod tests {
             lat,
             lon,
             error_m: 2.0,
+            accuracy: crate::localize::accuracy::Accuracy::stated(
+                crate::localize::accuracy::Source::Refined,
+                2.0,
+                0.0,
+            ),
             score: 0.8,
             strategy: Search::Global,
             heading_deg: Some(10.0),
@@ -352,6 +359,22 @@ mod tests {
         );
         assert_eq!((o.pose_covariance[0], o.pose_covariance[6]), (4.0, 4.0));
         assert_eq!(o.quality, 100);
+        let g = gps_input(&fix, 0, UNIX_EPOCH);
+        assert_eq!(g.fix_type, GpsFixType::GPS_FIX_TYPE_3D_FIX);
+
+        // The same refined fix, suspect: never a 3D fix, never healthy, never quality 100,
+        // and with its own (inflated) accuracy.
+        let mut suspect = fix.clone();
+        suspect.accuracy = suspect.accuracy.tracked(9.0, true);
+        suspect.error_m = suspect.accuracy.sigma_m;
+        let g = gps_input(&suspect, 0, UNIX_EPOCH);
+        assert_eq!(g.fix_type, GpsFixType::GPS_FIX_TYPE_2D_FIX);
+        assert_eq!(g.horiz_accuracy, 9.0);
+        let p = global_position(&suspect, 0, UNIX_EPOCH, UNIX_EPOCH);
+        assert!(p
+            .flags
+            .contains(GlobalPositionFlags::GLOBAL_POSITION_UNHEALTHY));
+        assert_eq!(odometry(&suspect, (lat0, lon0), UNIX_EPOCH).quality, 1);
     }
 
     #[test]
