@@ -31,7 +31,8 @@ FLOORS = [0.4 * j for j in range(21)]  # 0 .. 8 resolutions
 REGS = [0.5 * j for j in range(41)]  # 0 .. 20 m
 
 
-def rows(dirs):
+def reports(dirs):
+    """(path, report) of every `skyfix eval --json` report in `dirs`, in name order."""
     for d in dirs:
         for name in sorted(os.listdir(d)):
             if not name.endswith(".json"):
@@ -40,10 +41,14 @@ def rows(dirs):
                 r = json.load(open(os.path.join(d, name)))
             except (ValueError, OSError):
                 continue
-            if not isinstance(r, dict) or "rows" not in r:
-                continue
-            for row in r["rows"]:
-                yield os.path.join(d, name), row
+            if isinstance(r, dict) and "rows" in r:
+                yield os.path.join(d, name), r
+
+
+def rows(dirs):
+    for path, r in reports(dirs):
+        for row in r["rows"]:
+            yield path, row
 
 
 def stated(k):
@@ -106,25 +111,19 @@ def fit(dirs):
 def check(dirs):
     print("| report | kind | n | 1 sigma | 2 sigma | 3 sigma | max err/sigma | integrity ok | misleading |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for d in dirs:
-        for name in sorted(os.listdir(d)):
-            if not name.endswith(".json"):
+    for path, r in reports(dirs):
+        c = r.get("calibration")
+        if not c:
+            continue
+        name = os.path.basename(path)[:-5]
+        for kind in ["all"] + KINDS:
+            g = c.get(kind)
+            if not g:
                 continue
-            try:
-                r = json.load(open(os.path.join(d, name)))
-            except (ValueError, OSError):
-                continue
-            c = r.get("calibration") if isinstance(r, dict) else None
-            if not c:
-                continue
-            for kind in ["all"] + KINDS:
-                g = c.get(kind)
-                if not g:
-                    continue
-                print(f"| {name[:-5]} | {kind} | {g['fixes']} | {100 * g['within_1_sigma']:.0f}% "
-                      f"| {100 * g['within_2_sigma']:.0f}% | {100 * g['within_3_sigma']:.0f}% "
-                      f"| {g['max_normalized']:.1f} | {100 * g['availability']:.0f}% "
-                      f"| {100 * g['misleading']:.1f}% |")
+            print(f"| {name} | {kind} | {g['fixes']} | {100 * g['within_1_sigma']:.0f}% "
+                  f"| {100 * g['within_2_sigma']:.0f}% | {100 * g['within_3_sigma']:.0f}% "
+                  f"| {g['max_normalized']:.1f} | {100 * g['availability']:.0f}% "
+                  f"| {100 * g['misleading']:.1f}% |")
 
 
 def pooled(dirs):

@@ -566,20 +566,9 @@ fn map_accuracy_is_recorded_per_epoch() {
         format!("{}@2009", util::naip(2009)),
         format!("{}@2020", util::naip(2020)),
     );
-    let small = [
-        "--zoom",
-        "14",
-        "--tile-px",
-        "256",
-        "--out-px",
-        "32",
-        "--spacing-m",
-        "1000",
-        "--quiet",
-    ];
     let build = |extra: &[&str]| {
         let mut a = vec!["build", "--db", dbs];
-        a.extend(small);
+        a.extend(util::SMALL_NAIP);
         a.extend(extra);
         env.ok(&a);
     };
@@ -626,7 +615,7 @@ fn map_accuracy_is_recorded_per_epoch() {
         ("=5", "map-accuracy-m '=5'"),
     ] {
         let mut a = vec!["build", "--db", dbs];
-        a.extend(small);
+        a.extend(util::SMALL_NAIP);
         a.extend(["--mosaic", &m2020, "--map-accuracy-m", v]);
         let out = env.fails(&a);
         let err = String::from_utf8_lossy(&out.stderr);

@@ -669,26 +669,23 @@ fn exports_carry_the_map_accuracy() {
     let env = Env::new();
     let db = env.path("g.sqlite");
     let dbs = db.display().to_string();
-    env.ok(&[
+    let (m2009, m2020) = (
+        format!("{}@2009", util::naip(2009)),
+        format!("{}@2020", util::naip(2020)),
+    );
+    let mut args = vec![
         "build",
         "--db",
         &dbs,
         "--mosaic",
-        &format!("{}@2009", util::naip(2009)),
+        &m2009,
         "--mosaic",
-        &format!("{}@2020", util::naip(2020)),
+        &m2020,
         "--map-accuracy-m",
         "2009=6",
-        "--zoom",
-        "14",
-        "--tile-px",
-        "256",
-        "--out-px",
-        "32",
-        "--spacing-m",
-        "1000",
-        "--quiet",
-    ]);
+    ];
+    args.extend(util::SMALL_NAIP);
+    env.ok(&args);
     let export = |format: &str, epoch: &str, out: &str| {
         env.ok(&[
             "export", "--db", &dbs, WORLD, "--format", format, "--epoch", epoch, "--zoom", "12-13",

@@ -74,6 +74,19 @@ pub fn brighton_ortho() -> String {
         .to_string()
 }
 
+/// Build flags of a small, fast NAIP gallery: zoom 14, 256 px tiles stored at 32 px, 1 km grid.
+pub const SMALL_NAIP: [&str; 9] = [
+    "--zoom",
+    "14",
+    "--tile-px",
+    "256",
+    "--out-px",
+    "32",
+    "--spacing-m",
+    "1000",
+    "--quiet",
+];
+
 pub fn naip(year: u32) -> String {
     let f = match year {
         2009 => "naip_nd/m_4709963_se_14_1_20090818.tif",
