@@ -64,7 +64,7 @@ def loss(z):
     s = shares(z)
     l = sum((o - stated(k)) ** 2 for o, k in zip(s, KS))
     if s[-1] < 0.97:
-        l += 10 * (0.97 - s[-1]) ** 2
+        l += 100 * (0.97 - s[-1]) ** 2
     return l
 
 

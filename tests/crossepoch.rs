@@ -378,7 +378,7 @@ fn naip_queries_from_another_year_are_found_after_adapt() {
         .filter_map(|r| r["heading_error_deg"].as_f64())
         .collect();
     assert!(!good.is_empty() && util::median(&good) < 5.0, "{good:?}");
-    assert_calibrated(&[&north, &rot], 0.45, 0.75, 0.15);
+    assert_calibrated(&[&north, &rot], 0.5, 0.8, 0.1);
 }
 
 /// xBD Joplin: a 2009 QuickBird gallery (one epoch: VLAD on its own vocabulary), queries
@@ -420,7 +420,7 @@ fn xbd_queries_from_another_sensor_and_year_are_found_after_adapt() {
     let (r1, med, _) = summary(&rot);
     eprintln!("xbd 2011 random heading: R@1 {r1:.2}, median {med:.1} m");
     assert!(r1 >= 0.25, "R@1 {r1}");
-    assert_calibrated(&[&north, &rot], 0.45, 0.75, 0.15);
+    assert_calibrated(&[&north, &rot], 0.5, 0.8, 0.1);
     // A rerun resumes: nothing fitted again, nothing embedded again.
     let again = env
         .json_lines(&["adapt", "--db", dbs, "--json", "-q"])

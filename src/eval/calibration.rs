@@ -40,14 +40,11 @@ impl SigmaCheck {
     pub fn check(self, a: &Accuracy, truth_sigma_m: f64, error_m: f64) -> Checked {
         let own = match self {
             SigmaCheck::Fit => a.fit_sigma_m,
-            SigmaCheck::Total => a.sigma_m,
+            SigmaCheck::Total => a.sigma_m(),
         };
         let sigma = own.hypot(truth_sigma_m);
-        let scale = if a.sigma_m > 0.0 {
-            sigma / a.sigma_m
-        } else {
-            1.0
-        };
+        let total = a.sigma_m();
+        let scale = if total > 0.0 { sigma / total } else { 1.0 };
         Checked {
             sigma_m: sigma,
             protection_m: a.protection_m * scale,
@@ -97,12 +94,13 @@ pub struct Sample {
 }
 
 impl Sample {
-    pub fn of(a: &Accuracy, check: SigmaCheck, truth_sigma_m: f64, error_m: f64) -> Sample {
+    /// The fix of accuracy `a`, `error_m` from its truth, with its sigmas as checked.
+    pub fn of(a: &Accuracy, checked: Checked, error_m: f64) -> Sample {
         Sample {
             kind: a.kind,
             ok: a.integrity == Integrity::Ok,
             error_m,
-            checked: check.check(a, truth_sigma_m, error_m),
+            checked,
         }
     }
 }
@@ -196,7 +194,7 @@ mod tests {
         if !ok {
             a.integrity = Integrity::Suspect;
         }
-        Sample::of(&a, SigmaCheck::Fit, 0.0, error)
+        Sample::of(&a, SigmaCheck::Fit.check(&a, 0.0, error), error)
     }
 
     /// Errors drawn from the stated model's own quantiles come out calibrated; the same

@@ -34,6 +34,9 @@ pub const RECALL_K: [usize; 3] = [1, 5, 10];
 pub const SDM_K: [usize; 4] = [1, 3, 5, 10];
 pub const MA_M: [usize; 4] = [5, 10, 20, 50];
 
+/// Largest `--truth-sigma-m`, metres.
+pub const MAX_TRUTH_SIGMA_M: f64 = 1000.0;
+
 /// Values at K, serialised as a JSON object `{"K": value}` in K order.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AtK(pub Vec<(usize, f64)>);
@@ -333,13 +336,12 @@ impl EvalOptions {
         }
         value::positive("sdm-m-scale", self.sdm_m_scale)?;
         value::positive("radius-m", self.radius_m)?;
-        if !(self.truth_sigma_m.is_finite() && self.truth_sigma_m >= 0.0) {
-            return Err(Error::invalid(
-                "truth-sigma-m",
-                self.truth_sigma_m,
-                "must be a finite number >= 0",
-            ));
-        }
+        value::number(
+            "truth-sigma-m",
+            self.truth_sigma_m,
+            value::Bound::Incl(0.0),
+            value::Bound::Incl(MAX_TRUTH_SIGMA_M),
+        )?;
         if let Some(h) = self.hit_m {
             value::positive("hit-m", h)?;
         }
@@ -570,7 +572,7 @@ pub fn evaluate(
     let a = aggregate(&rows, o.depth, &curves);
     let samples: Vec<Sample> = rows
         .iter()
-        .map(|r| Sample::of(&r.accuracy, o.sigma, o.truth_sigma_m, r.error_m))
+        .map(|r| Sample::of(&r.accuracy, r.checked, r.error_m))
         .collect();
     Ok(EvalReport {
         db: store.path.display().to_string(),

@@ -114,25 +114,26 @@ pub struct Calibration {
     pub tail: f64,
 }
 
-/// Fitted by `scripts/calibrate.sh` on its fit sets (docs/accuracy.md): 75 refined fixes
-/// (0.45 m and 5 m imagery), 26 unaccepted patch fits, 120 retrieval fixes; the 2 accepted
-/// patch fits without refinement were too few to fit, so theirs is the raw sigma.
+/// Fitted by `scripts/calibrate.sh` on its fit sets (docs/accuracy.md): 112 refined fixes
+/// with integrity ok (0.45 m and 5 m imagery), 54 unaccepted patch fits, 120 retrieval
+/// fixes. The 5 accepted patch fits without refinement were too few to fit: theirs is a
+/// prior, half a patch of quantisation with the refined fit's registration and tail.
 pub const REFINED: Calibration = Calibration {
-    scale: 0.734,
+    scale: 0.999,
     floor: 0.0,
     reg_m: 1.0,
-    tail: 1.0,
+    tail: 1.4,
 };
 pub const VERIFIED: Calibration = Calibration {
     scale: 1.0,
-    floor: 0.0,
-    reg_m: 0.0,
-    tail: 1.0,
+    floor: 0.5,
+    reg_m: 1.0,
+    tail: 1.4,
 };
 pub const UNACCEPTED: Calibration = Calibration {
-    scale: 0.54,
-    floor: 0.0,
-    reg_m: 11.0,
+    scale: 0.583,
+    floor: 1.6,
+    reg_m: 0.0,
     tail: 1.0,
 };
 pub const RETRIEVAL: Calibration = Calibration {
@@ -192,9 +193,6 @@ pub struct Accuracy {
     pub fit_sigma_m: f64,
     /// The map's own georeferencing sigma (per axis), metres.
     pub map_sigma_m: f64,
-    /// `sqrt(fit^2 + map^2)`: the fix's `error_m`.
-    #[serde(skip)]
-    pub sigma_m: f64,
     /// Radius the error (against the Earth) exceeds with probability 1e-3 when integrity is
     /// ok, metres.
     pub protection_m: f64,
@@ -247,7 +245,15 @@ pub fn assess(e: &Evidence) -> Accuracy {
             let anchor = anchor(v, e.rerank, e.retrieval, e.spacing_m);
             refined_checks(r, anchor, &mut suspect, &mut fit)
         }
-        (None, Some(_)) => {}
+        (None, Some(v)) => {
+            // A rival place with comparable support: the retrieval's spread is what is left.
+            if e.rerank
+                .is_some_and(|s| s.rival_inliers as f64 >= RIVAL_SHARE * v.inliers as f64)
+            {
+                suspect.push(Suspicion::Rival);
+                fit = fit.hypot(retrieval_sigma(e.retrieval.2, e.spacing_m));
+            }
+        }
         // Nothing tested the place: retrieval alone, or a patch fit not beyond chance.
         (None, None) => suspect.push(Suspicion::Unverified),
     }
@@ -318,7 +324,6 @@ fn finish(
         res_m: res,
         fit_sigma_m: fit,
         map_sigma_m: map,
-        sigma_m: sigma,
         protection_m: K_PL * source.calibration().tail * sigma,
         integrity: if suspect.is_empty() {
             Integrity::Ok
@@ -330,7 +335,7 @@ fn finish(
 }
 
 impl Accuracy {
-    /// An integrity-ok accuracy of `kind` with the fit's sigma already known (a fix made
+    /// An integrity-ok accuracy from `source` with the fit's sigma already known (a fix made
     /// elsewhere: a test's, a replayed one's).
     pub fn stated(source: Source, fit_sigma_m: f64, map_sigma_m: f64) -> Accuracy {
         finish(
@@ -358,6 +363,11 @@ impl Accuracy {
             self.map_sigma_m,
             suspect,
         )
+    }
+
+    /// `sqrt(fit^2 + map^2)`: the fix's `error_m`.
+    pub fn sigma_m(&self) -> f64 {
+        self.fit_sigma_m.hypot(self.map_sigma_m)
     }
 
     /// Whether the fix may be fused as a 3D fix: refined, integrity ok.
@@ -400,8 +410,8 @@ mod tests {
         assert_eq!((a.kind, a.source), (FixKind::Retrieval, Source::Retrieval));
         let fit = calibrated(RETRIEVAL, 3.0, 20.0);
         assert!((a.fit_sigma_m - fit).abs() < 1e-12);
-        assert!((a.sigma_m - fit.hypot(4.0)).abs() < 1e-12);
-        assert!((a.protection_m - K_PL * RETRIEVAL.tail * a.sigma_m).abs() < 1e-9);
+        assert!((a.sigma_m() - fit.hypot(4.0)).abs() < 1e-12);
+        assert!((a.protection_m - K_PL * RETRIEVAL.tail * a.sigma_m()).abs() < 1e-9);
     }
 
     #[test]
@@ -411,9 +421,58 @@ mod tests {
         let a = fine.tracked(2.0, true);
         assert_eq!(a.integrity, Integrity::Suspect);
         assert_eq!(a.suspect, vec![Suspicion::Innovation]);
-        assert!((a.sigma_m - 5f64.sqrt()).abs() < 1e-12);
+        assert!((a.sigma_m() - 5f64.sqrt()).abs() < 1e-12);
         assert!(!a.trusted());
         assert!(fine.tracked(2.0, false).trusted());
+    }
+
+    fn verified(inliers: usize, rival_inliers: usize) -> RerankSummary {
+        let v = Verified {
+            tile_id: 1,
+            lat: 0.0,
+            lon: 0.0,
+            sigma_m: 2.0,
+            heading_deg: 0.0,
+            inliers,
+            matches: 50,
+            log_nfa: -10.0,
+            scale: 1.0,
+            patch_m: 6.0,
+        };
+        RerankSummary {
+            candidates: 100,
+            verified: 3,
+            top_inliers: inliers,
+            rival_inliers,
+            ms: 1.0,
+            top: Some(v.clone()),
+            best: Some(v),
+        }
+    }
+
+    /// An accepted patch fit is ok unless a rival place has half its inliers; then its
+    /// sigma spans the retrieval's.
+    #[test]
+    fn a_verified_fix_with_a_strong_rival_is_suspect() {
+        let assess_with = |s: &RerankSummary| {
+            assess(&Evidence {
+                refined: None,
+                rerank: Some(s),
+                unrefined: (0.0, 0.0, 2.0),
+                retrieval: (0.0, 0.0, 40.0),
+                spacing_m: 20.0,
+                map_sigma_m: 0.0,
+            })
+        };
+        let clear = assess_with(&verified(40, 12));
+        assert_eq!(
+            (clear.kind, clear.integrity),
+            (FixKind::Verified, Integrity::Ok)
+        );
+        assert!((clear.fit_sigma_m - calibrated(VERIFIED, 2.0, 6.0)).abs() < 1e-12);
+        let rival = assess_with(&verified(17, 10));
+        assert_eq!(rival.suspect, vec![Suspicion::Rival]);
+        assert!(rival.fit_sigma_m >= retrieval_sigma(40.0, 20.0));
     }
 
     /// A retrieval alone never passes integrity: nothing tested the place.

@@ -893,7 +893,7 @@ impl Locator {
             image: name.to_string(),
             lat,
             lon,
-            error_m: accuracy.sigma_m,
+            error_m: accuracy.sigma_m(),
             accuracy,
             score: hits[0].score,
             strategy: out.search,
@@ -919,9 +919,10 @@ impl Locator {
 
     /// The map's sigma of `epoch` (per axis, metres).
     fn map_sigma(&self, epoch: &str) -> f64 {
-        self.map_sigma_m.get(epoch).copied().unwrap_or_else(|| {
-            crate::store::epochs::DEFAULT_MAP_ACCURACY_M / crate::store::epochs::CE95_PER_SIGMA
-        })
+        self.map_sigma_m
+            .get(epoch)
+            .copied()
+            .unwrap_or_else(|| crate::store::MapAccuracy::from_column(None).sigma_m())
     }
 
     /// A hit as a reported candidate.

@@ -379,7 +379,7 @@ impl Track {
         let r = self.tracker.update(&fix, plan.time_s, plan.pred, o);
         let mut fix = fix;
         fix.accuracy = fix.accuracy.tracked(r.sigma_m, r.rejected);
-        (fix.lat, fix.lon, fix.error_m) = (r.lat, r.lon, fix.accuracy.sigma_m);
+        (fix.lat, fix.lon, fix.error_m) = (r.lat, r.lon, fix.accuracy.sigma_m());
         let truth_error_m = f
             .truth
             .map(|(la, lo)| geo::distance_m(la, lo, r.lat, r.lon));

@@ -366,7 +366,7 @@ mod tests {
         // and with its own (inflated) accuracy.
         let mut suspect = fix.clone();
         suspect.accuracy = suspect.accuracy.tracked(9.0, true);
-        suspect.error_m = suspect.accuracy.sigma_m;
+        suspect.error_m = suspect.accuracy.sigma_m();
         let g = gps_input(&suspect, 0, UNIX_EPOCH);
         assert_eq!(g.fix_type, GpsFixType::GPS_FIX_TYPE_2D_FIX);
         assert_eq!(g.horiz_accuracy, 9.0);
