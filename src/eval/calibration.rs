@@ -223,7 +223,8 @@ mod tests {
             .collect();
         let g = group(&over).unwrap();
         assert!(g.within_2_sigma < 0.5 && g.within_3_sigma < 0.7, "{g:?}");
-        assert!(g.misleading > 0.05);
+        // Ten times the 1e-3 the protection level states, whatever the kind's tail factor.
+        assert!(g.misleading > 0.01, "{g:?}");
     }
 
     #[test]
