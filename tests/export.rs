@@ -600,22 +600,10 @@ fn export_bad_input_leaves_nothing_behind() {
 fn ctrl_c_stops_an_export_and_leaves_nothing_behind() {
     let env = Env::new();
     let db = env.path("g.sqlite");
-    env.ok(&[
-        "build",
-        "--db",
-        db.to_str().unwrap(),
-        "--mosaic",
-        &format!("{}@2020", util::naip(2020)),
-        "--zoom",
-        "14",
-        "--tile-px",
-        "256",
-        "--out-px",
-        "32",
-        "--spacing-m",
-        "1000",
-        "--quiet",
-    ]);
+    let m2020 = format!("{}@2020", util::naip(2020));
+    let mut args = vec!["build", "--db", db.to_str().unwrap(), "--mosaic", &m2020];
+    args.extend(util::SMALL_NAIP);
+    env.ok(&args);
     let mut child = env
         .cmd(&[
             "export",
