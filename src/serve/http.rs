@@ -199,11 +199,15 @@ fn body_length(headers: &[(String, String)], max_body: u64) -> Result<u64, ReadE
         .filter(|(k, _)| k.eq_ignore_ascii_case("content-length"))
         .map(|(_, v)| v.as_str())
         .collect();
+    // RFC 9110 8.6: 1*DIGIT. Rust's parse would also take a sign ("+5").
+    let digits = |v: &str| !v.is_empty() && v.bytes().all(|b| b.is_ascii_digit());
     let len = match lens.as_slice() {
         [] => 0,
         [one] => one
             .parse::<u64>()
-            .map_err(|_| bad(400, format!("Content-Length '{one}' is not a number")))?,
+            .ok()
+            .filter(|_| digits(one))
+            .ok_or_else(|| bad(400, format!("Content-Length '{one}' is not a number")))?,
         _ => return Err(bad(400, "several Content-Length headers")),
     };
     if len > max_body {
@@ -383,8 +387,10 @@ mod tests {
         assert!(out.is_empty(), "no 100 Continue for a refused body");
         let raw = b"POST / HTTP/1.1\r\nTransfer-Encoding: chunked\r\n\r\n";
         assert_eq!(status(parse(raw, 10).0), 411);
-        let raw = b"POST / HTTP/1.1\r\nContent-Length: x\r\n\r\n";
-        assert_eq!(status(parse(raw, 10).0), 400);
+        for len in ["x", "+5", "-1", "5x", "0x5", "99999999999999999999"] {
+            let raw = format!("POST / HTTP/1.1\r\nContent-Length: {len}\r\n\r\n12345");
+            assert_eq!(status(parse(raw.as_bytes(), 10).0), 400, "{len}");
+        }
         let mut big = b"GET / HTTP/1.1\r\nX: ".to_vec();
         big.extend(std::iter::repeat_n(b'a', MAX_HEAD));
         big.extend(b"\r\n\r\n");
