@@ -196,6 +196,10 @@ const GATE_NIS: f64 = 13.8;
 const MIN_SIGMA_M: f64 = 0.5;
 /// The window around a prediction is this many of its 1-sigma wide (at least `window_m`).
 const WINDOW_SIGMAS: f64 = 3.0;
+/// A frame this many seconds or more after the last one is not predicted: the motion model
+/// says nothing over such a gap, and a time of 1e300 s would make every later window the
+/// whole gallery. The track starts over there.
+const MAX_GAP_S: f64 = 600.0;
 
 /// The constant-velocity filter of a track, in metres around the first fix since the last
 /// loss, with the time of its last update and the count of rejections in a row.
@@ -236,6 +240,9 @@ impl Tracker {
     fn predict(&self, t: f64, accel: f64) -> Option<Prediction> {
         let ((mut x, mut y, t0), org) = (self.state?, self.origin?);
         let dt = (t - t0).max(0.0);
+        if dt >= MAX_GAP_S {
+            return None;
+        }
         x.predict(dt, accel);
         y.predict(dt, accel);
         let (lat, lon) = to_latlon(org, x.p, y.p);
@@ -339,9 +346,10 @@ pub struct Plan {
 }
 
 impl Track {
-    /// The prior and options for frame number `i` (its time is `f.time_s`, else `i` s).
+    /// The prior and options for frame number `i` (its time is `f.time_s` when finite, else
+    /// `i` s).
     pub fn plan(&self, i: usize, f: &Frame, o: &TrackOptions) -> Plan {
-        let t = f.time_s.unwrap_or(i as f64);
+        let t = f.time_s.filter(|t| t.is_finite()).unwrap_or(i as f64);
         let pred = self.tracker.predict(t, o.accel_mps2);
         let mut lo = o.locate.clone();
         let prior = match pred {
@@ -521,6 +529,37 @@ mod tests {
         let p = asked[6].0.expect("tracking again");
         assert!((east_of(p.lon) - 910.0).abs() < 10.0);
         assert!(!out[6].rejected);
+    }
+
+    /// A frame long after the last (or at an absurd time, 1e300 s) starts the track over with
+    /// a global search instead of predicting over the gap; the frames after it track again.
+    /// A time that is not a number counts as the frame's index.
+    #[test]
+    fn a_frame_after_a_long_gap_starts_the_track_over() {
+        for late in [1e4, 1e300, f64::NAN] {
+            let mut fr = frames(5);
+            fr[3].time_s = Some(late);
+            fr[4].time_s = Some(if late.is_finite() { late + 1.0 } else { 4.0 });
+            let mut asked = Vec::new();
+            let mut i = 0;
+            let out = track_with(&fr, &options(), |_, prior, lo| {
+                asked.push((prior, lo.strategy));
+                i += 1;
+                Ok(fix_at(5.0 * (i - 1) as f64, 2.0))
+            });
+            let out: Vec<TrackFix> = out.into_iter().map(|r| r.unwrap()).collect();
+            if late.is_finite() {
+                assert_eq!(asked[3], (None, Strategy::Global), "{late}");
+                assert!(out[3].predicted.is_none() && !out[3].rejected);
+            }
+            assert!(out[3].fix.error_m.is_finite());
+            let p = asked[4].0.expect("tracking again");
+            assert!(
+                p.radius_m.is_finite() && p.radius_m < 1000.0,
+                "{late}: {p:?}"
+            );
+            assert!(out.iter().all(|f| !f.rejected), "{late}");
+        }
     }
 
     /// A frame that cannot be located is reported in place and does not break the track.

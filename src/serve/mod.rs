@@ -34,6 +34,8 @@ use crate::localize::{Fix, LocateOptions, Locator};
 use http::{Request, Response};
 use metrics::{Observed, Stats};
 
+/// Largest capture time a request may give (`time-s`), seconds.
+const MAX_TIME_S: f64 = 1e10;
 /// Default limit of an upload, bytes.
 pub const MAX_UPLOAD: u64 = 64 << 20;
 /// Connections served at once; more are answered 503 and closed.
@@ -541,7 +543,8 @@ fn post_locate(shared: &Shared, req: Request) -> Response {
 
 /// The query options of one upload: `base` with the request's parameters (named as the
 /// flags: `near`, `radius-m`, `heading-deg`, `altitude-m`, `footprint-m`, `hfov-deg`),
-/// its name (`name`) and capture time (`time-s`), each checked like its flag.
+/// its name (`name`) and capture time (`time-s`, seconds: at most `MAX_TIME_S` either side of
+/// 0, a UNIX time before the year 2286), each checked like its flag.
 fn request_options(
     base: &LocateOptions,
     query: &[(String, String)],
@@ -574,7 +577,10 @@ fn request_options(
             "altitude-m" => o.query.altitude_m = Some(num("altitude-m")?),
             "hfov-deg" => o.query.hfov_deg = Some(num("hfov-deg")?),
             "footprint-m" => o.query.footprint_m = Some(positive("footprint-m", num("footprint-m")?)?),
-            "time-s" => time_s = Some(num("time-s")?),
+            "time-s" => {
+                let t = num("time-s")?;
+                time_s = Some(number("time-s", t, Bound::Incl(-MAX_TIME_S), Bound::Incl(MAX_TIME_S))?);
+            }
             _ => {
                 return Err(Error::invalid(
                     "query parameter",
@@ -656,6 +662,8 @@ mod tests {
             (("near", "91,0"), "near"),
             (("footprint-m", "0"), "footprint-m"),
             (("colour", "red"), "query parameter"),
+            (("time-s", "1e300"), "time-s"),
+            (("time-s", "-2e10"), "time-s"),
             (("name", "a\nb"), "name"),
         ] {
             let e = q(&[bad]).unwrap_err();
