@@ -205,9 +205,6 @@ pub struct Accuracy {
 pub struct Evidence<'a> {
     pub refined: Option<&'a Refinement>,
     pub rerank: Option<&'a RerankSummary>,
-    /// The position and sigma used when not refined (a verified or fitted patch fit, or the
-    /// fused retrieval).
-    pub unrefined: (f64, f64, f64),
     /// The fused retrieval position and sigma.
     pub retrieval: (f64, f64, f64),
     /// Ground resolution of the retrieval (the grid spacing), metres.
@@ -234,9 +231,9 @@ pub fn assess(e: &Evidence) -> Accuracy {
         (Some(r), _, _) => (Source::Refined, r.sigma_m, r.res_m),
         (None, Some(v), _) => (Source::Verified, v.sigma_m, v.patch_m),
         (None, None, Some(RerankSummary { top: Some(v), .. })) => {
-            (Source::Unaccepted, e.unrefined.2, v.patch_m)
+            (Source::Unaccepted, v.sigma_m, v.patch_m)
         }
-        _ => (Source::Retrieval, e.unrefined.2, e.spacing_m),
+        _ => (Source::Retrieval, e.retrieval.2, e.spacing_m),
     };
     let mut fit = calibrated(source.calibration(), raw, res);
     let mut suspect = Vec::new();
@@ -248,7 +245,7 @@ pub fn assess(e: &Evidence) -> Accuracy {
         (None, Some(v)) => {
             // A rival place with comparable support: the retrieval's spread is what is left.
             if e.rerank
-                .is_some_and(|s| s.rival_inliers as f64 >= RIVAL_SHARE * v.inliers as f64)
+                .is_some_and(|s| rivalled(s.rival_inliers, v.inliers))
             {
                 suspect.push(Suspicion::Rival);
                 fit = fit.hypot(retrieval_sigma(e.retrieval.2, e.spacing_m));
@@ -258,6 +255,11 @@ pub fn assess(e: &Evidence) -> Accuracy {
         (None, None) => suspect.push(Suspicion::Unverified),
     }
     finish(source, raw, res, fit, e.map_sigma_m, suspect)
+}
+
+/// Whether a rival place's `rival` inliers are comparable to the winner's `inliers`.
+fn rivalled(rival: usize, inliers: usize) -> bool {
+    rival as f64 >= RIVAL_SHARE * inliers as f64
 }
 
 /// What a refined position is checked against: the patch fit it sharpened, else the
@@ -289,7 +291,7 @@ fn refined_checks(
     suspect: &mut Vec<Suspicion>,
     fit: &mut f64,
 ) {
-    if r.rival_inliers as f64 >= RIVAL_SHARE * r.inliers as f64 {
+    if rivalled(r.rival_inliers, r.inliers) {
         suspect.push(Suspicion::Rival);
     }
     if r.corners_out >= EDGE_CORNERS {
@@ -397,7 +399,6 @@ mod tests {
         assess(&Evidence {
             refined: None,
             rerank: None,
-            unrefined: (0.0, 0.0, sigma),
             retrieval: (0.0, 0.0, sigma),
             spacing_m: 20.0,
             map_sigma_m: map,
@@ -458,7 +459,6 @@ mod tests {
             assess(&Evidence {
                 refined: None,
                 rerank: Some(s),
-                unrefined: (0.0, 0.0, 2.0),
                 retrieval: (0.0, 0.0, 40.0),
                 spacing_m: 20.0,
                 map_sigma_m: 0.0,

@@ -866,10 +866,10 @@ impl Locator {
             _ => None,
         };
         let fused = out.fused;
-        let (lat, lon, unrefined_sigma) = match (&refined, &fitted) {
-            (Some(r), _) => (r.lat, r.lon, r.sigma_m),
-            (None, Some(b)) => (b.lat, b.lon, b.sigma_m),
-            _ => (fused.lat, fused.lon, fused.sigma_m),
+        let (lat, lon) = match (&refined, &fitted) {
+            (Some(r), _) => (r.lat, r.lon),
+            (None, Some(b)) => (b.lat, b.lon),
+            _ => (fused.lat, fused.lon),
         };
         // The map term of the epoch whose imagery placed the fix.
         let tile = refined
@@ -883,7 +883,6 @@ impl Locator {
         let accuracy = accuracy::assess(&accuracy::Evidence {
             refined: refined.as_ref(),
             rerank: out.rerank.as_ref(),
-            unrefined: (lat, lon, unrefined_sigma),
             retrieval: (fused.lat, fused.lon, fused.sigma_m),
             spacing_m: self.params.spacing_m,
             map_sigma_m,
