@@ -143,3 +143,20 @@ quantized "$STATIC" "$STATIC_SHA" scripts/quantize_static.py --smooth "$SMOOTH" 
     --ranges models/dinov2-vits14-int8-static.ranges.json \
     --per-channel --no-output-q --const-matmul-only --no-preprocess
 rm -rf "$VENV"
+
+# pymavlink, the flight controller of the serve tests (tests/fc.py), in a venv of its own
+# whose packages are pinned with hashes (scripts/mavlink-requirements.txt).
+MAV_VENV=.cache/mavlink-venv
+MAV_REQ=scripts/mavlink-requirements.txt
+MAV_STAMP="$MAV_VENV/.requirements-$(sha_of "$MAV_REQ")"
+if [ ! -f "$MAV_STAMP" ]; then
+    rm -rf "$MAV_VENV"
+    "$PY" -m venv "$MAV_VENV" >>.cache/mavlink.log 2>&1 || {
+        echo "setup: $PY cannot make a venv in $MAV_VENV (see .cache/mavlink.log)" >&2; exit 1; }
+    "$MAV_VENV/bin/python" -m pip install -q --disable-pip-version-check --require-hashes --no-deps \
+        --only-binary=:all: -r "$MAV_REQ" >>.cache/mavlink.log 2>&1 || {
+        rm -rf "$MAV_VENV"
+        echo "setup: installing pymavlink failed (see .cache/mavlink.log)" >&2; exit 1; }
+    touch "$MAV_STAMP"
+    echo "setup: pymavlink ready in $MAV_VENV" >&2
+fi

@@ -1,22 +1,20 @@
 //! `skyfix serve` on a free localhost port with the Brighton gallery (uploads answered like
-//! `locate`, the track kept like `track`, bad requests refused, MAVLink decoded by the
-//! `mavlink` crate's own parser, a watched folder with half-written and stale photos) and
+//! `locate`, the track kept like `track`, bad requests refused, a watched folder with half-written and stale photos) and
 //! `skyfix geotag` read back (CSV, ODM geo.txt, EXIF of the copies through GDAL).
 
 use std::io::{BufRead, BufReader, Read, Write};
-use std::net::{TcpStream, UdpSocket};
+use std::net::TcpStream;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use mavlink::dialects::common::MavMessage;
 use serde_json::Value;
 
 use crate::util::{self, Env};
 
 /// A running `skyfix serve`, killed on drop; its stdout lines and stderr are collected.
-struct Server {
+pub(crate) struct Server {
     child: Child,
     addr: String,
     out: Arc<Mutex<Vec<String>>>,
@@ -26,7 +24,7 @@ struct Server {
 impl Server {
     /// Starts `skyfix serve --db DB --http 127.0.0.1:0 ARGS` (any free port) and waits (up
     /// to 120 s) for its ready line on stderr.
-    fn start(env: &Env, db: &Path, args: &[&str]) -> Server {
+    pub(crate) fn start(env: &Env, db: &Path, args: &[&str]) -> Server {
         let mut a = vec![
             "serve",
             "--db",
@@ -80,7 +78,7 @@ impl Server {
     }
 
     /// One request on its own connection: (status, body).
-    fn request(&self, method: &str, target: &str, body: &[u8]) -> (u16, String) {
+    pub(crate) fn request(&self, method: &str, target: &str, body: &[u8]) -> (u16, String) {
         let mut s = TcpStream::connect(&self.addr).unwrap();
         s.set_read_timeout(Some(Duration::from_secs(180))).unwrap();
         let head = format!(
@@ -95,14 +93,14 @@ impl Server {
     }
 
     /// `POST /locate?QUERY` of `photo`: (status, JSON body).
-    fn locate(&self, photo: &Path, query: &str) -> (u16, Value) {
+    pub(crate) fn locate(&self, photo: &Path, query: &str) -> (u16, Value) {
         let bytes = std::fs::read(photo).unwrap();
         let (status, body) = self.request("POST", &format!("/locate?{query}"), &bytes);
         let v = serde_json::from_str(&body).unwrap_or_else(|e| panic!("{body}: {e}"));
         (status, v)
     }
 
-    fn health(&self) -> Value {
+    pub(crate) fn health(&self) -> Value {
         let (status, body) = self.request("GET", "/health", b"");
         assert_eq!(status, 200, "{body}");
         serde_json::from_str(&body).unwrap()
@@ -157,7 +155,7 @@ fn enc(s: &str) -> String {
         .collect()
 }
 
-fn photo(n: u32) -> PathBuf {
+pub(crate) fn photo(n: u32) -> PathBuf {
     util::data(&format!("brighton_beach/drone/DJI_00{n}.JPG"))
 }
 
@@ -295,195 +293,82 @@ impl Server {
     }
 }
 
-/// A decoded MAVLink message and when it was read (None: it waited in the socket's buffer
-/// before receiving started, so its time says nothing of when it was sent).
-type Received = (Option<Instant>, MavMessage);
-
-fn decode(bytes: &[u8]) -> MavMessage {
-    let (_, msg) = mavlink::MavlinkReader::new(bytes)
-        .read_message::<MavMessage>(mavlink::MavlinkVersion::V2)
-        .expect("a MAVLink 2 message");
-    msg
-}
-
-/// What `pick` takes from the messages of `got`, in order.
-fn pick<T>(got: &[Received], pick: impl Fn(&MavMessage) -> Option<T>) -> Vec<T> {
-    got.iter().filter_map(|(_, m)| pick(m)).collect()
-}
-
-/// Decoded MAVLink messages received on `sock`: those already waiting, then new ones until
-/// `done` says so (or 60 s).
-fn receive(sock: &UdpSocket, mut done: impl FnMut(&[Received]) -> bool) -> Vec<Received> {
-    let mut got = Vec::new();
-    let mut buf = [0u8; 512];
-    sock.set_nonblocking(true).unwrap();
-    while let Ok(n) = sock.recv(&mut buf) {
-        got.push((None, decode(&buf[..n])));
+/// Opens `n` connections that send a request head one byte every 0.5 s (slowloris).
+fn slow_clients(addr: &str, n: usize) -> Vec<TcpStream> {
+    let socks: Vec<TcpStream> = (0..n).map(|_| TcpStream::connect(addr).unwrap()).collect();
+    for s in &socks {
+        s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+        (&*s).write_all(b"P").unwrap();
     }
-    sock.set_nonblocking(false).unwrap();
-    sock.set_read_timeout(Some(Duration::from_millis(100)))
-        .unwrap();
-    let t0 = Instant::now();
-    while !done(&got) && t0.elapsed() < Duration::from_secs(60) {
-        if let Ok(n) = sock.recv(&mut buf) {
-            got.push((Some(Instant::now()), decode(&buf[..n])));
+    let mut drip: Vec<TcpStream> = socks.iter().map(|s| s.try_clone().unwrap()).collect();
+    std::thread::spawn(move || {
+        for _ in 0..60 {
+            std::thread::sleep(Duration::from_millis(500));
+            // Once the server has cut a client off, its writes fail: that is the point.
+            drip.retain_mut(|s| s.write_all(b"O").is_ok());
         }
-    }
-    got
+    });
+    socks
 }
 
+/// Each hostile case of the landed server answered without wedging it: slow clients in
+/// every connection slot (status still answered, the clients cut off after the head's
+/// deadline), more uploads than slots (every client gets an answer, none a reset), a
+/// killed server's uploads removed by the next, and SIGTERM a normal stop.
 #[test]
-fn serve_sends_gps_input_and_heartbeats_over_udp() {
-    use mavlink::dialects::common::{GpsFixType, GpsInputIgnoreFlags};
+fn serve_cannot_be_wedged() {
     let env = Env::new();
     let db = util::brighton_gallery();
-    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
-    let url = format!("udpout:{}", sock.local_addr().unwrap());
-    let srv = Server::start(&env, &db, &["--no-track", "--mavlink", &url]);
-    // DJI_0023 refines; DJI_0020 (tree canopy) keeps its retrieval fix.
-    let fixes: Vec<Value> = [23, 20]
-        .into_iter()
-        .map(|n| srv.locate(&photo(n), "").1)
-        .collect();
-    assert_eq!(
-        (&fixes[0]["refined"], &fixes[1]["refined"]),
-        (&Value::Bool(true), &Value::Bool(false))
-    );
-    let got = receive(&sock, |g| {
-        let beats = g
-            .iter()
-            .filter(|(t, m)| t.is_some() && matches!(m, MavMessage::HEARTBEAT(_)))
-            .count();
-        let gps = g
-            .iter()
-            .filter(|(_, m)| matches!(m, MavMessage::GPS_INPUT(_)))
-            .count();
-        beats >= 4 && gps >= 2
-    });
-    let gps = pick(&got, |m| match m {
-        MavMessage::GPS_INPUT(d) => Some(d.clone()),
-        _ => None,
-    });
-    assert_eq!(gps.len(), 2, "{got:?}");
-    for (g, fix) in gps.iter().zip(&fixes) {
-        assert_eq!(g.lat, (f(&fix["lat"]) * 1e7).round() as i32);
-        assert_eq!(g.lon, (f(&fix["lon"]) * 1e7).round() as i32);
-        assert!((f64::from(g.horiz_accuracy) - f(&fix["error_m"])).abs() < 1e-3);
-        let refined = fix["refined"] == true;
-        // A 3D fix only when the evidence supports it: refined and integrity ok.
-        let want = if refined && fix["integrity"] == "ok" {
-            GpsFixType::GPS_FIX_TYPE_3D_FIX
-        } else {
-            GpsFixType::GPS_FIX_TYPE_2D_FIX
-        };
-        assert_eq!(g.fix_type, want);
-        let yaw = if refined {
-            ((f(&fix["heading_deg"]).rem_euclid(360.0) * 100.0).round()) as u16
-        } else {
-            0
-        };
-        assert_eq!(g.yaw, yaw);
-        assert!(g
-            .ignore_flags
-            .contains(GpsInputIgnoreFlags::GPS_INPUT_IGNORE_FLAG_ALT));
-        assert!(!g
-            .ignore_flags
-            .contains(GpsInputIgnoreFlags::GPS_INPUT_IGNORE_FLAG_HORIZONTAL_ACCURACY));
-        assert!(g.time_week > 2000 && g.time_week_ms < 604_800_000);
-    }
-    // HEARTBEAT at 1 Hz (timed over those received live).
-    let beats: Vec<Instant> = got
-        .iter()
-        .filter(|(_, m)| matches!(m, MavMessage::HEARTBEAT(_)))
-        .filter_map(|(t, _)| *t)
-        .collect();
-    let gaps: Vec<f64> = beats
-        .windows(2)
-        .map(|w| (w[1] - w[0]).as_secs_f64())
-        .collect();
-    let mean = gaps.iter().sum::<f64>() / gaps.len() as f64;
-    assert!((0.85..1.35).contains(&mean), "heartbeat gaps {gaps:?}");
-    assert!(
-        gaps.iter().all(|g| (0.4..2.5).contains(g)),
-        "heartbeat gaps {gaps:?}"
-    );
-    drop(srv);
+    // A folder left by a server that was killed (no process has this pid: pid_max <= 2^22).
+    let stale = std::env::temp_dir().join("skyfix-serve-4194999");
+    std::fs::create_dir_all(&stale).unwrap();
+    std::fs::write(stale.join("upload-0.jpg"), b"x").unwrap();
+    let mut srv = Server::start(&env, &db, &[]);
+    assert!(!stale.exists(), "the dead server's uploads are removed");
 
-    // PX4: GLOBAL_POSITION_SENSOR from a vision source.
-    let srv = Server::start(&env, &db, &["--mavlink", &url, "--autopilot", "px4"]);
-    let fix = srv.locate(&photo(23), "").1;
-    let got = receive(&sock, |g| {
-        g.iter()
-            .any(|(_, m)| matches!(m, MavMessage::GLOBAL_POSITION_SENSOR(_)))
-    });
-    let sensor = pick(&got, |m| match m {
-        MavMessage::GLOBAL_POSITION_SENSOR(d) => Some(d.clone()),
-        _ => None,
-    });
-    assert_eq!(sensor.len(), 1, "{got:?}");
-    let g = &sensor[0];
-    assert_eq!(g.lat, (f(&fix["lat"]) * 1e7).round() as i32);
-    assert!((f64::from(g.eph) - f(&fix["error_m"])).abs() < 1e-3);
-    assert_eq!(
-        g.source,
-        mavlink::dialects::common::GlobalPositionSrc::GLOBAL_POSITION_SRC_VISION
-    );
-    drop(srv);
-
-    // PX4 through external vision: the first fix as the EKF's origin, then ODOMETRY in
-    // north/east metres from it.
-    let srv = Server::start(
-        &env,
-        &db,
-        &["--mavlink", &url, "--autopilot", "px4-odometry"],
-    );
-    let fixes: Vec<Value> = [23, 25]
-        .into_iter()
-        .map(|n| srv.locate(&photo(n), "").1)
-        .collect();
-    let got = receive(&sock, |g| {
-        g.iter()
-            .filter(|(_, m)| matches!(m, MavMessage::ODOMETRY(_)))
-            .count()
-            >= 2
-    });
-    #[allow(deprecated)]
-    let origins = pick(&got, |m| match m {
-        MavMessage::SET_GPS_GLOBAL_ORIGIN(o) => Some((o.latitude, o.longitude)),
-        _ => None,
-    });
-    let (lat0, lon0) = (f(&fixes[0]["lat"]), f(&fixes[0]["lon"]));
-    assert_eq!(
-        origins,
-        [((lat0 * 1e7).round() as i32, (lon0 * 1e7).round() as i32)]
-    );
-    let odo = pick(&got, |m| match m {
-        MavMessage::ODOMETRY(d) => Some(d.clone()),
-        _ => None,
-    });
-    assert_eq!(odo.len(), 2);
-    assert!(
-        odo[0].x.abs() < 1e-3 && odo[0].y.abs() < 1e-3,
-        "{:?}",
-        odo[0]
-    );
-    let (lat1, lon1) = (f(&fixes[1]["lat"]), f(&fixes[1]["lon"]));
-    // The offset agrees with the geodesic distance between the two fixes.
-    let d = skyfix::geo::distance_m(lat0, lon0, lat1, lon1);
-    let (x, y) = (f64::from(odo[1].x), f64::from(odo[1].y));
-    assert!(
-        d > 5.0 && ((x * x + y * y).sqrt() - d).abs() < 0.01 * d + 0.01,
-        "{x},{y} vs {d}"
-    );
-    assert_eq!((x > 0.0, y > 0.0), (lat1 > lat0, lon1 > lon0));
-    for (o, fix) in odo.iter().zip(&fixes) {
-        let var = f(&fix["error_m"]).powi(2);
-        assert!((f64::from(o.pose_covariance[0]) - var).abs() < 1e-3 * var.max(1.0));
-        assert!((f64::from(o.pose_covariance[6]) - var).abs() < 1e-3 * var.max(1.0));
-        assert!(o.z.is_nan() && o.q[0].is_nan());
-        let trusted = fix["refined"] == true && fix["integrity"] == "ok";
-        assert_eq!(o.quality, if trusted { 100 } else { 1 });
+    let t0 = Instant::now();
+    let slow = slow_clients(&srv.addr, 16);
+    std::thread::sleep(Duration::from_millis(300));
+    // Every upload slot is held, and /health and /metrics are still answered.
+    let h = srv.health();
+    assert_eq!(h["status"], "ok", "{h}");
+    assert_eq!(srv.request("GET", "/metrics", b"").0, 200);
+    let upload = srv.request("POST", "/locate", &std::fs::read(photo(24)).unwrap());
+    assert_eq!(upload.0, 503, "{}", upload.1);
+    // The slow clients are cut off by the request deadline (10 s for a head), not later.
+    for mut s in slow {
+        let mut buf = Vec::new();
+        let _ = s.read_to_end(&mut buf);
     }
+    let held = t0.elapsed().as_secs_f64();
+    assert!((9.0..16.0).contains(&held), "slow clients held {held:.1} s");
+
+    // 20 uploads at once, more than the 16 slots: each gets a status, none a broken pipe.
+    let jpeg = std::fs::read(photo(24)).unwrap();
+    let statuses: Vec<u16> = std::thread::scope(|sc| {
+        let hs: Vec<_> = (0..20)
+            .map(|_| sc.spawn(|| srv.request("POST", "/locate", &jpeg).0))
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert!(
+        statuses.iter().all(|s| [200, 503].contains(s)),
+        "{statuses:?}"
+    );
+    assert!(statuses.contains(&200), "{statuses:?}");
+
+    // SIGTERM: the frame in hand is finished, then a normal exit (0, no error line).
+    // SAFETY: sends a signal to the child process this test started.
+    unsafe { libc::kill(srv.child.id() as libc::pid_t, libc::SIGTERM) };
+    let status = (0..100)
+        .find_map(|_| {
+            std::thread::sleep(Duration::from_millis(100));
+            srv.child.try_wait().unwrap()
+        })
+        .expect("serve stops within 10 s of SIGTERM");
+    let err = srv.err.lock().unwrap().clone();
+    assert_eq!(status.code(), Some(0), "{err}");
+    assert!(!err.contains("error:") && err.contains("stopped"), "{err}");
 }
 
 #[test]

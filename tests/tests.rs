@@ -13,3 +13,4 @@ mod features;
 mod locate;
 mod reliability;
 mod serve;
+mod stream;

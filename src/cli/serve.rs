@@ -6,6 +6,7 @@ use std::sync::Arc;
 use super::common::{QueryArgs, SearchArgs};
 use skyfix::localize::track::TrackOptions;
 use skyfix::serve::mavlink::{Autopilot, LinkOptions};
+use skyfix::serve::stream::StreamOptions;
 use skyfix::serve::{Report, ServeOptions};
 use skyfix::value::{count, positive};
 use skyfix::Result;
@@ -26,10 +27,35 @@ pub struct Args {
     /// Folder a camera writes photos into: each new complete photo is located.
     #[arg(long, value_name = "DIR")]
     watch: Option<PathBuf>,
-    /// Send fixes to the flight controller: udpout:HOST:PORT, tcpout:HOST:PORT or
-    /// serial:DEVICE:BAUD.
+    /// Stream positions to the flight controller and read its telemetry: udpout:HOST:PORT,
+    /// udpin:ADDR:PORT (replies to whoever sends), tcpout:HOST:PORT, tcpin:ADDR:PORT (waits
+    /// for mavlink-router or MAVProxy; both TCP forms reconnect) or serial:DEVICE:BAUD.
     #[arg(long, value_name = "URL")]
     mavlink: Option<String>,
+    /// Position messages per second, whatever the frame rate (1-50; ArduPilot holds a GPS
+    /// healthy only at 5 Hz or more). Between frames the track is propagated to each
+    /// message's time.
+    #[arg(long, default_value_t = 5.0, value_name = "HZ")]
+    rate_hz: f64,
+    /// Oldest accepted fix the stream still sends as a 3D fix, seconds; then "no fix".
+    #[arg(long, default_value_t = 3.0, value_name = "S")]
+    max_fix_age_s: f64,
+    /// Largest propagated accuracy (1-sigma, fit and map) sent as a 3D fix, metres.
+    #[arg(long, default_value_t = 30.0, value_name = "M")]
+    max_accuracy_m: f64,
+    /// satellites_visible of a 3D fix in GPS_INPUT. 0 (the default) claims none: clear bit 0
+    /// of ArduPilot's EK3_GPS_CHECK (or set it to 0), which then also doubles its GPS noise.
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    satellites: usize,
+    /// Added to the autopilot's heading to give the camera's top edge, degrees (for frames
+    /// without a heading of their own).
+    #[arg(
+        long,
+        default_value_t = 0.0,
+        value_name = "DEG",
+        allow_hyphen_values = true
+    )]
+    camera_yaw_offset_deg: f64,
     /// The flight stack and its message: ardupilot (GPS_INPUT), px4 (GLOBAL_POSITION_SENSOR)
     /// or px4-odometry (ODOMETRY from the first fix, sent as SET_GPS_GLOBAL_ORIGIN).
     #[arg(long, value_parser = super::named::<Autopilot>(), default_value = "ardupilot")]
@@ -120,14 +146,24 @@ impl Args {
                 "needs --watch: the server would have no input",
             ));
         }
-        Ok(ServeOptions {
+        let opts = ServeOptions {
             track,
             tracking: !self.no_track,
             http: (!self.no_http).then(|| self.http.clone()),
             watch: self.watch.clone(),
             mavlink,
+            stream: StreamOptions {
+                rate_hz: self.rate_hz,
+                max_fix_age_s: self.max_fix_age_s,
+                max_accuracy_m: self.max_accuracy_m,
+                satellites: count("satellites", self.satellites, 0, 255)? as u8,
+                accel_mps2: self.accel,
+            },
+            camera_yaw_offset_deg: self.camera_yaw_offset_deg,
             max_upload: (self.max_upload_mib as u64) << 20,
-        })
+        };
+        opts.stream.validate()?;
+        Ok(opts)
     }
 }
 
@@ -137,5 +173,7 @@ pub fn run(a: Args) -> Result<()> {
     let report = Arc::new(Printer {
         stdout_open: AtomicBool::new(true),
     });
-    skyfix::serve::run(loc, opts, report)
+    skyfix::serve::run(loc, opts, report)?;
+    eprintln!("skyfix serve: stopped");
+    Ok(())
 }

@@ -84,6 +84,9 @@ pub enum HeadingSource {
     Refined,
     /// The rotation of the patch-descriptor fit that verified the best candidate.
     Verified,
+    /// The flight controller's heading (`serve` with a MAVLink link), for a photo without
+    /// its own.
+    Autopilot,
 }
 
 crate::named_enum!(HeadingSource {
@@ -92,6 +95,7 @@ crate::named_enum!(HeadingSource {
     Rotations => "rotations",
     Refined => "refined",
     Verified => "verified",
+    Autopilot => "autopilot",
 });
 
 /// Where a prior position came from.

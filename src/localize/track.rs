@@ -208,6 +208,8 @@ struct Tracker {
     state: Option<(Axis, Axis, f64)>,
     origin: Option<(f64, f64)>,
     misses: usize,
+    /// Fixes the filter took since it (re)started.
+    updates: usize,
 }
 
 /// The filter's state predicted to a frame's time.
@@ -266,6 +268,7 @@ impl Tracker {
             None => {
                 self.state = Some((Axis::new(zx, r), Axis::new(zy, r), t));
                 self.misses = 0;
+                self.updates = 1;
             }
             Some(Prediction { mut x, mut y, .. }) => {
                 let nis = x.nis(zx, r) + y.nis(zy, r);
@@ -273,6 +276,7 @@ impl Tracker {
                     x.update(zx, r);
                     y.update(zy, r);
                     self.misses = 0;
+                    self.updates += 1;
                 } else {
                     rejected = true;
                     self.misses += 1;
@@ -346,6 +350,20 @@ pub struct Plan {
 }
 
 impl Track {
+    /// The filter's state after the last frame fed (None before the first fix and after a
+    /// loss).
+    pub fn estimate(&self) -> Option<Estimate> {
+        let t = &self.tracker;
+        let ((x, y, time_s), origin) = (t.state?, t.origin?);
+        Some(Estimate {
+            x,
+            y,
+            origin,
+            time_s,
+            updates: t.updates,
+        })
+    }
+
     /// The prior and options for frame number `i` (its time is `f.time_s` when finite, else
     /// `i` s).
     pub fn plan(&self, i: usize, f: &Frame, o: &TrackOptions) -> Plan {
@@ -401,6 +419,75 @@ impl Track {
             lost: r.lost,
             truth: f.truth,
             truth_error_m,
+        }
+    }
+}
+
+/// The filter's state at its last frame, to be propagated to any later time: what a
+/// position stream sends between frames.
+#[derive(Debug, Clone, Copy)]
+pub struct Estimate {
+    x: Axis,
+    y: Axis,
+    origin: (f64, f64),
+    /// The time of the last frame (the track's clock), seconds.
+    pub time_s: f64,
+    /// Fixes the filter took since it (re)started: the velocity is measured from 2 on.
+    pub updates: usize,
+}
+
+/// An [`Estimate`] propagated to a later time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Propagated {
+    pub lat: f64,
+    pub lon: f64,
+    /// Velocity north and east, m/s (0 while unknown).
+    pub vn_mps: f64,
+    pub ve_mps: f64,
+    /// 1-sigma per axis of the position (the fits' share: the map's is not in it), metres.
+    pub sigma_m: f64,
+    /// 1-sigma per axis of the velocity, m/s.
+    pub speed_sigma_mps: f64,
+    /// The velocity was measured (two fixes or more), not the start's guess.
+    pub velocity_known: bool,
+}
+
+impl Estimate {
+    /// A fix on its own: its position, the velocity unknown (0 with the start's 1-sigma of
+    /// 5 m/s), as for frames located without a track.
+    pub fn from_fix(fix: &Fix, time_s: f64) -> Estimate {
+        let r = fix.accuracy.fit_sigma_m.max(MIN_SIGMA_M).powi(2);
+        Estimate {
+            x: Axis::new(0.0, r),
+            y: Axis::new(0.0, r),
+            origin: (fix.lat, fix.lon),
+            time_s,
+            updates: 1,
+        }
+    }
+
+    /// The state `dt` seconds after the last frame under the constant-velocity model with
+    /// acceleration noise `accel` (m/s^2). With `velocity` (north, east m/s: the autopilot's
+    /// own), the position moves with it instead of with the filter's velocity; the
+    /// uncertainty grows as the model says either way.
+    pub fn at(&self, dt: f64, accel: f64, velocity: Option<(f64, f64)>) -> Propagated {
+        let dt = dt.clamp(0.0, MAX_GAP_S);
+        let (mut x, mut y) = (self.x, self.y);
+        if let Some((vn, ve)) = velocity {
+            (x.v, y.v) = (ve, vn);
+        }
+        x.predict(dt, accel);
+        y.predict(dt, accel);
+        let (lat, lon) = to_latlon(self.origin, x.p, y.p);
+        let known = self.updates >= 2;
+        Propagated {
+            lat,
+            lon,
+            vn_mps: if known { self.y.v } else { 0.0 },
+            ve_mps: if known { self.x.v } else { 0.0 },
+            sigma_m: ((x.pp + y.pp) / 2.0).sqrt(),
+            speed_sigma_mps: ((x.vv + y.vv) / 2.0).sqrt(),
+            velocity_known: known,
         }
     }
 }
@@ -499,6 +586,40 @@ mod tests {
             }
         }
         assert!((east_of(out[5].fix.lon) - 25.0).abs() < 2.0);
+    }
+
+    /// Between frames the state is propagated: position along the learnt velocity, the
+    /// uncertainty growing with the time since the last frame; one fix alone has no velocity.
+    #[test]
+    fn an_estimate_is_propagated_between_frames() {
+        let mut track = Track::default();
+        let o = options();
+        for (i, f) in frames(6).iter().enumerate() {
+            let plan = track.plan(i, f, &o);
+            track.feed(f, plan, fix_at(5.0 * i as f64, 2.0), &o);
+        }
+        let e = track.estimate().expect("a running track");
+        assert_eq!((e.time_s, e.updates), (5.0, 6));
+        let (now, later) = (e.at(0.0, 0.5, None), e.at(1.0, 0.5, None));
+        assert!(
+            now.velocity_known && (now.ve_mps - 5.0).abs() < 0.5,
+            "{now:?}"
+        );
+        assert!(now.vn_mps.abs() < 0.5 && (east_of(now.lon) - 25.0).abs() < 1.5);
+        assert!((east_of(later.lon) - east_of(now.lon) - now.ve_mps).abs() < 1e-6);
+        assert!(later.sigma_m > now.sigma_m && later.speed_sigma_mps > now.speed_sigma_mps);
+        // The autopilot's velocity moves the position instead of the filter's.
+        let ap = e.at(1.0, 0.5, Some((0.0, -5.0)));
+        assert!((east_of(ap.lon) - (east_of(now.lon) - 5.0)).abs() < 1e-6);
+        assert_eq!(ap.sigma_m, later.sigma_m);
+        let alone = Estimate::from_fix(&fix_at(0.0, 2.0), 0.0).at(1.0, 0.5, None);
+        assert!(!alone.velocity_known && alone.ve_mps == 0.0);
+        assert!(
+            alone.sigma_m > 5.0,
+            "the unknown velocity widens it: {alone:?}"
+        );
+        // Lost tracks have no estimate.
+        assert!(Track::default().estimate().is_none());
     }
 
     /// One outlier 400 m off is rejected by the gate: the position is the prediction and the

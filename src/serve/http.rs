@@ -294,21 +294,71 @@ pub fn write_response<W: Write>(w: &mut W, resp: &Response, close: bool) -> std:
     w.flush()
 }
 
+/// The time a request's head may take to arrive, from the first wait for it.
+pub const HEAD_TIME: Duration = Duration::from_secs(10);
+/// The slowest a body may come, bytes per second: a request may take [`HEAD_TIME`] plus
+/// its size at this rate (a 64 MiB upload: 17 minutes), never longer; a client that sends
+/// a byte a second (slowloris) is cut off after [`HEAD_TIME`].
+pub const MIN_RATE_BPS: f64 = 64.0 * 1024.0;
+
+/// The read side of a connection with a whole-request deadline (the per-read timeout
+/// alone lets a client hold a connection forever with a byte every few seconds).
+struct Timed {
+    s: TcpStream,
+    start: std::time::Instant,
+    read: u64,
+    head_time: Duration,
+}
+
+impl Timed {
+    fn new(s: TcpStream, head_time: Duration) -> Timed {
+        Timed {
+            s,
+            start: std::time::Instant::now(),
+            read: 0,
+            head_time,
+        }
+    }
+
+    /// Starts the deadline of the next request.
+    fn restart(&mut self) {
+        (self.start, self.read) = (std::time::Instant::now(), 0);
+    }
+}
+
+impl Read for Timed {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let allowed = self.head_time + Duration::from_secs_f64(self.read as f64 / MIN_RATE_BPS);
+        let left = allowed.saturating_sub(self.start.elapsed());
+        if left.is_zero() {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::TimedOut,
+                "request too slow",
+            ));
+        }
+        self.s.set_read_timeout(Some(left.min(IO_TIMEOUT)))?;
+        let n = self.s.read(buf)?;
+        self.read += n as u64;
+        Ok(n)
+    }
+}
+
 /// Serves one connection: requests are read and answered by `handle` until the client
-/// closes, asks to close, or a request cannot be read (answered, then closed).
+/// closes, asks to close, is too slow (see [`MIN_RATE_BPS`]), or a request cannot be read
+/// (answered, then closed).
 pub fn serve_connection(
     stream: TcpStream,
     max_body: u64,
     mut handle: impl FnMut(Request) -> Response,
 ) {
-    let _ = stream.set_read_timeout(Some(IO_TIMEOUT));
     let _ = stream.set_write_timeout(Some(IO_TIMEOUT));
     let _ = stream.set_nodelay(true);
     let Ok(mut w) = stream.try_clone() else {
         return;
     };
-    let mut r = BufReader::new(stream);
+    let mut r = BufReader::new(Timed::new(stream, HEAD_TIME));
     loop {
+        r.get_mut().restart();
         match read_request(&mut r, &mut w, max_body) {
             Ok(req) => {
                 let close = req.close;
@@ -319,12 +369,34 @@ pub fn serve_connection(
             }
             Err(ReadError::Respond(resp)) => {
                 let _ = write_response(&mut w, &resp, true);
-                linger(&mut w, r.get_mut());
+                linger(&mut w, &mut r.get_mut().s);
                 return;
             }
             Err(ReadError::Closed) => return,
         }
     }
+}
+
+/// Serves one bodiless request within `head_time` on a connection beyond the server's
+/// limit: `handle` answers it (a status request) or refuses it; a request with a body, or
+/// one that cannot be read, gets `refused`. The connection is closed after.
+pub fn serve_spare(
+    stream: TcpStream,
+    head_time: Duration,
+    refused: &Response,
+    handle: impl FnOnce(Request) -> Response,
+) {
+    let _ = stream.set_write_timeout(Some(IO_TIMEOUT));
+    let Ok(mut w) = stream.try_clone() else {
+        return;
+    };
+    let mut r = BufReader::new(Timed::new(stream, head_time));
+    let resp = match read_request(&mut r, &mut w, 0) {
+        Ok(req) => handle(req),
+        Err(_) => refused.clone(),
+    };
+    let _ = write_response(&mut w, &resp, true);
+    linger(&mut w, &mut r.get_mut().s);
 }
 
 /// Most a refused request's body is read (and thrown away) for, after the answer.

@@ -77,7 +77,35 @@ pub struct Stats {
     pub last_fix: Option<(Instant, Observed)>,
     /// Failures sending to the flight controller.
     pub mavlink_errors: u64,
+    /// When the frame being located was taken up (None while the worker waits).
+    pub busy_since: Option<Instant>,
+    /// The position stream: messages sent, of them 3D fixes, and the last one.
+    pub streamed: u64,
+    pub streamed_fixes: u64,
+    pub last_streamed: Option<Streamed>,
+    /// The latest comparison with the autopilot's own GNSS.
+    pub gnss: Option<GnssCheck>,
 }
+
+/// The last message of the position stream.
+#[derive(Debug, Clone, Copy)]
+pub struct Streamed {
+    pub fix: bool,
+    pub accuracy_m: f64,
+    pub fix_age_s: Option<f64>,
+}
+
+/// The distance between the visual position and the autopilot's GNSS.
+#[derive(Debug, Clone, Copy)]
+pub struct GnssCheck {
+    pub distance_m: f64,
+    /// 1-sigma of the difference (both accuracies together), metres.
+    pub sigma_m: f64,
+    pub agree: bool,
+}
+
+/// A frame located for longer than this makes the worker "stuck" in `/health` (503).
+pub const STUCK_S: f64 = 30.0;
 
 impl Default for Stats {
     fn default() -> Self {
@@ -96,6 +124,11 @@ impl Default for Stats {
             http: BTreeMap::new(),
             last_fix: None,
             mavlink_errors: 0,
+            busy_since: None,
+            streamed: 0,
+            streamed_fixes: 0,
+            last_streamed: None,
+            gnss: None,
         }
     }
 }
@@ -115,6 +148,24 @@ impl Stats {
         self.last_fix = Some((Instant::now(), o));
     }
 
+    /// Counts a message of the position stream (`None`: no estimate to send).
+    pub fn streamed(&mut self, s: Option<&super::stream::Sample>) {
+        self.streamed += 1;
+        self.streamed_fixes += u64::from(s.is_some_and(|s| s.fix));
+        self.last_streamed = s.map(|s| Streamed {
+            fix: s.fix,
+            accuracy_m: s.accuracy_m,
+            fix_age_s: s.fix_age_s,
+        });
+    }
+
+    /// Seconds the worker has been on its current frame, when longer than [`STUCK_S`].
+    pub fn stuck_s(&self) -> Option<f64> {
+        self.busy_since
+            .map(|t| t.elapsed().as_secs_f64())
+            .filter(|s| *s > STUCK_S)
+    }
+
     pub fn observe(&mut self, stage: &'static str, seconds: f64) {
         self.stages.entry(stage).or_default().observe(seconds);
     }
@@ -130,8 +181,18 @@ impl Stats {
             json!({"age_s": t.elapsed().as_secs_f64(), "lat": o.lat, "lon": o.lon,
                    "error_m": o.error_m, "refined": o.refined, "rejected": o.rejected})
         });
+        let stream = self.last_streamed.map(|s| {
+            json!({"sent": self.streamed, "fixes": self.streamed_fixes, "fix": s.fix,
+                   "accuracy_m": s.accuracy_m, "fix_age_s": s.fix_age_s})
+        });
+        let gnss = self
+            .gnss
+            .map(|g| json!({"distance_m": g.distance_m, "sigma_m": g.sigma_m, "agree": g.agree}));
         json!({
-            "status": "ok",
+            "status": if self.stuck_s().is_some() { "stuck" } else { "ok" },
+            "busy_s": self.busy_since.map(|t| t.elapsed().as_secs_f64()),
+            "stream": stream,
+            "gnss": gnss,
             "uptime_s": self.started.elapsed().as_secs_f64(),
             "gallery": about["gallery"],
             "model": about["model"],
@@ -196,6 +257,31 @@ impl Stats {
             "Messages that could not be sent to the flight controller.",
         );
         let _ = writeln!(out, "skyfix_mavlink_errors_total {}", self.mavlink_errors);
+        family(
+            &mut out,
+            "skyfix_stream_messages_total",
+            "counter",
+            "Messages of the position stream: all, and those sent as a 3D fix.",
+        );
+        let _ = writeln!(
+            out,
+            "skyfix_stream_messages_total{{kind=\"all\"}} {}",
+            self.streamed
+        );
+        let _ = writeln!(
+            out,
+            "skyfix_stream_messages_total{{kind=\"fix\"}} {}",
+            self.streamed_fixes
+        );
+        if let Some(g) = self.gnss {
+            family(
+                &mut out,
+                "skyfix_gnss_distance_metres",
+                "gauge",
+                "Distance between the visual position and the autopilot's GNSS.",
+            );
+            let _ = writeln!(out, "skyfix_gnss_distance_metres {}", g.distance_m);
+        }
         if let Some(age) = self.last_fix_age_s() {
             family(
                 &mut out,

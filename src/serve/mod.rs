@@ -16,6 +16,8 @@ pub mod http;
 pub mod mavlink;
 pub mod metrics;
 pub mod queue;
+pub mod stream;
+pub mod telemetry;
 pub mod watch;
 
 use std::net::{SocketAddr, TcpListener};
@@ -31,6 +33,7 @@ use serde_json::json;
 use crate::error::{Error, Result};
 use crate::localize::track::{Frame, Track, TrackOptions};
 use crate::localize::{Fix, LocateOptions, Locator};
+use ::mavlink::dialects::common::MavSeverity;
 use http::{Request, Response};
 use metrics::{Observed, Stats};
 
@@ -57,6 +60,10 @@ pub struct ServeOptions {
     pub http: Option<String>,
     pub watch: Option<PathBuf>,
     pub mavlink: Option<mavlink::LinkOptions>,
+    /// The position stream to the flight controller.
+    pub stream: stream::StreamOptions,
+    /// Added to the autopilot's heading to give the camera's (a camera mounted turned).
+    pub camera_yaw_offset_deg: f64,
     /// Largest upload accepted, bytes.
     pub max_upload: u64,
 }
@@ -103,6 +110,13 @@ pub struct TrackState {
     pub lost: bool,
 }
 
+/// A change of the track's state worth telling the pilot (a `STATUSTEXT`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TrackEvent {
+    Lost,
+    Recovered,
+}
+
 /// A located frame.
 #[derive(Debug, Clone)]
 pub struct Located {
@@ -110,14 +124,21 @@ pub struct Located {
     pub fix: Fix,
     pub track: Option<TrackState>,
     pub warnings: Vec<String>,
+    /// The priors the frame took from the autopilot's telemetry.
+    pub autopilot: Option<telemetry::Priors>,
+    pub event: Option<TrackEvent>,
 }
 
 impl Located {
-    /// The fix's JSON object (that of `locate --format json`), with `track` when tracking.
+    /// The fix's JSON object (that of `locate --format json`), with `track` when tracking
+    /// and `autopilot` when the frame took priors from the autopilot.
     pub fn json(&self) -> serde_json::Value {
         let mut v = serde_json::to_value(&self.fix).expect("a fix serialises");
         if let Some(t) = &self.track {
             v["track"] = serde_json::to_value(t).expect("a track state serialises");
+        }
+        if let Some(p) = &self.autopilot {
+            v["autopilot"] = serde_json::to_value(p).expect("priors serialise");
         }
         v
     }
@@ -136,6 +157,13 @@ pub struct Engine {
     frames: usize,
     /// The last frame's time and when it arrived.
     clock: Option<(f64, Instant)>,
+    /// The autopilot's telemetry (with a MAVLink link) and the camera's yaw offset.
+    telemetry: Option<(Arc<telemetry::Telemetry>, f64)>,
+    /// The latest fix the track accepted: when it arrived, and whether it was trusted.
+    accepted: Option<(SystemTime, bool)>,
+    /// The track was lost and has not taken a fix since.
+    lost: bool,
+    published: u64,
 }
 
 impl Engine {
@@ -147,6 +175,74 @@ impl Engine {
             track: Track::default(),
             frames: 0,
             clock: None,
+            telemetry: None,
+            accepted: None,
+            lost: false,
+            published: 0,
+        }
+    }
+
+    /// Frames without a heading or height of their own take the autopilot's from
+    /// `telemetry`, the heading turned by `camera_yaw_offset_deg`.
+    pub fn with_telemetry(
+        mut self,
+        telemetry: Arc<telemetry::Telemetry>,
+        camera_yaw_offset_deg: f64,
+    ) -> Engine {
+        self.telemetry = Some((telemetry, camera_yaw_offset_deg));
+        self
+    }
+
+    /// Sets the heading and altitude of `o` from the autopilot where neither the caller nor
+    /// the photo gives them; returns what was taken.
+    fn autopilot_priors(&self, f: &FrameIn, o: &mut LocateOptions) -> Option<telemetry::Priors> {
+        let (t, offset) = self.telemetry.as_ref()?;
+        let meta = crate::localize::photo::read_meta_file(&f.path).unwrap_or_default();
+        let p = t.priors(f.arrived);
+        let q = &mut o.query;
+        let mut used = telemetry::Priors::default();
+        if q.heading_deg.is_none() && q.use_heading && meta.yaw_deg.is_none() {
+            if let Some(h) = p.heading_deg {
+                q.heading_deg = Some((h + offset).rem_euclid(360.0));
+                used.heading_deg = Some(h);
+            }
+        }
+        let own_height = q.use_footprint && meta.relative_altitude_m.is_some();
+        if q.altitude_m.is_none() && q.footprint_m.is_none() && !own_height {
+            if let Some(h) = p.height_m {
+                q.altitude_m = Some(h);
+                (used.height_m, used.height_from) = (p.height_m, p.height_from);
+            }
+        }
+        (used != telemetry::Priors::default()).then_some(used)
+    }
+
+    /// What the position stream sends after `l`, a frame that arrived at `arrived`.
+    fn publish(&mut self, l: &Located, arrived: SystemTime) -> stream::Published {
+        let fix = &l.fix;
+        let trusted = fix.accuracy.trusted();
+        let estimate = if self.tracking {
+            if l.track.as_ref().is_some_and(|t| !t.rejected) {
+                self.accepted = Some((arrived, trusted));
+            }
+            self.track.estimate()
+        } else {
+            self.accepted = Some((arrived, trusted));
+            Some(crate::localize::track::Estimate::from_fix(fix, 0.0))
+        };
+        if estimate.is_none() {
+            self.accepted = None;
+        }
+        self.published += 1;
+        stream::Published {
+            estimate,
+            at: arrived,
+            map_sigma_m: fix.accuracy.map_sigma_m,
+            accepted: self.accepted,
+            yaw_deg: fix
+                .heading_deg
+                .filter(|_| fix.heading_source == crate::localize::HeadingSource::Refined),
+            seq: self.published,
         }
     }
 
@@ -177,8 +273,10 @@ impl Engine {
             time_s: Some(self.frame_time(f)),
             truth: None,
         };
+        let mut asked = f.options.clone();
+        let autopilot = self.autopilot_priors(f, &mut asked);
         let mut o = self.opts.clone();
-        o.locate = f.options.clone();
+        o.locate = asked.clone();
         let plan = self
             .tracking
             .then(|| self.track.plan(self.frames, &frame, &o));
@@ -186,7 +284,7 @@ impl Engine {
         let (prior, options) = match &plan {
             Some(p) if p.prior.is_some() => (p.prior, p.options.clone()),
             // No track yet: the frame is located as `locate` locates it.
-            _ => (None, f.options.clone()),
+            _ => (None, asked),
         };
         let fix = self.loc.locate(&f.path, prior, &options);
         let at = f.path.display().to_string();
@@ -198,6 +296,11 @@ impl Engine {
             .collect();
         let mut fix = fix?;
         fix.image = f.name.clone();
+        if autopilot.is_some_and(|a| a.heading_deg.is_some())
+            && fix.heading_source == crate::localize::HeadingSource::Given
+        {
+            fix.heading_source = crate::localize::HeadingSource::Autopilot;
+        }
         let track = plan.map(|p| {
             let tf = self.track.feed(&frame, p, fix.clone(), &o);
             TrackState {
@@ -210,10 +313,23 @@ impl Engine {
                 lost: tf.lost,
             }
         });
+        let event = match &track {
+            Some(t) if t.lost => {
+                self.lost = true;
+                Some(TrackEvent::Lost)
+            }
+            Some(t) if self.lost && !t.rejected => {
+                self.lost = false;
+                Some(TrackEvent::Recovered)
+            }
+            _ => None,
+        };
         Ok(Located {
             track,
             warnings,
             fix,
+            autopilot,
+            event,
         })
     }
 }
@@ -252,6 +368,10 @@ struct Shared {
     uploads: PathBuf,
     next_upload: AtomicU64,
     max_upload: u64,
+    /// What the position stream sends from, after the latest frame.
+    published: Mutex<Option<stream::Published>>,
+    telemetry: Arc<telemetry::Telemetry>,
+    link: Option<Arc<mavlink::Link>>,
 }
 
 impl Shared {
@@ -271,10 +391,18 @@ impl Shared {
     }
 }
 
-/// Runs the server until Ctrl-C (then [`Error::Interrupted`]): HTTP and the watched folder
-/// on threads of their own, frames located on this one.
+/// Runs the server until Ctrl-C or SIGTERM (a normal stop: the frame in hand is finished):
+/// HTTP, the watched folder, the MAVLink stream and its reader on threads of their own,
+/// frames located on this one.
 pub fn run(mut loc: Locator, opts: ServeOptions, report: Arc<dyn Report>) -> Result<()> {
     opts.track.validate()?;
+    opts.stream.validate()?;
+    crate::value::number(
+        "camera-yaw-offset-deg",
+        opts.camera_yaw_offset_deg,
+        crate::value::Bound::Incl(-360.0),
+        crate::value::Bound::Incl(360.0),
+    )?;
     crate::value::count("max-upload-mib", (opts.max_upload >> 20) as usize, 1, 256)?;
     let listener = match &opts.http {
         Some(a) => Some(
@@ -287,11 +415,7 @@ pub fn run(mut loc: Locator, opts: ServeOptions, report: Arc<dyn Report>) -> Res
     let link = opts.mavlink.clone().map(mavlink::Link::open).transpose()?;
     // The model meets its query shapes before the first photo does.
     let warmup_ms = loc.warm_up(opts.track.locate.query.rotations)?;
-    let uploads = std::env::temp_dir().join(format!("skyfix-serve-{}", std::process::id()));
-    std::fs::create_dir_all(&uploads).map_err(|e| Error::Output {
-        path: uploads.clone(),
-        why: format!("cannot create the upload folder: {e}"),
-    })?;
+    let uploads = upload_folder()?;
     let shared = Arc::new(Shared {
         queue: queue::Latest::default(),
         stats: Mutex::new(Stats::default()),
@@ -301,6 +425,9 @@ pub fn run(mut loc: Locator, opts: ServeOptions, report: Arc<dyn Report>) -> Res
         uploads: uploads.clone(),
         next_upload: AtomicU64::new(0),
         max_upload: opts.max_upload,
+        published: Mutex::new(None),
+        telemetry: Arc::default(),
+        link: link.clone(),
     });
     if let Some(l) = listener {
         let addr = l.local_addr()?;
@@ -314,20 +441,92 @@ pub fn run(mut loc: Locator, opts: ServeOptions, report: Arc<dyn Report>) -> Res
         let s = shared.clone();
         std::thread::spawn(move || watch_folder(w, s));
     }
+    let mut engine = Engine::new(loc, opts.track, opts.tracking);
     if let Some(link) = &link {
-        let s = shared.clone();
-        let failing = std::sync::atomic::AtomicBool::new(false);
-        link.start_heartbeat(move |e| {
-            s.stats().mavlink_errors += 1;
-            if !failing.swap(true, Ordering::Relaxed) {
-                s.report.error(&crate::error::one_line(&e));
-            }
-        });
+        start_link(&shared, link, opts.stream);
+        engine = engine.with_telemetry(shared.telemetry.clone(), opts.camera_yaw_offset_deg);
     }
-    let engine = Engine::new(loc, opts.track, opts.tracking);
-    work(&shared, engine, link.as_deref());
+    work(&shared, engine);
     let _ = std::fs::remove_dir_all(&uploads);
-    Err(Error::Interrupted)
+    if let Some(link) = &link {
+        let _ = link.status_text(MavSeverity::MAV_SEVERITY_NOTICE, "skyfix: stopped");
+    }
+    Ok(())
+}
+
+/// Starts what runs on the MAVLink link: the heartbeat, the position stream, the reader
+/// of the vehicle's telemetry, and a `STATUSTEXT` that says skyfix is up.
+fn start_link(shared: &Arc<Shared>, link: &Arc<mavlink::Link>, o: stream::StreamOptions) {
+    let s = shared.clone();
+    let failing = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let f = failing.clone();
+    link.start_heartbeat(move |e| link_failed(&s, &f, e));
+    link.start_reader(shared.telemetry.clone());
+    let (s, l, f) = (shared.clone(), link.clone(), failing.clone());
+    std::thread::spawn(move || send_stream(&s, &l, o, &f));
+    let tiles = shared.about["gallery"]["tiles"].as_u64().unwrap_or(0);
+    let text = format!("skyfix: up, {tiles} tiles, {:.0} Hz", o.rate_hz);
+    if let Err(e) = link.status_text(MavSeverity::MAV_SEVERITY_INFO, &text) {
+        link_failed(shared, &failing, e);
+    }
+}
+
+/// Counts a failed send; the first of a run of failures is reported.
+fn link_failed(shared: &Shared, failing: &std::sync::atomic::AtomicBool, e: Error) {
+    shared.stats().mavlink_errors += 1;
+    if !failing.swap(true, Ordering::Relaxed) {
+        shared.report.error(&crate::error::one_line(&e));
+    }
+}
+
+/// Sends the position stream until an interruption is asked for: every period the state
+/// after the latest frame, propagated to the send time.
+fn send_stream(
+    shared: &Shared,
+    link: &mavlink::Link,
+    o: stream::StreamOptions,
+    failing: &std::sync::atomic::AtomicBool,
+) {
+    let mut seen = 0;
+    stream::every(o.period(), crate::interrupt::requested, |now| {
+        let p = *shared.published.lock().unwrap_or_else(|p| p.into_inner());
+        let first = p.is_some_and(|p| p.seq != seen);
+        let velocity = shared.telemetry.velocity(Instant::now());
+        let sample = p.and_then(|p| {
+            seen = p.seq;
+            stream::sample(&p, now, &o, velocity, first)
+        });
+        match link.send_sample(sample.as_ref(), o.satellites, now) {
+            Ok(()) => {
+                failing.store(false, Ordering::Relaxed);
+                shared.stats().streamed(sample.as_ref());
+            }
+            Err(e) => link_failed(shared, failing, e),
+        }
+    });
+}
+
+/// The folder uploads are kept in while they are located, made empty; the folders of
+/// servers that are no longer running (killed before they could remove theirs) are removed.
+fn upload_folder() -> Result<PathBuf> {
+    let tmp = std::env::temp_dir();
+    let proc_fs = std::path::Path::new("/proc/self").exists();
+    for e in std::fs::read_dir(&tmp).into_iter().flatten().flatten() {
+        let name = e.file_name();
+        let pid = name.to_str().and_then(|n| n.strip_prefix("skyfix-serve-"));
+        if let Some(pid) = pid.filter(|p| p.parse::<u32>().is_ok()) {
+            if proc_fs && !std::path::Path::new("/proc").join(pid).exists() {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+    }
+    let uploads = tmp.join(format!("skyfix-serve-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&uploads);
+    std::fs::create_dir_all(&uploads).map_err(|e| Error::Output {
+        path: uploads.clone(),
+        why: format!("cannot create the upload folder: {e}"),
+    })?;
+    Ok(uploads)
 }
 
 /// The gallery and model served, for `/health` (`warmup_ms`: [`Locator::warm_up`]'s time).
@@ -343,15 +542,20 @@ fn about(loc: &Locator, warmup_ms: f64) -> serde_json::Value {
 }
 
 /// Locates queued frames until an interruption is asked for.
-fn work(shared: &Shared, mut engine: Engine, link: Option<&mavlink::Link>) {
+fn work(shared: &Shared, mut engine: Engine) {
     while !crate::interrupt::requested() {
         let Some(job) = shared.queue.take(Duration::from_millis(200)) else {
             continue;
         };
         let queue_s = job.frame.arrived.elapsed().as_secs_f64();
-        match engine.locate(&job.frame) {
+        shared.stats().busy_since = Some(Instant::now());
+        let result = engine.locate(&job.frame);
+        shared.stats().busy_since = None;
+        match result {
             Ok(located) => {
-                let json = deliver(shared, &job.frame, &located, link);
+                let p = engine.publish(&located, job.frame.arrived_at);
+                *shared.published.lock().unwrap_or_else(|p| p.into_inner()) = Some(p);
+                let json = deliver(shared, &located);
                 let mut st = shared.stats();
                 st.observe("queue", queue_s);
                 st.observe("total", job.frame.arrived.elapsed().as_secs_f64());
@@ -373,29 +577,70 @@ fn work(shared: &Shared, mut engine: Engine, link: Option<&mavlink::Link>) {
     }
 }
 
-/// Hands a fix to the report and the flight controller (unless the track rejected it) and
-/// counts it; returns its JSON object.
-fn deliver(
-    shared: &Shared,
-    f: &FrameIn,
-    l: &Located,
-    link: Option<&mavlink::Link>,
-) -> serde_json::Value {
+/// Compares the frame's position with the autopilot's own GNSS, when it has a fix: the
+/// distance goes to `/health` and `/metrics`, and a `STATUSTEXT` warns when it turns
+/// larger than [`GNSS_SIGMAS`] sigmas of the two together (a jammed or spoofed receiver,
+/// or a wrong visual fix), and again when they agree again.
+fn check_gnss(shared: &Shared, l: &Located) {
+    let Some(g) = shared.telemetry.gnss(Instant::now()) else {
+        return;
+    };
+    let (lat, lon, sigma) = match &l.track {
+        Some(t) => (t.lat, t.lon, t.error_m),
+        None => (l.fix.lat, l.fix.lon, l.fix.error_m),
+    };
+    let distance_m = crate::geo::distance_m(lat, lon, g.lat, g.lon);
+    let sigma_m = sigma.hypot(g.sigma_m);
+    let agree = distance_m <= GNSS_SIGMAS * sigma_m;
+    let was = shared.stats().gnss.replace(metrics::GnssCheck {
+        distance_m,
+        sigma_m,
+        agree,
+    });
+    if was.is_none_or(|w| w.agree) != agree {
+        let text = if agree {
+            format!("skyfix: GNSS agrees again ({distance_m:.0} m)")
+        } else {
+            format!("skyfix: GNSS {distance_m:.0} m off visual fix")
+        };
+        shared.report.warning(&text);
+        if let Some(link) = &shared.link {
+            let severity = if agree {
+                MavSeverity::MAV_SEVERITY_NOTICE
+            } else {
+                MavSeverity::MAV_SEVERITY_WARNING
+            };
+            let _ = link.status_text(severity, &text);
+        }
+    }
+}
+
+/// Sigmas of the visual fix and the GNSS together beyond which they disagree.
+const GNSS_SIGMAS: f64 = 3.0;
+
+/// Hands a fix to the report (the position stream sends it on) and counts it; tells the
+/// pilot when the track was lost or recovered; returns its JSON object.
+fn deliver(shared: &Shared, l: &Located) -> serde_json::Value {
     let t0 = Instant::now();
     for w in &l.warnings {
         shared.report.warning(w);
     }
     let json = l.json();
     shared.report.fix(&json);
-    let sent = match link {
-        Some(link) if !l.rejected() => link.send_fix(&l.fix, f.arrived_at),
-        _ => Ok(()),
-    };
-    let mut st = shared.stats();
-    if let Err(e) = sent {
-        st.mavlink_errors += 1;
-        shared.report.error(&crate::error::one_line(&e));
+    if let (Some(link), Some(event)) = (&shared.link, l.event) {
+        let (severity, text) = match event {
+            TrackEvent::Lost => (
+                MavSeverity::MAV_SEVERITY_WARNING,
+                "skyfix: track lost, searching",
+            ),
+            TrackEvent::Recovered => (MavSeverity::MAV_SEVERITY_NOTICE, "skyfix: track recovered"),
+        };
+        if link.status_text(severity, text).is_err() {
+            shared.stats().mavlink_errors += 1;
+        }
     }
+    check_gnss(shared, l);
+    let mut st = shared.stats();
     st.located(Observed {
         refined: l.fix.refined,
         rejected: l.rejected(),
@@ -422,29 +667,59 @@ fn deliver(
     json
 }
 
-/// Accepts connections, each served on a thread of its own (at most [`MAX_CONNECTIONS`]).
+/// Connections beyond [`MAX_CONNECTIONS`] still served for `/health` and `/metrics`.
+const SPARE_CONNECTIONS: usize = 8;
+/// How long a spare connection's request may take to arrive.
+const SPARE_HEAD_TIME: Duration = Duration::from_secs(2);
+
+/// Accepts connections, each served on a thread of its own (at most [`MAX_CONNECTIONS`]);
+/// beyond them a few more are answered for status only (`/health`, `/metrics`), so that a
+/// server whose upload slots are all taken still says how it is; the rest get 503.
 fn accept(listener: TcpListener, shared: Arc<Shared>) {
     let open = Arc::new(AtomicUsize::new(0));
+    let spare = Arc::new(AtomicUsize::new(0));
     for stream in listener.incoming() {
         let Ok(mut stream) = stream else {
             continue;
         };
-        if open.load(Ordering::SeqCst) >= MAX_CONNECTIONS {
-            let busy = Response::error(503, "too many connections");
-            let _ = http::write_response(&mut stream, &busy, true);
-            continue;
-        }
-        open.fetch_add(1, Ordering::SeqCst);
-        let (s, open) = (shared.clone(), open.clone());
-        std::thread::spawn(move || {
-            http::serve_connection(stream, s.max_upload, |req| {
-                let resp = route(&s, req);
-                *s.stats().http.entry(resp.status).or_default() += 1;
-                resp
+        let (s, open, spare) = (shared.clone(), open.clone(), spare.clone());
+        if open.load(Ordering::SeqCst) < MAX_CONNECTIONS {
+            open.fetch_add(1, Ordering::SeqCst);
+            std::thread::spawn(move || {
+                http::serve_connection(stream, s.max_upload, |req| answer(&s, req));
+                open.fetch_sub(1, Ordering::SeqCst);
             });
-            open.fetch_sub(1, Ordering::SeqCst);
-        });
+        } else if spare.load(Ordering::SeqCst) < SPARE_CONNECTIONS {
+            spare.fetch_add(1, Ordering::SeqCst);
+            std::thread::spawn(move || {
+                http::serve_spare(stream, SPARE_HEAD_TIME, &busy(), |req| {
+                    if req.method == "GET" && matches!(req.path.as_str(), "/health" | "/metrics") {
+                        answer(&s, req)
+                    } else {
+                        *s.stats().http.entry(503).or_default() += 1;
+                        busy()
+                    }
+                });
+                spare.fetch_sub(1, Ordering::SeqCst);
+            });
+        } else {
+            let _ = http::write_response(&mut stream, &busy(), true);
+        }
     }
+}
+
+/// The answer to a request beyond the server's connections.
+fn busy() -> Response {
+    let mut r = Response::error(503, "too many connections");
+    r.headers.push(("Retry-After", "1".into()));
+    r
+}
+
+/// Routes a request and counts its answer.
+fn answer(shared: &Shared, req: Request) -> Response {
+    let resp = route(shared, req);
+    *shared.stats().http.entry(resp.status).or_default() += 1;
+    resp
 }
 
 /// Answers one request.
@@ -455,7 +730,12 @@ fn route(shared: &Shared, req: Request) -> Response {
         r
     };
     match (req.method.as_str(), req.path.as_str()) {
-        ("GET", "/health") => Response::json(200, &shared.stats().health(&shared.about)),
+        ("GET", "/health") => {
+            let st = shared.stats();
+            // A worker stuck on one frame is not healthy: a supervisor may restart it.
+            let status = if st.stuck_s().is_some() { 503 } else { 200 };
+            Response::json(status, &st.health(&shared.about))
+        }
         ("GET", "/metrics") => Response::text(
             200,
             "text/plain; version=0.0.4",
