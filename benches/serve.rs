@@ -6,6 +6,11 @@
 //!     cargo bench --bench serve                          # 3 rounds of the 11 photos
 //!     SKYFIX_BENCH_ROUNDS=1 cargo bench --bench serve
 //!
+//! Then a server streaming to a MAVLink receiver (`--mavlink udpout:`, `--no-track`, the
+//! default 5 Hz) with the frames posted once a second, as a camera takes them: the latency
+//! from a frame's upload to the first `GPS_INPUT` that carries its fix (p50/p95), and the
+//! stream's mean and largest interval while frames are located.
+//!
 //! A locate's latency is its whole process (start, model and gallery load, the photo); a
 //! serve frame's is its HTTP round trip (the upload, the fix, the answer); the server's
 //! start-up is reported apart. The gallery is the tests' shared Brighton gallery (built
@@ -180,4 +185,67 @@ fn main() {
         let _ = child.kill();
         let _ = child.wait();
     }
+    stream_latency(&db, &frames);
+}
+
+/// A server streaming `GPS_INPUT` to a UDP socket here while `frames` are posted once a
+/// second: arrival to the first message carrying each frame's fix (within that second),
+/// and the intervals.
+fn stream_latency(db: &Path, frames: &[&PathBuf]) {
+    use mavlink::dialects::common::MavMessage;
+    let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let url = format!("udpout:{}", sock.local_addr().unwrap());
+    let (mut child, addr, _) = start_serve(db, &["--no-track", "--mavlink", &url]);
+    let got = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let g = got.clone();
+    std::thread::spawn(move || {
+        let mut buf = [0u8; 512];
+        while let Ok(n) = sock.recv(&mut buf) {
+            let msg = mavlink::MavlinkReader::new(&buf[..n])
+                .read_message::<MavMessage>(mavlink::MavlinkVersion::V2);
+            if let Ok((_, MavMessage::GPS_INPUT(d))) = msg {
+                g.lock().unwrap().push((Instant::now(), d.lat, d.lon));
+            }
+        }
+    });
+    let t_start = Instant::now();
+    let mut sent = Vec::new();
+    for (i, p) in frames.iter().enumerate() {
+        let due = t_start + std::time::Duration::from_secs(i as u64);
+        std::thread::sleep(due.saturating_duration_since(Instant::now()));
+        let t = Instant::now();
+        let (_, (lat, lon)) = post(&addr, p);
+        sent.push((t, (lat * 1e7).round() as i32, (lon * 1e7).round() as i32));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let msgs = got.lock().unwrap().clone();
+    let latency: Vec<f64> = sent
+        .iter()
+        .filter_map(|(t, lat, lon)| {
+            msgs.iter()
+                .find(|(at, la, lo)| {
+                    at >= t && (*at - *t).as_secs_f64() < 1.0 && la == lat && lo == lon
+                })
+                .map(|(at, _, _)| (*at - *t).as_secs_f64())
+        })
+        .collect();
+    let during: Vec<f64> = msgs
+        .windows(2)
+        .filter(|w| w[0].0 >= t_start)
+        .map(|w| (w[1].0 - w[0].0).as_secs_f64())
+        .collect();
+    let mean = during.iter().sum::<f64>() / during.len().max(1) as f64;
+    let max = during.iter().copied().fold(0.0, f64::max);
+    println!(
+        "serve --mavlink (5 Hz stream, --no-track, a frame a second): upload to the first GPS_INPUT with its fix p50 {:.0} ms, p95 {:.0} ms ({} of {} frames seen); stream interval mean {:.0} ms, max {:.0} ms over {} messages",
+        percentile_ms(&latency, 0.5),
+        percentile_ms(&latency, 0.95),
+        latency.len(),
+        sent.len(),
+        mean * 1000.0,
+        max * 1000.0,
+        during.len() + 1
+    );
+    let _ = child.kill();
+    let _ = child.wait();
 }

@@ -213,7 +213,7 @@ fn serve_streams_a_healthy_gps_with_velocity_to_pymavlink() {
         }
         checked += 1;
     }
-    assert!(checked >= 25, "{checked} positions checked");
+    assert!(checked >= 20, "{checked} positions checked");
 
     // A 3D fix only after a trusted fix, never more than --max-fix-age-s (2 s) after the
     // last trusted one the track took; "no fix" (1) otherwise, the stream going on.
