@@ -37,12 +37,13 @@ pub fn run(a: Args) -> Result<()> {
     outln!("scales    {}", scales.join(", "))?;
     outln!("tiles     {}", s.tiles)?;
     if let Some(b) = s.footprint_bbox {
+        // W,S,E,N: what --bbox takes (export, search).
         outln!(
-            "bbox      lat {:.7} .. {:.7}, lon {:.7} .. {:.7}",
-            b.min_lat,
-            b.max_lat,
+            "bbox      {:.7},{:.7},{:.7},{:.7} (W,S,E,N)",
             b.min_lon,
-            b.max_lon
+            b.min_lat,
+            b.max_lon,
+            b.max_lat
         )?;
     }
     for m in &s.models {
