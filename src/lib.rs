@@ -6,7 +6,9 @@
 //! parses flags and prints. Data flows one way through the modules:
 //!
 //! 1. [`geo`] (Web Mercator, ground metres) and [`error`], used by everything below;
-//! 2. [`mosaic`]: GDAL datasets, footprints, warped window reads;
+//! 2. [`mosaic`]: GDAL datasets, footprints, warped window reads (`inspect`: opening a
+//!    mosaic; `warp`: GDAL's warper; `resample`: skyfix's own cubic rows; `window`: the
+//!    window cut, by either);
 //! 3. [`grid`]: where tiles go (centres on a metre grid, scales, footprints);
 //! 4. [`store`]: the gallery database (the only module that speaks SQL);
 //! 5. [`imagery`]: image helpers and the query-set type shared by the readers below;
