@@ -10,9 +10,10 @@ the raw sigma (`calibrated_as`: refined, verified, unaccepted, retrieval):
 fit_sigma = sqrt((scale * raw)^2 + (floor * res)^2 + reg^2), with `raw` the evidence's own
 sigma, `res` the source's ground resolution (both in every row's `accuracy`) and `reg` the
 metres two images of the same ground disagree by. scale, floor and reg are chosen on the
-fixes whose sigma no integrity check widened (refined: integrity ok; the others: all) so
-that the shares within k sigma (k = 0.5 .. 3) match a circular normal's, 1 - exp(-k^2 / 2),
-least squares, with the share within 3 sigma held at >= 97%; the tail factor is the
+fixes whose sigma no integrity check widened (refined: integrity ok and nothing `widened`;
+the others: all) so that the shares within k sigma (k = 0.5 .. 3) match a circular
+normal's, 1 - exp(-k^2 / 2), least squares, among the fits that hold the share within 3
+sigma at >= 97%; the tail factor is the
 smallest >= 1 that puts every fitted integrity-ok fix inside its protection level
 (K_PL * tail * sigma, K_PL = 3.717: the 1e-3 radius). Fits use the `fit` sigma (queries cut
 from imagery: the truth is in a map's frame).
@@ -63,8 +64,10 @@ def shares(z):
 def loss(z):
     s = shares(z)
     l = sum((o - stated(k)) ** 2 for o, k in zip(s, KS))
+    # The share within 3 sigma is a bound, not a term to trade: below 97% a fit is
+    # worse than any that meets it.
     if s[-1] < 0.97:
-        l += 100 * (0.97 - s[-1]) ** 2
+        l += 1 + (0.97 - s[-1])
     return l
 
 
@@ -92,7 +95,9 @@ def fit(dirs):
     for _, row in rows(dirs):
         a = row["accuracy"]
         ok = a["integrity"] == "ok"
-        if a["calibrated_as"] == "refined" and not ok:
+        # A refined fix that a check widened (suspect, or `widened`) has a sigma that is not
+        # its raw sigma calibrated: it says nothing of the calibration.
+        if a["calibrated_as"] == "refined" and (not ok or a.get("widened")):
             continue
         by_source[a["calibrated_as"]].append(
             (row["error_m"], a["raw_sigma_m"], a["calibration_res_m"], ok))

@@ -114,15 +114,16 @@ pub struct Calibration {
     pub tail: f64,
 }
 
-/// Fitted by `scripts/calibrate.sh` on its fit sets (docs/accuracy.md): 112 refined fixes
-/// with integrity ok (0.45 m and 5 m imagery), 54 unaccepted patch fits, 120 retrieval
-/// fixes. The 5 accepted patch fits without refinement were too few to fit: theirs is a
-/// prior, half a patch of quantisation with the refined fit's registration and tail.
+/// Fitted by `scripts/calibrate.sh` on its fit sets (docs/accuracy.md) among the fits that
+/// keep at least 97% within 3 sigma: 112 refined fixes with integrity ok and nothing
+/// widened (0.45 m and 5 m imagery), 54 unaccepted patch fits, 120 retrieval fixes. The 5
+/// accepted patch fits without refinement were too few to fit: theirs is a prior, half a
+/// patch of quantisation with the refined fit's registration and the first fit's tail.
 pub const REFINED: Calibration = Calibration {
-    scale: 0.999,
-    floor: 0.0,
+    scale: 0.856,
+    floor: 0.8,
     reg_m: 1.0,
-    tail: 1.4,
+    tail: 1.29,
 };
 pub const VERIFIED: Calibration = Calibration {
     scale: 1.0,
@@ -132,14 +133,14 @@ pub const VERIFIED: Calibration = Calibration {
 };
 pub const UNACCEPTED: Calibration = Calibration {
     scale: 0.583,
-    floor: 1.6,
-    reg_m: 0.0,
+    floor: 8.0,
+    reg_m: 19.5,
     tail: 1.0,
 };
 pub const RETRIEVAL: Calibration = Calibration {
     scale: 0.68,
-    floor: 3.2,
-    reg_m: 8.0,
+    floor: 3.6,
+    reg_m: 11.5,
     tail: 1.0,
 };
 
@@ -199,6 +200,10 @@ pub struct Accuracy {
     pub integrity: Integrity,
     /// Why it is suspect (empty when ok).
     pub suspect: Vec<Suspicion>,
+    /// Checks that widened the sigma without making the fix suspect (`weak`: a fit too weak
+    /// to vouch for its own precision, of a place a patch fit verified).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub widened: Vec<Suspicion>,
 }
 
 /// The evidence of a fix that its accuracy is judged from.
@@ -236,11 +241,12 @@ pub fn assess(e: &Evidence) -> Accuracy {
         _ => (Source::Retrieval, e.retrieval.2, e.spacing_m),
     };
     let mut fit = calibrated(source.calibration(), raw, res);
-    let mut suspect = Vec::new();
+    let (mut suspect, mut widened) = (Vec::new(), Vec::new());
     match (e.refined, verified) {
         (Some(r), v) => {
             let anchor = anchor(v, e.rerank, e.retrieval, e.spacing_m);
-            refined_checks(r, anchor, &mut suspect, &mut fit)
+            let checks = refined_checks(r, anchor, v.is_some(), &mut fit);
+            (suspect, widened) = checks;
         }
         (None, Some(v)) => {
             // A rival place with comparable support: the retrieval's spread is what is left.
@@ -254,7 +260,7 @@ pub fn assess(e: &Evidence) -> Accuracy {
         // Nothing tested the place: retrieval alone, or a patch fit not beyond chance.
         (None, None) => suspect.push(Suspicion::Unverified),
     }
-    finish(source, raw, res, fit, e.map_sigma_m, suspect)
+    finish(source, raw, res, fit, e.map_sigma_m, suspect, widened)
 }
 
 /// Whether a rival place's `rival` inliers are comparable to the winner's `inliers`.
@@ -281,32 +287,42 @@ fn anchor(
     }
 }
 
-/// The integrity checks of a refined fix of calibrated sigma `fit`. A suspect one (a rival,
-/// a fit at its window's edge or a weak one may be a local misfit; one outside the anchor's
-/// gate contradicts it) has its sigma widened to span the anchor: the anchor's own sigma and
-/// the distance to it.
+/// The integrity checks of a refined fix of calibrated sigma `fit`: (why it is suspect, why
+/// its sigma was widened). A suspect one (a rival, a fit at its window's edge, or a weak one
+/// that nothing else verified may be a local misfit; one outside the anchor's gate
+/// contradicts it) has its sigma widened to span the anchor: the anchor's own sigma and the
+/// distance to it. A weak fit of a place an accepted patch fit (`verified`) already vouches
+/// for is widened the same way but stays ok: the fit cannot vouch for its own precision, the
+/// patch fit vouches for the place, and the widened sigma is that of the patch fit (on the
+/// calibration sets, 0 of 54 such fixes beyond their protection level).
 fn refined_checks(
     r: &Refinement,
     (lat, lon, anchor_sigma): (f64, f64, f64),
-    suspect: &mut Vec<Suspicion>,
+    verified: bool,
     fit: &mut f64,
-) {
+) -> (Vec<Suspicion>, Vec<Suspicion>) {
+    let (mut suspect, mut widened) = (Vec::new(), Vec::new());
     if rivalled(r.rival_inliers, r.inliers) {
         suspect.push(Suspicion::Rival);
     }
     if r.corners_out >= EDGE_CORNERS {
         suspect.push(Suspicion::Edge);
     }
-    if r.inliers < WEAK_INLIERS {
-        suspect.push(Suspicion::Weak);
-    }
     let d = crate::geo::distance_m(r.lat, r.lon, lat, lon);
     if d > GATE_SIGMAS * fit.hypot(anchor_sigma) {
         suspect.push(Suspicion::Disagreement);
     }
-    if !suspect.is_empty() {
+    if r.inliers < WEAK_INLIERS {
+        if verified && suspect.is_empty() {
+            widened.push(Suspicion::Weak);
+        } else {
+            suspect.push(Suspicion::Weak);
+        }
+    }
+    if !suspect.is_empty() || !widened.is_empty() {
         *fit = fit.hypot(anchor_sigma).hypot(d);
     }
+    (suspect, widened)
 }
 
 /// The accuracy of a fix from `source` with the fit's sigma `fit` and the checks' findings.
@@ -317,6 +333,7 @@ fn finish(
     fit: f64,
     map: f64,
     suspect: Vec<Suspicion>,
+    widened: Vec<Suspicion>,
 ) -> Accuracy {
     let sigma = fit.hypot(map);
     Accuracy {
@@ -333,6 +350,7 @@ fn finish(
             Integrity::Suspect
         },
         suspect,
+        widened,
     }
 }
 
@@ -346,6 +364,7 @@ impl Accuracy {
             0.0,
             fit_sigma_m,
             map_sigma_m,
+            Vec::new(),
             Vec::new(),
         )
     }
@@ -364,6 +383,7 @@ impl Accuracy {
             fit_sigma_m,
             self.map_sigma_m,
             suspect,
+            self.widened.clone(),
         )
     }
 
@@ -481,5 +501,57 @@ mod tests {
         let a = retrieval(3.0, 1.0);
         assert_eq!(a.suspect, vec![Suspicion::Unverified]);
         assert!(!a.trusted());
+    }
+
+    fn refinement(inliers: usize) -> Refinement {
+        Refinement {
+            lat: 0.0,
+            lon: 0.0,
+            heading_deg: 0.0,
+            sigma_m: 0.5,
+            tile_id: 1,
+            inliers,
+            matches: 200,
+            rms_px: 1.5,
+            gsd_m: 0.3,
+            footprint_m: 100.0,
+            model: super::super::refine::FitModel::Similarity,
+            res_m: 0.3,
+            guided: true,
+            corners_out: 0,
+            rival_inliers: 0,
+        }
+    }
+
+    /// A weak fit (fewer than 25 inliers) of a place a patch fit verified stays ok with its
+    /// sigma widened to the patch fit's; with nothing verifying the place it is suspect.
+    #[test]
+    fn a_weak_fit_is_widened_when_verified_and_suspect_when_not() {
+        let assess_with = |r: &Refinement, s: Option<&RerankSummary>| {
+            assess(&Evidence {
+                refined: Some(r),
+                rerank: s,
+                retrieval: (0.0, 0.0, 40.0),
+                spacing_m: 20.0,
+                map_sigma_m: 0.0,
+            })
+        };
+        let summary = verified(40, 5);
+        let strong = assess_with(&refinement(40), Some(&summary));
+        assert!(strong.trusted() && strong.widened.is_empty());
+        let weak = assess_with(&refinement(18), Some(&summary));
+        assert!(weak.trusted(), "{weak:?}");
+        assert_eq!(weak.widened, vec![Suspicion::Weak]);
+        let patch = calibrated(VERIFIED, 2.0, 6.0);
+        assert!(weak.fit_sigma_m >= patch && weak.fit_sigma_m > strong.fit_sigma_m);
+        let alone = assess_with(&refinement(18), None);
+        assert_eq!(alone.suspect, vec![Suspicion::Weak]);
+        assert!(!alone.trusted() && alone.widened.is_empty());
+        // Widened, then rejected by a track: suspect, still widened.
+        let tracked = weak.tracked(weak.fit_sigma_m, true);
+        assert_eq!(
+            (tracked.suspect.clone(), tracked.widened.clone()),
+            (vec![Suspicion::Innovation], vec![Suspicion::Weak])
+        );
     }
 }
