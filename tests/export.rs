@@ -456,6 +456,18 @@ fn flight_gallery_localizes_like_the_region_gallery() {
         "--json",
     ])[0];
     assert_eq!(k["tiles"].as_u64().unwrap(), tiles);
+    // Without --bbox or --route: the whole gallery, every tile.
+    let whole = &env.json_lines(&[
+        "export",
+        "--db",
+        &db,
+        "--format",
+        "gallery",
+        "-o",
+        "whole.sqlite",
+        "--json",
+    ])[0];
+    assert_eq!(whole["tiles"].as_u64().unwrap(), full_tiles);
 }
 
 #[test]

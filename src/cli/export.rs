@@ -11,13 +11,13 @@ pub struct Args {
     /// Gallery database.
     #[arg(long)]
     pub db: PathBuf,
-    /// Area W,S,E,N in degrees.
+    /// Area W,S,E,N in degrees (default, without --route: the whole gallery, as `info`
+    /// prints it).
     #[arg(
         long,
         value_name = "W,S,E,N",
         allow_hyphen_values = true,
-        conflicts_with = "route",
-        required_unless_present = "route"
+        conflicts_with = "route"
     )]
     bbox: Option<String>,
     /// A flight route (GeoJSON LineString/MultiLineString/Polygon, KML LineString, ...).
@@ -58,11 +58,22 @@ pub struct Args {
     json: bool,
 }
 
+/// The gallery's whole extent (its tiles' footprints) as the area.
+fn whole_gallery(db: &std::path::Path) -> Result<Area> {
+    let b = skyfix::store::Store::open_read(db)?
+        .footprint()?
+        .ok_or_else(|| Error::gallery(db, "has no tiles: nothing to export"))?;
+    Area::from_bbox(&format!(
+        "{},{},{},{}",
+        b.min_lon, b.min_lat, b.max_lon, b.max_lat
+    ))
+}
+
 pub fn run(a: Args) -> Result<()> {
     let area = match (&a.bbox, &a.route) {
         (Some(b), _) => Area::from_bbox(b)?,
         (None, Some(r)) => Area::from_route(r, a.buffer_m)?,
-        (None, None) => return Err(Error::invalid("area", "(none)", "give --bbox or --route")),
+        (None, None) => whole_gallery(&a.db)?,
     };
     let o = ExportOptions {
         db: a.db,
