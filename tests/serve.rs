@@ -232,6 +232,7 @@ fn serve_answers_like_locate_and_keeps_the_track_like_track() {
     assert_eq!(h["frames"]["out"], 3);
     assert_eq!(h["frames"]["dropped"], 0);
     assert_eq!(h["gallery"]["tiles"], 854);
+    assert_eq!(h["version"], env!("CARGO_PKG_VERSION"));
     // The model ran on its query shapes before the first photo came.
     assert!(f(&h["model"]["warmup_ms"]) > 0.0, "{}", h["model"]);
     assert!(f(&h["last_fix_age_s"]) < 600.0);
@@ -281,6 +282,32 @@ fn serve_refuses_bad_requests_and_keeps_running() {
     // A client that sends the body anyway gets the same answer.
     let big = vec![0xFFu8; 2_000_000];
     assert_eq!(error(srv.request("POST", "/locate", &big)), 413);
+    // curl's usual upload, a form with the file (multipart/form-data), is located like the
+    // raw body.
+    let url = format!("http://{}/locate", srv.addr);
+    let form = std::process::Command::new("curl")
+        .args(["-s", "-F"])
+        .arg(format!("file=@{}", photo(23).display()))
+        .arg(&url)
+        .output()
+        .expect("curl");
+    let v: Value = serde_json::from_slice(&form.stdout).unwrap();
+    let raw: Value = serde_json::from_str(&srv.request("POST", "/locate", &jpeg).1).unwrap();
+    assert_eq!((&v["lat"], &v["lon"]), (&raw["lat"], &raw["lon"]), "{v}");
+    let empty_form = std::process::Command::new("curl")
+        .args([
+            "-s",
+            "-o",
+            "/dev/null",
+            "-w",
+            "%{http_code}",
+            "-F",
+            "note=hello",
+        ])
+        .arg(&url)
+        .output()
+        .unwrap();
+    assert_eq!(String::from_utf8_lossy(&empty_form.stdout), "415");
     let h = srv.health();
     assert_eq!(h["frames"]["failed"], 1, "{h}");
     assert!(srv.child_alive());

@@ -294,6 +294,43 @@ pub fn write_response<W: Write>(w: &mut W, resp: &Response, close: bool) -> std:
     w.flush()
 }
 
+/// The first file of a `multipart/form-data` body (what `curl -F file=@photo.jpg` and HTML
+/// forms send) given the request's `Content-Type`: the bytes of the first part that has a
+/// `filename` or an `image/*` type, else of the first part. None when the type is not
+/// multipart or the body does not follow its boundary.
+pub fn multipart_file<'a>(content_type: &str, body: &'a [u8]) -> Option<&'a [u8]> {
+    let (kind, params) = content_type.split_once(';')?;
+    if !kind.trim().eq_ignore_ascii_case("multipart/form-data") {
+        return None;
+    }
+    let boundary = params.split(';').find_map(|p| {
+        let (k, v) = p.split_once('=')?;
+        k.trim()
+            .eq_ignore_ascii_case("boundary")
+            .then(|| v.trim().trim_matches('"'))
+    })?;
+    if boundary.is_empty() || boundary.len() > 70 {
+        return None;
+    }
+    let delim = format!("--{boundary}");
+    let next = format!("\r\n--{boundary}");
+    let mut rest = body.strip_prefix(delim.as_bytes())?;
+    let mut first = None;
+    while let Some(r) = rest.strip_prefix(b"\r\n") {
+        let head_end = memchr::memmem::find(r, b"\r\n\r\n")?;
+        let head = String::from_utf8_lossy(&r[..head_end]).to_ascii_lowercase();
+        let content = &r[head_end + 4..];
+        let end = memchr::memmem::find(content, next.as_bytes())?;
+        let part = &content[..end];
+        if head.contains("filename=") || head.contains("content-type: image/") {
+            return Some(part);
+        }
+        first.get_or_insert(part);
+        rest = &content[end + 2 + delim.len()..];
+    }
+    first
+}
+
 /// The time a request's head may take to arrive, from the first wait for it.
 pub const HEAD_TIME: Duration = Duration::from_secs(10);
 /// The slowest a body may come, bytes per second: a request may take [`HEAD_TIME`] plus
@@ -492,5 +529,21 @@ mod tests {
         assert!(text.starts_with("HTTP/1.1 404 Not Found\r\n"), "{text}");
         assert!(text.contains("Content-Length: 21\r\n"), "{text}");
         assert!(text.ends_with("{\"error\":\"no route\"}\n"), "{text}");
+    }
+
+    #[test]
+    fn the_file_of_a_form_upload_is_found() {
+        let body = b"--XyZ\r\nContent-Disposition: form-data; name=\"note\"\r\n\r\nhello\r\n--XyZ\r\nContent-Disposition: form-data; name=\"file\"; filename=\"a.jpg\"\r\nContent-Type: image/jpeg\r\n\r\n\xFF\xD8\xFF\r\n--x\xFF\xD9\r\n--XyZ--\r\n";
+        let ct = "multipart/form-data; boundary=XyZ";
+        assert_eq!(
+            multipart_file(ct, body),
+            Some(&b"\xFF\xD8\xFF\r\n--x\xFF\xD9"[..])
+        );
+        assert_eq!(multipart_file("image/jpeg", body), None);
+        assert_eq!(multipart_file(ct, b"garbage"), None);
+        assert_eq!(
+            multipart_file("multipart/form-data; boundary=\"XyZ\"", body).map(<[u8]>::len),
+            Some(10)
+        );
     }
 }

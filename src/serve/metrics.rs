@@ -194,6 +194,7 @@ impl Stats {
             "stream": stream,
             "gnss": gnss,
             "uptime_s": self.started.elapsed().as_secs_f64(),
+            "version": about["version"],
             "gallery": about["gallery"],
             "model": about["model"],
             "frames": {"in": self.frames_in, "out": self.frames_out,

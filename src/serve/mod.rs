@@ -534,6 +534,7 @@ fn about(loc: &Locator, warmup_ms: f64) -> serde_json::Value {
     let mut epochs: Vec<&String> = loc.epoch_mosaics.keys().collect();
     epochs.sort();
     json!({
+        "version": env!("CARGO_PKG_VERSION"),
         "gallery": {"path": loc.db, "tiles": loc.index.len(), "zoom": loc.params.zoom,
                     "spacing_m": loc.params.spacing_m, "epochs": epochs},
         "model": {"id": loc.index.model, "dim": loc.embedder.manifest.dim,
@@ -781,12 +782,21 @@ fn post_locate(shared: &Shared, req: Request) -> Response {
     if req.body.is_empty() {
         return Response::error(400, "empty body: POST the photo's bytes");
     }
-    let Some(ext) = sniff(&req.body) else {
-        return Response::error(415, "the body is not an image (JPEG, PNG, TIFF or WebP)");
+    // A form upload (`curl -F file=@photo.jpg`): its file part is the photo.
+    let content_type = req.header("content-type").unwrap_or_default();
+    let photo = match http::multipart_file(content_type, &req.body) {
+        Some(p) => p,
+        None if content_type.to_ascii_lowercase().starts_with("multipart/") => {
+            return Response::error(400, "a multipart body without a file part: send the photo as one (-F file=@photo.jpg) or as the body (--data-binary @photo.jpg)");
+        }
+        None => &req.body[..],
+    };
+    let Some(ext) = sniff(photo) else {
+        return Response::error(415, "the body is not an image (JPEG, PNG, TIFF or WebP): POST the photo's bytes (curl --data-binary @photo.jpg) or a form with it (curl -F file=@photo.jpg)");
     };
     let n = shared.next_upload.fetch_add(1, Ordering::SeqCst);
     let path = shared.uploads.join(format!("upload-{n}.{ext}"));
-    if let Err(e) = std::fs::write(&path, &req.body) {
+    if let Err(e) = std::fs::write(&path, photo) {
         return Response::error(500, format!("cannot store the upload: {e}"));
     }
     let (tx, rx) = mpsc::channel();
