@@ -19,7 +19,9 @@
 
 use rayon::prelude::*;
 
-use super::{candidates, Bounded, SharedFloor, CHUNK};
+use super::compact::{candidates, Bounded, SharedFloor};
+use super::kernels::norm;
+use super::CHUNK;
 
 /// Principal directions the first pass reads: one 64-byte code per row.
 pub(super) const HEAD_DIM: usize = 64;
@@ -279,7 +281,7 @@ impl Head {
             code_norm: up(f64::from(scale) * cn2.sqrt() * (1.0 + SLACK)),
             resid: up(r2.sqrt()),
             resid_in: up(dy2.sqrt() + skew * yh2.sqrt() + SLACK * scale_r),
-            xnorm: up(super::norm(x)),
+            xnorm: up(norm(x)),
         }
     }
 
@@ -324,7 +326,7 @@ impl Head {
             .map(|(v, c)| (v - f64::from(scale) * f64::from(*c)).powi(2))
             .sum::<f64>()
             .sqrt();
-        let qn = super::norm(q);
+        let qn = norm(q);
         let mut perp: Vec<f64> = q.iter().map(|x| f64::from(*x)).collect();
         for (gj, b) in g.iter().zip(self.basis.chunks_exact(dim)) {
             perp.iter_mut()

@@ -21,10 +21,12 @@ use opencv::core::{KeyPoint, Mat, Vector, CV_32F};
 use opencv::prelude::*;
 use serde::Serialize;
 
-use super::{
-    cv, detect, gray_and_mask, Features, Win, GUIDED_CONTRAST, GUIDED_FEATURES, SIFT_CONTRAST,
-    SIFT_EDGE, SIFT_FEATURES, SIFT_LAYERS, SIFT_SIGMA, SOURCE_OVERSAMPLE,
+use super::cv;
+use super::features::{
+    detect, Features, GUIDED_CONTRAST, GUIDED_FEATURES, SIFT_CONTRAST, SIFT_EDGE, SIFT_FEATURES,
+    SIFT_LAYERS, SIFT_SIGMA,
 };
+use super::window::{gray_and_mask, window_side, Win, SOURCE_OVERSAMPLE};
 use crate::error::{Error, Result};
 use crate::geo;
 use crate::interrupt;
@@ -278,8 +280,8 @@ fn plan_epoch(store: &Store, label: &str, zoom: u8, paths: &[PathBuf]) -> Result
     let o = super::RefineOptions::default();
     // Half the window of the widest tile, or of the most pixels a cut window has; a larger
     // window (a larger photo footprint) beyond the range is cut from the mosaic.
-    let margin_m = (super::window_side(o.window_factor * widest) / 2.0)
-        .max(f64::from(o.max_window_px) / 2.0 * res_m);
+    let margin_m =
+        (window_side(o.window_factor * widest) / 2.0).max(f64::from(o.max_window_px) / 2.0 * res_m);
     let mut grid = FeatureGrid {
         epoch_id: id,
         epoch: label.to_string(),
@@ -301,6 +303,82 @@ fn plan_epoch(store: &Store, label: &str, zoom: u8, paths: &[PathBuf]) -> Result
     })
 }
 
+/// An epoch's plan, the blocks left to make (bx, by), and whether its stored grid is
+/// already the same and complete.
+type PlannedEpoch = (Plan, Vec<(i64, i64)>, bool);
+
+/// What [`make_features`] makes, checked before the gallery is written: each epoch's plan,
+/// the blocks left to make, and whether its stored grid is already the same and complete.
+fn plan_features(db: &Path, epochs: &[String], replace: bool) -> Result<Vec<PlannedEpoch>> {
+    let store = Store::open_read(db)?;
+    let summary = store.summary()?;
+    let params = summary
+        .params
+        .ok_or_else(|| Error::gallery(db, "has no tiles (build it first)"))?;
+    let mosaics = summary.epoch_mosaics();
+    let labels: Vec<String> = if epochs.is_empty() {
+        let v: Vec<String> = summary
+            .epochs
+            .iter()
+            .filter(|e| mosaics.get(&e.epoch).is_some_and(|p| !p.is_empty()))
+            .map(|e| e.epoch.clone())
+            .collect();
+        if v.is_empty() {
+            return Err(Error::gallery(
+                db,
+                "has no epoch with a georeferenced mosaic to make features from",
+            ));
+        }
+        v
+    } else {
+        // Each epoch once, in the order given.
+        let mut v: Vec<String> = Vec::new();
+        for e in epochs {
+            if !v.contains(e) {
+                v.push(e.clone());
+            }
+        }
+        v
+    };
+    let stored = store.feature_grids()?;
+    let mut plans = Vec::new();
+    for label in &labels {
+        let paths = mosaics.get(label).cloned().unwrap_or_default();
+        let plan = plan_epoch(&store, label, params.zoom, &paths)?;
+        let old = stored.iter().find(|g| g.epoch_id == plan.grid.epoch_id);
+        if let Some(old) = old {
+            if !replace && !old.same_settings(&plan.grid) {
+                return Err(Error::gallery(
+                    db,
+                    format!(
+                        "epoch {label} holds features made with other settings ({} at {:.3} m/px; \
+                         now {} at {:.3}): rerun with --replace to make them anew",
+                        old.detector, old.merc_px, plan.grid.detector, plan.grid.merc_px
+                    ),
+                ));
+            }
+        }
+        // The blocks to make: all of them anew with --replace, else those not stored.
+        let done = if replace {
+            HashSet::new()
+        } else {
+            store.feature_blocks_done(plan.grid.epoch_id)?
+        };
+        let [x0, y0, x1, y1] = plan.grid.blocks;
+        let left: Vec<(i64, i64)> = (y0..=y1)
+            .flat_map(|by| (x0..=x1).map(move |bx| (bx, by)))
+            .filter(|b| !done.contains(b))
+            .collect();
+        // Nothing to write: the same grid, complete, every block there.
+        let current = left.is_empty()
+            && old.is_some_and(|o| {
+                o.complete && o.same_settings(&plan.grid) && o.blocks == plan.grid.blocks
+            });
+        plans.push((plan, left, current));
+    }
+    Ok(plans)
+}
+
 /// Makes the refinement features of the gallery at `db`: of the epochs `epochs`, or of
 /// every epoch with a georeferenced mosaic when empty. Resumable: blocks already stored are
 /// kept, each block is committed on its own, and an interrupted run stops after the block
@@ -320,75 +398,7 @@ pub fn make_features(
             why: "no such gallery (build one with skyfix build)".into(),
         });
     }
-    let plans = {
-        let store = Store::open_read(db)?;
-        let summary = store.summary()?;
-        let params = summary
-            .params
-            .ok_or_else(|| Error::gallery(db, "has no tiles (build it first)"))?;
-        let mosaics = summary.epoch_mosaics();
-        let labels: Vec<String> = if epochs.is_empty() {
-            let v: Vec<String> = summary
-                .epochs
-                .iter()
-                .filter(|e| mosaics.get(&e.epoch).is_some_and(|p| !p.is_empty()))
-                .map(|e| e.epoch.clone())
-                .collect();
-            if v.is_empty() {
-                return Err(Error::gallery(
-                    db,
-                    "has no epoch with a georeferenced mosaic to make features from",
-                ));
-            }
-            v
-        } else {
-            // Each epoch once, in the order given.
-            let mut v: Vec<String> = Vec::new();
-            for e in epochs {
-                if !v.contains(e) {
-                    v.push(e.clone());
-                }
-            }
-            v
-        };
-        let stored = store.feature_grids()?;
-        let mut plans = Vec::new();
-        for label in &labels {
-            let paths = mosaics.get(label).cloned().unwrap_or_default();
-            let plan = plan_epoch(&store, label, params.zoom, &paths)?;
-            let old = stored.iter().find(|g| g.epoch_id == plan.grid.epoch_id);
-            if let Some(old) = old {
-                if !replace && !old.same_settings(&plan.grid) {
-                    return Err(Error::gallery(
-                        db,
-                        format!(
-                            "epoch {label} holds features made with other settings ({} at {:.3} m/px; \
-                             now {} at {:.3}): rerun with --replace to make them anew",
-                            old.detector, old.merc_px, plan.grid.detector, plan.grid.merc_px
-                        ),
-                    ));
-                }
-            }
-            // The blocks to make: all of them anew with --replace, else those not stored.
-            let done = if replace {
-                HashSet::new()
-            } else {
-                store.feature_blocks_done(plan.grid.epoch_id)?
-            };
-            let [x0, y0, x1, y1] = plan.grid.blocks;
-            let left: Vec<(i64, i64)> = (y0..=y1)
-                .flat_map(|by| (x0..=x1).map(move |bx| (bx, by)))
-                .filter(|b| !done.contains(b))
-                .collect();
-            // Nothing to write: the same grid, complete, every block there.
-            let current = left.is_empty()
-                && old.is_some_and(|o| {
-                    o.complete && o.same_settings(&plan.grid) && o.blocks == plan.grid.blocks
-                });
-            plans.push((plan, left, current));
-        }
-        plans
-    };
+    let plans = plan_features(db, epochs, replace)?;
     let mut store = Store::open_write(db)?;
     progress.start(plans.iter().map(|p| p.1.len() as u64).sum());
     let mut sift = block_detector()?;

@@ -1,0 +1,300 @@
+//! The [`Refiner`]: the photo's side of the matching and the loop over candidate windows.
+
+use std::collections::{HashMap, VecDeque};
+use std::path::PathBuf;
+use std::time::Instant;
+
+use image::{GrayImage, RgbImage};
+use opencv::core::{self, Ptr};
+
+use super::features::{
+    Features, GUIDED_CONTRAST, GUIDED_FEATURES, SIFT_CONTRAST, SIFT_EDGE, SIFT_FEATURES,
+    SIFT_LAYERS, SIFT_SIGMA,
+};
+use super::window::{window_side, CachedWindow, Sources, WindowKey, WindowSource};
+use super::window_fit::Placement;
+use super::{cv, Attempt, RefineOptions, Refinement, Stop, StoredFeatures, Target};
+use crate::error::{Error, Result};
+use crate::geo;
+use crate::localize::query::Prepared;
+
+/// The window spans at least this many photo footprints, so the whole photo can match.
+const FOOTPRINT_MARGIN: f64 = 1.3;
+/// A candidate is skipped when its centre lies within this share of a tried window's side.
+const TRIED_OVERLAP: f64 = 0.25;
+/// Long side the photo is scaled to when its footprint is unknown, pixels.
+const UNKNOWN_FOOTPRINT_PX: f64 = 800.0;
+/// A photo is nadir (a similarity fits it) when its gimbal pitch is within this many
+/// degrees of -90.
+const NADIR_TOLERANCE_DEG: f64 = 15.0;
+
+/// A fit with this many times `min_inliers` is clearly beyond chance (chance fits have 6-8
+/// inliers on every set measured): the candidates after it are not tried.
+const CLEAR_FIT_FACTOR: usize = 2;
+
+/// Another window's fit is a rival place when it puts the photo farther than this many of
+/// the winner's sigmas and this many window pixels from the winner's position.
+const RIVAL_SIGMAS: f64 = 5.0;
+const RIVAL_PX: f64 = 20.0;
+
+/// SIFT and a matcher, plus the mosaics of each epoch (opened lazily).
+pub struct Refiner {
+    pub(super) sift: Ptr<opencv::features2d::SIFT>,
+    /// More, weaker features for guided matching, where the guide resolves ambiguity.
+    pub(super) sift_dense: Ptr<opencv::features2d::SIFT>,
+    pub(super) matcher: Ptr<opencv::features2d::BFMatcher>,
+    /// Epoch -> its mosaic paths and colour bands; None when a mosaic is missing.
+    pub(super) mosaics: HashMap<String, Option<Sources>>,
+    pub(super) epoch_paths: HashMap<String, Vec<PathBuf>>,
+    /// The last windows used, most recent at the back.
+    pub(super) cache: VecDeque<(WindowKey, CachedWindow)>,
+    /// The gallery's stored features, whose epochs' windows come from them.
+    pub(super) stored: Option<StoredFeatures>,
+}
+
+impl Refiner {
+    /// `epoch_paths`: each epoch's mosaic files as recorded in the gallery; `stored`: the
+    /// gallery's stored features, used instead of the mosaics for the epochs they cover.
+    pub fn new(
+        epoch_paths: HashMap<String, Vec<PathBuf>>,
+        stored: Option<StoredFeatures>,
+    ) -> Result<Refiner> {
+        Ok(Refiner {
+            sift: opencv::features2d::SIFT::create(
+                SIFT_FEATURES,
+                SIFT_LAYERS,
+                SIFT_CONTRAST,
+                SIFT_EDGE,
+                SIFT_SIGMA,
+            )
+            .map_err(cv)?,
+            sift_dense: opencv::features2d::SIFT::create(
+                GUIDED_FEATURES,
+                SIFT_LAYERS,
+                GUIDED_CONTRAST,
+                SIFT_EDGE,
+                SIFT_SIGMA,
+            )
+            .map_err(cv)?,
+            matcher: opencv::features2d::BFMatcher::create(core::NORM_L2, false).map_err(cv)?,
+            mosaics: HashMap::new(),
+            epoch_paths,
+            cache: VecDeque::new(),
+            stored,
+        })
+    }
+
+    /// The photo's side of the matching: scaled to the windows' resolution `res_m` when its
+    /// footprint is known, greyed; its features are made when a window first needs them.
+    fn photo_side(&mut self, p: &Prepared, res_m: f64) -> Result<PhotoSide> {
+        if p.photo.width() == 0 {
+            return Err(Error::Failed(
+                "the photo was prepared without its refinement copy (QueryOptions::refinement_photo)".into(),
+            ));
+        }
+        let photo_gsd = p.gsd_m.map(|g| g / p.photo_scale);
+        let long = f64::from(p.photo.width().max(p.photo.height()));
+        let f = photo_gsd
+            .map(|g| (g / res_m).min(1.0))
+            .unwrap_or_else(|| UNKNOWN_FOOTPRINT_PX / long.max(UNKNOWN_FOOTPRINT_PX));
+        let small = image::imageops::resize(
+            &p.photo,
+            ((f64::from(p.photo.width()) * f).round() as u32).max(8),
+            ((f64::from(p.photo.height()) * f).round() as u32).max(8),
+            image::imageops::FilterType::Triangle,
+        );
+        let sx = f64::from(small.width()) / f64::from(p.photo.width());
+        let gray = image::DynamicImage::ImageRgb8(small).to_luma8();
+        Ok(PhotoSide {
+            features: None,
+            dense: None,
+            centre: (
+                f64::from(gray.width()) / 2.0,
+                f64::from(gray.height()) / 2.0,
+            ),
+            gray,
+            f,
+            sx,
+            gsd: photo_gsd,
+            nadir: p
+                .meta
+                .pitch_deg
+                .is_none_or(|pt| (pt + 90.0).abs() <= NADIR_TOLERANCE_DEG),
+            footprint_long: photo_gsd.map(|g| g * long),
+        })
+    }
+
+    /// The target of one more window, centred where a weak fit put the photo (`pl`) and
+    /// guided by it where it has a guide; None where an unguided one would repeat a tried
+    /// window or no window can be centred there.
+    fn recentred(
+        &mut self,
+        t: &Target,
+        pl: Placement,
+        side_m: f64,
+        tried: &[(f64, f64, f64)],
+    ) -> Option<Target> {
+        // Unguided (the footprint unknown), only where no window was tried.
+        let seen = pl.guide.is_none() && near_tried(tried, pl.lat, pl.lon, side_m);
+        if seen || !self.can_centre(&t.epoch, pl.lat, pl.lon, side_m) {
+            return None;
+        }
+        let mut r = t.clone();
+        (r.lat, r.lon, r.guide) = (pl.lat, pl.lon, pl.guide);
+        Some(r)
+    }
+
+    /// Verifies `targets` (best first) against the prepared photo; the candidate with the
+    /// most inliers among the good fits wins.
+    pub fn refine(
+        &mut self,
+        p: &Prepared,
+        targets: &[Target],
+        zoom: u8,
+        tile_image: &mut dyn FnMut(i64) -> Result<RgbImage>,
+        o: &RefineOptions,
+    ) -> Result<Attempt> {
+        let t0 = Instant::now();
+        let res_m = self.windows_res_m(targets, zoom);
+        let mut q = self.photo_side(p, res_m)?;
+        let mut tried: Vec<(f64, f64, f64)> = Vec::new();
+        let mut best: Option<Refinement> = None;
+        let (mut best_inliers, mut cached, mut from_store, mut stopped) = (0, 0, 0, None);
+        // The slowest window so far predicts the next one's cost.
+        let mut window_ms: f64 = 0.0;
+        let mut list: Vec<Target> = targets.iter().take(o.candidates).cloned().collect();
+        // The candidates; a target after them is the re-centred one.
+        let candidates = list.len();
+        // The best sub-threshold placement: (inliers, where, the candidate it came from).
+        let mut near: Option<(usize, Placement, usize)> = None;
+        let mut recentred = false;
+        // Every window's fit: (inliers, where it puts the photo), for the rival place.
+        let mut seen: Vec<(usize, (f64, f64))> = Vec::new();
+        let mut i = 0;
+        let side_of = |t: &Target, q: &PhotoSide| {
+            window_side(
+                (t.width_m * o.window_factor)
+                    .max(q.footprint_long.map_or(0.0, |l| FOOTPRINT_MARGIN * l)),
+            )
+        };
+        loop {
+            if i == list.len() {
+                // Nothing fitted well enough: one more window, centred where the best weak
+                // fit put the photo, so that all of the photo can match (the window of a
+                // candidate tile tens of metres off cuts part of it off), and matched as
+                // guided by that fit where the footprint is known (denser features, each
+                // paired only near where the fit puts it).
+                let Some((_, pl, from)) = near.take().filter(|_| best.is_none()) else {
+                    break;
+                };
+                let t = &list[from];
+                let side_m = side_of(t, &q);
+                let Some(r) = self.recentred(t, pl, side_m, &tried) else {
+                    break;
+                };
+                list.push(r);
+            }
+            let t = &list[i];
+            i += 1;
+            let side_m = side_of(t, &q);
+            // A guided window matches differently from the unguided one it lies in.
+            if t.guide.is_none() && near_tried(&tried, t.lat, t.lon, side_m) {
+                continue;
+            }
+            let elapsed = t0.elapsed().as_secs_f64() * 1e3;
+            if !tried.is_empty() && o.budget_ms.is_some_and(|b| elapsed + window_ms > b) {
+                stopped = Some(Stop::Budget);
+                break;
+            }
+            tried.push((t.lat, t.lon, side_m));
+            recentred = i > candidates;
+            // Guided matching needs the footprint (it predicts where features go).
+            let guided = t.guide.zip(q.gsd);
+            let source = self.window_features(t, side_m, zoom, o, tile_image, guided.is_some())?;
+            cached += usize::from(source == WindowSource::Cache);
+            from_store += usize::from(source == WindowSource::Stored);
+            let wf = self.match_window(&mut q, t, guided, p, o)?;
+            let (inliers, r, placed) = (wf.inliers, wf.refinement, wf.placement);
+            if let Some(at) = wf.at {
+                seen.push((inliers, at));
+            }
+            if let Some(at) = placed {
+                if near.as_ref().is_none_or(|(n, _, _)| inliers > *n) {
+                    near = Some((inliers, at, i - 1));
+                }
+            }
+            window_ms = window_ms.max(t0.elapsed().as_secs_f64() * 1e3 - elapsed);
+            best_inliers = best_inliers.max(inliers);
+            if let Some(r) = r {
+                if best.as_ref().is_none_or(|b| r.inliers > b.inliers) {
+                    best = Some(r);
+                }
+            }
+            if t.guide.is_some() {
+                // A guided window decides: the unguided ones find nothing the guide missed.
+                break;
+            }
+            if best
+                .as_ref()
+                .is_some_and(|b| b.inliers >= CLEAR_FIT_FACTOR * o.min_inliers)
+            {
+                stopped = Some(Stop::ClearFit);
+                break;
+            }
+        }
+        if let Some(b) = best.as_mut() {
+            b.rival_inliers = rival_inliers(b, &seen);
+        }
+        Ok(Attempt {
+            windows: tried.len(),
+            cached_windows: cached,
+            stored_windows: from_store,
+            best_inliers,
+            ms: t0.elapsed().as_secs_f64() * 1e3,
+            stopped,
+            recentred,
+            result: best,
+        })
+    }
+}
+
+/// The photo's side of the matching (see [`Refiner::photo_side`]).
+pub(super) struct PhotoSide {
+    /// The features of unguided matching, made for the first unguided window.
+    pub(super) features: Option<Features>,
+    /// The denser features for guided matching, made for the first guided window (only
+    /// when a guide asks for them).
+    pub(super) dense: Option<Features>,
+    /// The scaled photo, grey, that both sets of features come from.
+    pub(super) gray: GrayImage,
+    /// Centre of the scaled photo, pixels.
+    pub(super) centre: (f64, f64),
+    /// Scale from the prepared photo to the scaled one.
+    pub(super) f: f64,
+    /// Scaled width per prepared width.
+    pub(super) sx: f64,
+    /// Ground sample distance of the prepared photo, when the footprint is known.
+    pub(super) gsd: Option<f64>,
+    pub(super) nadir: bool,
+    /// Long side of the photo's footprint, metres.
+    pub(super) footprint_long: Option<f64>,
+}
+
+/// Whether a window of side `side_m` centred at (`lat`, `lon`) would repeat a tried one
+/// (centre, side): its centre within `TRIED_OVERLAP` of the smaller side of the other's.
+fn near_tried(tried: &[(f64, f64, f64)], lat: f64, lon: f64, side_m: f64) -> bool {
+    tried
+        .iter()
+        .any(|&(la, lo, s)| geo::distance_m(la, lo, lat, lon) < TRIED_OVERLAP * s.min(side_m))
+}
+
+/// Most inliers among the fits of `seen` that put the photo at a rival place: farther from
+/// `best` than `RIVAL_SIGMAS` of its sigma and `RIVAL_PX` window pixels.
+fn rival_inliers(best: &Refinement, seen: &[(usize, (f64, f64))]) -> usize {
+    let far = (RIVAL_SIGMAS * best.sigma_m).max(RIVAL_PX * best.res_m);
+    seen.iter()
+        .filter(|(_, (la, lo))| geo::distance_m(best.lat, best.lon, *la, *lo) > far)
+        .map(|(n, _)| *n)
+        .max()
+        .unwrap_or(0)
+}

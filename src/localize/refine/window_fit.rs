@@ -1,0 +1,304 @@
+//! Matching the photo against one window, unguided or guided, and judging the fit.
+
+use super::features::{detect, guided_pairs};
+use super::fit::{fit, Fit, RANSAC_PX};
+use super::refiner::{PhotoSide, Refiner};
+use super::window::{CachedWindow, Win};
+use super::{FitModel, Guide, RefineOptions, Refinement, Target};
+use crate::error::Result;
+use crate::geo;
+use crate::localize::query::Prepared;
+
+/// A fit's scale may differ from the footprint's prediction by this factor.
+const SCALE_TOLERANCE: f64 = 1.6;
+/// Scales accepted when the footprint is unknown (window px per photo px).
+const SCALE_RANGE_UNKNOWN: std::ops::RangeInclusive<f64> = 0.05..=20.0;
+
+/// Uncertainty of a fit, 1-sigma per axis: `res * (SIGMA_FLOOR_PX + SIGMA_RMS_GAIN * rms /
+/// sqrt(inliers))`: half a pixel of quantisation plus the residual's standard error, with a
+/// gain for the residual's correlation across neighbouring matches.
+const SIGMA_FLOOR_PX: f64 = 0.5;
+const SIGMA_RMS_GAIN: f64 = 2.0;
+
+/// A fit below `min_inliers` with at least this many inliers places the photo well enough
+/// to centre one more window on when no candidate's window gave a good fit (chance fits
+/// have 6-8).
+const RECENTRE_FLOOR: usize = 10;
+/// The guide of that window: its radius in standard errors of the weak fit.
+const RECENTRE_SIGMAS: f64 = 3.0;
+
+/// A guided fit's inliers must exceed the chance level by this many standard deviations.
+const GUIDED_SIGMAS: f64 = 3.0;
+
+impl Refiner {
+    /// Matches the photo against the window at the back of the cache (the one just put
+    /// there), guided where `guided` gives the guide and the photo's ground sample distance,
+    /// first making the set of photo features this window matches with if it is the first.
+    pub(super) fn match_window(
+        &mut self,
+        q: &mut PhotoSide,
+        t: &Target,
+        guided: Option<(Guide, f64)>,
+        p: &Prepared,
+        o: &RefineOptions,
+    ) -> Result<WindowFit> {
+        // Each set of photo features is made for the first window that matches with it: a
+        // guided window decides alone, so a guided refinement never needs the sparse set.
+        if guided.is_some() && q.dense.is_none() {
+            q.dense = Some(detect(&mut self.sift_dense, &q.gray, None)?);
+        }
+        if guided.is_none() && q.features.is_none() {
+            q.features = Some(self.features(&q.gray, None)?);
+        }
+        let c = &self.cache.back().expect("just used").1;
+        match guided {
+            Some((g, gsd)) => self.verify_guided(q, c, gsd, t, p, o, g),
+            None => self.verify(q, c, t, p, o),
+        }
+    }
+
+    /// Matches the photo against one window; the fit and its refinement when the fit is
+    /// good enough (inliers, plausible scale), and the inlier count of any fit.
+    pub(super) fn verify(
+        &self,
+        q: &PhotoSide,
+        c: &CachedWindow,
+        t: &Target,
+        p: &Prepared,
+        o: &RefineOptions,
+    ) -> Result<WindowFit> {
+        let (win, w) = (&c.win, &c.features);
+        let qf = q.features.as_ref().expect("made before unguided matching");
+        if qf.kp.len() < 2 || w.kp.len() < 2 {
+            return Ok(WindowFit::none());
+        }
+        let (src, dst) = self.pairs(qf, w)?;
+        if src.len() < RECENTRE_FLOOR.min(o.min_inliers).max(4) {
+            return Ok(WindowFit::none());
+        }
+        let Some(fit) = fit(&src, &dst, q.nadir)? else {
+            return Ok(WindowFit::none());
+        };
+        let (lat, lon, _) = pose(q, win, &fit);
+        let at = Some((lat, lon));
+        if fit.inliers < o.min_inliers {
+            // Where this fit puts the photo, if it is a plausible placement: a window centred
+            // there may hold what this one cut off.
+            let placement = (fit.inliers >= RECENTRE_FLOOR)
+                .then(|| self.placement(q, win, &fit))
+                .flatten();
+            return Ok(WindowFit {
+                inliers: fit.inliers,
+                refinement: None,
+                placement,
+                at,
+            });
+        }
+        let n = src.len();
+        let (inliers, refinement) = self.accept(q, win, t, p, o, fit, n, false);
+        Ok(WindowFit {
+            inliers,
+            refinement,
+            placement: None,
+            at,
+        })
+    }
+
+    /// Where a weak fit puts the photo, when its scale is plausible and the photo's centre
+    /// falls inside the window; with the footprint known, a guide for matching there: the
+    /// fit's heading, and a radius of `RECENTRE_SIGMAS` of its standard error plus what its
+    /// scale's departure from the footprint's moves the photo's corners (guided matching
+    /// predicts at the footprint's scale).
+    fn placement(&self, q: &PhotoSide, win: &Win, fit: &Fit) -> Option<Placement> {
+        let (u, v) = fit.map(q.centre.0, q.centre.1);
+        let inside =
+            (0.0..f64::from(win.px.0)).contains(&u) && (0.0..f64::from(win.px.1)).contains(&v);
+        if !inside || !plausible_scale(q, win, fit.scale) {
+            return None;
+        }
+        let (lat, lon, heading_deg) = pose(q, win, fit);
+        let guide = q.gsd.map(|g| {
+            let expected = g / q.f / win.res_m;
+            let corner_m =
+                f64::from(q.gray.width()).hypot(f64::from(q.gray.height())) / 2.0 * g / q.f;
+            Guide {
+                heading_deg,
+                radius_m: RECENTRE_SIGMAS * fit_sigma_m(win, fit)
+                    + (fit.scale / expected - 1.0).abs() * corner_m,
+            }
+        });
+        Some(Placement { lat, lon, guide })
+    }
+
+    /// The refinement a fit gives, when its scale is plausible (window px per small-photo
+    /// px, as the footprint predicts when known) and it has enough inliers.
+    #[allow(clippy::too_many_arguments)]
+    fn accept(
+        &self,
+        q: &PhotoSide,
+        win: &Win,
+        t: &Target,
+        p: &Prepared,
+        o: &RefineOptions,
+        fit: Fit,
+        matches: usize,
+        guided: bool,
+    ) -> (usize, Option<Refinement>) {
+        if fit.inliers < o.min_inliers || !plausible_scale(q, win, fit.scale) {
+            return (fit.inliers, None);
+        }
+        let (lat, lon, heading_deg) = pose(q, win, &fit);
+        let gsd = fit.scale * win.res_m * q.sx;
+        let r = Refinement {
+            lat,
+            lon,
+            heading_deg,
+            sigma_m: fit_sigma_m(win, &fit),
+            tile_id: t.id,
+            inliers: fit.inliers,
+            matches,
+            rms_px: fit.rms_px,
+            gsd_m: gsd / p.photo_scale,
+            footprint_m: gsd * f64::from(p.photo.width()),
+            model: if q.nadir {
+                FitModel::Similarity
+            } else {
+                FitModel::Homography
+            },
+            res_m: win.res_m,
+            guided,
+            corners_out: corners_out(q, win, &fit),
+            rival_inliers: 0,
+        };
+        (fit.inliers, Some(r))
+    }
+
+    /// Guided matching (Hartley and Zisserman's guided matching): each photo feature is
+    /// paired with the best window feature within the guide's radius of where the guide puts
+    /// it (ratio test among those), a RANSAC fit runs on the pairs, and it counts when its
+    /// inliers are beyond chance: with `n` pairs a wrong one falls within the RANSAC
+    /// threshold `t` of the fit with probability `p = (t / r)^2`, so the inliers must exceed
+    /// `n p + 3 sqrt(n p (1 - p))`. The fit cannot move the position further than the
+    /// guide's radius: it sharpens a verified position, it does not find one.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn verify_guided(
+        &self,
+        q: &PhotoSide,
+        cw: &CachedWindow,
+        gsd: f64,
+        t: &Target,
+        p: &Prepared,
+        o: &RefineOptions,
+        g: Guide,
+    ) -> Result<WindowFit> {
+        let (win, w) = (&cw.win, &cw.features);
+        let dense = q.dense.as_ref().expect("made before guided matching");
+        let scale = gsd / q.f / win.res_m;
+        let (s, c) = g.heading_deg.to_radians().sin_cos();
+        let (wc, hc) = (f64::from(win.px.0) / 2.0, f64::from(win.px.1) / 2.0);
+        let predict = |x: f64, y: f64| {
+            let (dx, dy) = ((x - q.centre.0) * scale, (y - q.centre.1) * scale);
+            (wc + c * dx - s * dy, hc + s * dx + c * dy)
+        };
+        let radius = g.radius_m / win.res_m;
+        let (src, dst) = guided_pairs(dense, w, &predict, radius)?;
+        if src.len() < o.min_inliers.max(4) {
+            return Ok(WindowFit::none());
+        }
+        let Some(fit) = fit(&src, &dst, q.nadir)? else {
+            return Ok(WindowFit::none());
+        };
+        let (lat, lon, _) = pose(q, win, &fit);
+        let at = Some((lat, lon));
+        // A wrong pair lies within the RANSAC threshold of the fit by chance with
+        // probability (t / r)^2: the fit must hold GUIDED_SIGMAS standard deviations more.
+        let n = src.len() as f64;
+        let chance = (RANSAC_PX / radius).powi(2).min(1.0);
+        let needed = n * chance + GUIDED_SIGMAS * (n * chance * (1.0 - chance)).sqrt();
+        if (fit.inliers as f64) < needed {
+            return Ok(WindowFit {
+                inliers: fit.inliers,
+                refinement: None,
+                placement: None,
+                at,
+            });
+        }
+        let (inliers, refinement) = self.accept(q, win, t, p, o, fit, src.len(), true);
+        Ok(WindowFit {
+            inliers,
+            refinement,
+            placement: None,
+            at,
+        })
+    }
+}
+
+/// What matching the photo against one window found: the fit's inliers (0 without one),
+/// its refinement when accepted, a placement for a re-centred window (weak fits), and where
+/// the fit puts the photo.
+pub(super) struct WindowFit {
+    pub(super) inliers: usize,
+    pub(super) refinement: Option<Refinement>,
+    pub(super) placement: Option<Placement>,
+    pub(super) at: Option<(f64, f64)>,
+}
+
+impl WindowFit {
+    fn none() -> WindowFit {
+        WindowFit {
+            inliers: 0,
+            refinement: None,
+            placement: None,
+            at: None,
+        }
+    }
+}
+
+/// Where a weak fit puts the photo, and how to match it there.
+pub(super) struct Placement {
+    pub(super) lat: f64,
+    pub(super) lon: f64,
+    pub(super) guide: Option<Guide>,
+}
+
+/// Where a fit puts the photo: its centre's latitude and longitude, and the heading of its
+/// up direction (degrees clockwise from north).
+fn pose(q: &PhotoSide, win: &Win, fit: &Fit) -> (f64, f64, f64) {
+    let (cx, cy) = q.centre;
+    let (u, v) = fit.map(cx, cy);
+    let (u_up, v_up) = fit.map(cx, cy - 10.0);
+    let (mx, my) = (win.merc[0] + u * win.merc_px, win.merc[3] - v * win.merc_px);
+    let (lat, lon) = geo::from_mercator(mx, my);
+    let heading = (u_up - u).atan2(-(v_up - v)).to_degrees().rem_euclid(360.0);
+    (lat, lon, heading)
+}
+
+/// A fit's position uncertainty, 1-sigma per axis, metres.
+fn fit_sigma_m(win: &Win, fit: &Fit) -> f64 {
+    win.res_m * (SIGMA_FLOOR_PX + SIGMA_RMS_GAIN * fit.rms_px / (fit.inliers as f64).sqrt())
+}
+
+/// Whether a fit's scale (window px per small-photo px) is the one the footprint predicts,
+/// within the tolerance, or within the broad range when the footprint is unknown.
+fn plausible_scale(q: &PhotoSide, win: &Win, scale: f64) -> bool {
+    match q.gsd {
+        Some(g) => {
+            let expected = g / q.f / win.res_m;
+            (expected / SCALE_TOLERANCE..=expected * SCALE_TOLERANCE).contains(&scale)
+        }
+        None => SCALE_RANGE_UNKNOWN.contains(&scale),
+    }
+}
+
+/// How many of the photo's corners a fit maps outside its window.
+fn corners_out(q: &PhotoSide, win: &Win, fit: &Fit) -> usize {
+    let (w, h) = (f64::from(q.gray.width()), f64::from(q.gray.height()));
+    let (ww, wh) = (f64::from(win.px.0), f64::from(win.px.1));
+    [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)]
+        .iter()
+        .filter(|&&(x, y)| {
+            let (u, v) = fit.map(x, y);
+            !((0.0..=ww).contains(&u) && (0.0..=wh).contains(&v))
+        })
+        .count()
+}
