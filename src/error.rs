@@ -32,6 +32,9 @@ pub enum Error {
     /// An input file (query list, dataset layout, positions file, route) is malformed.
     #[error("{}: {why}", path.display())]
     Input { path: PathBuf, why: String },
+    /// A value the command needs was not given.
+    #[error("--{what} is needed: {why}")]
+    MissingValue { what: &'static str, why: String },
     /// Some items of a batch failed (each was reported on its own line).
     #[error("{0}")]
     Failed(String),
@@ -50,6 +53,13 @@ pub enum Error {
     /// The build was interrupted (Ctrl-C); what was committed stays and a rerun resumes.
     #[error("interrupted")]
     Interrupted,
+    /// An interruption of resumable work, with how much of it is kept.
+    #[error("interrupted: {done} of {total} {what} kept; run the same command to resume")]
+    InterruptedAt {
+        done: u64,
+        total: u64,
+        what: &'static str,
+    },
 }
 
 /// A message as one line: messages from below (ONNX Runtime, GDAL) may span several.
@@ -121,8 +131,8 @@ impl Error {
     /// Exit code the binary uses for this error: 2 for bad input values, 1 otherwise.
     pub fn exit_code(&self) -> i32 {
         match self {
-            Error::InvalidValue { .. } => 2,
-            Error::Interrupted => 130,
+            Error::InvalidValue { .. } | Error::MissingValue { .. } => 2,
+            Error::Interrupted | Error::InterruptedAt { .. } => 130,
             _ => 1,
         }
     }

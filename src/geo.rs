@@ -96,6 +96,17 @@ pub fn destination(lat: f64, lon: f64, bearing_deg: f64, dist_m: f64) -> (f64, f
     (p.y(), p.x())
 }
 
+/// A heading in degrees clockwise from north, wrapped into 0..360: -720 is 0 (not -0), and a
+/// tiny negative angle that would round to 360 is 0.
+pub fn wrap_deg(h: f64) -> f64 {
+    let w = h.rem_euclid(360.0) + 0.0;
+    if w >= 360.0 {
+        0.0
+    } else {
+        w
+    }
+}
+
 /// Length in metres of one degree of longitude along the parallel at `lat` (WGS84):
 /// `pi/180 * a*cos(lat) / sqrt(1 - e^2 sin^2(lat))`.
 pub fn metres_per_deg_lon(lat: f64) -> f64 {
@@ -213,6 +224,20 @@ mod tests {
 
     /// `within` gives `hypot`'s answer: random vectors, vectors on and one unit in the last
     /// place either side of the radius, tiny, huge, negative, infinite and no-number values.
+    #[test]
+    fn headings_wrap_without_negative_zero() {
+        for (h, w) in [
+            (-720.0, 0.0),
+            (-90.0, 270.0),
+            (360.0, 0.0),
+            (725.5, 5.5),
+            (-1e-17, 0.0),
+        ] {
+            let got = wrap_deg(h);
+            assert!(got == w && got.is_sign_positive(), "{h}: {got}");
+        }
+    }
+
     #[test]
     fn within_is_hypots_answer() {
         let mut r = crate::testutil::XorShift(0x9e37_79b9_7f4a_7c15);

@@ -57,7 +57,7 @@ pub fn csv_row(g: &Geotag) -> String {
         g.lon,
         opt(g.alt_m, 2),
         g.error_m,
-        opt(g.heading_deg.map(|h| h.rem_euclid(360.0)), 1),
+        opt(g.heading_deg.map(crate::geo::wrap_deg), 1),
         g.source
     )
 }
@@ -79,7 +79,7 @@ pub fn odm_geo(tags: &[Geotag]) -> String {
             let _ = write!(
                 out,
                 " {:.2} {pitch:.2} {roll:.2} {:.3} {vert:.3}",
-                h.rem_euclid(360.0),
+                crate::geo::wrap_deg(h),
                 g.error_m
             );
         }
@@ -228,7 +228,7 @@ fn gps_entries(g: &Geotag, o: Order) -> Vec<Entry> {
         ));
     }
     if let Some(h) = g.heading_deg.filter(|h| h.is_finite()) {
-        let cd = (h.rem_euclid(360.0) * 100.0).round() as u32 % 36_000;
+        let cd = (crate::geo::wrap_deg(h) * 100.0).round() as u32 % 36_000;
         v.push(e(0x0010, ASCII, 2, ascii("T")));
         v.push(e(0x0011, RATIONAL, 1, o.rationals(&[(cd, 100)])));
     }

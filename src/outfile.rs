@@ -58,6 +58,18 @@ impl TempOut {
         })
     }
 
+    /// [`TempOut::new`] for a command without `--force`: an existing target is an error that
+    /// says what to do instead.
+    pub fn fresh(target: &Path) -> Result<TempOut> {
+        if target.exists() || target.is_symlink() {
+            return Err(Error::Output {
+                path: target.to_path_buf(),
+                why: "exists: choose another output, or remove it first".into(),
+            });
+        }
+        TempOut::new(target, false)
+    }
+
     /// Moves the finished temporary file (or folder) over the target (a file; a folder that
     /// appeared meanwhile is left alone and the move fails).
     pub fn commit(mut self) -> Result<()> {
@@ -129,4 +141,81 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         why: format!("cannot write: {e}"),
     })?;
     t.commit()
+}
+
+/// A path a command names, with the flag (without `--`) that names it.
+pub type Named<'a> = (&'static str, &'a Path);
+
+/// Refuses, before anything is written, an output that is the same file as another output
+/// or as an input (through symlinks, `./` and `..`): one file cannot hold two results, and
+/// an output must not replace what the command reads. Streams (`/dev/stdout`, a FIFO) and
+/// `-` are not files and may repeat.
+pub fn distinct(outputs: &[Named], inputs: &[Named]) -> Result<()> {
+    let key = |p: &Path| (p.as_os_str() != "-" && !crate::input::is_stream(p)).then(|| identity(p));
+    let ins: Vec<_> = inputs.iter().map(|(f, p)| (*f, key(p))).collect();
+    let mut seen: Vec<(&str, PathBuf)> = Vec::new();
+    for (flag, p) in outputs {
+        let Some(k) = key(p) else { continue };
+        if let Some((other, _)) = seen.iter().find(|(_, q)| *q == k) {
+            let why = format!("is the same file as --{other}: one file cannot hold both");
+            return Err(Error::invalid(flag, p.display(), why));
+        }
+        if let Some((other, _)) = ins.iter().find(|(_, q)| q.as_ref() == Some(&k)) {
+            let why = format!("is the input --{other}: an output must not replace what it reads");
+            return Err(Error::invalid(flag, p.display(), why));
+        }
+        seen.push((flag, k));
+    }
+    Ok(())
+}
+
+/// The file a path names, whether or not it exists yet: the canonical path of the file, or
+/// of its folder joined with its name.
+fn identity(p: &Path) -> PathBuf {
+    if let Ok(c) = std::fs::canonicalize(p) {
+        return c;
+    }
+    let abs = std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf());
+    match (abs.parent(), abs.file_name()) {
+        (Some(d), Some(n)) => std::fs::canonicalize(d).map_or(abs.clone(), |d| d.join(n)),
+        _ => abs,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_output_cannot_be_another_output_or_an_input() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        std::fs::write(d.join("in.csv"), "x").unwrap();
+        std::os::unix::fs::symlink(d.join("in.csv"), d.join("link.csv")).unwrap();
+        let (a, b) = (d.join("out.txt"), d.join(".").join("out.txt"));
+        let e = distinct(&[("csv", &a), ("odm-geo", &b)], &[]).unwrap_err();
+        assert!(e.to_string().contains("same file as --csv"), "{e}");
+        assert_eq!(e.exit_code(), 2);
+        let e = distinct(
+            &[("csv", &d.join("link.csv"))],
+            &[("flight", &d.join("in.csv"))],
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("--flight"), "{e}");
+        let sub = d.join("sub");
+        std::fs::create_dir(&sub).unwrap();
+        let up = sub.join("..").join("out.txt");
+        assert!(distinct(&[("csv", &a), ("json", &up)], &[]).is_err());
+        let null = Path::new("/dev/null");
+        distinct(
+            &[("csv", null), ("odm-geo", null), ("json", Path::new("-"))],
+            &[],
+        )
+        .unwrap();
+        distinct(
+            &[("csv", &a), ("odm-geo", &d.join("geo.txt"))],
+            &[("flight", &d.join("in.csv"))],
+        )
+        .unwrap();
+    }
 }

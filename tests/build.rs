@@ -483,7 +483,10 @@ fn ctrl_c_stops_build_and_embed_cleanly_and_both_resume() {
         1,
         "{err}"
     );
-    assert!(err.contains("interrupted"), "{err}");
+    assert!(
+        err.contains("interrupted: ") && err.contains("cells kept; run the same command to resume"),
+        "{err}"
+    );
     integrity_ok(&db);
     let partial = tile_set(&db);
     assert!(!partial.is_empty() && partial.len() < tile_set(&reference).len());
@@ -534,6 +537,13 @@ fn ctrl_c_stops_build_and_embed_cleanly_and_both_resume() {
     );
     let kept = util::count_rows(&small, "embeddings");
     let total = util::count_rows(&small, "tiles");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(&format!(
+            "interrupted: {kept} of {total} tiles to embed kept"
+        )),
+        "{err}"
+    );
     assert!(
         kept >= 2 && kept % 2 == 0 && kept < total,
         "whole batches only: {kept}"
@@ -653,4 +663,51 @@ fn an_old_gallery_states_no_map_accuracy() {
         text.contains("  map accuracy not stated (15 m assumed)"),
         "{text}"
     );
+}
+
+/// `--dry-run` writes nothing and prints the plan; `--zoom auto` picks the zoom that keeps a
+/// 5 m NAIP scene's detail (15), where the default zoom 20 is warned about (49x upsampling).
+#[test]
+fn dry_run_plans_and_the_auto_zoom_fits_the_mosaic() {
+    let env = Env::new();
+    let db = env.path("g.sqlite");
+    let dbs = db.to_str().unwrap();
+    let m = format!("{}@2009", util::naip(2009));
+    let plan = |extra: &[&str]| {
+        let mut a = vec!["build", "--db", dbs, "--mosaic", &m, "--spacing-m", "100"];
+        a.extend(extra);
+        a.extend(["--dry-run", "--json"]);
+        let out = env.cmd(&a).output().unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+        (v, String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    let (v, err) = plan(&[]);
+    assert_eq!(v["zoom"], 20);
+    assert!(
+        err.contains("upsampling") && err.contains("--zoom 15"),
+        "{err}"
+    );
+    let (a, err) = plan(&["--zoom", "auto", "--scales", "1"]);
+    assert!(!err.contains("warning"), "{err}");
+    assert_eq!(
+        (a["zoom"].as_u64(), a["zoom_auto"].as_bool()),
+        (Some(15), Some(true))
+    );
+    assert_eq!(a["tile_px"], 256);
+    assert!(a["upsampling"].as_f64().unwrap() < 2.0);
+    let cells: u64 = a["epochs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["cells"].as_u64().unwrap())
+        .sum();
+    assert_eq!(v["tiles"].as_u64(), Some(3 * cells));
+    assert_eq!(a["tiles"].as_u64(), Some(cells));
+    assert!(a["disk_bytes"].as_u64().unwrap() > 0 && a["seconds"].as_f64().unwrap() > 0.0);
+    assert!(!db.exists(), "a dry run writes nothing");
 }

@@ -62,6 +62,8 @@ fn check(env: &Env, c: &Case) -> Option<String> {
         "stderr holds more than error: and warning: lines".to_string()
     } else if !errors[0].contains(&c.needle) {
         format!("error does not name '{}'", c.needle)
+    } else if let Some(flag) = unknown_flag(env, &args, errors[0]) {
+        format!("the error's hint names {flag}, which the command does not have")
     } else if m.peak_rss_mib > MEMORY_BOUND_MIB {
         format!("peak memory {:.0} MiB", m.peak_rss_mib)
     } else if c.db.as_deref().map(util::db_state) != before {
@@ -70,6 +72,38 @@ fn check(env: &Env, c: &Case) -> Option<String> {
         return None;
     };
     Some(format!("skyfix {}: {why}\n{}", c.args.join(" "), m.stderr))
+}
+
+/// A `--flag` that the error line names but the command's `--help` does not list.
+fn unknown_flag(env: &Env, args: &[&str], error: &str) -> Option<String> {
+    static HELP: std::sync::Mutex<Vec<(String, String)>> = std::sync::Mutex::new(Vec::new());
+    let sub: Vec<&str> = args
+        .iter()
+        .take(2)
+        .take_while(|a| !a.starts_with('-'))
+        .copied()
+        .collect();
+    let key = sub.join(" ");
+    let help = {
+        let mut cache = HELP.lock().unwrap();
+        match cache.iter().find(|(k, _)| *k == key) {
+            Some((_, h)) => h.clone(),
+            None => {
+                let h = env.ok(&[&sub[..], &["--help"]].concat());
+                cache.push((key, h.clone()));
+                h
+            }
+        }
+    };
+    let flags = error.split(|c: char| !(c.is_ascii_alphanumeric() || c == '-'));
+    flags
+        .filter(|w| w.starts_with("--") && w.len() > 2)
+        .find(|w| {
+            !help
+                .split(|c: char| c.is_whitespace() || c == ',' || c == '=' || c == '[')
+                .any(|h| h == *w)
+        })
+        .map(str::to_string)
 }
 
 /// Runs every case (two at a time) and fails listing each case that went wrong.
@@ -149,6 +183,13 @@ fn make_files(env: &Env) -> Files {
     let jpeg = util::textured_jpeg(400, 300, "");
     let truncated = env.path("truncated.jpg");
     std::fs::write(&truncated, &jpeg[..jpeg.len() * 6 / 10]).unwrap();
+    // Cut short, with an end-of-image marker appended: the marker check alone passes it.
+    let cut_eoi = env.path("cut_eoi.jpg");
+    std::fs::write(
+        &cut_eoi,
+        [&jpeg[..jpeg.len() * 6 / 10], &[0xFF, 0xD9]].concat(),
+    )
+    .unwrap();
     let one_px = env.path("one.png");
     image::RgbImage::from_pixel(1, 1, image::Rgb([90, 120, 60]))
         .save(&one_px)
@@ -183,7 +224,16 @@ fn make_files(env: &Env) -> Files {
     .unwrap();
     Files {
         special: vec![PathBuf::from("/dev/zero"), zero_link, fifo, dir, big],
-        images: vec![text.clone(), empty, truncated, one_px, uniform, huge, high],
+        images: vec![
+            text.clone(),
+            empty,
+            truncated,
+            cut_eoi,
+            one_px,
+            uniform,
+            huge,
+            high,
+        ],
         text,
     }
 }
@@ -316,7 +366,7 @@ fn bad_numbers_through_every_command() {
     add(&locate, "rotations", &["0", "1000"]);
     add(&locate, "refine-candidates", &["0", "100000"]);
     add(&locate, "min-inliers", &["0", "3"]);
-    add(&locate, "epoch", &["a\nb"]);
+    add(&locate, "epoch", &["a\nb", "2099"]);
     let track = ["track", "--db", &g, "--flight", &p];
     add(&track, "window-m", &["nan", "-1", "0"]);
     add(&track, "accel", &["nan", "-1"]);
@@ -366,6 +416,9 @@ fn bad_numbers_through_every_command() {
     );
     add(&["embed", "--db", &g], "batch", &["0", "1000000"]);
     add(&["tiles", "--db", &g], "scale", &["nan", "-1"]);
+    // An epoch the gallery does not hold: refused, listing the ones it has.
+    add(&["tiles", "--db", &g], "epoch", &["2099"]);
+    add(&["search", "--db", &g, "--tile", "1"], "epoch", &["2099"]);
     add(&["search", "--db", &g, "--tile", "1"], "scale", &["nan"]);
     let out = s(&env.path("out.sqlite"));
     let export = ["export", "--db", &g, "--format", "gallery", "-o", &out];
@@ -385,6 +438,12 @@ fn bad_numbers_through_every_command() {
     add(&import, "zoom", &["30"]);
     add(&import, "out-px", &["1"]);
     add(&import, "epochs", &["a,a", "a\nb,c"]);
+    cases.push(Case::new(
+        &["tiles", "--db", &g, "--epoch", "2099"],
+        Some(2),
+        "has epochs 2020",
+        d,
+    ));
     // An epoch label that does not print on one line.
     let bad_epoch = format!("{}@a\nb", t.raster.display());
     cases.push(Case::new(
@@ -640,4 +699,141 @@ fn corrupt_stored_values_are_named_errors() {
     }
     run_all(&env, &cases);
     assert!(!env.path("t.png").exists());
+}
+
+/// A CSV as a spreadsheet program writes it: a byte-order mark, a header, CRLF line ends.
+fn spreadsheet_csv(env: &Env, name: &str, rows: &[&str]) -> String {
+    let body: String = rows.iter().map(|r| format!("{r}\r\n")).collect();
+    let p = env.path(name);
+    std::fs::write(&p, format!("\u{feff}path,lat,lon\r\n{body}")).unwrap();
+    s(&p)
+}
+
+/// Rows no reader can use, in every CSV a command takes (query sets, flights, headings),
+/// each with the same message everywhere; headings that are not files; and outputs that
+/// are another output or an input of the same command.
+#[test]
+fn bad_rows_and_clashing_paths_through_every_command() {
+    let env = Env::new();
+    let db = env.path("g.sqlite");
+    util::copy_gallery(&util::toy_gallery(), &db);
+    let g = s(&db);
+    let d = Some(db.as_path());
+    util::textured_photo(&env);
+    let mut cases = Vec::new();
+    let good = spreadsheet_csv(&env, "good.csv", &["p.jpg,0,0"]);
+    let rows: [(&str, &str); 5] = [
+        ("p.jpg,nan,5", "line 2: lat/lon 'nan,5' is not a position"),
+        ("p.jpg,91,0", "line 2: lat/lon '91,0' is not a position"),
+        (
+            "p.jpg,1e309,0",
+            "line 2: lat/lon '1e309,0' is not a position",
+        ),
+        ("nope.jpg,0,0", "line 2: no such photo"),
+        (
+            "p.jpg,0,0\r\n./p.jpg,0,0",
+            "line 3: ./p.jpg is listed twice (first on line 2)",
+        ),
+    ];
+    for (i, (row, needle)) in rows.iter().enumerate() {
+        let csv = spreadsheet_csv(&env, &format!("bad{i}.csv"), &[row]);
+        for cmd in [
+            &["eval", "--db", &g, "--queries", &csv][..],
+            &["track", "--db", &g, "--flight", &csv],
+            &["geotag", "--db", &g, "--flight", &csv],
+        ] {
+            cases.push(Case::new(cmd, Some(1), needle, d));
+        }
+    }
+    let f = make_files(&env);
+    let headings = |h: &str| {
+        [
+            "eval",
+            "--db",
+            &g,
+            "--queries",
+            &good,
+            "--headings",
+            h,
+            "--known-headings",
+        ]
+        .map(String::from)
+    };
+    for p in f.special.iter().chain([&f.text]) {
+        let h = headings(&s(p));
+        let h: Vec<&str> = h.iter().map(String::as_str).collect();
+        cases.push(Case::new(&h, Some(1), &s(p), d));
+    }
+    for (body, needle) in [
+        (
+            "p.jpg,nan\n",
+            "line 1: heading 'nan' is not a finite number",
+        ),
+        ("p.jpg,10\n./p.jpg,10\n", "line 2: ./p.jpg is listed twice"),
+        ("p.jpg\n", "line 1: expected path,heading_deg"),
+    ] {
+        let p = env.path(&format!("h{}.csv", cases.len()));
+        std::fs::write(&p, body).unwrap();
+        let h = headings(&s(&p));
+        let h: Vec<&str> = h.iter().map(String::as_str).collect();
+        cases.push(Case::new(&h, Some(1), needle, d));
+    }
+    clashing_outputs(&env, &g, &good, &mut cases);
+    run_all(&env, &cases);
+    for out in ["out.txt", "r.json", "x.png"] {
+        assert!(
+            !env.path(out).exists(),
+            "{out} written by a refused command"
+        );
+    }
+}
+
+/// Outputs that are another output or an input: refused with exit 2, naming both flags.
+fn clashing_outputs(env: &Env, g: &str, flight: &str, cases: &mut Vec<Case>) {
+    let d = Some(Path::new(g));
+    let geotag = ["geotag", "--db", g, "--flight", flight];
+    let link = env.path("link.csv");
+    std::os::unix::fs::symlink(flight, &link).unwrap();
+    let link = s(&link);
+    for (a, b, needle) in [
+        ("out.txt", "out.txt", "same file as --csv"),
+        ("out.txt", "./out.txt", "same file as --csv"),
+        (flight, "geo.txt", "is the input --flight"),
+        (&link, "geo.txt", "is the input --flight"),
+        ("p.jpg", "geo.txt", "is the input --flight"),
+    ] {
+        let args = [&geotag[..], &["--csv", a, "--odm-geo", b, "--force"]].concat();
+        cases.push(Case::new(&args, Some(2), needle, d));
+    }
+    let eval = ["eval", "--db", g, "--queries", flight];
+    let twice = [&eval[..], &["--json", "r.json", "--report", "./r.json"]].concat();
+    cases.push(Case::new(&twice, Some(2), "same file as --json", d));
+    let over_db = [&eval[..], &["--json", g]].concat();
+    cases.push(Case::new(&over_db, Some(2), "is the input --db", d));
+    let export = [
+        "export", "--db", g, "--format", "gallery", "-o", g, "--force",
+    ];
+    cases.push(Case::new(&export, Some(2), "is the input --db", d));
+    let tile = ["tile", "--db", g, "--id", "1", "-o", g];
+    cases.push(Case::new(&tile, Some(2), "is the input --db", d));
+    // A copy of the toy raster: a regression must not overwrite the shared one.
+    let raster = env.path("texture.tif");
+    std::fs::copy(util::toy().raster, &raster).unwrap();
+    let raster = s(&raster);
+    let m = format!("{raster}@2020");
+    let build = ["build", "--db", &raster, "--mosaic", &m];
+    cases.push(Case::new(&build, Some(2), "is the input --mosaic", None));
+    // An output folder that exists, in a command without --force: the hint names no flag
+    // the command lacks (the generic check in `check`).
+    std::fs::create_dir(env.path("set")).unwrap();
+    let cut = [
+        "cut-queries",
+        "--mosaic",
+        &raster,
+        "--footprint-m",
+        "20",
+        "-o",
+        "set",
+    ];
+    cases.push(Case::new(&cut, Some(1), "exists", None));
 }

@@ -440,7 +440,9 @@ fn adapt_bad_input_changes_nothing() {
     let db = util::small_naip_gallery(&env, 2009, "16", "500");
     let state = util::db_state(Path::new(&db));
     for (args, needle) in [
-        (vec!["--epochs", "1999"], "epochs '1999'"),
+        (vec!["--epoch", "1999"], "epoch '1999'"),
+        // The old spelling, kept as a hidden alias.
+        (vec!["--epochs", "2009,1999"], "epoch '1999'"),
         (vec!["--clusters", "1"], "clusters '1'"),
         (
             vec!["--id", "dinov2-vits14-mean"],

@@ -215,19 +215,31 @@ fn brighton_with_gps_prior_and_fallback() {
 
     // A prior far outside the gallery: nothing in range, a global search instead.
     let p = util::brighton_photos()[5].display().to_string();
-    let r = &env.json_lines(&[
-        "locate",
-        "--db",
-        db.to_str().unwrap(),
-        "--strategy",
-        "neighbor",
-        "--near",
-        "46.9,-92.1",
-        "--json",
-        &p,
-    ])[0];
+    let out = env
+        .cmd(&[
+            "locate",
+            "--db",
+            db.to_str().unwrap(),
+            "--strategy",
+            "neighbor",
+            "--near",
+            "46.9,-92.1",
+            "--json",
+            &p,
+        ])
+        .output()
+        .unwrap();
+    let r: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(r["strategy"], "global-fallback");
     assert_eq!(r["prior"]["source"], "near");
+    // ... and it says so, with the distance.
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("warning: ")
+            && err.contains("near prior 46.900000,-92.100000 is ")
+            && err.contains(" km from the nearest gallery tile"),
+        "{err}"
+    );
     // Without a prior, neighbor cannot run either.
     let r = &env.json_lines(&[
         "locate",

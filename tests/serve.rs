@@ -561,4 +561,49 @@ fn geotag_writes_csv_geo_txt_and_exif_copies_that_agree() {
     into_originals.push("--force");
     let out = env.fails(&into_originals);
     assert!(String::from_utf8_lossy(&out.stderr).contains("originals"));
+    in_place_keeps_mode_and_times(&env, &db, &photos[0]);
+}
+
+/// `geotag --in-place` on a read-only photo with an old time: tagged, mode and times kept.
+fn in_place_keeps_mode_and_times(env: &Env, db: &Path, photo: &Path) {
+    use std::os::unix::fs::PermissionsExt;
+    let p = env.path("ro.jpg");
+    std::fs::copy(photo, &p).unwrap();
+    let old = std::time::SystemTime::UNIX_EPOCH + Duration::from_secs(1_500_000_000);
+    let f = std::fs::File::options().write(true).open(&p).unwrap();
+    f.set_times(
+        std::fs::FileTimes::new()
+            .set_modified(old)
+            .set_accessed(old),
+    )
+    .unwrap();
+    drop(f);
+    std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o444)).unwrap();
+    let list = env.path("ro.csv");
+    std::fs::write(&list, "ro.jpg\n").unwrap();
+    let (db, list) = (db.to_str().unwrap(), list.to_str().unwrap());
+    env.ok(&[
+        "geotag",
+        "--db",
+        db,
+        "--flight",
+        list,
+        "--in-place",
+        "--no-gps-prior",
+    ]);
+    let m = std::fs::metadata(&p).unwrap();
+    assert_eq!(m.permissions().mode() & 0o777, 0o444);
+    assert_eq!(m.modified().unwrap(), old);
+    assert_ne!(
+        util::fingerprint(&p),
+        util::fingerprint(photo),
+        "not tagged"
+    );
+    let (lat, lon) = util::gdal_gps(&p);
+    let (tlat, tlon) = util::gdal_gps(photo);
+    let d = skyfix::geo::distance_m(lat, lon, tlat, tlon);
+    assert!(
+        d > 0.0 && d < 20.0,
+        "the tag is not skyfix's fix: {d} m from the GNSS"
+    );
 }

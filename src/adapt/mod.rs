@@ -179,7 +179,7 @@ fn fitting_tiles(store: &Store, o: &AdaptOptions) -> Result<(Vec<String>, Vec<Fi
         for e in &o.epochs {
             if !labels.contains(e) {
                 return Err(Error::invalid(
-                    "epochs",
+                    "epoch",
                     e,
                     format!("the gallery has {}", labels.join(", ")),
                 ));

@@ -11,9 +11,14 @@ pub struct Args {
     /// Gallery database.
     #[arg(long)]
     pub db: PathBuf,
-    /// Epochs to fit on (comma-separated; default every epoch of the gallery). Never the
-    /// epoch the queries of an evaluation come from.
-    #[arg(long, value_delimiter = ',')]
+    /// An epoch to fit on (repeatable, or comma-separated; default every epoch of the
+    /// gallery). Never the epoch the queries of an evaluation come from.
+    #[arg(
+        long = "epoch",
+        alias = "epochs",
+        value_delimiter = ',',
+        value_name = "EPOCH"
+    )]
     epochs: Vec<String>,
     /// Id of the adapted model (default: the base model's id + "-adapted").
     #[arg(long)]

@@ -14,13 +14,15 @@ pub struct Args {
     /// A mosaic and its epoch label, PATH@EPOCH (repeat for more mosaics or epochs).
     #[arg(long = "mosaic", required = true, value_name = "PATH@EPOCH")]
     mosaics: Vec<String>,
-    /// Web Mercator zoom level whose resolution the tiles use (default 20).
-    #[arg(long)]
-    zoom: Option<u8>,
+    /// Web Mercator zoom level whose resolution the tiles use, or `auto`: the zoom nearest
+    /// the finest mosaic's own resolution (default 20; an existing gallery keeps its own).
+    #[arg(long, value_name = "Z|auto")]
+    zoom: Option<String>,
     /// Grid spacing in true ground metres (default 20).
     #[arg(long)]
     spacing_m: Option<f64>,
-    /// Tile side in pixels of the zoom's resolution at scale 1 (default 768).
+    /// Tile side in pixels of the zoom's resolution at scale 1 (default 768; 256 with
+    /// --zoom auto).
     #[arg(long)]
     tile_px: Option<u32>,
     /// Comma-separated scales; a tile of scale s covers tile-px*s pixels.
@@ -64,6 +66,20 @@ pub struct Args {
     /// Print a JSON summary.
     #[arg(long)]
     json: bool,
+    /// Write nothing: print the grid, the cells and tiles per epoch, the disk and the time
+    /// it would take (measured by cutting a few cells, and embedding them with --model).
+    #[arg(long)]
+    dry_run: bool,
+}
+
+/// `--zoom`: a level, or `auto`.
+fn parse_zoom(s: &str) -> Result<(Option<u8>, bool)> {
+    if s.eq_ignore_ascii_case("auto") {
+        return Ok((None, true));
+    }
+    s.parse::<u8>()
+        .map(|z| (Some(z), false))
+        .map_err(|_| Error::invalid("zoom", s, "must be a zoom level 0..=24 or auto"))
 }
 
 pub fn parse_rgb(s: &str) -> Result<[u8; 3]> {
@@ -84,11 +100,16 @@ pub fn run(a: Args) -> Result<()> {
         .iter()
         .map(|m| MosaicSpec::parse(m))
         .collect::<Result<Vec<_>>>()?;
+    let inputs: Vec<_> = mosaics
+        .iter()
+        .map(|m| ("mosaic", m.path.as_path()))
+        .collect();
+    skyfix::outfile::distinct(&[("db", &a.db)], &inputs)?;
     let mut o = BuildOptions::new(&a.db, mosaics);
-    o.zoom = a.zoom;
+    (o.zoom, o.auto_zoom) = a.zoom.as_deref().map_or(Ok((None, false)), parse_zoom)?;
     o.spacing_m = a.spacing_m;
     o.tile_px = a.tile_px;
-    o.scales = a.scales;
+    o.scales = a.scales.clone();
     o.out_px = a.out_px;
     o.format = a.format;
     o.resampling = a.resampling;
@@ -100,10 +121,24 @@ pub fn run(a: Args) -> Result<()> {
         .map(|s| MapAccuracySpec::parse(s))
         .collect::<Result<_>>()?;
     o.batch = a.batch;
+    if a.dry_run {
+        return dry_run(&a, &o);
+    }
+    let (plan, infos) = build::plan::plan(&o, false)?;
+    if plan.zoom_auto && !a.quiet {
+        eprintln!(
+            "note: zoom {} ({:.2} m/px) from the mosaic's {:.2} m/px",
+            plan.zoom, plan.zoom_res_m, plan.mosaic_res_m
+        );
+    }
+    if let Some(w) = build::plan::upsampling_warning(plan.zoom, &infos).filter(|_| plan.new_gallery)
+    {
+        eprintln!("warning: {w}");
+    }
     // Load the model first, so a bad manifest fails before any tile is cut.
     let manifest = super::embed::model_for(a.model.as_deref(), &a.db)?;
     let pb = super::progress_bar(a.quiet, "build");
-    let report = build::build(&o, &pb)?;
+    let report = build::build(&o, &pb).map_err(pb.kept("cells"))?;
     let embedded = super::embed::after(&a.db, manifest, a.quiet)?;
     if a.json {
         super::embed::print_with(&report, &embedded)?;
@@ -139,4 +174,73 @@ pub fn run(a: Args) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// `build --dry-run`: the plan, with the time measured on a sample of cells (and, with
+/// `--model`, the sample embedded to time the model on this machine).
+fn dry_run(a: &Args, o: &BuildOptions) -> Result<()> {
+    let (plan, infos) = build::plan::plan(o, true)?;
+    if let Some(w) = build::plan::upsampling_warning(plan.zoom, &infos).filter(|_| plan.new_gallery)
+    {
+        eprintln!("warning: {w}");
+    }
+    let embed_s = match a.model.as_deref() {
+        Some(m) if !plan.sample.is_empty() => Some(time_model(m, &plan.sample)?),
+        _ => None,
+    };
+    let total = plan
+        .cut_seconds
+        .map(|c| c + embed_s.unwrap_or(0.0) * plan.tiles as f64);
+    if a.json {
+        let mut v = serde_json::to_value(&plan).map_err(std::io::Error::other)?;
+        v["embed_s_per_tile"] = serde_json::json!(embed_s);
+        v["seconds"] = serde_json::json!(total);
+        return super::print_json(&v);
+    }
+    let what = if plan.new_gallery {
+        "new gallery"
+    } else {
+        "existing gallery"
+    };
+    outln!(
+        "{} ({what}): zoom {}{} ({:.2} m/px; finest mosaic {:.2} m/px), tile {} px, stored {} px, spacing {} m, scales {:?}",
+        plan.db,
+        plan.zoom,
+        if plan.zoom_auto { " auto" } else { "" },
+        plan.zoom_res_m,
+        plan.mosaic_res_m,
+        plan.tile_px,
+        plan.out_px,
+        plan.spacing_m,
+        plan.scales
+    )?;
+    for e in &plan.epochs {
+        outln!("  epoch {:<12} {:>9} cells", e.epoch, e.cells)?;
+    }
+    let mb = plan
+        .disk_bytes
+        .map_or("?".into(), |b| format!("{:.1}", b as f64 / 1e6));
+    let t = total.map_or("?".into(), |s| format!("{:.0} min", s / 60.0));
+    outln!(
+        "  {} tiles at most, about {mb} MB, about {t} on this machine{}",
+        plan.tiles,
+        if embed_s.is_some() {
+            " (cut and embed)"
+        } else {
+            " (cut; embedding not timed without --model)"
+        }
+    )?;
+    Ok(())
+}
+
+/// Seconds per tile of the model `m` on `tiles` (after one warm-up batch).
+fn time_model(m: &std::path::Path, tiles: &[image::RgbImage]) -> Result<f64> {
+    let manifest = skyfix::embed::Manifest::from_arg(Some(m))?;
+    manifest.check_file()?;
+    let mut e = skyfix::embed::Embedder::new(manifest, 0)?;
+    let refs: Vec<&image::RgbImage> = tiles.iter().collect();
+    e.embed_images(&refs[..1])?;
+    let t0 = std::time::Instant::now();
+    e.embed_images(&refs)?;
+    Ok(t0.elapsed().as_secs_f64() / refs.len() as f64)
 }

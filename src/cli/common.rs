@@ -160,7 +160,7 @@ impl PrepArgs {
         q.hfov_deg = self.hfov_deg;
         q.altitude_m = self.altitude_m;
         q.footprint_m = self.footprint_m;
-        q.heading_deg = self.heading_deg;
+        q.heading_deg = self.heading_deg.map(skyfix::geo::wrap_deg);
         Ok(())
     }
 }
@@ -187,6 +187,7 @@ impl QueryArgs {
 
     pub fn locator(&self) -> Result<Locator> {
         let store = Store::open_read(&self.db)?;
+        store.check_epochs(&self.epoch)?;
         let loc = Locator::open(&store, self.model.as_deref())?;
         warn_partial(&store, &loc.index)?;
         Ok(loc)

@@ -22,7 +22,12 @@ pub struct Args {
     #[arg(long, default_value_t = 224)]
     px: u32,
     /// Heading of the queries' top edges: random, north, or degrees clockwise from north.
-    #[arg(long, default_value = "random", allow_hyphen_values = true)]
+    #[arg(
+        long,
+        alias = "heading-deg",
+        default_value = "random",
+        allow_hyphen_values = true
+    )]
     heading: String,
     /// Seed of the random positions and headings.
     #[arg(long, default_value_t = 1)]
@@ -45,6 +50,9 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    let db =
+        a.db.as_ref()
+            .map_or("GALLERY".to_string(), |d| d.display().to_string());
     let o = CutOptions {
         mosaic: a.mosaic,
         db: a.db,
@@ -77,9 +85,10 @@ pub fn run(a: Args) -> Result<()> {
             r.seconds
         )?;
         outln!(
-            "evaluate with: skyfix eval --db GALLERY --queries {0}/queries.csv --headings {0}/headings.csv --footprint-m {1:.3}",
+            "evaluate with: skyfix eval --db {db} --queries {0}/queries.csv --headings {0}/headings.csv --known-headings --footprint-m {1:.3}",
             r.out, r.footprint_m
         )?;
+        outln!("  (without a compass: --rotations 8 instead of --known-headings)")?;
     }
     Ok(())
 }

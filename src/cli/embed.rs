@@ -27,7 +27,8 @@ pub struct Args {
 pub fn run(a: Args) -> Result<()> {
     let manifest = Manifest::from_arg(a.model.as_deref())?;
     let pb = super::progress_bar(a.quiet, "embed");
-    let r = gallery::embed_gallery(&a.db, manifest, a.batch, &pb)?;
+    let r =
+        gallery::embed_gallery(&a.db, manifest, a.batch, &pb).map_err(pb.kept("tiles to embed"))?;
     report(&r, a.json, a.quiet)
 }
 
@@ -74,12 +75,9 @@ pub fn after(
 ) -> Result<Option<gallery::EmbedReport>> {
     manifest
         .map(|m| {
-            gallery::embed_gallery(
-                db,
-                m,
-                gallery::DEFAULT_BATCH,
-                &super::progress_bar(quiet, "embed"),
-            )
+            let pb = super::progress_bar(quiet, "embed");
+            gallery::embed_gallery(db, m, gallery::DEFAULT_BATCH, &pb)
+                .map_err(pb.kept("tiles to embed"))
         })
         .transpose()
 }

@@ -1,4 +1,4 @@
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use super::common::{PrepArgs, RefineArgs};
 use super::output::all_located;
@@ -192,10 +192,33 @@ fn options(a: &Args) -> Result<EvalOptions> {
     Ok(o)
 }
 
+/// Refuses outputs that are one file, or that would replace an input.
+fn check_paths(a: &Args) -> Result<()> {
+    let outputs: Vec<_> = [
+        ("json", &a.json),
+        ("report", &a.report),
+        ("plots", &a.plots),
+    ]
+    .into_iter()
+    .filter_map(|(f, p)| p.as_deref().map(|p| (f, p)))
+    .collect();
+    let mut inputs = vec![("db", a.db.as_path()), ("queries", Path::new(&a.queries))];
+    inputs.extend(a.headings.as_deref().map(|p| ("headings", p)));
+    inputs.extend(a.model.as_deref().map(|p| ("model", p)));
+    skyfix::outfile::distinct(&outputs, &inputs)
+}
+
 pub fn run(a: Args) -> Result<()> {
+    check_paths(&a)?;
     let o = options(&a)?;
     let qs = queries::load(&a.queries)?;
+    if let Some(h) = &a.headings {
+        for w in queries::headings_mismatch(&qs, &o.headings) {
+            eprintln!("warning: {}: {w}", h.display());
+        }
+    }
     let store = Store::open_read(&a.db)?;
+    store.check_epochs(&a.epoch)?;
     let mut loc = Locator::open(&store, a.model.as_deref())?;
     super::common::warn_partial(&store, &loc.index)?;
     let pb = super::progress_bar(a.quiet, "eval");

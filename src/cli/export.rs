@@ -70,6 +70,9 @@ fn whole_gallery(db: &std::path::Path) -> Result<Area> {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    let mut inputs = vec![("db", a.db.as_path())];
+    inputs.extend(a.route.as_deref().map(|r| ("route", r)));
+    skyfix::outfile::distinct(&[("out", &a.out)], &inputs)?;
     let area = match (&a.bbox, &a.route) {
         (Some(b), _) => Area::from_bbox(b)?,
         (None, Some(r)) => Area::from_route(r, a.buffer_m)?,

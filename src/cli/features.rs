@@ -25,7 +25,7 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     let pb = super::progress_bar(a.quiet, "features");
-    let r = make_features(&a.db, &a.epoch, a.replace, &pb)?;
+    let r = make_features(&a.db, &a.epoch, a.replace, &pb).map_err(pb.kept("feature blocks"))?;
     report(&r, a.json, a.quiet)
 }
 

@@ -35,6 +35,13 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     let (frames, o) = a.f.read()?;
+    let outputs: Vec<_> = [("csv", &a.csv), ("odm-geo", &a.odm_geo)]
+        .into_iter()
+        .filter_map(|(f, p)| p.as_deref().map(|p| (f, p)))
+        .collect();
+    let mut inputs = vec![("flight", a.f.flight()), ("db", a.f.q.db.as_path())];
+    inputs.extend(frames.iter().map(|f| ("flight", f.path.as_path())));
+    skyfix::outfile::distinct(&outputs, &inputs)?;
     // Outputs are checked before any photo is located.
     let csv = a
         .csv
@@ -170,10 +177,35 @@ fn write_exif_copy(photo: &Path, g: &Geotag, dir: &Path, replace: bool) -> Resul
             return Ok(());
         }
     };
-    let target = if dir.as_os_str().is_empty() {
-        photo.to_path_buf()
-    } else {
-        dir.join(photo.file_name().unwrap_or_default())
-    };
+    if dir.as_os_str().is_empty() {
+        return write_in_place(photo, &tagged);
+    }
+    let target = dir.join(photo.file_name().unwrap_or_default());
     write_out(TempOut::new(&target, replace)?, &tagged)
+}
+
+/// Replaces `photo` by `bytes` whole, keeping its mode and its access and modification
+/// times (as `exiftool -P` does): an edit of the tags is not a new photo.
+fn write_in_place(photo: &Path, bytes: &[u8]) -> Result<()> {
+    let err = |e: std::io::Error| Error::Output {
+        path: photo.to_path_buf(),
+        why: format!("cannot keep its mode and times: {e}"),
+    };
+    let meta = std::fs::metadata(photo).map_err(err)?;
+    let t = TempOut::new(photo, true)?;
+    std::fs::write(&t.tmp, bytes).map_err(|e| Error::Output {
+        path: photo.to_path_buf(),
+        why: format!("cannot write: {e}"),
+    })?;
+    let times = std::fs::FileTimes::new()
+        .set_accessed(meta.accessed().map_err(err)?)
+        .set_modified(meta.modified().map_err(err)?);
+    let f = std::fs::File::options()
+        .write(true)
+        .open(&t.tmp)
+        .map_err(err)?;
+    f.set_times(times).map_err(err)?;
+    drop(f);
+    std::fs::set_permissions(&t.tmp, meta.permissions()).map_err(err)?;
+    t.commit()
 }

@@ -22,6 +22,9 @@ pub struct Args {
     /// Same as --format json.
     #[arg(long)]
     json: bool,
+    /// No warnings on stderr (errors still print).
+    #[arg(long, short)]
+    quiet: bool,
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -58,7 +61,7 @@ pub fn run(a: Args) -> Result<()> {
     }
     for img in &a.images {
         let located = loc.locate(img, None, &o);
-        for w in loc.warnings.drain(..) {
+        for w in loc.warnings.drain(..).filter(|_| !a.quiet) {
             eprintln!("warning: {w}");
         }
         match located {

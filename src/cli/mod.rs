@@ -26,6 +26,7 @@ mod near;
 mod output;
 mod search;
 mod serve;
+mod shell;
 mod tile;
 mod tiles;
 mod track;
@@ -49,41 +50,92 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Cut multi-scale, multi-epoch tiles from mosaics into a gallery database.
+    #[command(
+        after_help = "Examples:\n  skyfix build --db g.sqlite --mosaic ortho.tif@2016 --zoom auto --model default\n  skyfix build --db g.sqlite --mosaic naip_2014.tif@2014 --spacing-m 25 --dry-run"
+    )]
     Build(build::Args),
     /// Show what a gallery holds: epochs, scales, zoom, tile counts, bounding box.
+    #[command(
+        after_help = "Examples:\n  skyfix info --db g.sqlite\n  skyfix info --db g.sqlite --json"
+    )]
     Info(info::Args),
     /// List tiles, one line each (one JSON object per line with --json).
+    #[command(
+        after_help = "Examples:\n  skyfix tiles --db g.sqlite --epoch 2016 --scale 1 | head"
+    )]
     Tiles(tiles::Args),
     /// Write one tile's image to a file.
+    #[command(after_help = "Examples:\n  skyfix tile --db g.sqlite --id 42 -o tile42.png")]
     Tile(tile::Args),
     /// Compute the embeddings a gallery is missing (resumable).
+    #[command(after_help = "Examples:\n  skyfix embed --db g.sqlite --model default")]
     Embed(embed::Args),
     /// Make the refinement features of a gallery's epochs from their mosaics (resumable):
     /// refinement then reads them instead of cutting and describing windows.
+    #[command(after_help = "Examples:\n  skyfix features --db g.sqlite")]
     Features(features::Args),
     /// Fit an embedding to the region on the gallery's own epochs (cross-epoch search).
+    #[command(after_help = "Examples:\n  skyfix adapt --db g.sqlite --epoch 2009 --epoch 2014")]
     Adapt(adapt::Args),
     /// Nearest-feature lookup: the tiles most similar to an image or a tile.
+    #[command(
+        after_help = "Examples:\n  skyfix search --db g.sqlite --image photo.jpg --k 5\n  skyfix search --db g.sqlite --tile 42 --near 46.80,-92.10 --radius-m 500"
+    )]
     Search(search::Args),
     /// Nearest-coordinate lookup: the tiles nearest to a position.
+    #[command(
+        after_help = "Examples:\n  skyfix near --db g.sqlite --lat 46.80 --lon -92.10 --k 3"
+    )]
     Near(near::Args),
     /// Position of UAV photos from the gallery (GNSS-free).
+    #[command(
+        after_help = "Examples:\n  skyfix locate --db g.sqlite DJI_0018.JPG\n  skyfix locate --db g.sqlite frame.jpg --near 46.80,-92.10 --altitude-m 80 --hfov-deg 73.7 --json"
+    )]
     Locate(locate::Args),
     /// Track a flight: fixes in capture order with a motion prior.
+    #[command(
+        after_help = "Examples:\n  skyfix track --db g.sqlite --flight photos/ > track.geojson"
+    )]
     Track(track::Args),
     /// Onboard server: model and gallery loaded once, frames located as they come (HTTP,
     /// a camera folder), fixes to the flight controller over MAVLink.
+    #[command(
+        after_help = "Examples:\n  skyfix serve --db g.sqlite --mavlink udpout:127.0.0.1:14550\n  curl -F image=@frame.jpg http://127.0.0.1:8080/locate"
+    )]
     Serve(serve::Args),
     /// Locate a finished flight and write its positions: CSV, ODM geo.txt, EXIF copies.
+    #[command(
+        after_help = "Examples:\n  skyfix geotag --db g.sqlite --flight photos/ --csv positions.csv --odm-geo geo.txt"
+    )]
     Geotag(geotag::Args),
     /// Measure a gallery + model + strategy on queries with truth (R@K, AP, SDM@K, MA@K).
+    #[command(
+        after_help = "Examples:\n  skyfix eval --db g.sqlite --queries q/queries.csv --headings q/headings.csv --known-headings"
+    )]
     Eval(eval::Args),
     /// Cut an evaluation set of query squares (and their truth) from a newer mosaic.
+    #[command(
+        after_help = "Examples:\n  skyfix cut-queries --mosaic naip_2020.tif --db g.sqlite --n 40 -o q"
+    )]
     CutQueries(cut::Args),
     /// Import a dataset's pre-cut satellite gallery (DenseUAV).
+    #[command(
+        after_help = "Examples:\n  skyfix import denseuav --root DenseUAV --db dense.sqlite --model default"
+    )]
     Import(import::Args),
     /// Cut what a flight needs out of a gallery: MBTiles, GeoPackage, XYZ, onboard gallery.
+    #[command(
+        after_help = "Examples:\n  skyfix export --db g.sqlite --format mbtiles -o area.mbtiles\n  skyfix export --db g.sqlite --route flight.geojson --format gallery -o onboard.sqlite"
+    )]
     Export(export::Args),
+    /// Print a shell completion script (bash, zsh, fish, elvish, powershell).
+    #[command(after_help = "Examples:\n  skyfix completions bash > /etc/bash_completion.d/skyfix")]
+    Completions(shell::CompletionsArgs),
+    /// Print the man page (roff), or write one page per command into a folder.
+    #[command(
+        after_help = "Examples:\n  skyfix man | man -l -\n  skyfix man --out-dir /usr/local/share/man/man1"
+    )]
+    Man(shell::ManArgs),
 }
 
 /// Runs the parsed command.
@@ -120,6 +172,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::CutQueries(a) => cut::run(a),
         Command::Import(a) => import::run(a),
         Command::Export(a) => export::run(a),
+        Command::Completions(a) => shell::completions(a),
+        Command::Man(a) => shell::man(a),
     };
     result.map_err(|e| e.naming_gallery(&db))
 }
@@ -145,6 +199,7 @@ impl Command {
             Command::CutQueries(a) => a.db.as_deref().unwrap_or(std::path::Path::new("")),
             Command::Import(a) => a.db(),
             Command::Export(a) => &a.db,
+            Command::Completions(_) | Command::Man(_) => std::path::Path::new(""),
         }
     }
 }
@@ -189,6 +244,22 @@ impl skyfix::progress::Progress for Bar {
     }
 }
 
+impl Bar {
+    /// An interruption of resumable work as how much of it is done (the bar's position: a
+    /// build or embedding commits everything it counted before it stops); other errors
+    /// unchanged.
+    pub fn kept(&self, what: &'static str) -> impl FnOnce(skyfix::Error) -> skyfix::Error + '_ {
+        move |e| match e {
+            skyfix::Error::Interrupted => skyfix::Error::InterruptedAt {
+                done: self.0.position(),
+                total: self.0.length().unwrap_or(0),
+                what,
+            },
+            e => e,
+        }
+    }
+}
+
 pub fn progress_bar(quiet: bool, what: &str) -> Bar {
     if quiet || !std::io::stderr().is_terminal() {
         return Bar(indicatif::ProgressBar::hidden());
@@ -213,4 +284,64 @@ pub fn print_json<T: serde::Serialize>(v: &T) -> Result<()> {
     serde_json::to_writer(&mut out, v).map_err(std::io::Error::from)?;
     writeln!(out)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Cli;
+    use clap::{CommandFactory, Parser};
+
+    /// Every example in a command's `--help` parses as that command line (up to a pipe or
+    /// a redirection), so the examples cannot name a flag that does not exist.
+    #[test]
+    fn help_examples_parse() {
+        let cmd = Cli::command();
+        let mut n = 0;
+        for sub in cmd.get_subcommands() {
+            let help = sub
+                .get_after_help()
+                .map(|h| h.to_string())
+                .unwrap_or_default();
+            assert!(
+                help.starts_with("Examples:"),
+                "{} has no examples",
+                sub.get_name()
+            );
+            for line in help
+                .lines()
+                .filter_map(|l| l.trim().strip_prefix("skyfix "))
+            {
+                let words = line.split(['|', '>']).next().unwrap().split_whitespace();
+                let argv: Vec<&str> = std::iter::once("skyfix").chain(words).collect();
+                if let Err(e) = Cli::try_parse_from(&argv) {
+                    panic!("{argv:?}: {e}");
+                }
+                n += 1;
+            }
+        }
+        assert!(n >= 20, "{n} examples");
+    }
+
+    #[test]
+    fn old_spellings_still_parse() {
+        for argv in [
+            &["skyfix", "adapt", "--db", "g", "--epochs", "a,b"][..],
+            &[
+                "skyfix", "tile", "--db", "g", "--id", "1", "--output", "t.png",
+            ],
+            &["skyfix", "serve", "--db", "g", "--track-window-m", "80"],
+            &[
+                "skyfix",
+                "cut-queries",
+                "--mosaic",
+                "m.tif",
+                "--heading-deg",
+                "90",
+                "-o",
+                "q",
+            ],
+        ] {
+            Cli::try_parse_from(argv).unwrap_or_else(|e| panic!("{argv:?}: {e}"));
+        }
+    }
 }

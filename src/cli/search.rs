@@ -96,6 +96,7 @@ fn filter(a: &Args) -> Result<Filter> {
 pub fn run(a: Args) -> Result<()> {
     let filter = filter(&a)?;
     let store = Store::open_read(&a.db)?;
+    store.check_epochs(&a.epoch)?;
     let (q, mut index) = if let Some(id) = a.tile {
         let model = store.query_model(a.model_id.as_deref())?;
         let index = VectorIndex::load(&store, &model)?;

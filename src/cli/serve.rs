@@ -67,7 +67,7 @@ pub struct Args {
     #[arg(long, default_value_t = 1)]
     system_id: usize,
     /// Smallest neighbour window around the track's prediction, metres.
-    #[arg(long, default_value_t = 60.0)]
+    #[arg(long = "window-m", alias = "track-window-m", default_value_t = 60.0)]
     track_window_m: f64,
     /// Acceleration noise of the track's constant-velocity model, m/s^2.
     #[arg(long, default_value_t = 0.5)]
@@ -121,7 +121,7 @@ impl Args {
     fn options(&self) -> Result<ServeOptions> {
         let mut locate = self.q.options()?;
         self.search.apply(&mut locate)?;
-        positive("track-window-m", self.track_window_m)?;
+        positive("window-m", self.track_window_m)?;
         let track = TrackOptions {
             locate,
             window_m: self.track_window_m,

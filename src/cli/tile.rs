@@ -14,11 +14,12 @@ pub struct Args {
     #[arg(long)]
     id: i64,
     /// Output image; the format follows the extension (.png, .jpg or .webp).
-    #[arg(short = 'o', long = "output")]
+    #[arg(short = 'o', long = "out", alias = "output", value_name = "OUT")]
     output: PathBuf,
 }
 
 pub fn run(a: Args) -> Result<()> {
+    skyfix::outfile::distinct(&[("output", &a.output)], &[("db", &a.db)])?;
     let store = Store::open_read(&a.db)?;
     let (bytes, _format) = store.tile_image(a.id)?;
     let img = skyfix::imagery::decode(&bytes)

@@ -26,6 +26,7 @@ pub fn run(a: Args) -> Result<()> {
         skyfix::value::positive("scale", s)?;
     }
     let store = Store::open_read(&a.db)?;
+    store.check_epochs(a.epoch.as_slice())?;
     let filter = TileFilter {
         epoch: a.epoch,
         scale: a.scale,

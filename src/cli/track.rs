@@ -18,6 +18,9 @@ pub struct FlightArgs {
     pub q: QueryArgs,
     #[command(flatten)]
     t: TrackArgs,
+    /// No warnings on stderr (errors still print).
+    #[arg(long, short)]
+    quiet: bool,
 }
 
 /// `skyfix track`
@@ -41,6 +44,11 @@ pub fn run(a: Args) -> Result<()> {
 }
 
 impl FlightArgs {
+    /// The flight as given: a folder or a CSV.
+    pub fn flight(&self) -> &std::path::Path {
+        &self.flight
+    }
+
     /// The flight's frames and the track's options, each checked.
     pub fn read(&self) -> Result<(Vec<track::Frame>, TrackOptions)> {
         let o = self.t.options(self.q.options()?)?;
@@ -57,7 +65,7 @@ impl FlightArgs {
     ) -> Result<(Vec<track::TrackFix>, usize)> {
         let mut loc = self.q.locator()?;
         let results = track::track(&mut loc, frames, o);
-        for w in loc.warnings.drain(..) {
+        for w in loc.warnings.drain(..).filter(|_| !self.quiet) {
             eprintln!("warning: {w}");
         }
         let mut failed = 0;

@@ -51,7 +51,7 @@ impl Heading {
             "random" => Ok(Heading::Random),
             "north" => Ok(Heading::Fixed(0.0)),
             t => match t.parse::<f64>() {
-                Ok(d) if d.is_finite() => Ok(Heading::Fixed(d.rem_euclid(360.0))),
+                Ok(d) if d.is_finite() => Ok(Heading::Fixed(crate::geo::wrap_deg(d))),
                 _ => Err(Error::invalid(
                     "heading",
                     s,
@@ -199,13 +199,13 @@ pub fn cut_queries(o: &CutOptions, progress: &dyn Progress) -> Result<CutReport>
         }
         None => (info.bbox, None),
     };
-    let footprint = o.footprint_m.or(default_width).ok_or_else(|| {
-        Error::invalid(
-            "footprint-m",
-            "(none)",
-            "give --footprint-m, or --db to use the gallery's tile width",
-        )
-    })?;
+    let footprint = o
+        .footprint_m
+        .or(default_width)
+        .ok_or_else(|| Error::MissingValue {
+            what: "footprint-m",
+            why: "the queries' ground side (or --db, to use the gallery's tile width)".into(),
+        })?;
     let draw_in = inset(
         &area,
         o.margin_m + footprint * std::f64::consts::FRAC_1_SQRT_2,
@@ -219,7 +219,7 @@ pub fn cut_queries(o: &CutOptions, progress: &dyn Progress) -> Result<CutReport>
             ),
         )
     })?;
-    let tmp = TempOut::new(&o.out, false)?;
+    let tmp = TempOut::fresh(&o.out)?;
     let (cuts, drawn) = draw(o, &info, &draw_in, footprint, progress)?;
     write_set(&tmp.tmp, &cuts)?;
     tmp.commit()?;

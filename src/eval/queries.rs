@@ -10,6 +10,7 @@ use std::path::Path;
 
 use crate::error::{Error, Result};
 pub use crate::imagery::Query;
+use crate::input::csv::Table;
 
 /// Reads the query set `spec`.
 pub fn load(spec: &str) -> Result<Vec<Query>> {
@@ -29,60 +30,24 @@ pub fn load(spec: &str) -> Result<Vec<Query>> {
     from_csv(p)
 }
 
-/// Splits one CSV line (RFC 4180 quotes).
-fn csv_fields(line: &str) -> Vec<String> {
-    let mut out = Vec::new();
-    let mut cur = String::new();
-    let mut quoted = false;
-    let mut chars = line.chars().peekable();
-    while let Some(c) = chars.next() {
-        match (c, quoted) {
-            ('"', true) if chars.peek() == Some(&'"') => {
-                cur.push('"');
-                chars.next();
-            }
-            ('"', _) => quoted = !quoted,
-            (',', false) => out.push(std::mem::take(&mut cur)),
-            _ => cur.push(c),
-        }
-    }
-    out.push(cur);
-    out.into_iter().map(|s| s.trim().to_string()).collect()
-}
-
 fn from_csv(path: &Path) -> Result<Vec<Query>> {
-    let text = crate::input::read_text(path, crate::input::TEXT)?;
-    let base = path.parent().unwrap_or(Path::new("."));
+    let t = Table::read(path, &[1, 2])?;
     let mut out = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        if line.trim().is_empty() || line.trim_start().starts_with('#') {
-            continue;
-        }
-        let f = csv_fields(line);
-        let bad = |why: &str| Error::input(path, format!("line {}: {why}", i + 1));
-        if f.len() < 3 || f.len() > 4 {
-            return Err(bad("expected path,lat,lon[,class]"));
-        }
-        let (lat, lon) = match (f[1].parse::<f64>(), f[2].parse::<f64>()) {
-            (Ok(a), Ok(b)) => (a, b),
-            // The first line may be a header.
-            _ if out.is_empty() && i == 0 => continue,
-            _ => return Err(bad(&format!("bad lat/lon '{},{}'", f[1], f[2]))),
-        };
-        if !(lat.abs() <= 90.0 && lon.abs() <= 180.0) {
-            return Err(bad(&format!("lat/lon {lat},{lon} out of range")));
-        }
-        let q = base.join(&f[0]);
+    for row in &t.rows {
+        t.width(row, 3, 4, "path,lat,lon[,class]")?;
+        let (lat, lon) = t.latlon(row, 1)?;
+        let q = t.path(row, 0);
         if !q.is_file() {
-            return Err(bad(&format!("no such photo {}", q.display())));
+            return Err(t.error(row, format!("no such photo {}", q.display())));
         }
         out.push(Query {
             path: q,
             lat,
             lon,
-            class: f.get(3).filter(|c| !c.is_empty()).cloned(),
+            class: row.fields.get(3).filter(|c| !c.is_empty()).cloned(),
         });
     }
+    t.unique(t.rows.iter().zip(&out).map(|(r, q)| (r, q.path.as_path())))?;
     if out.is_empty() {
         return Err(Error::input(path, "lists no queries"));
     }
@@ -91,37 +56,59 @@ fn from_csv(path: &Path) -> Result<Vec<Query>> {
 
 /// A path in a form that two spellings of the same file share.
 pub fn path_key(p: &Path) -> std::path::PathBuf {
-    std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf())
+    crate::input::csv::key(p)
 }
 
 /// Reads a headings file `path,heading_deg` (header optional, paths relative to the file,
-/// degrees clockwise from north of each image's top edge), as `cut-queries` writes it.
+/// degrees clockwise from north of each image's top edge), as `cut-queries` writes it. A
+/// path listed twice is an error.
 pub fn load_headings(path: &Path) -> Result<HashMap<std::path::PathBuf, f64>> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| Error::input(path, format!("cannot read: {e}")))?;
-    let base = path.parent().unwrap_or(Path::new("."));
+    let t = Table::read(path, &[1])?;
     let mut out = HashMap::new();
-    for (i, line) in text.lines().enumerate() {
-        if line.trim().is_empty() || line.trim_start().starts_with('#') {
-            continue;
-        }
-        let f = csv_fields(line);
-        let bad = |why: &str| Error::input(path, format!("line {}: {why}", i + 1));
-        if f.len() != 2 {
-            return Err(bad("expected path,heading_deg"));
-        }
-        match f[1].parse::<f64>() {
-            Ok(h) if h.is_finite() => {
-                out.insert(path_key(&base.join(&f[0])), h);
-            }
-            _ if out.is_empty() && i == 0 => continue,
-            _ => return Err(bad(&format!("bad heading '{}'", f[1]))),
-        }
+    for row in &t.rows {
+        t.width(row, 2, 2, "path,heading_deg")?;
+        let h = t.number(row, 1, "heading")?;
+        out.insert(path_key(&t.path(row, 0)), crate::geo::wrap_deg(h));
     }
+    let paths: Vec<_> = t.rows.iter().map(|r| t.path(r, 0)).collect();
+    t.unique(t.rows.iter().zip(paths.iter().map(|p| p.as_path())))?;
     if out.is_empty() {
         return Err(Error::input(path, "lists no headings"));
     }
     Ok(out)
+}
+
+/// What is wrong between a query set and its headings: the queries without a heading and
+/// the headings of no query, each counted with its first path, in words (None when they
+/// match).
+pub fn headings_mismatch(
+    queries: &[Query],
+    headings: &HashMap<std::path::PathBuf, f64>,
+) -> Vec<String> {
+    let keys: std::collections::HashSet<_> = queries.iter().map(|q| path_key(&q.path)).collect();
+    let missing: Vec<_> = queries
+        .iter()
+        .filter(|q| !headings.contains_key(&path_key(&q.path)))
+        .collect();
+    let mut unknown: Vec<_> = headings.keys().filter(|k| !keys.contains(*k)).collect();
+    unknown.sort();
+    let mut out = Vec::new();
+    if let Some(q) = missing.first() {
+        out.push(format!(
+            "{} of {} queries have no heading (first: {})",
+            missing.len(),
+            queries.len(),
+            q.path.display()
+        ));
+    }
+    if let Some(k) = unknown.first() {
+        out.push(format!(
+            "{} headings name no query (first: {})",
+            unknown.len(),
+            k.display()
+        ));
+    }
+    out
 }
 
 fn from_folder(dir: &Path) -> Result<Vec<Query>> {
@@ -178,8 +165,13 @@ mod tests {
         std::fs::write(dir.path().join("c.jpg"), b"x").unwrap();
         let csv = dir.path().join("q.csv");
         for (body, want) in [
-            ("c.jpg,46.8,-92.1\nc.jpg,north,-92\n", "line 2: bad lat/lon"),
+            (
+                "c.jpg,46.8,-92.1\nc.jpg,north,-92\n",
+                "line 2: lat/lon 'north,-92'",
+            ),
             ("c.jpg,46.8,-192.1\n", "line 1: lat/lon"),
+            ("c.jpg,nan,5\n", "line 1: lat/lon 'nan,5' is not a position"),
+            ("c.jpg,46.8,-92.1\n./c.jpg,46.8,-92.1\n", "line 2: ./c.jpg"),
             ("missing.jpg,46.8,-92.1\n", "line 1: no such photo"),
             ("c.jpg,46.8\n", "line 1: expected"),
             ("path,lat,lon\n", "lists no queries"),

@@ -126,13 +126,6 @@ fn size_of(p: &Path) -> u64 {
     }
 }
 
-fn same_file(a: &Path, b: &Path) -> bool {
-    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
-        (Ok(x), Ok(y)) => x == y,
-        _ => false,
-    }
-}
-
 fn area_text(a: &Area) -> String {
     let b = &a.bbox;
     format!(
@@ -200,14 +193,13 @@ fn pick_epoch<'a>(summary: &'a Summary, o: &ExportOptions) -> Result<&'a EpochSu
                 Error::invalid("epoch", e, format!("the gallery has {}", labels.join(", ")))
             }),
         None if summary.epochs.len() == 1 => Ok(&summary.epochs[0]),
-        None => Err(Error::invalid(
-            "epoch",
-            "(none)",
-            format!(
-                "the gallery has epochs {}: choose one with --epoch",
+        None => Err(Error::MissingValue {
+            what: "epoch",
+            why: format!(
+                "the gallery has epochs {} and a map export draws one",
                 labels.join(", ")
             ),
-        )),
+        }),
     }
 }
 
@@ -454,12 +446,7 @@ fn naming_output(e: Error, out: &Path) -> Error {
 pub fn export(o: &ExportOptions, progress: &dyn Progress) -> Result<ExportReport> {
     let t0 = Instant::now();
     let store = Store::open_read(&o.db)?;
-    if same_file(&o.db, &o.out) {
-        return Err(Error::Output {
-            path: o.out.clone(),
-            why: "is the gallery being exported".into(),
-        });
-    }
+    crate::outfile::distinct(&[("out", &o.out)], &[("db", &o.db)])?;
     let summary = store.summary()?;
     let no_tiles = || Error::gallery(&store.path, "has no tiles (build it first)");
     let params = summary.params.ok_or_else(no_tiles)?;

@@ -417,7 +417,34 @@ impl Locator {
             } else {
                 None
             });
+        if let Some(w) = prior.as_ref().and_then(|p| self.far_prior(p)) {
+            self.warnings.push(format!("{at}: {w}"));
+        }
         self.locate_prepared(&path.display().to_string(), &prepared, prior, o)
+    }
+
+    /// Why a `--near` or GPS prior cannot help: no tile centre within its radius (plus one
+    /// tile width), so the search that follows is the whole gallery's. None for a useful
+    /// prior, and for a track's.
+    fn far_prior(&self, p: &Prior) -> Option<String> {
+        if !matches!(p.source, PriorSource::Near | PriorSource::Gps) {
+            return None;
+        }
+        let reach = p.radius_m + self.scales.iter().map(|s| s.width_m).fold(0.0, f64::max);
+        let nearest = self
+            .index
+            .tiles()
+            .map(|t| crate::geo::distance_m(p.lat, p.lon, t.lat, t.lon))
+            .fold(f64::INFINITY, f64::min);
+        (nearest > reach && nearest.is_finite()).then(|| {
+            format!(
+                "the {} prior {:.6},{:.6} is {:.1} km from the nearest gallery tile: searching the whole gallery",
+                p.source,
+                p.lat,
+                p.lon,
+                nearest / 1e3
+            )
+        })
     }
 
     /// Locates an already prepared query.

@@ -261,7 +261,7 @@ fn variant(
     let (rgb, valid) = fill_invalid(win.rgb, win.valid);
     Ok(Variant {
         image: RgbImage::from_raw(out_px, out_px, rgb).expect("size matches"),
-        heading_deg: psi.rem_euclid(360.0),
+        heading_deg: crate::geo::wrap_deg(psi),
         scale,
         ground_m: gsd.map(|_| crop),
         valid,

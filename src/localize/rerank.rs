@@ -365,7 +365,7 @@ fn position(
         lat: t.lat + north / geo::metres_per_deg_lat(t.lat),
         lon: t.lon + east / geo::metres_per_deg_lon(t.lat),
         sigma_m: pm * (v.rms * v.rms / v.inliers.max(1) as f64 + 1.0 / 12.0).sqrt(),
-        heading_deg: (heading + v.fit.theta_deg).rem_euclid(360.0),
+        heading_deg: crate::geo::wrap_deg(heading + v.fit.theta_deg),
         inliers: v.inliers,
         matches: v.matches,
         log_nfa: v.log_nfa,

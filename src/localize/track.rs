@@ -149,33 +149,21 @@ pub fn read_flight(spec: &Path) -> Result<Vec<Frame>> {
         }
         return Ok(frames);
     }
-    let text = crate::input::read_text(spec, crate::input::TEXT)?;
-    let base = spec.parent().unwrap_or(Path::new("."));
+    let t = crate::input::csv::Table::read(spec, &[1, 2])?;
     let mut frames = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
+    for row in &t.rows {
+        if row.fields.len() == 2 {
+            return Err(t.error(row, "expected path or path,lat,lon"));
         }
-        let cols: Vec<&str> = line.split(',').map(|c| c.trim()).collect();
-        if i == 0 && cols[0].eq_ignore_ascii_case("path") {
-            continue;
-        }
-        let p = base.join(cols[0]);
-        let truth = match cols.len() {
-            1 => None,
-            3 => match (cols[1].parse::<f64>(), cols[2].parse::<f64>()) {
-                (Ok(la), Ok(lo)) => Some((la, lo)),
-                _ => {
-                    let why = format!("line {}: expected path,lat,lon", i + 1);
-                    return Err(Error::input(spec, why));
-                }
-            },
-            _ => {
-                let why = format!("line {}: expected path or path,lat,lon", i + 1);
-                return Err(Error::input(spec, why));
-            }
+        t.width(row, 1, 3, "path or path,lat,lon")?;
+        let truth = match row.fields.len() {
+            3 => Some(t.latlon(row, 1)?),
+            _ => None,
         };
+        let p = t.path(row, 0);
+        if !p.is_file() {
+            return Err(t.error(row, format!("no such photo {}", p.display())));
+        }
         let time_s = photo::read_meta_file(&p).ok().and_then(|m| m.time_s);
         frames.push(Frame {
             path: p,
@@ -183,6 +171,7 @@ pub fn read_flight(spec: &Path) -> Result<Vec<Frame>> {
             truth,
         });
     }
+    t.unique(t.rows.iter().zip(frames.iter().map(|f| f.path.as_path())))?;
     if frames.is_empty() {
         return Err(Error::image(spec, "lists no photos"));
     }

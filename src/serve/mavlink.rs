@@ -123,7 +123,7 @@ pub fn gps_input(
     let (week, week_ms) = gps_time(now);
     // 0 means "no yaw"; north is sent as 36000.
     let yaw = match s.and_then(|s| s.yaw_deg) {
-        Some(h) => match (h.rem_euclid(360.0) * 100.0).round() as u16 {
+        Some(h) => match (crate::geo::wrap_deg(h) * 100.0).round() as u16 {
             0 | 36000.. => 36000,
             cd => cd,
         },

@@ -203,7 +203,7 @@ impl Engine {
         let mut used = telemetry::Priors::default();
         if q.heading_deg.is_none() && q.use_heading && meta.yaw_deg.is_none() {
             if let Some(h) = p.heading_deg {
-                q.heading_deg = Some((h + offset).rem_euclid(360.0));
+                q.heading_deg = Some(crate::geo::wrap_deg(h + offset));
                 used.heading_deg = Some(h);
             }
         }

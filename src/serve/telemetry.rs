@@ -97,7 +97,11 @@ impl Telemetry {
         match msg {
             MavMessage::ATTITUDE(a) => {
                 if let Some(y) = finite(f64::from(a.yaw)) {
-                    push(&mut s.attitude_yaw, at, y.to_degrees().rem_euclid(360.0));
+                    push(
+                        &mut s.attitude_yaw,
+                        at,
+                        crate::geo::wrap_deg(y.to_degrees()),
+                    );
                 }
             }
             MavMessage::GLOBAL_POSITION_INT(g) => {

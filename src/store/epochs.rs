@@ -172,6 +172,35 @@ fn bbox_row(r: &rusqlite::Row) -> rusqlite::Result<Option<BBox>> {
 }
 
 impl Store {
+    /// Refuses an epoch label the gallery does not hold (exit 2), listing the ones it has:
+    /// a filter on an unknown epoch would otherwise match nothing without a word.
+    pub fn check_epochs<S: AsRef<str>>(&self, labels: &[S]) -> Result<()> {
+        for l in labels {
+            if self.epoch_id(l.as_ref())?.is_none() {
+                let mut st = self
+                    .conn
+                    .prepare("SELECT label FROM epochs ORDER BY label")?;
+                let have: Vec<String> = st
+                    .query_map([], |r| r.get(0))?
+                    .collect::<rusqlite::Result<_>>()?;
+                let why = match have.is_empty() {
+                    true => format!("gallery {} has no epochs", self.path.display()),
+                    false => format!(
+                        "gallery {} has epochs {}",
+                        self.path.display(),
+                        have.join(", ")
+                    ),
+                };
+                return Err(crate::Error::invalid(
+                    "epoch",
+                    l.as_ref().escape_debug(),
+                    why,
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// Id of epoch `label`, if it exists.
     pub fn epoch_id(&self, label: &str) -> Result<Option<i64>> {
         Ok(self

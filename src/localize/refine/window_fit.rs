@@ -269,7 +269,7 @@ fn pose(q: &PhotoSide, win: &Win, fit: &Fit) -> (f64, f64, f64) {
     let (u_up, v_up) = fit.map(cx, cy - 10.0);
     let (mx, my) = (win.merc[0] + u * win.merc_px, win.merc[3] - v * win.merc_px);
     let (lat, lon) = geo::from_mercator(mx, my);
-    let heading = (u_up - u).atan2(-(v_up - v)).to_degrees().rem_euclid(360.0);
+    let heading = crate::geo::wrap_deg((u_up - u).atan2(-(v_up - v)).to_degrees());
     (lat, lon, heading)
 }
 

@@ -2,6 +2,8 @@
 //! the localizer: decoding, the centred square, tile encoding, photo listings, and the
 //! query-set type (a photo and where it truly is).
 
+mod scan;
+
 use std::io::Cursor;
 use std::path::{Path, PathBuf};
 
@@ -74,6 +76,9 @@ pub fn decode(bytes: &[u8]) -> std::result::Result<image::DynamicImage, String> 
     }
     if !jpeg_complete(bytes) {
         return Err("is truncated: the JPEG data ends before its end-of-image marker".into());
+    }
+    if bytes.starts_with(&[0xFF, 0xD8]) {
+        scan::check(bytes)?;
     }
     reader()?
         .decode()
@@ -166,4 +171,54 @@ pub fn encode_tile(rgb: &[u8], size: u32, format: TileFormat) -> image::ImageRes
         TileFormat::Webp => WebPEncoder::new_lossless(&mut buf).write_image(rgb, size, size, t)?,
     }
     Ok(buf.into_inner())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn noisy_jpeg(w: u32, h: u32) -> Vec<u8> {
+        let img = RgbImage::from_fn(w, h, |x, y| {
+            let v = (x.wrapping_mul(2_654_435_761) ^ y.wrapping_mul(40_503)) >> 7;
+            image::Rgb([v as u8, (v >> 8) as u8, (x + y) as u8])
+        });
+        let mut out = Cursor::new(Vec::new());
+        img.write_to(&mut out, image::ImageFormat::Jpeg).unwrap();
+        out.into_inner()
+    }
+
+    #[test]
+    fn a_jpeg_decodes_as_the_lenient_decoder_does() {
+        let jpeg = noisy_jpeg(203, 117);
+        let ours = decode(&jpeg).unwrap();
+        let theirs = image::load_from_memory(&jpeg).unwrap();
+        assert_eq!(ours.color(), theirs.color());
+        assert_eq!(ours.as_bytes(), theirs.as_bytes());
+        let grey =
+            image::DynamicImage::ImageRgb8(image::load_from_memory(&jpeg).unwrap().to_rgb8())
+                .to_luma8();
+        let mut g = Cursor::new(Vec::new());
+        grey.write_to(&mut g, image::ImageFormat::Jpeg).unwrap();
+        let g = g.into_inner();
+        let (ours, theirs) = (decode(&g).unwrap(), image::load_from_memory(&g).unwrap());
+        assert_eq!(
+            (ours.color(), ours.as_bytes()),
+            (theirs.color(), theirs.as_bytes())
+        );
+    }
+
+    #[test]
+    fn a_jpeg_cut_short_with_its_end_marker_appended_is_refused() {
+        let jpeg = noisy_jpeg(400, 300);
+        let mut cut = jpeg[..jpeg.len() * 6 / 10].to_vec();
+        assert!(image::load_from_memory(&[&cut[..], &[0xFF, 0xD9]].concat()).is_ok());
+        let why = |b: &[u8]| {
+            decode(b)
+                .map(|_| "decoded".to_string())
+                .unwrap_or_else(|e| e)
+        };
+        assert!(why(&cut).contains("truncated"), "{}", why(&cut));
+        cut.extend([0xFF, 0xD9]);
+        assert!(why(&cut).contains("truncated"), "{}", why(&cut));
+    }
 }

@@ -3,7 +3,9 @@
 //! [`read`], which first checks that the path is a regular file (symlinks followed) and no
 //! larger than the limit for its kind, then reads at most that many bytes. A device
 //! (`/dev/zero`), a FIFO or a file that grows while it is read is an error naming the file,
-//! not an endless allocation.
+//! not an endless allocation. CSVs are then split by [`csv`].
+
+pub mod csv;
 
 use std::io::Read;
 use std::path::Path;

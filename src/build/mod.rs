@@ -6,6 +6,8 @@
 //! in the gallery (as tiles, or as skipped cells) are not cut again, so a rerun adds nothing
 //! and a killed build resumes where its last commit ended.
 
+pub mod plan;
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -99,6 +101,9 @@ pub struct BuildOptions {
     pub db: PathBuf,
     pub mosaics: Vec<MosaicSpec>,
     pub zoom: Option<u8>,
+    /// Without `zoom`, a new gallery takes the zoom nearest the finest mosaic's resolution
+    /// ([`plan::auto_zoom`]) instead of 20.
+    pub auto_zoom: bool,
     pub spacing_m: Option<f64>,
     pub tile_px: Option<u32>,
     pub scales: Vec<f64>,
@@ -123,6 +128,7 @@ impl BuildOptions {
             db: db.into(),
             mosaics,
             zoom: None,
+            auto_zoom: false,
             spacing_m: None,
             tile_px: None,
             scales: DEFAULT_SCALES.to_vec(),
@@ -294,9 +300,18 @@ fn resolve_params(
         .reduce(|a, b| a.union(&b))
         .expect("at least one mosaic");
     Ok(GalleryParams {
-        zoom: o.zoom.unwrap_or(20),
+        zoom: o.zoom.unwrap_or(if o.auto_zoom {
+            plan::auto_zoom(mosaics)
+        } else {
+            20
+        }),
         spacing_m: o.spacing_m.unwrap_or(20.0),
-        tile_px: o.tile_px.unwrap_or(768),
+        // 768 px is 80 m at zoom 20; a zoom matched to the mosaic gets tiles of 256 px.
+        tile_px: o.tile_px.unwrap_or(if o.auto_zoom && o.zoom.is_none() {
+            256
+        } else {
+            768
+        }),
         out_px: o.out_px.unwrap_or(256),
         format: o.format.unwrap_or(TileFormat::Jpeg),
         resampling: o.resampling.unwrap_or(Resampling::Cubic),
