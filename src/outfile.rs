@@ -62,9 +62,14 @@ impl TempOut {
     /// says what to do instead.
     pub fn fresh(target: &Path) -> Result<TempOut> {
         if target.exists() || target.is_symlink() {
+            let what = if target.is_dir() {
+                "is a folder that exists"
+            } else {
+                "exists"
+            };
             return Err(Error::Output {
                 path: target.to_path_buf(),
-                why: "exists: choose another output, or remove it first".into(),
+                why: format!("{what}: choose another output, or remove it first"),
             });
         }
         TempOut::new(target, false)

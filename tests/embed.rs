@@ -191,11 +191,16 @@ fn search_and_near_filters() {
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(err.contains("--scan"), "{err}");
 
-    // Epoch filter on an epoch that does not exist: nothing.
-    let none = env.json_lines(&[
+    // Epoch filter on an epoch that does not exist: refused, naming the gallery's epochs.
+    let out = env.fails(&[
         "search", "--db", &db, "--tile", &id, "--epoch", "1999", "--json",
     ]);
-    assert!(none.is_empty());
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("invalid epoch '1999'") && err.contains("has epochs 2016"),
+        "{err}"
+    );
 
     // near: k nearest by centre distance, ascending; radius: everything within it.
     let k3 = env.json_lines(&[

@@ -541,7 +541,7 @@ fn export_bad_input_leaves_nothing_behind() {
         &[
             "export", "--db", &dbs, WORLD, "--format", "gallery", "-o", &dbs, "--force",
         ],
-        "is the gallery being exported",
+        "is the input --db",
     );
     // An existing OUT is kept unless --force.
     std::fs::write(env.path("keep.mbtiles"), b"mine").unwrap();

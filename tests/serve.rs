@@ -271,6 +271,12 @@ fn serve_refuses_bad_requests_and_keeps_running() {
     assert!(bad.1.contains("radius-m"), "{}", bad.1);
     assert_eq!(error(bad), 400);
     assert_eq!(error(srv.request("POST", "/locate?colour=red", &jpeg)), 400);
+    // A capture time that would poison the track (1e300 s) or is not a number.
+    for t in ["1e300", "nan", "-inf"] {
+        let bad = srv.request("POST", &format!("/locate?time-s={t}"), &jpeg);
+        assert!(bad.1.contains("time-s"), "{}", bad.1);
+        assert_eq!(error(bad), 400);
+    }
     // Over the limit: refused on the head alone, before a byte of the body is sent.
     let mut s = TcpStream::connect(&srv.addr).unwrap();
     s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();

@@ -100,6 +100,17 @@ pub fn run(a: Args) -> Result<()> {
         .iter()
         .map(|m| MosaicSpec::parse(m))
         .collect::<Result<Vec<_>>>()?;
+    for (arg, m) in a
+        .mosaics
+        .iter()
+        .zip(&mosaics)
+        .filter(|(arg, _)| !arg.contains('@'))
+    {
+        eprintln!(
+            "warning: --mosaic {arg} has no @EPOCH: its epoch is '{}', the file's name (use {arg}@EPOCH to choose)",
+            m.epoch
+        );
+    }
     let inputs: Vec<_> = mosaics
         .iter()
         .map(|m| ("mosaic", m.path.as_path()))

@@ -160,6 +160,37 @@ mod tests {
     }
 
     #[test]
+    fn queries_without_headings_and_headings_without_queries_are_counted() {
+        let dir = tempfile::tempdir().unwrap();
+        for f in ["a.jpg", "b.jpg"] {
+            std::fs::write(dir.path().join(f), b"x").unwrap();
+        }
+        let q = dir.path().join("q.csv");
+        std::fs::write(&q, "a.jpg,1,2\nb.jpg,1,2\n").unwrap();
+        let h = dir.path().join("h.csv");
+        std::fs::write(
+            &h,
+            "\u{feff}path,heading_deg\r\n./a.jpg,-720\r\nc.jpg,10\r\n",
+        )
+        .unwrap();
+        let (qs, hs) = (
+            load(q.to_str().unwrap()).unwrap(),
+            load_headings(&h).unwrap(),
+        );
+        let a = hs.get(&path_key(&qs[0].path)).copied().unwrap();
+        assert!(a == 0.0 && a.is_sign_positive(), "{a}");
+        let w = headings_mismatch(&qs, &hs);
+        assert!(
+            w[0].starts_with("1 of 2 queries have no heading") && w[0].contains("b.jpg"),
+            "{w:?}"
+        );
+        assert!(
+            w[1].starts_with("1 headings name no query") && w[1].contains("c.jpg"),
+            "{w:?}"
+        );
+    }
+
+    #[test]
     fn csv_errors_name_the_line() {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("c.jpg"), b"x").unwrap();
