@@ -80,8 +80,18 @@ impl Bits<'_> {
         self.n += 8;
     }
 
+    /// At least `k` bits buffered, when the data has them (a refill loads up to 7 bytes,
+    /// so most calls only compare).
+    #[inline]
+    fn ensure(&mut self, k: u32) {
+        if self.n < k {
+            self.fill();
+        }
+    }
+
+    #[inline]
     fn skip(&mut self, k: u32) -> Option<()> {
-        self.fill();
+        self.ensure(k);
         if k > self.n {
             return None;
         }
@@ -91,11 +101,14 @@ impl Bits<'_> {
     }
 
     /// The next Huffman-coded value; None when the data ends first.
+    #[inline]
     fn decode(&mut self, t: &Table) -> Option<u8> {
-        self.fill();
+        self.ensure(16);
         let (len, v) = t.fast[(self.acc >> 56) as usize];
-        if len > 0 && u32::from(len) <= self.n {
-            self.skip(u32::from(len))?;
+        let len = u32::from(len);
+        if len > 0 && len <= self.n {
+            self.acc <<= len;
+            self.n -= len;
             return Some(v);
         }
         for len in 1..=16u32 {
