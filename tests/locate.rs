@@ -237,7 +237,7 @@ fn brighton_with_gps_prior_and_fallback() {
     assert!(
         err.contains("warning: ")
             && err.contains("near prior 46.900000,-92.100000 is ")
-            && err.contains(" km from the nearest gallery tile"),
+            && err.contains(" km from the gallery's area"),
         "{err}"
     );
     // Without a prior, neighbor cannot run either.

@@ -272,6 +272,8 @@ pub struct Locator {
     tiles: Option<Store>,
     /// Patch descriptors of the gallery's tiles (models that keep them).
     patches: Option<rerank::PatchCache>,
+    /// The area the gallery's tiles cover (for telling a prior out of reach).
+    extent: Option<geo::BBox>,
     /// Photo values left out by [`Locator::locate`] (see `PhotoMeta::warnings`), with the
     /// photo's path, for the caller to show and clear.
     pub warnings: Vec<String>,
@@ -374,6 +376,7 @@ impl Locator {
             refiner: None,
             tiles: None,
             patches,
+            extent: summary.footprint_bbox,
             warnings: Vec::new(),
         })
     }
@@ -423,26 +426,28 @@ impl Locator {
         self.locate_prepared(&path.display().to_string(), &prepared, prior, o)
     }
 
-    /// Why a `--near` or GPS prior cannot help: no tile centre within its radius (plus one
-    /// tile width), so the search that follows is the whole gallery's. None for a useful
-    /// prior, and for a track's.
+    /// Why a `--near` or GPS prior cannot help: the gallery's area lies farther than its
+    /// radius (plus one tile width), so the search that follows is the whole gallery's.
+    /// None for a useful prior, and for a track's. O(1): the distance to the area's box.
     fn far_prior(&self, p: &Prior) -> Option<String> {
         if !matches!(p.source, PriorSource::Near | PriorSource::Gps) {
             return None;
         }
+        let b = self.extent?;
         let reach = p.radius_m + self.scales.iter().map(|s| s.width_m).fold(0.0, f64::max);
-        let nearest = self
-            .index
-            .tiles()
-            .map(|t| crate::geo::distance_m(p.lat, p.lon, t.lat, t.lon))
-            .fold(f64::INFINITY, f64::min);
-        (nearest > reach && nearest.is_finite()).then(|| {
+        // (max/min, not clamp: a corrupt stored box must not panic)
+        let (lat, lon) = (
+            p.lat.max(b.min_lat).min(b.max_lat),
+            p.lon.max(b.min_lon).min(b.max_lon),
+        );
+        let d = geo::distance_m(p.lat, p.lon, lat, lon);
+        (d > reach).then(|| {
             format!(
-                "the {} prior {:.6},{:.6} is {:.1} km from the nearest gallery tile: searching the whole gallery",
+                "the {} prior {:.6},{:.6} is {:.1} km from the gallery's area: searching the whole gallery",
                 p.source,
                 p.lat,
                 p.lon,
-                nearest / 1e3
+                d / 1e3
             )
         })
     }
