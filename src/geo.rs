@@ -123,6 +123,13 @@ pub fn metres_per_deg_lat(lat: f64) -> f64 {
     std::f64::consts::PI / 180.0 * WGS84_A * (1.0 - e2) / (1.0 - e2 * phi.sin().powi(2)).powf(1.5)
 }
 
+/// A position, degrees (WGS 84).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct LatLon {
+    pub lat: f64,
+    pub lon: f64,
+}
+
 /// A (lat, lon) bounding box in degrees.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct BBox {

@@ -26,7 +26,8 @@
 //! Beside the flow: [`named`] (closed sets of names shared by flags and JSON), [`progress`]
 //! (progress reporting for long calls), [`interrupt`] (cooperative Ctrl-C), [`outfile`]
 //! (outputs that appear whole or not at all), [`input`] (bounded reads of every file skyfix
-//! is given) and [`value`] (one validation for numbers and labels, given or stored).
+//! is given), [`value`] (one validation for numbers and labels, given or stored) and
+//! [`json`] (JSON numbers as skyfix prints them).
 
 pub mod adapt;
 pub mod build;
@@ -42,6 +43,7 @@ pub mod imagery;
 pub mod index;
 pub mod input;
 pub mod interrupt;
+pub mod json;
 pub mod localize;
 pub mod mosaic;
 pub mod named;

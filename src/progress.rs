@@ -5,6 +5,11 @@
 pub trait Progress: Sync {
     /// The operation has `total` steps.
     fn start(&self, _total: u64) {}
+    /// A named phase of the operation begins, of `total` steps (0: not counted). Steps
+    /// count from zero again.
+    fn phase(&self, _name: &'static str, total: u64) {
+        self.start(total);
+    }
     /// `n` more steps are done.
     fn advance(&self, _n: u64) {}
     /// The operation ended.

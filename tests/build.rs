@@ -311,6 +311,8 @@ fn tiles_match_gdalwarp_crops() {
         dbs2,
         "--mosaic",
         &format!("{}@2016", util::brighton_ortho()),
+        "--zoom",
+        "20",
         "--tile-px",
         "256",
         "--spacing-m",
@@ -665,8 +667,8 @@ fn an_old_gallery_states_no_map_accuracy() {
     );
 }
 
-/// `--dry-run` writes nothing and prints the plan; `--zoom auto` picks the zoom that keeps a
-/// 5 m NAIP scene's detail (15), where the default zoom 20 is warned about (49x upsampling).
+/// `--dry-run` writes nothing and prints the plan; `--zoom auto` (the default) picks the zoom
+/// that keeps a 5 m NAIP scene's detail (15), where zoom 20 is warned about (49x upsampling).
 #[test]
 fn dry_run_plans_and_the_auto_zoom_fits_the_mosaic() {
     let env = Env::new();
@@ -686,19 +688,23 @@ fn dry_run_plans_and_the_auto_zoom_fits_the_mosaic() {
         let v: Value = serde_json::from_slice(&out.stdout).unwrap();
         (v, String::from_utf8_lossy(&out.stderr).into_owned())
     };
-    let (v, err) = plan(&[]);
+    let (v, err) = plan(&["--zoom", "20"]);
     assert_eq!(v["zoom"], 20);
     assert!(
         err.contains("upsampling") && err.contains("--zoom 15"),
         "{err}"
     );
-    let (a, err) = plan(&["--zoom", "auto", "--scales", "1"]);
-    assert!(!err.contains("warning"), "{err}");
-    assert_eq!(
-        (a["zoom"].as_u64(), a["zoom_auto"].as_bool()),
-        (Some(15), Some(true))
-    );
-    assert_eq!(a["tile_px"], 256);
+    // auto is the default, and its spelling.
+    for extra in [&["--scales", "1"][..], &["--zoom", "auto", "--scales", "1"]] {
+        let (a, err) = plan(extra);
+        assert!(!err.contains("warning"), "{err}");
+        assert_eq!(
+            (a["zoom"].as_u64(), a["zoom_auto"].as_bool()),
+            (Some(15), Some(true))
+        );
+        assert_eq!(a["tile_px"], 256);
+    }
+    let (a, _) = plan(&["--scales", "1"]);
     assert!(a["upsampling"].as_f64().unwrap() < 2.0);
     let cells: u64 = a["epochs"]
         .as_array()

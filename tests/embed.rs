@@ -14,6 +14,8 @@ fn brighton(env: &Env, name: &str, extra: &[&str]) -> String {
     let m = format!("{}@2016", util::brighton_ortho());
     a.push(&m);
     a.extend([
+        "--zoom",
+        "20",
         "--tile-px",
         "256",
         "--spacing-m",

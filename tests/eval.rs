@@ -251,6 +251,18 @@ fn brighton_eval_is_consistent_and_matches_locate() {
         let colours: std::collections::HashSet<[u8; 3]> = img.pixels().map(|p| p.0).collect();
         assert!(colours.len() > 20, "{name} looks blank");
     }
+    // The truths, fixes and error lines for QGIS: GDAL reads them, three per query.
+    assert!(md.contains("(plots/fixes.geojson)"), "{md}");
+    let info = std::process::Command::new("ogrinfo")
+        .args(["-ro", "-so", "-al"])
+        .arg(env.path("r/plots/fixes.geojson"))
+        .output()
+        .unwrap();
+    let info = String::from_utf8_lossy(&info.stdout);
+    assert!(
+        info.contains(&format!("Feature Count: {}", 3 * n)),
+        "{info}"
+    );
 
     // Neighbor-Search ranks only tiles within the radius of the truth.
     let r = env.json_lines(&[

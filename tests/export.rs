@@ -165,6 +165,25 @@ fn mbtiles_and_geopackage_open_in_gdal() {
         (meta["minzoom"].as_str(), meta["maxzoom"].as_str()),
         ("16", "20")
     );
+    // martin's agg_tiles_hash, recomputed independently (Python's sqlite3 and hashlib).
+    let py = "import sqlite3,hashlib,sys\nh=hashlib.md5()\n\
+        for z,x,y,d in sqlite3.connect(sys.argv[1]).execute('SELECT zoom_level,tile_column,\
+        tile_row,tile_data FROM tiles ORDER BY zoom_level,tile_column,tile_row'):\n \
+        h.update(b'%d%d%d'%(z,x,y)+d)\nprint(h.hexdigest().upper())";
+    let out = std::process::Command::new("python3")
+        .args(["-c", py])
+        .arg(&mb)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(
+        meta["agg_tiles_hash"],
+        String::from_utf8_lossy(&out.stdout).trim()
+    );
     let mut set = BTreeSet::new();
     for row in conn
         .prepare("SELECT zoom_level, tile_column, tile_row FROM tiles")

@@ -489,7 +489,15 @@ fn full_disks_and_killed_runs_leave_nothing_half_written() {
     let m = format!("{}@2020", t.raster.display());
     let out = full_disk(
         &env,
-        &["build", "--db", "full.sqlite", "--mosaic", &m],
+        &[
+            "build",
+            "--db",
+            "full.sqlite",
+            "--mosaic",
+            &m,
+            "--zoom",
+            "20",
+        ],
         40_000,
     );
     assert_eq!(out.status.code(), Some(1));
@@ -527,6 +535,8 @@ fn build_json(env: &Env, db: &Path, mosaic: &str, extra: &[&str]) -> Value {
         db.to_str().unwrap(),
         "--mosaic",
         mosaic,
+        "--zoom",
+        "20",
         "--json",
     ];
     a.extend(util::TOY_GRID);

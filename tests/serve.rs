@@ -221,7 +221,20 @@ fn serve_answers_like_locate_and_keeps_the_track_like_track() {
             assert!((f(&s[k]) - f(&t[k])).abs() < 1e-9, "{k}: {s} vs {t}");
         }
         assert_eq!((&s["rejected"], &s["lost"]), (&t["rejected"], &t["lost"]));
+        // The prediction as an object too, beside the first spelling.
+        match s["predicted"].as_array() {
+            Some(p) => assert_eq!(
+                (&s["predicted_at"]["lat"], &s["predicted_at"]["lon"]),
+                (&p[0], &p[1])
+            ),
+            None => assert!(s["predicted_at"].is_null(), "{s}"),
+        }
     }
+    assert!(
+        answers[1]["track"]["predicted_at"].is_object(),
+        "{}",
+        answers[1]
+    );
     assert_eq!(answers[1]["prior"]["source"], "track");
     // The same objects were printed as JSON lines.
     let lines = srv.lines_at_least(3);

@@ -220,6 +220,8 @@ pub fn brighton_gallery_with(model: &str) -> PathBuf {
     let args: Vec<String> = [
         "--mosaic",
         &format!("{}@2016", brighton_ortho()),
+        "--zoom",
+        "20",
         "--tile-px",
         "256",
         "--scales",

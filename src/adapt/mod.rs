@@ -361,8 +361,10 @@ fn fitting_views(
     sample: &[FitTile],
     mut pairs: Pairs,
     single_epoch: bool,
+    progress: &dyn Progress,
 ) -> Result<(Vec<RgbImage>, Pairs)> {
     let mut views = Vec::with_capacity(sample.len() * (1 + o.views * usize::from(single_epoch)));
+    progress.phase("sample", sample.len() as u64);
     for t in sample {
         let (bytes, _) = store.tile_image(t.id)?;
         let img = image::load_from_memory(&bytes)
@@ -371,6 +373,7 @@ fn fitting_views(
             })?
             .to_rgb8();
         views.push(img);
+        progress.advance(1);
     }
     if single_epoch {
         let n = views.len();
@@ -391,8 +394,10 @@ fn fit_transform(
     o: &AdaptOptions,
     f: &FitFeatures,
     pairs: &[(usize, usize)],
+    progress: &dyn Progress,
 ) -> Result<(Fitted, usize)> {
     let d = f.d;
+    progress.phase("cluster", 0);
     let mut km = f.kmeans_tokens.clone();
     for t in km.chunks_exact_mut(d) {
         tokens::normalise(t);
@@ -410,6 +415,7 @@ fn fit_transform(
         .flat_map_iter(|t| tokens::vlad(t, d, &centres, Some(&mask)))
         .collect();
     let (n, dv) = (f.vlad_tokens.len(), o.clusters * d);
+    progress.phase("whiten", 0);
     let proj = global_projection(o, &vlad, n, dv, pairs)?;
     let pd = f.d_patch();
     let patch_mean: Vec<f32> = f
@@ -544,7 +550,7 @@ pub fn adapt(o: &AdaptOptions, progress: &dyn Progress) -> Result<AdaptReport> {
     let (sample, pairs) = choose_sample(&store, o, &epochs, tiles)?;
     // Augmented views are the positives of a single epoch, for the pair whitening.
     let augment = epochs.len() == 1 && o.whiten == Whitening::Pairs;
-    let (views, pairs) = fitting_views(&store, o, &sample, pairs, augment)?;
+    let (views, pairs) = fitting_views(&store, o, &sample, pairs, augment, progress)?;
     drop(store);
     let tf = Instant::now();
     // The backbone with the two token tensors as its outputs.
@@ -556,7 +562,7 @@ pub fn adapt(o: &AdaptOptions, progress: &dyn Progress) -> Result<AdaptReport> {
     };
     let mut backbone = Embedder::new(tensors, 0)?;
     let file_sha256 = backbone.file_sha256.clone();
-    progress.start(views.len() as u64);
+    progress.phase("describe", views.len() as u64);
     // The tiles' own tokens are kept while they fit in memory, so they are embedded from
     // this pass.
     let keep = if sample.len() <= MAX_KEPT_TILES {
@@ -566,7 +572,7 @@ pub fn adapt(o: &AdaptOptions, progress: &dyn Progress) -> Result<AdaptReport> {
     };
     let feats = forward_views(o, &mut backbone, &views, keep, progress)?;
     drop(backbone);
-    let (fitted, dim) = fit_transform(o, &feats, &pairs)?;
+    let (fitted, dim) = fit_transform(o, &feats, &pairs, progress)?;
     let fit_seconds = tf.elapsed().as_secs_f64();
     let on = FittedOn {
         base: o.base.id.clone(),

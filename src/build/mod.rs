@@ -30,6 +30,8 @@ use crate::value::{self, Bound};
 
 /// Default scales: DenseUAV's small/middle/big crops (640/768/896 px of 768).
 pub const DEFAULT_SCALES: [f64; 3] = [0.75, 1.0, 1.25];
+/// Tile side at a given zoom: 768 px is about 80 m at zoom 20.
+pub const DEFAULT_TILE_PX: u32 = 768;
 
 /// One `--mosaic PATH@EPOCH`.
 #[derive(Debug, Clone, PartialEq)]
@@ -102,7 +104,7 @@ pub struct BuildOptions {
     pub mosaics: Vec<MosaicSpec>,
     pub zoom: Option<u8>,
     /// Without `zoom`, a new gallery takes the zoom nearest the finest mosaic's resolution
-    /// ([`plan::auto_zoom`]) instead of 20.
+    /// ([`plan::auto_zoom`], the default) instead of 20.
     pub auto_zoom: bool,
     pub spacing_m: Option<f64>,
     pub tile_px: Option<u32>,
@@ -128,7 +130,7 @@ impl BuildOptions {
             db: db.into(),
             mosaics,
             zoom: None,
-            auto_zoom: false,
+            auto_zoom: true,
             spacing_m: None,
             tile_px: None,
             scales: DEFAULT_SCALES.to_vec(),
@@ -306,11 +308,10 @@ fn resolve_params(
             20
         }),
         spacing_m: o.spacing_m.unwrap_or(20.0),
-        // 768 px is 80 m at zoom 20; a zoom matched to the mosaic gets tiles of 256 px.
         tile_px: o.tile_px.unwrap_or(if o.auto_zoom && o.zoom.is_none() {
-            256
+            plan::auto_tile_px(plan::auto_zoom(mosaics))
         } else {
-            768
+            DEFAULT_TILE_PX
         }),
         out_px: o.out_px.unwrap_or(256),
         format: o.format.unwrap_or(TileFormat::Jpeg),

@@ -79,6 +79,15 @@ pub fn auto_zoom(infos: &[MosaicInfo]) -> u8 {
     z.clamp(0.0, f64::from(geo::MAX_ZOOM)) as u8
 }
 
+/// The tile side a zoom chosen from the mosaic gets: the ground the default
+/// [`super::DEFAULT_TILE_PX`] covers at zoom 20 (about 80 m, a UAV photo's footprint at
+/// 100 m), but never fewer than 256 of the mosaic's pixels (coarse imagery gets larger
+/// tiles) nor more than the largest tile side.
+pub fn auto_tile_px(zoom: u8) -> u32 {
+    let same_ground = f64::from(super::DEFAULT_TILE_PX) * 2f64.powi(i32::from(zoom) - 20);
+    (same_ground.round() as u32).clamp(256, *crate::store::params::TILE_PX.end())
+}
+
 /// (centre latitude, resolution) of the finest mosaic.
 fn finest(infos: &[MosaicInfo]) -> (f64, f64) {
     infos
@@ -233,5 +242,11 @@ mod tests {
         // The finest of two mosaics decides; 0.15 m at 39 degrees is zoom 20 (0.116 m).
         let both = [naip[0].clone(), info(0.15 / 111_000.0, 39.0, 400)];
         assert_eq!(auto_zoom(&both), 20);
+    }
+
+    #[test]
+    fn an_auto_tile_covers_the_default_ground_with_at_least_256_px() {
+        let px: Vec<u32> = [15, 18, 19, 20, 21, 22].map(auto_tile_px).to_vec();
+        assert_eq!(px, [256, 256, 384, 768, 1536, 3072]);
     }
 }

@@ -14,15 +14,15 @@ pub struct Args {
     /// A mosaic and its epoch label, PATH@EPOCH (repeat for more mosaics or epochs).
     #[arg(long = "mosaic", required = true, value_name = "PATH@EPOCH")]
     mosaics: Vec<String>,
-    /// Web Mercator zoom level whose resolution the tiles use, or `auto`: the zoom nearest
-    /// the finest mosaic's own resolution (default 20; an existing gallery keeps its own).
+    /// Web Mercator zoom level whose resolution the tiles use, or `auto` (the default): the
+    /// coarsest zoom that keeps the finest mosaic's detail. An existing gallery keeps its own.
     #[arg(long, value_name = "Z|auto")]
     zoom: Option<String>,
     /// Grid spacing in true ground metres (default 20).
     #[arg(long)]
     spacing_m: Option<f64>,
-    /// Tile side in pixels of the zoom's resolution at scale 1 (default 768; 256 with
-    /// --zoom auto).
+    /// Tile side in pixels of the zoom's resolution at scale 1 (default 768 with a given
+    /// --zoom; with auto the ground 768 px cover at zoom 20, at least 256 px).
     #[arg(long)]
     tile_px: Option<u32>,
     /// Comma-separated scales; a tile of scale s covers tile-px*s pixels.
@@ -117,7 +117,7 @@ pub fn run(a: Args) -> Result<()> {
         .collect();
     skyfix::outfile::distinct(&[("db", &a.db)], &inputs)?;
     let mut o = BuildOptions::new(&a.db, mosaics);
-    (o.zoom, o.auto_zoom) = a.zoom.as_deref().map_or(Ok((None, false)), parse_zoom)?;
+    (o.zoom, o.auto_zoom) = a.zoom.as_deref().map_or(Ok((None, true)), parse_zoom)?;
     o.spacing_m = a.spacing_m;
     o.tile_px = a.tile_px;
     o.scales = a.scales.clone();

@@ -122,6 +122,10 @@ fn summary(r: &EvalReport) -> Result<()> {
             h.median,
             h.p90
         )?;
+        let errors: Vec<f64> = r.rows.iter().filter_map(|x| x.heading_error_deg).collect();
+        if let Some(n) = reversed_yaw_note(&errors) {
+            eprintln!("{n}");
+        }
     } else {
         outln!("refined {:.0}% of queries", r.refined_share * 100.0)?;
     }
@@ -239,7 +243,11 @@ pub fn run(a: Args) -> Result<()> {
         } else {
             let centres: Vec<(f64, f64)> = loc.index.tiles().map(|t| (t.lat, t.lon)).collect();
             let footprint = store.summary()?.footprint_bbox;
-            plots = plot::all(&r, &centres, footprint, dir)?;
+            let imagery = plot::Imagery {
+                store: &store,
+                epoch: a.epoch.first().cloned(),
+            };
+            plots = plot::all(&r, &centres, footprint, Some(&imagery), dir)?;
         }
     }
     if let Some(md) = &a.report {
@@ -256,7 +264,9 @@ pub fn run(a: Args) -> Result<()> {
             .collect();
         write_atomic(md, report::markdown(&r, &rel).as_bytes())?;
     }
-    let json = serde_json::to_string(&r).map_err(std::io::Error::other)?;
+    let json = skyfix::json::to_value(&r)
+        .map_err(std::io::Error::other)?
+        .to_string();
     match a.json.as_deref() {
         Some(p) if p.as_os_str() == "-" => outln!("{json}")?,
         Some(p) => {
@@ -268,4 +278,29 @@ pub fn run(a: Args) -> Result<()> {
         None => summary(&r)?,
     }
     all_located(r.failed.len(), r.queries, "queries")
+}
+
+/// A note when most heading errors are near 180 degrees: then the truth's yaw (the photos'
+/// XMP or --headings) is more likely reversed than the fixes.
+fn reversed_yaw_note(errors: &[f64]) -> Option<String> {
+    let reversed = errors.iter().filter(|&&e| e > 150.0).count();
+    (reversed >= 2 && 2 * reversed > errors.len()).then(|| {
+        format!(
+            "note: {reversed} of {} refined headings are 150-180 degrees from the truth's yaw: that yaw is likely reversed (a camera or its yaw recorded facing backwards), not the fixes",
+            errors.len()
+        )
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn most_headings_near_180_degrees_get_a_note() {
+        assert!(super::reversed_yaw_note(&[177.0, 178.5, 3.0]).is_some());
+        assert!(super::reversed_yaw_note(&[177.0, 2.0, 3.0]).is_none());
+        assert!(
+            super::reversed_yaw_note(&[170.0]).is_none(),
+            "one is not a pattern"
+        );
+    }
 }

@@ -84,11 +84,12 @@ fn print(a: &Args, tags: &[(Geotag, TrackFix)], csv_text: &str) -> Result<()> {
     let mut out = std::io::stdout().lock();
     if a.json {
         for (g, f) in tags {
-            let v = serde_json::json!({
+            let mut v = serde_json::json!({
                 "image": g.image, "path": f.fix.image, "lat": g.lat, "lon": g.lon,
                 "alt_m": g.alt_m, "error_m": g.error_m, "heading_deg": g.heading_deg,
                 "source": g.source, "refined": f.fix.refined, "rejected": f.rejected,
             });
+            skyfix::json::tidy(&mut v);
             writeln!(out, "{v}")?;
         }
     } else if a.csv.is_none() {

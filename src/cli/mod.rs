@@ -227,32 +227,67 @@ pub fn named<T: Named + Clone + Send + Sync>() -> impl TypedValueParser<Value = 
         .map(|s| T::from_name(&s).expect("one of the possible values"))
 }
 
-/// A progress bar on stderr when it is a terminal and not `quiet`, hidden otherwise.
-pub struct Bar(indicatif::ProgressBar);
+/// A progress bar on stderr when it is a terminal and not `quiet`, hidden otherwise. It
+/// draws nothing until its work has a size (no "0/0" flash) and restarts at each phase.
+pub struct Bar {
+    pb: indicatif::ProgressBar,
+    visible: bool,
+}
 
 impl skyfix::progress::Progress for Bar {
     fn start(&self, total: u64) {
-        self.0.set_length(total);
+        self.show(total);
+        self.pb.set_length(total);
+    }
+
+    fn phase(&self, name: &'static str, total: u64) {
+        self.pb.set_message(name);
+        self.pb.set_position(0);
+        self.pb.reset_eta();
+        self.pb.reset_elapsed();
+        self.start(total);
     }
 
     fn advance(&self, n: u64) {
-        self.0.inc(n);
+        self.pb.inc(n);
     }
 
     fn finish(&self) {
-        self.0.finish_and_clear();
+        self.pb.finish_and_clear();
     }
 }
 
 impl Bar {
+    /// Draws on stderr from now on: a bar for counted work, a spinner for a phase of
+    /// unknown length.
+    fn show(&self, total: u64) {
+        if !self.visible {
+            return;
+        }
+        let template = if total == 0 {
+            "{msg:>8} {spinner} {elapsed}"
+        } else {
+            "{msg:>8} [{bar:40}] {pos}/{len} {rate} eta {eta}"
+        };
+        self.pb.set_style(bar_style(template));
+        if self.pb.is_hidden() {
+            self.pb
+                .set_draw_target(indicatif::ProgressDrawTarget::stderr());
+            if total == 0 {
+                self.pb
+                    .enable_steady_tick(std::time::Duration::from_millis(200));
+            }
+        }
+    }
+
     /// An interruption of resumable work as how much of it is done (the bar's position: a
     /// build or embedding commits everything it counted before it stops); other errors
     /// unchanged.
     pub fn kept(&self, what: &'static str) -> impl FnOnce(skyfix::Error) -> skyfix::Error + '_ {
         move |e| match e {
             skyfix::Error::Interrupted => skyfix::Error::InterruptedAt {
-                done: self.0.position(),
-                total: self.0.length().unwrap_or(0),
+                done: self.pb.position(),
+                total: self.pb.length().unwrap_or(0),
                 what,
             },
             e => e,
@@ -260,20 +295,26 @@ impl Bar {
     }
 }
 
-pub fn progress_bar(quiet: bool, what: &str) -> Bar {
-    if quiet || !std::io::stderr().is_terminal() {
-        return Bar(indicatif::ProgressBar::hidden());
-    }
-    let pb = indicatif::ProgressBar::new(0);
-    pb.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{msg:>8} [{bar:40}] {pos}/{len} {per_sec} eta {eta}",
-        )
+/// The bar's look; `{rate}` is steps per second to one decimal.
+fn bar_style(template: &str) -> indicatif::ProgressStyle {
+    indicatif::ProgressStyle::with_template(template)
         .expect("valid template")
-        .progress_chars("=> "),
-    );
-    pb.set_message(what.to_string());
-    Bar(pb)
+        .with_key(
+            "rate",
+            |s: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
+                let _ = write!(w, "{:.1}/s", s.per_sec());
+            },
+        )
+        .progress_chars("=> ")
+}
+
+pub fn progress_bar(quiet: bool, what: &'static str) -> Bar {
+    let pb = indicatif::ProgressBar::hidden();
+    pb.set_message(what);
+    Bar {
+        pb,
+        visible: !quiet && std::io::stderr().is_terminal(),
+    }
 }
 
 /// Prints one value as a JSON line on stdout.
@@ -281,7 +322,8 @@ pub fn print_json<T: serde::Serialize>(v: &T) -> Result<()> {
     use std::io::Write;
     let mut out = std::io::stdout().lock();
     // From keeps the kind of an I/O error (a closed pipe) that serde_json passes through.
-    serde_json::to_writer(&mut out, v).map_err(std::io::Error::from)?;
+    let v = skyfix::json::to_value(v).map_err(std::io::Error::from)?;
+    serde_json::to_writer(&mut out, &v).map_err(std::io::Error::from)?;
     writeln!(out)?;
     Ok(())
 }

@@ -22,7 +22,7 @@ pub enum Format {
 }
 
 pub fn fix_json(f: &Fix) -> serde_json::Value {
-    serde_json::to_value(f).expect("fix serialises")
+    skyfix::json::to_value(f).expect("fix serialises")
 }
 
 pub fn feature(f: &Fix) -> serde_json::Value {
@@ -67,11 +67,9 @@ pub fn csv_row(f: &Fix) -> String {
 
 /// Writes a GeoJSON FeatureCollection as one line.
 pub fn write_collection(out: &mut impl Write, features: Vec<serde_json::Value>) -> Result<()> {
-    writeln!(
-        out,
-        "{}",
-        json!({"type": "FeatureCollection", "features": features})
-    )?;
+    let mut v = json!({"type": "FeatureCollection", "features": features});
+    skyfix::json::tidy(&mut v);
+    writeln!(out, "{v}")?;
     Ok(())
 }
 

@@ -41,7 +41,8 @@ pub fn run(a: Args) -> Result<()> {
     }
     let res = store.for_each_tile(&filter, |t| {
         if a.json {
-            serde_json::to_writer(&mut out, &t).map_err(std::io::Error::from)?;
+            let v = skyfix::json::to_value(&t).map_err(std::io::Error::from)?;
+            serde_json::to_writer(&mut out, &v).map_err(std::io::Error::from)?;
             writeln!(out)?;
         } else {
             writeln!(

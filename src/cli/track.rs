@@ -93,7 +93,7 @@ fn print(fixes: &[track::TrackFix], format: Format) -> Result<()> {
                 writeln!(
                     out,
                     "{}",
-                    serde_json::to_value(f).map_err(std::io::Error::other)?
+                    skyfix::json::to_value(f).map_err(std::io::Error::other)?
                 )?;
             }
         }

@@ -253,7 +253,7 @@ fn embed_loaded(
         // Nothing to add, but the model asked for becomes the default.
         store.write_embeddings(&model, &[])?;
     }
-    progress.start(todo.len() as u64);
+    progress.phase("embed", todo.len() as u64);
     // A batch's pixels stay within the budget whatever the input size.
     let per_image = 12 * (m.input_size as usize).pow(2);
     let batch = batch.min((PIXEL_BUDGET_BYTES / per_image).max(1));

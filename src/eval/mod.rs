@@ -15,6 +15,7 @@
 //! - SDM-m@K: the same with `d_i` the geodesic distance in metres and its own `s`.
 //! - MA@K: over queries, the share whose top-1 position error is at most K metres.
 
+mod backdrop;
 pub mod calibration;
 pub mod cut;
 pub mod plot;

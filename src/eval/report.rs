@@ -81,7 +81,11 @@ pub fn markdown(r: &EvalReport, plots: &[String]) -> String {
     );
     calibration_table(&mut o, r);
     for p in plots {
-        let _ = writeln!(o, "\n![{p}]({p})");
+        if p.ends_with(".png") {
+            let _ = writeln!(o, "\n![{p}]({p})");
+        } else {
+            let _ = writeln!(o, "\n[{p}]({p})");
+        }
     }
     queries_table(&mut o, r);
     o

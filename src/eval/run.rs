@@ -28,6 +28,7 @@ use crate::localize::{Fix, LocateOptions, Locator, Prior, PriorSource, Search, S
 use crate::progress::Progress;
 use crate::store::Store;
 use crate::value;
+use std::sync::atomic::Ordering::Relaxed;
 
 /// K values reported for Recall@K, SDM@K and MA@K (metres).
 pub const RECALL_K: [usize; 3] = [1, 5, 10];
@@ -239,6 +240,8 @@ pub struct EvalReport {
     /// The metre variant, with its scale.
     pub sdm_m_scale: f64,
     pub sdm_m: AtK,
+    /// SDM-m@K for K = 1..=depth.
+    pub sdm_m_curve: Vec<f64>,
     /// MA@K: share of top-1 tile centres within K metres.
     pub ma: AtK,
     /// The same for the fused estimate.
@@ -272,7 +275,15 @@ fn mean(v: impl Iterator<Item = f64>) -> f64 {
 
 /// Aggregates of `rows`: recall, AP, SDM, SDM-m, MA and the error statistics. Shared by the
 /// evaluation and anyone recomputing a report's aggregates from its rows.
-pub fn aggregate(rows: &[Row], depth: usize, curve: &[Vec<f64>]) -> Aggregates {
+/// A query's SDM@K and SDM-m@K for K = 1..=depth.
+pub type Curves = (Vec<f64>, Vec<f64>);
+
+pub fn aggregate(rows: &[Row], depth: usize, curves: &[Curves]) -> Aggregates {
+    let mean_curve = |of: fn(&Curves) -> &Vec<f64>| -> Vec<f64> {
+        (0..depth)
+            .map(|i| mean(curves.iter().map(|c| of(c).get(i).copied().unwrap_or(0.0))))
+            .collect()
+    };
     let at = |ks: &[usize], f: &dyn Fn(&Row, usize) -> f64| {
         AtK(ks
             .iter()
@@ -295,9 +306,8 @@ pub fn aggregate(rows: &[Row], depth: usize, curve: &[Vec<f64>]) -> Aggregates {
         ap: mean(rows.iter().map(|r| r.ap)),
         sdm: at(&SDM_K, &|r, k| r.sdm.get(k).unwrap_or(0.0)),
         sdm_m: at(&SDM_K, &|r, k| r.sdm_m.get(k).unwrap_or(0.0)),
-        sdm_curve: (0..depth)
-            .map(|i| mean(curve.iter().map(|c| c.get(i).copied().unwrap_or(0.0))))
-            .collect(),
+        sdm_curve: mean_curve(|c| &c.0),
+        sdm_m_curve: mean_curve(|c| &c.1),
         ma: AtK(MA_M.iter().map(|&m| (m, ma_at(&top1, m as f64))).collect()),
         ma_fused: AtK(MA_M.iter().map(|&m| (m, ma_at(&fused, m as f64))).collect()),
         top1_error_m: Stats::of(&top1),
@@ -313,6 +323,7 @@ pub struct Aggregates {
     pub sdm: AtK,
     pub sdm_m: AtK,
     pub sdm_curve: Vec<f64>,
+    pub sdm_m_curve: Vec<f64>,
     pub ma: AtK,
     pub ma_fused: AtK,
     pub top1_error_m: Option<Stats>,
@@ -352,6 +363,47 @@ impl EvalOptions {
 /// Queries prepared and ranked together: enough for the batched scans to pay, few
 /// enough that their photos stay small in memory.
 const EVAL_BATCH: usize = 32;
+
+/// Counts queries from half steps (embedded, located), so the bar moves as each query of
+/// a batch advances; a batch's end shows all of it done (those that failed early too).
+struct Halves<'a> {
+    outer: &'a dyn Progress,
+    /// Half steps since the batch began, and queries of the batches before it.
+    halves: std::sync::atomic::AtomicU64,
+    before: std::sync::atomic::AtomicU64,
+    shown: std::sync::atomic::AtomicU64,
+}
+
+impl<'a> Halves<'a> {
+    fn new(outer: &'a dyn Progress) -> Self {
+        Halves {
+            outer,
+            halves: 0.into(),
+            before: 0.into(),
+            shown: 0.into(),
+        }
+    }
+
+    fn show(&self, whole: u64) {
+        let before = self.shown.fetch_max(whole, Relaxed);
+        if whole > before {
+            self.outer.advance(whole - before);
+        }
+    }
+
+    /// The batch of `n` queries is over.
+    fn batch_done(&self, n: u64) {
+        self.halves.store(0, Relaxed);
+        self.show(self.before.fetch_add(n, Relaxed) + n);
+    }
+}
+
+impl Progress for Halves<'_> {
+    fn advance(&self, n: u64) {
+        let h = self.halves.fetch_add(n, Relaxed) + n;
+        self.show(self.before.load(Relaxed) + h / 2);
+    }
+}
 
 /// A query read and prepared, waiting for its batch to be located.
 struct Job<'a> {
@@ -427,14 +479,21 @@ impl Judge<'_> {
         })
     }
 
-    /// Scores a located query's ranking; also returns its SDM@K curve.
-    fn row(&self, loc: &Locator, q: &Query, job: Job, fix: Fix, hits: &[Hit]) -> (Row, Vec<f64>) {
+    /// Scores a located query's ranking; also returns its SDM@K and SDM-m@K curves.
+    fn row(&self, loc: &Locator, q: &Query, job: Job, fix: Fix, hits: &[Hit]) -> (Row, Curves) {
         let ms = job.prepare_ms + fix.stages_ms.located();
         let ranked = self.ranked(loc, q, hits);
-        let curve = (1..=self.o.depth)
-            .map(|k| sdm_at(&positions(&ranked), q.lat, q.lon, k))
-            .collect();
-        (self.score(job.name, q, fix, job.yaw, ranked, ms), curve)
+        let at = positions(&ranked);
+        let s = self.o.sdm_m_scale;
+        let curves = (1..=self.o.depth)
+            .map(|k| {
+                (
+                    sdm_at(&at, q.lat, q.lon, k),
+                    sdm_m_at(&at, q.lat, q.lon, k, s),
+                )
+            })
+            .unzip();
+        (self.score(job.name, q, fix, job.yaw, ranked, ms), curves)
     }
 
     /// The row of a located query.
@@ -535,6 +594,7 @@ pub fn evaluate(
     };
     let (mut rows, mut curves, mut failed) = (Vec::new(), Vec::new(), Vec::new());
     progress.start(queries.len() as u64);
+    let halves = Halves::new(progress);
     let full = loc.index.len();
     let failure = |q: &Query, e: Error| FailedQuery {
         query: q.path.display().to_string(),
@@ -553,7 +613,7 @@ pub fn evaluate(
             .iter()
             .map(|(_, _, j)| (j.name.clone(), &j.p, j.prior, j.lo.as_ref()))
             .collect();
-        let located = loc.locate_many_ranked(&jobs, full);
+        let located = loc.locate_many_ranked_with(&jobs, full, &halves);
         for ((i, q, job), r) in ready.into_iter().zip(located) {
             match r {
                 Ok((fix, hits)) => {
@@ -566,7 +626,7 @@ pub fn evaluate(
         }
         lost.sort_by_key(|(i, _)| *i);
         failed.extend(lost.into_iter().map(|(_, f)| f));
-        progress.advance(batch.len() as u64);
+        halves.batch_done(batch.len() as u64);
     }
     progress.finish();
     let a = aggregate(&rows, o.depth, &curves);
@@ -600,6 +660,7 @@ pub fn evaluate(
         ap: a.ap,
         sdm: a.sdm,
         sdm_curve: a.sdm_curve,
+        sdm_m_curve: a.sdm_m_curve,
         sdm_m_scale: o.sdm_m_scale,
         sdm_m: a.sdm_m,
         ma: a.ma,

@@ -607,9 +607,24 @@ impl Locator {
         jobs: &[(String, &Prepared, Option<Prior>, &LocateOptions)],
         depth: usize,
     ) -> Vec<Result<(Fix, Vec<Hit>)>> {
+        self.locate_many_ranked_with(jobs, depth, &crate::progress::Quiet)
+    }
+
+    /// [`Self::locate_many_ranked`], advancing `progress` twice per query: once embedded,
+    /// once located.
+    pub fn locate_many_ranked_with(
+        &mut self,
+        jobs: &[(String, &Prepared, Option<Prior>, &LocateOptions)],
+        depth: usize,
+        progress: &dyn crate::progress::Progress,
+    ) -> Vec<Result<(Fix, Vec<Hit>)>> {
         let embedded: Vec<Result<Embedded>> = jobs
             .iter()
-            .map(|(_, p, _, o)| o.validate().and_then(|()| self.embed_query(p)))
+            .map(|(_, p, _, o)| {
+                let e = o.validate().and_then(|()| self.embed_query(p));
+                progress.advance(1);
+                e
+            })
             .collect();
         // The global searches, batched: embedded jobs whose strategy searches everything
         // at once, with the kind of search each reports.
@@ -651,6 +666,7 @@ impl Locator {
         let shared_scan = t.elapsed().as_secs_f64() * 1e3 / global.len().max(1) as f64;
         let mut out = Vec::with_capacity(jobs.len());
         for ((i, (name, p, prior, o)), e) in jobs.iter().enumerate().zip(embedded) {
+            progress.advance(1);
             let e = match e {
                 Ok(e) => e,
                 Err(err) => {

@@ -55,6 +55,8 @@ pub struct Response {
 
 impl Response {
     pub fn json(status: u16, v: &serde_json::Value) -> Response {
+        let mut v = v.clone();
+        crate::json::tidy(&mut v);
         let mut body = v.to_string().into_bytes();
         body.push(b'\n');
         Response {

@@ -104,7 +104,10 @@ pub struct TrackState {
     pub lat: f64,
     pub lon: f64,
     pub error_m: f64,
+    /// The position predicted for the frame, `[lat, lon]` (kept as it was first spelled).
     pub predicted: Option<(f64, f64)>,
+    /// The same as an object, as every other position is.
+    pub predicted_at: Option<crate::geo::LatLon>,
     /// The frame's own fix failed the motion gate (it is not sent to the autopilot).
     pub rejected: bool,
     pub lost: bool,
@@ -140,6 +143,7 @@ impl Located {
         if let Some(p) = &self.autopilot {
             v["autopilot"] = serde_json::to_value(p).expect("priors serialise");
         }
+        crate::json::tidy(&mut v);
         v
     }
 
@@ -309,6 +313,9 @@ impl Engine {
                 lon: tf.fix.lon,
                 error_m: tf.fix.error_m,
                 predicted: tf.predicted,
+                predicted_at: tf
+                    .predicted
+                    .map(|(lat, lon)| crate::geo::LatLon { lat, lon }),
                 rejected: tf.rejected,
                 lost: tf.lost,
             }

@@ -47,15 +47,36 @@ impl MbTiles {
         })
     }
 
-    /// Writes the metadata rows and closes the file.
+    /// Writes the metadata rows, `agg_tiles_hash` among them, and closes the file.
     pub fn finish(self, metadata: &[(&str, String)]) -> Result<()> {
-        for (k, v) in metadata {
+        let hash = self.agg_tiles_hash()?;
+        let rows = metadata.iter().map(|(k, v)| (*k, v.as_str()));
+        for (k, v) in rows.chain([("agg_tiles_hash", hash.as_str())]) {
             self.conn.execute(
                 "INSERT INTO metadata (name, value) VALUES (?1, ?2)",
                 params![k, v],
             )?;
         }
         close(self.conn)
+    }
+
+    /// martin's `agg_tiles_hash`: the MD5 (upper-case hex) of every tile's zoom, column and
+    /// row as decimal text followed by its bytes, in (zoom, column, row) order; the MD5 of
+    /// nothing when there are no tiles. `mbtiles validate` recomputes it.
+    fn agg_tiles_hash(&self) -> Result<String> {
+        use md5::{Digest, Md5};
+        let mut md5 = Md5::new();
+        let mut st = self.conn.prepare(
+            "SELECT zoom_level, tile_column, tile_row, tile_data FROM tiles
+             ORDER BY zoom_level, tile_column, tile_row",
+        )?;
+        let mut rows = st.query([])?;
+        while let Some(r) = rows.next()? {
+            let (z, x, y): (i64, i64, i64) = (r.get(0)?, r.get(1)?, r.get(2)?);
+            md5.update(format!("{z}{x}{y}"));
+            md5.update(r.get::<_, Vec<u8>>(3)?);
+        }
+        Ok(md5.finalize().iter().map(|b| format!("{b:02X}")).collect())
     }
 }
 
