@@ -25,12 +25,13 @@ use serde::Serialize;
 
 use crate::error::{Error, Result};
 use crate::geo::{self, BBox};
+use crate::imagery::TileFormat;
 use crate::imagery::{centre_square, encode_tile, files_with, open_image, Query};
 use crate::interrupt;
 use crate::mosaic::Resampling;
 use crate::progress::Progress;
 use crate::store::writer::{GalleryWriter, NewEpoch, NewMosaic, NewTile, Record};
-use crate::store::{GalleryParams, Store, TileFormat};
+use crate::store::{GalleryParams, Store};
 
 /// The positions file at the dataset root.
 pub const POSITIONS_FILE: &str = "Dense_GPS_ALL.txt";

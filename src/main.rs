@@ -13,7 +13,18 @@ fn main() {
         Err(e) if e.is_broken_pipe() => std::process::exit(0),
         Err(e) => {
             eprintln!("error: {}", cli::one_line(&e));
-            std::process::exit(e.exit_code());
+            std::process::exit(exit_code(&e));
         }
+    }
+}
+
+/// The exit code of an error: 2 for a bad or missing value (as for a usage error), 130 for
+/// an interruption, 1 otherwise.
+fn exit_code(e: &skyfix::Error) -> i32 {
+    use skyfix::Error;
+    match e {
+        Error::InvalidValue { .. } | Error::MissingValue { .. } => 2,
+        Error::Interrupted | Error::InterruptedAt { .. } => 130,
+        _ => 1,
     }
 }

@@ -200,7 +200,7 @@ mod tests {
         let (a, b) = (d.join("out.txt"), d.join(".").join("out.txt"));
         let e = distinct(&[("csv", &a), ("odm-geo", &b)], &[]).unwrap_err();
         assert!(e.to_string().contains("same file as --csv"), "{e}");
-        assert_eq!(e.exit_code(), 2);
+        assert_eq!(e.kind(), crate::ErrorKind::InvalidValue);
         let e = distinct(
             &[("csv", &d.join("link.csv"))],
             &[("flight", &d.join("in.csv"))],

@@ -99,7 +99,7 @@ mod tests {
         assert_eq!(positive("spacing-m", 2.5).unwrap(), 2.5);
         for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
             let e = positive("spacing-m", bad).unwrap_err();
-            assert_eq!(e.exit_code(), 2);
+            assert_eq!(e.kind(), crate::ErrorKind::InvalidValue);
             assert!(e.to_string().contains("spacing-m"), "{e}");
         }
         let e = number("hfov-deg", 180.0, Excl(0.0), Excl(180.0)).unwrap_err();

@@ -535,8 +535,6 @@ fn build_json(env: &Env, db: &Path, mosaic: &str, extra: &[&str]) -> Value {
         db.to_str().unwrap(),
         "--mosaic",
         mosaic,
-        "--zoom",
-        "20",
         "--json",
     ];
     a.extend(util::TOY_GRID);

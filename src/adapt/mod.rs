@@ -24,9 +24,9 @@
 //! becomes the default of `search`, `locate`, `track` and `eval`. A run that is killed or
 //! interrupted resumes with the stored transform.
 
-pub mod augment;
-pub mod kmeans;
-pub mod linalg;
+pub(crate) mod augment;
+pub(crate) mod kmeans;
+pub(crate) mod linalg;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
@@ -369,7 +369,7 @@ fn fitting_views(
         let (bytes, _) = store.tile_image(t.id)?;
         let img = image::load_from_memory(&bytes)
             .map_err(|e| {
-                Error::gallery(&store.path, format!("tile {} image is corrupt: {e}", t.id))
+                Error::corrupt(&store.path, format!("tile {} image is corrupt: {e}", t.id))
             })?
             .to_rgb8();
         views.push(img);
@@ -512,7 +512,7 @@ fn earlier(
         return Ok(None);
     };
     let on: FittedOn = serde_json::from_str(&t.fitted_on)
-        .map_err(|_| Error::gallery(&store.path, format!("transform of model {id} is corrupt")))?;
+        .map_err(|_| Error::corrupt(&store.path, format!("transform of model {id} is corrupt")))?;
     if on.epochs != epochs {
         return Err(Error::gallery(
             &store.path,
@@ -540,7 +540,7 @@ pub fn adapt(o: &AdaptOptions, progress: &dyn Progress) -> Result<AdaptReport> {
     if let Some((manifest, stored, on)) = earlier(&store, &id, &epochs)? {
         drop(store);
         let fitted = Fitted::decode(&stored.data)
-            .ok_or_else(|| Error::gallery(&o.db, format!("transform of model {id} is corrupt")))?;
+            .ok_or_else(|| Error::corrupt(&o.db, format!("transform of model {id} is corrupt")))?;
         let embed = embed_fitted(&o.db, manifest, Some((fitted, stored)), o.batch, progress)?;
         return Ok(report(o, id, on, true, 0.0, embed, t0));
     }

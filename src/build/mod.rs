@@ -19,13 +19,14 @@ use crate::error::{Error, Result};
 use crate::geo::{self, BBox};
 use crate::grid;
 use crate::imagery::encode_tile;
+use crate::imagery::TileFormat;
 use crate::interrupt;
 use crate::mosaic::{self, MosaicInfo, Resampling};
 use crate::progress::Progress;
 use crate::store::epochs::check_map_accuracy;
 use crate::store::params::{check_out_px, check_spacing, check_tile_px, check_zoom};
 use crate::store::writer::{GalleryWriter, NewEpoch, NewMosaic, NewTile, Record, SkipRule};
-use crate::store::{GalleryParams, Store, TileFormat};
+use crate::store::{GalleryParams, Store};
 use crate::value::{self, Bound};
 
 /// Default scales: DenseUAV's small/middle/big crops (640/768/896 px of 768).
@@ -741,7 +742,7 @@ mod tests {
         assert!(validate(&o).is_ok());
         o.map_accuracy.push(spec("2011=5"));
         let e = validate(&o).unwrap_err();
-        assert_eq!(e.exit_code(), 2);
+        assert_eq!(e.kind(), crate::ErrorKind::InvalidValue);
         assert!(e.to_string().contains("2011=5"), "{e}");
         o.map_accuracy = Vec::new();
         assert_eq!(map_accuracy_of(&o, "2009"), None);

@@ -1,8 +1,8 @@
 use std::path::PathBuf;
 
 use skyfix::build::{self, BuildOptions, MapAccuracySpec, MosaicSpec};
+use skyfix::imagery::TileFormat;
 use skyfix::mosaic::Resampling;
-use skyfix::store::TileFormat;
 use skyfix::{Error, Result};
 
 /// `skyfix build`
@@ -95,6 +95,39 @@ pub fn parse_rgb(s: &str) -> Result<[u8; 3]> {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    let o = options(&a)?;
+    if a.dry_run {
+        return dry_run(&a, &o);
+    }
+    let (plan, infos) = build::plan::plan(&o, false)?;
+    if plan.zoom_auto && !a.quiet {
+        eprintln!(
+            "note: zoom {} ({:.2} m/px) from the mosaic's {:.2} m/px",
+            plan.zoom, plan.zoom_res_m, plan.mosaic_res_m
+        );
+    }
+    if let Some(w) = build::plan::upsampling_warning(plan.zoom, &infos).filter(|_| plan.new_gallery)
+    {
+        eprintln!("warning: {w}");
+    }
+    // Load the model first, so a bad manifest fails before any tile is cut.
+    let manifest = super::embed::model_for(a.model.as_deref(), &a.db)?;
+    let pb = super::progress_bar(a.quiet, "build");
+    let report = build::build(&o, &pb).map_err(pb.kept("cells"))?;
+    let embedded = super::embed::after(&a.db, manifest, a.quiet)?;
+    if a.json {
+        super::embed::print_with(&report, &embedded)?;
+    } else if !a.quiet {
+        print_report(&report)?;
+        if let Some(e) = &embedded {
+            super::embed::report(e, false, false)?;
+        }
+    }
+    Ok(())
+}
+
+/// The build's options from the flags; a `--mosaic` without `@EPOCH` is warned about.
+fn options(a: &Args) -> Result<BuildOptions> {
     let mosaics = a
         .mosaics
         .iter()
@@ -132,57 +165,36 @@ pub fn run(a: Args) -> Result<()> {
         .map(|s| MapAccuracySpec::parse(s))
         .collect::<Result<_>>()?;
     o.batch = a.batch;
-    if a.dry_run {
-        return dry_run(&a, &o);
-    }
-    let (plan, infos) = build::plan::plan(&o, false)?;
-    if plan.zoom_auto && !a.quiet {
-        eprintln!(
-            "note: zoom {} ({:.2} m/px) from the mosaic's {:.2} m/px",
-            plan.zoom, plan.zoom_res_m, plan.mosaic_res_m
-        );
-    }
-    if let Some(w) = build::plan::upsampling_warning(plan.zoom, &infos).filter(|_| plan.new_gallery)
-    {
-        eprintln!("warning: {w}");
-    }
-    // Load the model first, so a bad manifest fails before any tile is cut.
-    let manifest = super::embed::model_for(a.model.as_deref(), &a.db)?;
-    let pb = super::progress_bar(a.quiet, "build");
-    let report = build::build(&o, &pb).map_err(pb.kept("cells"))?;
-    let embedded = super::embed::after(&a.db, manifest, a.quiet)?;
-    if a.json {
-        super::embed::print_with(&report, &embedded)?;
-    } else if !a.quiet {
-        outln!(
-            "{}: {} tiles written, {} skipped (no-data), {} already present, {:.1} s",
-            report.db,
-            report.written,
-            report.skipped,
-            report.existing,
-            report.seconds
-        )?;
+    Ok(o)
+}
+
+/// The build's summary and its table per epoch and scale.
+fn print_report(report: &build::BuildReport) -> Result<()> {
+    outln!(
+        "{}: {} tiles written, {} skipped (no-data), {} already present, {:.1} s",
+        report.db,
+        report.written,
+        report.skipped,
+        report.existing,
+        report.seconds
+    )?;
+    outln!(
+        "{:<12} {:>6} {:>8} {:>8} {:>9}",
+        "epoch",
+        "scale",
+        "written",
+        "skipped",
+        "existing"
+    )?;
+    for r in &report.per_scale {
         outln!(
             "{:<12} {:>6} {:>8} {:>8} {:>9}",
-            "epoch",
-            "scale",
-            "written",
-            "skipped",
-            "existing"
+            r.epoch,
+            r.scale,
+            r.written,
+            r.skipped,
+            r.existing
         )?;
-        for r in &report.per_scale {
-            outln!(
-                "{:<12} {:>6} {:>8} {:>8} {:>9}",
-                r.epoch,
-                r.scale,
-                r.written,
-                r.skipped,
-                r.existing
-            )?;
-        }
-        if let Some(e) = &embedded {
-            super::embed::report(e, false, false)?;
-        }
     }
     Ok(())
 }

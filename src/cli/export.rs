@@ -1,8 +1,8 @@
 use std::path::PathBuf;
 
 use skyfix::export::{self, area::Area, ExportOptions, Format};
+use skyfix::imagery::TileFormat;
 use skyfix::mosaic::Resampling;
-use skyfix::store::TileFormat;
 use skyfix::{Error, Result};
 
 /// `skyfix export`

@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 
 use skyfix::denseuav::{self, ImportOptions};
-use skyfix::store::TileFormat;
+use skyfix::imagery::TileFormat;
 use skyfix::{Error, Result};
 
 /// `skyfix import`

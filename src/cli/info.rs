@@ -46,6 +46,15 @@ pub fn run(a: Args) -> Result<()> {
             b.max_lat
         )?;
     }
+    models(&s)?;
+    for e in &s.epochs {
+        epoch(e)?;
+    }
+    Ok(())
+}
+
+/// The models' lines.
+fn models(s: &skyfix::store::Summary) -> Result<()> {
     for m in &s.models {
         outln!(
             "model     {} (dim {}, {} of {} tiles embedded, sha256 {})",
@@ -75,46 +84,49 @@ pub fn run(a: Args) -> Result<()> {
             )?;
         }
     }
-    for e in &s.epochs {
+    Ok(())
+}
+
+/// One epoch's lines: its mosaics, map accuracy, stored features and scales.
+fn epoch(e: &skyfix::store::EpochSummary) -> Result<()> {
+    outln!(
+        "epoch {}: {} tiles, {} skipped",
+        e.epoch,
+        e.tiles,
+        e.skipped
+    )?;
+    for m in &e.mosaics {
+        outln!("  mosaic {} ({}, {}x{})", m.path, m.srs, m.width, m.height)?;
+    }
+    match e.map_accuracy_m {
+        Some(m) => outln!("  map accuracy {m} m (95%)")?,
+        None => outln!(
+            "  map accuracy not stated ({} m assumed)",
+            skyfix::store::DEFAULT_MAP_ACCURACY_M
+        )?,
+    }
+    if let Some(f) = &e.features {
         outln!(
-            "epoch {}: {} tiles, {} skipped",
-            e.epoch,
-            e.tiles,
-            e.skipped
+            "  features {} in {} of {} blocks ({:.1} MB, {:.3} m/px){}",
+            f.features,
+            f.stored_blocks,
+            f.blocks,
+            f.bytes as f64 / 1e6,
+            f.res_m,
+            if f.complete {
+                ""
+            } else {
+                ", incomplete: rerun skyfix features"
+            }
         )?;
-        for m in &e.mosaics {
-            outln!("  mosaic {} ({}, {}x{})", m.path, m.srs, m.width, m.height)?;
-        }
-        match e.map_accuracy_m {
-            Some(m) => outln!("  map accuracy {m} m (95%)")?,
-            None => outln!(
-                "  map accuracy not stated ({} m assumed)",
-                skyfix::store::DEFAULT_MAP_ACCURACY_M
-            )?,
-        }
-        if let Some(f) = &e.features {
-            outln!(
-                "  features {} in {} of {} blocks ({:.1} MB, {:.3} m/px){}",
-                f.features,
-                f.stored_blocks,
-                f.blocks,
-                f.bytes as f64 / 1e6,
-                f.res_m,
-                if f.complete {
-                    ""
-                } else {
-                    ", incomplete: rerun skyfix features"
-                }
-            )?;
-        }
-        for sc in &e.scales {
-            outln!(
-                "  scale {:<6} {:>8} tiles {:>8} skipped",
-                sc.scale,
-                sc.tiles,
-                sc.skipped
-            )?;
-        }
+    }
+    for sc in &e.scales {
+        outln!(
+            "  scale {:<6} {:>8} tiles {:>8} skipped",
+            sc.scale,
+            sc.tiles,
+            sc.skipped
+        )?;
     }
     Ok(())
 }

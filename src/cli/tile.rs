@@ -23,7 +23,7 @@ pub fn run(a: Args) -> Result<()> {
     let store = Store::open_read(&a.db)?;
     let (bytes, _format) = store.tile_image(a.id)?;
     let img = skyfix::imagery::decode(&bytes)
-        .map_err(|e| Error::gallery(&a.db, format!("tile {} image is corrupt: {e}", a.id)))?;
+        .map_err(|e| Error::corrupt(&a.db, format!("tile {} image is corrupt: {e}", a.id)))?;
     let fmt = image::ImageFormat::from_path(&a.output).map_err(|_| Error::Output {
         path: a.output.clone(),
         why: "unknown image extension (use .png, .jpg or .webp)".into(),

@@ -77,7 +77,7 @@ fn fitted_transform(store: &Store, e: &mut Embedder) -> Result<Option<StoredTran
             )
         })?;
     let fitted = super::Fitted::decode(&stored.data).ok_or_else(|| {
-        Error::gallery(
+        Error::corrupt(
             &store.path,
             format!("transform of model {} is corrupt", e.manifest.id),
         )
@@ -119,7 +119,7 @@ fn read_batches(
                 .try_for_each(|(out, (blob, id))| -> Result<()> {
                     let img = crate::imagery::decode(blob)
                         .map_err(|e| {
-                            Error::gallery(&db, format!("tile {id} image is corrupt: {e}"))
+                            Error::corrupt(&db, format!("tile {id} image is corrupt: {e}"))
                         })?
                         .to_rgb8();
                     super::preprocess_into(&m, &img, out);
@@ -201,6 +201,7 @@ pub fn embed_fitted(
         return Err(Error::NotSkyfixDb {
             path: db.to_path_buf(),
             why: "no such gallery (build one with skyfix build)".into(),
+            kind: crate::error::ErrorKind::NotFound,
         });
     }
     // Load the model before touching the gallery: a bad model leaves it as it was.

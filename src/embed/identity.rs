@@ -109,7 +109,7 @@ pub fn check_gallery(db: &Path, e: &mut Embedder) -> Result<Vec<i64>> {
     if let Some(&id) = todo.first() {
         let (bytes, _) = store.tile_image(id)?;
         let img = crate::imagery::decode(&bytes)
-            .map_err(|why| Error::gallery(db, format!("tile {id} image is corrupt: {why}")))?;
+            .map_err(|why| Error::corrupt(db, format!("tile {id} image is corrupt: {why}")))?;
         probe(e, &img.to_rgb8())?;
     }
     Ok(todo)

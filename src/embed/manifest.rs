@@ -154,17 +154,16 @@ impl Manifest {
     /// the manifest, so a path relative to where one command ran would name another file, or
     /// none, where the next one runs: `SKYFIX_MODELS=models-dir` or `--model ./m.toml`).
     pub fn parse(text: &str, base: &Path, origin: &Path) -> Result<Manifest> {
-        let mut m: Manifest = toml::from_str(text).map_err(|e| Error::Model {
-            path: origin.to_path_buf(),
-            why: format!("bad manifest: {}", e.message()),
+        let mut m: Manifest = toml::from_str(text).map_err(|e| {
+            Error::model(origin, format!("bad manifest: {}", e.message()))
+                .with_kind(crate::error::ErrorKind::InvalidValue)
         })?;
         if m.model.is_relative() {
             let joined = base.join(&m.model);
             m.model = std::path::absolute(&joined).unwrap_or(joined);
         }
-        let bad = |why: String| Error::Model {
-            path: origin.to_path_buf(),
-            why,
+        let bad = |why: String| {
+            Error::model(origin, why).with_kind(crate::error::ErrorKind::InvalidValue)
         };
         if m.id.trim().is_empty() {
             return Err(bad("empty model id".into()));
@@ -267,10 +266,11 @@ impl Manifest {
         if self.model.is_file() {
             Ok(())
         } else {
-            Err(Error::Model {
-                path: self.model.clone(),
-                why: "no such model file (run scripts/setup.sh for the default model)".into(),
-            })
+            Err(Error::model(
+                &self.model,
+                "no such model file (run scripts/setup.sh for the default model)",
+            )
+            .with_kind(crate::error::ErrorKind::NotFound))
         }
     }
 
@@ -436,7 +436,7 @@ mod tests {
         assert_eq!(same.to_toml(), default.to_toml());
 
         let e = Manifest::shipped_in(&dir, "dinov2-vitl14").unwrap_err();
-        assert_eq!(e.exit_code(), 2, "a bad value");
+        assert_eq!(e.kind(), crate::ErrorKind::InvalidValue, "a bad value");
         let e = e.to_string();
         assert!(!e.contains('\n'), "one line: {e}");
         assert!(

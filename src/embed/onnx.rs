@@ -424,7 +424,7 @@ pub fn with_static_dims(model: &[u8]) -> Option<Vec<u8>> {
 /// For each node of a graph (its fields `gf`, its nodes' `io`): the `Constant` node that
 /// replaces it when it is a `Gather` of a graph input's `Shape` at constant indices naming
 /// fixed dims (see [`with_static_dims`]), else None. None overall if the graph cannot be
-/// read.
+/// read. (Long: one walk of the graph's protobuf fields, its steps share the parsed state.)
 fn constant_dims(gf: &[Field], io: &[NodeIo]) -> Option<Vec<Option<Vec<u8>>>> {
     // Initializers by name, read once: index constants, and inputs they back.
     let initializers: Vec<(&[u8], &[u8])> = gf

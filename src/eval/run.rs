@@ -566,6 +566,53 @@ fn positions(ranked: &[RankedTile]) -> Vec<Ranked> {
         .collect()
 }
 
+/// Rows, curves and failures of a set of queries.
+type Judged = (Vec<Row>, Vec<Curves>, Vec<FailedQuery>);
+
+impl Judge<'_> {
+    /// Locates `queries` in batches and scores each; failures are reported in query order,
+    /// whichever step they come from.
+    fn locate_all(&self, loc: &mut Locator, queries: &[Query], progress: &dyn Progress) -> Judged {
+        let (mut rows, mut curves, mut failed) = (Vec::new(), Vec::new(), Vec::new());
+        progress.start(queries.len() as u64);
+        let halves = Halves::new(progress);
+        let full = loc.index.len();
+        let failure = |q: &Query, e: Error| FailedQuery {
+            query: q.path.display().to_string(),
+            error: e.to_string(),
+        };
+        for batch in queries.chunks(EVAL_BATCH) {
+            // Failures are reported in query order, whichever step they come from.
+            let (mut ready, mut lost) = (Vec::new(), Vec::new());
+            for (i, q) in batch.iter().enumerate() {
+                match self.prepare(loc, q) {
+                    Ok(job) => ready.push((i, q, job)),
+                    Err(e) => lost.push((i, failure(q, e))),
+                }
+            }
+            let jobs: Vec<_> = ready
+                .iter()
+                .map(|(_, _, j)| (j.name.clone(), &j.p, j.prior, j.lo.as_ref()))
+                .collect();
+            let located = loc.locate_many_ranked_with(&jobs, full, &halves);
+            for ((i, q, job), r) in ready.into_iter().zip(located) {
+                match r {
+                    Ok((fix, hits)) => {
+                        let (row, curve) = self.row(loc, q, job, fix, &hits);
+                        rows.push(row);
+                        curves.push(curve);
+                    }
+                    Err(e) => lost.push((i, failure(q, e))),
+                }
+            }
+            lost.sort_by_key(|(i, _)| *i);
+            failed.extend(lost.into_iter().map(|(_, f)| f));
+            halves.batch_done(batch.len() as u64);
+        }
+        (rows, curves, failed)
+    }
+}
+
 /// Evaluates `queries` against the gallery behind `loc`.
 pub fn evaluate(
     loc: &mut Locator,
@@ -592,42 +639,7 @@ pub fn evaluate(
         hit_m,
         locate,
     };
-    let (mut rows, mut curves, mut failed) = (Vec::new(), Vec::new(), Vec::new());
-    progress.start(queries.len() as u64);
-    let halves = Halves::new(progress);
-    let full = loc.index.len();
-    let failure = |q: &Query, e: Error| FailedQuery {
-        query: q.path.display().to_string(),
-        error: e.to_string(),
-    };
-    for batch in queries.chunks(EVAL_BATCH) {
-        // Failures are reported in query order, whichever step they come from.
-        let (mut ready, mut lost) = (Vec::new(), Vec::new());
-        for (i, q) in batch.iter().enumerate() {
-            match judge.prepare(loc, q) {
-                Ok(job) => ready.push((i, q, job)),
-                Err(e) => lost.push((i, failure(q, e))),
-            }
-        }
-        let jobs: Vec<_> = ready
-            .iter()
-            .map(|(_, _, j)| (j.name.clone(), &j.p, j.prior, j.lo.as_ref()))
-            .collect();
-        let located = loc.locate_many_ranked_with(&jobs, full, &halves);
-        for ((i, q, job), r) in ready.into_iter().zip(located) {
-            match r {
-                Ok((fix, hits)) => {
-                    let (row, curve) = judge.row(loc, q, job, fix, &hits);
-                    rows.push(row);
-                    curves.push(curve);
-                }
-                Err(e) => lost.push((i, failure(q, e))),
-            }
-        }
-        lost.sort_by_key(|(i, _)| *i);
-        failed.extend(lost.into_iter().map(|(_, f)| f));
-        halves.batch_done(batch.len() as u64);
-    }
+    let (rows, curves, failed) = judge.locate_all(loc, queries, progress);
     progress.finish();
     let a = aggregate(&rows, o.depth, &curves);
     let samples: Vec<Sample> = rows

@@ -14,8 +14,8 @@
 
 pub mod area;
 pub mod gallery;
-pub mod pyramid;
-pub mod sinks;
+pub(crate) mod pyramid;
+pub(crate) mod sinks;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -24,11 +24,12 @@ use serde::Serialize;
 
 use crate::error::{Error, Result};
 use crate::geo::{self, BBox};
+use crate::imagery::TileFormat;
 use crate::mosaic::Resampling;
 use crate::outfile::TempOut;
 use crate::progress::Progress;
 use crate::store::containers::{self, Gpkg, MbTiles};
-use crate::store::{EpochSummary, GalleryParams, Store, Summary, TileFormat};
+use crate::store::{EpochSummary, GalleryParams, Store, Summary};
 use area::Area;
 use pyramid::{Counts, Sink};
 

@@ -22,10 +22,10 @@ use rayon::prelude::*;
 use super::area::Area;
 use crate::error::{Error, Result};
 use crate::geo::{self, BBox};
+use crate::imagery::TileFormat;
 use crate::interrupt;
 use crate::mosaic::{self, Resampling};
 use crate::progress::Progress;
-use crate::store::TileFormat;
 
 pub const TILE_PX: u32 = 256;
 const CHUNK: usize = 64;

@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 
 use super::pyramid::Sink;
 use crate::error::{Error, Result};
+use crate::imagery::TileFormat;
 use crate::store::containers::{Gpkg, MbTiles};
-use crate::store::TileFormat;
 
 impl Sink for MbTiles {
     fn put(&mut self, z: u8, x: u32, y: u32, data: &[u8]) -> Result<()> {

@@ -1,6 +1,6 @@
 //! Small helpers on images and image sets shared by the dataset readers, the builders and
-//! the localizer: decoding, the centred square, tile encoding, photo listings, and the
-//! query-set type (a photo and where it truly is).
+//! the localizer: decoding, the centred square, tile encodings ([`TileFormat`]) and their
+//! encoder, photo listings, and the query-set type (a photo and where it truly is).
 
 mod scan;
 
@@ -10,7 +10,36 @@ use std::path::{Path, PathBuf};
 use image::RgbImage;
 
 use crate::error::{Error, Result};
-use crate::store::TileFormat;
+use crate::named::Named;
+
+/// Tile image encoding inside the database.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TileFormat {
+    Jpeg,
+    Png,
+    Webp,
+}
+
+crate::named_enum!(TileFormat { Jpeg => "jpeg", Png => "png", Webp => "webp" });
+
+impl TileFormat {
+    /// The name, also accepting `jpg`.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "jpg" => Some(TileFormat::Jpeg),
+            s => TileFormat::from_name(s),
+        }
+    }
+
+    /// File extension of the format (`jpg`, `png`, `webp`).
+    pub fn extension(self) -> &'static str {
+        match self {
+            TileFormat::Jpeg => "jpg",
+            TileFormat::Png => "png",
+            TileFormat::Webp => "webp",
+        }
+    }
+}
 
 /// A query photo and where it truly is.
 #[derive(Debug, Clone, PartialEq)]

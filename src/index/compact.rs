@@ -89,14 +89,7 @@ impl VectorIndex {
             Some(rows) => rows
                 .par_chunks(SURVIVOR_CHUNK)
                 .map(|rs| {
-                    let mut dots = vec![0i32; rs.len()];
-                    for (i, (o, &r)) in dots.iter_mut().zip(rs).enumerate() {
-                        if let Some(&next) = rs.get(i + PREFETCH_AHEAD) {
-                            prefetch(&codes.codes[next * dim..][..dim]);
-                        }
-                        let o = std::slice::from_mut(o);
-                        idots(&qc, &codes.codes[r * dim..][..dim], sums(r, o), o);
-                    }
+                    let dots = Self::survivor_dots(codes, dim, rs, |c, s, o| idots(&qc, c, s, o));
                     bounded(
                         k,
                         &shared,
@@ -105,8 +98,18 @@ impl VectorIndex {
                 })
                 .collect(),
         };
-        // The candidates in f32, in parallel, each block's next rows fetched ahead.
         let rows = candidates(k, parts);
+        let stats = CompactStats {
+            head: survivors.map(|s| s.len()),
+            rescored: rows.len(),
+        };
+        (self.rescore(q, k, &rows), stats)
+    }
+
+    /// The top-`k` of `rows` scored in f32, in parallel, each block's next rows fetched
+    /// ahead.
+    fn rescore(&self, q: &[f32], k: usize, rows: &[usize]) -> Vec<Hit> {
+        let dot = kernel();
         let tops: Vec<TopK> = rows
             .par_chunks(RESCORE_CHUNK)
             .map(|rs| {
@@ -127,13 +130,26 @@ impl VectorIndex {
                 top
             })
             .collect();
-        let rescored = rows.len();
-        let hits = merge(k, tops);
-        let stats = CompactStats {
-            head: survivors.map(|s| s.len()),
-            rescored,
-        };
-        (hits, stats)
+        merge(k, tops)
+    }
+
+    /// The int8 dot products of the head's survivors `rs` with the full codes (`idots` of a
+    /// row's codes, its sums and the one output), each next row fetched ahead.
+    fn survivor_dots(
+        codes: &Codes,
+        dim: usize,
+        rs: &[usize],
+        idots: impl Fn(&[i8], &[i32], &mut [i32]),
+    ) -> Vec<i32> {
+        let mut dots = vec![0i32; rs.len()];
+        for (i, (o, &r)) in dots.iter_mut().zip(rs).enumerate() {
+            if let Some(&next) = rs.get(i + PREFETCH_AHEAD) {
+                prefetch(&codes.codes[next * dim..][..dim]);
+            }
+            let o = std::slice::from_mut(o);
+            idots(&codes.codes[r * dim..][..dim], &codes.sum[r..r + 1], o);
+        }
+        dots
     }
 
     /// What the compact scan of `q` reads besides the first pass (for benchmarks and

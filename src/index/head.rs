@@ -121,6 +121,30 @@ impl Head {
         if dim < 2 * HEAD_DIM || n < MIN_ROWS {
             return None;
         }
+        let (basis, weight) = Self::directions(vectors, dim, mean)?;
+        let skew = Self::skew(&basis, dim);
+        let (codes, rows) = Self::code_rows(vectors, dim, mean, &basis, &weight, skew);
+        Some(Head {
+            n,
+            dim,
+            basis,
+            weight,
+            codes,
+            scale: rows.iter().map(|r| r.scale).collect(),
+            code_norm: rows.iter().map(|r| r.code_norm).collect(),
+            resid: rows.iter().map(|r| r.resid).collect(),
+            resid_in: rows.iter().map(|r| r.resid_in).collect(),
+            xnorm: rows.iter().map(|r| r.xnorm).collect(),
+            kernel: group_kernel(),
+            avx512: has_avx512(),
+        })
+    }
+
+    /// The [`HEAD_DIM`] strongest directions of a sample of the rows about `mean` (row-major,
+    /// f32) and their weights; None when the sample is too small or the head holds less
+    /// than [`MIN_ENERGY`] of the variance.
+    fn directions(vectors: &[f32], dim: usize, mean: &[f32]) -> Option<(Vec<f32>, Vec<f32>)> {
+        let n = vectors.len() / dim;
         let sample: Vec<&[f32]> = vectors
             .chunks_exact(dim)
             .step_by((n / SAMPLE).max(1))
@@ -158,10 +182,14 @@ impl Head {
             .iter()
             .map(|v| v.max(0.0).sqrt().max(strongest * WEIGHT_FLOOR) as f32)
             .collect();
-        // How far the f32 directions are from orthonormal: ‖G − I‖_F for their Gram
-        // matrix G bounds |ŷᵀ(G − I)ŷ| and ‖(G − I)ŷ‖ below.
+        Some((basis, weight))
+    }
+
+    /// How far the f32 directions are from orthonormal: ‖G − I‖_F for their Gram matrix G
+    /// bounds |ŷᵀ(G − I)ŷ| and ‖(G − I)ŷ‖ below.
+    fn skew(basis: &[f32], dim: usize) -> f64 {
         let b64: Vec<f64> = basis.iter().map(|x| f64::from(*x)).collect();
-        let skew = (0..HEAD_DIM * HEAD_DIM)
+        (0..HEAD_DIM * HEAD_DIM)
             .map(|i| {
                 let (a, b) = (i / HEAD_DIM, i % HEAD_DIM);
                 let (ra, rb) = (&b64[a * dim..][..dim], &b64[b * dim..][..dim]);
@@ -169,7 +197,21 @@ impl Head {
                 (g - if a == b { 1.0 } else { 0.0 }).powi(2)
             })
             .sum::<f64>()
-            .sqrt();
+            .sqrt()
+    }
+
+    /// Every row's int8 code, laid out in groups of [`GROUP`] rows (row i of its group, pair
+    /// p at bytes p · 32 + 2 i), and its stored numbers.
+    fn code_rows(
+        vectors: &[f32],
+        dim: usize,
+        mean: &[f32],
+        basis: &[f32],
+        weight: &[f32],
+        skew: f64,
+    ) -> (Vec<i8>, Vec<RowCode>) {
+        let n = vectors.len() / dim;
+        let b64: Vec<f64> = basis.iter().map(|x| f64::from(*x)).collect();
         let bm = faer::MatRef::from_row_major_slice(&b64, HEAD_DIM, dim);
         let padded = n.div_ceil(GROUP) * GROUP;
         let mut codes = vec![0i8; padded * HEAD_DIM];
@@ -203,8 +245,7 @@ impl Head {
                 for i in 0..m {
                     let x = &block[i * dim..][..dim];
                     let yi: Vec<f64> = (0..HEAD_DIM).map(|j| y[(i, j)]).collect();
-                    st[i] = Self::code_row(x, mean, &yi, &weight, skew, &mut code);
-                    // Row i of its group, pair p at bytes p · 32 + 2 i.
+                    st[i] = Self::code_row(x, mean, &yi, weight, skew, &mut code);
                     let (g, t) = (i / GROUP, i % GROUP);
                     let group = &mut c[g * GROUP * HEAD_DIM..][..GROUP * HEAD_DIM];
                     for p in 0..HEAD_DIM / 2 {
@@ -213,20 +254,7 @@ impl Head {
                     }
                 }
             });
-        Some(Head {
-            n,
-            dim,
-            basis,
-            weight,
-            codes,
-            scale: rows.iter().map(|r| r.scale).collect(),
-            code_norm: rows.iter().map(|r| r.code_norm).collect(),
-            resid: rows.iter().map(|r| r.resid).collect(),
-            resid_in: rows.iter().map(|r| r.resid_in).collect(),
-            xnorm: rows.iter().map(|r| r.xnorm).collect(),
-            kernel: group_kernel(),
-            avx512: has_avx512(),
-        })
+        (codes, rows)
     }
 
     /// Codes a row from its head coordinates `y` into `out`; a row with a non-finite value

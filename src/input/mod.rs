@@ -5,12 +5,12 @@
 //! (`/dev/zero`), a FIFO or a file that grows while it is read is an error naming the file,
 //! not an endless allocation. CSVs are then split by [`csv`].
 
-pub mod csv;
+pub(crate) mod csv;
 
 use std::io::Read;
 use std::path::Path;
 
-use crate::error::{Error, Result};
+use crate::error::{Error, ErrorKind, Result};
 
 /// What a file is for: the error it gets and the most bytes skyfix reads of it.
 #[derive(Debug, Clone, Copy)]
@@ -60,10 +60,7 @@ pub const TEXT: Limit = Limit {
 pub fn error(path: &Path, kind: Kind, why: impl ToString) -> Error {
     match kind {
         Kind::Image => Error::image(path, why),
-        Kind::Model => Error::Model {
-            path: path.to_path_buf(),
-            why: why.to_string(),
-        },
+        Kind::Model => Error::model(path, why),
         Kind::Input => Error::input(path, why),
     }
 }
@@ -89,14 +86,20 @@ fn special(ft: std::fs::FileType) -> &'static str {
 /// Why `path` cannot be read as a file under `limit`, before anything is read: missing,
 /// not a regular file, or too large. Returns its size.
 pub fn check(path: &Path, limit: Limit) -> Result<u64> {
-    let m = std::fs::metadata(path)
-        .map_err(|e| error(path, limit.kind, format!("cannot read: {e}")))?;
+    let m = std::fs::metadata(path).map_err(|e| {
+        let kind = match e.kind() {
+            std::io::ErrorKind::NotFound => ErrorKind::NotFound,
+            _ => ErrorKind::Io,
+        };
+        error(path, limit.kind, format!("cannot read: {e}")).with_kind(kind)
+    })?;
     if !m.is_file() {
         return Err(error(
             path,
             limit.kind,
             format!("is {}, not a file", special(m.file_type())),
-        ));
+        )
+        .with_kind(ErrorKind::Unsupported));
     }
     if m.len() > limit.max_bytes {
         return Err(too_large(path, limit, m.len()));
@@ -115,6 +118,7 @@ fn too_large(path: &Path, limit: Limit, len: u64) -> Error {
             limit.max_bytes / MIB
         ),
     )
+    .with_kind(ErrorKind::OverLimit)
 }
 
 /// The whole file, after [`check`]; at most `limit.max_bytes` are ever read.
@@ -179,5 +183,20 @@ mod tests {
         assert_eq!(read_text(&big, small).unwrap(), "12345678");
         let e = read(&dir.path().join("missing"), IMAGE).unwrap_err();
         assert!(matches!(e, Error::Image { .. }), "{e}");
+        // What went wrong, without reading the message.
+        assert_eq!(e.kind(), ErrorKind::NotFound);
+        let kind = |p: &Path| read(p, small).unwrap_err().kind();
+        assert_eq!(kind(dir.path()), ErrorKind::Unsupported);
+        std::fs::write(&big, "123456789").unwrap();
+        assert_eq!(kind(&big), ErrorKind::OverLimit);
+        assert_eq!(
+            Error::invalid("k", 0, "must be 1").kind(),
+            ErrorKind::InvalidValue
+        );
+        assert_eq!(Error::corrupt("g", "bad").kind(), ErrorKind::Corrupt);
+        assert_eq!(
+            Error::gallery("g", "no embeddings").kind(),
+            ErrorKind::Conflict
+        );
     }
 }

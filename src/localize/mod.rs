@@ -16,12 +16,14 @@
 //! against the photo (SIFT, RANSAC); a verified fit replaces the fused position, heading and
 //! uncertainty (`refined: true`), the fused one stays in `retrieval`.
 
-pub mod accuracy;
-pub mod fuse;
+pub(crate) mod accuracy;
+mod finish;
+mod fix;
+pub(crate) mod fuse;
 pub mod photo;
 pub mod query;
 pub mod refine;
-pub mod rerank;
+pub(crate) mod rerank;
 pub mod track;
 pub mod validate;
 pub mod verify;
@@ -29,13 +31,12 @@ pub mod verify;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use serde::Serialize;
-
 use crate::embed::{query_embedder, Embedder};
 use crate::error::{Error, Result};
 use crate::geo;
 use crate::index::{Filter, Hit, Region, VectorIndex};
 use crate::store::{GalleryParams, Store};
+pub use fix::*;
 pub use fuse::{fuse, Fused};
 use query::{GalleryScale, Prepared, QueryOptions};
 
@@ -46,230 +47,19 @@ const GUIDE_SIGMAS: f64 = 3.0;
 /// Hits looked at per fused candidate when searching for rival places.
 const RIVAL_POOL: usize = 5;
 
-/// Which search to run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Strategy {
-    Auto,
-    Global,
-    Neighbor,
-}
-
-crate::named_enum!(Strategy { Auto => "auto", Global => "global", Neighbor => "neighbor" });
-
-/// The search that was actually run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Search {
-    Global,
-    Neighbor,
-    /// A neighbour search found nothing good enough in range and searched everything.
-    GlobalFallback,
-}
-
-crate::named_enum!(Search {
-    Global => "global",
-    Neighbor => "neighbor",
-    GlobalFallback => "global-fallback",
-});
-
-/// Where a fix's heading came from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum HeadingSource {
-    /// The photo's DJI XMP yaw.
-    Xmp,
-    /// The caller's `--heading-deg`.
-    Given,
-    /// The best of the headings tried.
-    Rotations,
-    /// The geometric fit of the refinement.
-    Refined,
-    /// The rotation of the patch-descriptor fit that verified the best candidate.
-    Verified,
-    /// The flight controller's heading (`serve` with a MAVLink link), for a photo without
-    /// its own.
-    Autopilot,
-}
-
-crate::named_enum!(HeadingSource {
-    Xmp => "xmp",
-    Given => "given",
-    Rotations => "rotations",
-    Refined => "refined",
-    Verified => "verified",
-    Autopilot => "autopilot",
-});
-
-/// Where a prior position came from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PriorSource {
-    /// `--near`.
-    Near,
-    /// The photo's EXIF GPS.
-    Gps,
-    /// A track's prediction.
-    Track,
-    /// The query's true position (evaluation of the neighbour search).
-    Truth,
-}
-
-crate::named_enum!(PriorSource {
-    Near => "near",
-    Gps => "gps",
-    Track => "track",
-    Truth => "truth",
-});
-
-/// A prior position and the radius searched around it.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct Prior {
-    pub lat: f64,
-    pub lon: f64,
-    pub radius_m: f64,
-    pub source: PriorSource,
-}
-
-/// Options of `locate`.
-#[derive(Debug, Clone)]
-pub struct LocateOptions {
-    pub strategy: Strategy,
-    /// A prior given by the caller (`--near`), preferred over the EXIF GPS.
-    pub near: Option<(f64, f64)>,
-    pub radius_m: f64,
-    /// Use the photo's EXIF GPS as a prior.
-    pub gps_prior: bool,
-    /// Candidates fused.
-    pub k: usize,
-    /// Below this best score a neighbour search falls back to a global one.
-    pub min_score: f32,
-    /// Temperature of the fusion weights.
-    pub tau: f32,
-    /// Restrict to these epochs (empty: all).
-    pub epochs: Vec<String>,
-    pub query: QueryOptions,
-    /// Geometric verification of the top candidates.
-    pub refine: refine::RefineOptions,
-    /// Re-ranking of the shortlist by patch descriptors (models that keep them).
-    pub rerank: rerank::RerankOptions,
-}
-
-impl Default for LocateOptions {
-    fn default() -> Self {
-        LocateOptions {
-            strategy: Strategy::Auto,
-            near: None,
-            radius_m: 200.0,
-            gps_prior: true,
-            k: 10,
-            min_score: 0.5,
-            tau: 0.01,
-            epochs: Vec::new(),
-            query: QueryOptions::default(),
-            refine: refine::RefineOptions::default(),
-            rerank: rerank::RerankOptions::default(),
-        }
-    }
-}
-
-/// A gallery tile among a fix's candidates.
-#[derive(Debug, Clone, Serialize)]
-pub struct Candidate {
-    pub id: i64,
-    pub lat: f64,
-    pub lon: f64,
-    pub epoch: String,
-    pub scale: f64,
-    pub score: f32,
-}
-
-/// A position estimate for one photo.
-#[derive(Debug, Clone, Serialize)]
-pub struct Fix {
-    pub image: String,
-    pub lat: f64,
-    pub lon: f64,
-    /// Estimated 1-sigma horizontal uncertainty per axis, metres: the fit's calibrated sigma
-    /// and the map's own, in quadrature (see [`accuracy`]).
-    pub error_m: f64,
-    /// How far off the fix may be, and whether the evidence supports it.
-    #[serde(flatten)]
-    pub accuracy: accuracy::Accuracy,
-    /// Best cosine similarity.
-    pub score: f32,
-    /// What was actually run: `global`, `neighbor` or `global-fallback`.
-    pub strategy: Search,
-    /// Heading of the photo's top edge (clockwise from north), when known or estimated.
-    pub heading_deg: Option<f64>,
-    /// `xmp`, `given`, `rotations` (best of the tried headings) or `refined`.
-    pub heading_source: HeadingSource,
-    /// Gallery scale matched.
-    pub scale: Option<f64>,
-    /// Ground side of the query square, metres, when the footprint is known.
-    pub query_ground_m: Option<f64>,
-    /// Candidates that agreed with the fused position.
-    pub inliers: usize,
-    pub prior: Option<Prior>,
-    /// The candidates fused, best first.
-    pub top: Vec<Candidate>,
-    /// The position comes from a geometric fit to a candidate's imagery.
-    pub refined: bool,
-    /// The best candidate was verified by its patch descriptors (models that keep them).
-    pub verified: bool,
-    /// The retrieval-only fix (equal to lat/lon/error_m when not refined).
-    pub retrieval: RetrievalFix,
-    /// What the re-ranking verified (models with patch descriptors, unless --no-rerank).
-    pub rerank: Option<rerank::RerankSummary>,
-    /// What the refinement tried and found (absent with --no-refine).
-    pub refinement: Option<refine::Attempt>,
-    /// Milliseconds of each stage of this fix.
-    pub stages_ms: Stages,
-}
-
-/// Milliseconds of each stage of a fix: the query's preparation, then embedding, scan,
-/// fusion, re-ranking and refinement.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
-pub struct Stages {
-    #[serde(flatten)]
-    pub prep: query::PrepStages,
-    pub embed: f64,
-    pub scan: f64,
-    pub fuse: f64,
-    pub rerank: f64,
-    pub refine: f64,
-}
-
-impl Stages {
-    pub fn total(&self) -> f64 {
-        let p = &self.prep;
-        p.read + p.exif + p.decode + p.warp + self.located()
-    }
-
-    /// The stages after the photo was prepared: embedding to refinement.
-    pub fn located(&self) -> f64 {
-        self.embed + self.scan + self.fuse + self.rerank + self.refine
-    }
-}
-
-/// The fused retrieval position, before refinement.
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct RetrievalFix {
-    pub lat: f64,
-    pub lon: f64,
-    pub error_m: f64,
-}
-
 /// A gallery ready to answer queries: its model, vectors and geometry.
 pub struct Locator {
     pub embedder: Embedder,
     pub index: VectorIndex,
     pub params: GalleryParams,
     pub scales: Vec<GalleryScale>,
-    /// The gallery file (stored tiles are read from it when a mosaic is gone).
-    pub db: PathBuf,
     /// Each epoch's mosaic files.
     pub epoch_mosaics: HashMap<String, Vec<PathBuf>>,
     /// Each epoch's map sigma (per axis, metres; the default where none was stated).
     pub map_sigma_m: HashMap<String, f64>,
     refiner: Option<refine::Refiner>,
-    tiles: Option<Store>,
+    /// The gallery (stored tiles are read from it when a mosaic is gone).
+    gallery: Store,
     /// Patch descriptors of the gallery's tiles (models that keep them).
     patches: Option<rerank::PatchCache>,
     /// The area the gallery's tiles cover (for telling a prior out of reach).
@@ -340,6 +130,11 @@ pub fn gallery_scales(store: &Store, params: &GalleryParams) -> Result<Vec<Galle
 }
 
 impl Locator {
+    /// The gallery's file.
+    pub fn gallery_path(&self) -> &Path {
+        &self.gallery.path
+    }
+
     /// Loads the gallery's model and vectors.
     pub fn open(store: &Store, model: Option<&Path>) -> Result<Locator> {
         let summary = store.summary()?;
@@ -355,10 +150,7 @@ impl Locator {
             ));
         }
         let patches = match embedder.manifest.patch_output {
-            Some(_) => Some(rerank::PatchCache::new(
-                Store::open_read(&store.path)?,
-                &row.id,
-            )),
+            Some(_) => Some(rerank::PatchCache::new(store.reopen_read()?, &row.id)),
             None => None,
         };
         Ok(Locator {
@@ -366,7 +158,6 @@ impl Locator {
             index,
             params,
             scales: gallery_scales(store, &params)?,
-            db: store.path.clone(),
             epoch_mosaics: summary.epoch_mosaics(),
             map_sigma_m: store
                 .map_accuracy()?
@@ -374,7 +165,7 @@ impl Locator {
                 .map(|(e, a)| (e, a.sigma_m()))
                 .collect(),
             refiner: None,
-            tiles: None,
+            gallery: store.reopen_read()?,
             patches,
             extent: summary.footprint_bbox,
             warnings: Vec::new(),
@@ -750,298 +541,5 @@ impl Locator {
             (Strategy::Neighbor, None) => Some(Search::GlobalFallback),
             (_, Some(_)) => None,
         }
-    }
-
-    /// The fix from a query's ranking: fusion, verification, refinement; the winning
-    /// variant's ranking, to `depth` tiles at least.
-    #[allow(clippy::too_many_arguments)]
-    fn finish(
-        &mut self,
-        name: &str,
-        p: &Prepared,
-        e: Embedded,
-        ranking: Ranking,
-        prior: Option<Prior>,
-        o: &LocateOptions,
-        depth: usize,
-        scan: f64,
-    ) -> Result<(Fix, Vec<Hit>)> {
-        let mut stages = Stages {
-            prep: p.stages,
-            embed: e.ms,
-            scan,
-            ..Stages::default()
-        };
-        let mut t = std::time::Instant::now();
-        let k = o.k.max(1);
-        let pool = k * RIVAL_POOL;
-        let reranking = self.reranking(&e, o);
-        let n = self.shallow_depth(&e, o);
-        // The heading whose square scores best wins, unless verification says otherwise.
-        let (mut vi, mut best_hits) = ranking
-            .runs
-            .iter()
-            .enumerate()
-            .filter(|(_, h)| !h.is_empty())
-            .max_by(|a, b| a.1[0].score.total_cmp(&b.1[0].score))
-            .map(|(i, h)| (i, h.clone()))
-            .ok_or_else(|| {
-                Error::NotFound(format!("{name}: no gallery tile matches the filters"))
-            })?;
-        if depth > n && best_hits.len() == n {
-            // Deeper, for the winner only: its first n hits are the same.
-            let f = Self::variant_filter(p, vi, ranking.region, o);
-            best_hits = self.index.search(&e.vecs[vi], depth, &f)?;
-            stages.scan += query::lap(&mut t);
-        }
-        let fused = fuse(
-            &self.index,
-            &best_hits[..best_hits.len().min(pool)],
-            k,
-            self.variant_width(p.variants[vi].scale),
-            self.params.spacing_m,
-            o.tau,
-        );
-        stages.fuse = query::lap(&mut t);
-        let (hits, summary) = if reranking {
-            let (hits, summary, winner) =
-                self.reranked(p, &ranking.runs, &e.patches, &best_hits, o)?;
-            if let Some(w) = winner {
-                vi = w;
-            }
-            (hits, Some(summary))
-        } else {
-            (best_hits, None)
-        };
-        stages.rerank = query::lap(&mut t);
-        let guide = summary.as_ref().and_then(|s| s.best.as_ref()).map(|b| {
-            let g = refine::Guide {
-                heading_deg: b.heading_deg,
-                radius_m: (GUIDE_SIGMAS * b.sigma_m).max(b.patch_m),
-            };
-            (b.lat, b.lon, g)
-        });
-        let attempt = match (o.refine.enabled, summary.is_some(), guide) {
-            (false, _, _) => None,
-            // A model with patch descriptors refines only what it verified: across years
-            // unguided SIFT matching finds nothing, and costs a second a photo.
-            (true, true, None) => Some(refine::Attempt::skipped()),
-            (true, _, guide) => {
-                let top = &hits[..hits.len().min(o.refine.candidates)];
-                Some(self.refine(p, top, &o.refine, guide)?)
-            }
-        };
-        stages.refine = query::lap(&mut t);
-        let outcome = Outcome {
-            vi,
-            fused,
-            search: ranking.search,
-            prior,
-            rerank: summary,
-            attempt,
-        };
-        let mut fix = self.make_fix(name, p, &hits, k, outcome, o);
-        stages.fuse += query::lap(&mut t);
-        fix.stages_ms = stages;
-        Ok((fix, hits))
-    }
-
-    /// Re-ranks the shortlist of every variant's ranking by patch verification: the new
-    /// order (shortlist first, then the rest of `best_hits`), what was verified, and the
-    /// variant of the best verified candidate.
-    fn reranked(
-        &mut self,
-        p: &Prepared,
-        runs: &[Vec<Hit>],
-        patches: &[Option<crate::embed::Patches>],
-        best_hits: &[Hit],
-        o: &LocateOptions,
-    ) -> Result<(Vec<Hit>, rerank::RerankSummary, Option<usize>)> {
-        let cands = rerank::shortlist(runs, o.rerank.shortlist);
-        let headings: Vec<f64> = p.variants.iter().map(|v| v.heading_deg).collect();
-        let scales = self.scales.clone();
-        let width = move |s: f64| {
-            scales
-                .iter()
-                .find(|g| g.scale == s)
-                .map_or(refine::UNKNOWN_WIDTH_M, |g| g.width_m)
-        };
-        let cache = self.patches.as_mut().expect("a model with patches");
-        // With a footprint the query square covers the tile's ground: scale about 1.
-        let vo = match p.gsd_m {
-            Some(_) => verify::VerifyOptions::default(),
-            None => verify::VerifyOptions::unknown_scale(),
-        };
-        let r = rerank::rerank(cands, patches, &headings, cache, &self.index, &width, &vo)?;
-        let winner = r.summary.best.as_ref().map(|_| r.order[0].variant);
-        let mut hits: Vec<Hit> = r.order.iter().map(|c| c.hit).collect();
-        let seen: std::collections::HashSet<i64> = hits.iter().map(|h| h.id).collect();
-        hits.extend(best_hits.iter().filter(|h| !seen.contains(&h.id)).copied());
-        Ok((hits, r.summary, winner))
-    }
-
-    /// The fix of a query from its ranking, fusion, verification and refinement.
-    fn make_fix(
-        &self,
-        name: &str,
-        p: &Prepared,
-        hits: &[Hit],
-        k: usize,
-        out: Outcome,
-        o: &LocateOptions,
-    ) -> Fix {
-        let v = &p.variants[out.vi];
-        let refined = out.attempt.as_ref().and_then(|a| a.result.clone());
-        let verified = out.rerank.as_ref().and_then(|r| r.best.clone());
-        // An unaccepted fit still places the query better than the tile centres, with an
-        // uncertainty that spans the rival place.
-        let fitted = verified
-            .clone()
-            .or_else(|| out.rerank.as_ref().and_then(|r| r.top.clone()));
-        let heading_source = if refined.is_some() {
-            HeadingSource::Refined
-        } else if p.heading_known {
-            if o.query.heading_deg.is_some() {
-                HeadingSource::Given
-            } else {
-                HeadingSource::Xmp
-            }
-        } else if verified.is_some() {
-            HeadingSource::Verified
-        } else {
-            HeadingSource::Rotations
-        };
-        let heading_deg = match (&refined, &verified) {
-            (Some(r), _) => Some(r.heading_deg),
-            (None, Some(b)) if !p.heading_known => Some(b.heading_deg),
-            _ if p.heading_known || p.variants.len() > 1 => Some(v.heading_deg),
-            _ => None,
-        };
-        let fused = out.fused;
-        let (lat, lon) = match (&refined, &fitted) {
-            (Some(r), _) => (r.lat, r.lon),
-            (None, Some(b)) => (b.lat, b.lon),
-            _ => (fused.lat, fused.lon),
-        };
-        // The map term of the epoch whose imagery placed the fix.
-        let tile = refined
-            .as_ref()
-            .map(|r| r.tile_id)
-            .or(fitted.as_ref().map(|b| b.tile_id));
-        let epoch = tile
-            .and_then(|id| hits.iter().find(|h| h.id == id))
-            .unwrap_or(&hits[0]);
-        let map_sigma_m = self.map_sigma(self.index.hit(epoch.row).epoch);
-        let accuracy = accuracy::assess(&accuracy::Evidence {
-            refined: refined.as_ref(),
-            rerank: out.rerank.as_ref(),
-            retrieval: (fused.lat, fused.lon, fused.sigma_m),
-            spacing_m: self.params.spacing_m,
-            map_sigma_m,
-        });
-        let retrieval_sigma = accuracy::retrieval_sigma(fused.sigma_m, self.params.spacing_m);
-        Fix {
-            image: name.to_string(),
-            lat,
-            lon,
-            error_m: accuracy.sigma_m(),
-            accuracy,
-            score: hits[0].score,
-            strategy: out.search,
-            heading_deg,
-            heading_source,
-            scale: v.scale.or(Some(self.index.hit(hits[0].row).scale)),
-            query_ground_m: v.ground_m,
-            inliers: fused.inliers,
-            prior: out.prior,
-            top: hits.iter().take(k).map(|h| self.candidate(h)).collect(),
-            refined: refined.is_some(),
-            verified: verified.is_some(),
-            retrieval: RetrievalFix {
-                lat: fused.lat,
-                lon: fused.lon,
-                error_m: retrieval_sigma.hypot(map_sigma_m),
-            },
-            rerank: out.rerank,
-            refinement: out.attempt,
-            stages_ms: Stages::default(),
-        }
-    }
-
-    /// The map's sigma of `epoch` (per axis, metres).
-    fn map_sigma(&self, epoch: &str) -> f64 {
-        self.map_sigma_m
-            .get(epoch)
-            .copied()
-            .unwrap_or_else(|| crate::store::MapAccuracy::from_column(None).sigma_m())
-    }
-
-    /// A hit as a reported candidate.
-    pub fn candidate(&self, h: &Hit) -> Candidate {
-        let t = self.index.hit(h.row);
-        Candidate {
-            id: t.id,
-            lat: t.lat,
-            lon: t.lon,
-            epoch: t.epoch.to_string(),
-            scale: t.scale,
-            score: h.score,
-        }
-    }
-
-    /// Geometric verification of `hits` (see [`refine`]).
-    fn refine(
-        &mut self,
-        p: &Prepared,
-        hits: &[Hit],
-        o: &refine::RefineOptions,
-        guide: Option<(f64, f64, refine::Guide)>,
-    ) -> Result<refine::Attempt> {
-        let targets: Vec<refine::Target> = hits
-            .iter()
-            .enumerate()
-            .map(|(i, h)| {
-                let t = self.index.hit(h.row);
-                // The first window is centred on the verified position, when there is one, and
-                // its features are matched where the verified fit puts them.
-                let (lat, lon, g) = match guide {
-                    Some((la, lo, g)) if i == 0 => (la, lo, Some(g)),
-                    _ => (t.lat, t.lon, None),
-                };
-                refine::Target {
-                    id: t.id,
-                    lat,
-                    lon,
-                    width_m: self
-                        .scales
-                        .iter()
-                        .find(|g| g.scale == t.scale)
-                        .map_or(refine::UNKNOWN_WIDTH_M, |g| g.width_m),
-                    epoch: t.epoch.to_string(),
-                    guide: g,
-                }
-            })
-            .collect();
-        if self.refiner.is_none() {
-            let stored = refine::StoredFeatures::open(&self.db)?;
-            self.refiner = Some(refine::Refiner::new(self.epoch_mosaics.clone(), stored)?);
-        }
-        let (db, tiles) = (&self.db, &mut self.tiles);
-        let mut tile_image = |id: i64| -> Result<image::RgbImage> {
-            if tiles.is_none() {
-                *tiles = Some(Store::open_read(db)?);
-            }
-            let (bytes, _) = tiles.as_ref().expect("opened").tile_image(id)?;
-            Ok(crate::imagery::decode(&bytes)
-                .map_err(|e| Error::gallery(db, format!("tile {id} cannot be decoded: {e}")))?
-                .to_rgb8())
-        };
-        self.refiner.as_mut().expect("created").refine(
-            p,
-            &targets,
-            self.params.zoom,
-            &mut tile_image,
-            o,
-        )
     }
 }

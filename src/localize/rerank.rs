@@ -207,8 +207,6 @@ impl<V: Clone> Recent<V> {
 pub struct Reranked {
     /// Candidates in their new order (verified first).
     pub order: Vec<Candidate>,
-    /// Each candidate's verification, in the new order.
-    pub checks: Vec<Option<Verification>>,
     pub summary: RerankSummary,
 }
 
@@ -221,7 +219,8 @@ pub const RIVAL_RATIO: f64 = 1.5;
 /// Verifies the shortlist against the query patches of each variant and re-orders it by
 /// inliers (ties keep the retrieval order). The first candidate's fit is accepted as a
 /// position when it is beyond chance (NFA < 1) and distinct: [`RIVAL_RATIO`] times the
-/// inliers of the best candidate that does not overlap it.
+/// inliers of the best candidate that does not overlap it. (Long: verification, ordering
+/// and acceptance share the per-candidate fits; split, each step would take them all.)
 pub fn rerank(
     cands: Vec<Candidate>,
     query: &[Option<Patches>],
@@ -299,10 +298,9 @@ pub fn rerank(
         }
         t
     });
-    let (order, checks) = checked.into_iter().unzip();
+    let order = checked.into_iter().map(|(c, _)| c).collect();
     Ok(Reranked {
         order,
-        checks,
         summary: RerankSummary {
             candidates: n,
             verified,

@@ -2,8 +2,6 @@
 //! a row at a time (with an AVX2 build of the rows), for query squares ([`warp_affine`]) and
 //! the windows [`cut_window`](super::cut_window) resamples itself.
 
-use std::path::PathBuf;
-
 use super::Window;
 use crate::error::{Error, Result};
 
@@ -174,10 +172,11 @@ pub fn warp_affine(
     let [x0, a, d, y0, b, e] = geo_transform;
     let det = a * e - d * b;
     if !det.is_finite() || det == 0.0 || size == 0 {
-        return Err(Error::Image {
-            path: PathBuf::from("<query>"),
-            why: format!("the photo's geotransform {geo_transform:?} cannot be inverted"),
-        });
+        return Err(Error::image(
+            "<query>",
+            format!("the photo's geotransform {geo_transform:?} cannot be inverted"),
+        )
+        .with_kind(crate::error::ErrorKind::InvalidValue));
     }
     let (w, h) = (img.width() as usize, img.height() as usize);
     let [minx, miny, maxx, maxy] = bounds;

@@ -135,10 +135,8 @@ pub fn warp_image(
     }
     let args = square_args(None, bounds, size, resampling);
     let mut handles = [ds.c_dataset()];
-    let out = gdal_warp(&mut handles, &args).map_err(|why| Error::Image {
-        path: PathBuf::from("<query>"),
-        why,
-    })?;
+    let out = gdal_warp(&mut handles, &args)
+        .map_err(|why| Error::image("<query>", why).with_kind(crate::error::ErrorKind::Failed))?;
     read_window(&out, size, [1, 2, 3], None)
 }
 

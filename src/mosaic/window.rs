@@ -205,16 +205,91 @@ fn own_window(
         return Ok(None);
     }
     with_sources(sources, |ds| {
+        let Some(u) = Under::find(sources, ds, merc, size, rgb_bands) else {
+            return Ok(None);
+        };
+        let Some(reg) = u.region(size) else {
+            return Ok(None);
+        };
+        if !u.masks_valid(&reg)? {
+            return Ok(None);
+        }
+        let Some(src) = u.read(&reg, rgb_bands)? else {
+            return Ok(None);
+        };
+        let a = u.a;
+        let (fx, fy) = (reg.x0 as f64, reg.y0 as f64);
+        let at = |i: usize, j: usize| {
+            let (u, v) = (i as f64 + 0.5, j as f64 + 0.5);
+            (
+                a[0] + a[1] * u + a[2] * v - fx,
+                a[3] + a[4] * u + a[5] * v - fy,
+            )
+        };
+        // A source in Web Mercator or geographic coordinates, north up, keeps the axes.
+        let keeps_axes = a[2] == 0.0 && a[4] == 0.0;
+        let dims = (reg.rw, reg.rh);
+        let mut win = resample_square(&src.raw, dims, size, reg.widen, at, keeps_axes);
+        if !src.holes.is_empty()
+            && !fill_holes(
+                &mut win, &src.raw, dims, &src.bits, &src.holes, reg.widen, at,
+            )
+        {
+            return Ok(None);
+        }
+        if fill_rgb.is_some() {
+            for (ok, px) in win.valid.iter_mut().zip(win.rgb.chunks_exact(3)) {
+                *ok &= !is_fill([px[0], px[1], px[2]], fill_rgb);
+            }
+        }
+        Ok(Some(win))
+    })
+}
+
+/// The one source under a window: its dataset, grid, the affine map from window pixels to
+/// source pixels, and the bounding box of the window's pixel centres on it (lo/hi pixel,
+/// lo/hi line).
+struct Under<'a> {
+    d: &'a Dataset,
+    grid: std::rc::Rc<SourceGrid>,
+    a: [f64; 6],
+    centres: [f64; 4],
+}
+
+/// The source pixels read for a window: from (`x0`, `y0`), `rw` x `rh`, whether the
+/// source's edges cut the kernels short, and GDAL's kernel widening per axis.
+struct Region {
+    x0: usize,
+    y0: usize,
+    rw: usize,
+    rh: usize,
+    clipped: bool,
+    widen: (f64, f64),
+}
+
+/// The colour bands read: RGB interleaved, and the pixels holding a band's no-data value
+/// (bit c for channel c) with their indices.
+struct Read {
+    raw: Vec<u8>,
+    bits: Vec<u8>,
+    holes: Vec<usize>,
+}
+
+impl<'a> Under<'a> {
+    /// The single source under the window; None where there is none, where two are (GDAL
+    /// draws one over the other) or where a source is GDAL's to cut (its CRS or bands
+    /// cannot be read here, or no affine map fits).
+    fn find(
+        sources: &[PathBuf],
+        ds: &[&'a Dataset],
+        merc: [f64; 4],
+        size: usize,
+        rgb_bands: [usize; 3],
+    ) -> Option<Under<'a>> {
         let mut under = None;
-        for (path, d) in sources.iter().zip(ds) {
-            // A source whose CRS or bands cannot be read here is GDAL's to cut (or refuse).
-            let Ok(grid) = SourceGrid::of(path, d, rgb_bands) else {
-                return Ok(None);
-            };
-            let Some(a) = grid.affine(merc, size) else {
-                return Ok(None);
-            };
-            // The bounding box of the pixel centres, in source pixels.
+        for (path, &d) in sources.iter().zip(ds) {
+            let grid = SourceGrid::of(path, d, rgb_bands).ok()?;
+            let a = grid.affine(merc, size)?;
             let n = size as f64 - 0.5;
             let centres = [(0.5, 0.5), (n, 0.5), (0.5, n), (n, n)]
                 .map(|(u, v)| (a[0] + a[1] * u + a[2] * v, a[3] + a[4] * u + a[5] * v));
@@ -225,26 +300,31 @@ fn own_window(
                 continue;
             }
             if under.is_some() {
-                // Two sources under one window: GDAL draws one over the other.
-                return Ok(None);
+                return None;
             }
-            under = Some((d, grid, a, [lo_p, hi_p, lo_l, hi_l]));
+            under = Some(Under {
+                d,
+                grid,
+                a,
+                centres: [lo_p, hi_p, lo_l, hi_l],
+            });
         }
-        let Some((d, grid, a, [lo_p, hi_p, lo_l, hi_l])) = under else {
-            return Ok(None);
-        };
-        let (w, h) = grid.size;
+        under
+    }
+
+    /// The source pixels under the kernels of every window pixel on the source; None where
+    /// GDAL would read an overview instead, or where nothing is under them.
+    fn region(&self, size: usize) -> Option<Region> {
+        let (a, (w, h)) = (self.a, self.grid.size);
         let n = size as f64;
         let corners = [(0.0, 0.0), (n, 0.0), (0.0, n), (n, n)]
             .map(|(u, v)| (a[0] + a[1] * u + a[2] * v, a[3] + a[4] * u + a[5] * v));
         let shrink_x = source_extent(corners.map(|c| c.0), w) / n;
         let shrink_y = source_extent(corners.map(|c| c.1), h) / n;
-        if grid.overviews && shrink_x.max(shrink_y) > OVERVIEW_DOWNSAMPLING {
-            return Ok(None);
+        if self.grid.overviews && shrink_x.max(shrink_y) > OVERVIEW_DOWNSAMPLING {
+            return None;
         }
         let widen = gdal_kernel_widening(corners, size, w, h);
-        // The source pixels under the kernels of every window pixel on the source, and
-        // whether the source's edges cut them short.
         let span = |lo: f64, hi: f64, s: f64, len: usize| {
             let m = (2.0 * s).ceil() + 2.0;
             let (a, b) = (lo.floor() - m, hi.ceil() + m + 1.0);
@@ -253,52 +333,65 @@ fn own_window(
             let b = (b.max(0.0) as usize).min(len);
             (a, b - a, clipped)
         };
+        let [lo_p, hi_p, lo_l, hi_l] = self.centres;
         let (x0, rw, clipped_x) = span(lo_p, hi_p, widen.0, w);
         let (y0, rh, clipped_y) = span(lo_l, hi_l, widen.1, h);
-        if rw == 0 || rh == 0 {
-            return Ok(None);
+        (rw > 0 && rh > 0).then_some(Region {
+            x0,
+            y0,
+            rw,
+            rh,
+            clipped: clipped_x || clipped_y,
+            widen,
+        })
+    }
+
+    /// Whether the masks GDAL applies leave the pixels as they are: fully valid under every
+    /// kernel, within the source (anywhere else they are GDAL's to apply).
+    fn masks_valid(&self, reg: &Region) -> Result<bool> {
+        if self.grid.masks.is_empty() {
+            return Ok(true);
         }
-        // A mask GDAL applies leaves the pixels as they are where it is fully valid under
-        // every kernel, within the source; anywhere else it is GDAL's to apply.
-        if !grid.masks.is_empty() {
-            if clipped_x || clipped_y {
-                return Ok(None);
-            }
-            let mut buf = vec![0u8; rw * rh];
-            let window = (x0 as isize, y0 as isize);
-            for &m in &grid.masks {
-                let colour;
-                let band = match m {
-                    MaskRead::Alpha(b) => d.rasterband(b)?,
-                    MaskRead::Of(b) => {
-                        colour = d.rasterband(b)?;
-                        colour.open_mask_band()?
-                    }
-                };
-                band.read_into_slice(window, (rw, rh), (rw, rh), &mut buf, None)?;
-                if buf.iter().any(|&v| v != 255) {
-                    return Ok(None);
+        if reg.clipped {
+            return Ok(false);
+        }
+        let mut buf = vec![0u8; reg.rw * reg.rh];
+        for &m in &self.grid.masks {
+            let colour;
+            let band = match m {
+                MaskRead::Alpha(b) => self.d.rasterband(b)?,
+                MaskRead::Of(b) => {
+                    colour = self.d.rasterband(b)?;
+                    colour.open_mask_band()?
                 }
+            };
+            let at = (reg.x0 as isize, reg.y0 as isize);
+            band.read_into_slice(at, (reg.rw, reg.rh), (reg.rw, reg.rh), &mut buf, None)?;
+            if buf.iter().any(|&v| v != 255) {
+                return Ok(false);
             }
         }
+        Ok(true)
+    }
+
+    /// The colour bands of the region and their no-data holes (GDAL leaves those out of
+    /// that band's sums, as [`fill_holes`] does); None for an edge of no-data (more than
+    /// [`MAX_HOLES`]), GDAL's to cut.
+    fn read(&self, reg: &Region, rgb_bands: [usize; 3]) -> Result<Option<Read>> {
+        let (rw, rh) = (reg.rw, reg.rh);
         let read = |b: usize| -> Result<Vec<u8>> {
             let mut buf = vec![0u8; rw * rh];
-            d.rasterband(b)?.read_into_slice(
-                (x0 as isize, y0 as isize),
-                (rw, rh),
-                (rw, rh),
-                &mut buf,
-                None,
-            )?;
+            let at = (reg.x0 as isize, reg.y0 as isize);
+            self.d
+                .rasterband(b)?
+                .read_into_slice(at, (rw, rh), (rw, rh), &mut buf, None)?;
             Ok(buf)
         };
         let [r, g, b] = rgb_bands.map(read);
         let (r, g, b) = (&r?, &g?, &b?);
-        // Source pixels holding a colour band's no-data value (bit c for channel c): GDAL
-        // leaves them out of that band's sums, as [`fill_holes`] does.
         let mut bits = vec![0u8; rw * rh];
         for (c, band) in [r, g, b].into_iter().enumerate() {
-            if let Some(nd) = grid.nodata[rgb_bands[c] - 1] {
+            if let Some(nd) = self.grid.nodata[rgb_bands[c] - 1] {
                 for (bit, &v) in bits.iter_mut().zip(band) {
                     *bit |= u8::from(f64::from(v) == nd) << c;
                 }
@@ -306,34 +399,14 @@ fn own_window(
         }
         let holes: Vec<usize> = (0..bits.len()).filter(|&i| bits[i] != 0).collect();
         if holes.len() > MAX_HOLES {
-            // An edge of no-data: GDAL's to cut.
             return Ok(None);
         }
         let mut raw = vec![0u8; rw * rh * 3];
         for (((px, &r), &g), &b) in raw.chunks_exact_mut(3).zip(r).zip(g).zip(b) {
             px.copy_from_slice(&[r, g, b]);
         }
-        let (fx, fy) = (x0 as f64, y0 as f64);
-        let at = |i: usize, j: usize| {
-            let (u, v) = (i as f64 + 0.5, j as f64 + 0.5);
-            (
-                a[0] + a[1] * u + a[2] * v - fx,
-                a[3] + a[4] * u + a[5] * v - fy,
-            )
-        };
-        // A source in Web Mercator or geographic coordinates, north up, keeps the axes.
-        let keeps_axes = a[2] == 0.0 && a[4] == 0.0;
-        let mut win = resample_square(&raw, (rw, rh), size, widen, at, keeps_axes);
-        if !holes.is_empty() && !fill_holes(&mut win, &raw, (rw, rh), &bits, &holes, widen, at) {
-            return Ok(None);
-        }
-        if fill_rgb.is_some() {
-            for (ok, px) in win.valid.iter_mut().zip(win.rgb.chunks_exact(3)) {
-                *ok &= !is_fill([px[0], px[1], px[2]], fill_rgb);
-            }
-        }
-        Ok(Some(win))
-    })
+        Ok(Some(Read { raw, bits, holes }))
+    }
 }
 
 /// Recomputes, channel by channel, the pixels of `win` whose kernels reach a source pixel

@@ -40,10 +40,6 @@ impl Histogram {
         self.sum_s += s;
         self.count += 1;
     }
-
-    pub fn count(&self) -> u64 {
-        self.count
-    }
 }
 
 /// How one located frame went, for the counters.
@@ -207,7 +203,8 @@ impl Stats {
         })
     }
 
-    /// The counters in the Prometheus text format.
+    /// The counters in the Prometheus text format. (Long: a flat list, one metric family
+    /// after another.)
     pub fn prometheus(&self) -> String {
         let mut out = String::new();
         family(&mut out, "skyfix_frames_total", "counter",

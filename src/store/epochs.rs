@@ -382,7 +382,11 @@ mod tests {
         assert!((six.sigma_m() - 6.0 / 2.447_746_830_680_816).abs() < 1e-12);
         assert!(check_map_accuracy(MAX_MAP_ACCURACY_M).is_ok());
         for bad in [0.0, -1.0, f64::NAN, f64::INFINITY, 10_000.5] {
-            assert_eq!(check_map_accuracy(bad).unwrap_err().exit_code(), 2, "{bad}");
+            assert_eq!(
+                check_map_accuracy(bad).unwrap_err().kind(),
+                crate::ErrorKind::InvalidValue,
+                "{bad}"
+            );
         }
     }
 }

@@ -17,14 +17,14 @@
 //!
 //! The connection is private: other modules ask for what they need through typed methods.
 
-pub mod containers;
-pub mod copy;
+pub(crate) mod containers;
+pub(crate) mod copy;
 pub mod embeddings;
-pub mod epochs;
-pub mod features;
-pub mod params;
-pub mod spatial;
-pub mod tiles;
+pub(crate) mod epochs;
+pub(crate) mod features;
+pub(crate) mod params;
+pub(crate) mod spatial;
+pub(crate) mod tiles;
 pub mod writer;
 
 use std::path::{Path, PathBuf};
@@ -33,12 +33,13 @@ use rusqlite::{Connection, OpenFlags};
 
 use crate::error::{Error, Result};
 
+pub use crate::imagery::TileFormat;
 pub use embeddings::ModelRow;
 pub use epochs::{
     EpochSummary, MapAccuracy, MosaicRow, ScaleCount, Summary, CE95_PER_SIGMA,
     DEFAULT_MAP_ACCURACY_M, MAX_MAP_ACCURACY_M,
 };
-pub use params::{GalleryParams, TileFormat};
+pub use params::GalleryParams;
 pub use spatial::NearTile;
 pub use tiles::{TileFilter, TileRow};
 
@@ -96,6 +97,7 @@ fn not_skyfix(path: &Path, why: impl ToString) -> Error {
     Error::NotSkyfixDb {
         path: path.to_path_buf(),
         why: why.to_string(),
+        kind: crate::error::ErrorKind::Unsupported,
     }
 }
 
@@ -213,6 +215,12 @@ impl Store {
     }
 
     /// Opens an existing gallery for reading.
+    /// Another read-only connection to this gallery (for a reader that keeps its own
+    /// statements, such as a cache on another thread).
+    pub fn reopen_read(&self) -> Result<Store> {
+        Store::open_read(&self.path)
+    }
+
     pub fn open_read(path: &Path) -> Result<Store> {
         match probe(path)? {
             Probe::New => Err(not_skyfix(

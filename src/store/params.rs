@@ -8,37 +8,9 @@ use super::Store;
 use crate::error::{Error, Result};
 use crate::geo;
 use crate::grid::Grid;
+use crate::imagery::TileFormat;
 use crate::mosaic::Resampling;
 use crate::named::Named;
-
-/// Tile image encoding inside the database.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum TileFormat {
-    Jpeg,
-    Png,
-    Webp,
-}
-
-crate::named_enum!(TileFormat { Jpeg => "jpeg", Png => "png", Webp => "webp" });
-
-impl TileFormat {
-    /// The name, also accepting `jpg`.
-    pub fn parse(s: &str) -> Option<Self> {
-        match s {
-            "jpg" => Some(TileFormat::Jpeg),
-            s => TileFormat::from_name(s),
-        }
-    }
-
-    /// File extension of the format (`jpg`, `png`, `webp`).
-    pub fn extension(self) -> &'static str {
-        match self {
-            TileFormat::Jpeg => "jpg",
-            TileFormat::Png => "png",
-            TileFormat::Webp => "webp",
-        }
-    }
-}
 
 /// Stored tile sides skyfix accepts, pixels.
 pub const OUT_PX: std::ops::RangeInclusive<u32> = 16..=4096;
@@ -210,7 +182,7 @@ impl Store {
         let Some(zoom) = get("zoom")? else {
             return Ok(None);
         };
-        let bad = |k: &str| Error::gallery(&self.path, format!("corrupt gallery parameter {k}"));
+        let bad = |k: &str| Error::corrupt(&self.path, format!("corrupt gallery parameter {k}"));
         let num = |k: &str| -> Result<f64> {
             get(k)?
                 .and_then(|v| v.parse::<f64>().ok())

@@ -10,9 +10,10 @@ use std::path::Path;
 use rusqlite::params;
 
 use super::params::{check_source, set_params};
-use super::{remove_files, GalleryParams, Store, TileFormat};
+use super::{remove_files, GalleryParams, Store};
 use crate::error::{Error, Result};
 use crate::geo::BBox;
+use crate::imagery::TileFormat;
 
 /// A tile ready to be stored.
 #[derive(Debug, Clone)]

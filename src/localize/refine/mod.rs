@@ -35,6 +35,7 @@ use crate::error::Error;
 
 mod features;
 mod fit;
+mod pass;
 mod refiner;
 mod stored;
 mod window;

@@ -2,7 +2,6 @@
 
 use std::collections::{HashMap, VecDeque};
 use std::path::PathBuf;
-use std::time::Instant;
 
 use image::{GrayImage, RgbImage};
 use opencv::core::{self, Ptr};
@@ -11,9 +10,10 @@ use super::features::{
     Features, GUIDED_CONTRAST, GUIDED_FEATURES, SIFT_CONTRAST, SIFT_EDGE, SIFT_FEATURES,
     SIFT_LAYERS, SIFT_SIGMA,
 };
-use super::window::{window_side, CachedWindow, Sources, WindowKey, WindowSource};
+use super::pass::Pass;
+use super::window::{window_side, CachedWindow, Sources, WindowKey};
 use super::window_fit::Placement;
-use super::{cv, Attempt, RefineOptions, Refinement, Stop, StoredFeatures, Target};
+use super::{cv, Attempt, RefineOptions, Refinement, StoredFeatures, Target};
 use crate::error::{Error, Result};
 use crate::geo;
 use crate::localize::query::Prepared;
@@ -27,10 +27,6 @@ const UNKNOWN_FOOTPRINT_PX: f64 = 800.0;
 /// A photo is nadir (a similarity fits it) when its gimbal pitch is within this many
 /// degrees of -90.
 const NADIR_TOLERANCE_DEG: f64 = 15.0;
-
-/// A fit with this many times `min_inliers` is clearly beyond chance (chance fits have 6-8
-/// inliers on every set measured): the candidates after it are not tried.
-const CLEAR_FIT_FACTOR: usize = 2;
 
 /// Another window's fit is a rival place when it puts the photo farther than this many of
 /// the winner's sigmas and this many window pixels from the winner's position.
@@ -154,107 +150,48 @@ impl Refiner {
         tile_image: &mut dyn FnMut(i64) -> Result<RgbImage>,
         o: &RefineOptions,
     ) -> Result<Attempt> {
-        let t0 = Instant::now();
         let res_m = self.windows_res_m(targets, zoom);
         let mut q = self.photo_side(p, res_m)?;
-        let mut tried: Vec<(f64, f64, f64)> = Vec::new();
-        let mut best: Option<Refinement> = None;
-        let (mut best_inliers, mut cached, mut from_store, mut stopped) = (0, 0, 0, None);
-        // The slowest window so far predicts the next one's cost.
-        let mut window_ms: f64 = 0.0;
-        let mut list: Vec<Target> = targets.iter().take(o.candidates).cloned().collect();
-        // The candidates; a target after them is the re-centred one.
-        let candidates = list.len();
-        // The best sub-threshold placement: (inliers, where, the candidate it came from).
-        let mut near: Option<(usize, Placement, usize)> = None;
-        let mut recentred = false;
-        // Every window's fit: (inliers, where it puts the photo), for the rival place.
-        let mut seen: Vec<(usize, (f64, f64))> = Vec::new();
-        let mut i = 0;
+        let mut pass = Pass::new(targets, o);
         let side_of = |t: &Target, q: &PhotoSide| {
             window_side(
                 (t.width_m * o.window_factor)
                     .max(q.footprint_long.map_or(0.0, |l| FOOTPRINT_MARGIN * l)),
             )
         };
-        loop {
-            if i == list.len() {
-                // Nothing fitted well enough: one more window, centred where the best weak
-                // fit put the photo, so that all of the photo can match (the window of a
-                // candidate tile tens of metres off cuts part of it off), and matched as
-                // guided by that fit where the footprint is known (denser features, each
-                // paired only near where the fit puts it).
-                let Some((_, pl, from)) = near.take().filter(|_| best.is_none()) else {
-                    break;
-                };
-                let t = &list[from];
-                let side_m = side_of(t, &q);
-                let Some(r) = self.recentred(t, pl, side_m, &tried) else {
-                    break;
-                };
-                list.push(r);
-            }
-            let t = &list[i];
-            i += 1;
-            let side_m = side_of(t, &q);
+        while let Some(i) = pass.next_index().or_else(|| {
+            // Nothing fitted well enough: one more window, centred where the best weak
+            // fit put the photo, so that all of the photo can match (the window of a
+            // candidate tile tens of metres off cuts part of it off), and matched as
+            // guided by that fit where the footprint is known (denser features, each
+            // paired only near where the fit puts it).
+            let (pl, from) = pass.weak_placement()?;
+            let t = &pass.list[from];
+            let r = self.recentred(t, pl, side_of(t, &q), &pass.tried)?;
+            pass.list.push(r);
+            pass.next_index()
+        }) {
+            let t = pass.list[i].clone();
+            let side_m = side_of(&t, &q);
             // A guided window matches differently from the unguided one it lies in.
-            if t.guide.is_none() && near_tried(&tried, t.lat, t.lon, side_m) {
+            if t.guide.is_none() && near_tried(&pass.tried, t.lat, t.lon, side_m) {
                 continue;
             }
-            let elapsed = t0.elapsed().as_secs_f64() * 1e3;
-            if !tried.is_empty() && o.budget_ms.is_some_and(|b| elapsed + window_ms > b) {
-                stopped = Some(Stop::Budget);
+            let started = pass.elapsed_ms();
+            if pass.over_budget(started, o) {
                 break;
             }
-            tried.push((t.lat, t.lon, side_m));
-            recentred = i > candidates;
+            pass.trying(i, t.lat, t.lon, side_m);
             // Guided matching needs the footprint (it predicts where features go).
             let guided = t.guide.zip(q.gsd);
-            let source = self.window_features(t, side_m, zoom, o, tile_image, guided.is_some())?;
-            cached += usize::from(source == WindowSource::Cache);
-            from_store += usize::from(source == WindowSource::Stored);
-            let wf = self.match_window(&mut q, t, guided, p, o)?;
-            let (inliers, r, placed) = (wf.inliers, wf.refinement, wf.placement);
-            if let Some(at) = wf.at {
-                seen.push((inliers, at));
-            }
-            if let Some(at) = placed {
-                if near.as_ref().is_none_or(|(n, _, _)| inliers > *n) {
-                    near = Some((inliers, at, i - 1));
-                }
-            }
-            window_ms = window_ms.max(t0.elapsed().as_secs_f64() * 1e3 - elapsed);
-            best_inliers = best_inliers.max(inliers);
-            if let Some(r) = r {
-                if best.as_ref().is_none_or(|b| r.inliers > b.inliers) {
-                    best = Some(r);
-                }
-            }
-            if t.guide.is_some() {
-                // A guided window decides: the unguided ones find nothing the guide missed.
-                break;
-            }
-            if best
-                .as_ref()
-                .is_some_and(|b| b.inliers >= CLEAR_FIT_FACTOR * o.min_inliers)
-            {
-                stopped = Some(Stop::ClearFit);
+            let source = self.window_features(&t, side_m, zoom, o, tile_image, guided.is_some())?;
+            let wf = self.match_window(&mut q, &t, guided, p, o)?;
+            pass.record(i, source, wf, started);
+            if pass.decided(&t, o) {
                 break;
             }
         }
-        if let Some(b) = best.as_mut() {
-            b.rival_inliers = rival_inliers(b, &seen);
-        }
-        Ok(Attempt {
-            windows: tried.len(),
-            cached_windows: cached,
-            stored_windows: from_store,
-            best_inliers,
-            ms: t0.elapsed().as_secs_f64() * 1e3,
-            stopped,
-            recentred,
-            result: best,
-        })
+        Ok(pass.attempt(rival_inliers))
     }
 }
 

@@ -215,6 +215,7 @@ struct Plan {
 /// The grid of an epoch: the windows' resolution (the gallery zoom's, or twice the mosaic's
 /// where that is coarser), blocks over the epoch's tiles widened by half the window of its
 /// widest tile (`window_factor` widths) or of `max_window_px` pixels, whichever is wider.
+/// (Long: the resolution, reach and block grid are one derivation from the epoch's rows.)
 fn plan_epoch(store: &Store, label: &str, zoom: u8, paths: &[PathBuf]) -> Result<Plan> {
     let db = &store.path;
     let id = store.epoch_id(label)?.ok_or_else(|| {
@@ -396,6 +397,7 @@ pub fn make_features(
         return Err(Error::NotSkyfixDb {
             path: db.to_path_buf(),
             why: "no such gallery (build one with skyfix build)".into(),
+            kind: crate::error::ErrorKind::NotFound,
         });
     }
     let plans = plan_features(db, epochs, replace)?;
@@ -473,8 +475,7 @@ pub struct StoredFeatures {
 
 impl StoredFeatures {
     /// The gallery's complete feature grids; None when it has none.
-    pub fn open(db: &Path) -> Result<Option<StoredFeatures>> {
-        let store = Store::open_read(db)?;
+    pub fn open(store: Store) -> Result<Option<StoredFeatures>> {
         let grids: HashMap<String, FeatureGrid> = store
             .feature_grids()?
             .into_iter()
