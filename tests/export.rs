@@ -13,17 +13,19 @@ use crate::util::{self, Env};
 /// The whole world: the export covers what the mosaics cover.
 const WORLD: &str = "--bbox=-180,-85,180,85";
 
-fn gdalinfo(p: &Path) -> Value {
-    let out = Command::new("gdalinfo")
-        .arg("-json")
-        .arg(p)
-        .output()
-        .unwrap();
+/// The output of a tool that must succeed.
+fn succeeds(cmd: &mut Command) -> std::process::Output {
+    let out = cmd.output().unwrap();
     assert!(
         out.status.success(),
-        "{}",
+        "{cmd:?}: {}",
         String::from_utf8_lossy(&out.stderr)
     );
+    out
+}
+
+fn gdalinfo(p: &Path) -> Value {
+    let out = succeeds(Command::new("gdalinfo").arg("-json").arg(p));
     assert!(
         !String::from_utf8_lossy(&out.stderr).contains("Warning"),
         "GDAL warns: {}",
@@ -170,16 +172,7 @@ fn mbtiles_and_geopackage_open_in_gdal() {
         for z,x,y,d in sqlite3.connect(sys.argv[1]).execute('SELECT zoom_level,tile_column,\
         tile_row,tile_data FROM tiles ORDER BY zoom_level,tile_column,tile_row'):\n \
         h.update(b'%d%d%d'%(z,x,y)+d)\nprint(h.hexdigest().upper())";
-    let out = std::process::Command::new("python3")
-        .args(["-c", py])
-        .arg(&mb)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = succeeds(Command::new("python3").args(["-c", py]).arg(&mb));
     assert_eq!(
         meta["agg_tiles_hash"],
         String::from_utf8_lossy(&out.stdout).trim()

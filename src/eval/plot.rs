@@ -143,15 +143,9 @@ pub fn sdm_curve(r: &EvalReport, path: &Path) -> Result<()> {
             let pts = curve.iter().enumerate().map(|(i, v)| ((i + 1) as f64, *v));
             c.draw_series(LineSeries::new(pts, colour.stroke_width(2)))?
                 .label(name)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+                .legend(line_mark(colour));
         }
-        c.configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .label_font(("sans-serif", 15))
-            .border_style(BLACK)
-            .background_style(WHITE.mix(0.9))
-            .draw()?;
-        Ok(())
+        legend(&mut c, SeriesLabelPosition::UpperRight)
     })
 }
 
@@ -180,6 +174,25 @@ pub fn error_cdf(r: &EvalReport, path: &Path) -> Result<()> {
             draw_cdf(&mut c, &series, 0.0, max)
         })
     }
+}
+
+/// The legend's mark of a line series.
+fn line_mark(colour: RGBColor) -> impl Fn((i32, i32)) -> PathElement<(i32, i32)> {
+    move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour)
+}
+
+/// Draws a chart's legend at `at`.
+fn legend<'a, 'b: 'a, CT: plotters::coord::CoordTranslate>(
+    c: &mut ChartContext<'a, BitMapBackend<'b>, CT>,
+    at: SeriesLabelPosition,
+) -> std::result::Result<(), Box<dyn std::error::Error>> {
+    c.configure_series_labels()
+        .position(at)
+        .label_font(("sans-serif", 15))
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.9))
+        .draw()?;
+    Ok(())
 }
 
 type Chart<'a, 'b, X> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<X, RangedCoordf64>>;
@@ -228,15 +241,9 @@ where
         pts.push((hi, 1.0));
         c.draw_series(LineSeries::new(pts, colour.stroke_width(2)))?
             .label(name)
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+            .legend(line_mark(colour));
     }
-    c.configure_series_labels()
-        .position(SeriesLabelPosition::LowerRight)
-        .label_font(("sans-serif", 15))
-        .border_style(BLACK)
-        .background_style(WHITE.mix(0.9))
-        .draw()?;
-    Ok(())
+    legend(c, SeriesLabelPosition::LowerRight)
 }
 
 /// Observed share of fixes within k sigma against the stated model's, per kind of fix:
@@ -270,20 +277,14 @@ pub fn reliability(r: &EvalReport, path: &Path) -> Result<()> {
                 .collect();
             ch.draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))?
                 .label(format!("{name} ({})", g.fixes))
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+                .legend(line_mark(colour));
             ch.draw_series(
                 pts.into_iter()
                     .skip(1)
                     .map(|p| Circle::new(p, 3, colour.filled())),
             )?;
         }
-        ch.configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .label_font(("sans-serif", 15))
-            .border_style(BLACK)
-            .background_style(WHITE.mix(0.9))
-            .draw()?;
-        Ok(())
+        legend(&mut ch, SeriesLabelPosition::UpperLeft)
     })
 }
 
@@ -480,13 +481,7 @@ fn draw_fixes<'a, 'b: 'a>(
     }))?
     .label("fix")
     .legend(|(x, y)| Cross::new((x + 10, y), 5, VERMILLION.stroke_width(2)));
-    c.configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .label_font(("sans-serif", 14))
-        .border_style(BLACK)
-        .background_style(WHITE.mix(0.85))
-        .draw()?;
-    Ok(())
+    legend(c, SeriesLabelPosition::UpperRight)
 }
 
 /// The truths, fixes and error lines as a GeoJSON FeatureCollection (RFC 7946, lon/lat),
