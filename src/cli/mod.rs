@@ -273,10 +273,13 @@ impl Bar {
         if self.pb.is_hidden() {
             self.pb
                 .set_draw_target(indicatif::ProgressDrawTarget::stderr());
-            if total == 0 {
-                self.pb
-                    .enable_steady_tick(std::time::Duration::from_millis(200));
-            }
+        }
+        // A spinner turns on its own; a bar moves with its work.
+        if total == 0 {
+            self.pb
+                .enable_steady_tick(std::time::Duration::from_millis(200));
+        } else {
+            self.pb.disable_steady_tick();
         }
     }
 
