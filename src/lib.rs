@@ -53,6 +53,8 @@
 
 // The module docs name their internals too (`cargo doc --document-private-items`).
 #![allow(rustdoc::private_intra_doc_links)]
+// Every type the public API hands out can be named by its user.
+#![warn(unnameable_types)]
 
 pub mod adapt;
 pub mod build;

@@ -302,18 +302,18 @@ fn resolve_params(
         .map(|m| m.bbox)
         .reduce(|a, b| a.union(&b))
         .expect("at least one mosaic");
+    // A zoom chosen from the mosaic takes its tile side from that zoom; a given one, 768 px.
+    let (zoom, tile_px) = match o.zoom {
+        None if o.auto_zoom => {
+            let z = plan::auto_zoom(mosaics);
+            (z, plan::auto_tile_px(z))
+        }
+        z => (z.unwrap_or(20), DEFAULT_TILE_PX),
+    };
     Ok(GalleryParams {
-        zoom: o.zoom.unwrap_or(if o.auto_zoom {
-            plan::auto_zoom(mosaics)
-        } else {
-            20
-        }),
+        zoom,
         spacing_m: o.spacing_m.unwrap_or(20.0),
-        tile_px: o.tile_px.unwrap_or(if o.auto_zoom && o.zoom.is_none() {
-            plan::auto_tile_px(plan::auto_zoom(mosaics))
-        } else {
-            DEFAULT_TILE_PX
-        }),
+        tile_px: o.tile_px.unwrap_or(tile_px),
         out_px: o.out_px.unwrap_or(256),
         format: o.format.unwrap_or(TileFormat::Jpeg),
         resampling: o.resampling.unwrap_or(Resampling::Cubic),

@@ -6,14 +6,47 @@
 use image::{Rgb, RgbImage};
 
 use crate::error::Result;
-use crate::geo;
+use crate::geo::{self, BBox};
 use crate::store::{Store, TileFilter, TileRow};
 
 /// Most tiles decoded for one background.
 const MAX_DECODED: usize = 4000;
 
-/// The view: plot pixels of `w` x `h` spanning metres `x0..x1` east and `y0..y1` north of
-/// (`lat0`, `lon0`).
+/// The map's frame: metres east/north of a centre (`lat0`, `lon0`).
+#[derive(Debug, Clone, Copy)]
+pub struct Frame {
+    pub lat0: f64,
+    pub lon0: f64,
+    mx: f64,
+    my: f64,
+}
+
+impl Frame {
+    /// The frame centred on `bb`.
+    pub fn of(bb: &BBox) -> Frame {
+        Frame::at(
+            (bb.min_lat + bb.max_lat) / 2.0,
+            (bb.min_lon + bb.max_lon) / 2.0,
+        )
+    }
+
+    pub fn at(lat0: f64, lon0: f64) -> Frame {
+        Frame {
+            lat0,
+            lon0,
+            mx: geo::metres_per_deg_lon(lat0),
+            my: geo::metres_per_deg_lat(lat0),
+        }
+    }
+
+    /// (east, north) metres of a position.
+    pub fn xy(&self, lat: f64, lon: f64) -> (f64, f64) {
+        ((lon - self.lon0) * self.mx, (lat - self.lat0) * self.my)
+    }
+}
+
+/// The view: plot pixels of `w` x `h` spanning metres `x0..x1` east and `y0..y1` north in
+/// `frame`.
 #[derive(Debug, Clone, Copy)]
 pub struct View {
     pub w: u32,
@@ -22,18 +55,13 @@ pub struct View {
     pub x1: f64,
     pub y0: f64,
     pub y1: f64,
-    pub lat0: f64,
-    pub lon0: f64,
+    pub frame: Frame,
 }
 
 impl View {
     /// The pixel rectangle (left, top, right, bottom; may lie outside) of a tile.
     fn rect(&self, t: &TileRow) -> (i64, i64, i64, i64) {
-        let (mx, my) = (
-            geo::metres_per_deg_lon(self.lat0),
-            geo::metres_per_deg_lat(self.lat0),
-        );
-        let (cx, cy) = ((t.lon - self.lon0) * mx, (t.lat - self.lat0) * my);
+        let (cx, cy) = self.frame.xy(t.lat, t.lon);
         let half = t.width_m / 2.0;
         let px = |x: f64| ((x - self.x0) / (self.x1 - self.x0) * f64::from(self.w)).round() as i64;
         let py = |y: f64| ((self.y1 - y) / (self.y1 - self.y0) * f64::from(self.h)).round() as i64;
@@ -146,8 +174,7 @@ mod tests {
             x1: 50.0,
             y0: -25.0,
             y1: 25.0,
-            lat0: 40.0,
-            lon0: -100.0,
+            frame: Frame::at(40.0, -100.0),
         }
     }
 

@@ -14,10 +14,10 @@ use plotters::coord::ranged1d::ValueFormatter;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
-use super::backdrop::{self, View};
+use super::backdrop::{self, Frame, View};
 use super::run::EvalReport;
 use crate::error::{Error, Result};
-use crate::geo::{self, BBox};
+use crate::geo::BBox;
 use crate::store::Store;
 
 const W: u32 = 900;
@@ -330,30 +330,6 @@ pub struct Imagery<'a> {
     pub epoch: Option<String>,
 }
 
-/// The map's frame: metres east/north of the footprint's centre (`lat0`, `lon0`).
-struct Frame {
-    lat0: f64,
-    lon0: f64,
-    mx: f64,
-    my: f64,
-}
-
-impl Frame {
-    fn of(bb: &BBox) -> Frame {
-        let lat0 = (bb.min_lat + bb.max_lat) / 2.0;
-        Frame {
-            lat0,
-            lon0: (bb.min_lon + bb.max_lon) / 2.0,
-            mx: geo::metres_per_deg_lon(lat0),
-            my: geo::metres_per_deg_lat(lat0),
-        }
-    }
-
-    fn xy(&self, lat: f64, lon: f64) -> (f64, f64) {
-        ((lon - self.lon0) * self.mx, (lat - self.lat0) * self.my)
-    }
-}
-
 /// A circle of `r` metres around `c`, as a closed path.
 fn ring(c: (f64, f64), r: f64) -> Vec<(f64, f64)> {
     (0..=48)
@@ -418,8 +394,7 @@ pub fn map(
             x1,
             y0,
             y1,
-            lat0: f.lat0,
-            lon0: f.lon0,
+            frame: f,
         };
         let bg = match (imagery, &epoch) {
             (Some(i), Some(e)) => backdrop::render(i.store, e, &view)?,

@@ -273,11 +273,11 @@ fn mean(v: impl Iterator<Item = f64>) -> f64 {
     }
 }
 
-/// Aggregates of `rows`: recall, AP, SDM, SDM-m, MA and the error statistics. Shared by the
-/// evaluation and anyone recomputing a report's aggregates from its rows.
 /// A query's SDM@K and SDM-m@K for K = 1..=depth.
 pub type Curves = (Vec<f64>, Vec<f64>);
 
+/// Aggregates of `rows`: recall, AP, SDM, SDM-m, MA and the error statistics. Shared by the
+/// evaluation and anyone recomputing a report's aggregates from its rows.
 pub fn aggregate(rows: &[Row], depth: usize, curves: &[Curves]) -> Aggregates {
     let mean_curve = |of: fn(&Curves) -> &Vec<f64>| -> Vec<f64> {
         (0..depth)
@@ -582,7 +582,6 @@ impl Judge<'_> {
             error: e.to_string(),
         };
         for batch in queries.chunks(EVAL_BATCH) {
-            // Failures are reported in query order, whichever step they come from.
             let (mut ready, mut lost) = (Vec::new(), Vec::new());
             for (i, q) in batch.iter().enumerate() {
                 match self.prepare(loc, q) {

@@ -16,14 +16,14 @@
 //! against the photo (SIFT, RANSAC); a verified fit replaces the fused position, heading and
 //! uncertainty (`refined: true`), the fused one stays in `retrieval`.
 
-pub(crate) mod accuracy;
+pub mod accuracy;
 mod finish;
 mod fix;
 pub(crate) mod fuse;
 pub mod photo;
 pub mod query;
 pub mod refine;
-pub(crate) mod rerank;
+pub mod rerank;
 pub mod track;
 pub mod validate;
 pub mod verify;

@@ -19,7 +19,7 @@ pub(crate) mod metrics;
 pub(crate) mod queue;
 mod routes;
 pub mod stream;
-pub(crate) mod telemetry;
+pub mod telemetry;
 pub(crate) mod watch;
 
 use std::net::{SocketAddr, TcpListener};

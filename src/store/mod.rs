@@ -34,14 +34,16 @@ use rusqlite::{Connection, OpenFlags};
 use crate::error::{Error, Result};
 
 pub use crate::imagery::TileFormat;
+pub use copy::Copied;
 pub use embeddings::ModelRow;
 pub use epochs::{
-    EpochSummary, MapAccuracy, MosaicRow, ScaleCount, Summary, CE95_PER_SIGMA,
+    EpochFeatureSummary, EpochSummary, MapAccuracy, MosaicRow, ScaleCount, Summary, CE95_PER_SIGMA,
     DEFAULT_MAP_ACCURACY_M, MAX_MAP_ACCURACY_M,
 };
+pub use features::{FeatureCounts, FeatureGrid};
 pub use params::GalleryParams;
 pub use spatial::NearTile;
-pub use tiles::{TileFilter, TileRow};
+pub use tiles::{ScaleWidth, TileFilter, TileRow};
 
 /// `PRAGMA application_id` of a skyfix gallery ("SKYF").
 pub const APPLICATION_ID: i32 = 0x534B_5946;
