@@ -11,6 +11,16 @@
 #                                             # R@1 only (no refinement, no fix errors)
 #
 # SETS (naip2015 naip2020 xbd2011) and HEADINGS (north random) pick what is evaluated;
+# KINDS picks the query kinds (default "plain camera rectified"): plain squares cut from
+# the mosaic; camera: the same positions and headings shot through `cut-queries`' camera
+# (CAMERA_FLAGS, default tilt up to 10 degrees, footprint told within 15%, photometric
+# jitter), evaluated with each query's told footprint, the field of view and
+# `--max-tilt-deg $MAX_TILT` (20: the localizer then fits the camera's pose where the
+# matches show tilt); rectified: the
+# camera's frames at random headings draped north-up with black no-data corners, evaluated
+# with heading 0 (also evaluated: the unrectified random-heading frames with their headings
+# known, "random, known", the pair the rectified frames compare with). The camera kinds
+# are evaluated on the adapted galleries only.
 # SEEDS lists the `adapt --seed`s fitted on copies of each base gallery (1, adapt's default,
 # is <gallery>.adapted.sqlite, seed S <gallery>.adapted-sS.sqlite); NO_REFINE=1 evaluates
 # with --no-refine, REFINE_BUDGET_MS=0 refines without a time budget (fix errors that do
@@ -36,6 +46,11 @@ N=${N:-40}
 SEED=${SEED:-7}
 SETS=${SETS:-naip2015 naip2020 xbd2011}
 HEADINGS=${HEADINGS:-north random}
+KINDS=${KINDS:-plain camera rectified}
+CAMERA_FLAGS=${CAMERA_FLAGS:---tilt-deg 10 --footprint-error 15 --photometric}
+HFOV=${HFOV:-70}
+# The camera sets' evaluation is told the camera may lean this far (--max-tilt-deg).
+MAX_TILT=${MAX_TILT:-20}
 SEEDS=${SEEDS:-1}
 REFINE=()
 [ -n "${NO_REFINE:-}" ] && REFINE=(--no-refine)
@@ -70,22 +85,78 @@ gallery() {
     done
 }
 
-# queries SET MOSAIC GALLERY HEADING: cuts N queries (kept between runs).
+# queries SET MOSAIC GALLERY HEADING [KIND]: cuts N queries (kept between runs).
 queries() {
-    local dir="$O/q_$1_$4"
+    local kind=${5:-plain} dir="$O/q_$1_$4" flags=()
+    case $kind in
+        camera) dir+=_camera; read -ra flags <<<"$CAMERA_FLAGS --hfov-deg $HFOV" ;;
+        rectified) dir+=_rectified; read -ra flags <<<"$CAMERA_FLAGS --hfov-deg $HFOV --rectified" ;;
+    esac
     [ -f "$dir/cut.json" ] || {
         rm -rf "$dir"
         $S cut-queries --mosaic "$2" --db "$O/$3.base.sqlite" --n "$N" --heading "$4" \
-            --seed "$SEED" -o "$dir" --json > "$O/cut.tmp.json"
+            --seed "$SEED" "${flags[@]}" -o "$dir" --json > "$O/cut.tmp.json"
         mv "$O/cut.tmp.json" "$dir/cut.json"
     }
     echo "$dir"
 }
 
-# evaluate SET MOSAIC GALLERY
+# evaluate SET MOSAIC GALLERY: every kind asked for.
 evaluate() {
+    case " $SETS " in *" $1 "*) ;; *) return 0 ;; esac
+    case " $KINDS " in *" plain "*) evaluate_plain "$@" ;; esac
+    case " $KINDS " in *" camera "*) evaluate_camera "$@" ;; esac
+    case " $KINDS " in *" rectified "*) evaluate_rectified "$@" ;; esac
+    return 0
+}
+
+# eval_one OUT DIR GALLERY ARGS...: one evaluation (kept between runs).
+eval_one() {
+    local out=$1 dir=$2 db=$3
+    shift 3
+    # eval exits non-zero when some queries could not be located; its report is written
+    # (and counts them), so only a missing report stops the run.
+    [ -f "$out" ] || $S eval --db "$db" --queries "$dir/queries.csv" \
+        --headings "$dir/headings.csv" "$@" "${REFINE[@]}" --json "$out" --quiet > /dev/null \
+        || [ -f "$out" ]
+}
+
+# The adapted galleries (the camera kinds are evaluated on them only).
+adapted_galleries() { for m in "${GALLERIES[@]}"; do [ "$m" = base ] || echo "$m"; done; }
+
+# evaluate_camera SET MOSAIC GALLERY: the camera's frames, each with its told footprint.
+evaluate_camera() {
+    local set=$1 mosaic=$2 g=$3 heading dir model
+    for heading in $HEADINGS; do
+        dir=$(queries "$set" "$mosaic" "$g" "$heading" camera)
+        local mode=(--known-headings)
+        [ "$heading" = random ] && mode=(--rotations 8)
+        for model in $(adapted_galleries); do
+            eval_one "$O/${set}_${model}_${heading}_camera.json" "$dir" "$O/$g.$model.sqlite" \
+                --footprints "$dir/footprints.csv" --hfov-deg "$HFOV" --max-tilt-deg "$MAX_TILT" \
+                "${mode[@]}"
+            if [ "$heading" = random ]; then
+                eval_one "$O/${set}_${model}_known_camera.json" "$dir" "$O/$g.$model.sqlite" \
+                    --footprints "$dir/footprints.csv" --hfov-deg "$HFOV" \
+                    --max-tilt-deg "$MAX_TILT" --known-headings
+            fi
+        done
+    done
+}
+
+# evaluate_rectified SET MOSAIC GALLERY: random-heading frames rectified north-up.
+evaluate_rectified() {
+    local set=$1 mosaic=$2 g=$3 dir model
+    dir=$(queries "$set" "$mosaic" "$g" random rectified)
+    for model in $(adapted_galleries); do
+        eval_one "$O/${set}_${model}_known_rectified.json" "$dir" "$O/$g.$model.sqlite" \
+            --footprints "$dir/footprints.csv" --known-headings
+    done
+}
+
+# evaluate_plain SET MOSAIC GALLERY: squares cut from the mosaic.
+evaluate_plain() {
     local set=$1 mosaic=$2 g=$3
-    case " $SETS " in *" $set "*) ;; *) return 0 ;; esac
     for heading in $HEADINGS; do
         local dir
         dir=$(queries "$set" "$mosaic" "$g" "$heading")
@@ -94,10 +165,8 @@ evaluate() {
         local mode=(--known-headings)
         [ "$heading" = random ] && mode=(--rotations 8)
         for model in "${GALLERIES[@]}"; do
-            local out="$O/${set}_${model}_${heading}.json"
-            [ -f "$out" ] || $S eval --db "$O/$g.$model.sqlite" --queries "$dir/queries.csv" \
-                --headings "$dir/headings.csv" --footprint-m "$fp" "${mode[@]}" \
-                "${REFINE[@]}" --json "$out" --quiet > /dev/null
+            eval_one "$O/${set}_${model}_${heading}.json" "$dir" "$O/$g.$model.sqlite" \
+                --footprint-m "$fp" "${mode[@]}"
         done
     done
 }
@@ -116,23 +185,43 @@ evaluate naip2015 "$(naip 2015)" naip
 evaluate naip2020 "$(naip 2020)" naip
 evaluate xbd2011 "$D/xbd_joplin/joplin-tornado_00000000_post.tif" xbd
 
-python3 - "$O" "$MODEL" "$SETS" "$HEADINGS" "${GALLERIES[*]}" <<'EOF'
+python3 - "$O" "$MODEL" "$SETS" "$HEADINGS" "${GALLERIES[*]}" "$KINDS" <<'EOF'
 import json, sys, os
 o, model = sys.argv[1], sys.argv[2]
 sets_on, headings, galleries = sys.argv[3].split(), sys.argv[4].split(), sys.argv[5].split()
+kinds = sys.argv[6].split()
 sets = [("naip2015", "NAIP 2009+2010+2014 gallery, 2015 queries"),
         ("naip2020", "NAIP 2009+2010+2014 gallery, 2020 queries"),
         ("xbd2011", "xBD Joplin 2009 QuickBird gallery, 2011 WorldView-2 queries")]
-print("| queries | heading | model | R@1 | R@10 | refined | median fix error | p90 | ms/query |")
-print("|---|---|---|---|---|---|---|---|---|")
+mode = {"north": "known (north-up)", "random": "random, 8 tried", "known": "random, known"}
+# (kind, heading mode, file suffix) in the table's order.
+runs = [("plain", h, "") for h in headings]
+runs += [("camera", h, "_camera") for h in headings]
+runs += [("camera", "known", "_camera")] if "random" in headings else []
+runs += [("rectified", "known", "_rectified")]
+print("| queries | kind | heading | model | located | R@1 | R@10 | refined | within 5 m "
+      "| within 10 m | median fix error | p90 | within 2 sigma | ms/query |")
+print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 for s, label in [(s, label) for s, label in sets if s in sets_on]:
-    for h in headings:
+    for kind, h, suffix in runs:
+        if kind not in kinds:
+            continue
         for m in galleries:
-            r = json.load(open(os.path.join(o, f"{s}_{m}_{h}.json")))
-            e = r["error_m"]
-            print(f"| {label} | {'known (north-up)' if h == 'north' else 'random, 8 tried'} "
+            f = os.path.join(o, f"{s}_{m}_{h}{suffix}.json")
+            if not os.path.exists(f):
+                continue
+            r = json.load(open(f))
+            e, ma = r["error_m"], r["ma_fused"]
+            # Shares over all queries: one that could not be located is a miss.
+            f = r["evaluated"] / r["queries"]
+            cal = (r.get("calibration") or {}).get("all") or {}
+            two = cal.get("within_2_sigma")
+            print(f"| {label} | {kind} | {mode[h]} "
                   f"| {model if m == 'base' else model + ', ' + m.replace('-s', ', seed ')} "
-                  f"| {100 * r['recall']['1']:.1f}% | {100 * r['recall']['10']:.1f}% "
-                  f"| {100 * r['refined_share']:.0f}% | {e['median']:.1f} m | {e['p90']:.1f} m "
-                  f"| {r['ms_per_query']:.0f} |")
+                  f"| {r['evaluated']}/{r['queries']} "
+                  f"| {100 * f * r['recall']['1']:.1f}% | {100 * f * r['recall']['10']:.1f}% "
+                  f"| {100 * f * r['refined_share']:.0f}% | {100 * f * ma['5']:.0f}% "
+                  f"| {100 * f * ma['10']:.0f}% "
+                  f"| {e['median']:.1f} m | {e['p90']:.1f} m "
+                  f"| {'-' if two is None else f'{100 * two:.0f}%'} | {r['ms_per_query']:.0f} |")
 EOF

@@ -5,6 +5,12 @@ use std::path::Path;
 
 use crate::util::{self, Env};
 
+/// Floors of the camera sets on xBD (20 queries each; measured 2026-12-24: camera R@1 0.60
+/// and 90% of fixes within 2 sigma, rectified R@1 0.65; the plain north-up set 0.70).
+const CAMERA_R1_FLOOR: f64 = 0.45;
+const RECTIFIED_R1_FLOOR: f64 = 0.5;
+const CAMERA_WITHIN_2_SIGMA: f64 = 0.75;
+
 fn rows(csv: &Path) -> Vec<Vec<String>> {
     std::fs::read_to_string(csv)
         .unwrap()
@@ -132,6 +138,145 @@ fn cut_queries_writes_a_set_that_eval_reads() {
     assert!(err.contains("no embeddings"), "{err}");
 }
 
+/// The camera: the same centres and headings as the plain set of a seed, a camera.csv and
+/// a footprints.csv whose told footprints stay within the error asked for, tilted frames
+/// that differ from the plain squares, and rectified frames on a larger north-up canvas
+/// with black corners; eval reads the footprints.
+#[test]
+fn cut_queries_camera_shoots_photos_with_their_truth() {
+    let env = Env::new();
+    let db = util::small_naip_gallery(&env, 2009, "16", "500");
+    let m2020 = util::naip(2020);
+    let cut = |out: &str, extra: &[&str]| {
+        let mut a = vec![
+            "cut-queries",
+            "--mosaic",
+            &m2020,
+            "--db",
+            &db,
+            "--n",
+            "5",
+            "--px",
+            "96",
+            "--heading",
+            "random",
+            "--seed",
+            "5",
+            "-o",
+            out,
+            "--json",
+        ];
+        a.extend(extra);
+        env.json_lines(&a).remove(0)
+    };
+    cut("plain", &[]);
+    let r = cut(
+        "cam",
+        &[
+            "--tilt-deg",
+            "10",
+            "--footprint-error",
+            "15",
+            "--photometric",
+            "--distortion",
+            "-0.1,0.01",
+            "--blur",
+            "0.6",
+            "--jpeg-quality",
+            "80",
+        ],
+    );
+    assert_eq!(r["camera"]["tilt_deg"], 10.0);
+    let footprint = r["footprint_m"].as_f64().unwrap();
+    let hfov = r["camera"]["hfov_deg"].as_f64().unwrap();
+    let altitude = r["camera"]["altitude_m"].as_f64().unwrap();
+    assert!((2.0 * altitude * (hfov.to_radians() / 2.0).tan() - footprint).abs() < 1e-6);
+    assert!(!env.path("plain/camera.csv").exists());
+    let (pq, cq) = (
+        rows(&env.path("plain/queries.csv")),
+        rows(&env.path("cam/queries.csv")),
+    );
+    assert_eq!(pq, cq, "the camera keeps the seed's centres");
+    assert_eq!(
+        rows(&env.path("plain/headings.csv")),
+        rows(&env.path("cam/headings.csv"))
+    );
+    let cams = rows(&env.path("cam/camera.csv"));
+    let told = rows(&env.path("cam/footprints.csv"));
+    assert_eq!((cams.len(), told.len()), (5, 5));
+    let num = |s: &String| s.parse::<f64>().unwrap();
+    assert!(cams
+        .iter()
+        .any(|c| num(&c[4]).abs() > 1.0 || num(&c[5]).abs() > 1.0));
+    for (i, (c, t)) in cams.iter().zip(&told).enumerate() {
+        assert!(
+            num(&c[4]).abs() <= 10.0 && num(&c[5]).abs() <= 10.0,
+            "{c:?}"
+        );
+        assert_eq!(c[8], t[1]);
+        assert_eq!(c[1..3], pq[i][1..3], "the nadir is the truth");
+        let e = num(&t[1]) / footprint - 1.0;
+        assert!(e.abs() <= 0.15 + 1e-6, "{e}");
+        let (a, b) = (
+            image::open(env.path("plain").join(&c[0]))
+                .unwrap()
+                .to_rgb8(),
+            image::open(env.path("cam").join(&c[0])).unwrap().to_rgb8(),
+        );
+        assert_eq!(b.dimensions(), (96, 96));
+        assert_ne!(a.as_raw(), b.as_raw());
+    }
+    // Rectified: north-up canvases (heading 0) larger than the frame, black in a corner
+    // of a turned frame.
+    cut("rect", &["--rectified"]);
+    let hr = rows(&env.path("rect/headings.csv"));
+    assert!(hr.iter().all(|h| num(&h[1]) == 0.0));
+    let rf = rows(&env.path("rect/footprints.csv"));
+    for (q, f) in rows(&env.path("rect/queries.csv")).iter().zip(&rf) {
+        let img = image::open(env.path("rect").join(&q[0])).unwrap().to_rgb8();
+        assert!(img.width() >= 96 && img.height() >= 96);
+        assert!(num(&f[1]) >= footprint * 0.99);
+    }
+    let turned = rows(&env.path("plain/headings.csv"))
+        .iter()
+        .position(|h| (num(&h[1]) % 90.0 - 45.0).abs() < 30.0)
+        .expect("a turned frame");
+    let img = image::open(env.path("rect").join(&hr[turned][0]))
+        .unwrap()
+        .to_rgb8();
+    assert!(
+        img.get_pixel(1, 1).0.iter().all(|c| *c < 20),
+        "black corner"
+    );
+    // eval reads the footprints (the gallery has no embeddings: that is the error).
+    let out = env.fails(&[
+        "eval",
+        "--db",
+        &db,
+        "--queries",
+        "cam/queries.csv",
+        "--footprints",
+        "cam/footprints.csv",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no embeddings"), "{err}");
+    std::fs::write(env.path("bad.csv"), "path,footprint_m\nq0001.jpg,-3\n").unwrap();
+    let out = env.fails(&[
+        "eval",
+        "--db",
+        &db,
+        "--queries",
+        "cam/queries.csv",
+        "--footprints",
+        "bad.csv",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("bad.csv") && err.contains("footprint -3"),
+        "{err}"
+    );
+}
+
 #[test]
 fn cut_queries_bad_input_writes_nothing() {
     let env = Env::new();
@@ -170,6 +315,61 @@ fn cut_queries_bad_input_writes_nothing() {
         (
             vec!["--mosaic", "missing.tif", "--footprint-m", "100"],
             "missing.tif",
+        ),
+        (
+            vec![
+                "--mosaic",
+                m2020.as_str(),
+                "--footprint-m",
+                "100",
+                "--tilt-deg",
+                "45",
+            ],
+            "tilt-deg '45'",
+        ),
+        (
+            vec![
+                "--mosaic",
+                m2020.as_str(),
+                "--footprint-m",
+                "100",
+                "--distortion",
+                "-0.9,0",
+            ],
+            "distortion",
+        ),
+        (
+            vec![
+                "--mosaic",
+                m2020.as_str(),
+                "--footprint-m",
+                "100",
+                "--distortion",
+                "0.1",
+            ],
+            "K1,K2",
+        ),
+        (
+            vec![
+                "--mosaic",
+                m2020.as_str(),
+                "--footprint-m",
+                "100",
+                "--altitude-m",
+                "80",
+            ],
+            "not both",
+        ),
+        (
+            vec![
+                "--mosaic",
+                m2020.as_str(),
+                "--footprint-m",
+                "100",
+                "--footprint-error",
+                "70",
+            ],
+            "footprint-error",
         ),
     ] {
         let mut a = vec!["cut-queries"];
@@ -253,6 +453,26 @@ fn assert_calibrated(reports: &[&serde_json::Value], within2: f64, within3: f64,
     assert!((g["within_3_sigma"].as_f64().unwrap() - w3).abs() < 1e-9);
 }
 
+/// Evaluates the set `dir` (its queries.csv and headings.csv) against `db` with `extra`.
+fn eval_set(env: &Env, db: &str, dir: &str, hit_m: &str, extra: &[&str]) -> serde_json::Value {
+    let (q, h) = (format!("{dir}/queries.csv"), format!("{dir}/headings.csv"));
+    let mut a = vec![
+        "eval",
+        "--db",
+        db,
+        "--queries",
+        &q,
+        "--headings",
+        &h,
+        "--hit-m",
+        hit_m,
+        "--json",
+        "-",
+    ];
+    a.extend(extra);
+    env.json_lines(&a).remove(0)
+}
+
 /// Cuts `n` queries from `mosaic` into `dir` and evaluates them against `db`: north-up with
 /// the heading known, or at random headings the localizer must find (8 tried).
 #[allow(clippy::too_many_arguments)]
@@ -284,28 +504,55 @@ fn cross_epoch_eval(
         "--json",
     ]);
     let footprint = cut[0]["footprint_m"].as_f64().unwrap().to_string();
-    let (q, h) = (format!("{dir}/queries.csv"), format!("{dir}/headings.csv"));
-    let mut a = vec![
-        "eval",
+    let mode: &[&str] = if north {
+        &["--known-headings"]
+    } else {
+        &["--rotations", "8"]
+    };
+    eval_set(
+        env,
+        db,
+        dir,
+        hit_m,
+        &[&["--footprint-m", &footprint], mode].concat(),
+    )
+}
+
+/// Cuts 20 queries from `mosaic` through the camera (`flags`: cut-queries' camera flags)
+/// into `dir` at `heading` and evaluates them with their told footprints, the heading known
+/// (`eval` gets `extra` as well).
+#[allow(clippy::too_many_arguments)]
+fn camera_eval(
+    env: &Env,
+    db: &str,
+    mosaic: &str,
+    dir: &str,
+    heading: &str,
+    flags: &[&str],
+    extra: &[&str],
+    seed: &str,
+) -> serde_json::Value {
+    let mut cut = vec![
+        "cut-queries",
+        "--mosaic",
+        mosaic,
         "--db",
         db,
-        "--queries",
-        &q,
-        "--headings",
-        &h,
-        "--footprint-m",
-        &footprint,
-        "--hit-m",
-        hit_m,
-        "--json",
-        "-",
+        "--n",
+        "20",
+        "--heading",
+        heading,
+        "--seed",
+        seed,
+        "-o",
+        dir,
+        "--quiet",
     ];
-    if north {
-        a.push("--known-headings");
-    } else {
-        a.extend(["--rotations", "8"]);
-    }
-    env.json_lines(&a).remove(0)
+    cut.extend(flags);
+    env.ok(&cut);
+    let f = format!("{dir}/footprints.csv");
+    let known = ["--known-headings", "--footprints", &f];
+    eval_set(env, db, dir, "20", &[&known[..], extra].concat())
 }
 
 /// NAIP farmland: a gallery of 2009 and 2014 adapted on those two epochs, queries from 2020
@@ -421,6 +668,47 @@ fn xbd_queries_from_another_sensor_and_year_are_found_after_adapt() {
     eprintln!("xbd 2011 random heading: R@1 {r1:.2}, median {med:.1} m");
     assert!(r1 >= 0.25, "R@1 {r1}");
     assert_calibrated(&[&north, &rot], 0.5, 0.8, 0.1);
+    // Through the camera (the north-up set's places, tilted up to 10 degrees, footprint
+    // told within 15%, photometric jitter): found about as often, the stated error honest.
+    let camera = [
+        "--tilt-deg",
+        "10",
+        "--footprint-error",
+        "15",
+        "--photometric",
+    ];
+    let cam = camera_eval(
+        &env,
+        dbs,
+        &post,
+        "c",
+        "north",
+        &camera,
+        &["--hfov-deg", "70", "--max-tilt-deg", "20"],
+        "3",
+    );
+    let (c1, med, _) = summary(&cam);
+    eprintln!("xbd 2011 camera: R@1 {c1:.2}, median {med:.1} m");
+    assert!(c1 >= CAMERA_R1_FLOOR, "R@1 {c1}");
+    // Every fix, refined or not: the pose the matches leave open widens the sigma of a photo
+    // whose attitude is unknown.
+    let all = &cam["calibration"]["all"];
+    eprintln!(
+        "xbd 2011 camera: {} fixes, within 2 sigma {}",
+        all["fixes"], all["within_2_sigma"]
+    );
+    assert!(all["fixes"].as_u64().unwrap() >= 15, "{all}");
+    assert!(
+        all["within_2_sigma"].as_f64().unwrap() >= CAMERA_WITHIN_2_SIGMA,
+        "{all}"
+    );
+    // Rectified frames at random headings, black corners and all: as often found.
+    let rect_flags = [&camera[..], &["--rectified"]].concat();
+    let rect = camera_eval(&env, dbs, &post, "re", "random", &rect_flags, &[], "3");
+    let (r1, med, _) = summary(&rect);
+    eprintln!("xbd 2011 rectified: R@1 {r1:.2}, median {med:.1} m");
+    assert_eq!(rect["evaluated"], 20, "every rectified frame is located");
+    assert!(r1 >= RECTIFIED_R1_FLOOR, "R@1 {r1}");
     // A rerun resumes: nothing fitted again, nothing embedded again.
     let again = env
         .json_lines(&["adapt", "--db", dbs, "--json", "-q"])

@@ -109,6 +109,12 @@ pub struct PrepArgs {
     /// XMP yaw or trying --rotations headings).
     #[arg(long, allow_hyphen_values = true)]
     pub heading_deg: Option<f64>,
+    /// How far the camera may lean from nadir without knowing it, degrees: above 0, a photo
+    /// without a gimbal pitch gets the camera's pose fitted when its matches show tilt (the
+    /// fix is then the camera's nadir) and an error that covers the tilt left open. 0 (the
+    /// default): the camera is level, as a gimbal holds it.
+    #[arg(long, default_value_t = 0.0, value_name = "DEG")]
+    pub max_tilt_deg: f64,
 }
 
 /// Geometric refinement (shared by locate, track and eval).
@@ -161,6 +167,13 @@ impl PrepArgs {
         q.altitude_m = self.altitude_m;
         q.footprint_m = self.footprint_m;
         q.heading_deg = self.heading_deg.map(skyfix::geo::wrap_deg);
+        number(
+            "max-tilt-deg",
+            self.max_tilt_deg,
+            Bound::Incl(0.0),
+            Bound::Incl(60.0),
+        )?;
+        q.max_tilt_deg = self.max_tilt_deg;
         Ok(())
     }
 }

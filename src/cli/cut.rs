@@ -1,5 +1,6 @@
 use std::path::PathBuf;
 
+use skyfix::eval::camera::{self, Camera};
 use skyfix::eval::cut::{self, CutOptions, Heading};
 use skyfix::Result;
 
@@ -38,7 +39,42 @@ pub struct Args {
     /// A colour that also counts as no-data, R,G,B.
     #[arg(long, value_name = "R,G,B")]
     fill_rgb: Option<String>,
-    /// Output folder (must not exist): q0001.jpg..., queries.csv, headings.csv.
+    /// Height of the camera above ground, metres (instead of --footprint-m: the footprint
+    /// is 2 altitude tan(hfov / 2)).
+    #[arg(long, value_name = "M")]
+    altitude_m: Option<f64>,
+    /// The camera's horizontal field of view, degrees (used with the camera's flags or
+    /// --altitude-m).
+    #[arg(long, default_value_t = camera::DEFAULT_HFOV_DEG, value_name = "DEG")]
+    hfov_deg: f64,
+    /// Render through a camera pitched and rolled by up to this many degrees each (seeded,
+    /// uniform), a pinhole at the altitude: the truth stays the camera's nadir.
+    #[arg(long, value_name = "MAX", default_value_t = 0.0)]
+    tilt_deg: f64,
+    /// Radial lens distortion K1,K2 (x_d = x_u (1 + K1 r^2 + K2 r^4), normalised image
+    /// coordinates; negative K1 is barrel).
+    #[arg(long, value_name = "K1,K2", allow_hyphen_values = true)]
+    distortion: Option<String>,
+    /// The footprint the localizer is told (footprints.csv) is off by up to this many
+    /// percent, as a barometric altitude is (seeded, uniform).
+    #[arg(long, value_name = "PCT", default_value_t = 0.0)]
+    footprint_error: f64,
+    /// Gaussian blur, sigma in pixels.
+    #[arg(long, value_name = "PX", default_value_t = 0.0)]
+    blur: f64,
+    /// JPEG quality of the written queries.
+    #[arg(long, value_name = "Q", default_value_t = camera::DEFAULT_JPEG_QUALITY)]
+    jpeg_quality: u8,
+    /// Jitter exposure (±0.5 EV), white balance (±8% per channel) and gamma (x0.82-1.22),
+    /// seeded, per query.
+    #[arg(long)]
+    photometric: bool,
+    /// Deliver each frame rectified: draped on the ground north-up, black (no-data)
+    /// outside the camera's view, as other tools deliver them (headings.csv then says 0).
+    #[arg(long)]
+    rectified: bool,
+    /// Output folder (must not exist): q0001.jpg..., queries.csv, headings.csv (and with the
+    /// camera footprints.csv, camera.csv).
     #[arg(short, long)]
     out: PathBuf,
     /// No progress bar.
@@ -53,6 +89,10 @@ pub fn run(a: Args) -> Result<()> {
     let db =
         a.db.as_ref()
             .map_or("GALLERY".to_string(), |d| d.display().to_string());
+    let [k1, k2] = match a.distortion.as_deref() {
+        Some(d) => parse_pair(d)?,
+        None => [0.0, 0.0],
+    };
     let o = CutOptions {
         mosaic: a.mosaic,
         db: a.db,
@@ -68,6 +108,18 @@ pub fn run(a: Args) -> Result<()> {
             .map(super::build::parse_rgb)
             .transpose()?,
         out: a.out,
+        altitude_m: a.altitude_m,
+        camera: Camera {
+            hfov_deg: a.hfov_deg,
+            tilt_deg: a.tilt_deg,
+            k1,
+            k2,
+            footprint_error: a.footprint_error / 100.0,
+            blur_px: a.blur,
+            jpeg_quality: a.jpeg_quality,
+            photometric: a.photometric,
+            rectified: a.rectified,
+        },
     };
     let r = cut::cut_queries(&o, &super::progress_bar(a.quiet, "cut"))?;
     if a.json {
@@ -84,11 +136,42 @@ pub fn run(a: Args) -> Result<()> {
             r.drawn,
             r.seconds
         )?;
+        let footprint = if let Some(c) = &r.camera {
+            let hfov = match (c.camera.rectified, c.camera.tilt_deg > 0.0) {
+                (true, _) => String::new(),
+                (false, false) => format!(" --hfov-deg {}", c.camera.hfov_deg),
+                (false, true) => format!(
+                    " --hfov-deg {} --max-tilt-deg {}",
+                    c.camera.hfov_deg,
+                    2.0 * c.camera.tilt_deg
+                ),
+            };
+            format!("--footprints {}/footprints.csv{hfov}", r.out)
+        } else {
+            format!("--footprint-m {:.3}", r.footprint_m)
+        };
         outln!(
-            "evaluate with: skyfix eval --db {db} --queries {0}/queries.csv --headings {0}/headings.csv --known-headings --footprint-m {1:.3}",
-            r.out, r.footprint_m
+            "evaluate with: skyfix eval --db {db} --queries {0}/queries.csv --headings {0}/headings.csv --known-headings {footprint}",
+            r.out
         )?;
         outln!("  (without a compass: --rotations 8 instead of --known-headings)")?;
     }
     Ok(())
+}
+
+/// `K1,K2`: two finite numbers.
+fn parse_pair(s: &str) -> Result<[f64; 2]> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|t| t.trim().parse::<f64>())
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|_| skyfix::Error::invalid("distortion", s, "expected K1,K2 (two numbers)"))?;
+    match v[..] {
+        [a, b] if a.is_finite() && b.is_finite() => Ok([a, b]),
+        _ => Err(skyfix::Error::invalid(
+            "distortion",
+            s,
+            "expected K1,K2 (two numbers)",
+        )),
+    }
 }

@@ -46,6 +46,11 @@ pub struct Args {
     /// Give the --headings to the localizer (a known heading) instead of letting it search.
     #[arg(long, requires = "headings")]
     known_headings: bool,
+    /// Each query's ground width, a CSV path,footprint_m (as cut-queries writes it with its
+    /// camera): the footprint the localizer is told for that query (overrides --footprint-m,
+    /// --altitude-m for it).
+    #[arg(long, value_name = "CSV")]
+    footprints: Option<PathBuf>,
     #[command(flatten)]
     prep: PrepArgs,
     #[command(flatten)]
@@ -183,6 +188,10 @@ fn options(a: &Args) -> Result<EvalOptions> {
             None => Default::default(),
         },
         headings_known: a.known_headings,
+        footprints: match &a.footprints {
+            Some(p) => queries::load_footprints(p)?,
+            None => Default::default(),
+        },
         sigma: a
             .sigma
             .unwrap_or(if std::path::Path::new(&a.queries).is_dir() {
@@ -208,6 +217,7 @@ fn check_paths(a: &Args) -> Result<()> {
     .collect();
     let mut inputs = vec![("db", a.db.as_path()), ("queries", Path::new(&a.queries))];
     inputs.extend(a.headings.as_deref().map(|p| ("headings", p)));
+    inputs.extend(a.footprints.as_deref().map(|p| ("footprints", p)));
     inputs.extend(a.model.as_deref().map(|p| ("model", p)));
     skyfix::outfile::distinct(&outputs, &inputs)
 }
@@ -219,6 +229,11 @@ pub fn run(a: Args) -> Result<()> {
     if let Some(h) = &a.headings {
         for w in queries::headings_mismatch(&qs, &o.headings) {
             eprintln!("warning: {}: {w}", h.display());
+        }
+    }
+    if let Some(f) = &a.footprints {
+        for w in queries::numbers_mismatch(&qs, &o.footprints, "footprint") {
+            eprintln!("warning: {}: {w}", f.display());
         }
     }
     let store = Store::open_read(&a.db)?;

@@ -10,9 +10,18 @@
 //! from a seeded generator and cut in parallel batches, so a seed gives the same set on any
 //! machine and thread count.
 //!
+//! With a [`Camera`] (tilt, distortion, footprint error, blur, JPEG quality, photometric
+//! jitter, rectified frames: [`super::camera`]) each query is instead rendered as a photo
+//! taken from above its centre, which stays the truth (the camera's nadir).
+//!
 //! Outputs: `DIR/q0001.jpg`..., `DIR/queries.csv` (`path,lat,lon`, what `eval --queries`
 //! reads) and `DIR/headings.csv` (`path,heading_deg`, the direction the top edge faces,
-//! for `eval --headings`). The folder appears whole or not at all.
+//! for `eval --headings`); with the camera also `DIR/footprints.csv` (`path,footprint_m`:
+//! the ground width the localizer is told, error included, for `eval --footprints`) and
+//! `DIR/camera.csv` (`path,nadir_lat,nadir_lon,camera_heading_deg,pitch_deg,roll_deg,
+//! altitude_m,footprint_m,told_footprint_m`: the shot's truth; the nadir is the query's
+//! truth but for rectified frames, whose truth is their canvas centre). The folder appears
+//! whole or not at all.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -21,6 +30,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::Serialize;
 
+use super::camera::{self, Camera, Rng, Scene, Shot};
 use crate::error::{Error, Result};
 use crate::geo::{self, BBox};
 use crate::mosaic::{self, Resampling};
@@ -32,8 +42,6 @@ use crate::store::Store;
 pub const MAX_QUERIES: usize = 100_000;
 /// Candidates drawn per query before giving up (no-data rejections).
 const ATTEMPTS_PER_QUERY: usize = 50;
-/// JPEG quality of the written queries.
-const QUERY_JPEG_QUALITY: u8 = 95;
 
 /// The heading of the queries' top edges.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -76,6 +84,11 @@ pub struct CutOptions {
     pub margin_m: f64,
     pub fill_rgb: Option<[u8; 3]>,
     pub out: PathBuf,
+    /// Height of the camera above ground, metres: with the camera's field of view, the
+    /// footprint (instead of `footprint_m`).
+    pub altitude_m: Option<f64>,
+    /// The camera (plain: squares cut straight from the mosaic).
+    pub camera: Camera,
 }
 
 /// What `skyfix cut-queries --json` prints.
@@ -92,27 +105,37 @@ pub struct CutReport {
     pub area: [f64; 4],
     pub seed: u64,
     pub seconds: f64,
+    /// The camera, when one renders the queries (with its altitude, metres).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub camera: Option<CameraReport>,
+}
+
+/// The camera of a set, as `--json` prints it.
+#[derive(Debug, Clone, Serialize)]
+pub struct CameraReport {
+    #[serde(flatten)]
+    pub camera: Camera,
+    pub altitude_m: f64,
+}
+
+/// A camera's shot of a query: its nadir, heading, random parts and the image's true
+/// ground width.
+struct Taken {
+    nadir: (f64, f64),
+    heading: f64,
+    shot: Shot,
+    width: f64,
 }
 
 /// One query cut.
 struct Cut {
     lat: f64,
     lon: f64,
+    /// The heading of the image's top edge.
     heading: f64,
+    /// The camera's shot, when it has one.
+    shot: Option<Taken>,
     jpeg: Vec<u8>,
-}
-
-/// SplitMix64: a small seeded generator, the same sequence everywhere.
-struct Rng(u64);
-
-impl Rng {
-    fn next_f64(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    }
 }
 
 fn check(o: &CutOptions) -> Result<()> {
@@ -142,7 +165,24 @@ fn check(o: &CutOptions) -> Result<()> {
     if !(o.margin_m.is_finite() && o.margin_m >= 0.0) {
         return Err(Error::invalid("margin-m", o.margin_m, "must be >= 0"));
     }
-    Ok(())
+    if let Some(a) = o.altitude_m {
+        if !(a.is_finite() && a > 0.0 && a < 1e5) {
+            return Err(Error::invalid("altitude-m", a, "must be > 0 and < 1e5"));
+        }
+        if o.footprint_m.is_some() {
+            return Err(Error::invalid(
+                "altitude-m",
+                a,
+                "give --altitude-m or --footprint-m, not both (the footprint is 2 altitude tan(hfov / 2))",
+            ));
+        }
+    }
+    o.camera.check()
+}
+
+/// The nadir footprint `altitude_m` gives with the camera's field of view.
+fn footprint_at(camera: &Camera, altitude_m: f64) -> f64 {
+    2.0 * altitude_m * (camera.hfov_deg.to_radians() / 2.0).tan()
 }
 
 /// The gallery's area (tile centres) and scale-1 tile width.
@@ -201,6 +241,7 @@ pub fn cut_queries(o: &CutOptions, progress: &dyn Progress) -> Result<CutReport>
     };
     let footprint = o
         .footprint_m
+        .or(o.altitude_m.map(|a| footprint_at(&o.camera, a)))
         .or(default_width)
         .ok_or_else(|| Error::MissingValue {
             what: "footprint-m",
@@ -221,7 +262,7 @@ pub fn cut_queries(o: &CutOptions, progress: &dyn Progress) -> Result<CutReport>
     })?;
     let tmp = TempOut::fresh(&o.out)?;
     let (cuts, drawn) = draw(o, &info, &draw_in, footprint, progress)?;
-    write_set(&tmp.tmp, &cuts)?;
+    write_set(&tmp.tmp, &cuts, footprint / footprint_at(&o.camera, 1.0))?;
     tmp.commit()?;
     progress.finish();
     Ok(CutReport {
@@ -234,6 +275,10 @@ pub fn cut_queries(o: &CutOptions, progress: &dyn Progress) -> Result<CutReport>
         area: draw_in.wsen(),
         seed: o.seed,
         seconds: t0.elapsed().as_secs_f64(),
+        camera: (!o.camera.is_plain()).then(|| CameraReport {
+            camera: o.camera.clone(),
+            altitude_m: footprint / footprint_at(&o.camera, 1.0),
+        }),
     })
 }
 
@@ -253,21 +298,27 @@ fn draw(
     let sources = [info.path.clone()];
     while cuts.len() < o.n && drawn < ATTEMPTS_PER_QUERY * o.n {
         crate::interrupt::check()?;
-        let batch: Vec<(f64, f64, f64)> = (0..(o.n - cuts.len()).max(8))
-            .map(|_| {
+        let batch: Vec<Candidate> = (0..(o.n - cuts.len()).max(8))
+            .map(|i| {
                 let lat = area.min_lat + rng.next_f64() * (area.max_lat - area.min_lat);
                 let lon = area.min_lon + rng.next_f64() * (area.max_lon - area.min_lon);
                 let heading = match o.heading {
                     Heading::Random => rng.next_f64() * 360.0,
                     Heading::Fixed(h) => h,
                 };
-                (lat, lon, heading)
+                let shot = Shot::draw(&o.camera, o.seed, (drawn + i) as u64);
+                Candidate {
+                    lat,
+                    lon,
+                    heading,
+                    shot,
+                }
             })
             .collect();
         drawn += batch.len();
         let made: Vec<Option<Cut>> = batch
             .par_iter()
-            .map(|&(lat, lon, heading)| cut_one(&sources, info, o, lat, lon, heading, footprint))
+            .map(|c| cut_one(&sources, info, o, c, footprint))
             .collect::<Result<_>>()?;
         for c in made.into_iter().flatten() {
             if cuts.len() < o.n {
@@ -290,23 +341,32 @@ fn draw(
     Ok((cuts, drawn))
 }
 
-/// One query square, or None when it touches no-data.
+/// A candidate query: where, which way, and the camera's random parts.
+struct Candidate {
+    lat: f64,
+    lon: f64,
+    heading: f64,
+    shot: Shot,
+}
+
+/// One query, or None when it touches no-data.
 fn cut_one(
     sources: &[PathBuf],
     info: &mosaic::MosaicInfo,
     o: &CutOptions,
-    lat: f64,
-    lon: f64,
-    heading: f64,
+    c: &Candidate,
     footprint: f64,
 ) -> Result<Option<Cut>> {
+    if !o.camera.is_plain() {
+        return shoot(sources, info, o, c, footprint);
+    }
     // Mercator metres per ground metre at the centre.
-    let side = footprint / lat.to_radians().cos();
+    let side = footprint / c.lat.to_radians().cos();
     let win = mosaic::warp_rotated(
         sources,
-        geo::to_mercator(lat, lon),
+        geo::to_mercator(c.lat, c.lon),
         side,
-        heading,
+        c.heading,
         o.px as usize,
         Resampling::Cubic,
         info.rgb_bands,
@@ -315,20 +375,67 @@ fn cut_one(
     if win.valid.iter().any(|v| !v) {
         return Ok(None);
     }
-    let mut jpeg = Vec::new();
-    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, QUERY_JPEG_QUALITY)
-        .encode(&win.rgb, o.px, o.px, image::ExtendedColorType::Rgb8)
-        .map_err(|e| Error::Failed(format!("cannot encode a query: {e}")))?;
+    let img = image::RgbImage::from_raw(o.px, o.px, win.rgb).expect("size matches");
     Ok(Some(Cut {
-        lat,
-        lon,
-        heading,
-        jpeg,
+        lat: c.lat,
+        lon: c.lon,
+        heading: c.heading,
+        shot: None,
+        jpeg: jpeg(&img, o.camera.jpeg_quality)?,
     }))
 }
 
+/// One query through the camera, or None when it sees no-data.
+fn shoot(
+    sources: &[PathBuf],
+    info: &mosaic::MosaicInfo,
+    o: &CutOptions,
+    c: &Candidate,
+    footprint: f64,
+) -> Result<Option<Cut>> {
+    let scene = Scene {
+        sources,
+        info,
+        fill_rgb: o.fill_rgb,
+        lat: c.lat,
+        lon: c.lon,
+    };
+    let Some(r) = camera::render(&o.camera, &c.shot, &scene, c.heading, footprint, o.px)? else {
+        return Ok(None);
+    };
+    // The image's centre (a rectified canvas's lies off the nadir).
+    let (e, n) = r.centre_m;
+    let lat = c.lat + n / geo::metres_per_deg_lat(c.lat);
+    let lon = c.lon + e / geo::metres_per_deg_lon(c.lat);
+    Ok(Some(Cut {
+        lat,
+        lon,
+        heading: r.heading_deg,
+        shot: Some(Taken {
+            nadir: (c.lat, c.lon),
+            heading: c.heading,
+            shot: c.shot,
+            width: r.footprint_m,
+        }),
+        jpeg: jpeg(&r.image, o.camera.jpeg_quality)?,
+    }))
+}
+
+fn jpeg(img: &image::RgbImage, quality: u8) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality)
+        .encode(
+            img.as_raw(),
+            img.width(),
+            img.height(),
+            image::ExtendedColorType::Rgb8,
+        )
+        .map_err(|e| Error::Failed(format!("cannot encode a query: {e}")))?;
+    Ok(out)
+}
+
 /// Writes the images and the two CSVs into the (temporary) folder `dir`.
-fn write_set(dir: &Path, cuts: &[Cut]) -> Result<()> {
+fn write_set(dir: &Path, cuts: &[Cut], altitude_m: f64) -> Result<()> {
     let err = |p: &Path, e: std::io::Error| Error::Output {
         path: p.to_path_buf(),
         why: format!("cannot write: {e}"),
@@ -336,6 +443,10 @@ fn write_set(dir: &Path, cuts: &[Cut]) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| err(dir, e))?;
     let mut queries = String::from("path,lat,lon\n");
     let mut headings = String::from("path,heading_deg\n");
+    let mut cameras = String::from(
+        "path,nadir_lat,nadir_lon,camera_heading_deg,pitch_deg,roll_deg,altitude_m,footprint_m,told_footprint_m\n",
+    );
+    let mut footprints = String::from("path,footprint_m\n");
     let digits = cuts.len().to_string().len().max(4);
     for (i, c) in cuts.iter().enumerate() {
         let name = format!("q{:0digits$}.jpg", i + 1);
@@ -343,8 +454,20 @@ fn write_set(dir: &Path, cuts: &[Cut]) -> Result<()> {
         std::fs::write(&p, &c.jpeg).map_err(|e| err(&p, e))?;
         queries.push_str(&format!("{name},{:.9},{:.9}\n", c.lat, c.lon));
         headings.push_str(&format!("{name},{:.3}\n", c.heading));
+        if let Some(s) = &c.shot {
+            let told = s.width * s.shot.told;
+            cameras.push_str(&format!(
+                "{name},{:.9},{:.9},{:.3},{:.3},{:.3},{altitude_m:.3},{:.3},{told:.3}\n",
+                s.nadir.0, s.nadir.1, s.heading, s.shot.pitch_deg, s.shot.roll_deg, s.width
+            ));
+            footprints.push_str(&format!("{name},{told:.3}\n"));
+        }
     }
-    for (file, text) in [("queries.csv", queries), ("headings.csv", headings)] {
+    let mut files = vec![("queries.csv", queries), ("headings.csv", headings)];
+    if cuts.iter().any(|c| c.shot.is_some()) {
+        files.extend([("camera.csv", cameras), ("footprints.csv", footprints)]);
+    }
+    for (file, text) in files {
         let p = dir.join(file);
         let mut f = std::fs::File::create(&p).map_err(|e| err(&p, e))?;
         f.write_all(text.as_bytes())
@@ -371,6 +494,8 @@ mod tests {
     #[test]
     fn the_generator_is_seeded() {
         let (mut a, mut b) = (Rng(7), Rng(7));
+        // The positions' stream: changing it changes every published set of a seed.
+        assert_eq!(Rng(7).next_f64(), 0.3898297483912715);
         let xs: Vec<f64> = (0..5).map(|_| a.next_f64()).collect();
         assert_eq!(xs, (0..5).map(|_| b.next_f64()).collect::<Vec<_>>());
         assert!(xs.iter().all(|x| (0.0..1.0).contains(x)));

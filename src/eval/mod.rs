@@ -17,6 +17,7 @@
 
 mod backdrop;
 pub mod calibration;
+pub mod camera;
 pub mod cut;
 pub mod plot;
 pub mod queries;

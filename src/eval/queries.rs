@@ -63,17 +63,43 @@ pub fn path_key(p: &Path) -> std::path::PathBuf {
 /// degrees clockwise from north of each image's top edge), as `cut-queries` writes it. A
 /// path listed twice is an error.
 pub fn load_headings(path: &Path) -> Result<HashMap<std::path::PathBuf, f64>> {
+    let mut out = load_numbers(path, ["heading_deg", "heading"], "headings", |_| None)?;
+    out.values_mut().for_each(|h| *h = crate::geo::wrap_deg(*h));
+    Ok(out)
+}
+
+/// Reads a footprints file `path,footprint_m` (the ground width each query's localizer is
+/// told, metres, > 0), as `cut-queries` writes it with its camera.
+pub fn load_footprints(path: &Path) -> Result<HashMap<std::path::PathBuf, f64>> {
+    load_numbers(path, ["footprint_m", "footprint"], "footprints", |f| {
+        (!(f > 0.0 && f < 1e6)).then(|| format!("footprint {f} must be > 0 and < 1e6 m"))
+    })
+}
+
+/// A `path,<column>` file: one number per query path (header optional, paths relative to
+/// the file, each listed once), each passing `bad` (which says what is wrong with one);
+/// `names` is the column and the name of one value in errors.
+fn load_numbers(
+    path: &Path,
+    [column, value]: [&str; 2],
+    what: &str,
+    bad: impl Fn(f64) -> Option<String>,
+) -> Result<HashMap<std::path::PathBuf, f64>> {
     let t = Table::read(path, &[1])?;
     let mut out = HashMap::new();
+    let format = format!("path,{column}");
     for row in &t.rows {
-        t.width(row, 2, 2, "path,heading_deg")?;
-        let h = t.number(row, 1, "heading")?;
-        out.insert(path_key(&t.path(row, 0)), crate::geo::wrap_deg(h));
+        t.width(row, 2, 2, &format)?;
+        let v = t.number(row, 1, value)?;
+        if let Some(why) = bad(v) {
+            return Err(t.error(row, why));
+        }
+        out.insert(path_key(&t.path(row, 0)), v);
     }
     let paths: Vec<_> = t.rows.iter().map(|r| t.path(r, 0)).collect();
     t.unique(t.rows.iter().zip(paths.iter().map(|p| p.as_path())))?;
     if out.is_empty() {
-        return Err(Error::input(path, "lists no headings"));
+        return Err(Error::input(path, format!("lists no {what}")));
     }
     Ok(out)
 }
@@ -85,6 +111,15 @@ pub fn headings_mismatch(
     queries: &[Query],
     headings: &HashMap<std::path::PathBuf, f64>,
 ) -> Vec<String> {
+    numbers_mismatch(queries, headings, "heading")
+}
+
+/// [`headings_mismatch`] for any per-query number, `what` naming one ("footprint").
+pub fn numbers_mismatch(
+    queries: &[Query],
+    headings: &HashMap<std::path::PathBuf, f64>,
+    what: &str,
+) -> Vec<String> {
     let keys: std::collections::HashSet<_> = queries.iter().map(|q| path_key(&q.path)).collect();
     let missing: Vec<_> = queries
         .iter()
@@ -95,7 +130,7 @@ pub fn headings_mismatch(
     let mut out = Vec::new();
     if let Some(q) = missing.first() {
         out.push(format!(
-            "{} of {} queries have no heading (first: {})",
+            "{} of {} queries have no {what} (first: {})",
             missing.len(),
             queries.len(),
             q.path.display()
@@ -103,7 +138,7 @@ pub fn headings_mismatch(
     }
     if let Some(k) = unknown.first() {
         out.push(format!(
-            "{} headings name no query (first: {})",
+            "{} {what}s name no query (first: {})",
             unknown.len(),
             k.display()
         ));

@@ -97,6 +97,9 @@ pub struct EvalOptions {
     /// Give those headings to the localizer (as `--heading-deg`), instead of letting it
     /// find them.
     pub headings_known: bool,
+    /// The ground width each query's localizer is told (by path key, as `--footprint-m`
+    /// for that query alone), from `cut-queries`' footprints.csv.
+    pub footprints: HashMap<std::path::PathBuf, f64>,
     /// Which sigma the calibration checks (see [`super::calibration`]).
     pub sigma: SigmaCheck,
     /// The truth's own per-axis sigma, metres (0 for queries cut from imagery).
@@ -466,6 +469,9 @@ impl Judge<'_> {
         let mut lo = std::borrow::Cow::Borrowed(&self.locate);
         if let (Some(&h), true) = (given, self.o.headings_known) {
             lo.to_mut().query.heading_deg = Some(h);
+        }
+        if let Some(&f) = self.o.footprints.get(&super::queries::path_key(&q.path)) {
+            lo.to_mut().query.footprint_m = Some(f);
         }
         let p = loc.prepare_for(&q.path, &lo)?;
         let yaw = given.copied().or(p.meta.yaw_deg);

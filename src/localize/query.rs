@@ -20,6 +20,7 @@ use std::path::Path;
 use image::RgbImage;
 use serde::Serialize;
 
+use super::nodata;
 use super::photo::{self, PhotoMeta};
 use crate::error::{Error, Result};
 use crate::imagery;
@@ -50,6 +51,10 @@ pub struct QueryOptions {
     /// holds (for models that pool and verify inside the circle), rather than the smaller
     /// square that fits inside the turned photo.
     pub circle: bool,
+    /// How far the camera may lean from nadir without knowing it, degrees (0: level, as a
+    /// gimbal holds it): above 0 the refinement of a photo without a gimbal pitch fits the
+    /// camera's pose where its matches show tilt.
+    pub max_tilt_deg: f64,
     /// Keep the photo for refinement ([`Prepared::photo`]); off when nothing will refine
     /// it, which saves its copy or resize (58 / 112 ms for 2000 / 4000 px photos).
     pub refinement_photo: bool,
@@ -66,6 +71,7 @@ impl Default for QueryOptions {
             use_heading: true,
             use_footprint: true,
             circle: false,
+            max_tilt_deg: 0.0,
             refinement_photo: true,
         }
     }
@@ -98,6 +104,12 @@ pub struct Prepared {
     pub variants: Vec<Variant>,
     /// Ground sample distance of the photo, m/px, when known.
     pub gsd_m: Option<f64>,
+    /// Horizontal field of view of the photo, degrees, when known (the caller's, or from
+    /// the EXIF 35 mm focal length): the camera's intrinsics for a pose from a perspective
+    /// fit.
+    pub hfov_deg: Option<f64>,
+    /// [`QueryOptions::max_tilt_deg`].
+    pub max_tilt_deg: f64,
     /// The heading came from the photo (or the caller), not from trying rotations.
     pub heading_known: bool,
     /// The photo itself (upright, at most [`PHOTO_MAX_PX`] on its long side) for geometric
@@ -105,6 +117,9 @@ pub struct Prepared {
     /// [`QueryOptions::refinement_photo`].
     pub photo: RgbImage,
     pub photo_scale: f64,
+    /// Where [`Self::photo`] holds data (255) and where no-data (0: black, white or
+    /// transparent borders, flat fills; [`nodata`]); None when it all does.
+    pub photo_valid: Option<image::GrayImage>,
     /// Time each preparation step took.
     pub stages: PrepStages,
 }
@@ -151,7 +166,8 @@ pub fn prepare(
     let meta = photo::read_meta(&bytes);
     let exif = lap(&mut t);
     let img = imagery::decode(&bytes).map_err(|why| Error::image(path, why))?;
-    let img = photo::apply_orientation(img, meta.orientation).to_rgb8();
+    let img = photo::apply_orientation(img, meta.orientation);
+    let img = nodata::paint_transparent(&img).unwrap_or_else(|| img.to_rgb8());
     imagery::check_content(&img).map_err(|why| Error::image(path, why))?;
     let decode = lap(&mut t);
     let mut p = prepare_image(&img, meta, scales, out_px, opts).map_err(|e| match e {
@@ -190,8 +206,10 @@ fn ground_sample(meta: &PhotoMeta, opts: &QueryOptions, width_px: f64) -> Option
 
 /// The north-up square of the photo at heading `psi`: the widest gallery scale that fits
 /// inside the rotated photo when the footprint is known (`gsd`), else the inscribed square.
+#[allow(clippy::too_many_arguments)]
 fn variant(
     img: &RgbImage,
+    mask: Option<&RgbImage>,
     reduced: &mut Vec<(u32, RgbImage)>,
     psi: f64,
     gsd: Option<f64>,
@@ -252,12 +270,12 @@ fn variant(
         img
     };
     let k = f64::from(f);
-    let win = mosaic::warp_affine(
-        src,
-        [x0, a * k, d * k, y0, b * k, e * k],
-        [-half, -half, half, half],
-        out_px as usize,
-    )?;
+    let gt = [x0, a * k, d * k, y0, b * k, e * k];
+    let bounds = [-half, -half, half, half];
+    let mut win = mosaic::warp_affine(src, gt, bounds, out_px as usize)?;
+    if let Some(m) = mask {
+        and_valid(&mut win.valid, m, f, gt, bounds)?;
+    }
     let (rgb, valid) = fill_invalid(win.rgb, win.valid);
     Ok(Variant {
         image: RgbImage::from_raw(out_px, out_px, rgb).expect("size matches"),
@@ -266,6 +284,29 @@ fn variant(
         ground_m: gsd.map(|_| crop),
         valid,
     })
+}
+
+/// The photo's no-data `mask` (RGB, 255 valid) warped as the photo is (averaged in blocks
+/// of `f`, then `gt` into `bounds`): a pixel of the square stays valid only where every
+/// photo pixel it draws on is (a conservative threshold on the resampled mask).
+fn and_valid(
+    valid: &mut [bool],
+    mask: &RgbImage,
+    f: u32,
+    gt: [f64; 6],
+    bounds: [f64; 4],
+) -> Result<()> {
+    let size = (valid.len() as f64).sqrt().round() as usize;
+    let m = if f >= 2 {
+        box_reduce(mask, f)
+    } else {
+        mask.clone()
+    };
+    let mw = mosaic::warp_affine(&m, gt, bounds, size)?;
+    for (v, px) in valid.iter_mut().zip(mw.rgb.chunks_exact(3)) {
+        *v &= px[0] >= nodata::MASK_VALID;
+    }
+    Ok(())
 }
 
 /// `img` averaged over blocks of `f` x `f` pixels (rounded); the last row and column of
@@ -305,17 +346,7 @@ fn fill_invalid(mut rgb: Vec<u8>, valid: Vec<bool>) -> (Vec<u8>, Option<Vec<bool
     if valid.iter().all(|v| *v) {
         return (rgb, None);
     }
-    let mut sum = [0u64; 3];
-    let n = valid.iter().filter(|v| **v).count().max(1) as u64;
-    for (px, _) in rgb.chunks_exact(3).zip(&valid).filter(|(_, v)| **v) {
-        for k in 0..3 {
-            sum[k] += u64::from(px[k]);
-        }
-    }
-    let mean = sum.map(|s| (s / n) as u8);
-    for (px, _) in rgb.chunks_exact_mut(3).zip(&valid).filter(|(_, v)| !**v) {
-        px.copy_from_slice(&mean);
-    }
+    nodata::fill_mean(&mut rgb, &valid);
     (rgb, Some(valid))
 }
 
@@ -365,6 +396,28 @@ fn refinement_photo(img: &RgbImage) -> (RgbImage, f64) {
     )
 }
 
+/// The photo with its no-data filled by the mean colour of its data, and the mask of its
+/// data (255), when it has no-data ([`nodata`]); an error when it is mostly no-data.
+fn without_nodata(img: &RgbImage) -> Result<(Option<RgbImage>, Option<image::GrayImage>)> {
+    let Some(valid) = nodata::valid_mask(img) else {
+        return Ok((None, None));
+    };
+    let share = nodata::valid_share(Some(&valid));
+    if share < nodata::MIN_VALID_SHARE {
+        return Err(Error::image(
+            "<query>",
+            format!(
+                "is mostly no-data: {:.0}% of its pixels are black, white, transparent or a flat fill, nothing to match",
+                (1.0 - share) * 100.0
+            ),
+        ));
+    }
+    let mut filled = img.clone();
+    nodata::fill_mean(&mut filled, &valid);
+    let mask = nodata::mask_image(&valid, img.width(), img.height());
+    Ok((Some(filled), Some(mask)))
+}
+
 /// [`prepare`] for an already decoded image and its metadata.
 pub fn prepare_image(
     img: &RgbImage,
@@ -378,6 +431,12 @@ pub fn prepare_image(
         .heading_deg
         .or(if opts.use_heading { meta.yaw_deg } else { None });
     let gsd = ground_sample(&meta, opts, img.width() as f64);
+    let (filled, mask) = without_nodata(img)?;
+    let img = filled.as_ref().unwrap_or(img);
+    // The warps resample the mask as the photo, in colour.
+    let mask_rgb = mask
+        .as_ref()
+        .map(|m| image::DynamicImage::ImageLuma8(m.clone()).to_rgb8());
     let headings: Vec<f64> = match heading {
         Some(hd) => vec![hd],
         None => {
@@ -388,13 +447,28 @@ pub fn prepare_image(
     let mut reduced = Vec::new();
     let variants = headings
         .into_iter()
-        .map(|psi| variant(img, &mut reduced, psi, gsd, scales, out_px, opts.circle))
+        .map(|psi| {
+            let m = mask_rgb.as_ref();
+            variant(img, m, &mut reduced, psi, gsd, scales, out_px, opts.circle)
+        })
         .collect::<Result<_>>()?;
     let (photo, photo_scale) = if opts.refinement_photo {
         refinement_photo(img)
     } else {
         (RgbImage::new(0, 0), 1.0)
     };
+    let photo_valid = match (&mask, opts.refinement_photo) {
+        (Some(m), true) => Some(nodata::shrink_to(m, photo.width(), photo.height(), 0)),
+        _ => None,
+    };
+    let hfov_deg = opts
+        .hfov_deg
+        .or(if opts.use_footprint {
+            meta.focal_35mm.map(hfov_from_35mm)
+        } else {
+            None
+        })
+        .filter(|f| *f > 0.0 && *f < 180.0);
     let stages = PrepStages {
         warp: t0.elapsed().as_secs_f64() * 1e3,
         ..PrepStages::default()
@@ -403,9 +477,12 @@ pub fn prepare_image(
         meta,
         variants,
         gsd_m: gsd,
+        hfov_deg,
+        max_tilt_deg: opts.max_tilt_deg,
         heading_known: heading.is_some(),
         photo,
         photo_scale,
+        photo_valid,
         stages,
     })
 }
@@ -430,6 +507,55 @@ pub fn embed_square(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A rectified frame's black corners are masked out of its squares (their pixels take
+    /// the frame's mean colour), and out of the refinement photo; a frame that is mostly
+    /// black is refused.
+    #[test]
+    fn black_corners_are_masked_and_a_mostly_black_frame_is_refused() {
+        let img = RgbImage::from_fn(300, 300, |x, y| {
+            let (dx, dy) = (f64::from(x) - 150.0, f64::from(y) - 150.0);
+            // A square turned by 45 degrees: a diamond, black outside.
+            if dx.abs() + dy.abs() > 150.0 {
+                image::Rgb([0, 0, 0])
+            } else {
+                image::Rgb([60 + ((x * 7 + y * 13) % 50) as u8, 100, 80])
+            }
+        });
+        let opts = QueryOptions {
+            heading_deg: Some(0.0),
+            circle: true,
+            ..Default::default()
+        };
+        let p = prepare_image(&img, PhotoMeta::default(), &[], 64, &opts).unwrap();
+        let v = &p.variants[0];
+        let valid = v.valid.as_ref().expect("a mask");
+        assert!(!valid[0] && !valid[63] && valid[32 * 64 + 32]);
+        let share = valid.iter().filter(|b| **b).count() as f64 / valid.len() as f64;
+        assert!((0.35..0.5).contains(&share), "{share}");
+        assert!(
+            v.image.get_pixel(0, 0).0[0] > 40,
+            "the corner holds the mean colour"
+        );
+        let m = p.photo_valid.as_ref().expect("the photo's mask");
+        assert_eq!((m.width(), m.height()), (300, 300));
+        assert_eq!(
+            (m.get_pixel(5, 5).0[0], m.get_pixel(150, 150).0[0]),
+            (0, 255)
+        );
+        let black = RgbImage::from_fn(300, 300, |x, y| {
+            let inside = (140..160).contains(&x) && (140..160).contains(&y);
+            image::Rgb(if inside {
+                [90, (x % 7) as u8 * 20, 50]
+            } else {
+                [0, 0, 0]
+            })
+        });
+        let e = prepare_image(&black, PhotoMeta::default(), &[], 64, &opts)
+            .err()
+            .expect("refused");
+        assert!(e.to_string().contains("mostly no-data"), "{e}");
+    }
 
     /// Without the refinement photo the squares are the same and the photo is empty.
     #[test]
@@ -518,12 +644,11 @@ mod tests {
     /// right-hand (east) side of the north-up square.
     #[test]
     fn rotation_puts_the_top_edge_where_the_heading_points() {
-        let mut img = RgbImage::from_pixel(200, 200, image::Rgb([0, 0, 0]));
-        for x in 0..200 {
-            for y in 0..20 {
-                img.put_pixel(x, y, image::Rgb([255, 255, 255]));
-            }
-        }
+        // Dark and light with a little texture: neither is no-data.
+        let img = RgbImage::from_fn(200, 200, |x, y| {
+            let n = ((x * 7 + y * 13) % 11) as u8;
+            image::Rgb(if y < 20 { [215 + n; 3] } else { [40 + n; 3] })
+        });
         let opts = QueryOptions {
             heading_deg: Some(90.0),
             ..Default::default()
@@ -542,15 +667,17 @@ mod tests {
             }
             s as f64 / n as f64
         };
-        assert!(mean(92, 100, 10, 90) > 200.0, "east edge white");
-        assert!(mean(0, 8, 10, 90) < 30.0, "west edge black");
-        assert!(mean(10, 90, 0, 8) < 30.0, "north edge black");
+        assert!(mean(92, 100, 10, 90) > 190.0, "east edge light");
+        assert!(mean(0, 8, 10, 90) < 70.0, "west edge dark");
+        assert!(mean(10, 90, 0, 8) < 70.0, "north edge dark");
     }
 
     #[test]
     fn footprint_picks_the_widest_scale_that_fits() {
         // 1000 x 562 px at 40 m with a 81.7 deg field of view: 69.2 m x 38.9 m.
-        let img = RgbImage::from_pixel(1000, 562, image::Rgb([90, 120, 60]));
+        let img = RgbImage::from_fn(1000, 562, |x, y| {
+            image::Rgb([90 + ((x * 7 + y * 13) % 11) as u8, 120, 60])
+        });
         let meta = PhotoMeta {
             relative_altitude_m: Some(40.0),
             focal_35mm: Some(20.0),

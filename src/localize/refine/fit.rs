@@ -20,6 +20,12 @@ pub struct Fit {
     pub rms_px: f64,
     /// Mean scale (window px per photo px).
     pub scale: f64,
+    /// A homography (else a similarity).
+    pub homography: bool,
+    /// How far, in window pixels, the position of the model not taken (the camera pose's
+    /// nadir beside a similarity's photo centre) lies from this fit's: what the camera's
+    /// unknown attitude leaves open (0 when no other model was fitted).
+    pub attitude_spread_px: f64,
 }
 
 impl Fit {
@@ -93,6 +99,8 @@ pub fn fit(src: &Vector<Point2f>, dst: &Vector<Point2f>, similarity: bool) -> Re
         inliers: 0,
         rms_px: 0.0,
         scale: ((h[0] * h[4] - h[1] * h[3]).abs()).sqrt(),
+        homography: !similarity,
+        attitude_spread_px: 0.0,
     };
     let mut sq = 0.0;
     for i in 0..src.len() {
@@ -109,6 +117,84 @@ pub fn fit(src: &Vector<Point2f>, dst: &Vector<Point2f>, similarity: bool) -> Re
     }
     f.rms_px = (sq / f.inliers as f64).sqrt();
     Ok(Some(f))
+}
+
+/// RANSAC PnP of a camera with focal length `f` and principal point `c` (photo pixels)
+/// over the ground plane: `src` photo pixels seeing `dst` window pixels (the plane, z = 0),
+/// `threshold` photo pixels. The pose as the fit's homography (photo to window: exact for a
+/// physical camera, so [`super::plane_pose::plane_pose`] gives the pose back); None when it
+/// fails.
+pub fn fit_pose(
+    src: &Vector<Point2f>,
+    dst: &Vector<Point2f>,
+    f: f64,
+    c: (f64, f64),
+    threshold: f64,
+) -> Result<Option<Fit>> {
+    let obj: Vector<opencv::core::Point3f> = dst
+        .iter()
+        .map(|p| opencv::core::Point3f::new(p.x, p.y, 0.0))
+        .collect();
+    let k = Mat::from_slice_2d(&[[f, 0.0, c.0], [0.0, f, c.1], [0.0, 0.0, 1.0]]).map_err(cv)?;
+    let (mut rvec, mut tvec, mut inl) = (Mat::default(), Mat::default(), Mat::default());
+    let ok = opencv::calib3d::solve_pnp_ransac(
+        &obj,
+        src,
+        &k,
+        &Mat::default(),
+        &mut rvec,
+        &mut tvec,
+        false,
+        RANSAC_ITERS as i32,
+        threshold as f32,
+        RANSAC_CONFIDENCE,
+        &mut inl,
+        opencv::calib3d::SOLVEPNP_ITERATIVE,
+    )
+    .map_err(cv)?;
+    if !ok {
+        return Ok(None);
+    }
+    let mut r = Mat::default();
+    opencv::calib3d::rodrigues(&rvec, &mut r, &mut Mat::default()).map_err(cv)?;
+    let at = |m: &Mat, i: i32, j: i32| -> Result<f64> { Ok(*m.at_2d::<f64>(i, j).map_err(cv)?) };
+    let mut g = [0.0; 9];
+    for i in 0..3 {
+        let row = [at(&r, i, 0)?, at(&r, i, 1)?, at(&tvec, i, 0)?];
+        for j in 0..3 {
+            g[i as usize * 3 + j] = row[j];
+        }
+    }
+    // G = K [r1 r2 t] maps the plane to the photo; the fit maps the photo to the plane.
+    let kg = [0, 1, 2].map(|j| (f * g[j] + c.0 * g[6 + j], f * g[3 + j] + c.1 * g[6 + j]));
+    let gm = [
+        kg[0].0, kg[1].0, kg[2].0, kg[0].1, kg[1].1, kg[2].1, g[6], g[7], g[8],
+    ];
+    let Some(h) = super::plane_pose::inverse(&gm) else {
+        return Ok(None);
+    };
+    let h = h.map(|v| v / h[8]);
+    let mut out = Fit {
+        h,
+        inliers: 0,
+        rms_px: 0.0,
+        scale: ((h[0] * h[4] - h[1] * h[3]).abs()).sqrt(),
+        homography: true,
+        attitude_spread_px: 0.0,
+    };
+    let mut sq = 0.0;
+    for i in 0..inl.rows() {
+        let k = *inl.at_2d::<i32>(i, 0).map_err(cv)? as usize;
+        let (s, d) = (src.get(k).map_err(cv)?, dst.get(k).map_err(cv)?);
+        let (u, v) = out.map(f64::from(s.x), f64::from(s.y));
+        sq += (u - f64::from(d.x)).powi(2) + (v - f64::from(d.y)).powi(2);
+        out.inliers += 1;
+    }
+    if out.inliers == 0 || !out.h.iter().all(|v| v.is_finite()) {
+        return Ok(None);
+    }
+    out.rms_px = (sq / out.inliers as f64).sqrt();
+    Ok(Some(out))
 }
 
 #[cfg(test)]
@@ -150,5 +236,50 @@ mod tests {
         let h = fit(&src, &dst, false).unwrap().unwrap();
         let (hu, hv) = h.map(100.0, 100.0);
         assert!((hu - wu).abs() < 0.1 && (hv - wv).abs() < 0.1);
+    }
+
+    /// PnP recovers a tilted camera's nadir from its photo's points on the plane (with
+    /// outliers), and the fit maps the photo onto the plane as that camera does.
+    #[test]
+    fn fit_pose_recovers_a_tilted_camera() {
+        let (f, c) = (300.0, (200.0, 150.0));
+        let (p, r) = (8f64.to_radians(), -5f64.to_radians());
+        let (sp, cp) = p.sin_cos();
+        let (sr, cr) = r.sin_cos();
+        // Rotation world -> camera: about x by p, then y by r; the camera at (500, 400, -300)
+        // above the plane z = 0 (z down into the ground).
+        let rx = [[1.0, 0.0, 0.0], [0.0, cp, -sp], [0.0, sp, cp]];
+        let ry = [[cr, 0.0, sr], [0.0, 1.0, 0.0], [-sr, 0.0, cr]];
+        let rot: [[f64; 3]; 3] =
+            [0, 1, 2].map(|i| [0, 1, 2].map(|j| (0..3).map(|k| rx[i][k] * ry[k][j]).sum()));
+        let centre = [500.0, 400.0, -300.0];
+        let project = |x: f64, y: f64| {
+            let d = [x - centre[0], y - centre[1], -centre[2]];
+            let q: [f64; 3] = [0, 1, 2].map(|i| (0..3).map(|k| rot[i][k] * d[k]).sum());
+            (f * q[0] / q[2] + c.0, f * q[1] / q[2] + c.1)
+        };
+        let mut rng = crate::testutil::XorShift(5);
+        let (mut src, mut dst) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
+        for i in 0..150 {
+            let (x, y) = (300.0 + 400.0 * rng.unit(), 200.0 + 400.0 * rng.unit());
+            let (mut u, mut v) = project(x, y);
+            if i % 6 == 0 {
+                (u, v) = (400.0 * rng.unit(), 300.0 * rng.unit());
+            }
+            src.push(Point2f::new(u as f32, v as f32));
+            dst.push(Point2f::new(x as f32, y as f32));
+        }
+        let fit = fit_pose(&src, &dst, f, c, 2.0).unwrap().unwrap();
+        assert!(fit.homography && fit.inliers >= 120, "{}", fit.inliers);
+        let pose = super::super::plane_pose::plane_pose(&fit.h, f, c).unwrap();
+        assert!(
+            (pose.nadir.0 - 500.0).abs() < 0.5 && (pose.nadir.1 - 400.0).abs() < 0.5,
+            "{:?}",
+            pose.nadir
+        );
+        assert!((pose.height - 300.0).abs() < 0.5);
+        let (u, v) = project(450.0, 420.0);
+        let (x, y) = fit.map(u, v);
+        assert!((x - 450.0).abs() < 0.05 && (y - 420.0).abs() < 0.05);
     }
 }

@@ -10,7 +10,14 @@
 //! ground resolution when its footprint is known) and in the window, a brute-force L2
 //! matcher with Lowe's ratio test (0.85) pairs them, and a RANSAC fit maps photo pixels to
 //! window pixels: a similarity (`estimateAffinePartial2D`) for a nadir photo (gimbal pitch
-//! within 15 degrees of -90, or unknown), else a homography (`findHomography`).
+//! within 15 degrees of -90, or unknown), else a homography (`findHomography`). A photo
+//! without a gimbal pitch whose camera may lean (`QueryOptions::max_tilt_deg` above 0) and
+//! whose matches show perspective gets the camera's pose instead:
+//! RANSAC PnP on the ground plane when the focal length is known (`solvePnPRansac`, the pose
+//! as a homography, [`plane_pose`] reading the nadir back), else a homography, taken when it
+//! holds 20% (and at least 6) more inliers than the similarity at a tilt within the maximum;
+//! the position is then the camera's nadir rather than the photo centre's ground.
+//! SIFT features keep 8 px away from the photo's no-data ([`crate::localize::nodata`]).
 //!
 //! The candidate with the most inliers wins when it has at least `min_inliers` and a
 //! plausible scale (within 1.6x of the expected one when the footprint is known). Its fit
@@ -36,6 +43,7 @@ use crate::error::Error;
 mod features;
 mod fit;
 mod pass;
+pub mod plane_pose;
 mod refiner;
 mod stored;
 mod window;

@@ -28,6 +28,10 @@ const UNKNOWN_FOOTPRINT_PX: f64 = 800.0;
 /// degrees of -90.
 const NADIR_TOLERANCE_DEG: f64 = 15.0;
 
+/// Features keep this many pixels (of the scaled photo) from its no-data: a SIFT
+/// descriptor's support reaches about that far at the finest scales detected.
+const MASK_MARGIN_PX: u32 = 8;
+
 /// Another window's fit is a rival place when it puts the photo farther than this many of
 /// the winner's sigmas and this many window pixels from the winner's position.
 const RIVAL_SIGMAS: f64 = 5.0;
@@ -101,6 +105,9 @@ impl Refiner {
         );
         let sx = f64::from(small.width()) / f64::from(p.photo.width());
         let gray = image::DynamicImage::ImageRgb8(small).to_luma8();
+        let mask = p.photo_valid.as_ref().map(|m| {
+            crate::localize::nodata::shrink_to(m, gray.width(), gray.height(), MASK_MARGIN_PX)
+        });
         Ok(PhotoSide {
             features: None,
             dense: None,
@@ -108,7 +115,11 @@ impl Refiner {
                 f64::from(gray.width()) / 2.0,
                 f64::from(gray.height()) / 2.0,
             ),
+            focal_px: p
+                .hfov_deg
+                .map(|h| super::plane_pose::focal_px(f64::from(gray.width()), h)),
             gray,
+            mask,
             f,
             sx,
             gsd: photo_gsd,
@@ -117,6 +128,8 @@ impl Refiner {
                 .pitch_deg
                 .is_none_or(|pt| (pt + 90.0).abs() <= NADIR_TOLERANCE_DEG),
             footprint_long: photo_gsd.map(|g| g * long),
+            tilt_search: (p.meta.pitch_deg.is_none() && p.max_tilt_deg > 0.0)
+                .then_some(p.max_tilt_deg),
         })
     }
 
@@ -204,6 +217,11 @@ pub(super) struct PhotoSide {
     pub(super) dense: Option<Features>,
     /// The scaled photo, grey, that both sets of features come from.
     pub(super) gray: GrayImage,
+    /// Where features may be detected (255): the photo's data, shrunk by `MASK_MARGIN_PX`;
+    /// None when the photo is all data.
+    pub(super) mask: Option<GrayImage>,
+    /// Focal length of the scaled photo, pixels, when the field of view is known.
+    pub(super) focal_px: Option<f64>,
     /// Centre of the scaled photo, pixels.
     pub(super) centre: (f64, f64),
     /// Scale from the prepared photo to the scaled one.
@@ -215,6 +233,9 @@ pub(super) struct PhotoSide {
     pub(super) nadir: bool,
     /// Long side of the photo's footprint, metres.
     pub(super) footprint_long: Option<f64>,
+    /// The largest tilt searched for, degrees, when the camera may lean without knowing it
+    /// (its attitude unknown: no gimbal pitch; `QueryOptions::max_tilt_deg` above 0).
+    pub(super) tilt_search: Option<f64>,
 }
 
 /// Whether a window of side `side_m` centred at (`lat`, `lon`) would repeat a tried one

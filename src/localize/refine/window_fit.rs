@@ -2,12 +2,14 @@
 
 use super::features::{detect, guided_pairs};
 use super::fit::{fit, Fit, RANSAC_PX};
+use super::plane_pose::{plane_pose, PlanePose};
 use super::refiner::{PhotoSide, Refiner};
 use super::window::{CachedWindow, Win};
 use super::{FitModel, Guide, RefineOptions, Refinement, Target};
 use crate::error::Result;
 use crate::geo;
 use crate::localize::query::Prepared;
+use std::f64::consts::SQRT_2;
 
 /// A fit's scale may differ from the footprint's prediction by this factor.
 const SCALE_TOLERANCE: f64 = 1.6;
@@ -27,6 +29,13 @@ const RECENTRE_FLOOR: usize = 10;
 /// The guide of that window: its radius in standard errors of the weak fit.
 const RECENTRE_SIGMAS: f64 = 3.0;
 
+/// A homography replaces a nadir photo's similarity when it has this many more inliers:
+/// the larger of `TILT_GAIN_MIN` and `TILT_GAIN` of the similarity's.
+const TILT_GAIN: f64 = 0.2;
+const TILT_GAIN_MIN: usize = 6;
+/// Largest tilt a camera pose is taken from (beyond, the photo centre's position stays).
+const MAX_POSE_TILT_DEG: f64 = 70.0;
+
 /// A guided fit's inliers must exceed the chance level by this many standard deviations.
 const GUIDED_SIGMAS: f64 = 3.0;
 
@@ -45,10 +54,10 @@ impl Refiner {
         // Each set of photo features is made for the first window that matches with it: a
         // guided window decides alone, so a guided refinement never needs the sparse set.
         if guided.is_some() && q.dense.is_none() {
-            q.dense = Some(detect(&mut self.sift_dense, &q.gray, None)?);
+            q.dense = Some(detect(&mut self.sift_dense, &q.gray, q.mask.as_ref())?);
         }
         if guided.is_none() && q.features.is_none() {
-            q.features = Some(self.features(&q.gray, None)?);
+            q.features = Some(self.features(&q.gray, q.mask.as_ref())?);
         }
         let c = &self.cache.back().expect("just used").1;
         match guided {
@@ -79,6 +88,7 @@ impl Refiner {
         let Some(fit) = fit(&src, &dst, q.nadir)? else {
             return Ok(WindowFit::none());
         };
+        let fit = perspective(q, &src, &dst, fit)?;
         let (lat, lon, _) = pose(q, win, &fit);
         let at = Some((lat, lon));
         if fit.inliers < o.min_inliers {
@@ -116,7 +126,9 @@ impl Refiner {
         if !inside || !plausible_scale(q, win, fit.scale) {
             return None;
         }
-        let (lat, lon, heading_deg) = pose(q, win, fit);
+        // The window goes where the photo's centre lies (not a pose's nadir), so that it
+        // holds all of the photo.
+        let (lat, lon, heading_deg) = centre_pose(q, win, fit);
         let guide = q.gsd.map(|g| {
             let expected = g / q.f / win.res_m;
             let corner_m =
@@ -153,17 +165,17 @@ impl Refiner {
             lat,
             lon,
             heading_deg,
-            sigma_m: fit_sigma_m(win, &fit),
+            sigma_m: pose_sigma_m(q, win, &fit),
             tile_id: t.id,
             inliers: fit.inliers,
             matches,
             rms_px: fit.rms_px,
             gsd_m: gsd / p.photo_scale,
             footprint_m: gsd * f64::from(p.photo.width()),
-            model: if q.nadir {
-                FitModel::Similarity
-            } else {
+            model: if fit.homography {
                 FitModel::Homography
+            } else {
+                FitModel::Similarity
             },
             res_m: win.res_m,
             guided,
@@ -208,6 +220,7 @@ impl Refiner {
         let Some(fit) = fit(&src, &dst, q.nadir)? else {
             return Ok(WindowFit::none());
         };
+        let fit = perspective(q, &src, &dst, fit)?;
         let (lat, lon, _) = pose(q, win, &fit);
         let at = Some((lat, lon));
         // A wrong pair lies within the RANSAC threshold of the fit by chance with
@@ -261,16 +274,114 @@ pub(super) struct Placement {
     pub(super) guide: Option<Guide>,
 }
 
-/// Where a fit puts the photo: its centre's latitude and longitude, and the heading of its
-/// up direction (degrees clockwise from north).
+/// Where a fit puts the photo: the camera's nadir when the fit is a homography and the
+/// intrinsics are known ([`plane_pose`]: where the aircraft is), else the photo centre's
+/// latitude and longitude; and the heading of its up direction (degrees clockwise from
+/// north).
 fn pose(q: &PhotoSide, win: &Win, fit: &Fit) -> (f64, f64, f64) {
+    place(q, win, fit, position_px(q, fit))
+}
+
+/// [`pose`] at the photo centre's ground point, whatever the fit.
+fn centre_pose(q: &PhotoSide, win: &Win, fit: &Fit) -> (f64, f64, f64) {
+    place(q, win, fit, fit.map(q.centre.0, q.centre.1))
+}
+
+/// The latitude and longitude of window pixel `at`, and the heading of the photo's up
+/// direction under `fit`.
+fn place(q: &PhotoSide, win: &Win, fit: &Fit, (u, v): (f64, f64)) -> (f64, f64, f64) {
     let (cx, cy) = q.centre;
-    let (u, v) = fit.map(cx, cy);
+    let (uc, vc) = fit.map(cx, cy);
     let (u_up, v_up) = fit.map(cx, cy - 10.0);
     let (mx, my) = (win.merc[0] + u * win.merc_px, win.merc[3] - v * win.merc_px);
     let (lat, lon) = geo::from_mercator(mx, my);
-    let heading = crate::geo::wrap_deg((u_up - u).atan2(-(v_up - v)).to_degrees());
+    let heading = crate::geo::wrap_deg((u_up - uc).atan2(-(v_up - vc)).to_degrees());
     (lat, lon, heading)
+}
+
+/// The camera's pose over the window from a homography fit, with the focal length known
+/// and a tilt below [`MAX_POSE_TILT_DEG`].
+fn camera_pose(q: &PhotoSide, fit: &Fit) -> Option<PlanePose> {
+    if !fit.homography {
+        return None;
+    }
+    plane_pose(&fit.h, q.focal_px?, q.centre).filter(|p| p.tilt_deg <= MAX_POSE_TILT_DEG)
+}
+
+/// A similarity fit of a photo whose camera may lean unknown to it (`tilt_search`) is
+/// replaced by the camera pose (or, without intrinsics, a homography) when the latter
+/// explains clearly more matches (`TILT_GAIN`: the residuals show perspective) and, with
+/// the intrinsics known, puts the camera within the tilt searched.
+fn perspective(
+    q: &PhotoSide,
+    src: &opencv::core::Vector<opencv::core::Point2f>,
+    dst: &opencv::core::Vector<opencv::core::Point2f>,
+    sim: Fit,
+) -> Result<Fit> {
+    // A photo whose gimbal says nadir, or whose camera is level, is nadir: its attitude is
+    // known better than a fit on a few dozen matches can tell.
+    let Some(max_tilt) = q.tilt_search.filter(|_| !sim.homography && src.len() >= 12) else {
+        return Ok(sim);
+    };
+    let h = match q.focal_px {
+        Some(f) => super::fit::fit_pose(src, dst, f, q.centre, RANSAC_PX / sim.scale.max(1e-9))?,
+        None => fit(src, dst, false)?,
+    };
+    let Some(h) = h else {
+        return Ok(sim);
+    };
+    let gain = TILT_GAIN_MIN.max((TILT_GAIN * sim.inliers as f64).ceil() as usize);
+    let tilt_ok = match q.focal_px {
+        Some(f) => plane_pose(&h.h, f, q.centre).is_some_and(|p| p.tilt_deg <= max_tilt),
+        None => near_affine(q, &h),
+    };
+    let pose = q.focal_px.is_some() && tilt_ok;
+    let (mut taken, other) = if h.inliers >= sim.inliers + gain && tilt_ok {
+        (h, sim)
+    } else {
+        (sim, h)
+    };
+    // With the attitude unknown, a pose that the matches do not rule out is where the
+    // camera may be as well.
+    if pose {
+        taken.attitude_spread_px = distance(position_px(q, &taken), position_px(q, &other));
+    }
+    Ok(taken)
+}
+
+/// Where a fit puts the camera on the window, pixels: the pose's nadir or the photo centre.
+fn position_px(q: &PhotoSide, fit: &Fit) -> (f64, f64) {
+    camera_pose(q, fit).map_or_else(|| fit.map(q.centre.0, q.centre.1), |p| p.nadir)
+}
+
+fn distance(a: (f64, f64), b: (f64, f64)) -> f64 {
+    (a.0 - b.0).hypot(a.1 - b.1)
+}
+
+/// Whether a homography's perspective terms stay small over the photo (its projective
+/// denominator within 0.5..2 at every corner): what a nadir camera's tilt can give.
+fn near_affine(q: &PhotoSide, fit: &Fit) -> bool {
+    let (w, h) = (f64::from(q.gray.width()), f64::from(q.gray.height()));
+    let d = |x: f64, y: f64| (fit.h[6] * x + fit.h[7] * y + fit.h[8]) / fit.h[8];
+    [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)]
+        .iter()
+        .all(|&(x, y)| (0.5..2.0).contains(&d(x, y)))
+}
+
+/// The position's uncertainty, 1-sigma per axis, metres: the fit's; for a camera pose what
+/// the tilt's standard error (the residual over the focal length and the inliers) moves the
+/// nadir at the camera's height; and with the attitude unknown, the distance to where the
+/// model not taken puts the camera (per axis: over sqrt 2).
+fn pose_sigma_m(q: &PhotoSide, win: &Win, fit: &Fit) -> f64 {
+    let base = fit_sigma_m(win, fit).hypot(fit.attitude_spread_px * win.res_m / SQRT_2);
+    match (camera_pose(q, fit), q.focal_px) {
+        (Some(p), Some(f)) => {
+            let rms_photo = fit.rms_px / fit.scale.max(1e-9);
+            let tilt_se = SIGMA_RMS_GAIN * rms_photo / (f * (fit.inliers as f64).sqrt());
+            base.hypot(p.height * win.res_m * tilt_se)
+        }
+        _ => base,
+    }
 }
 
 /// A fit's position uncertainty, 1-sigma per axis, metres.
