@@ -249,28 +249,22 @@ fn cut_queries_camera_shoots_photos_with_their_truth() {
         "black corner"
     );
     // eval reads the footprints (the gallery has no embeddings: that is the error).
-    let out = env.fails(&[
-        "eval",
-        "--db",
-        &db,
-        "--queries",
-        "cam/queries.csv",
-        "--footprints",
-        "cam/footprints.csv",
-    ]);
-    let err = String::from_utf8_lossy(&out.stderr);
+    let eval_err = |footprints: &str| {
+        let out = env.fails(&[
+            "eval",
+            "--db",
+            &db,
+            "--queries",
+            "cam/queries.csv",
+            "--footprints",
+            footprints,
+        ]);
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let err = eval_err("cam/footprints.csv");
     assert!(err.contains("no embeddings"), "{err}");
     std::fs::write(env.path("bad.csv"), "path,footprint_m\nq0001.jpg,-3\n").unwrap();
-    let out = env.fails(&[
-        "eval",
-        "--db",
-        &db,
-        "--queries",
-        "cam/queries.csv",
-        "--footprints",
-        "bad.csv",
-    ]);
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = eval_err("bad.csv");
     assert!(
         err.contains("bad.csv") && err.contains("footprint -3"),
         "{err}"
