@@ -82,6 +82,25 @@ pub fn valid_share(valid: Option<&[bool]>) -> f64 {
     })
 }
 
+/// The indices of a row-major `w` x `h` grid's edge (corners listed twice).
+fn edge(w: usize, h: usize) -> Vec<usize> {
+    (0..w)
+        .flat_map(|x| [x, (h - 1) * w + x])
+        .chain((0..h).flat_map(|y| [y * w, y * w + w - 1]))
+        .collect()
+}
+
+/// The 4-connected neighbours of index `i` in a row-major `w` x `h` grid.
+fn neighbours(i: usize, w: usize, h: usize) -> [Option<usize>; 4] {
+    let (x, y) = (i % w, i / w);
+    [
+        (x > 0).then(|| i - 1),
+        (x + 1 < w).then(|| i + 1),
+        (y > 0).then(|| i - w),
+        (y + 1 < h).then(|| i + w),
+    ]
+}
+
 /// 0 near-black, 1 near-white, 2 neither.
 fn kind(p: [u8; 3]) -> u8 {
     if p.iter().all(|c| *c <= DARK) {
@@ -99,10 +118,8 @@ fn border_fill(img: &RgbImage) -> Option<Vec<bool>> {
     let (w, h) = (img.width() as usize, img.height() as usize);
     let raw = img.as_raw();
     let kind_at = |i: usize| kind([raw[3 * i], raw[3 * i + 1], raw[3 * i + 2]]);
-    let border = (0..w)
-        .flat_map(|x| [x, (h - 1) * w + x])
-        .chain((0..h).flat_map(|y| [y * w, y * w + w - 1]));
-    let seeds: Vec<usize> = border.filter(|&i| kind_at(i) < 2).collect();
+    let border = edge(w, h);
+    let seeds: Vec<usize> = border.into_iter().filter(|&i| kind_at(i) < 2).collect();
     if seeds.is_empty() {
         return None;
     }
@@ -115,13 +132,8 @@ fn border_fill(img: &RgbImage) -> Option<Vec<bool>> {
         }
     }
     while let Some(i) = stack.pop() {
-        let (x, y, k) = (i % w, i / w, kind_at(i));
-        let near = [
-            (x > 0).then(|| i - 1),
-            (x + 1 < w).then(|| i + 1),
-            (y > 0).then(|| i - w),
-            (y + 1 < h).then(|| i + w),
-        ];
+        let k = kind_at(i);
+        let near = neighbours(i, w, h);
         for j in near.into_iter().flatten() {
             if !bad[j] && kind_at(j) == k {
                 bad[j] = true;
@@ -170,10 +182,7 @@ fn flat_runs(img: &RgbImage) -> Option<Vec<bool>> {
             block_is_flat(img, (b % bw) as u32 * BLOCK, (b / bw) as u32 * BLOCK)
         })
     };
-    let border: Vec<usize> = (0..bw)
-        .flat_map(|x| [x, (bh - 1) * bw + x])
-        .chain((0..bh).flat_map(|y| [y * bw, y * bw + bw - 1]))
-        .collect();
+    let border = edge(bw, bh);
     let min_blocks =
         ((FLAT_SHARE * f64::from(w) * f64::from(h)) / f64::from(BLOCK * BLOCK)).ceil() as usize;
     let mut seen = vec![false; bw * bh];
@@ -237,13 +246,7 @@ fn component(
     let mut i = 0;
     while i < run.len() {
         let b = run[i];
-        let (x, y) = (b % bw, b / bw);
-        let near = [
-            (x > 0).then(|| b - 1),
-            (x + 1 < bw).then(|| b + 1),
-            (y > 0).then(|| b - bw),
-            (y + 1 < bh).then(|| b + bw),
-        ];
+        let near = neighbours(b, bw, bh);
         for n in near.into_iter().flatten() {
             if !seen[n] && is_flat(n) {
                 seen[n] = true;

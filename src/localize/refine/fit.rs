@@ -94,28 +94,42 @@ pub fn fit(src: &Vector<Point2f>, dst: &Vector<Point2f>, similarity: bool) -> Re
             at(2, 2)?,
         ]
     };
+    let mut inliers = Vec::new();
+    for i in 0..src.len() {
+        if *mask.at::<u8>(i as i32).map_err(cv)? != 0 {
+            inliers.push(i);
+        }
+    }
+    tally(h, !similarity, src, dst, &inliers)
+}
+
+/// The fit `h` (photo to window) with its inliers (indices into `src` and `dst`) counted and
+/// their RMS residual, window pixels; None without inliers or with a non-finite matrix.
+fn tally(
+    h: [f64; 9],
+    homography: bool,
+    src: &Vector<Point2f>,
+    dst: &Vector<Point2f>,
+    inliers: &[usize],
+) -> Result<Option<Fit>> {
     let mut f = Fit {
         h,
-        inliers: 0,
+        inliers: inliers.len(),
         rms_px: 0.0,
         scale: ((h[0] * h[4] - h[1] * h[3]).abs()).sqrt(),
-        homography: !similarity,
+        homography,
         attitude_spread_px: 0.0,
     };
+    if inliers.is_empty() || !f.h.iter().all(|v| v.is_finite()) {
+        return Ok(None);
+    }
     let mut sq = 0.0;
-    for i in 0..src.len() {
-        if *mask.at::<u8>(i as i32).map_err(cv)? == 0 {
-            continue;
-        }
+    for &i in inliers {
         let (s, d) = (src.get(i).map_err(cv)?, dst.get(i).map_err(cv)?);
         let (u, v) = f.map(f64::from(s.x), f64::from(s.y));
         sq += (u - f64::from(d.x)).powi(2) + (v - f64::from(d.y)).powi(2);
-        f.inliers += 1;
     }
-    if f.inliers == 0 || !f.h.iter().all(|v| v.is_finite()) {
-        return Ok(None);
-    }
-    f.rms_px = (sq / f.inliers as f64).sqrt();
+    f.rms_px = (sq / inliers.len() as f64).sqrt();
     Ok(Some(f))
 }
 
@@ -174,27 +188,10 @@ pub fn fit_pose(
         return Ok(None);
     };
     let h = h.map(|v| v / h[8]);
-    let mut out = Fit {
-        h,
-        inliers: 0,
-        rms_px: 0.0,
-        scale: ((h[0] * h[4] - h[1] * h[3]).abs()).sqrt(),
-        homography: true,
-        attitude_spread_px: 0.0,
-    };
-    let mut sq = 0.0;
-    for i in 0..inl.rows() {
-        let k = *inl.at_2d::<i32>(i, 0).map_err(cv)? as usize;
-        let (s, d) = (src.get(k).map_err(cv)?, dst.get(k).map_err(cv)?);
-        let (u, v) = out.map(f64::from(s.x), f64::from(s.y));
-        sq += (u - f64::from(d.x)).powi(2) + (v - f64::from(d.y)).powi(2);
-        out.inliers += 1;
-    }
-    if out.inliers == 0 || !out.h.iter().all(|v| v.is_finite()) {
-        return Ok(None);
-    }
-    out.rms_px = (sq / out.inliers as f64).sqrt();
-    Ok(Some(out))
+    let inliers: Vec<usize> = (0..inl.rows())
+        .map(|i| Ok(*inl.at_2d::<i32>(i, 0).map_err(cv)? as usize))
+        .collect::<Result<_>>()?;
+    tally(h, true, src, dst, &inliers)
 }
 
 #[cfg(test)]
