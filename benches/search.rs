@@ -255,7 +255,7 @@ fn main() {
         skip_rule: None,
         map_accuracy_m: None,
     };
-    let (mut writer, ids) = GalleryWriter::open(&gdb, &params, None, &[epoch]).unwrap();
+    let (mut writer, ids) = GalleryWriter::open(&gdb, &params, None, None, &[epoch]).unwrap();
     // A 20 m grid near 46.8 N, like a zoom-20 gallery.
     let (dlat, dlon) = (20.0 / 111_180.0, 20.0 / 76_200.0);
     let (hl, ho) = (57.0 / 111_180.0, 57.0 / 76_200.0);

@@ -11,7 +11,7 @@ cd "$(dirname "$0")/.."
 
 PKGS=(libgdal-dev gdal-bin pkg-config sqlite3 fonts-dejavu-core python3-gdal python3-venv
       libopencv-core-dev libopencv-imgproc-dev libopencv-features2d-dev libopencv-calib3d-dev
-      libopencv-flann-dev clang libclang-dev)
+      libopencv-flann-dev clang libclang-dev slurm-wlm munge)
 missing=()
 for p in "${PKGS[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

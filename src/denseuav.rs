@@ -444,7 +444,7 @@ pub fn import(o: &ImportOptions, progress: &dyn Progress) -> Result<ImportReport
         check_existing(&Store::open_read(&o.db)?, o)?;
     }
     let epochs = import_epochs(o, &images)?;
-    let (mut writer, ids) = GalleryWriter::open(&o.db, &params, Some(SOURCE), &epochs)?;
+    let (mut writer, ids) = GalleryWriter::open(&o.db, &params, Some(SOURCE), None, &epochs)?;
     let result = write_images(&mut writer, o, &images, &ids, progress);
     let written = match result {
         Ok(n) => {

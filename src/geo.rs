@@ -196,6 +196,17 @@ impl BBox {
         }
     }
 
+    /// The box both boxes hold, or None when they do not meet.
+    pub fn intersection(&self, o: &BBox) -> Option<BBox> {
+        let b = BBox {
+            min_lat: self.min_lat.max(o.min_lat),
+            min_lon: self.min_lon.max(o.min_lon),
+            max_lat: self.max_lat.min(o.max_lat),
+            max_lon: self.max_lon.min(o.max_lon),
+        };
+        (b.min_lat <= b.max_lat && b.min_lon <= b.max_lon).then_some(b)
+    }
+
     pub fn contains(&self, lat: f64, lon: f64) -> bool {
         lat >= self.min_lat && lat <= self.max_lat && lon >= self.min_lon && lon <= self.max_lon
     }

@@ -90,6 +90,81 @@ impl Grid {
         })
     }
 
+    /// The cells inside `bbox` and `window`, row by row as [`Grid::rows_in`] makes them:
+    /// the rows and columns outside the window are never made, so a small window of a large
+    /// area costs its own cells only.
+    pub fn rows_in_window(self, bbox: BBox, window: CellWindow) -> impl Iterator<Item = Vec<Cell>> {
+        let inside = window.bbox(&self).and_then(|w| w.intersection(&bbox));
+        inside
+            .into_iter()
+            .flat_map(move |b| self.rows_in(b))
+            .map(move |row| {
+                row.into_iter()
+                    .filter(|c| window.contains(c))
+                    .collect::<Vec<_>>()
+            })
+            .filter(|row| !row.is_empty())
+    }
+
+    /// How many cells lie inside `bbox` and `window`, counted row by row without making the
+    /// cells (each row's column range is solved, then its two ends checked as
+    /// [`Grid::rows_in`] checks every cell, so the count is the same).
+    pub fn count_in_window(&self, bbox: &BBox, window: CellWindow) -> u64 {
+        let Some(b) = window.bbox(self).and_then(|w| w.intersection(bbox)) else {
+            return 0;
+        };
+        let r0 = (self.row_at(b.min_lat).floor() as i64 - 1).max(window.rows[0]);
+        let r1 = (self.row_at(b.max_lat).ceil() as i64 + 1).min(window.rows[1] - 1);
+        let mut n = 0u64;
+        for row in r0..=r1 {
+            let lat = self.row_lat(row);
+            if lat < b.min_lat || lat > b.max_lat {
+                continue;
+            }
+            let per_col = self.spacing_m / geo::metres_per_deg_lon(lat);
+            let inside = |col: i64| b.contains(lat, self.col_lon(lat, col));
+            let mut c0 = ((b.min_lon - self.origin_lon) / per_col).ceil() as i64;
+            let mut c1 = ((b.max_lon - self.origin_lon) / per_col).floor() as i64;
+            // Rounding may put either end one column off: settle both by the cell test.
+            while inside(c0 - 1) {
+                c0 -= 1;
+            }
+            while c0 <= c1 && !inside(c0) {
+                c0 += 1;
+            }
+            while inside(c1 + 1) {
+                c1 += 1;
+            }
+            while c1 >= c0 && !inside(c1) {
+                c1 -= 1;
+            }
+            let (lo, hi) = (c0.max(window.cols[0]), c1.min(window.cols[1] - 1));
+            n += (hi - lo + 1).max(0) as u64;
+        }
+        n
+    }
+
+    /// Bounds `[first row, last row, first column, last column]` of the cells of `bbox`,
+    /// a row or column wider on each side (every cell inside lies within them).
+    pub fn index_bounds(&self, bbox: &BBox) -> [i64; 4] {
+        let r0 = self.row_at(bbox.min_lat).floor() as i64 - 1;
+        let r1 = self.row_at(bbox.max_lat).ceil() as i64 + 1;
+        let mut lats = vec![bbox.min_lat, bbox.max_lat];
+        if bbox.min_lat < 0.0 && bbox.max_lat > 0.0 {
+            lats.push(0.0);
+        }
+        let (mut c0, mut c1) = (f64::INFINITY, f64::NEG_INFINITY);
+        for lat in lats {
+            let per_col = self.spacing_m / geo::metres_per_deg_lon(lat.clamp(-89.9, 89.9));
+            for lon in [bbox.min_lon, bbox.max_lon] {
+                let c = (lon - self.origin_lon) / per_col;
+                c0 = c0.min(c);
+                c1 = c1.max(c);
+            }
+        }
+        [r0, r1, c0.floor() as i64 - 1, c1.ceil() as i64 + 1]
+    }
+
     /// An upper bound of the cells inside `bbox` from its size alone (nothing enumerated):
     /// rows across its latitude span times columns across its longitude span where a degree
     /// of longitude is longest (nearest the equator), plus the edges.
@@ -103,6 +178,65 @@ impl Grid {
         };
         let cols = (bbox.max_lon - bbox.min_lon) * geo::metres_per_deg_lon(widest) / self.spacing_m;
         (rows + 3.0) * (cols + 3.0)
+    }
+}
+
+/// A block of grid cells: rows `rows[0]..rows[1]` and columns `cols[0]..cols[1]` (ends
+/// excluded). Columns are ground metres along each row's parallel, so a window is a
+/// rectangle of fixed metric size wherever it lies (a shard of a plan).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct CellWindow {
+    pub rows: [i64; 2],
+    pub cols: [i64; 2],
+}
+
+impl CellWindow {
+    pub fn contains(&self, c: &Cell) -> bool {
+        (self.rows[0]..self.rows[1]).contains(&c.row)
+            && (self.cols[0]..self.cols[1]).contains(&c.col)
+    }
+
+    /// The window grown by `m` cells on every side.
+    pub fn grown(&self, m: i64) -> CellWindow {
+        CellWindow {
+            rows: [self.rows[0] - m, self.rows[1] + m],
+            cols: [self.cols[0] - m, self.cols[1] + m],
+        }
+    }
+
+    /// A box holding every cell centre of the window (None for an empty window): its first
+    /// and last rows' latitudes, and the columns' longitudes on both, where a column lies
+    /// farthest from the origin's meridian, with a little slack for rounding.
+    pub fn bbox(&self, g: &Grid) -> Option<BBox> {
+        if self.rows[0] >= self.rows[1] || self.cols[0] >= self.cols[1] {
+            return None;
+        }
+        let lats = [g.row_lat(self.rows[0]), g.row_lat(self.rows[1] - 1)];
+        let lons: Vec<f64> = lats
+            .iter()
+            .flat_map(|&lat| {
+                [
+                    g.col_lon(lat, self.cols[0]),
+                    g.col_lon(lat, self.cols[1] - 1),
+                ]
+            })
+            .collect();
+        let slack = 1e-9;
+        // Between its two ends a row's longitudes pass through the equator's, the least.
+        let mut b = BBox {
+            min_lat: lats[0] - slack,
+            max_lat: lats[1] + slack,
+            min_lon: lons.iter().copied().fold(f64::INFINITY, f64::min) - slack,
+            max_lon: lons.iter().copied().fold(f64::NEG_INFINITY, f64::max) + slack,
+        };
+        if lats[0] < 0.0 && lats[1] > 0.0 {
+            for col in [self.cols[0], self.cols[1] - 1] {
+                let lon = g.col_lon(0.0, col);
+                b.min_lon = b.min_lon.min(lon - slack);
+                b.max_lon = b.max_lon.max(lon + slack);
+            }
+        }
+        Some(b)
     }
 }
 

@@ -13,4 +13,5 @@ mod features;
 mod locate;
 mod reliability;
 mod serve;
+mod shards;
 mod stream;

@@ -7,6 +7,7 @@
 //! and a killed build resumes where its last commit ended.
 
 pub mod plan;
+pub mod shards;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -123,6 +124,14 @@ pub struct BuildOptions {
     pub map_accuracy: Vec<MapAccuracySpec>,
     /// Cells per transaction.
     pub batch: usize,
+    /// The parameters of a plan (`build --plan`): a new gallery takes them, origin
+    /// included, instead of deriving them from the mosaics.
+    pub fixed: Option<GalleryParams>,
+    /// Only the cells of this window (a plan's shard, margin included).
+    pub window: Option<grid::CellWindow>,
+    /// The plan's shard this build is, recorded in a new gallery and checked against an
+    /// existing one's.
+    pub stamp: Option<crate::store::ShardStamp>,
 }
 
 impl BuildOptions {
@@ -142,6 +151,9 @@ impl BuildOptions {
             fill_rgb: None,
             map_accuracy: Vec::new(),
             batch: 64,
+            fixed: None,
+            window: None,
+            stamp: None,
         }
     }
 }
@@ -295,7 +307,22 @@ fn resolve_params(
                 r.gdal_name().into(),
             ));
         }
+        if let Some(f) = o
+            .fixed
+            .filter(|f| (f.origin_lat, f.origin_lon) != (p.origin_lat, p.origin_lon))
+        {
+            return Err(Error::gallery(
+                db,
+                format!(
+                    "has its grid origin at {},{}; the plan's is at {},{} (use a new --db)",
+                    p.origin_lat, p.origin_lon, f.origin_lat, f.origin_lon
+                ),
+            ));
+        }
         return Ok(p);
+    }
+    if let Some(f) = o.fixed {
+        return Ok(f);
     }
     let bbox = mosaics
         .iter()
@@ -388,7 +415,11 @@ fn plan_epochs(o: &BuildOptions) -> Result<(Vec<MosaicInfo>, Vec<EpochPlan>)> {
 /// puts more than [`grid::MAX_CELLS`] into an epoch's mosaics is refused (estimated from the
 /// extent first, so an absurd spacing costs nothing), and an epoch whose mosaics hold no
 /// grid centre is an error.
-fn count_cells(plans: &[EpochPlan], params: &GalleryParams) -> Result<Vec<u64>> {
+fn count_cells(
+    plans: &[EpochPlan],
+    params: &GalleryParams,
+    window: Option<grid::CellWindow>,
+) -> Result<Vec<u64>> {
     let grid = params.grid();
     let too_many = |p: &EpochPlan, n: String| {
         Error::invalid(
@@ -403,15 +434,20 @@ fn count_cells(plans: &[EpochPlan], params: &GalleryParams) -> Result<Vec<u64>> 
     };
     let mut counts = Vec::with_capacity(plans.len());
     for p in plans {
-        let estimate = grid.estimate(&p.bbox);
+        let area = match window {
+            Some(w) => w.bbox(&grid).and_then(|b| b.intersection(&p.bbox)),
+            None => Some(p.bbox),
+        };
+        let estimate = area.map_or(0.0, |b| grid.estimate(&b));
         if estimate > grid::MAX_CELLS as f64 {
             return Err(too_many(p, format!("about {estimate:.3e}")));
         }
-        let n: u64 = grid.rows_in(p.bbox).map(|r| r.len() as u64).sum();
+        let n: u64 = cells_of(grid, p.bbox, window).map(|r| r.len() as u64).sum();
         if n > grid::MAX_CELLS {
             return Err(too_many(p, n.to_string()));
         }
-        if n == 0 {
+        // A shard may hold no cell of some epoch; a whole build must hold one of each.
+        if n == 0 && window.is_none() {
             return Err(Error::mosaic(
                 &p.mosaics[0].path,
                 format!(
@@ -423,6 +459,18 @@ fn count_cells(plans: &[EpochPlan], params: &GalleryParams) -> Result<Vec<u64>> 
         counts.push(n);
     }
     Ok(counts)
+}
+
+/// The cells of `bbox` (in `window`, when the build has one), row by row.
+fn cells_of(
+    grid: grid::Grid,
+    bbox: BBox,
+    window: Option<grid::CellWindow>,
+) -> Box<dyn Iterator<Item = Vec<grid::Cell>>> {
+    match window {
+        Some(w) => Box::new(grid.rows_in_window(bbox, w)),
+        None => Box::new(grid.rows_in(bbox)),
+    }
 }
 
 /// The epochs and mosaics as the gallery records them, with this build's skip rule and
@@ -468,7 +516,7 @@ fn walk(
     let mut chunk = Vec::with_capacity(o.batch);
     for (ei, p) in plans.iter().enumerate() {
         for (si, &scale) in o.scales.iter().enumerate() {
-            for row in params.grid().rows_in(p.bbox) {
+            for row in cells_of(params.grid(), p.bbox, o.window) {
                 let Some(first) = row.first() else { continue };
                 let done = reader.done_cols(epoch_ids[ei], scale, first.row)?;
                 for cell in row {
@@ -519,14 +567,21 @@ pub fn build(o: &BuildOptions, progress: &dyn Progress) -> Result<BuildReport> {
     let existing_params = if Store::check(&o.db)? {
         let store = Store::open_read(&o.db)?;
         store.check_source(None)?;
+        store.check_stamp(o.stamp.as_ref())?;
         store.params()?
     } else {
         None
     };
     let params = resolve_params(o, existing_params, &infos, &o.db)?;
-    let cells = count_cells(&plans, &params)?;
+    let cells = count_cells(&plans, &params, o.window)?;
     // Now write: schema, parameters, epochs and mosaics, in one transaction.
-    let (writer, ids) = GalleryWriter::open(&o.db, &params, None, &new_epochs(&plans, o))?;
+    let (writer, ids) = GalleryWriter::open(
+        &o.db,
+        &params,
+        None,
+        o.stamp.as_ref(),
+        &new_epochs(&plans, o),
+    )?;
     progress.start(cells.iter().sum::<u64>() * o.scales.len() as u64);
     let mut reports = empty_reports(&plans, &o.scales);
     let cut = |t: &Task| -> Result<Record> {
@@ -551,6 +606,9 @@ pub fn build(o: &BuildOptions, progress: &dyn Progress) -> Result<BuildReport> {
         &cut,
         progress,
     )?;
+    if o.stamp.is_some() {
+        Store::open_write(&o.db)?.mark_shard_complete()?;
+    }
     progress.finish();
     Ok(BuildReport {
         db: o.db.display().to_string(),

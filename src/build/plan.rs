@@ -127,7 +127,7 @@ pub fn plan(o: &BuildOptions, sample: bool) -> Result<(BuildPlan, Vec<MosaicInfo
     };
     let new_gallery = existing.is_none();
     let params = resolve_params(o, existing, &infos, &o.db)?;
-    let cells = count_cells(&plans, &params)?;
+    let cells = count_cells(&plans, &params, o.window)?;
     let (lat, res) = finest(&infos);
     let zoom_res_m = geo::ground_res(lat, params.zoom);
     let tiles = cells.iter().sum::<u64>() * o.scales.len() as u64;
@@ -163,20 +163,31 @@ pub fn plan(o: &BuildOptions, sample: bool) -> Result<(BuildPlan, Vec<MosaicInfo
     Ok((p, infos))
 }
 
-/// Cuts up to [`SAMPLE_CELLS`] cells spread over the first epoch's grid at scale 1 (or the
-/// first scale) and fills in the plan's rates.
-fn measure(
-    p: &mut BuildPlan,
+/// What cutting a sample of cells measured.
+pub(super) struct Sample {
+    /// Seconds to cut one tile on one core.
+    pub cut_s_per_tile: Option<f64>,
+    /// The mean encoded size of the sample's stored tiles.
+    pub bytes_per_tile: Option<u64>,
+    /// The sample's tiles (for timing an embedding model).
+    pub images: Vec<RgbImage>,
+}
+
+/// Cuts up to [`SAMPLE_CELLS`] cells spread over the first epoch's grid (of the build's
+/// window, when it has one) at scale 1 (or the first scale), storing nothing.
+pub(super) fn sample(
     o: &BuildOptions,
     plans: &[EpochPlan],
     params: &crate::store::GalleryParams,
-) -> Result<()> {
+) -> Result<Sample> {
     let grid = params.grid();
-    let cells: Vec<_> = grid.rows_in(plans[0].bbox).flatten().collect();
+    let cells: Vec<_> = super::cells_of(grid, plans[0].bbox, o.window)
+        .flatten()
+        .collect();
     let step = (cells.len() / SAMPLE_CELLS).max(1);
     let scale_idx = o.scales.iter().position(|&s| s == 1.0).unwrap_or(0);
     let ids = vec![0; plans[0].mosaics.len()];
-    let (mut bytes, mut n) = (0u64, 0u64);
+    let (mut bytes, mut n, mut images) = (0u64, 0u64, Vec::new());
     let t0 = Instant::now();
     for cell in cells.into_iter().step_by(step).take(SAMPLE_CELLS) {
         let t = Task {
@@ -190,16 +201,32 @@ fn measure(
         {
             bytes += tile.image.len() as u64;
             if let Ok(img) = crate::imagery::decode(&tile.image) {
-                p.sample.push(img.to_rgb8());
+                images.push(img.to_rgb8());
             }
         }
     }
-    let per = t0.elapsed().as_secs_f64() / n.max(1) as f64;
+    let per = (n > 0).then(|| t0.elapsed().as_secs_f64() / n as f64);
+    let kept = images.len() as u64;
+    Ok(Sample {
+        cut_s_per_tile: per,
+        bytes_per_tile: (kept > 0).then(|| bytes / kept),
+        images,
+    })
+}
+
+/// Fills in the plan's rates from a sample of its cells.
+fn measure(
+    p: &mut BuildPlan,
+    o: &BuildOptions,
+    plans: &[EpochPlan],
+    params: &crate::store::GalleryParams,
+) -> Result<()> {
+    let s = sample(o, plans, params)?;
     let cores = std::thread::available_parallelism().map_or(1, |c| c.get()) as f64;
-    p.cut_s_per_tile = Some(per);
-    p.cut_seconds = Some(per * p.tiles as f64 / cores);
-    let kept = p.sample.len().max(1) as u64;
-    p.disk_bytes = (!p.sample.is_empty()).then(|| bytes / kept * p.tiles);
+    p.cut_s_per_tile = s.cut_s_per_tile;
+    p.cut_seconds = s.cut_s_per_tile.map(|per| per * p.tiles as f64 / cores);
+    p.disk_bytes = s.bytes_per_tile.map(|b| b * p.tiles);
+    p.sample = s.images;
     Ok(())
 }
 

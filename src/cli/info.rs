@@ -46,6 +46,18 @@ pub fn run(a: Args) -> Result<()> {
             b.max_lat
         )?;
     }
+    if let Some(sh) = &s.shard {
+        outln!(
+            "shard     {} of plan {}{}",
+            sh.index,
+            skyfix::store::shard::short(&sh.plan_id),
+            if sh.complete {
+                ""
+            } else {
+                " (still being built)"
+            }
+        )?;
+    }
     models(&s)?;
     for e in &s.epochs {
         epoch(e)?;

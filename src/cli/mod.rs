@@ -24,6 +24,7 @@ mod info;
 mod locate;
 mod near;
 mod output;
+mod plan;
 mod search;
 mod serve;
 mod shell;
@@ -54,6 +55,11 @@ pub enum Command {
         after_help = "Examples:\n  skyfix build --db g.sqlite --mosaic ortho.tif@2016 --zoom auto --model default\n  skyfix build --db g.sqlite --mosaic naip_2014.tif@2014 --spacing-m 25 --dry-run"
     )]
     Build(build::Args),
+    /// Cut an area into shards that separate jobs build (`build --plan --shard`).
+    #[command(
+        after_help = "Examples:\n  skyfix plan --mosaic naip_2019.tif@2019 --mosaic naip_2022.tif@2022 --shard-km 2 -o plan.json\n  skyfix build --plan plan.json --shard 0 --db shards/0.sqlite"
+    )]
+    Plan(plan::Args),
     /// Show what a gallery holds: epochs, scales, zoom, tile counts, bounding box.
     #[command(
         after_help = "Examples:\n  skyfix info --db g.sqlite\n  skyfix info --db g.sqlite --json"
@@ -156,6 +162,7 @@ pub fn run(cli: Cli) -> Result<()> {
     let db = cli.command.db().to_path_buf();
     let result = match cli.command {
         Command::Build(a) => build::run(a),
+        Command::Plan(a) => plan::run(a),
         Command::Info(a) => info::run(a),
         Command::Tiles(a) => tiles::run(a),
         Command::Tile(a) => tile::run(a),
@@ -199,7 +206,9 @@ impl Command {
             Command::CutQueries(a) => a.db.as_deref().unwrap_or(std::path::Path::new("")),
             Command::Import(a) => a.db(),
             Command::Export(a) => &a.db,
-            Command::Completions(_) | Command::Man(_) => std::path::Path::new(""),
+            Command::Completions(_) | Command::Man(_) | Command::Plan(_) => {
+                std::path::Path::new("")
+            }
         }
     }
 }

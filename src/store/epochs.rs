@@ -138,6 +138,17 @@ pub struct Summary {
     pub footprint_bbox: Option<BBox>,
     /// Embedding models and how many tiles each has embedded.
     pub models: Vec<ModelRow>,
+    /// The plan and shard it was built as (`build --plan --shard`); absent otherwise.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shard: Option<ShardInfo>,
+}
+
+/// `info`'s `shard`: which shard of which plan, and whether its build walked every cell.
+#[derive(Debug, Clone, Serialize)]
+pub struct ShardInfo {
+    pub plan_id: String,
+    pub index: usize,
+    pub complete: bool,
 }
 
 impl Summary {
@@ -361,6 +372,14 @@ impl Store {
             epochs,
             centres_bbox,
             footprint_bbox: self.footprint()?,
+            shard: match self.shard_stamp()? {
+                Some(st) => Some(ShardInfo {
+                    plan_id: st.plan_id,
+                    index: st.shard,
+                    complete: self.shard_complete()?,
+                }),
+                None => None,
+            },
         })
     }
 }

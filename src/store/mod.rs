@@ -12,6 +12,7 @@
 //! - [`spatial`]: nearest-coordinate lookups through the R*Tree;
 //! - [`writer`]: the one gallery writer (`build` and `import` share it);
 //! - [`features`]: refinement features, each epoch's grid and blocks;
+//! - [`shard`]: which shard of which plan a gallery is, and whether its build is complete;
 //! - [`copy`]: a region of a gallery copied into a new one (onboard galleries);
 //! - [`containers`]: the MBTiles and GeoPackage files `export` writes.
 //!
@@ -23,6 +24,7 @@ pub mod embeddings;
 pub(crate) mod epochs;
 pub(crate) mod features;
 pub(crate) mod params;
+pub mod shard;
 pub(crate) mod spatial;
 pub(crate) mod tiles;
 pub mod writer;
@@ -37,11 +39,12 @@ pub use crate::imagery::TileFormat;
 pub use copy::Copied;
 pub use embeddings::ModelRow;
 pub use epochs::{
-    EpochFeatureSummary, EpochSummary, MapAccuracy, MosaicRow, ScaleCount, Summary, CE95_PER_SIGMA,
-    DEFAULT_MAP_ACCURACY_M, MAX_MAP_ACCURACY_M,
+    EpochFeatureSummary, EpochSummary, MapAccuracy, MosaicRow, ScaleCount, ShardInfo, Summary,
+    CE95_PER_SIGMA, DEFAULT_MAP_ACCURACY_M, MAX_MAP_ACCURACY_M,
 };
 pub use features::{FeatureCounts, FeatureGrid};
 pub use params::GalleryParams;
+pub use shard::ShardStamp;
 pub use spatial::NearTile;
 pub use tiles::{ScaleWidth, TileFilter, TileRow};
 

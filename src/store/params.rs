@@ -2,7 +2,7 @@
 //! one validation (shared by `build` and `import`), and their rows in the `gallery` table.
 
 use rusqlite::{params, Connection, OptionalExtension};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::Store;
 use crate::error::{Error, Result};
@@ -62,7 +62,7 @@ pub fn check_tile_px(px: u32) -> Result<()> {
 }
 
 /// Parameters fixed when a gallery is created; every later build must agree with them.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct GalleryParams {
     pub zoom: u8,
     pub spacing_m: f64,

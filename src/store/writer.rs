@@ -10,6 +10,7 @@ use std::path::Path;
 use rusqlite::params;
 
 use super::params::{check_source, set_params};
+use super::shard::{check_stamp, write_stamp, ShardStamp};
 use super::{remove_files, GalleryParams, Store};
 use crate::error::{Error, Result};
 use crate::geo::BBox;
@@ -99,18 +100,20 @@ pub struct GalleryWriter {
 
 impl GalleryWriter {
     /// Opens (or creates) the gallery at `db` and registers, in one transaction, the
-    /// parameters (a new gallery only; `source` marks pre-cut imports), the epochs (with
+    /// parameters (a new gallery only; `source` marks pre-cut imports, `stamp` a plan's
+    /// shard, checked against an existing gallery's), the epochs (with
     /// their skip rules and stated map accuracies) and their mosaics. A new gallery whose
     /// registration fails is removed again.
     pub fn open(
         db: &Path,
         params: &GalleryParams,
         source: Option<&str>,
+        stamp: Option<&ShardStamp>,
         epochs: &[NewEpoch],
     ) -> Result<(GalleryWriter, Registered)> {
         let created = !Store::check(db)?;
         let mut store = Store::open_write(db)?;
-        match register(&mut store, params, source, epochs) {
+        match register(&mut store, params, source, stamp, epochs) {
             Ok(ids) => Ok((GalleryWriter { store, created }, ids)),
             Err(e) => {
                 drop(store);
@@ -293,6 +296,7 @@ fn register(
     store: &mut Store,
     params: &GalleryParams,
     source: Option<&str>,
+    stamp: Option<&ShardStamp>,
     epochs: &[NewEpoch],
 ) -> Result<Registered> {
     let path = store.path.clone();
@@ -304,8 +308,12 @@ fn register(
     let has: i64 = tx.query_row("SELECT count(*) FROM gallery", [], |r| r.get(0))?;
     if has == 0 {
         set_params(&tx, params, source)?;
+        if let Some(s) = stamp {
+            write_stamp(&tx, s)?;
+        }
     } else {
         check_source(&tx, &path, source)?;
+        check_stamp(&tx, &path, stamp)?;
     }
     let mut epoch_ids = Vec::with_capacity(epochs.len());
     let mut mosaic_ids = Vec::with_capacity(epochs.len());

@@ -1,0 +1,326 @@
+//! `skyfix plan`, `build --plan --shard` and `catalog`: a NAIP scene cut into four shards
+//! built one by one equals one build of the whole scene.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use crate::util::{self, Env};
+
+/// The plan's grid: zoom 15 (about 4.7 m pixels, the NAIP scene's own), 64 px tiles stored
+/// at 32 px, one scale, a 200 m grid, 2.4 km shards: 2 x 2 shards over the 4.4 x 3.4 km
+/// scene.
+pub const PLAN_GRID: [&str; 12] = [
+    "--zoom",
+    "15",
+    "--tile-px",
+    "64",
+    "--out-px",
+    "32",
+    "--spacing-m",
+    "200",
+    "--scales",
+    "1",
+    "--shard-km",
+    "2.4",
+];
+
+/// The plan's arguments after `plan`: the NAIP 2014 epoch, [`PLAN_GRID`], `model`.
+pub fn plan_args(model: &str, out: &Path) -> Vec<String> {
+    let mut a: Vec<String> = vec![
+        "--mosaic".into(),
+        format!("{}@2014", util::naip(2014)),
+        "--model".into(),
+        model.into(),
+        "-o".into(),
+        out.display().to_string(),
+    ];
+    a.extend(PLAN_GRID.iter().map(|s| s.to_string()));
+    a
+}
+
+/// The shared fixture: the plan (default model), its four shards built by hand and the
+/// unsharded build of the same plan. Built once per test binary, read-only.
+pub struct Shards {
+    pub plan: PathBuf,
+    pub shards: Vec<PathBuf>,
+    pub full: PathBuf,
+}
+
+pub fn shards() -> Shards {
+    let exe = std::fs::metadata(env!("CARGO_BIN_EXE_skyfix")).unwrap();
+    let key = format!("{:?}{}", exe.modified().ok(), exe.len());
+    let mut h: u64 = 0xcbf29ce484222325;
+    for b in key.bytes() {
+        h = (h ^ b as u64).wrapping_mul(0x100000001b3);
+    }
+    let root = Path::new(env!("CARGO_TARGET_TMPDIR")).join("shards");
+    std::fs::create_dir_all(&root).unwrap();
+    let dir = root.join(format!("{h:016x}"));
+    let s = Shards {
+        plan: dir.join("plan.json"),
+        shards: (0..4).map(|k| dir.join(format!("{k}.sqlite"))).collect(),
+        full: dir.join("full.sqlite"),
+    };
+    let lock = std::fs::File::create(root.join("lock")).unwrap();
+    // SAFETY: flock on an open file descriptor; released when `lock` is dropped.
+    unsafe { libc::flock(std::os::fd::AsRawFd::as_raw_fd(&lock), libc::LOCK_EX) };
+    if !dir.join("done").exists() {
+        let _ = std::fs::remove_dir_all(root.join("building"));
+        let tmp = root.join("building");
+        std::fs::create_dir_all(&tmp).unwrap();
+        let run = |args: &[String]| {
+            let out = Command::new(env!("CARGO_BIN_EXE_skyfix"))
+                .args(args)
+                .current_dir(&tmp)
+                .output()
+                .unwrap();
+            assert!(
+                out.status.success(),
+                "skyfix {args:?}: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        };
+        let plan = tmp.join("plan.json");
+        let mut a = vec!["plan".to_string()];
+        a.extend(plan_args("default", &plan));
+        run(&a);
+        let p = plan.display().to_string();
+        for k in 0..4 {
+            let db = tmp.join(format!("{k}.sqlite")).display().to_string();
+            let k = k.to_string();
+            run(&strings(&[
+                "build", "--plan", &p, "--shard", &k, "--db", &db, "-q",
+            ]));
+        }
+        let full = tmp.join("full.sqlite").display().to_string();
+        run(&strings(&["build", "--plan", &p, "--db", &full, "-q"]));
+        std::fs::write(tmp.join("done"), "").unwrap();
+        for e in std::fs::read_dir(&root).unwrap().flatten() {
+            if e.path() != tmp && e.path().is_dir() {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+        std::fs::rename(&tmp, &dir).unwrap();
+    }
+    drop(lock);
+    s
+}
+
+pub fn strings(a: &[&str]) -> Vec<String> {
+    a.iter().map(|s| s.to_string()).collect()
+}
+
+/// (epoch, scale bits, row, col) of a tile.
+type Key = (String, u64, i64, i64);
+
+/// A tile's centre (bits of lat, lon), image bytes and vectors (model, bytes).
+type Tile = (u64, u64, Vec<u8>, Vec<(String, Vec<u8>)>);
+
+/// Every tile of `db` by its grid key: its centre, image bytes and vectors (model, bytes).
+
+pub fn content(db: &Path) -> BTreeMap<Key, Tile> {
+    let c = rusqlite::Connection::open_with_flags(db, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
+        .unwrap();
+    let mut st = c
+        .prepare(
+            "SELECT e.label, t.scale, t.row, t.col, t.lat, t.lon, t.image, t.id
+             FROM tiles t JOIN epochs e ON e.id = t.epoch_id",
+        )
+        .unwrap();
+    let mut vectors = c
+        .prepare("SELECT model_id, vector FROM embeddings WHERE tile_id = ?1 ORDER BY model_id")
+        .unwrap();
+    let rows: Vec<_> = st
+        .query_map([], |r| {
+            Ok((
+                (
+                    r.get::<_, String>(0)?,
+                    r.get::<_, f64>(1)?.to_bits(),
+                    r.get(2)?,
+                    r.get(3)?,
+                ),
+                (
+                    r.get::<_, f64>(4)?.to_bits(),
+                    r.get::<_, f64>(5)?.to_bits(),
+                    r.get::<_, Vec<u8>>(6)?,
+                ),
+                r.get::<_, i64>(7)?,
+            ))
+        })
+        .unwrap()
+        .map(Result::unwrap)
+        .collect();
+    rows.into_iter()
+        .map(|(k, (lat, lon, img), id)| {
+            let v = vectors
+                .query_map([id], |r| Ok((r.get(0)?, r.get(1)?)))
+                .unwrap()
+                .map(Result::unwrap)
+                .collect();
+            (k, (lat, lon, img, v))
+        })
+        .collect()
+}
+
+#[test]
+fn four_shards_built_one_by_one_equal_one_build_of_the_scene() {
+    let s = shards();
+    let full = content(&s.full);
+    let mut union = BTreeMap::new();
+    let mut sum = 0;
+    for db in &s.shards {
+        let c = content(db);
+        assert!(!c.is_empty(), "{} has no tiles", db.display());
+        sum += c.len();
+        for (k, v) in c {
+            if let Some(old) = union.insert(k.clone(), v.clone()) {
+                assert!(old == v, "tile {k:?} differs between two shards");
+            }
+        }
+    }
+    assert!(
+        sum > full.len(),
+        "the shards overlap: {sum} vs {}",
+        full.len()
+    );
+    assert_eq!(union.len(), full.len(), "the shards' cells are the scene's");
+    for (k, v) in &full {
+        let u = &union[k];
+        assert!(!v.3.is_empty(), "tile {k:?} is embedded");
+        assert!(u == v, "tile {k:?}: the shard's bytes or vectors differ");
+    }
+    // Each shard is stamped with the plan and marked complete.
+    let plan: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&s.plan).unwrap()).unwrap();
+    for (k, db) in s.shards.iter().enumerate() {
+        let info = Env::new().ok(&["info", "--db", db.to_str().unwrap(), "--json"]);
+        let info: serde_json::Value = serde_json::from_str(&info).unwrap();
+        assert_eq!(info["shard"]["plan_id"], plan["id"], "{info}");
+        assert_eq!(info["shard"]["index"], k, "{info}");
+        assert_eq!(info["shard"]["complete"], true, "{info}");
+    }
+}
+
+#[test]
+fn a_plan_lists_its_shards_and_totals() {
+    let env = Env::new();
+    let plan = env.path("p.json");
+    let mut a = vec!["plan".to_string(), "--json".into(), "--dry-run".into()];
+    a.extend(plan_args(util::toy().manifest.to_str().unwrap(), &plan));
+    let a: Vec<&str> = a.iter().map(String::as_str).collect();
+    let p: serde_json::Value = serde_json::from_str(&env.ok(&a)).unwrap();
+    assert!(!plan.exists(), "--dry-run writes nothing");
+    let shards = p["shards"].as_array().unwrap();
+    assert_eq!(shards.len(), 4, "{p}");
+    let t = &p["totals"];
+    let built: u64 = shards.iter().map(|s| s["cells"][0].as_u64().unwrap()).sum();
+    assert_eq!(t["shard_cells"].as_u64().unwrap(), built);
+    assert!(t["cells"].as_u64().unwrap() < built, "margins overlap: {t}");
+    assert!(t["disk_bytes"].as_u64().unwrap() > 0, "{t}");
+    assert!(t["cpu_seconds"].as_f64().unwrap() > 0.0, "{t}");
+    assert!(t["embed_s_per_tile"].as_f64().unwrap() > 0.0, "{t}");
+    // The cores own disjoint cells; each window is its core grown by the margin.
+    let m = p["build"]["margin_cells"].as_i64().unwrap();
+    assert!(m >= 1, "{p}");
+    for s in shards {
+        let (c, w) = (&s["core"], &s["window"]);
+        assert_eq!(
+            w["rows"][0].as_i64().unwrap(),
+            c["rows"][0].as_i64().unwrap() - m
+        );
+        assert_eq!(
+            w["cols"][1].as_i64().unwrap(),
+            c["cols"][1].as_i64().unwrap() + m
+        );
+    }
+    // The same flags make the same plan: its id is its content's.
+    let again: serde_json::Value = serde_json::from_str(&env.ok(&a)).unwrap();
+    assert_eq!(again["id"], p["id"]);
+}
+
+/// Runs `args` expecting a failure that leaves `db` as it was; returns stderr.
+fn refused(env: &Env, db: &Path, args: &[&str]) -> String {
+    let before = util::db_state(db);
+    let out = env.fails(args);
+    assert_eq!(
+        util::db_state(db),
+        before,
+        "{args:?} changed {}",
+        db.display()
+    );
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+    err
+}
+
+#[test]
+fn a_shard_refuses_another_plan_an_edited_plan_and_a_shard_out_of_range() {
+    let s = shards();
+    let env = Env::new();
+    let db = env.path("0.sqlite");
+    util::copy_gallery(&s.shards[0], &db);
+    let d = db.to_str().unwrap();
+    // Another plan: the same scene with 3 km shards.
+    let other = env.path("other.json");
+    let mut a = vec!["plan".to_string()];
+    a.extend(plan_args("default", &other));
+    *a.last_mut().unwrap() = "3".into();
+    let a: Vec<&str> = a.iter().map(String::as_str).collect();
+    env.ok(&a);
+    let o = other.to_str().unwrap();
+    let err = refused(
+        &env,
+        &db,
+        &["build", "--plan", o, "--shard", "0", "--db", d, "-q"],
+    );
+    assert!(err.contains("plan") && err.contains(d), "{err}");
+    // The right plan, another shard.
+    let p = s.plan.to_str().unwrap();
+    let err = refused(
+        &env,
+        &db,
+        &["build", "--plan", p, "--shard", "1", "--db", d, "-q"],
+    );
+    assert!(err.contains("shard 0"), "{err}");
+    // A plan edited by hand.
+    let edited = env.path("edited.json");
+    let text = std::fs::read_to_string(&s.plan).unwrap();
+    std::fs::write(
+        &edited,
+        text.replacen("\"margin_cells\": ", "\"margin_cells\": 1", 1),
+    )
+    .unwrap();
+    let e = edited.to_str().unwrap();
+    let err = refused(
+        &env,
+        &db,
+        &["build", "--plan", e, "--shard", "0", "--db", d, "-q"],
+    );
+    assert!(err.contains("edited.json") && err.contains("id"), "{err}");
+    // A shard the plan does not have.
+    let fresh = env.path("9.sqlite");
+    let f = fresh.to_str().unwrap();
+    let err = refused(
+        &env,
+        &fresh,
+        &["build", "--plan", p, "--shard", "9", "--db", f, "-q"],
+    );
+    assert!(err.contains("shard") && err.contains("0..=3"), "{err}");
+    assert!(!fresh.exists());
+    // Another model than the plan's.
+    let toy = util::toy().manifest.display().to_string();
+    let err = refused(
+        &env,
+        &fresh,
+        &[
+            "build", "--plan", p, "--shard", "1", "--db", f, "--model", &toy, "-q",
+        ],
+    );
+    assert!(err.contains("model") && err.contains("toy"), "{err}");
+    // The plan fixes the grid: grid flags beside it are refused by the parser.
+    let out = env.fails(&["build", "--plan", p, "--zoom", "16", "--db", f]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--zoom"));
+    let out = env.fails(&["build", "--shard", "0", "--db", f]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--plan"));
+}
