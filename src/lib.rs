@@ -58,6 +58,7 @@
 
 pub mod adapt;
 pub mod build;
+pub mod catalog;
 pub mod denseuav;
 pub mod embed;
 pub mod error;

@@ -324,3 +324,214 @@ fn a_shard_refuses_another_plan_an_edited_plan_and_a_shard_out_of_range() {
     let out = env.fails(&["build", "--shard", "0", "--db", f]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("--plan"));
 }
+
+/// `catalog` of `shards` into `out`, returning its JSON.
+fn catalog(env: &Env, out: &Path, shards: &[PathBuf]) -> serde_json::Value {
+    let mut a = vec!["catalog".to_string(), "--json".into(), "-o".into()];
+    a.push(out.display().to_string());
+    a.extend(shards.iter().map(|p| p.display().to_string()));
+    let a: Vec<&str> = a.iter().map(String::as_str).collect();
+    serde_json::from_str(&env.ok(&a)).unwrap()
+}
+
+/// `near` on `db` as (lat, lon, epoch, scale, distance) rows, in order.
+fn near_rows(env: &Env, db: &Path, lat: f64, lon: f64, how: &[&str]) -> Vec<String> {
+    let (la, lo) = (lat.to_string(), lon.to_string());
+    let mut a = vec![
+        "near",
+        "--db",
+        db.to_str().unwrap(),
+        "--lat",
+        &la,
+        "--lon",
+        &lo,
+        "--json",
+    ];
+    a.extend(how);
+    env.json_lines(&a)
+        .iter()
+        .map(|t| {
+            format!(
+                "{:.7} {:.7} {} {} {:.3}",
+                t["lat"].as_f64().unwrap(),
+                t["lon"].as_f64().unwrap(),
+                t["epoch"],
+                t["scale"],
+                t["distance_m"].as_f64().unwrap()
+            )
+        })
+        .collect()
+}
+
+/// Tile centres of `s.full` whose cell lies next to the edge of a shard's core, where two
+/// shards overlap.
+fn edge_centres(s: &Shards) -> Vec<(f64, f64)> {
+    let plan: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&s.plan).unwrap()).unwrap();
+    let cores: Vec<[i64; 4]> = plan["shards"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| {
+            let c = &p["core"];
+            let v = |a: &str, i: usize| c[a][i].as_i64().unwrap();
+            [v("rows", 0), v("rows", 1), v("cols", 0), v("cols", 1)]
+        })
+        .collect();
+    let near_edge = |r: i64, c: i64| {
+        cores.iter().any(|k| {
+            let inside = (k[0]..k[1]).contains(&r) && (k[2]..k[3]).contains(&c);
+            inside && [r - k[0], k[1] - 1 - r, c - k[2], k[3] - 1 - c].contains(&0)
+        })
+    };
+    content(&s.full)
+        .iter()
+        .filter(|((_, _, r, c), _)| near_edge(*r, *c))
+        .map(|(_, (lat, lon, ..))| (f64::from_bits(*lat), f64::from_bits(*lon)))
+        .collect()
+}
+
+#[test]
+fn a_catalog_of_the_shards_reads_as_the_unsharded_gallery() {
+    let s = shards();
+    let env = Env::new();
+    // The shards copied under the catalog's folder (recorded relative to it), out of order.
+    std::fs::create_dir_all(env.path("region/shards")).unwrap();
+    let copies: Vec<PathBuf> = [2, 0, 3, 1]
+        .iter()
+        .map(|&k| {
+            let to = env.path(&format!("region/shards/{k}.sqlite"));
+            util::copy_gallery(&s.shards[k], &to);
+            to
+        })
+        .collect();
+    let cat = env.path("region/r.catalog");
+    let c = catalog(&env, &cat, &copies);
+    let full_tiles = content(&s.full).len() as u64;
+    assert_eq!(c["tiles"].as_u64().unwrap(), full_tiles, "{c}");
+    assert_eq!(c["plan_shards"], 4);
+    let idx: Vec<u64> = c["shards"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x["index"].as_u64().unwrap())
+        .collect();
+    assert_eq!(idx, [0, 1, 2, 3]);
+    assert_eq!(c["shards"][0]["path"], "shards/0.sqlite");
+    // The same shards catalogued from their own folder: the same digest.
+    let other = catalog(&env, &env.path("other.catalog"), &s.shards);
+    assert_eq!(other["digest"], c["digest"]);
+    // Moved with its shards, the catalog still reads them.
+    std::fs::rename(env.path("region"), env.path("moved")).unwrap();
+    let cat = env.path("moved/r.catalog");
+    let info: serde_json::Value =
+        serde_json::from_str(&env.ok(&["info", "--db", cat.to_str().unwrap(), "--json"])).unwrap();
+    assert_eq!(info["digest"], c["digest"]);
+    // Neighbour searches through the catalog give the unsharded gallery's tiles, at points
+    // beside the shards' edges too.
+    let edges = edge_centres(&s);
+    assert!(edges.len() >= 8, "{} points on shard edges", edges.len());
+    for (i, &(lat, lon)) in edges.iter().step_by(edges.len() / 8).enumerate() {
+        let (lat, lon) = (
+            lat + 0.00013 * (i % 3) as f64,
+            lon - 0.00021 * (i % 2) as f64,
+        );
+        for how in [&["--k", "7"][..], &["--radius-m", "450"][..]] {
+            let want = near_rows(&env, &s.full, lat, lon, how);
+            let got = near_rows(&env, &cat, lat, lon, how);
+            assert!(!want.is_empty());
+            assert_eq!(got, want, "near {lat},{lon} {how:?}");
+        }
+    }
+    // A command that reads one gallery names the catalog.
+    let out = env.fails(&["tiles", "--db", cat.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("catalog") && err.contains("r.catalog"),
+        "{err}"
+    );
+}
+
+/// Runs `catalog` expecting one line of error, and no catalog written.
+fn catalog_refused(env: &Env, shards: &[&Path]) -> String {
+    let out_path = env.path("refused.catalog");
+    let mut a = vec!["catalog", "-o", out_path.to_str().unwrap()];
+    a.extend(shards.iter().map(|p| p.to_str().unwrap()));
+    let out = env.fails(&a);
+    assert!(!out_path.exists(), "{a:?} wrote a catalog");
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+    err
+}
+
+#[test]
+fn a_catalog_refuses_a_mix_a_missing_shard_and_one_still_being_built() {
+    let s = shards();
+    let env = Env::new();
+    let sh: Vec<&Path> = s.shards.iter().map(PathBuf::as_path).collect();
+    // A missing file.
+    let gone = env.path("gone.sqlite");
+    let err = catalog_refused(&env, &[sh[0], &gone, sh[2], sh[3]]);
+    assert!(err.contains("gone.sqlite"), "{err}");
+    // A shard not given: refused, unless --partial.
+    let err = catalog_refused(&env, &sh[..3]);
+    assert!(
+        err.contains("shard 3") && err.contains("--partial"),
+        "{err}"
+    );
+    let p = env.path("partial.catalog");
+    let mut a = vec!["catalog", "--json", "--partial", "-o", p.to_str().unwrap()];
+    a.extend(sh[..3].iter().map(|p| p.to_str().unwrap()));
+    let c: serde_json::Value = serde_json::from_str(&env.ok(&a)).unwrap();
+    assert!(
+        c["tiles"].as_u64().unwrap() < content(&s.full).len() as u64,
+        "{c}"
+    );
+    // The same shard twice.
+    let err = catalog_refused(&env, &[sh[0], sh[1], sh[1], sh[3]]);
+    assert!(err.contains("shard 1"), "{err}");
+    // A shard still being built: its build has not marked it complete.
+    let building = env.path("building.sqlite");
+    util::copy_gallery(&s.shards[2], &building);
+    rusqlite::Connection::open(&building)
+        .unwrap()
+        .execute("DELETE FROM gallery WHERE key = 'plan_shard_complete'", [])
+        .unwrap();
+    let err = catalog_refused(&env, &[sh[0], sh[1], &building, sh[3]]);
+    assert!(
+        err.contains("building.sqlite") && err.contains("still being built"),
+        "{err}"
+    );
+    // A shard embedded with another model too.
+    let toy = util::toy();
+    let mixed = env.path("mixed.sqlite");
+    util::copy_gallery(&s.shards[1], &mixed);
+    let m = toy.manifest.to_str().unwrap();
+    env.ok(&["embed", "--db", mixed.to_str().unwrap(), "--model", m, "-q"]);
+    let err = catalog_refused(&env, &[sh[0], &mixed, sh[2], sh[3]]);
+    assert!(
+        err.contains("mixed.sqlite") && err.contains("model"),
+        "{err}"
+    );
+    // A shard of another plan (the same scene in 3 km shards, toy model).
+    let other = env.path("other.json");
+    let mut a = vec!["plan".to_string()];
+    a.extend(plan_args(m, &other));
+    *a.last_mut().unwrap() = "3".into();
+    let a: Vec<&str> = a.iter().map(String::as_str).collect();
+    env.ok(&a);
+    let foreign = env.path("foreign.sqlite");
+    let (o, f) = (other.to_str().unwrap(), foreign.to_str().unwrap());
+    env.ok(&["build", "--plan", o, "--shard", "1", "--db", f, "-q"]);
+    let err = catalog_refused(&env, &[sh[0], &foreign, sh[2], sh[3]]);
+    assert!(
+        err.contains("foreign.sqlite") && err.contains("plan"),
+        "{err}"
+    );
+    // A gallery that is no shard.
+    let err = catalog_refused(&env, &[sh[0], &s.full, sh[2], sh[3]]);
+    assert!(
+        err.contains("full.sqlite") && err.contains("shard"),
+        "{err}"
+    );
+}

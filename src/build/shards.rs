@@ -444,10 +444,13 @@ impl Plan {
             .collect();
         o.fixed = Some(p);
         if let Some(k) = shard {
-            o.window = Some(self.shard(k)?.window);
+            let shard = self.shard(k)?;
+            o.window = Some(shard.window);
             o.stamp = Some(ShardStamp {
                 plan_id: self.id.clone(),
                 shard: k,
+                core: shard.core,
+                shards: self.shards.len(),
             });
         }
         Ok(o)

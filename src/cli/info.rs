@@ -15,6 +15,9 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    if skyfix::catalog::is_catalog(&a.db) {
+        return catalog_info(&a);
+    }
     let store = Store::open_read(&a.db)?;
     let s = store.summary()?;
     if a.json {
@@ -141,4 +144,58 @@ fn epoch(e: &skyfix::store::EpochSummary) -> Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// `info` of a catalog: its plan, grid, models, distinct tiles, extent and shards (each
+/// opened, so a missing or replaced shard is an error here, not in a later search).
+fn catalog_info(a: &Args) -> Result<()> {
+    let c = skyfix::catalog::Catalog::load(&a.db)?;
+    for s in &c.shards {
+        c.open(s)?;
+    }
+    if a.json {
+        return super::print_json(&c);
+    }
+    let p = &c.params;
+    outln!("catalog   {}", a.db.display())?;
+    outln!(
+        "plan      {} ({} of {} shards)",
+        skyfix::store::shard::short(&c.plan_id),
+        c.shards.len(),
+        c.plan_shards
+    )?;
+    outln!(
+        "zoom      {} (spacing {} m, tile {} px, stored {} px {}, {} resampling)",
+        p.zoom,
+        p.spacing_m,
+        p.tile_px,
+        p.out_px,
+        p.format,
+        p.resampling.gdal_name()
+    )?;
+    let scales: Vec<String> = c.scales.iter().map(|x| x.to_string()).collect();
+    outln!("scales    {}", scales.join(", "))?;
+    outln!("epochs    {}", c.epochs.join(", "))?;
+    outln!(
+        "tiles     {} (each cell counted in the shard that owns it)",
+        c.tiles
+    )?;
+    if let Some(b) = c.shards.iter().map(|s| s.bbox).reduce(|a, b| a.union(&b)) {
+        outln!(
+            "centres   {:.7},{:.7},{:.7},{:.7} (W,S,E,N)",
+            b.min_lon,
+            b.min_lat,
+            b.max_lon,
+            b.max_lat
+        )?;
+    }
+    for m in &c.models {
+        outln!(
+            "model     {} (dim {}, {})",
+            m.id,
+            m.dim,
+            skyfix::store::shard::short(&m.file_sha256)
+        )?;
+    }
+    super::catalog::print_shards(&c)
 }

@@ -12,6 +12,7 @@ macro_rules! outln {
 
 mod adapt;
 mod build;
+mod catalog;
 mod common;
 mod cut;
 mod embed;
@@ -60,6 +61,11 @@ pub enum Command {
         after_help = "Examples:\n  skyfix plan --mosaic naip_2019.tif@2019 --mosaic naip_2022.tif@2022 --shard-km 2 -o plan.json\n  skyfix build --plan plan.json --shard 0 --db shards/0.sqlite"
     )]
     Plan(plan::Args),
+    /// Check a plan's shards and record them in one catalog that read commands accept.
+    #[command(
+        after_help = "Examples:\n  skyfix catalog -o region.catalog shards/*.sqlite\n  skyfix info --db region.catalog"
+    )]
+    Catalog(catalog::Args),
     /// Show what a gallery holds: epochs, scales, zoom, tile counts, bounding box.
     #[command(
         after_help = "Examples:\n  skyfix info --db g.sqlite\n  skyfix info --db g.sqlite --json"
@@ -163,6 +169,7 @@ pub fn run(cli: Cli) -> Result<()> {
     let result = match cli.command {
         Command::Build(a) => build::run(a),
         Command::Plan(a) => plan::run(a),
+        Command::Catalog(a) => catalog::run(a),
         Command::Info(a) => info::run(a),
         Command::Tiles(a) => tiles::run(a),
         Command::Tile(a) => tile::run(a),
@@ -206,7 +213,7 @@ impl Command {
             Command::CutQueries(a) => a.db.as_deref().unwrap_or(std::path::Path::new("")),
             Command::Import(a) => a.db(),
             Command::Export(a) => &a.db,
-            Command::Completions(_) | Command::Man(_) | Command::Plan(_) => {
+            Command::Completions(_) | Command::Man(_) | Command::Plan(_) | Command::Catalog(_) => {
                 std::path::Path::new("")
             }
         }

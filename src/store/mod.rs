@@ -129,6 +129,12 @@ fn probe(path: &Path) -> Result<Probe> {
     let app: i32 = conn
         .query_row("PRAGMA application_id", [], |r| r.get(0))
         .map_err(|e| match e.sqlite_error_code() {
+            Some(rusqlite::ErrorCode::NotADatabase) if crate::catalog::is_catalog(path) => {
+                not_skyfix(
+                    path,
+                    "is a catalog of shards, which this command does not read (give it one shard's gallery, or use info, near or export)",
+                )
+            }
             Some(rusqlite::ErrorCode::NotADatabase) => {
                 not_skyfix(path, "is not an SQLite database")
             }

@@ -18,6 +18,11 @@ pub struct NearTile {
     pub epoch: String,
     pub scale: f64,
     pub distance_m: f64,
+    /// Its grid cell (a catalog counts a cell in the shard that owns it).
+    #[serde(skip)]
+    pub row: i64,
+    #[serde(skip)]
+    pub col: i64,
 }
 
 /// Half the Earth's circumference: beyond it every tile has been seen.
@@ -45,7 +50,7 @@ impl Store {
         }
         let b = geo::radius_bbox(lat, lon, radius_m);
         let mut st = self.conn.prepare_cached(
-            "SELECT t.id, t.lat, t.lon, e.label, t.scale
+            "SELECT t.id, t.lat, t.lon, e.label, t.scale, t.row, t.col
              FROM tiles_rtree r JOIN tiles t ON t.id = r.id JOIN epochs e ON e.id = t.epoch_id
              WHERE r.max_lat >= ?1 AND r.min_lat <= ?2 AND r.max_lon >= ?3 AND r.min_lon <= ?4
                AND t.lat BETWEEN ?1 AND ?2 AND t.lon BETWEEN ?3 AND ?4",
@@ -59,6 +64,8 @@ impl Store {
                     epoch: r.get(3)?,
                     scale: r.get(4)?,
                     distance_m: 0.0,
+                    row: r.get(5)?,
+                    col: r.get(6)?,
                 })
             })?
             .collect::<rusqlite::Result<_>>()?;
