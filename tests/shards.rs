@@ -118,7 +118,6 @@ type Key = (String, u64, i64, i64);
 type Tile = (u64, u64, Vec<u8>, Vec<(String, Vec<u8>)>);
 
 /// Every tile of `db` by its grid key: its centre, image bytes and vectors (model, bytes).
-
 pub fn content(db: &Path) -> BTreeMap<Key, Tile> {
     let c = rusqlite::Connection::open_with_flags(db, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
         .unwrap();
