@@ -325,7 +325,7 @@ fn a_shard_refuses_another_plan_an_edited_plan_and_a_shard_out_of_range() {
 }
 
 /// `catalog` of `shards` into `out`, returning its JSON.
-fn catalog(env: &Env, out: &Path, shards: &[PathBuf]) -> serde_json::Value {
+pub fn catalog(env: &Env, out: &Path, shards: &[PathBuf]) -> serde_json::Value {
     let mut a = vec!["catalog".to_string(), "--json".into(), "-o".into()];
     a.push(out.display().to_string());
     a.extend(shards.iter().map(|p| p.display().to_string()));

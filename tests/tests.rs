@@ -14,4 +14,5 @@ mod locate;
 mod reliability;
 mod serve;
 mod shards;
+mod slurm;
 mod stream;
