@@ -74,7 +74,7 @@ def workers(sky, out):
         print(f"| {name} | {wall:.1f} | {tiles} | {tiles / wall:.1f} | {rows[0][1] / wall:.2f} |")
 
 
-def median_s(cmd, reps=15):
+def median_s(cmd, reps=31):
     ts = []
     for _ in range(reps):
         t0 = time.monotonic()
@@ -85,6 +85,7 @@ def median_s(cmd, reps=15):
 
 def fanout(sky, out):
     full = None
+    print(f"\nprocess start (skyfix --version): {median_s([sky, '--version']):.1f} ms")
     print("\n| shards | tiles | near --radius-m 450, ms | near --k 7, ms | info, ms |")
     print("|---|---|---|---|---|")
     for km in [9.6, 2.4, 1.6, 1.2]:
