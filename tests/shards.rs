@@ -534,3 +534,133 @@ fn a_catalog_refuses_a_mix_a_missing_shard_and_one_still_being_built() {
         "{err}"
     );
 }
+
+/// `locate --format json` of `img` on `db`: the fix's (lat, lon) to 1e-7 degrees.
+fn fix(env: &Env, db: &Path, img: &Path) -> (String, String) {
+    let out = env.ok(&[
+        "locate",
+        "--db",
+        db.to_str().unwrap(),
+        img.to_str().unwrap(),
+        "--format",
+        "json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(out.lines().next().unwrap()).unwrap();
+    let f = |k: &str| {
+        format!(
+            "{:.7}",
+            v[k].as_f64().unwrap_or_else(|| panic!("no {k}: {v}"))
+        )
+    };
+    (f("lat"), f("lon"))
+}
+
+#[test]
+fn an_onboard_gallery_from_the_catalog_equals_one_from_the_unsharded_gallery() {
+    let s = shards();
+    let env = Env::new();
+    let cat = env.path("r.catalog");
+    catalog(&env, &cat, &s.shards);
+    // A box around the point where the four shards meet, and the whole region.
+    let edges = edge_centres(&s);
+    let n = edges.len() as f64;
+    let lat = edges.iter().map(|e| e.0).sum::<f64>() / n;
+    let lon = edges.iter().map(|e| e.1).sum::<f64>() / n;
+    let bbox = format!(
+        "{},{},{},{}",
+        lon - 0.02,
+        lat - 0.012,
+        lon + 0.02,
+        lat + 0.012
+    );
+    for area in [&["--bbox", bbox.as_str()][..], &[][..]] {
+        let (a, b) = (
+            env.path("from-catalog.sqlite"),
+            env.path("from-full.sqlite"),
+        );
+        for (db, out) in [(&cat, &a), (&s.full, &b)] {
+            let mut args = vec![
+                "export",
+                "--db",
+                db.to_str().unwrap(),
+                "--format",
+                "gallery",
+            ];
+            args.extend(["--force", "-q", "-o", out.to_str().unwrap()]);
+            args.extend(area);
+            env.ok(&args);
+        }
+        let (got, want) = (content(&a), content(&b));
+        assert!(want.len() > 20, "{area:?}: {} tiles", want.len());
+        assert_eq!(got.len(), want.len(), "{area:?}: the overlaps count once");
+        assert!(got == want, "{area:?}: the tiles, bytes or vectors differ");
+        let info: serde_json::Value =
+            serde_json::from_str(&env.ok(&["info", "--db", a.to_str().unwrap(), "--json"]))
+                .unwrap();
+        assert!(info["shard"].is_null(), "the assembly is no shard: {info}");
+        let m = env.path("map.mbtiles");
+        let c = cat.to_str().unwrap();
+        let out = env.fails(&[
+            "export",
+            "--db",
+            c,
+            "--format",
+            "mbtiles",
+            "-o",
+            m.to_str().unwrap(),
+        ]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("--format gallery"), "{err}");
+        // The same fixes on both, for tiles of every shard.
+        for id in ["3", "150", "300"] {
+            let img = env.path(&format!("q{id}.png"));
+            let full = s.full.to_str().unwrap();
+            env.ok(&[
+                "tile",
+                "--db",
+                full,
+                "--id",
+                id,
+                "-o",
+                img.to_str().unwrap(),
+            ]);
+            assert_eq!(fix(&env, &a, &img), fix(&env, &b, &img), "tile {id}");
+        }
+    }
+}
+
+#[test]
+fn shards_adapted_each_on_its_own_are_refused_by_catalog_and_export() {
+    let s = shards();
+    let env = Env::new();
+    let copies: Vec<PathBuf> = (0..4)
+        .map(|k| {
+            let to = env.path(&format!("{k}.sqlite"));
+            util::copy_gallery(&s.shards[k], &to);
+            to
+        })
+        .collect();
+    let cat = env.path("r.catalog");
+    catalog(&env, &cat, &copies);
+    // Adapted after cataloguing: the export, which merges their vectors, refuses them.
+    for db in &copies[..2] {
+        env.ok(&["adapt", "--db", db.to_str().unwrap(), "-q"]);
+    }
+    let out = env.path("flight.sqlite");
+    let (c, o) = (cat.to_str().unwrap(), out.to_str().unwrap());
+    let err = env.fails(&["export", "--db", c, "--format", "gallery", "-o", o]);
+    let err = String::from_utf8_lossy(&err.stderr);
+    assert!(
+        err.contains("1.sqlite")
+            && err.contains("adapted")
+            && err.contains("adapt the gallery exported"),
+        "{err}"
+    );
+    assert!(!out.exists(), "a refused export leaves no output");
+    // Catalogued after: refused, naming the field.
+    let err = catalog_refused(
+        &env,
+        &copies.iter().map(PathBuf::as_path).collect::<Vec<_>>(),
+    );
+    assert!(err.contains("transform_sha256"), "{err}");
+}

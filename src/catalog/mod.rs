@@ -32,6 +32,10 @@ pub struct CatalogModel {
     pub id: String,
     pub dim: usize,
     pub file_sha256: String,
+    /// An adapted model's fitted transform (sha256): shards adapted each on its own hold
+    /// different models under one id, and are refused.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub transform_sha256: Option<String>,
 }
 
 /// One shard of the catalog.
@@ -145,6 +149,7 @@ fn models_of(s: &Summary) -> Vec<CatalogModel> {
             id: m.id.clone(),
             dim: m.dim,
             file_sha256: m.file_sha256.clone(),
+            transform_sha256: m.transform_sha256.clone(),
         })
         .collect();
     m.sort_by(|a, b| a.id.cmp(&b.id));
@@ -201,7 +206,13 @@ fn check_against(first: &Read, r: &Read) -> Result<()> {
             .zip(&b)
             .find_map(|(x, y)| first_difference(x, y))
             .unwrap_or_else(|| format!("{} models where the first shard has {}", a.len(), b.len()));
-        return Err(Error::gallery(&r.path, format!("has model {d}")));
+        let why = match d.starts_with("transform_sha256") {
+            true => {
+                " (adapted on its own: adapt the gallery exported for a flight, not each shard)"
+            }
+            false => "",
+        };
+        return Err(Error::gallery(&r.path, format!("has model {d}{why}")));
     }
     Ok(())
 }

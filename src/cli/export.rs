@@ -58,11 +58,27 @@ pub struct Args {
     json: bool,
 }
 
-/// The gallery's whole extent (its tiles' footprints) as the area.
+/// The gallery's whole extent (its tiles' footprints; a catalog's: its shards' tile
+/// centres) as the area.
 fn whole_gallery(db: &std::path::Path) -> Result<Area> {
-    let b = skyfix::store::Store::open_read(db)?
-        .footprint()?
-        .ok_or_else(|| Error::gallery(db, "has no tiles: nothing to export"))?;
+    let b = if skyfix::catalog::is_catalog(db) {
+        // Grown by one grid step, so the centres on its edges lie inside.
+        let c = skyfix::catalog::Catalog::load(db)?;
+        let grow = |b: skyfix::geo::BBox| {
+            let r = c.params.spacing_m;
+            let lo = skyfix::geo::radius_bbox(b.min_lat, b.min_lon, r);
+            b.union(&lo)
+                .union(&skyfix::geo::radius_bbox(b.max_lat, b.max_lon, r))
+        };
+        c.shards
+            .iter()
+            .map(|s| s.bbox)
+            .reduce(|a, b| a.union(&b))
+            .map(grow)
+    } else {
+        skyfix::store::Store::open_read(db)?.footprint()?
+    }
+    .ok_or_else(|| Error::gallery(db, "has no tiles: nothing to export"))?;
     Area::from_bbox(&format!(
         "{},{},{},{}",
         b.min_lon, b.min_lat, b.max_lon, b.max_lat

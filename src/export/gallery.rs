@@ -5,8 +5,10 @@
 use std::path::Path;
 
 use super::area::Area;
+use crate::catalog::Catalog;
 use crate::error::{Error, Result};
-use crate::store::copy::{copy_tiles, Copied};
+use crate::store::copy::{copy_tiles, merge_tiles};
+pub use crate::store::Copied;
 use crate::store::Store;
 
 /// Copies the part of `src` inside `area` into a new gallery at `tmp`.
@@ -18,10 +20,52 @@ pub fn copy(src: &Store, area: &Area, tmp: &Path) -> Result<Copied> {
         .map(|(id, _, _)| id)
         .collect();
     if keep.is_empty() {
-        return Err(Error::NotFound(format!(
-            "no tile of {} has its centre inside the area",
-            src.path.display()
-        )));
+        return Err(nothing_inside(&src.path));
     }
     copy_tiles(src, &keep, tmp)
+}
+
+fn nothing_inside(db: &Path) -> Error {
+    Error::NotFound(format!(
+        "no tile of {} has its centre inside the area",
+        db.display()
+    ))
+}
+
+/// Assembles the part of a catalog's region inside `area` into a new gallery at `tmp`: from
+/// each shard whose extent meets the area, the tiles inside it in the cells the shard owns
+/// (a cell of the overlaps counted once). The result holds the same tiles, bytes and
+/// vectors as the same export of the unsharded gallery, under ids of its own; refinement
+/// features come along only when one shard holds the whole area.
+pub fn from_catalog(catalog: &Path, area: &Area, tmp: &Path) -> Result<Copied> {
+    let cat = Catalog::load(catalog)?;
+    let mut total: Option<Copied> = None;
+    let mut parts = 0;
+    for s in cat.shards.iter().filter(|s| area.intersects(&s.bbox)) {
+        let store = cat.open(s)?;
+        let keep: Vec<i64> = store
+            .tile_cells()?
+            .into_iter()
+            .filter(|t| s.owns(t.row, t.col) && area.contains(t.lat, t.lon))
+            .map(|t| t.id)
+            .collect();
+        if keep.is_empty() {
+            continue;
+        }
+        parts += 1;
+        total = Some(match total {
+            None => copy_tiles(&store, &keep, tmp)?,
+            Some(t) => {
+                let m = merge_tiles(tmp, &store, &keep)?;
+                Copied {
+                    tiles: t.tiles + m.tiles,
+                    embeddings: m.embeddings,
+                    feature_blocks: 0,
+                }
+            }
+        });
+    }
+    let total = total.ok_or_else(|| nothing_inside(catalog))?;
+    Store::open_write(tmp)?.finish_assembly(parts > 1)?;
+    Ok(total)
 }

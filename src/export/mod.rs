@@ -148,7 +148,17 @@ fn export_gallery(
         .footprint()?
         .unwrap_or(footprint);
     tmp.commit()?;
-    Ok(ExportReport {
+    Ok(gallery_report(o, c, bounds, t0))
+}
+
+/// The report of an onboard gallery written to `o.out`.
+fn gallery_report(
+    o: &ExportOptions,
+    c: gallery::Copied,
+    bounds: BBox,
+    t0: Instant,
+) -> ExportReport {
+    ExportReport {
         out: o.out.display().to_string(),
         format: o.format,
         epoch: None,
@@ -162,7 +172,20 @@ fn export_gallery(
         bounds: bounds.wsen(),
         bytes: size_of(&o.out),
         seconds: t0.elapsed().as_secs_f64(),
-    })
+    }
+}
+
+/// The catalog's region inside the area, assembled from its shards as one onboard gallery.
+fn export_catalog_gallery(o: &ExportOptions, t0: Instant) -> Result<ExportReport> {
+    crate::outfile::distinct(&[("out", &o.out)], &[("db", &o.db)])?;
+    let tmp = TempOut::new(&o.out, o.force)?;
+    let c =
+        gallery::from_catalog(&o.db, &o.area, &tmp.tmp).map_err(|e| naming_output(e, &o.out))?;
+    let bounds = Store::open_read(&tmp.tmp)?
+        .footprint()?
+        .expect("a gallery with tiles has a footprint");
+    tmp.commit()?;
+    Ok(gallery_report(o, c, bounds, t0))
 }
 
 /// `{"EPOCH": {"ce95_m": M, "stated": true}}` for each epoch (`"ce95_m": null, "stated":
@@ -446,6 +469,9 @@ fn naming_output(e: Error, out: &Path) -> Error {
 /// Runs an export.
 pub fn export(o: &ExportOptions, progress: &dyn Progress) -> Result<ExportReport> {
     let t0 = Instant::now();
+    if o.format == Format::Gallery && crate::catalog::is_catalog(&o.db) {
+        return export_catalog_gallery(o, t0);
+    }
     let store = Store::open_read(&o.db)?;
     crate::outfile::distinct(&[("out", &o.out)], &[("db", &o.db)])?;
     let summary = store.summary()?;

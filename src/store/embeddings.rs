@@ -30,6 +30,8 @@ pub struct ModelRow {
     /// What an adapted model was fitted on (epochs, tiles, pairs, augmentation); null for
     /// a model without a fitted transform.
     pub fitted_on: Option<serde_json::Value>,
+    /// sha256 of an adapted model's fitted transform; null for a model without one.
+    pub transform_sha256: Option<String>,
 }
 
 /// A model about to be written with its first embeddings.
@@ -113,7 +115,8 @@ impl Store {
         let mut st = self.conn.prepare(
             "SELECT m.id, m.dim, m.file_sha256, m.manifest, m.generation,
                     (SELECT count(*) FROM embeddings e WHERE e.model_id = m.id),
-                    (SELECT t.fitted_on FROM transforms t WHERE t.model_id = m.id)
+                    (SELECT t.fitted_on FROM transforms t WHERE t.model_id = m.id),
+                    (SELECT t.sha256 FROM transforms t WHERE t.model_id = m.id)
              FROM models m ORDER BY m.created_at, m.id",
         )?;
         let rows: Vec<ModelRow> = st
@@ -129,6 +132,7 @@ impl Store {
                     fitted_on: r
                         .get::<_, Option<String>>(6)?
                         .map(|t| serde_json::from_str(&t).unwrap_or(serde_json::Value::String(t))),
+                    transform_sha256: r.get(7)?,
                 })
             })?
             .collect::<rusqlite::Result<_>>()?;

@@ -46,7 +46,7 @@ pub use features::{FeatureCounts, FeatureGrid};
 pub use params::GalleryParams;
 pub use shard::ShardStamp;
 pub use spatial::NearTile;
-pub use tiles::{ScaleWidth, TileFilter, TileRow};
+pub use tiles::{ScaleWidth, TileCell, TileFilter, TileRow};
 
 /// `PRAGMA application_id` of a skyfix gallery ("SKYF").
 pub const APPLICATION_ID: i32 = 0x534B_5946;
@@ -132,7 +132,7 @@ fn probe(path: &Path) -> Result<Probe> {
             Some(rusqlite::ErrorCode::NotADatabase) if crate::catalog::is_catalog(path) => {
                 not_skyfix(
                     path,
-                    "is a catalog of shards, which this command does not read (give it one shard's gallery, or use info, near or export)",
+                    "is a catalog of shards, which this command does not read (give it one shard's gallery, or use info, near, or export --format gallery to cut one gallery out of it)",
                 )
             }
             Some(rusqlite::ErrorCode::NotADatabase) => {

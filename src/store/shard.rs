@@ -70,6 +70,14 @@ pub(super) fn write_stamp(conn: &Connection, s: &ShardStamp) -> Result<()> {
     set_value(conn, COUNT_KEY, &s.shards.to_string())
 }
 
+/// Removes a stamp (a gallery assembled from several shards is none of them).
+pub(super) fn clear_stamp(conn: &Connection) -> Result<()> {
+    for key in [PLAN_KEY, SHARD_KEY, CORE_KEY, COUNT_KEY, COMPLETE_KEY] {
+        conn.execute("DELETE FROM gallery WHERE key = ?1", [key])?;
+    }
+    Ok(())
+}
+
 /// Refuses to build into an existing gallery that is not the same shard of the same plan as
 /// this build (either way: a shard build into a plain gallery, a plain build into a shard).
 pub(super) fn check_stamp(

@@ -43,6 +43,16 @@ pub struct ScaleWidth {
     pub lat: f64,
 }
 
+/// A tile's id, grid cell and centre.
+#[derive(Debug, Clone, Copy)]
+pub struct TileCell {
+    pub id: i64,
+    pub row: i64,
+    pub col: i64,
+    pub lat: f64,
+    pub lon: f64,
+}
+
 impl Store {
     /// Streams every tile's metadata, ordered by id, to `f`.
     pub fn for_each_tile(
@@ -123,6 +133,23 @@ impl Store {
             .conn
             .prepare("SELECT id, lat, lon FROM tiles ORDER BY id")?;
         let rows = st.query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?;
+        Ok(rows.collect::<rusqlite::Result<_>>()?)
+    }
+
+    /// Every tile's id, grid cell (row, col) and centre, by id.
+    pub fn tile_cells(&self) -> Result<Vec<TileCell>> {
+        let mut st = self
+            .conn
+            .prepare("SELECT id, row, col, lat, lon FROM tiles ORDER BY id")?;
+        let rows = st.query_map([], |r| {
+            Ok(TileCell {
+                id: r.get(0)?,
+                row: r.get(1)?,
+                col: r.get(2)?,
+                lat: r.get(3)?,
+                lon: r.get(4)?,
+            })
+        })?;
         Ok(rows.collect::<rusqlite::Result<_>>()?)
     }
 
