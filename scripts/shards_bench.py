@@ -8,7 +8,8 @@
    cores: wall seconds of each, tiles per second, speed-up.
 2. Fan-out: the same scene planned as 1, 4, 9 and 16 shards (a coarser grid), each
    catalogued; the median wall time of `near` through the catalog (a radius on a shard
-   corner, and --k) and of `info` (opens every shard), against the single gallery.
+   corner, and --k), of `info` (opens every shard) and of `search --image` (fans out over
+   every shard), against the single gallery.
 Prints a Markdown table per part.
 """
 import argparse
@@ -86,8 +87,9 @@ def median_s(cmd, reps=31):
 def fanout(sky, out):
     full = None
     print(f"\nprocess start (skyfix --version): {median_s([sky, '--version']):.1f} ms")
-    print("\n| shards | tiles | near --radius-m 450, ms | near --k 7, ms | info, ms |")
-    print("|---|---|---|---|---|")
+    print("\n| shards | tiles | near --radius-m 450, ms | near --k 7, ms | info, ms "
+          "| search --image --k 10, ms |")
+    print("|---|---|---|---|---|---|")
     for km in [9.6, 2.4, 1.6, 1.2]:
         p, n = plan(sky, out, 400, km)
         d = out / f"fan-{km}"
@@ -103,11 +105,13 @@ def fanout(sky, out):
             full = out / "fan-full.sqlite"
             if not full.exists():
                 assert build(sky, p, None, full, ALL).wait() == 0
-            row(sky, full, "1 (the gallery)", c)
-        row(sky, cat, str(n), c)
+            q = out / "query.png"  # a tile of the gallery as the query photo
+            run([sky, "tile", "--db", str(full), "--id", "40", "-o", str(q)])
+            row(sky, full, "1 (the gallery)", c, q)
+        row(sky, cat, str(n), c, q)
 
 
-def row(sky, db, label, c):
+def row(sky, db, label, c, q):
     # A point on a corner of the 2 x 2 plan's shards: the scene's centre.
     b = c["shards"][0]["bbox"]
     lat, lon = (b["min_lat"] + b["max_lat"]) / 2, (b["min_lon"] + b["max_lon"]) / 2
@@ -119,7 +123,8 @@ def row(sky, db, label, c):
     r = median_s(near + ["--radius-m", "450"])
     k = median_s(near + ["--k", "7"])
     i = median_s([sky, "info", "--db", str(db)])
-    print(f"| {label} | {c['tiles']} | {r:.1f} | {k:.1f} | {i:.1f} |")
+    se = median_s([sky, "search", "--db", str(db), "--image", str(q), "--k", "10"])
+    print(f"| {label} | {c['tiles']} | {r:.1f} | {k:.1f} | {i:.1f} | {se:.1f} |")
 
 
 def main():

@@ -304,6 +304,10 @@ fn malformed_files_through_every_command() {
             "export", "--db", &p, bbox, "--format", "mbtiles", "-o", &out,
         ];
         cases.push(Case::new(&export, Some(1), &p, None));
+        let plan = ["build", "--db", &g, "--plan", &p];
+        cases.push(Case::new(&plan, Some(1), &p, d));
+        let cat = s(&env.path("x.catalog"));
+        cases.push(Case::new(&["catalog", "-o", &cat, &p], Some(1), &p, None));
         // A DenseUAV root whose positions file is the malformed file.
         let root = env.path(&format!("root{}", cases.len()));
         std::fs::create_dir(&root).unwrap();
@@ -314,6 +318,7 @@ fn malformed_files_through_every_command() {
     }
     run_all(&env, &cases);
     assert!(!env.path("out.sqlite").exists() && !env.path("x.mbtiles").exists());
+    assert!(!env.path("x.catalog").exists());
 }
 
 /// Numbers no command can use: NaN, infinities, zero or negative where they mean nothing,

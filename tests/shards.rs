@@ -664,3 +664,56 @@ fn shards_adapted_each_on_its_own_are_refused_by_catalog_and_export() {
     );
     assert!(err.contains("transform_sha256"), "{err}");
 }
+
+/// `search --json` on `db` as (lat, lon, epoch, scale, score) rows, best first.
+fn search_rows(env: &Env, db: &Path, img: &Path, how: &[&str]) -> Vec<String> {
+    let mut a = vec!["search", "--db", db.to_str().unwrap()];
+    a.extend(["--image", img.to_str().unwrap(), "--json"]);
+    a.extend(how);
+    env.json_lines(&a)
+        .iter()
+        .map(|h| {
+            let f = |k: &str| h[k].to_string();
+            [f("lat"), f("lon"), f("epoch"), f("scale"), f("score")].join(" ")
+        })
+        .collect()
+}
+
+#[test]
+fn a_search_through_the_catalog_merges_the_shards_top_k() {
+    let s = shards();
+    let env = Env::new();
+    let cat = env.path("r.catalog");
+    catalog(&env, &cat, &s.shards);
+    let (lat, lon) = edge_centres(&s)[0];
+    let near = format!("{lat},{lon}");
+    let full = s.full.to_str().unwrap();
+    for id in ["3", "150", "300"] {
+        let img = env.path(&format!("q{id}.png"));
+        env.ok(&[
+            "tile",
+            "--db",
+            full,
+            "--id",
+            id,
+            "-o",
+            img.to_str().unwrap(),
+        ]);
+        for how in [
+            &["--k", "10"][..],
+            &["--k", "5", "--near", &near, "--radius-m", "700"][..],
+            &["--k", "400"][..],
+        ] {
+            let want = search_rows(&env, &s.full, &img, how);
+            assert!(want.len() >= 5, "{how:?}: {} hits", want.len());
+            assert_eq!(
+                search_rows(&env, &cat, &img, how),
+                want,
+                "tile {id} {how:?}"
+            );
+        }
+    }
+    let out = env.fails(&["search", "--db", cat.to_str().unwrap(), "--tile", "3"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--image"), "{err}");
+}

@@ -363,8 +363,7 @@ impl Plan {
     /// Reads and checks a plan file: its format, version and id (a plan edited by hand is
     /// refused: its shards would not be the plan's).
     pub fn load(path: &Path) -> Result<Plan> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| Error::input(path, format!("cannot read the plan: {e}")))?;
+        let text = crate::input::read_text(path, crate::input::PLAN)?;
         let plan: Plan = serde_json::from_str(&text)
             .map_err(|e| Error::input(path, format!("not a skyfix plan: {e}")))?;
         if plan.format != PLAN_FORMAT {

@@ -8,6 +8,7 @@
 //! counts a cell only in the shard that owns it (see [`route`]).
 
 pub mod route;
+pub mod search;
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -323,8 +324,7 @@ impl Catalog {
 
     /// Reads a catalog file and checks its format, version and digest.
     pub fn load(path: &Path) -> Result<Catalog> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| Error::input(path, format!("cannot read the catalog: {e}")))?;
+        let text = crate::input::read_text(path, crate::input::PLAN)?;
         let mut c: Catalog = serde_json::from_str(&text)
             .map_err(|e| Error::input(path, format!("not a skyfix catalog: {e}")))?;
         if c.format != CATALOG_FORMAT || c.version != CATALOG_VERSION {
@@ -381,6 +381,11 @@ impl Catalog {
 
 /// Whether `path` is a catalog file (JSON) rather than a gallery (SQLite).
 pub fn is_catalog(path: &Path) -> bool {
+    // Only a regular file is opened: a FIFO or a device would block or never end, and is
+    // left to the gallery's own checks to refuse.
+    if !std::fs::metadata(path).is_ok_and(|m| m.is_file()) {
+        return false;
+    }
     let mut head = [0u8; 64];
     let Ok(n) = std::fs::File::open(path).and_then(|mut f| std::io::Read::read(&mut f, &mut head))
     else {

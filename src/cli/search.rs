@@ -95,6 +95,9 @@ fn filter(a: &Args) -> Result<Filter> {
 
 pub fn run(a: Args) -> Result<()> {
     let filter = filter(&a)?;
+    if skyfix::catalog::is_catalog(&a.db) {
+        return run_catalog(&a, &filter);
+    }
     let store = Store::open_read(&a.db)?;
     store.check_epochs(&a.epoch)?;
     let (q, mut index) = if let Some(id) = a.tile {
@@ -155,4 +158,65 @@ pub fn run(a: Args) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// `search --db X.catalog --image IMG`: every shard the filter reaches, merged.
+fn run_catalog(a: &Args, filter: &Filter) -> Result<()> {
+    let Some(path) = &a.image else {
+        return Err(Error::invalid(
+            "tile",
+            a.tile.unwrap_or_default(),
+            "a tile id is one shard's: search a catalog with --image (or --tile on the shard)",
+        ));
+    };
+    let cat = skyfix::catalog::Catalog::load(&a.db)?;
+    let first = cat.shards.first().expect("a catalog has shards");
+    let (model, q) = embed_square(
+        &cat.open(first)?,
+        path,
+        a.model_id.as_deref(),
+        a.model.as_deref(),
+    )?;
+    let hits = cat.search(&q, &model.id, a.k, filter, a.scan)?;
+    if !a.json {
+        outln!(
+            "{:>4} {:>8} {:>12} {:>13} {:<10} {:>5} {:>8} {:>5}",
+            "rank",
+            "id",
+            "lat",
+            "lon",
+            "epoch",
+            "scale",
+            "score",
+            "shard"
+        )?;
+    }
+    for (i, h) in hits.iter().enumerate() {
+        if a.json {
+            super::print_json(&CatalogRow {
+                rank: i + 1,
+                hit: h,
+            })?;
+        } else {
+            outln!(
+                "{:>4} {:>8} {:>12.7} {:>13.7} {:<10} {:>5} {:>8.4} {:>5}",
+                i + 1,
+                h.id,
+                h.lat,
+                h.lon,
+                h.epoch,
+                h.scale,
+                h.score,
+                h.shard
+            )?;
+        }
+    }
+    Ok(())
+}
+
+#[derive(Serialize)]
+struct CatalogRow<'a> {
+    rank: usize,
+    #[serde(flatten)]
+    hit: &'a skyfix::catalog::search::ShardHit,
 }

@@ -56,6 +56,13 @@ pub const TEXT: Limit = Limit {
     max_bytes: 64 * MIB,
 };
 
+/// A plan (`skyfix plan`) or a catalog of shards (JSON).
+pub const PLAN: Limit = Limit {
+    what: "a plan or catalog",
+    kind: Kind::Input,
+    max_bytes: 256 * MIB,
+};
+
 /// The error for `path` under `limit`'s kind.
 pub fn error(path: &Path, kind: Kind, why: impl ToString) -> Error {
     match kind {

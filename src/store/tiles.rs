@@ -136,6 +136,16 @@ impl Store {
         Ok(rows.collect::<rusqlite::Result<_>>()?)
     }
 
+    /// A tile's grid cell (row, col).
+    pub fn tile_cell(&self, id: i64) -> Result<(i64, i64)> {
+        self.conn
+            .query_row("SELECT row, col FROM tiles WHERE id = ?1", [id], |r| {
+                Ok((r.get(0)?, r.get(1)?))
+            })
+            .optional()?
+            .ok_or_else(|| Error::NotFound(format!("no tile {id} in {}", self.path.display())))
+    }
+
     /// Every tile's id, grid cell (row, col) and centre, by id.
     pub fn tile_cells(&self) -> Result<Vec<TileCell>> {
         let mut st = self
