@@ -9,9 +9,6 @@ use crate::error::{Error, Result};
 use crate::geo;
 use crate::store::NearTile;
 
-/// Half the Earth's circumference: beyond it every tile has been seen.
-const HALF_EARTH_M: f64 = 2.1e7;
-
 /// A tile found through a catalog: the shard it was read from, and its id there.
 #[derive(Debug, Clone, Serialize)]
 pub struct ShardTile {
@@ -83,13 +80,6 @@ impl Catalog {
         if k == 0 {
             return Ok(Vec::new());
         }
-        let mut r = 50.0;
-        loop {
-            let hits = self.near(lat, lon, r, None)?;
-            if hits.len() >= k || r > HALF_EARTH_M {
-                return Ok(hits.into_iter().take(k).collect());
-            }
-            r *= 4.0;
-        }
+        crate::store::spatial::nearest_by_radius(k, |r| self.near(lat, lon, r, None))
     }
 }

@@ -86,14 +86,23 @@ impl Store {
         if k == 0 {
             return Ok(Vec::new());
         }
-        let mut r = 50.0;
-        loop {
-            let hits = self.near(lat, lon, r, None)?;
-            // Every tile within r is found, so the k nearest are final once k lie within r.
-            if hits.len() >= k || r > HALF_EARTH_M {
-                return Ok(hits.into_iter().take(k).collect());
-            }
-            r *= 4.0;
+        nearest_by_radius(k, |r| self.near(lat, lon, r, None))
+    }
+}
+
+/// The first `k` of `near(r)` (tiles within r, nearest first) for a radius grown from 50 m
+/// until `k` lie within it or the whole Earth is covered: every tile within r is found, so
+/// the k nearest are final once k lie within r.
+pub fn nearest_by_radius<T>(
+    k: usize,
+    mut near: impl FnMut(f64) -> Result<Vec<T>>,
+) -> Result<Vec<T>> {
+    let mut r = 50.0;
+    loop {
+        let hits = near(r)?;
+        if hits.len() >= k || r > HALF_EARTH_M {
+            return Ok(hits.into_iter().take(k).collect());
         }
+        r *= 4.0;
     }
 }
