@@ -75,6 +75,17 @@ impl TempOut {
         TempOut::new(target, false)
     }
 
+    /// Writes `v` as pretty-printed JSON (and a newline) under the temporary name, then
+    /// moves it into place.
+    pub fn commit_json<T: serde::Serialize>(self, v: &T) -> Result<()> {
+        let text = serde_json::to_string_pretty(v).map_err(std::io::Error::other)?;
+        std::fs::write(&self.tmp, text + "\n").map_err(|e| Error::Output {
+            path: self.tmp.clone(),
+            why: e.to_string(),
+        })?;
+        self.commit()
+    }
+
     /// Moves the finished temporary file (or folder) over the target (a file; a folder that
     /// appeared meanwhile is left alone and the move fails).
     pub fn commit(mut self) -> Result<()> {

@@ -248,6 +248,11 @@ fn refused(env: &Env, db: &Path, args: &[&str]) -> String {
         "{args:?} changed {}",
         db.display()
     );
+    one_line(&out)
+}
+
+/// A refused command's stderr, which must be one line.
+fn one_line(out: &std::process::Output) -> String {
     let err = String::from_utf8_lossy(&out.stderr).into_owned();
     assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
     err
@@ -458,9 +463,7 @@ fn catalog_refused(env: &Env, shards: &[&Path]) -> String {
     a.extend(shards.iter().map(|p| p.to_str().unwrap()));
     let out = env.fails(&a);
     assert!(!out_path.exists(), "{a:?} wrote a catalog");
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
-    err
+    one_line(&out)
 }
 
 #[test]

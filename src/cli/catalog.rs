@@ -3,7 +3,7 @@ use std::path::PathBuf;
 use skyfix::catalog::{self, Catalog, CatalogOptions};
 use skyfix::outfile::TempOut;
 use skyfix::store::shard::short;
-use skyfix::{Error, Result};
+use skyfix::Result;
 
 /// `skyfix catalog`
 #[derive(Debug, clap::Args)]
@@ -32,12 +32,7 @@ pub fn run(a: Args) -> Result<()> {
         output: a.output.clone(),
         partial: a.partial,
     })?;
-    let text = serde_json::to_string_pretty(&c).map_err(std::io::Error::other)?;
-    std::fs::write(&out.tmp, text + "\n").map_err(|e| Error::Output {
-        path: out.tmp.clone(),
-        why: e.to_string(),
-    })?;
-    out.commit()?;
+    out.commit_json(&c)?;
     if a.json {
         return super::print_json(&c);
     }

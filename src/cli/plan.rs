@@ -50,12 +50,7 @@ pub fn run(a: Args) -> Result<()> {
         plan.add_embed_rate(super::build::time_model(m, &sample)? * cores);
     }
     if let Some(out) = out {
-        let text = serde_json::to_string_pretty(&plan).map_err(std::io::Error::other)?;
-        std::fs::write(&out.tmp, text + "\n").map_err(|e| Error::Output {
-            path: out.tmp.clone(),
-            why: e.to_string(),
-        })?;
-        out.commit()?;
+        out.commit_json(&plan)?;
     }
     if a.json {
         return super::print_json(&plan);
