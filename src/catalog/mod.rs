@@ -346,6 +346,14 @@ impl Catalog {
         Ok(c)
     }
 
+    /// A box holding every shard's tile centres (None for a catalog without shards).
+    pub fn centres_bbox(&self) -> Option<BBox> {
+        self.shards
+            .iter()
+            .map(|s| s.bbox)
+            .reduce(|a, b| a.union(&b))
+    }
+
     /// Where shard `s`'s file is.
     pub fn shard_path(&self, s: &CatalogShard) -> PathBuf {
         self.dir.join(&s.path)

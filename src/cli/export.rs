@@ -70,11 +70,7 @@ fn whole_gallery(db: &std::path::Path) -> Result<Area> {
             b.union(&lo)
                 .union(&skyfix::geo::radius_bbox(b.max_lat, b.max_lon, r))
         };
-        c.shards
-            .iter()
-            .map(|s| s.bbox)
-            .reduce(|a, b| a.union(&b))
-            .map(grow)
+        c.centres_bbox().map(grow)
     } else {
         skyfix::store::Store::open_read(db)?.footprint()?
     }

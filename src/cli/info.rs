@@ -180,7 +180,7 @@ fn catalog_info(a: &Args) -> Result<()> {
         "tiles     {} (each cell counted in the shard that owns it)",
         c.tiles
     )?;
-    if let Some(b) = c.shards.iter().map(|s| s.bbox).reduce(|a, b| a.union(&b)) {
+    if let Some(b) = c.centres_bbox() {
         outln!(
             "centres   {:.7},{:.7},{:.7},{:.7} (W,S,E,N)",
             b.min_lon,
