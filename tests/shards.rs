@@ -538,6 +538,14 @@ fn a_catalog_refuses_a_mix_a_missing_shard_and_one_still_being_built() {
     );
 }
 
+/// Tile `id` of `db` written as a query photo, `q{id}.png` in the test's folder.
+fn tile_image(env: &Env, db: &Path, id: &str) -> PathBuf {
+    let img = env.path(&format!("q{id}.png"));
+    let (d, i) = (db.to_str().unwrap(), img.to_str().unwrap());
+    env.ok(&["tile", "--db", d, "--id", id, "-o", i]);
+    img
+}
+
 /// `locate --format json` of `img` on `db`: the fix's (lat, lon) to 1e-7 degrees.
 fn fix(env: &Env, db: &Path, img: &Path) -> (String, String) {
     let out = env.ok(&[
@@ -616,17 +624,7 @@ fn an_onboard_gallery_from_the_catalog_equals_one_from_the_unsharded_gallery() {
         assert!(err.contains("--format gallery"), "{err}");
         // The same fixes on both, for tiles of every shard.
         for id in ["3", "150", "300"] {
-            let img = env.path(&format!("q{id}.png"));
-            let full = s.full.to_str().unwrap();
-            env.ok(&[
-                "tile",
-                "--db",
-                full,
-                "--id",
-                id,
-                "-o",
-                img.to_str().unwrap(),
-            ]);
+            let img = tile_image(&env, &s.full, id);
             assert_eq!(fix(&env, &a, &img), fix(&env, &b, &img), "tile {id}");
         }
     }
@@ -690,18 +688,8 @@ fn a_search_through_the_catalog_merges_the_shards_top_k() {
     catalog(&env, &cat, &s.shards);
     let (lat, lon) = edge_centres(&s)[0];
     let near = format!("{lat},{lon}");
-    let full = s.full.to_str().unwrap();
     for id in ["3", "150", "300"] {
-        let img = env.path(&format!("q{id}.png"));
-        env.ok(&[
-            "tile",
-            "--db",
-            full,
-            "--id",
-            id,
-            "-o",
-            img.to_str().unwrap(),
-        ]);
+        let img = tile_image(&env, &s.full, id);
         for how in [
             &["--k", "10"][..],
             &["--k", "5", "--near", &near, "--radius-m", "700"][..],

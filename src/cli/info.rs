@@ -25,19 +25,7 @@ pub fn run(a: Args) -> Result<()> {
     }
     outln!("gallery   {}", s.db)?;
     outln!("schema    {}", s.schema_version)?;
-    if let Some(p) = &s.params {
-        outln!(
-            "zoom      {} (spacing {} m, tile {} px, stored {} px {}, {} resampling)",
-            p.zoom,
-            p.spacing_m,
-            p.tile_px,
-            p.out_px,
-            p.format,
-            p.resampling.gdal_name()
-        )?;
-    }
-    let scales: Vec<String> = s.scales.iter().map(|x| x.to_string()).collect();
-    outln!("scales    {}", scales.join(", "))?;
+    grid_lines(s.params.as_ref(), &s.scales)?;
     outln!("tiles     {}", s.tiles)?;
     if let Some(b) = s.footprint_bbox {
         // W,S,E,N: what --bbox takes (export, search).
@@ -146,6 +134,24 @@ fn epoch(e: &skyfix::store::EpochSummary) -> Result<()> {
     Ok(())
 }
 
+/// The grid's lines (zoom, spacing, tile sizes, format, resampling) and the scales.
+fn grid_lines(p: Option<&skyfix::store::GalleryParams>, scales: &[f64]) -> Result<()> {
+    if let Some(p) = p {
+        outln!(
+            "zoom      {} (spacing {} m, tile {} px, stored {} px {}, {} resampling)",
+            p.zoom,
+            p.spacing_m,
+            p.tile_px,
+            p.out_px,
+            p.format,
+            p.resampling.gdal_name()
+        )?;
+    }
+    let scales: Vec<String> = scales.iter().map(|x| x.to_string()).collect();
+    outln!("scales    {}", scales.join(", "))?;
+    Ok(())
+}
+
 /// `info` of a catalog: its plan, grid, models, distinct tiles, extent and shards (each
 /// opened, so a missing or replaced shard is an error here, not in a later search).
 fn catalog_info(a: &Args) -> Result<()> {
@@ -156,7 +162,6 @@ fn catalog_info(a: &Args) -> Result<()> {
     if a.json {
         return super::print_json(&c);
     }
-    let p = &c.params;
     outln!("catalog   {}", a.db.display())?;
     outln!(
         "plan      {} ({} of {} shards)",
@@ -164,17 +169,7 @@ fn catalog_info(a: &Args) -> Result<()> {
         c.shards.len(),
         c.plan_shards
     )?;
-    outln!(
-        "zoom      {} (spacing {} m, tile {} px, stored {} px {}, {} resampling)",
-        p.zoom,
-        p.spacing_m,
-        p.tile_px,
-        p.out_px,
-        p.format,
-        p.resampling.gdal_name()
-    )?;
-    let scales: Vec<String> = c.scales.iter().map(|x| x.to_string()).collect();
-    outln!("scales    {}", scales.join(", "))?;
+    grid_lines(Some(&c.params), &c.scales)?;
     outln!("epochs    {}", c.epochs.join(", "))?;
     outln!(
         "tiles     {} (each cell counted in the shard that owns it)",

@@ -65,6 +65,51 @@ struct Row<'a> {
     epoch: &'a str,
     scale: f64,
     score: f32,
+    /// Through a catalog: the shard the hit was read from (`id` is its id there).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    shard: Option<usize>,
+}
+
+/// The hits as JSON lines, or as a table (with a shard column through a catalog).
+fn print_rows<'a>(json: bool, shards: bool, rows: impl Iterator<Item = Row<'a>>) -> Result<()> {
+    let shard_col = |v: String| {
+        if shards {
+            format!(" {v:>5}")
+        } else {
+            String::new()
+        }
+    };
+    if !json {
+        outln!(
+            "{:>4} {:>8} {:>12} {:>13} {:<10} {:>5} {:>8}{}",
+            "rank",
+            "id",
+            "lat",
+            "lon",
+            "epoch",
+            "scale",
+            "score",
+            shard_col("shard".into())
+        )?;
+    }
+    for r in rows {
+        if json {
+            super::print_json(&r)?;
+            continue;
+        }
+        outln!(
+            "{:>4} {:>8} {:>12.7} {:>13.7} {:<10} {:>5} {:>8.4}{}",
+            r.rank,
+            r.id,
+            r.lat,
+            r.lon,
+            r.epoch,
+            r.scale,
+            r.score,
+            shard_col(r.shard.map_or(String::new(), |k| k.to_string()))
+        )?;
+    }
+    Ok(())
 }
 
 /// The filter of the flags, each value checked (exit 2 naming the flag).
@@ -119,21 +164,9 @@ pub fn run(a: Args) -> Result<()> {
     super::common::warn_partial(&store, &index)?;
     index.set_scan(a.scan);
     let hits = index.search(&q, a.k, &filter)?;
-    if !a.json {
-        outln!(
-            "{:>4} {:>8} {:>12} {:>13} {:<10} {:>5} {:>8}",
-            "rank",
-            "id",
-            "lat",
-            "lon",
-            "epoch",
-            "scale",
-            "score"
-        )?;
-    }
-    for (i, h) in hits.iter().enumerate() {
+    let rows = hits.iter().enumerate().map(|(i, h)| {
         let t = index.hit(h.row);
-        let r = Row {
+        Row {
             rank: i + 1,
             id: h.id,
             lat: t.lat,
@@ -141,23 +174,10 @@ pub fn run(a: Args) -> Result<()> {
             epoch: t.epoch,
             scale: t.scale,
             score: h.score,
-        };
-        if a.json {
-            super::print_json(&r)?;
-        } else {
-            outln!(
-                "{:>4} {:>8} {:>12.7} {:>13.7} {:<10} {:>5} {:>8.4}",
-                r.rank,
-                r.id,
-                r.lat,
-                r.lon,
-                r.epoch,
-                r.scale,
-                r.score
-            )?;
+            shard: None,
         }
-    }
-    Ok(())
+    });
+    print_rows(a.json, false, rows)
 }
 
 /// `search --db X.catalog --image IMG`: every shard the filter reaches, merged.
@@ -178,45 +198,15 @@ fn run_catalog(a: &Args, filter: &Filter) -> Result<()> {
         a.model.as_deref(),
     )?;
     let hits = cat.search(&q, &model.id, a.k, filter, a.scan)?;
-    if !a.json {
-        outln!(
-            "{:>4} {:>8} {:>12} {:>13} {:<10} {:>5} {:>8} {:>5}",
-            "rank",
-            "id",
-            "lat",
-            "lon",
-            "epoch",
-            "scale",
-            "score",
-            "shard"
-        )?;
-    }
-    for (i, h) in hits.iter().enumerate() {
-        if a.json {
-            super::print_json(&CatalogRow {
-                rank: i + 1,
-                hit: h,
-            })?;
-        } else {
-            outln!(
-                "{:>4} {:>8} {:>12.7} {:>13.7} {:<10} {:>5} {:>8.4} {:>5}",
-                i + 1,
-                h.id,
-                h.lat,
-                h.lon,
-                h.epoch,
-                h.scale,
-                h.score,
-                h.shard
-            )?;
-        }
-    }
-    Ok(())
-}
-
-#[derive(Serialize)]
-struct CatalogRow<'a> {
-    rank: usize,
-    #[serde(flatten)]
-    hit: &'a skyfix::catalog::search::ShardHit,
+    let rows = hits.iter().enumerate().map(|(i, h)| Row {
+        rank: i + 1,
+        id: h.id,
+        lat: h.lat,
+        lon: h.lon,
+        epoch: &h.epoch,
+        scale: h.scale,
+        score: h.score,
+        shard: Some(h.shard),
+    });
+    print_rows(a.json, true, rows)
 }
