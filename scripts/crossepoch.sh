@@ -11,12 +11,15 @@
 #                                             # R@1 only (no refinement, no fix errors)
 #
 # SETS (naip2015 naip2020 xbd2011) and HEADINGS (north random) pick what is evaluated;
-# KINDS picks the query kinds (default "plain camera rectified"): plain squares cut from
-# the mosaic; camera: the same positions and headings shot through `cut-queries`' camera
-# (CAMERA_FLAGS, default tilt up to 10 degrees, footprint told within 15%, photometric
-# jitter), evaluated with each query's told footprint, the field of view and
+# KINDS picks the query kinds (default "plain camera looked rectified"): plain squares cut
+# from the mosaic; camera: the same positions and headings shot through `cut-queries`'
+# camera (CAMERA_FLAGS, default tilt up to 10 degrees, footprint told within 15%,
+# photometric jitter), evaluated with each query's told footprint, the field of view and
 # `--max-tilt-deg $MAX_TILT` (20: the localizer then fits the camera's pose where the
-# matches show tilt); rectified: the
+# matches show tilt), the attitude unknown; looked: the same frames with their attitude
+# told (`--looks`, each of pitch and roll off by up to LOOK_ERROR degrees, default 1, as
+# a flight controller's attitude estimate is; `--look-sigma-deg` LOOK_ERROR / sqrt 3, the
+# error's standard deviation); rectified: the
 # camera's frames at random headings draped north-up with black no-data corners, evaluated
 # with heading 0 (also evaluated: the unrectified random-heading frames with their headings
 # known, "random, known", the pair the rectified frames compare with). The camera kinds
@@ -46,8 +49,11 @@ N=${N:-40}
 SEED=${SEED:-7}
 SETS=${SETS:-naip2015 naip2020 xbd2011}
 HEADINGS=${HEADINGS:-north random}
-KINDS=${KINDS:-plain camera rectified}
+KINDS=${KINDS:-plain camera looked rectified}
+LOOK_ERROR=${LOOK_ERROR:-1}
+# The look's error is drawn after everything else of a shot: the frames do not depend on it.
 CAMERA_FLAGS=${CAMERA_FLAGS:---tilt-deg 10 --footprint-error 15 --photometric}
+CAMERA_FLAGS+=" --look-error $LOOK_ERROR"
 HFOV=${HFOV:-70}
 # The camera sets' evaluation is told the camera may lean this far (--max-tilt-deg).
 MAX_TILT=${MAX_TILT:-20}
@@ -106,6 +112,7 @@ evaluate() {
     case " $SETS " in *" $1 "*) ;; *) return 0 ;; esac
     case " $KINDS " in *" plain "*) evaluate_plain "$@" ;; esac
     case " $KINDS " in *" camera "*) evaluate_camera "$@" ;; esac
+    case " $KINDS " in *" looked "*) evaluate_looked "$@" ;; esac
     case " $KINDS " in *" rectified "*) evaluate_rectified "$@" ;; esac
     return 0
 }
@@ -140,6 +147,22 @@ evaluate_camera() {
                     --footprints "$dir/footprints.csv" --hfov-deg "$HFOV" \
                     --max-tilt-deg "$MAX_TILT" --known-headings
             fi
+        done
+    done
+}
+
+# evaluate_looked SET MOSAIC GALLERY: the camera's frames with their attitude told.
+evaluate_looked() {
+    local set=$1 mosaic=$2 g=$3 heading dir model sigma
+    sigma=$(python3 -c "print($LOOK_ERROR / 3 ** 0.5)")
+    for heading in $HEADINGS; do
+        dir=$(queries "$set" "$mosaic" "$g" "$heading" camera)
+        local mode=(--known-headings)
+        [ "$heading" = random ] && mode=(--rotations 8)
+        for model in $(adapted_galleries); do
+            eval_one "$O/${set}_${model}_${heading}_looked.json" "$dir" "$O/$g.$model.sqlite" \
+                --footprints "$dir/footprints.csv" --hfov-deg "$HFOV" \
+                --looks "$dir/looks.csv" --look-sigma-deg "$sigma" "${mode[@]}"
         done
     done
 }
@@ -198,6 +221,7 @@ mode = {"north": "known (north-up)", "random": "random, 8 tried", "known": "rand
 runs = [("plain", h, "") for h in headings]
 runs += [("camera", h, "_camera") for h in headings]
 runs += [("camera", "known", "_camera")] if "random" in headings else []
+runs += [("looked", h, "_looked") for h in headings]
 runs += [("rectified", "known", "_rectified")]
 print("| queries | kind | heading | model | located | R@1 | R@10 | refined | within 5 m "
       "| within 10 m | median fix error | p90 | within 2 sigma | ms/query |")

@@ -59,6 +59,15 @@ pub fn positive(flag: &'static str, v: f64) -> Result<f64> {
     number(flag, v, Excl(0.0), Open)
 }
 
+/// `A,B`: two finite numbers (`expected` says what in the error naming `flag`).
+pub fn pair(flag: &'static str, s: &str, expected: &str) -> Result<[f64; 2]> {
+    let v: Option<Vec<f64>> = s.split(',').map(|t| t.trim().parse::<f64>().ok()).collect();
+    match v.as_deref() {
+        Some(&[a, b]) if a.is_finite() && b.is_finite() => Ok([a, b]),
+        _ => Err(Error::invalid(flag, s, format!("expected {expected}"))),
+    }
+}
+
 /// A count within `lo..=hi`.
 pub fn count(flag: &'static str, n: usize, lo: usize, hi: usize) -> Result<usize> {
     if (lo..=hi).contains(&n) {

@@ -10,6 +10,8 @@ use crate::util::{self, Env};
 const CAMERA_R1_FLOOR: f64 = 0.45;
 const RECTIFIED_R1_FLOOR: f64 = 0.5;
 const CAMERA_WITHIN_2_SIGMA: f64 = 0.75;
+/// Share of the xBD camera set within 5 m of truth with its attitude told.
+const LOOKED_WITHIN_5M_FLOOR: f64 = 0.3;
 
 fn rows(csv: &Path) -> Vec<Vec<String>> {
     std::fs::read_to_string(csv)
@@ -664,12 +666,16 @@ fn xbd_queries_from_another_sensor_and_year_are_found_after_adapt() {
     assert_calibrated(&[&north, &rot], 0.5, 0.8, 0.1);
     // Through the camera (the north-up set's places, tilted up to 10 degrees, footprint
     // told within 15%, photometric jitter): found about as often, the stated error honest.
+    // The attitude the localizer may be told is off by up to a degree (drawn after all
+    // else: the frames are those of a camera without it).
     let camera = [
         "--tilt-deg",
         "10",
         "--footprint-error",
         "15",
         "--photometric",
+        "--look-error",
+        "1",
     ];
     let cam = camera_eval(
         &env,
@@ -692,6 +698,41 @@ fn xbd_queries_from_another_sensor_and_year_are_found_after_adapt() {
         all["fixes"], all["within_2_sigma"]
     );
     assert!(all["fixes"].as_u64().unwrap() >= 15, "{all}");
+    assert!(
+        all["within_2_sigma"].as_f64().unwrap() >= CAMERA_WITHIN_2_SIGMA,
+        "{all}"
+    );
+    // The same frames with their attitude told: turned to nadir, fixed at the camera's
+    // nadir rather than at their centres' ground (7-9 m from it at this tilt and height).
+    let looked = eval_set(
+        &env,
+        dbs,
+        "c",
+        "20",
+        &[
+            "--known-headings",
+            "--footprints",
+            "c/footprints.csv",
+            "--hfov-deg",
+            "70",
+            "--looks",
+            "c/looks.csv",
+            "--look-sigma-deg",
+            "0.6",
+        ],
+    );
+    let (l1, lmed, _) = summary(&looked);
+    let (w5, c5) = (
+        looked["ma_fused"]["5"].as_f64().unwrap(),
+        cam["ma_fused"]["5"].as_f64().unwrap(),
+    );
+    eprintln!("xbd 2011 camera, attitude told: R@1 {l1:.2}, median {lmed:.1} m, within 5 m {w5:.2} (unknown: {c5:.2})");
+    assert!(l1 >= CAMERA_R1_FLOOR, "R@1 {l1}");
+    assert!(
+        w5 >= LOOKED_WITHIN_5M_FLOOR && w5 > c5,
+        "within 5 m {w5} (attitude unknown {c5})"
+    );
+    let all = &looked["calibration"]["all"];
     assert!(
         all["within_2_sigma"].as_f64().unwrap() >= CAMERA_WITHIN_2_SIGMA,
         "{all}"

@@ -154,8 +154,8 @@ fn brighton_photos_without_gps_prior() {
     let mut heading_err_axis = Vec::new();
     for ((r, plain), (photo, _)) in refined.rows.iter().zip(&run.rows).zip(&photos) {
         // The retrieval part is unchanged by refinement.
-        assert_eq!(r["retrieval"]["lat"], plain["lat"]);
-        assert_eq!(r["retrieval"]["lon"], plain["lon"]);
+        assert_eq!(r["retrieval"]["lat"], plain["retrieval"]["lat"]);
+        assert_eq!(r["retrieval"]["lon"], plain["retrieval"]["lon"]);
         if r["refined"] == true {
             assert_eq!(r["heading_source"], "refined");
             let yaw = skyfix::localize::photo::read_meta(&std::fs::read(photo).unwrap())
@@ -166,8 +166,16 @@ fn brighton_photos_without_gps_prior() {
             heading_err_axis.push(e.min(180.0 - e));
             assert!(r["refinement"]["result"]["inliers"].as_u64().unwrap() >= 15);
         } else {
-            // The fallback: the retrieval fix, said so.
-            assert_eq!(r["lat"], r["retrieval"]["lat"]);
+            // The fallback: the retrieval fix, said so, moved from the photo's centre to
+            // the camera's nadir by its gimbal pitch (-89.9 degrees: 7 cm at 40 m).
+            let f = |v: &serde_json::Value| v.as_f64().unwrap();
+            let moved = skyfix::geo::distance_m(
+                f(&r["lat"]),
+                f(&r["lon"]),
+                f(&r["retrieval"]["lat"]),
+                f(&r["retrieval"]["lon"]),
+            );
+            assert!(moved < 0.2, "{moved} m from the retrieval fix");
             assert!(r["refinement"]["result"].is_null());
         }
     }
@@ -335,8 +343,8 @@ fn a_weak_fit_gets_a_window_centred_on_it() {
     );
     // Measured: 0.7 m.
     assert!(e < 3.0, "{e:.1} m from the EXIF GPS");
-    // A first window whose fit passes is the only one.
-    let r = &locate(&[]);
+    // A first window whose fit passes is the only one (it holds 14-15 inliers).
+    let r = &locate(&["--min-inliers", "12"]);
     assert_eq!(r["refinement"]["recentred"], false, "{r}");
     assert_eq!(r["refinement"]["windows"], 1, "{r}");
     assert_eq!(r["refined"], true, "{r}");

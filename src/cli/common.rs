@@ -115,6 +115,17 @@ pub struct PrepArgs {
     /// default): the camera is level, as a gimbal holds it.
     #[arg(long, default_value_t = 0.0, value_name = "DEG")]
     pub max_tilt_deg: f64,
+    /// Where the camera looks, when its attitude is known: the optical axis leans FORWARD
+    /// degrees from straight down toward the photo's top edge and RIGHT toward its right
+    /// edge (a camera fixed under the airframe: the aircraft's pitch, and minus its roll).
+    /// The photo is turned to nadir before it is fitted, so the fix is the camera's nadir.
+    /// Default: the photo's XMP gimbal pitch (+90 = FORWARD), else level.
+    #[arg(long, value_name = "FORWARD,RIGHT", allow_hyphen_values = true)]
+    pub look_deg: Option<String>,
+    /// The look's error, 1-sigma per axis, degrees (an attitude estimate's): what it moves
+    /// the nadir at the camera's height enters the fix's stated accuracy.
+    #[arg(long, value_name = "DEG", default_value_t = skyfix::localize::query::DEFAULT_LOOK_SIGMA_DEG)]
+    pub look_sigma_deg: f64,
 }
 
 /// Geometric refinement (shared by locate, track and eval).
@@ -174,6 +185,17 @@ impl PrepArgs {
             Bound::Incl(60.0),
         )?;
         q.max_tilt_deg = self.max_tilt_deg;
+        q.look = self
+            .look_deg
+            .as_deref()
+            .map(|s| skyfix::localize::look::Look::parse("look-deg", s))
+            .transpose()?;
+        q.look_sigma_deg = number(
+            "look-sigma-deg",
+            self.look_sigma_deg,
+            Bound::Incl(0.0),
+            Bound::Incl(30.0),
+        )?;
         Ok(())
     }
 }

@@ -59,6 +59,10 @@ pub struct Args {
     /// percent, as a barometric altitude is (seeded, uniform).
     #[arg(long, value_name = "PCT", default_value_t = 0.0)]
     footprint_error: f64,
+    /// The camera's pitch and roll the localizer is told (looks.csv, for eval --looks) are
+    /// off by up to this many degrees each, as an attitude estimate is (seeded, uniform).
+    #[arg(long, value_name = "DEG", default_value_t = 0.0)]
+    look_error: f64,
     /// Gaussian blur, sigma in pixels.
     #[arg(long, value_name = "PX", default_value_t = 0.0)]
     blur: f64,
@@ -90,7 +94,7 @@ pub fn run(a: Args) -> Result<()> {
         a.db.as_ref()
             .map_or("GALLERY".to_string(), |d| d.display().to_string());
     let [k1, k2] = match a.distortion.as_deref() {
-        Some(d) => parse_pair(d)?,
+        Some(d) => skyfix::value::pair("distortion", d, "K1,K2 (two numbers)")?,
         None => [0.0, 0.0],
     };
     let o = CutOptions {
@@ -115,6 +119,7 @@ pub fn run(a: Args) -> Result<()> {
             k1,
             k2,
             footprint_error: a.footprint_error / 100.0,
+            look_error_deg: a.look_error,
             blur_px: a.blur,
             jpeg_quality: a.jpeg_quality,
             photometric: a.photometric,
@@ -141,9 +146,8 @@ pub fn run(a: Args) -> Result<()> {
                 (true, _) => String::new(),
                 (false, false) => format!(" --hfov-deg {}", c.camera.hfov_deg),
                 (false, true) => format!(
-                    " --hfov-deg {} --max-tilt-deg {}",
-                    c.camera.hfov_deg,
-                    2.0 * c.camera.tilt_deg
+                    " --hfov-deg {} --looks {}/looks.csv",
+                    c.camera.hfov_deg, r.out
                 ),
             };
             format!("--footprints {}/footprints.csv{hfov}", r.out)
@@ -157,21 +161,4 @@ pub fn run(a: Args) -> Result<()> {
         outln!("  (without a compass: --rotations 8 instead of --known-headings)")?;
     }
     Ok(())
-}
-
-/// `K1,K2`: two finite numbers.
-fn parse_pair(s: &str) -> Result<[f64; 2]> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|t| t.trim().parse::<f64>())
-        .collect::<std::result::Result<_, _>>()
-        .map_err(|_| skyfix::Error::invalid("distortion", s, "expected K1,K2 (two numbers)"))?;
-    match v[..] {
-        [a, b] if a.is_finite() && b.is_finite() => Ok([a, b]),
-        _ => Err(skyfix::Error::invalid(
-            "distortion",
-            s,
-            "expected K1,K2 (two numbers)",
-        )),
-    }
 }

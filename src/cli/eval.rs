@@ -51,6 +51,11 @@ pub struct Args {
     /// --altitude-m for it).
     #[arg(long, value_name = "CSV")]
     footprints: Option<PathBuf>,
+    /// Where each query's camera looks, a CSV path,forward_deg,right_deg (as cut-queries
+    /// writes it with its camera, its error included): the look the localizer is told for
+    /// that query (overrides --look-deg for it).
+    #[arg(long, value_name = "CSV")]
+    looks: Option<PathBuf>,
     #[command(flatten)]
     prep: PrepArgs,
     #[command(flatten)]
@@ -192,6 +197,10 @@ fn options(a: &Args) -> Result<EvalOptions> {
             Some(p) => queries::load_footprints(p)?,
             None => Default::default(),
         },
+        looks: match &a.looks {
+            Some(p) => queries::load_looks(p)?,
+            None => Default::default(),
+        },
         sigma: a
             .sigma
             .unwrap_or(if std::path::Path::new(&a.queries).is_dir() {
@@ -218,6 +227,7 @@ fn check_paths(a: &Args) -> Result<()> {
     let mut inputs = vec![("db", a.db.as_path()), ("queries", Path::new(&a.queries))];
     inputs.extend(a.headings.as_deref().map(|p| ("headings", p)));
     inputs.extend(a.footprints.as_deref().map(|p| ("footprints", p)));
+    inputs.extend(a.looks.as_deref().map(|p| ("looks", p)));
     inputs.extend(a.model.as_deref().map(|p| ("model", p)));
     skyfix::outfile::distinct(&outputs, &inputs)
 }
@@ -233,6 +243,11 @@ pub fn run(a: Args) -> Result<()> {
     }
     if let Some(f) = &a.footprints {
         for w in queries::numbers_mismatch(&qs, &o.footprints, "footprint") {
+            eprintln!("warning: {}: {w}", f.display());
+        }
+    }
+    if let Some(f) = &a.looks {
+        for w in queries::numbers_mismatch(&qs, &o.looks, "look") {
             eprintln!("warning: {}: {w}", f.display());
         }
     }

@@ -7,6 +7,7 @@ use super::common::{QueryArgs, SearchArgs};
 use skyfix::localize::track::TrackOptions;
 use skyfix::serve::mavlink::{Autopilot, LinkOptions};
 use skyfix::serve::stream::StreamOptions;
+use skyfix::serve::CameraMount;
 use skyfix::serve::{Report, ServeOptions};
 use skyfix::value::{count, positive};
 use skyfix::Result;
@@ -56,6 +57,12 @@ pub struct Args {
         allow_hyphen_values = true
     )]
     camera_yaw_offset_deg: f64,
+    /// How the camera is carried: gimbal (held level, or the frame's own XMP gimbal pitch)
+    /// or fixed (under the airframe: frames without a look of their own take it from the
+    /// autopilot's ATTITUDE pitch and roll, turned by --camera-yaw-offset-deg, and are fixed
+    /// at the camera's nadir).
+    #[arg(long, value_parser = super::named::<CameraMount>(), default_value = "gimbal")]
+    camera_mount: CameraMount,
     /// The flight stack and its message: ardupilot (GPS_INPUT), px4 (GLOBAL_POSITION_SENSOR)
     /// or px4-odometry (ODOMETRY from the first fix, sent as SET_GPS_GLOBAL_ORIGIN).
     #[arg(long, value_parser = super::named::<Autopilot>(), default_value = "ardupilot")]
@@ -160,6 +167,7 @@ impl Args {
                 accel_mps2: self.accel,
             },
             camera_yaw_offset_deg: self.camera_yaw_offset_deg,
+            camera_mount: self.camera_mount,
             max_upload: (self.max_upload_mib as u64) << 20,
         };
         opts.stream.validate()?;

@@ -40,6 +40,8 @@ pub struct Camera {
     pub k2: f64,
     /// Largest relative error of the footprint the localizer is told.
     pub footprint_error: f64,
+    /// Largest error of the look (pitch and roll) the localizer is told, degrees, per axis.
+    pub look_error_deg: f64,
     /// Gaussian blur sigma, output pixels (0: none).
     pub blur_px: f64,
     pub jpeg_quality: u8,
@@ -71,6 +73,7 @@ impl Default for Camera {
             k1: 0.0,
             k2: 0.0,
             footprint_error: 0.0,
+            look_error_deg: 0.0,
             blur_px: 0.0,
             jpeg_quality: DEFAULT_JPEG_QUALITY,
             photometric: false,
@@ -127,6 +130,13 @@ impl Camera {
                     format!("{name} must be within -1..=1"),
                 ));
             }
+        }
+        if !(0.0..=10.0).contains(&self.look_error_deg) {
+            return bad(
+                "look-error",
+                self.look_error_deg,
+                "must be within 0..=10 degrees",
+            );
         }
         if !(0.0..=0.5).contains(&self.footprint_error) {
             return bad(
@@ -195,6 +205,9 @@ pub struct Shot {
     pub roll_deg: f64,
     /// The told footprint per true footprint.
     pub told: f64,
+    /// The look the localizer is told: pitch and roll, each off by up to the camera's
+    /// `look_error_deg`.
+    pub told_look: (f64, f64),
     gamma: f64,
     gains: [f64; 3],
 }
@@ -214,10 +227,16 @@ impl Shot {
         } else {
             (1.0, [1.0; 3])
         };
+        // Drawn last, so that the draws above are those of a camera without it.
+        let told_look = (
+            pitch_deg + r.symmetric(cam.look_error_deg),
+            roll_deg + r.symmetric(cam.look_error_deg),
+        );
         Shot {
             pitch_deg,
             roll_deg,
             told,
+            told_look,
             gamma,
             gains,
         }
@@ -610,6 +629,7 @@ mod tests {
             pitch_deg: 10.0,
             roll_deg: 0.0,
             told: 1.0,
+            told_look: (10.0, 0.0),
             gamma: 1.0,
             gains: [1.0; 3],
         };
@@ -631,6 +651,10 @@ mod tests {
             photometric: true,
             ..cam()
         };
+        let with_look = Camera {
+            look_error_deg: 1.0,
+            ..c.clone()
+        };
         assert_eq!(Shot::draw(&c, 7, 3), Shot::draw(&c, 7, 3));
         assert_ne!(Shot::draw(&c, 7, 3), Shot::draw(&c, 7, 4));
         for d in 0..200 {
@@ -638,6 +662,15 @@ mod tests {
             assert!(s.pitch_deg.abs() <= 10.0 && s.roll_deg.abs() <= 10.0);
             assert!((0.85..=1.15).contains(&s.told));
             assert!((0.8..1.25).contains(&s.gamma));
+            assert_eq!(s.told_look, (s.pitch_deg, s.roll_deg));
+            // The look's error changes nothing else of the shot.
+            let l = Shot::draw(&with_look, 7, d);
+            assert_eq!(
+                (l.pitch_deg, l.roll_deg, l.told, l.gamma),
+                (s.pitch_deg, s.roll_deg, s.told, s.gamma)
+            );
+            assert!((l.told_look.0 - l.pitch_deg).abs() <= 1.0);
+            assert!((l.told_look.1 - l.roll_deg).abs() <= 1.0);
         }
     }
 
@@ -658,6 +691,13 @@ mod tests {
                     ..cam()
                 },
                 "footprint-error",
+            ),
+            (
+                Camera {
+                    look_error_deg: 12.0,
+                    ..cam()
+                },
+                "look-error",
             ),
             (
                 Camera {

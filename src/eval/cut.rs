@@ -17,7 +17,10 @@
 //! Outputs: `DIR/q0001.jpg`..., `DIR/queries.csv` (`path,lat,lon`, what `eval --queries`
 //! reads) and `DIR/headings.csv` (`path,heading_deg`, the direction the top edge faces,
 //! for `eval --headings`); with the camera also `DIR/footprints.csv` (`path,footprint_m`:
-//! the ground width the localizer is told, error included, for `eval --footprints`) and
+//! the ground width the localizer is told, error included, for `eval --footprints`),
+//! `DIR/looks.csv` (`path,forward_deg,right_deg`: the camera's pitch and roll as the
+//! localizer is told them, `look_error_deg` included, for `eval --looks`; not for rectified
+//! frames) and
 //! `DIR/camera.csv` (`path,nadir_lat,nadir_lon,camera_heading_deg,pitch_deg,roll_deg,
 //! altitude_m,footprint_m,told_footprint_m`: the shot's truth; the nadir is the query's
 //! truth but for rectified frames, whose truth is their canvas centre). The folder appears
@@ -262,7 +265,12 @@ pub fn cut_queries(o: &CutOptions, progress: &dyn Progress) -> Result<CutReport>
     })?;
     let tmp = TempOut::fresh(&o.out)?;
     let (cuts, drawn) = draw(o, &info, &draw_in, footprint, progress)?;
-    write_set(&tmp.tmp, &cuts, footprint / footprint_at(&o.camera, 1.0))?;
+    write_set(
+        &tmp.tmp,
+        &cuts,
+        footprint / footprint_at(&o.camera, 1.0),
+        o.camera.rectified,
+    )?;
     tmp.commit()?;
     progress.finish();
     Ok(CutReport {
@@ -435,7 +443,7 @@ fn jpeg(img: &image::RgbImage, quality: u8) -> Result<Vec<u8>> {
 }
 
 /// Writes the images and the two CSVs into the (temporary) folder `dir`.
-fn write_set(dir: &Path, cuts: &[Cut], altitude_m: f64) -> Result<()> {
+fn write_set(dir: &Path, cuts: &[Cut], altitude_m: f64, rectified: bool) -> Result<()> {
     let err = |p: &Path, e: std::io::Error| Error::Output {
         path: p.to_path_buf(),
         why: format!("cannot write: {e}"),
@@ -447,6 +455,7 @@ fn write_set(dir: &Path, cuts: &[Cut], altitude_m: f64) -> Result<()> {
         "path,nadir_lat,nadir_lon,camera_heading_deg,pitch_deg,roll_deg,altitude_m,footprint_m,told_footprint_m\n",
     );
     let mut footprints = String::from("path,footprint_m\n");
+    let mut looks = String::from("path,forward_deg,right_deg\n");
     let digits = cuts.len().to_string().len().max(4);
     for (i, c) in cuts.iter().enumerate() {
         let name = format!("q{:0digits$}.jpg", i + 1);
@@ -461,11 +470,17 @@ fn write_set(dir: &Path, cuts: &[Cut], altitude_m: f64) -> Result<()> {
                 s.nadir.0, s.nadir.1, s.heading, s.shot.pitch_deg, s.shot.roll_deg, s.width
             ));
             footprints.push_str(&format!("{name},{told:.3}\n"));
+            let (f, r) = s.shot.told_look;
+            looks.push_str(&format!("{name},{f:.3},{r:.3}\n"));
         }
     }
     let mut files = vec![("queries.csv", queries), ("headings.csv", headings)];
     if cuts.iter().any(|c| c.shot.is_some()) {
         files.extend([("camera.csv", cameras), ("footprints.csv", footprints)]);
+    }
+    // A rectified frame has no camera left in it to look anywhere.
+    if !rectified && cuts.iter().any(|c| c.shot.is_some()) {
+        files.push(("looks.csv", looks));
     }
     for (file, text) in files {
         let p = dir.join(file);

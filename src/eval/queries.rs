@@ -11,6 +11,7 @@ use std::path::Path;
 use crate::error::{Error, Result};
 pub use crate::imagery::Query;
 use crate::input::csv::Table;
+use crate::localize::look::Look;
 
 /// Reads the query set `spec`.
 pub fn load(spec: &str) -> Result<Vec<Query>> {
@@ -85,12 +86,47 @@ fn load_numbers(
     what: &str,
     bad: impl Fn(f64) -> Option<String>,
 ) -> Result<HashMap<std::path::PathBuf, f64>> {
+    let m = load_columns(path, [(column, value)], what, |[v]| bad(v))?;
+    Ok(m.into_iter().map(|(k, [v])| (k, v)).collect())
+}
+
+/// A looks file `path,forward_deg,right_deg` (where each query's camera looks as its
+/// localizer is told, [`crate::localize::look::Look`]), as `cut-queries` writes it with its
+/// camera.
+pub fn load_looks(path: &Path) -> Result<HashMap<std::path::PathBuf, Look>> {
+    let cols = [("forward_deg", "forward"), ("right_deg", "right")];
+    let m = load_columns(path, cols, "looks", |[f, r]| {
+        Look::new("look", f, r).err().map(|e| e.to_string())
+    })?;
+    Ok(m.into_iter()
+        .map(|(k, [f, r])| {
+            let look = Look {
+                forward_deg: f,
+                right_deg: r,
+            };
+            (k, look)
+        })
+        .collect())
+}
+
+/// [`load_numbers`] for `N` columns after the path: `columns` holds each column's header
+/// and the name of one value in errors.
+fn load_columns<const N: usize>(
+    path: &Path,
+    columns: [(&str, &str); N],
+    what: &str,
+    bad: impl Fn([f64; N]) -> Option<String>,
+) -> Result<HashMap<std::path::PathBuf, [f64; N]>> {
     let t = Table::read(path, &[1])?;
     let mut out = HashMap::new();
-    let format = format!("path,{column}");
+    let names: Vec<&str> = columns.iter().map(|c| c.0).collect();
+    let format = format!("path,{}", names.join(","));
     for row in &t.rows {
-        t.width(row, 2, 2, &format)?;
-        let v = t.number(row, 1, value)?;
+        t.width(row, N + 1, N + 1, &format)?;
+        let mut v = [0.0; N];
+        for (i, (_, name)) in columns.iter().enumerate() {
+            v[i] = t.number(row, i + 1, name)?;
+        }
         if let Some(why) = bad(v) {
             return Err(t.error(row, why));
         }
@@ -115,9 +151,9 @@ pub fn headings_mismatch(
 }
 
 /// [`headings_mismatch`] for any per-query number, `what` naming one ("footprint").
-pub fn numbers_mismatch(
+pub fn numbers_mismatch<V>(
     queries: &[Query],
-    headings: &HashMap<std::path::PathBuf, f64>,
+    headings: &HashMap<std::path::PathBuf, V>,
     what: &str,
 ) -> Vec<String> {
     let keys: std::collections::HashSet<_> = queries.iter().map(|q| path_key(&q.path)).collect();

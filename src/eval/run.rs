@@ -100,6 +100,8 @@ pub struct EvalOptions {
     /// The ground width each query's localizer is told (by path key, as `--footprint-m`
     /// for that query alone), from `cut-queries`' footprints.csv.
     pub footprints: HashMap<std::path::PathBuf, f64>,
+    /// Each query's look (keyed as `footprints`), from `cut-queries`' looks.csv.
+    pub looks: HashMap<std::path::PathBuf, crate::localize::look::Look>,
     /// Which sigma the calibration checks (see [`super::calibration`]).
     pub sigma: SigmaCheck,
     /// The truth's own per-axis sigma, metres (0 for queries cut from imagery).
@@ -472,6 +474,9 @@ impl Judge<'_> {
         }
         if let Some(&f) = self.o.footprints.get(&super::queries::path_key(&q.path)) {
             lo.to_mut().query.footprint_m = Some(f);
+        }
+        if let Some(&l) = self.o.looks.get(&super::queries::path_key(&q.path)) {
+            lo.to_mut().query.look = Some(l);
         }
         let p = loc.prepare_for(&q.path, &lo)?;
         let yaw = given.copied().or(p.meta.yaw_deg);

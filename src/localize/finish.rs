@@ -169,6 +169,15 @@ impl Locator {
             (None, Some(b)) => (b.lat, b.lon),
             _ => (fused.lat, fused.lon),
         };
+        // A position of the photo's centre moves to the camera's nadir when the look says
+        // where that is (a refinement that turned the photo to nadir is there already).
+        let turned = refined.is_some() && refine::turns_to_nadir(p);
+        let (lat, lon) = match heading_deg {
+            Some(h) if !turned && heading_source != HeadingSource::Rotations => {
+                centre_to_nadir(p, h, lat, lon)
+            }
+            _ => (lat, lon),
+        };
         // The map term of the epoch whose imagery placed the fix.
         let tile = refined
             .as_ref()
@@ -293,6 +302,18 @@ impl Locator {
 
 /// The fix's heading and where it came from: the refined fit's, the one given or in the
 /// XMP, the verified place's, or the best of the rotations tried.
+/// [`look::nadir_from_centre`] for a photo whose look, field of view and footprint are
+/// known (the height is the footprint's at that field of view); else (`lat`, `lon`).
+fn centre_to_nadir(p: &Prepared, heading_deg: f64, lat: f64, lon: f64) -> (f64, f64) {
+    match (p.look, p.hfov_deg, p.footprint_m) {
+        (Some(l), Some(hfov), Some(footprint)) if l.tilt_deg() < 60.0 => {
+            let height = footprint / 2.0 / (hfov.to_radians() / 2.0).tan();
+            look::nadir_from_centre(l, height, heading_deg, lat, lon)
+        }
+        _ => (lat, lon),
+    }
+}
+
 fn heading(
     p: &Prepared,
     v: &query::Variant,

@@ -20,6 +20,7 @@ pub mod accuracy;
 mod finish;
 mod fix;
 pub(crate) mod fuse;
+pub mod look;
 pub mod nodata;
 pub mod photo;
 pub mod query;

@@ -20,6 +20,7 @@ use std::path::Path;
 use image::RgbImage;
 use serde::Serialize;
 
+use super::look::Look;
 use super::nodata;
 use super::photo::{self, PhotoMeta};
 use crate::error::{Error, Result};
@@ -28,6 +29,10 @@ use crate::mosaic;
 
 /// Width of the 35 mm frame's equivalent for a 4:3 sensor: 43.27 mm diagonal x 4/5.
 const FRAME_WIDTH_4_3_MM: f64 = 34.62;
+
+/// A known look's error, 1-sigma per axis, degrees: a flight controller's attitude
+/// estimate, or a gimbal's, in steady flight.
+pub const DEFAULT_LOOK_SIGMA_DEG: f64 = 0.5;
 
 /// How to prepare queries.
 #[derive(Debug, Clone)]
@@ -55,6 +60,12 @@ pub struct QueryOptions {
     /// gimbal holds it): above 0 the refinement of a photo without a gimbal pitch fits the
     /// camera's pose where its matches show tilt.
     pub max_tilt_deg: f64,
+    /// Where the camera looks ([`Look`]: its attitude known), overriding the gimbal pitch of
+    /// the photo's XMP: the refinement turns the photo to nadir and fixes the camera's nadir.
+    pub look: Option<Look>,
+    /// The look's error, 1-sigma per axis, degrees: what it moves the nadir at the camera's
+    /// height enters the fix's uncertainty.
+    pub look_sigma_deg: f64,
     /// Keep the photo for refinement ([`Prepared::photo`]); off when nothing will refine
     /// it, which saves its copy or resize (58 / 112 ms for 2000 / 4000 px photos).
     pub refinement_photo: bool,
@@ -72,6 +83,8 @@ impl Default for QueryOptions {
             use_footprint: true,
             circle: false,
             max_tilt_deg: 0.0,
+            look: None,
+            look_sigma_deg: DEFAULT_LOOK_SIGMA_DEG,
             refinement_photo: true,
         }
     }
@@ -104,12 +117,18 @@ pub struct Prepared {
     pub variants: Vec<Variant>,
     /// Ground sample distance of the photo, m/px, when known.
     pub gsd_m: Option<f64>,
+    /// Ground width of the photo, metres, when known (`gsd_m` times its width).
+    pub footprint_m: Option<f64>,
     /// Horizontal field of view of the photo, degrees, when known (the caller's, or from
     /// the EXIF 35 mm focal length): the camera's intrinsics for a pose from a perspective
     /// fit.
     pub hfov_deg: Option<f64>,
     /// [`QueryOptions::max_tilt_deg`].
     pub max_tilt_deg: f64,
+    /// Where the camera looks: [`QueryOptions::look`], else the photo's gimbal pitch.
+    pub look: Option<Look>,
+    /// [`QueryOptions::look_sigma_deg`].
+    pub look_sigma_deg: f64,
     /// The heading came from the photo (or the caller), not from trying rotations.
     pub heading_known: bool,
     /// The photo itself (upright, at most [`PHOTO_MAX_PX`] on its long side) for geometric
@@ -473,12 +492,18 @@ pub fn prepare_image(
         warp: t0.elapsed().as_secs_f64() * 1e3,
         ..PrepStages::default()
     };
+    let look = opts
+        .look
+        .or_else(|| meta.pitch_deg.map(Look::from_gimbal_pitch));
     Ok(Prepared {
         meta,
         variants,
         gsd_m: gsd,
+        footprint_m: gsd.map(|g| g * f64::from(img.width())),
         hfov_deg,
         max_tilt_deg: opts.max_tilt_deg,
+        look,
+        look_sigma_deg: opts.look_sigma_deg,
         heading_known: heading.is_some(),
         photo,
         photo_scale,

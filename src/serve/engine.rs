@@ -2,6 +2,7 @@
 //! with the priors it took from the autopilot and what the position stream publishes.
 
 use super::*;
+use crate::localize::look::Look;
 
 /// One frame to locate.
 #[derive(Debug, Clone)]
@@ -85,7 +86,7 @@ pub struct Engine {
     /// The last frame's time and when it arrived.
     clock: Option<(f64, Instant)>,
     /// The autopilot's telemetry (with a MAVLink link) and the camera's yaw offset.
-    telemetry: Option<(Arc<telemetry::Telemetry>, f64)>,
+    telemetry: Option<(Arc<telemetry::Telemetry>, f64, super::CameraMount)>,
     /// The latest fix the track accepted: when it arrived, and whether it was trusted.
     accepted: Option<(SystemTime, bool)>,
     /// The track was lost and has not taken a fix since.
@@ -110,38 +111,24 @@ impl Engine {
     }
 
     /// Frames without a heading or height of their own take the autopilot's from
-    /// `telemetry`, the heading turned by `camera_yaw_offset_deg`.
+    /// `telemetry`, the heading turned by `camera_yaw_offset_deg`; with a camera fixed to
+    /// the airframe (`mount`), also their look from its pitch and roll.
     pub fn with_telemetry(
         mut self,
         telemetry: Arc<telemetry::Telemetry>,
         camera_yaw_offset_deg: f64,
+        mount: super::CameraMount,
     ) -> Engine {
-        self.telemetry = Some((telemetry, camera_yaw_offset_deg));
+        self.telemetry = Some((telemetry, camera_yaw_offset_deg, mount));
         self
     }
 
-    /// Sets the heading and altitude of `o` from the autopilot where neither the caller nor
-    /// the photo gives them; returns what was taken.
+    /// Sets the heading and altitude of `o` (and the look, for a fixed camera) from the
+    /// autopilot where neither the caller nor the photo gives them; returns what was taken.
     fn autopilot_priors(&self, f: &FrameIn, o: &mut LocateOptions) -> Option<telemetry::Priors> {
-        let (t, offset) = self.telemetry.as_ref()?;
+        let (t, offset, mount) = self.telemetry.as_ref()?;
         let meta = crate::localize::photo::read_meta_file(&f.path).unwrap_or_default();
-        let p = t.priors(f.arrived);
-        let q = &mut o.query;
-        let mut used = telemetry::Priors::default();
-        if q.heading_deg.is_none() && q.use_heading && meta.yaw_deg.is_none() {
-            if let Some(h) = p.heading_deg {
-                q.heading_deg = Some(crate::geo::wrap_deg(h + offset));
-                used.heading_deg = Some(h);
-            }
-        }
-        let own_height = q.use_footprint && meta.relative_altitude_m.is_some();
-        if q.altitude_m.is_none() && q.footprint_m.is_none() && !own_height {
-            if let Some(h) = p.height_m {
-                q.altitude_m = Some(h);
-                (used.height_m, used.height_from) = (p.height_m, p.height_from);
-            }
-        }
-        (used != telemetry::Priors::default()).then_some(used)
+        take_priors(&t.priors(f.arrived), &meta, *offset, *mount, &mut o.query)
     }
 
     /// What the position stream sends after `l`, a frame that arrived at `arrived`.
@@ -261,5 +248,97 @@ impl Engine {
             autopilot,
             event,
         })
+    }
+}
+
+/// [`Engine::autopilot_priors`] from the samples `p` nearest a frame whose photo says `meta`.
+fn take_priors(
+    p: &telemetry::Priors,
+    meta: &crate::localize::photo::PhotoMeta,
+    offset: f64,
+    mount: super::CameraMount,
+    q: &mut crate::localize::query::QueryOptions,
+) -> Option<telemetry::Priors> {
+    let mut used = telemetry::Priors::default();
+    if q.heading_deg.is_none() && q.use_heading && meta.yaw_deg.is_none() {
+        if let Some(h) = p.heading_deg {
+            q.heading_deg = Some(crate::geo::wrap_deg(h + offset));
+            used.heading_deg = Some(h);
+        }
+    }
+    let own_height = q.use_footprint && meta.relative_altitude_m.is_some();
+    if q.altitude_m.is_none() && q.footprint_m.is_none() && !own_height {
+        if let Some(h) = p.height_m {
+            q.altitude_m = Some(h);
+            (used.height_m, used.height_from) = (p.height_m, p.height_from);
+        }
+    }
+    let own_look = q.look.is_some() || meta.pitch_deg.is_some();
+    if let (super::CameraMount::Fixed, false, Some(pt), Some(r)) =
+        (mount, own_look, p.pitch_deg, p.roll_deg)
+    {
+        if let Some(l) = fixed_camera_look(pt, r, offset) {
+            q.look = Some(l);
+            (used.pitch_deg, used.roll_deg) = (p.pitch_deg, p.roll_deg);
+        }
+    }
+    (used != telemetry::Priors::default()).then_some(used)
+}
+
+/// Where a camera fixed to the airframe looks, its top edge `offset_deg` clockwise from the
+/// nose, when the vehicle pitches `pitch_deg` (nose up) and rolls `roll_deg` (right wing
+/// down): the lean (forward = pitch, right = -roll) turned into the camera's axes (to first
+/// order in the angles); None beyond what a look can be.
+pub fn fixed_camera_look(pitch_deg: f64, roll_deg: f64, offset_deg: f64) -> Option<Look> {
+    let (s, c) = offset_deg.to_radians().sin_cos();
+    let (f, r) = (pitch_deg, -roll_deg);
+    Look::new("look", f * c + r * s, -f * s + r * c).ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::localize::photo::PhotoMeta;
+    use crate::localize::query::QueryOptions;
+
+    /// Nose up 5 degrees, right wing down 3: a camera facing forward looks 5 forward and 3
+    /// to the left; turned 90 degrees clockwise (its top edge to the right wing), 3 toward
+    /// its bottom edge (the left wing) and 5 toward its left edge (the nose).
+    #[test]
+    fn a_fixed_camera_looks_where_the_airframe_leans_it() {
+        let l = fixed_camera_look(5.0, 3.0, 0.0).unwrap();
+        assert_eq!((l.forward_deg, l.right_deg), (5.0, -3.0));
+        let l = fixed_camera_look(5.0, 3.0, 90.0).unwrap();
+        assert!(
+            (l.forward_deg + 3.0).abs() < 1e-9 && (l.right_deg + 5.0).abs() < 1e-9,
+            "{l:?}"
+        );
+        assert!(fixed_camera_look(170.0, 0.0, 0.0).is_none());
+    }
+
+    /// The look is taken for a fixed camera only, and never over the photo's own.
+    #[test]
+    fn the_autopilots_attitude_gives_a_fixed_cameras_look() {
+        let p = telemetry::Priors {
+            pitch_deg: Some(4.0),
+            roll_deg: Some(-2.0),
+            ..Default::default()
+        };
+        let none = PhotoMeta::default();
+        let mut q = QueryOptions::default();
+        let used = take_priors(&p, &none, 0.0, super::super::CameraMount::Fixed, &mut q).unwrap();
+        assert_eq!((used.pitch_deg, used.roll_deg), (Some(4.0), Some(-2.0)));
+        let l = q.look.unwrap();
+        assert_eq!((l.forward_deg, l.right_deg), (4.0, 2.0));
+        let mut q = QueryOptions::default();
+        assert!(take_priors(&p, &none, 0.0, super::super::CameraMount::Gimbal, &mut q).is_none());
+        assert!(q.look.is_none());
+        let gimbal = PhotoMeta {
+            pitch_deg: Some(-90.0),
+            ..Default::default()
+        };
+        let mut q = QueryOptions::default();
+        assert!(take_priors(&p, &gimbal, 0.0, super::super::CameraMount::Fixed, &mut q).is_none());
+        assert!(q.look.is_none());
     }
 }

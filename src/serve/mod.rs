@@ -68,9 +68,25 @@ pub struct ServeOptions {
     pub stream: stream::StreamOptions,
     /// Added to the autopilot's heading to give the camera's (a camera mounted turned).
     pub camera_yaw_offset_deg: f64,
+    /// How the camera is carried: on a gimbal that holds it level, or fixed to the airframe
+    /// (then the autopilot's pitch and roll say where it looks).
+    pub camera_mount: CameraMount,
     /// Largest upload accepted, bytes.
     pub max_upload: u64,
 }
+
+/// How the camera is carried.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum CameraMount {
+    /// On a gimbal holding it level (straight down), or a photo's own gimbal pitch.
+    #[default]
+    Gimbal,
+    /// Fixed under the airframe, its top edge `camera_yaw_offset_deg` clockwise from the
+    /// nose: it looks where the vehicle's pitch and roll lean it.
+    Fixed,
+}
+
+crate::named_enum!(CameraMount { Gimbal => "gimbal", Fixed => "fixed" });
 
 /// What the server tells its operator as it runs (the CLI prints it).
 pub trait Report: Send + Sync {
@@ -194,7 +210,11 @@ pub fn run(mut loc: Locator, opts: ServeOptions, report: Arc<dyn Report>) -> Res
     let mut engine = Engine::new(loc, opts.track, opts.tracking);
     if let Some(link) = &link {
         start_link(&shared, link, opts.stream);
-        engine = engine.with_telemetry(shared.telemetry.clone(), opts.camera_yaw_offset_deg);
+        engine = engine.with_telemetry(
+            shared.telemetry.clone(),
+            opts.camera_yaw_offset_deg,
+            opts.camera_mount,
+        );
     }
     work(&shared, engine);
     let _ = std::fs::remove_dir_all(&uploads);

@@ -1,5 +1,6 @@
 //! The flight controller's own messages, read on the MAVLink link: the vehicle's heading
-//! (`ATTITUDE.yaw`, else `GLOBAL_POSITION_INT.hdg`), its height above the ground (a
+//! (`ATTITUDE.yaw`, else `GLOBAL_POSITION_INT.hdg`), its pitch and roll (`ATTITUDE`: where
+//! a camera fixed to the airframe looks), its height above the ground (a
 //! downward `DISTANCE_SENSOR`, else `GLOBAL_POSITION_INT.relative_alt`), its velocity
 //! (`GLOBAL_POSITION_INT.vx/vy`) and, when it has one, its real GNSS (`GPS_RAW_INT`).
 //!
@@ -40,6 +41,11 @@ pub struct Priors {
     pub height_m: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub height_from: Option<HeightSource>,
+    /// The vehicle's pitch (nose up) and roll (right wing down), degrees (`ATTITUDE`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pitch_deg: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub roll_deg: Option<f64>,
 }
 
 /// The autopilot's GNSS position.
@@ -54,6 +60,8 @@ pub struct Gnss {
 #[derive(Debug, Default)]
 struct Samples {
     attitude_yaw: VecDeque<(Instant, f64)>,
+    /// Pitch and roll, degrees.
+    attitude_tilt: VecDeque<(Instant, (f64, f64))>,
     hdg: VecDeque<(Instant, f64)>,
     range: VecDeque<(Instant, f64)>,
     relative_alt: VecDeque<(Instant, f64)>,
@@ -102,6 +110,10 @@ impl Telemetry {
                         at,
                         crate::geo::wrap_deg(y.to_degrees()),
                     );
+                }
+                if let (Some(p), Some(r)) = (finite(f64::from(a.pitch)), finite(f64::from(a.roll)))
+                {
+                    push(&mut s.attitude_tilt, at, (p.to_degrees(), r.to_degrees()));
                 }
             }
             MavMessage::GLOBAL_POSITION_INT(g) => {
@@ -158,10 +170,13 @@ impl Telemetry {
                 None => (None, None),
             },
         };
+        let tilt = nearest(&s.attitude_tilt, t);
         Priors {
             heading_deg,
             height_m,
             height_from,
+            pitch_deg: tilt.map(|t| t.0),
+            roll_deg: tilt.map(|t| t.1),
         }
     }
 
@@ -222,6 +237,8 @@ mod tests {
         let att = |yaw: f32| {
             MavMessage::ATTITUDE(ATTITUDE_DATA {
                 yaw,
+                pitch: 0.1,
+                roll: -0.05,
                 ..Default::default()
             })
         };
@@ -242,6 +259,14 @@ mod tests {
         }
         let p = t.priors(ms(300));
         assert!((p.heading_deg.unwrap() - 270.0).abs() < 1e-4, "{p:?}");
+        assert!(
+            (p.pitch_deg.unwrap() - 0.1f64.to_degrees()).abs() < 1e-4,
+            "{p:?}"
+        );
+        assert!(
+            (p.roll_deg.unwrap() + 0.05f64.to_degrees()).abs() < 1e-4,
+            "{p:?}"
+        );
         assert_eq!(
             (p.height_m, p.height_from),
             (Some(40.0), Some(HeightSource::Rangefinder))

@@ -50,7 +50,7 @@ mod window;
 mod window_fit;
 
 pub use fit::{fit, Fit};
-pub use refiner::Refiner;
+pub use refiner::{turns_to_nadir, Refiner};
 pub use stored::{make_features, EpochFeatures, FeaturesReport, StoredFeatures};
 
 /// Window width assumed for a candidate whose scale the gallery does not list, metres.

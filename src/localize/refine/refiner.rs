@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use image::{GrayImage, RgbImage};
 use opencv::core::{self, Ptr};
+use opencv::prelude::*;
 
 use super::features::{
     Features, GUIDED_CONTRAST, GUIDED_FEATURES, SIFT_CONTRAST, SIFT_EDGE, SIFT_FEATURES,
@@ -16,6 +17,7 @@ use super::window_fit::Placement;
 use super::{cv, Attempt, RefineOptions, Refinement, StoredFeatures, Target};
 use crate::error::{Error, Result};
 use crate::geo;
+use crate::localize::look::{self, Homography, Look, MAX_DEROTATE_DEG};
 use crate::localize::query::Prepared;
 
 /// The window spans at least this many photo footprints, so the whole photo can match.
@@ -24,8 +26,8 @@ const FOOTPRINT_MARGIN: f64 = 1.3;
 const TRIED_OVERLAP: f64 = 0.25;
 /// Long side the photo is scaled to when its footprint is unknown, pixels.
 const UNKNOWN_FOOTPRINT_PX: f64 = 800.0;
-/// A photo is nadir (a similarity fits it) when its gimbal pitch is within this many
-/// degrees of -90.
+/// A photo whose look is known but cannot be turned to nadir (no intrinsics) is nadir (a
+/// similarity fits it) when it leans at most this many degrees.
 const NADIR_TOLERANCE_DEG: f64 = 15.0;
 
 /// Features keep this many pixels (of the scaled photo) from its no-data: a SIFT
@@ -108,28 +110,38 @@ impl Refiner {
         let mask = p.photo_valid.as_ref().map(|m| {
             crate::localize::nodata::shrink_to(m, gray.width(), gray.height(), MASK_MARGIN_PX)
         });
+        let centre = (
+            f64::from(gray.width()) / 2.0,
+            f64::from(gray.height()) / 2.0,
+        );
+        let focal_px = p
+            .hfov_deg
+            .map(|h| super::plane_pose::focal_px(f64::from(gray.width()), h));
+        // A known look within reach turns the photo to nadir (with the intrinsics known).
+        let derotate = match (p.look, focal_px) {
+            (Some(l), Some(fp)) if derotatable(l, fp, centre) => Some(l.derotation(fp, centre)),
+            _ => None,
+        };
+        let tilt = p.look.map(|l| l.tilt_deg());
+        let centre_fit = derotate
+            .and_then(|h| look::apply(&h, centre.0, centre.1))
+            .unwrap_or(centre);
         Ok(PhotoSide {
             features: None,
             dense: None,
-            centre: (
-                f64::from(gray.width()) / 2.0,
-                f64::from(gray.height()) / 2.0,
-            ),
-            focal_px: p
-                .hfov_deg
-                .map(|h| super::plane_pose::focal_px(f64::from(gray.width()), h)),
+            centre,
+            centre_fit,
+            focal_px,
             gray,
             mask,
             f,
             sx,
             gsd: photo_gsd,
-            nadir: p
-                .meta
-                .pitch_deg
-                .is_none_or(|pt| (pt + 90.0).abs() <= NADIR_TOLERANCE_DEG),
+            nadir: derotate.is_some() || tilt.is_none_or(|t| t <= NADIR_TOLERANCE_DEG),
             footprint_long: photo_gsd.map(|g| g * long),
-            tilt_search: (p.meta.pitch_deg.is_none() && p.max_tilt_deg > 0.0)
-                .then_some(p.max_tilt_deg),
+            tilt_search: (tilt.is_none() && p.max_tilt_deg > 0.0).then_some(p.max_tilt_deg),
+            look_sigma: derotate.map(|_| p.look_sigma_deg.to_radians().tan()),
+            derotate,
         })
     }
 
@@ -222,8 +234,13 @@ pub(super) struct PhotoSide {
     pub(super) mask: Option<GrayImage>,
     /// Focal length of the scaled photo, pixels, when the field of view is known.
     pub(super) focal_px: Option<f64>,
-    /// Centre of the scaled photo, pixels.
+    /// Centre of the scaled photo, pixels: the principal point, which a photo turned to
+    /// nadir ([`PhotoSide::derotate`]) keeps at its nadir.
     pub(super) centre: (f64, f64),
+    /// Where the photo's centre lies in the pixels its features are fitted in (turned to
+    /// nadir, it is elsewhere than [`PhotoSide::centre`]): where a window centred on the
+    /// photo's ground puts its centre.
+    pub(super) centre_fit: (f64, f64),
     /// Scale from the prepared photo to the scaled one.
     pub(super) f: f64,
     /// Scaled width per prepared width.
@@ -236,6 +253,60 @@ pub(super) struct PhotoSide {
     /// The largest tilt searched for, degrees, when the camera may lean without knowing it
     /// (its attitude unknown: no gimbal pitch; `QueryOptions::max_tilt_deg` above 0).
     pub(super) tilt_search: Option<f64>,
+    /// The homography turning the scaled photo's pixels into those of the same camera
+    /// looking straight down ([`crate::localize::look`]), when its look and intrinsics are
+    /// known: its features are moved by it before any fit, so that the principal point
+    /// maps to the camera's nadir.
+    pub(super) derotate: Option<Homography>,
+    /// With `derotate`, the tangent of the look's 1-sigma error.
+    pub(super) look_sigma: Option<f64>,
+}
+
+/// Whether a photo of focal length `f` and centre `c` (pixels) looking `look` can be turned
+/// to nadir: a lean within [`MAX_DEROTATE_DEG`] and every corner's ray 10 degrees short of
+/// the horizon once turned.
+fn derotatable(look: Look, f: f64, c: (f64, f64)) -> bool {
+    let corner_deg = (c.0.hypot(c.1) / f).atan().to_degrees();
+    look.tilt_deg() <= MAX_DEROTATE_DEG && look.tilt_deg() + corner_deg < 80.0
+}
+
+/// Whether a refinement of `p` turns it to nadir (its look and intrinsics known, and
+/// [`derotatable`]): its fix is then the camera's nadir.
+pub fn turns_to_nadir(p: &Prepared) -> bool {
+    match (p.look, p.hfov_deg) {
+        (Some(l), Some(h)) => {
+            let (w, ht) = (f64::from(p.photo.width()), f64::from(p.photo.height()));
+            derotatable(l, super::plane_pose::focal_px(w, h), (w / 2.0, ht / 2.0))
+        }
+        _ => false,
+    }
+}
+
+impl PhotoSide {
+    /// `feats` with their points moved by [`PhotoSide::derotate`] when there is one.
+    pub(super) fn derotated(&self, mut feats: Features) -> Result<Features> {
+        if self.derotate.is_none() {
+            return Ok(feats);
+        }
+        for i in 0..feats.kp.len() {
+            let mut k = feats.kp.get(i).map_err(super::cv)?;
+            let pt = k.pt();
+            let (x, y) = self.to_nadir(f64::from(pt.x), f64::from(pt.y));
+            k.set_pt(core::Point2f::new(x as f32, y as f32));
+            feats.kp.set(i, k).map_err(super::cv)?;
+        }
+        Ok(feats)
+    }
+
+    /// A scaled photo's pixel position in the nadir camera's pixels (itself without
+    /// [`PhotoSide::derotate`]).
+    pub(super) fn to_nadir(&self, x: f64, y: f64) -> (f64, f64) {
+        match self.derotate {
+            // `derotatable` keeps every pixel of the photo short of the horizon.
+            Some(h) => look::apply(&h, x, y).unwrap_or((x, y)),
+            None => (x, y),
+        }
+    }
 }
 
 /// Whether a window of side `side_m` centred at (`lat`, `lon`) would repeat a tried one

@@ -54,10 +54,12 @@ impl Refiner {
         // Each set of photo features is made for the first window that matches with it: a
         // guided window decides alone, so a guided refinement never needs the sparse set.
         if guided.is_some() && q.dense.is_none() {
-            q.dense = Some(detect(&mut self.sift_dense, &q.gray, q.mask.as_ref())?);
+            let d = detect(&mut self.sift_dense, &q.gray, q.mask.as_ref())?;
+            q.dense = Some(q.derotated(d)?);
         }
         if guided.is_none() && q.features.is_none() {
-            q.features = Some(self.features(&q.gray, q.mask.as_ref())?);
+            let f = self.features(&q.gray, q.mask.as_ref())?;
+            q.features = Some(q.derotated(f)?);
         }
         let c = &self.cache.back().expect("just used").1;
         match guided {
@@ -120,7 +122,7 @@ impl Refiner {
     /// scale's departure from the footprint's moves the photo's corners (guided matching
     /// predicts at the footprint's scale).
     fn placement(&self, q: &PhotoSide, win: &Win, fit: &Fit) -> Option<Placement> {
-        let (u, v) = fit.map(q.centre.0, q.centre.1);
+        let (u, v) = fit.map(q.centre_fit.0, q.centre_fit.1);
         let inside =
             (0.0..f64::from(win.px.0)).contains(&u) && (0.0..f64::from(win.px.1)).contains(&v);
         if !inside || !plausible_scale(q, win, fit.scale) {
@@ -209,7 +211,9 @@ impl Refiner {
         let (s, c) = g.heading_deg.to_radians().sin_cos();
         let (wc, hc) = (f64::from(win.px.0) / 2.0, f64::from(win.px.1) / 2.0);
         let predict = |x: f64, y: f64| {
-            let (dx, dy) = ((x - q.centre.0) * scale, (y - q.centre.1) * scale);
+            // The window is centred where the photo's centre is (a turned photo's nadir
+            // lies elsewhere).
+            let (dx, dy) = ((x - q.centre_fit.0) * scale, (y - q.centre_fit.1) * scale);
             (wc + c * dx - s * dy, hc + s * dx + c * dy)
         };
         let radius = g.radius_m / win.res_m;
@@ -284,7 +288,7 @@ fn pose(q: &PhotoSide, win: &Win, fit: &Fit) -> (f64, f64, f64) {
 
 /// [`pose`] at the photo centre's ground point, whatever the fit.
 fn centre_pose(q: &PhotoSide, win: &Win, fit: &Fit) -> (f64, f64, f64) {
-    place(q, win, fit, fit.map(q.centre.0, q.centre.1))
+    place(q, win, fit, fit.map(q.centre_fit.0, q.centre_fit.1))
 }
 
 /// The latitude and longitude of window pixel `at`, and the heading of the photo's up
@@ -368,12 +372,18 @@ fn near_affine(q: &PhotoSide, fit: &Fit) -> bool {
         .all(|&(x, y)| (0.5..2.0).contains(&d(x, y)))
 }
 
-/// The position's uncertainty, 1-sigma per axis, metres: the fit's; for a camera pose what
+/// The position's uncertainty, 1-sigma per axis, metres: the fit's; for a photo turned to
+/// nadir by its known look, what the look's error moves the nadir at the camera's height;
+/// for a camera pose what
 /// the tilt's standard error (the residual over the focal length and the inliers) moves the
 /// nadir at the camera's height; and with the attitude unknown, the distance to where the
 /// model not taken puts the camera (per axis: over sqrt 2).
 fn pose_sigma_m(q: &PhotoSide, win: &Win, fit: &Fit) -> f64 {
-    let base = fit_sigma_m(win, fit).hypot(fit.attitude_spread_px * win.res_m / SQRT_2);
+    let mut base = fit_sigma_m(win, fit).hypot(fit.attitude_spread_px * win.res_m / SQRT_2);
+    if let (Some(t), Some(f)) = (q.look_sigma, q.focal_px) {
+        // The nadir camera's height, window pixels: its focal length at the fit's scale.
+        base = base.hypot(f * fit.scale * win.res_m * t);
+    }
     match (camera_pose(q, fit), q.focal_px) {
         (Some(p), Some(f)) => {
             let rms_photo = fit.rms_px / fit.scale.max(1e-9);
@@ -408,6 +418,7 @@ fn corners_out(q: &PhotoSide, win: &Win, fit: &Fit) -> usize {
     [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)]
         .iter()
         .filter(|&&(x, y)| {
+            let (x, y) = q.to_nadir(x, y);
             let (u, v) = fit.map(x, y);
             !((0.0..=ww).contains(&u) && (0.0..=wh).contains(&v))
         })
