@@ -6,8 +6,9 @@ Prints `listening PORT` once its socket is bound, then every message it receives
 skyfix as a JSON line: {"t": seconds since the epoch at receipt, "type": ..., fields}.
 It sends a HEARTBEAT every second as an autopilot (system 1, component 1) and, at 10 Hz,
 ATTITUDE and GLOBAL_POSITION_INT with what stdin last said: lines of
-`yaw_deg rel_alt_m vn_mps ve_mps` ("-" for a value it does not have); `gnss LAT LON
-H_ACC_M` adds a GPS_RAW_INT at 10 Hz. End of stdin stops it.
+`yaw_deg rel_alt_m vn_mps ve_mps` ("-" for a value it does not have); `att PITCH_DEG
+ROLL_DEG` sets ATTITUDE's pitch (nose up) and roll (right wing down), 0 until then; `gnss
+LAT LON H_ACC_M` adds a GPS_RAW_INT at 10 Hz. End of stdin stops it.
 """
 
 import json
@@ -25,7 +26,7 @@ m = mavutil.mavlink_connection(url, source_system=1, source_component=1, dialect
 port = (m.listen if url.startswith("tcpin") else m.port).getsockname()[1]
 print(f"listening {port}", flush=True)
 
-state = {"yaw": None, "alt": None, "vn": None, "ve": None, "gnss": None}
+state = {"yaw": None, "alt": None, "vn": None, "ve": None, "gnss": None, "att": (0.0, 0.0)}
 lock = threading.Lock()
 out = threading.Lock()
 
@@ -46,6 +47,8 @@ def read_stdin():
         with lock:
             if parts and parts[0] == "gnss":
                 state["gnss"] = tuple(float(p) for p in parts[1:4])
+            elif parts and parts[0] == "att":
+                state["att"] = tuple(float(p) for p in parts[1:3])
             elif len(parts) == 4:
                 state["yaw"], state["alt"], state["vn"], state["ve"] = map(num, parts)
     os._exit(0)
@@ -68,7 +71,8 @@ def send_loop():
             if s["yaw"] is not None:
                 yaw = math.radians(s["yaw"])
                 yaw = math.atan2(math.sin(yaw), math.cos(yaw))
-                m.mav.attitude_send(ms, 0.0, 0.0, yaw, 0.0, 0.0, 0.0)
+                pitch, roll = (math.radians(a) for a in s["att"])
+                m.mav.attitude_send(ms, roll, pitch, yaw, 0.0, 0.0, 0.0)
             if s["alt"] is not None or s["vn"] is not None:
                 rel = int(round((s["alt"] or 0.0) * 1000))
                 vx = int(round((s["vn"] or 0.0) * 100))

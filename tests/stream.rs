@@ -361,6 +361,80 @@ fn frames_without_exif_take_the_autopilots_heading_and_height() {
     );
 }
 
+/// A camera fixed under the airframe (`--camera-mount fixed`): frames shot tilted by
+/// `cut-queries`' camera from 40 m over the Brighton orthophoto, posted while the flight
+/// controller's ATTITUDE holds each shot's pitch and roll (roll = minus the shot's lean to
+/// the right), are fixed at the camera's nadir, not at their centres' ground 2-10 m away.
+#[test]
+fn a_fixed_camera_is_fixed_at_its_nadir_from_the_autopilots_attitude() {
+    let env = Env::new();
+    let db = util::brighton_gallery();
+    env.ok(&[
+        "cut-queries",
+        "--mosaic",
+        &util::brighton_ortho(),
+        "--db",
+        db.to_str().unwrap(),
+        "--n",
+        "4",
+        "--heading",
+        "random",
+        "--seed",
+        "5",
+        "--tilt-deg",
+        "10",
+        "--altitude-m",
+        "40",
+        "--hfov-deg",
+        "70",
+        "--fill-rgb",
+        "255,255,255",
+        "-o",
+        "shots",
+        "--quiet",
+    ]);
+    let camera = std::fs::read_to_string(env.path("shots/camera.csv")).unwrap();
+    let mut fc = Fc::start("udpin");
+    let url = format!("udpout:127.0.0.1:{}", fc.port);
+    let args = [
+        "--no-track",
+        "--hfov-deg",
+        "70",
+        "--camera-mount",
+        "fixed",
+        "--mavlink",
+        &url,
+    ];
+    let srv = Server::start(&env, &db, &args);
+    for line in camera.lines().skip(1) {
+        let c: Vec<&str> = line.split(',').collect();
+        let n = |i: usize| c[i].parse::<f64>().unwrap();
+        let (nadir, heading, pitch, roll) = ((n(1), n(2)), n(3), n(4), n(5));
+        fc.say(&format!("{heading} 40 - -"));
+        fc.say(&format!("att {pitch} {}", -roll));
+        std::thread::sleep(Duration::from_millis(400));
+        let (status, v) = srv.locate(&env.path(&format!("shots/{}", c[0])), "");
+        assert_eq!(status, 200, "{v}");
+        assert!(
+            (f(&v["autopilot"]["pitch_deg"]) - pitch).abs() < 0.01,
+            "{v}"
+        );
+        assert!((f(&v["autopilot"]["roll_deg"]) + roll).abs() < 0.01, "{v}");
+        assert_eq!(v["refined"], true, "{v}");
+        let d = skyfix::geo::distance_m(f(&v["lat"]), f(&v["lon"]), nadir.0, nadir.1);
+        let lean = 40.0 * (pitch.to_radians().tan().hypot(roll.to_radians().tan()));
+        eprintln!(
+            "{}: {d:.2} m from the nadir (the centre lies {lean:.1} m from it)",
+            c[0]
+        );
+        assert!(
+            lean > 2.0 && d < 1.0,
+            "{}: {d:.2} m from the nadir: {v}",
+            c[0]
+        );
+    }
+}
+
 #[test]
 fn px4_gets_odometry_with_velocity_and_global_position_at_the_rate() {
     let env = Env::new();
