@@ -708,3 +708,142 @@ fn a_search_through_the_catalog_merges_the_shards_top_k() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--image"), "{err}");
 }
+
+/// One `locate --json` fix of `img` on `db` with `how`: its position (1e-7 degrees), stated
+/// error, strategy, whether it was refined, and its candidates' places and scores.
+fn fix_with(env: &Env, db: &Path, img: &Path, how: &[&str]) -> String {
+    let mut a = vec![
+        "locate",
+        "--db",
+        db.to_str().unwrap(),
+        img.to_str().unwrap(),
+        "--json",
+    ];
+    a.extend(how);
+    let v = env.json_lines(&a).remove(0);
+    // The candidates by place (ids are the assembly's own).
+    let top: Vec<String> = v["top"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| format!("{} {} {}", t["lat"], t["lon"], t["score"]))
+        .collect();
+    format!(
+        "{:.7} {:.7} {:.3} {} {} {top:?}",
+        v["lat"].as_f64().unwrap(),
+        v["lon"].as_f64().unwrap(),
+        v["error_m"].as_f64().unwrap(),
+        v["strategy"],
+        v["refined"]
+    )
+}
+
+/// `locate` around a prior and `eval --strategy neighbor` read a catalog as the unsharded
+/// gallery: the shards within the radius of each prior are assembled into one gallery,
+/// and the fixes and metrics are those of the unsharded build, on the shards' edges too.
+/// A search that would have to be global is refused.
+#[test]
+fn locate_and_eval_around_priors_through_the_catalog_equal_the_unsharded_gallery() {
+    let s = shards();
+    let env = Env::new();
+    let cat = env.path("r.catalog");
+    catalog(&env, &cat, &s.shards);
+    // Tiles next to the shards' edges, located around a prior 150 m north of them.
+    let edges = edge_centres(&s);
+    for &(lat, lon) in edges.iter().step_by((edges.len() / 4).max(1)).take(4) {
+        let (la, lo) = (lat.to_string(), lon.to_string());
+        let near = env.json_lines(&[
+            "near",
+            "--db",
+            s.full.to_str().unwrap(),
+            "--lat",
+            &la,
+            "--lon",
+            &lo,
+            "--k",
+            "1",
+            "--json",
+        ]);
+        let id = near[0]["id"].to_string();
+        let img = tile_image(&env, &s.full, &id);
+        let prior = skyfix::geo::destination(lat, lon, 0.0, 150.0);
+        let p = format!("{},{}", prior.0, prior.1);
+        let how = ["--near", p.as_str(), "--radius-m", "500", "--k", "30"];
+        let want = fix_with(&env, &s.full, &img, &how);
+        assert!(want.contains("\"neighbor\""), "{want}");
+        assert_eq!(
+            fix_with(&env, &cat, &img, &how),
+            want,
+            "tile {id} at {lat},{lon}"
+        );
+    }
+    // Without a prior, or asked for a global search: one line, naming why.
+    let img = tile_image(&env, &s.full, "3");
+    let c = cat.to_str().unwrap();
+    for how in [&[][..], &["--near", "0,0", "--strategy", "global"][..]] {
+        let mut a = vec!["locate", "--db", c, img.to_str().unwrap()];
+        a.extend(how);
+        let out = env.fails(&a);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("neighbour searches only"), "{how:?}: {err}");
+        assert_eq!(err.lines().count(), 1, "{err}");
+    }
+    // eval around the queries' truths: the same report but for the database's name.
+    env.ok(&[
+        "cut-queries",
+        "--mosaic",
+        &util::naip(2014),
+        "--db",
+        s.full.to_str().unwrap(),
+        "--n",
+        "8",
+        "--footprint-m",
+        "300",
+        "--seed",
+        "4",
+        "-o",
+        "q",
+        "--quiet",
+    ]);
+    let eval = |db: &Path| {
+        let mut v = env
+            .json_lines(&[
+                "eval",
+                "--db",
+                db.to_str().unwrap(),
+                "--queries",
+                "q/queries.csv",
+                "--strategy",
+                "neighbor",
+                "--radius-m",
+                "400",
+                "--footprint-m",
+                "300",
+                "--json",
+                "-",
+            ])
+            .remove(0);
+        assert_eq!(v["db"].as_str(), db.to_str());
+        let rows: Vec<String> = v["rows"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| format!("{} {}", r["fused"], r["error_m"]))
+            .collect();
+        v["db"] = serde_json::Value::Null;
+        (rows, v["recall"].clone(), v["error_m"].clone())
+    };
+    let (got, want) = (eval(&cat), eval(&s.full));
+    assert_eq!(got, want);
+    let out = env.fails(&["eval", "--db", c, "--queries", "q/queries.csv"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("neighbour searches only"), "{err}");
+    // A track does not read a catalog: one line naming what does.
+    let out = env.fails(&["track", "--db", c, "--flight", "q"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("is a catalog of shards") && err.contains("locate or eval with a prior"),
+        "{err}"
+    );
+    assert_eq!(err.lines().count(), 1, "{err}");
+}

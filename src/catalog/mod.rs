@@ -7,6 +7,7 @@
 //! neighbour and hold the same bytes and vectors there, so a read through the catalog
 //! counts a cell only in the shard that owns it (see [`route`]).
 
+pub mod assemble;
 pub mod route;
 pub mod search;
 

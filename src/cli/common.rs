@@ -1,6 +1,8 @@
 //! Flags shared by the query commands (`locate`, `track`, `eval`) and small value parsers.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+
+use skyfix::catalog::assemble::Assembled;
 
 use skyfix::index::VectorIndex;
 use skyfix::localize::refine::RefineOptions;
@@ -221,12 +223,47 @@ impl QueryArgs {
     }
 
     pub fn locator(&self) -> Result<Locator> {
-        let store = Store::open_read(&self.db)?;
-        store.check_epochs(&self.epoch)?;
-        let loc = Locator::open(&store, self.model.as_deref())?;
-        warn_partial(&store, &loc.index)?;
-        Ok(loc)
+        open_locator(&self.db, &self.epoch, self.model.as_deref())
     }
+}
+
+/// The locator of a gallery, checking the epochs asked for.
+pub fn open_locator(db: &Path, epochs: &[String], model: Option<&Path>) -> Result<Locator> {
+    let store = Store::open_read(db)?;
+    store.check_epochs(epochs)?;
+    let loc = Locator::open(&store, model)?;
+    warn_partial(&store, &loc.index)?;
+    Ok(loc)
+}
+
+/// The locator of a catalog: a gallery assembled from its shards within `radius_m` of
+/// `priors`, kept while the locator is used; it answers neighbour searches only.
+pub fn catalog_locator(
+    catalog: &Path,
+    priors: &[(f64, f64)],
+    radius_m: f64,
+    epochs: &[String],
+    model: Option<&Path>,
+) -> Result<(Locator, Assembled)> {
+    let a = skyfix::catalog::assemble::around(catalog, priors, radius_m)?;
+    let mut loc = open_locator(&a.path, epochs, model)?;
+    loc.assembled_from = Some(catalog.to_path_buf());
+    Ok((loc, a))
+}
+
+/// Refuses a global search through a catalog (`--strategy global`).
+pub fn neighbour_only(catalog: &Path, strategy: Strategy) -> Result<()> {
+    if strategy == Strategy::Global {
+        return Err(Error::invalid(
+            "strategy",
+            "global",
+            format!(
+                "a catalog ({}) answers neighbour searches only: search around a prior, or a gallery cut with export --format gallery",
+                catalog.display()
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// Warns (on stderr) when the model searched has vectors for only part of the gallery's

@@ -251,12 +251,33 @@ pub fn run(a: Args) -> Result<()> {
             eprintln!("warning: {}: {w}", f.display());
         }
     }
-    let store = Store::open_read(&a.db)?;
+    // A catalog: its shards around the queries' truths (the neighbour search's priors).
+    let assembled = if skyfix::catalog::is_catalog(&a.db) {
+        if o.strategy != Strategy::Neighbor {
+            super::common::neighbour_only(&a.db, Strategy::Global)?;
+        }
+        let priors: Vec<(f64, f64)> = qs.iter().map(|q| (q.lat, q.lon)).collect();
+        Some(skyfix::catalog::assemble::around(
+            &a.db, &priors, o.radius_m,
+        )?)
+    } else {
+        None
+    };
+    let db = assembled
+        .as_ref()
+        .map_or(a.db.as_path(), |g| g.path.as_path());
+    let store = Store::open_read(db)?;
     store.check_epochs(&a.epoch)?;
     let mut loc = Locator::open(&store, a.model.as_deref())?;
     super::common::warn_partial(&store, &loc.index)?;
+    if assembled.is_some() {
+        loc.assembled_from = Some(a.db.clone());
+    }
     let pb = super::progress_bar(a.quiet, "eval");
-    let r = run::evaluate(&mut loc, &store, &qs, &o, &pb)?;
+    let mut r = run::evaluate(&mut loc, &store, &qs, &o, &pb)?;
+    if assembled.is_some() {
+        r.db = a.db.display().to_string();
+    }
     if let [f] = &r.failed[..] {
         if r.queries == 1 {
             // One query: its error is the command's (one line, not two).

@@ -31,7 +31,20 @@ pub fn run(a: Args) -> Result<()> {
     let mut o = a.q.options()?;
     a.search.apply(&mut o)?;
     let format = if a.json { Format::Json } else { a.format };
-    let mut loc = a.q.locator()?;
+    // A catalog: the shards around each photo's prior, assembled into one gallery.
+    let (mut loc, _assembled) = if skyfix::catalog::is_catalog(&a.q.db) {
+        let priors = photo_priors(&a.images, &o, &a.q.db)?;
+        let (l, g) = super::common::catalog_locator(
+            &a.q.db,
+            &priors,
+            o.radius_m,
+            &o.epochs,
+            a.q.model.as_deref(),
+        )?;
+        (l, Some(g))
+    } else {
+        (a.q.locator()?, None)
+    };
     let mut out = std::io::stdout().lock();
     let mut failed = 0usize;
     let mut feats = Vec::new();
@@ -96,4 +109,34 @@ pub fn run(a: Args) -> Result<()> {
         write_collection(&mut out, feats)?;
     }
     all_located(failed, a.images.len(), "images")
+}
+
+/// Each photo's prior for a search through `catalog`: `--near`, else its EXIF GPS (unless
+/// `--no-gps-prior`); a photo without one, or `--strategy global`, is refused.
+fn photo_priors(
+    images: &[PathBuf],
+    o: &skyfix::localize::LocateOptions,
+    catalog: &std::path::Path,
+) -> Result<Vec<(f64, f64)>> {
+    super::common::neighbour_only(catalog, o.strategy)?;
+    images
+        .iter()
+        .map(|img| {
+            let gps = || {
+                o.gps_prior
+                    .then(|| skyfix::localize::photo::read_meta_file(img).ok())
+                    .flatten()
+                    .and_then(|m| m.gps)
+            };
+            o.near.or_else(gps).ok_or_else(|| {
+                skyfix::Error::input(
+                    img,
+                    format!(
+                        "has no prior (EXIF GPS) and no --near is given: a catalog ({}) answers neighbour searches only",
+                        catalog.display()
+                    ),
+                )
+            })
+        })
+        .collect()
 }

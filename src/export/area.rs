@@ -116,6 +116,25 @@ impl Area {
         Area::from_geometry(&buffered.transform(&back)?)
     }
 
+    /// The union of `boxes` (degrees; at least one).
+    pub fn from_boxes(boxes: &[BBox]) -> Area {
+        let polys: Vec<::geo::Polygon<f64>> = boxes
+            .iter()
+            .map(|b| {
+                ::geo::Rect::new(
+                    ::geo::coord! { x: b.min_lon, y: b.min_lat },
+                    ::geo::coord! { x: b.max_lon, y: b.max_lat },
+                )
+                .to_polygon()
+            })
+            .collect();
+        let bbox = boxes[1..].iter().fold(boxes[0], |a, b| a.union(b));
+        Area {
+            shape: ::geo::Geometry::MultiPolygon(::geo::MultiPolygon(polys)),
+            bbox,
+        }
+    }
+
     /// Whether the box (degrees) touches the area.
     pub fn intersects(&self, b: &BBox) -> bool {
         if !self.bbox.intersects(b) {

@@ -69,6 +69,10 @@ pub struct Locator {
     /// Photo values left out by [`Locator::locate`] (see `PhotoMeta::warnings`), with the
     /// photo's path, for the caller to show and clear.
     pub warnings: Vec<String>,
+    /// The catalog whose shards around the queries' priors this gallery was assembled from
+    /// ([`crate::catalog::assemble`]): it answers neighbour searches only, a global one
+    /// (or a fallback to one) is an error rather than a search of part of the region.
+    pub assembled_from: Option<PathBuf>,
 }
 
 /// What locating a query found, before it becomes a [`Fix`].
@@ -171,6 +175,7 @@ impl Locator {
             patches,
             extent: summary.footprint_bbox,
             warnings: Vec::new(),
+            assembled_from: None,
         })
     }
 
@@ -336,6 +341,7 @@ impl Locator {
             })
         };
         if let Some(search) = Self::global_search(o, prior) {
+            self.refuse_global(None)?;
             return global(search);
         }
         let pr = prior.expect("only a prior is searched around");
@@ -352,8 +358,28 @@ impl Locator {
                 region: Some(circle),
             })
         } else {
+            self.refuse_global(Some((top_score(&runs), o.min_score, pr.radius_m)))?;
             global(Search::GlobalFallback)
         }
+    }
+
+    /// Refuses a global search on a gallery assembled around priors from a catalog
+    /// (`fallback`: the best score, the floor and the radius of the neighbour search that
+    /// found too little).
+    fn refuse_global(&self, fallback: Option<(f32, f32, f64)>) -> Result<()> {
+        let Some(cat) = &self.assembled_from else {
+            return Ok(());
+        };
+        let why = match fallback {
+            Some((best, floor, r)) => format!(
+                "no tile within {r:.0} m of the prior scores above --min-score {floor} (best {best:.3}), and"
+            ),
+            None => "the photo has no prior, and".into(),
+        };
+        Err(Error::NotFound(format!(
+            "{why} a catalog ({}) answers neighbour searches only: give a prior (--near, EXIF GPS), a larger --radius-m, or search a gallery cut with export --format gallery",
+            cat.display()
+        )))
     }
 
     /// Ground width of the tiles variant `v` was matched against (the smallest scale's when
