@@ -738,12 +738,12 @@ fn fix_with(env: &Env, db: &Path, img: &Path, how: &[&str]) -> String {
     )
 }
 
-/// `locate` around a prior and `eval --strategy neighbor` read a catalog as the unsharded
-/// gallery: the shards within the radius of each prior are assembled into one gallery,
-/// and the fixes and metrics are those of the unsharded build, on the shards' edges too.
-/// A search that would have to be global is refused.
+/// `locate` and `eval --strategy neighbor` read a catalog as the unsharded gallery: the
+/// shards within the radius of each prior, and each global search's top tiles over every
+/// shard, are assembled into one gallery, and the fixes and metrics are those of the
+/// unsharded build, on the shards' edges too. A fallback to a global search is refused.
 #[test]
-fn locate_and_eval_around_priors_through_the_catalog_equal_the_unsharded_gallery() {
+fn locate_and_eval_through_the_catalog_equal_the_unsharded_gallery() {
     let s = shards();
     let env = Env::new();
     let cat = env.path("r.catalog");
@@ -777,17 +777,31 @@ fn locate_and_eval_around_priors_through_the_catalog_equal_the_unsharded_gallery
             "tile {id} at {lat},{lon}"
         );
     }
-    // Without a prior, or asked for a global search: one line, naming why.
-    let img = tile_image(&env, &s.full, "3");
+    // Without a prior, or asked for a global search: each search's top tiles over the
+    // whole region are fetched from every shard, and the fix is the unsharded gallery's.
     let c = cat.to_str().unwrap();
-    for how in [&[][..], &["--near", "0,0", "--strategy", "global"][..]] {
-        let mut a = vec!["locate", "--db", c, img.to_str().unwrap()];
-        a.extend(how);
-        let out = env.fails(&a);
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.contains("neighbour searches only"), "{how:?}: {err}");
-        assert_eq!(err.lines().count(), 1, "{err}");
+    for id in ["3", "150", "300"] {
+        let img = tile_image(&env, &s.full, id);
+        for how in [
+            &["--k", "30"][..],
+            &["--near", "0,0", "--strategy", "global"][..],
+        ] {
+            let want = fix_with(&env, &s.full, &img, how);
+            assert!(want.contains("\"global\""), "{want}");
+            assert_eq!(fix_with(&env, &cat, &img, how), want, "tile {id}, {how:?}");
+        }
     }
+    // A neighbour search that would fall back to a global one: refused, in one line.
+    let img = tile_image(&env, &s.full, "3");
+    let near = format!("{},{}", edges[0].0, edges[0].1);
+    let how = ["--near", near.as_str(), "--min-score", "0.9999"];
+    assert!(fix_with(&env, &s.full, &img, &how).contains("global-fallback"));
+    let mut a = vec!["locate", "--db", c, img.to_str().unwrap()];
+    a.extend(how);
+    let out = env.fails(&a);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("fallback to a global search"), "{err}");
+    assert_eq!(err.lines().count(), 1, "{err}");
     // eval around the queries' truths: the same report but for the database's name.
     env.ok(&[
         "cut-queries",
@@ -838,11 +852,12 @@ fn locate_and_eval_around_priors_through_the_catalog_equal_the_unsharded_gallery
     let out = env.fails(&["eval", "--db", c, "--queries", "q/queries.csv"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("neighbour searches only"), "{err}");
+    assert_eq!(err.lines().count(), 1, "{err}");
     // A track does not read a catalog: one line naming what does.
     let out = env.fails(&["track", "--db", c, "--flight", "q"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        err.contains("is a catalog of shards") && err.contains("locate or eval with a prior"),
+        err.contains("is a catalog of shards") && err.contains("locate, eval --strategy neighbor"),
         "{err}"
     );
     assert_eq!(err.lines().count(), 1, "{err}");

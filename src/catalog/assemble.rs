@@ -1,16 +1,24 @@
-//! A gallery assembled from a catalog around the queries' priors, for the commands that
-//! locate photos (`locate`, `eval --strategy neighbor`): the tiles whose centres lie within
-//! the neighbour search's radius of a prior (a box around it, a little larger), from the
-//! shards whose extents meet those boxes ([`crate::export::gallery::from_catalog`], a cell
-//! of the overlaps counted once). A neighbour search of it ranks the same tiles with the
-//! same vectors as one of the unsharded gallery, so it gives the same fix; a global search
-//! would search part of the region, and the [`crate::localize::Locator`] on it refuses one.
+//! A gallery assembled from a catalog for the commands that locate photos (`locate`, `eval
+//! --strategy neighbor`): the tiles whose centres lie within the neighbour search's radius
+//! of a prior (a box around it, a little larger), from the shards whose extents meet those
+//! boxes, and for the photos searched globally each of their searches' top tiles over the
+//! whole region ([`top_tiles`]: every shard searched in parallel, each keeping its owned
+//! cells, merged); a cell of the overlaps counted once. A neighbour search of it ranks the
+//! same tiles with the same vectors as one of the unsharded gallery; a global search
+//! ranks the same top tiles first (they are all there, and every other tile there is one
+//! of the region's); so it gives the same fix. A fallback from a neighbour search to a
+//! global one would search part of the region: the [`crate::localize::Locator`] on it
+//! refuses one.
 
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
+use super::Catalog;
 use crate::error::{Error, Result};
 use crate::export::area::Area;
+use crate::export::gallery::from_catalog_where;
 use crate::geo;
+use crate::index::{Filter, Scan};
 
 /// Each box reaches this much beyond the radius (and 1 m more): the circle's edge stays
 /// well inside it.
@@ -41,29 +49,68 @@ pub fn around(catalog: &Path, priors: &[(f64, f64)], radius_m: f64) -> Result<As
             "no prior to search around",
         ));
     }
+    assemble(catalog, priors, radius_m, &BTreeMap::new())
+}
+
+/// [`around`], also holding `tiles` (ids by shard index).
+pub fn assemble(
+    catalog: &Path,
+    priors: &[(f64, f64)],
+    radius_m: f64,
+    tiles: &BTreeMap<usize, BTreeSet<i64>>,
+) -> Result<Assembled> {
     let reach = radius_m * (1.0 + BOX_MARGIN) + 1.0;
     let boxes: Vec<geo::BBox> = priors
         .iter()
         .map(|&(lat, lon)| geo::radius_bbox(lat, lon, reach))
         .collect();
-    let area = Area::from_boxes(&boxes);
+    let area = (!boxes.is_empty()).then(|| Area::from_boxes(&boxes));
+    let in_area = |b: &geo::BBox| area.as_ref().is_some_and(|a| a.intersects(b));
     let dir = unique_dir()?;
     let mut a = Assembled {
         path: dir.join("assembled.sqlite"),
         dir,
         tiles: 0,
     };
-    let copied =
-        crate::export::gallery::from_catalog(catalog, &area, &a.path).map_err(|e| match e {
-            Error::NotFound(_) => Error::NotFound(format!(
-                "no tile of the catalog {} lies within {radius_m:.0} m of the prior{}",
-                catalog.display(),
-                if priors.len() == 1 { "" } else { "s" }
-            )),
-            e => e,
-        })?;
+    let copied = from_catalog_where(
+        catalog,
+        |s| in_area(&s.bbox) || tiles.contains_key(&s.index),
+        |s, t| {
+            tiles.get(&s.index).is_some_and(|ids| ids.contains(&t.id))
+                || area.as_ref().is_some_and(|a| a.contains(t.lat, t.lon))
+        },
+        &a.path,
+    )
+    .map_err(|e| match e {
+        Error::NotFound(_) => Error::NotFound(format!(
+            "no tile of the catalog {} lies within {radius_m:.0} m of the prior{}",
+            catalog.display(),
+            if priors.len() == 1 { "" } else { "s" }
+        )),
+        e => e,
+    })?;
     a.tiles = copied.tiles;
     Ok(a)
+}
+
+/// The tiles of `cat` that `searches` (vector, filter, depth) rank first, by shard index:
+/// each search's top tiles over the whole region (model `model_id`).
+pub fn top_tiles(
+    cat: &Catalog,
+    searches: &[(Vec<f32>, Filter, usize)],
+    model_id: &str,
+) -> Result<BTreeMap<usize, BTreeSet<i64>>> {
+    let asked: Vec<(&[f32], &Filter, usize)> = searches
+        .iter()
+        .map(|(q, f, n)| (q.as_slice(), f, *n))
+        .collect();
+    let mut out: BTreeMap<usize, BTreeSet<i64>> = BTreeMap::new();
+    for hits in cat.search_many(&asked, model_id, Scan::Exact)? {
+        for h in hits {
+            out.entry(h.shard).or_default().insert(h.id);
+        }
+    }
+    Ok(out)
 }
 
 /// A new, empty folder of this process's under the temporary folder.

@@ -50,59 +50,95 @@ impl Catalog {
         filter: &Filter,
         scan: Scan,
     ) -> Result<Vec<ShardHit>> {
-        if let Some(e) = filter.epochs.iter().find(|e| !self.epochs.contains(e)) {
-            let has = self.epochs.join(", ");
-            return Err(Error::invalid("epoch", e, format!("the catalog has {has}")));
-        }
-        let per_shard: Vec<Vec<ShardHit>> = self
-            .shards_for(filter)
-            .par_iter()
-            .map(|s| self.search_shard(s, q, model_id, k, filter, scan))
-            .collect::<Result<_>>()?;
-        let mut hits: Vec<ShardHit> = per_shard.into_iter().flatten().collect();
-        hits.sort_by(|a, b| {
-            b.score
-                .total_cmp(&a.score)
-                .then_with(|| a.epoch.cmp(&b.epoch))
-                .then(a.scale.total_cmp(&b.scale))
-                .then((a.row, a.col).cmp(&(b.row, b.col)))
-        });
-        hits.truncate(k);
-        Ok(hits)
+        Ok(self
+            .search_many(&[(q, filter, k)], model_id, scan)?
+            .remove(0))
     }
 
-    /// One shard's top `k` among the cells it owns.
+    /// [`Catalog::search`] of many queries (vector, filter, k): each shard is opened and
+    /// its vectors loaded once for all of them.
+    pub fn search_many(
+        &self,
+        queries: &[(&[f32], &Filter, usize)],
+        model_id: &str,
+        scan: Scan,
+    ) -> Result<Vec<Vec<ShardHit>>> {
+        for (_, f, _) in queries {
+            if let Some(e) = f.epochs.iter().find(|e| !self.epochs.contains(e)) {
+                let has = self.epochs.join(", ");
+                return Err(Error::invalid("epoch", e, format!("the catalog has {has}")));
+            }
+        }
+        let reached =
+            |s: &CatalogShard, f: &Filter| self.shards_for(f).iter().any(|r| r.index == s.index);
+        let per_shard: Vec<Vec<Vec<ShardHit>>> = self
+            .shards
+            .par_iter()
+            .filter(|s| queries.iter().any(|(_, f, _)| reached(s, f)))
+            .map(|s| {
+                let asked: Vec<Option<(&[f32], &Filter, usize)>> = queries
+                    .iter()
+                    .map(|&(q, f, k)| reached(s, f).then_some((q, f, k)))
+                    .collect();
+                self.search_shard(s, &asked, model_id, scan)
+            })
+            .collect::<Result<_>>()?;
+        let mut out: Vec<Vec<ShardHit>> = vec![Vec::new(); queries.len()];
+        for shard in per_shard {
+            for (all, hits) in out.iter_mut().zip(shard) {
+                all.extend(hits);
+            }
+        }
+        for (hits, (_, _, k)) in out.iter_mut().zip(queries) {
+            hits.sort_by(|a, b| {
+                b.score
+                    .total_cmp(&a.score)
+                    .then_with(|| a.epoch.cmp(&b.epoch))
+                    .then(a.scale.total_cmp(&b.scale))
+                    .then((a.row, a.col).cmp(&(b.row, b.col)))
+            });
+            hits.truncate(*k);
+        }
+        Ok(out)
+    }
+
+    /// One shard's top k of each query it is asked (None: not asked) among the cells it
+    /// owns.
     fn search_shard(
         &self,
         s: &CatalogShard,
-        q: &[f32],
+        queries: &[Option<(&[f32], &Filter, usize)>],
         model_id: &str,
-        k: usize,
-        filter: &Filter,
         scan: Scan,
-    ) -> Result<Vec<ShardHit>> {
+    ) -> Result<Vec<Vec<ShardHit>>> {
         let store = self.open(s)?;
         let model = store.query_model(Some(model_id))?;
         let mut index = VectorIndex::load(&store, &model)?;
         index.set_scan(scan);
-        let mut out = Vec::new();
-        for h in index.search(q, k, filter)? {
-            let (row, col) = store.tile_cell(h.id)?;
-            if !s.owns(row, col) {
-                continue;
+        let mut out = Vec::with_capacity(queries.len());
+        for q in queries {
+            let mut hits = Vec::new();
+            if let Some((q, filter, k)) = q {
+                for h in index.search(q, *k, filter)? {
+                    let (row, col) = store.tile_cell(h.id)?;
+                    if !s.owns(row, col) {
+                        continue;
+                    }
+                    let t = index.hit(h.row);
+                    hits.push(ShardHit {
+                        id: h.id,
+                        lat: t.lat,
+                        lon: t.lon,
+                        epoch: t.epoch.to_string(),
+                        scale: t.scale,
+                        score: h.score,
+                        shard: s.index,
+                        row,
+                        col,
+                    });
+                }
             }
-            let t = index.hit(h.row);
-            out.push(ShardHit {
-                id: h.id,
-                lat: t.lat,
-                lon: t.lon,
-                epoch: t.epoch.to_string(),
-                scale: t.scale,
-                score: h.score,
-                shard: s.index,
-                row,
-                col,
-            });
+            out.push(hits);
         }
         Ok(out)
     }

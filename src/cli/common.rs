@@ -2,8 +2,6 @@
 
 use std::path::{Path, PathBuf};
 
-use skyfix::catalog::assemble::Assembled;
-
 use skyfix::index::VectorIndex;
 use skyfix::localize::refine::RefineOptions;
 use skyfix::localize::track::TrackOptions;
@@ -236,29 +234,14 @@ pub fn open_locator(db: &Path, epochs: &[String], model: Option<&Path>) -> Resul
     Ok(loc)
 }
 
-/// The locator of a catalog: a gallery assembled from its shards within `radius_m` of
-/// `priors`, kept while the locator is used; it answers neighbour searches only.
-pub fn catalog_locator(
-    catalog: &Path,
-    priors: &[(f64, f64)],
-    radius_m: f64,
-    epochs: &[String],
-    model: Option<&Path>,
-) -> Result<(Locator, Assembled)> {
-    let a = skyfix::catalog::assemble::around(catalog, priors, radius_m)?;
-    let mut loc = open_locator(&a.path, epochs, model)?;
-    loc.assembled_from = Some(catalog.to_path_buf());
-    Ok((loc, a))
-}
-
-/// Refuses a global search through a catalog (`--strategy global`).
+/// Refuses a global evaluation through a catalog (`eval --strategy global`).
 pub fn neighbour_only(catalog: &Path, strategy: Strategy) -> Result<()> {
     if strategy == Strategy::Global {
         return Err(Error::invalid(
             "strategy",
             "global",
             format!(
-                "a catalog ({}) answers neighbour searches only: search around a prior, or a gallery cut with export --format gallery",
+                "eval through a catalog ({}) runs neighbour searches only: --strategy neighbor, or evaluate a gallery cut with export --format gallery",
                 catalog.display()
             ),
         ));

@@ -271,7 +271,10 @@ pub fn run(a: Args) -> Result<()> {
     let mut loc = Locator::open(&store, a.model.as_deref())?;
     super::common::warn_partial(&store, &loc.index)?;
     if assembled.is_some() {
-        loc.assembled_from = Some(a.db.clone());
+        loc.assembled_from = Some(skyfix::localize::Assembly {
+            catalog: a.db.clone(),
+            global: false,
+        });
     }
     let pb = super::progress_bar(a.quiet, "eval");
     let mut r = run::evaluate(&mut loc, &store, &qs, &o, &pb)?;

@@ -5,6 +5,9 @@ use super::common::{QueryArgs, SearchArgs};
 use super::output::{
     all_located, csv_row, feature, fix_json, write_collection, Format, CSV_HEADER,
 };
+use skyfix::catalog::assemble::{self, Assembled};
+use skyfix::catalog::Catalog;
+use skyfix::localize::{Assembly, LocateOptions, Locator, Strategy};
 use skyfix::Result;
 
 /// `skyfix locate`
@@ -31,16 +34,9 @@ pub fn run(a: Args) -> Result<()> {
     let mut o = a.q.options()?;
     a.search.apply(&mut o)?;
     let format = if a.json { Format::Json } else { a.format };
-    // A catalog: the shards around each photo's prior, assembled into one gallery.
+    // A catalog: what the photos' searches need of its shards, assembled into one gallery.
     let (mut loc, _assembled) = if skyfix::catalog::is_catalog(&a.q.db) {
-        let priors = photo_priors(&a.images, &o, &a.q.db)?;
-        let (l, g) = super::common::catalog_locator(
-            &a.q.db,
-            &priors,
-            o.radius_m,
-            &o.epochs,
-            a.q.model.as_deref(),
-        )?;
+        let (l, g) = catalog_locator(&a.q.db, &a.images, &o, &a.q)?;
         (l, Some(g))
     } else {
         (a.q.locator()?, None)
@@ -111,32 +107,55 @@ pub fn run(a: Args) -> Result<()> {
     all_located(failed, a.images.len(), "images")
 }
 
-/// Each photo's prior for a search through `catalog`: `--near`, else its EXIF GPS (unless
-/// `--no-gps-prior`); a photo without one, or `--strategy global`, is refused.
-fn photo_priors(
-    images: &[PathBuf],
-    o: &skyfix::localize::LocateOptions,
+/// A locator on a gallery assembled from `catalog` for `images`: the tiles around each
+/// photo's prior (`--near`, else its EXIF GPS unless `--no-gps-prior`) and, for the photos
+/// searched globally (no prior, or `--strategy global`), each of their searches' top tiles
+/// over the whole region, found by a fan-out over the shards with a locator on the first
+/// shard embedding the photos ([`skyfix::catalog::assemble`]).
+fn catalog_locator(
     catalog: &std::path::Path,
-) -> Result<Vec<(f64, f64)>> {
-    super::common::neighbour_only(catalog, o.strategy)?;
-    images
-        .iter()
-        .map(|img| {
-            let gps = || {
-                o.gps_prior
-                    .then(|| skyfix::localize::photo::read_meta_file(img).ok())
-                    .flatten()
-                    .and_then(|m| m.gps)
-            };
-            o.near.or_else(gps).ok_or_else(|| {
-                skyfix::Error::input(
-                    img,
-                    format!(
-                        "has no prior (EXIF GPS) and no --near is given: a catalog ({}) answers neighbour searches only",
-                        catalog.display()
-                    ),
-                )
-            })
-        })
-        .collect()
+    images: &[PathBuf],
+    o: &LocateOptions,
+    q: &QueryArgs,
+) -> Result<(Locator, Assembled)> {
+    let cat = Catalog::load(catalog)?;
+    let mut priors = Vec::new();
+    let mut global = Vec::new();
+    for img in images {
+        let gps = || {
+            o.gps_prior
+                .then(|| skyfix::localize::photo::read_meta_file(img).ok())
+                .flatten()
+                .and_then(|m| m.gps)
+        };
+        match o.near.or_else(gps) {
+            Some(p) if o.strategy != Strategy::Global => priors.push(p),
+            _ => global.push(img),
+        }
+    }
+    let mut tiles = Default::default();
+    if !global.is_empty() {
+        let first = cat.shards.first().expect("a catalog lists its shards");
+        let mut by = Locator::open(&cat.open(first)?, q.model.as_deref())?;
+        let mut searches = Vec::new();
+        let mut failed = None;
+        for img in global {
+            // A photo that cannot be prepared fails later, with its own error.
+            match by.prepare_for(img, o) {
+                Ok(p) => searches.extend(by.global_searches(&p, o, 0)?),
+                Err(e) => failed = failed.or(Some(e)),
+            }
+        }
+        if let (true, Some(e)) = (searches.is_empty() && priors.is_empty(), failed) {
+            return Err(e);
+        }
+        tiles = assemble::top_tiles(&cat, &searches, &by.index.model)?;
+    }
+    let g = assemble::assemble(catalog, &priors, o.radius_m, &tiles)?;
+    let mut loc = super::common::open_locator(&g.path, &o.epochs, q.model.as_deref())?;
+    loc.assembled_from = Some(Assembly {
+        catalog: catalog.to_path_buf(),
+        global: true,
+    });
+    Ok((loc, g))
 }

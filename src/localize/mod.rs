@@ -69,10 +69,20 @@ pub struct Locator {
     /// Photo values left out by [`Locator::locate`] (see `PhotoMeta::warnings`), with the
     /// photo's path, for the caller to show and clear.
     pub warnings: Vec<String>,
-    /// The catalog whose shards around the queries' priors this gallery was assembled from
-    /// ([`crate::catalog::assemble`]): it answers neighbour searches only, a global one
-    /// (or a fallback to one) is an error rather than a search of part of the region.
-    pub assembled_from: Option<PathBuf>,
+    /// The catalog this gallery was assembled from ([`crate::catalog::assemble`]): the
+    /// tiles around the queries' priors, and with [`Assembly::global`] each global search's
+    /// top tiles. A search it was not assembled for (a fallback to a global one, a global
+    /// one without `global`) is an error rather than a search of part of the region.
+    pub assembled_from: Option<Assembly>,
+}
+
+/// Where an assembled gallery came from, and what it holds.
+#[derive(Debug, Clone)]
+pub struct Assembly {
+    pub catalog: PathBuf,
+    /// It holds the top tiles of every global search its queries run
+    /// ([`Locator::global_searches`]).
+    pub global: bool,
 }
 
 /// What locating a query found, before it becomes a [`Fix`].
@@ -341,7 +351,9 @@ impl Locator {
             })
         };
         if let Some(search) = Self::global_search(o, prior) {
-            self.refuse_global(None)?;
+            if !self.assembled_from.as_ref().is_none_or(|a| a.global) {
+                self.refuse_global(None)?;
+            }
             return global(search);
         }
         let pr = prior.expect("only a prior is searched around");
@@ -367,19 +379,17 @@ impl Locator {
     /// (`fallback`: the best score, the floor and the radius of the neighbour search that
     /// found too little).
     fn refuse_global(&self, fallback: Option<(f32, f32, f64)>) -> Result<()> {
-        let Some(cat) = &self.assembled_from else {
+        let Some(cat) = self.assembled_from.as_ref().map(|a| a.catalog.display()) else {
             return Ok(());
         };
-        let why = match fallback {
+        Err(Error::NotFound(match fallback {
             Some((best, floor, r)) => format!(
-                "no tile within {r:.0} m of the prior scores above --min-score {floor} (best {best:.3}), and"
+                "no tile within {r:.0} m of the prior scores above --min-score {floor} (best {best:.3}); a fallback to a global search through a catalog ({cat}) is not run: give a larger --radius-m or --strategy global"
             ),
-            None => "the photo has no prior, and".into(),
-        };
-        Err(Error::NotFound(format!(
-            "{why} a catalog ({}) answers neighbour searches only: give a prior (--near, EXIF GPS), a larger --radius-m, or search a gallery cut with export --format gallery",
-            cat.display()
-        )))
+            None => format!(
+                "the gallery assembled from the catalog {cat} holds the tiles around the priors only: a global search is not run on it"
+            ),
+        }))
     }
 
     /// Ground width of the tiles variant `v` was matched against (the smallest scale's when
@@ -394,6 +404,23 @@ impl Locator {
                     .map(|gs| gs.width_m)
                     .fold(f64::INFINITY, f64::min)
             })
+    }
+
+    /// The global searches locating `p` runs: each variant's vector, filter and the depth
+    /// it is ranked to (at least `depth`). A gallery holding each one's top tiles gives the
+    /// fix the whole region gives (a catalog's shards, [`crate::catalog::assemble`]).
+    pub fn global_searches(
+        &mut self,
+        p: &Prepared,
+        o: &LocateOptions,
+        depth: usize,
+    ) -> Result<Vec<(Vec<f32>, Filter, usize)>> {
+        o.validate()?;
+        let e = self.embed_query(p)?;
+        let n = self.shallow_depth(&e, o).max(depth);
+        Ok((0..e.vecs.len())
+            .map(|vi| (e.vecs[vi].clone(), Self::variant_filter(p, vi, None, o), n))
+            .collect())
     }
 
     /// [`Self::locate_prepared`], also returning the ranking of the winning heading to at
@@ -447,10 +474,14 @@ impl Locator {
             .collect();
         // The global searches, batched: embedded jobs whose strategy searches everything
         // at once, with the kind of search each reports.
+        // (A gallery assembled without the global searches' tiles leaves them to `rank`,
+        // which refuses them.)
+        let batch = self.assembled_from.as_ref().is_none_or(|a| a.global);
         let global: Vec<(usize, &Embedded, Search)> = jobs
             .iter()
             .zip(&embedded)
             .enumerate()
+            .filter(|_| batch)
             .filter_map(|(i, ((_, _, prior, o), e))| {
                 Some((i, e.as_ref().ok()?, Self::global_search(o, prior.as_ref())?))
             })
