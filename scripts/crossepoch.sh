@@ -111,8 +111,8 @@ queries() {
 evaluate() {
     case " $SETS " in *" $1 "*) ;; *) return 0 ;; esac
     case " $KINDS " in *" plain "*) evaluate_plain "$@" ;; esac
-    case " $KINDS " in *" camera "*) evaluate_camera "$@" ;; esac
-    case " $KINDS " in *" looked "*) evaluate_looked "$@" ;; esac
+    case " $KINDS " in *" camera "*) evaluate_camera "$@" camera ;; esac
+    case " $KINDS " in *" looked "*) evaluate_camera "$@" looked ;; esac
     case " $KINDS " in *" rectified "*) evaluate_rectified "$@" ;; esac
     return 0
 }
@@ -131,38 +131,28 @@ eval_one() {
 # The adapted galleries (the camera kinds are evaluated on them only).
 adapted_galleries() { for m in "${GALLERIES[@]}"; do [ "$m" = base ] || echo "$m"; done; }
 
-# evaluate_camera SET MOSAIC GALLERY: the camera's frames, each with its told footprint.
+# evaluate_camera SET MOSAIC GALLERY KIND: the camera's frames, each with its told
+# footprint; KIND camera (the attitude unknown: the pose is searched) or looked (told).
 evaluate_camera() {
-    local set=$1 mosaic=$2 g=$3 heading dir model
+    local set=$1 mosaic=$2 g=$3 kind=$4 heading dir model how
     for heading in $HEADINGS; do
         dir=$(queries "$set" "$mosaic" "$g" "$heading" camera)
+        if [ "$kind" = looked ]; then
+            how=(--looks "$dir/looks.csv" --look-sigma-deg
+                "$(python3 -c "print($LOOK_ERROR / 3 ** 0.5)")")
+        else
+            how=(--max-tilt-deg "$MAX_TILT")
+        fi
         local mode=(--known-headings)
         [ "$heading" = random ] && mode=(--rotations 8)
         for model in $(adapted_galleries); do
-            eval_one "$O/${set}_${model}_${heading}_camera.json" "$dir" "$O/$g.$model.sqlite" \
-                --footprints "$dir/footprints.csv" --hfov-deg "$HFOV" --max-tilt-deg "$MAX_TILT" \
-                "${mode[@]}"
-            if [ "$heading" = random ]; then
+            eval_one "$O/${set}_${model}_${heading}_$kind.json" "$dir" "$O/$g.$model.sqlite" \
+                --footprints "$dir/footprints.csv" --hfov-deg "$HFOV" "${how[@]}" "${mode[@]}"
+            if [ "$heading" = random ] && [ "$kind" = camera ]; then
                 eval_one "$O/${set}_${model}_known_camera.json" "$dir" "$O/$g.$model.sqlite" \
-                    --footprints "$dir/footprints.csv" --hfov-deg "$HFOV" \
-                    --max-tilt-deg "$MAX_TILT" --known-headings
+                    --footprints "$dir/footprints.csv" --hfov-deg "$HFOV" "${how[@]}" \
+                    --known-headings
             fi
-        done
-    done
-}
-
-# evaluate_looked SET MOSAIC GALLERY: the camera's frames with their attitude told.
-evaluate_looked() {
-    local set=$1 mosaic=$2 g=$3 heading dir model sigma
-    sigma=$(python3 -c "print($LOOK_ERROR / 3 ** 0.5)")
-    for heading in $HEADINGS; do
-        dir=$(queries "$set" "$mosaic" "$g" "$heading" camera)
-        local mode=(--known-headings)
-        [ "$heading" = random ] && mode=(--rotations 8)
-        for model in $(adapted_galleries); do
-            eval_one "$O/${set}_${model}_${heading}_looked.json" "$dir" "$O/$g.$model.sqlite" \
-                --footprints "$dir/footprints.csv" --hfov-deg "$HFOV" \
-                --looks "$dir/looks.csv" --look-sigma-deg "$sigma" "${mode[@]}"
         done
     done
 }

@@ -845,7 +845,8 @@ fn locate_and_eval_through_the_catalog_equal_the_unsharded_gallery() {
             .map(|r| format!("{} {}", r["fused"], r["error_m"]))
             .collect();
         v["db"] = serde_json::Value::Null;
-        (rows, v["recall"].clone(), v["error_m"].clone())
+        let tiles = v["gallery_tiles"].clone();
+        (rows, v["recall"].clone(), v["error_m"].clone(), tiles)
     };
     let (got, want) = (eval(&cat), eval(&s.full));
     assert_eq!(got, want);

@@ -279,7 +279,9 @@ pub fn run(a: Args) -> Result<()> {
     let pb = super::progress_bar(a.quiet, "eval");
     let mut r = run::evaluate(&mut loc, &store, &qs, &o, &pb)?;
     if assembled.is_some() {
+        // The region's, not the assembly's.
         r.db = a.db.display().to_string();
+        r.gallery_tiles = skyfix::catalog::Catalog::load(&a.db)?.tiles as usize;
     }
     if let [f] = &r.failed[..] {
         if r.queries == 1 {
