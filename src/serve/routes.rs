@@ -167,7 +167,8 @@ fn post_locate(shared: &Shared, req: Request) -> Response {
 }
 
 /// The query options of one upload: `base` with the request's parameters (named as the
-/// flags: `near`, `radius-m`, `heading-deg`, `altitude-m`, `footprint-m`, `hfov-deg`),
+/// flags: `near`, `radius-m`, `heading-deg`, `altitude-m`, `footprint-m`, `hfov-deg`,
+/// `look-deg`),
 /// its name (`name`) and capture time (`time-s`, seconds: at most `MAX_TIME_S` either side of
 /// 0, a UNIX time before the year 2286), each checked like its flag.
 fn request_options(
@@ -202,6 +203,7 @@ fn request_options(
             "altitude-m" => o.query.altitude_m = Some(num("altitude-m")?),
             "hfov-deg" => o.query.hfov_deg = Some(num("hfov-deg")?),
             "footprint-m" => o.query.footprint_m = Some(positive("footprint-m", num("footprint-m")?)?),
+            "look-deg" => o.query.look = Some(crate::localize::look::Look::parse("look-deg", v)?),
             "time-s" => {
                 let t = num("time-s")?;
                 time_s = Some(number("time-s", t, Bound::Incl(-MAX_TIME_S), Bound::Incl(MAX_TIME_S))?);
@@ -210,7 +212,7 @@ fn request_options(
                 return Err(Error::invalid(
                     "query parameter",
                     k,
-                    "unknown (name, near, radius-m, heading-deg, altitude-m, footprint-m, hfov-deg, time-s)",
+                    "unknown (name, near, radius-m, heading-deg, altitude-m, footprint-m, hfov-deg, look-deg, time-s)",
                 ))
             }
         }
@@ -233,12 +235,19 @@ mod tests {
                 .collect();
             request_options(&base, &v)
         };
-        let (o, name, t) =
-            q(&[("name", "a.jpg"), ("near", "50.8,-0.1"), ("time-s", "12")]).unwrap();
+        let (o, name, t) = q(&[
+            ("name", "a.jpg"),
+            ("near", "50.8,-0.1"),
+            ("time-s", "12"),
+            ("look-deg", "4,-2.5"),
+        ])
+        .unwrap();
         assert_eq!(
             (name.as_str(), t, o.near),
             ("a.jpg", Some(12.0), Some((50.8, -0.1)))
         );
+        let l = o.query.look.unwrap();
+        assert_eq!((l.forward_deg, l.right_deg), (4.0, -2.5));
         for (bad, flag) in [
             (("radius-m", "-1"), "radius-m"),
             (("altitude-m", "nan"), "altitude-m"),
@@ -249,6 +258,8 @@ mod tests {
             (("time-s", "1e300"), "time-s"),
             (("time-s", "-2e10"), "time-s"),
             (("name", "a\nb"), "name"),
+            (("look-deg", "4"), "look-deg"),
+            (("look-deg", "95,0"), "look-deg"),
         ] {
             let e = q(&[bad]).unwrap_err();
             assert_eq!(e.kind(), crate::ErrorKind::InvalidValue);
