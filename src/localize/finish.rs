@@ -300,8 +300,6 @@ impl Locator {
     }
 }
 
-/// The fix's heading and where it came from: the refined fit's, the one given or in the
-/// XMP, the verified place's, or the best of the rotations tried.
 /// [`look::nadir_from_centre`] for a photo whose look, field of view and footprint are
 /// known (the height is the footprint's at that field of view); else (`lat`, `lon`).
 fn centre_to_nadir(p: &Prepared, heading_deg: f64, lat: f64, lon: f64) -> (f64, f64) {
@@ -314,6 +312,8 @@ fn centre_to_nadir(p: &Prepared, heading_deg: f64, lat: f64, lon: f64) -> (f64, 
     }
 }
 
+/// The fix's heading and where it came from: the refined fit's, the one given or in the
+/// XMP, the verified place's, or the best of the rotations tried.
 fn heading(
     p: &Prepared,
     v: &query::Variant,
