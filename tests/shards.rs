@@ -338,6 +338,15 @@ pub fn catalog(env: &Env, out: &Path, shards: &[PathBuf]) -> serde_json::Value {
     serde_json::from_str(&env.ok(&a)).unwrap()
 }
 
+/// The shared shards, a test folder, and their catalog `r.catalog` in it.
+fn catalogued() -> (Shards, Env, PathBuf) {
+    let s = shards();
+    let env = Env::new();
+    let cat = env.path("r.catalog");
+    catalog(&env, &cat, &s.shards);
+    (s, env, cat)
+}
+
 /// `near` on `db` as (lat, lon, epoch, scale, distance) rows, in order.
 fn near_rows(env: &Env, db: &Path, lat: f64, lon: f64, how: &[&str]) -> Vec<String> {
     let (la, lo) = (lat.to_string(), lon.to_string());
@@ -546,32 +555,9 @@ fn tile_image(env: &Env, db: &Path, id: &str) -> PathBuf {
     img
 }
 
-/// `locate --format json` of `img` on `db`: the fix's (lat, lon) to 1e-7 degrees.
-fn fix(env: &Env, db: &Path, img: &Path) -> (String, String) {
-    let out = env.ok(&[
-        "locate",
-        "--db",
-        db.to_str().unwrap(),
-        img.to_str().unwrap(),
-        "--format",
-        "json",
-    ]);
-    let v: serde_json::Value = serde_json::from_str(out.lines().next().unwrap()).unwrap();
-    let f = |k: &str| {
-        format!(
-            "{:.7}",
-            v[k].as_f64().unwrap_or_else(|| panic!("no {k}: {v}"))
-        )
-    };
-    (f("lat"), f("lon"))
-}
-
 #[test]
 fn an_onboard_gallery_from_the_catalog_equals_one_from_the_unsharded_gallery() {
-    let s = shards();
-    let env = Env::new();
-    let cat = env.path("r.catalog");
-    catalog(&env, &cat, &s.shards);
+    let (s, env, cat) = catalogued();
     // A box around the point where the four shards meet, and the whole region.
     let edges = edge_centres(&s);
     let n = edges.len() as f64;
@@ -625,7 +611,11 @@ fn an_onboard_gallery_from_the_catalog_equals_one_from_the_unsharded_gallery() {
         // The same fixes on both, for tiles of every shard.
         for id in ["3", "150", "300"] {
             let img = tile_image(&env, &s.full, id);
-            assert_eq!(fix(&env, &a, &img), fix(&env, &b, &img), "tile {id}");
+            assert_eq!(
+                fix_with(&env, &a, &img, &[]),
+                fix_with(&env, &b, &img, &[]),
+                "tile {id}"
+            );
         }
     }
 }
@@ -682,10 +672,7 @@ fn search_rows(env: &Env, db: &Path, img: &Path, how: &[&str]) -> Vec<String> {
 
 #[test]
 fn a_search_through_the_catalog_merges_the_shards_top_k() {
-    let s = shards();
-    let env = Env::new();
-    let cat = env.path("r.catalog");
-    catalog(&env, &cat, &s.shards);
+    let (s, env, cat) = catalogued();
     let (lat, lon) = edge_centres(&s)[0];
     let near = format!("{lat},{lon}");
     for id in ["3", "150", "300"] {
@@ -744,10 +731,7 @@ fn fix_with(env: &Env, db: &Path, img: &Path, how: &[&str]) -> String {
 /// unsharded build, on the shards' edges too. A fallback to a global search is refused.
 #[test]
 fn locate_and_eval_through_the_catalog_equal_the_unsharded_gallery() {
-    let s = shards();
-    let env = Env::new();
-    let cat = env.path("r.catalog");
-    catalog(&env, &cat, &s.shards);
+    let (s, env, cat) = catalogued();
     // Tiles next to the shards' edges, located around a prior 150 m north of them.
     let edges = edge_centres(&s);
     for &(lat, lon) in edges.iter().step_by((edges.len() / 4).max(1)).take(4) {
