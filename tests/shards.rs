@@ -838,12 +838,85 @@ fn locate_and_eval_through_the_catalog_equal_the_unsharded_gallery() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("neighbour searches only"), "{err}");
     assert_eq!(err.lines().count(), 1, "{err}");
-    // A track does not read a catalog: one line naming what does.
-    let out = env.fails(&["track", "--db", c, "--flight", "q"]);
+    // A command that does not read a catalog: one line naming those that do.
+    let out = env.fails(&["features", "--db", c]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        err.contains("is a catalog of shards") && err.contains("locate, eval --strategy neighbor"),
+        err.contains("is a catalog of shards") && err.contains("locate, track, serve"),
         "{err}"
     );
     assert_eq!(err.lines().count(), 1, "{err}");
+}
+
+/// `track` reads a catalog as the unsharded gallery: each frame's search (the first one
+/// global, then the window around the track's prediction) is assembled from the shards it
+/// needs, and the tracked fixes are the unsharded gallery's. The flight: five tiles next to
+/// a shard edge, west to east, one a second.
+#[test]
+fn a_track_through_the_catalog_equals_the_unsharded_gallery() {
+    let (s, env, cat) = catalogued();
+    let (lat, lon) = edge_centres(&s)[0];
+    let (la, lo) = (lat.to_string(), lon.to_string());
+    let full = s.full.to_str().unwrap();
+    let mut near = env.json_lines(&[
+        "near", "--db", full, "--lat", &la, "--lon", &lo, "--k", "5", "--json",
+    ]);
+    near.sort_by(|a, b| {
+        a["lon"]
+            .as_f64()
+            .unwrap()
+            .total_cmp(&b["lon"].as_f64().unwrap())
+    });
+    let mut csv = String::new();
+    for t in &near {
+        let img = tile_image(&env, &s.full, &t["id"].to_string());
+        csv.push_str(&format!("{},{},{}\n", img.display(), t["lat"], t["lon"]));
+    }
+    std::fs::write(env.path("flight.csv"), csv).unwrap();
+    let track = |db: &Path| {
+        env.ok(&[
+            "track",
+            "--db",
+            db.to_str().unwrap(),
+            "--flight",
+            "flight.csv",
+            "--window-m",
+            "600",
+            "--format",
+            "csv",
+            "-q",
+        ])
+    };
+    let want = track(&s.full);
+    assert!(
+        want.contains(",global,") && want.contains(",neighbor,"),
+        "{want}"
+    );
+    assert_eq!(track(&cat), want);
+}
+
+/// `serve` reads a catalog: each posted frame's search is assembled from the shards it
+/// needs, and the answer is `locate`'s on the unsharded gallery; `/health` names the catalog.
+#[test]
+fn serve_through_the_catalog_answers_as_the_unsharded_gallery() {
+    let (s, env, cat) = catalogued();
+    let srv = crate::serve::Server::start(&env, &cat, &["--no-track", "--no-gps-prior"]);
+    let h = srv.health();
+    assert_eq!(h["gallery"]["path"].as_str(), cat.to_str(), "{h}");
+    assert_eq!(h["gallery"]["tiles"], 391, "{h}");
+    for id in ["3", "150", "300"] {
+        let img = tile_image(&env, &s.full, id);
+        let want = fix_with(&env, &s.full, &img, &[]);
+        let (status, v) = srv.locate(&img, "");
+        assert_eq!(status, 200, "{v}");
+        let got = format!(
+            "{:.7} {:.7} {:.3} {} {}",
+            v["lat"].as_f64().unwrap(),
+            v["lon"].as_f64().unwrap(),
+            v["error_m"].as_f64().unwrap(),
+            v["strategy"],
+            v["refined"]
+        );
+        assert!(want.starts_with(&got), "tile {id}: {got} vs {want}");
+    }
 }

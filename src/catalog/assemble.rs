@@ -19,6 +19,8 @@ use crate::export::area::Area;
 use crate::export::gallery::from_catalog_where;
 use crate::geo;
 use crate::index::{Filter, Scan};
+use crate::localize::{Assembly, Fix, LocateOptions, Locator, Prior};
+use crate::store::Store;
 
 /// Each box reaches this much beyond the radius (and 1 m more): the circle's edge stays
 /// well inside it.
@@ -128,4 +130,74 @@ fn unique_dir() -> Result<PathBuf> {
         why: format!("cannot create a folder for the assembled gallery: {e}"),
     })?;
     Ok(dir)
+}
+
+/// Locates photos one at a time through a catalog (the frames of a track or a server):
+/// for each, the tiles its search needs (around its prior, or its global searches' top
+/// tiles) are assembled and the locator switched to them ([`Locator::switch_gallery`]).
+pub struct CatalogFrames {
+    cat: Catalog,
+    catalog: PathBuf,
+    current: Option<Assembled>,
+}
+
+impl CatalogFrames {
+    /// The frames of `catalog`, and a locator on its first shard (its model, or `model`'s
+    /// manifest) that [`CatalogFrames::locate`] moves from assembly to assembly.
+    pub fn open(catalog: &Path, model: Option<&Path>) -> Result<(CatalogFrames, Locator)> {
+        let cat = Catalog::load(catalog)?;
+        let first = cat
+            .shards
+            .first()
+            .ok_or_else(|| Error::input(catalog, "lists no shards"))?;
+        let loc = Locator::open(&cat.open(first)?, model)?;
+        let frames = CatalogFrames {
+            cat,
+            catalog: catalog.to_path_buf(),
+            current: None,
+        };
+        Ok((frames, loc))
+    }
+
+    /// The catalog's path and its tiles (each cell once).
+    pub fn about(&self) -> (&Path, u64) {
+        (&self.catalog, self.cat.tiles)
+    }
+
+    /// Locates the photo at `path` with `loc` as [`Locator::locate`] does on the unsharded
+    /// gallery.
+    pub fn locate(
+        &mut self,
+        loc: &mut Locator,
+        path: &Path,
+        prior: Option<Prior>,
+        o: &LocateOptions,
+    ) -> Result<Fix> {
+        for e in &o.epochs {
+            if !self.cat.epochs.contains(e) {
+                let has = self.cat.epochs.join(", ");
+                return Err(Error::invalid("epoch", e, format!("the catalog has {has}")));
+            }
+        }
+        let p = loc.prepare_for(path, o)?;
+        let around = Locator::prior_for(&p, prior, o);
+        let mut tiles = BTreeMap::new();
+        if Locator::searches_globally(o, around.as_ref()) {
+            let searches = loc.global_searches(&p, o, 0)?;
+            tiles = top_tiles(&self.cat, &searches, &loc.index.model)?;
+        }
+        let (priors, radius) = match around.filter(|_| tiles.is_empty()) {
+            Some(pr) => (vec![(pr.lat, pr.lon)], pr.radius_m),
+            None => (Vec::new(), o.radius_m),
+        };
+        let a = assemble(&self.catalog, &priors, radius, &tiles)?;
+        loc.switch_gallery(&Store::open_read(&a.path)?)?;
+        loc.assembled_from = Some(Assembly {
+            catalog: self.catalog.clone(),
+            global: !tiles.is_empty(),
+        });
+        // The last frame's assembly goes, now that the locator has left it.
+        self.current = Some(a);
+        loc.locate(path, prior, o)
+    }
 }

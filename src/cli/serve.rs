@@ -177,11 +177,16 @@ impl Args {
 
 pub fn run(a: Args) -> Result<()> {
     let opts = a.options()?;
-    let loc = a.q.locator()?;
     let report = Arc::new(Printer {
         stdout_open: AtomicBool::new(true),
     });
-    skyfix::serve::run(loc, opts, report)?;
+    if skyfix::catalog::is_catalog(&a.q.db) {
+        let (frames, loc) =
+            skyfix::catalog::assemble::CatalogFrames::open(&a.q.db, a.q.model.as_deref())?;
+        skyfix::serve::run_catalog(loc, frames, opts, report)?;
+    } else {
+        skyfix::serve::run(a.q.locator()?, opts, report)?;
+    }
     eprintln!("skyfix serve: stopped");
     Ok(())
 }

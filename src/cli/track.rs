@@ -5,6 +5,7 @@ use serde_json::json;
 
 use super::common::{QueryArgs, TrackArgs};
 use super::output::{all_located, csv_row, write_collection, Format, CSV_HEADER};
+use skyfix::catalog::assemble::CatalogFrames;
 use skyfix::localize::track::{self, TrackOptions};
 use skyfix::Result;
 
@@ -63,9 +64,19 @@ impl FlightArgs {
         frames: &[track::Frame],
         o: &TrackOptions,
     ) -> Result<(Vec<track::TrackFix>, usize)> {
-        let mut loc = self.q.locator()?;
-        let results = track::track(&mut loc, frames, o);
-        for w in loc.warnings.drain(..).filter(|_| !self.quiet) {
+        let (results, warnings) = if skyfix::catalog::is_catalog(&self.q.db) {
+            // Each frame's window (or global search) assembled from the catalog's shards.
+            let (mut fr, mut loc) = CatalogFrames::open(&self.q.db, self.q.model.as_deref())?;
+            let r = track::track_with(frames, o, |f, prior, lo| {
+                fr.locate(&mut loc, &f.path, prior, lo)
+            });
+            (r, std::mem::take(&mut loc.warnings))
+        } else {
+            let mut loc = self.q.locator()?;
+            let r = track::track(&mut loc, frames, o);
+            (r, std::mem::take(&mut loc.warnings))
+        };
+        for w in warnings.iter().filter(|_| !self.quiet) {
             eprintln!("warning: {w}");
         }
         let mut failed = 0;

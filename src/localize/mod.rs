@@ -189,6 +189,35 @@ impl Locator {
         })
     }
 
+    /// Points this locator at `store`, another gallery of its model (an assembly from a
+    /// catalog's shards, [`crate::catalog::assemble`]), keeping its embedder: the vectors,
+    /// parameters, mosaics and patch descriptors are the new gallery's, the refinement's
+    /// windows start afresh.
+    pub fn switch_gallery(&mut self, store: &Store) -> Result<()> {
+        let summary = store.summary()?;
+        let params = summary
+            .params
+            .ok_or_else(|| Error::gallery(&store.path, "has no tiles (build it first)"))?;
+        let row = store.query_model(Some(&self.index.model))?;
+        let index = VectorIndex::load(store, &row)?;
+        self.patches = match self.embedder.manifest.patch_output {
+            Some(_) => Some(rerank::PatchCache::new(store.reopen_read()?, &row.id)),
+            None => None,
+        };
+        self.scales = gallery_scales(store, &params)?;
+        self.map_sigma_m = store
+            .map_accuracy()?
+            .into_iter()
+            .map(|(e, a)| (e, a.sigma_m()))
+            .collect();
+        (self.index, self.params) = (index, params);
+        self.epoch_mosaics = summary.epoch_mosaics();
+        self.extent = summary.footprint_bbox;
+        self.gallery = store.reopen_read()?;
+        self.refiner = None;
+        Ok(())
+    }
+
     /// Prepares the photo at `path` for this gallery (full squares for models that pool
     /// inside the inscribed circle).
     pub fn prepare(&self, path: &Path, opts: &QueryOptions) -> Result<Prepared> {
@@ -211,27 +240,32 @@ impl Locator {
         let at = path.display();
         let found = prepared.meta.warnings.iter().map(|w| format!("{at}: {w}"));
         self.warnings.extend(found);
-        let prior = prior
-            .or(o.near.map(|(lat, lon)| Prior {
-                lat,
-                lon,
-                radius_m: o.radius_m,
-                source: PriorSource::Near,
-            }))
-            .or(if o.gps_prior {
-                prepared.meta.gps.map(|(lat, lon)| Prior {
-                    lat,
-                    lon,
-                    radius_m: o.radius_m,
-                    source: PriorSource::Gps,
-                })
-            } else {
-                None
-            });
+        let prior = Self::prior_for(&prepared, prior, o);
         if let Some(w) = prior.as_ref().and_then(|p| self.far_prior(p)) {
             self.warnings.push(format!("{at}: {w}"));
         }
         self.locate_prepared(&path.display().to_string(), &prepared, prior, o)
+    }
+
+    /// The prior a photo is searched around: `prior` (a track's), else `--near`, else its
+    /// EXIF GPS (unless `o.gps_prior` is off).
+    pub fn prior_for(p: &Prepared, prior: Option<Prior>, o: &LocateOptions) -> Option<Prior> {
+        let near = o.near.map(|(lat, lon)| (lat, lon, PriorSource::Near));
+        let gps = || {
+            let g = p.meta.gps.filter(|_| o.gps_prior);
+            g.map(|(lat, lon)| (lat, lon, PriorSource::Gps))
+        };
+        prior.or(near.or_else(gps).map(|(lat, lon, source)| Prior {
+            lat,
+            lon,
+            radius_m: o.radius_m,
+            source,
+        }))
+    }
+
+    /// Whether locating with `o` around `prior` starts with a global search.
+    pub fn searches_globally(o: &LocateOptions, prior: Option<&Prior>) -> bool {
+        Self::global_search(o, prior).is_some()
     }
 
     /// Why a `--near` or GPS prior cannot help: the gallery's area lies farther than its

@@ -92,6 +92,8 @@ pub struct Engine {
     /// The track was lost and has not taken a fix since.
     lost: bool,
     published: u64,
+    /// Through a catalog: each frame's search assembled from its shards.
+    pub(super) catalog: Option<crate::catalog::assemble::CatalogFrames>,
 }
 
 impl Engine {
@@ -107,6 +109,7 @@ impl Engine {
             accepted: None,
             lost: false,
             published: 0,
+            catalog: None,
         }
     }
 
@@ -200,7 +203,10 @@ impl Engine {
             // No track yet: the frame is located as `locate` locates it.
             _ => (None, asked),
         };
-        let fix = self.loc.locate(&f.path, prior, &options);
+        let fix = match &mut self.catalog {
+            Some(c) => c.locate(&mut self.loc, &f.path, prior, &options),
+            None => self.loc.locate(&f.path, prior, &options),
+        };
         let at = f.path.display().to_string();
         let warnings = self
             .loc

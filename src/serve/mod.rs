@@ -23,7 +23,7 @@ pub mod telemetry;
 pub(crate) mod watch;
 
 use std::net::{SocketAddr, TcpListener};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc;
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -32,6 +32,7 @@ use std::time::{Duration, Instant, SystemTime};
 use serde::Serialize;
 use serde_json::json;
 
+use crate::catalog::assemble::CatalogFrames;
 use crate::error::{Error, Result};
 use crate::localize::track::{Frame, Track, TrackOptions};
 use crate::localize::{Fix, LocateOptions, Locator};
@@ -160,7 +161,27 @@ impl Shared {
 /// Runs the server until Ctrl-C or SIGTERM (a normal stop: the frame in hand is finished):
 /// HTTP, the watched folder, the MAVLink stream and its reader on threads of their own,
 /// frames located on this one.
-pub fn run(mut loc: Locator, opts: ServeOptions, report: Arc<dyn Report>) -> Result<()> {
+pub fn run(loc: Locator, opts: ServeOptions, report: Arc<dyn Report>) -> Result<()> {
+    run_on(loc, None, opts, report)
+}
+
+/// [`run`] through a catalog: each frame's search is assembled from its shards
+/// ([`CatalogFrames`]), `loc` (on its first shard) moved from assembly to assembly.
+pub fn run_catalog(
+    loc: Locator,
+    frames: CatalogFrames,
+    opts: ServeOptions,
+    report: Arc<dyn Report>,
+) -> Result<()> {
+    run_on(loc, Some(frames), opts, report)
+}
+
+fn run_on(
+    mut loc: Locator,
+    frames: Option<CatalogFrames>,
+    opts: ServeOptions,
+    report: Arc<dyn Report>,
+) -> Result<()> {
     opts.track.validate()?;
     opts.stream.validate()?;
     crate::value::number(
@@ -185,7 +206,7 @@ pub fn run(mut loc: Locator, opts: ServeOptions, report: Arc<dyn Report>) -> Res
     let shared = Arc::new(Shared {
         queue: queue::Latest::default(),
         stats: Mutex::new(Stats::default()),
-        about: about(&loc, warmup_ms),
+        about: about(&loc, frames.as_ref().map(CatalogFrames::about), warmup_ms),
         report,
         base: opts.track.locate.clone(),
         uploads: uploads.clone(),
@@ -208,6 +229,7 @@ pub fn run(mut loc: Locator, opts: ServeOptions, report: Arc<dyn Report>) -> Res
         std::thread::spawn(move || watch_folder(w, s));
     }
     let mut engine = Engine::new(loc, opts.track, opts.tracking);
+    engine.catalog = frames;
     if let Some(link) = &link {
         start_link(&shared, link, opts.stream);
         engine = engine.with_telemetry(
@@ -299,13 +321,15 @@ fn upload_folder() -> Result<PathBuf> {
     Ok(uploads)
 }
 
-/// The gallery and model served, for `/health` (`warmup_ms`: [`Locator::warm_up`]'s time).
-fn about(loc: &Locator, warmup_ms: f64) -> serde_json::Value {
+/// The gallery and model served, for `/health` (`warmup_ms`: [`Locator::warm_up`]'s time;
+/// `catalog`: the catalog's path and tiles, when one is served).
+fn about(loc: &Locator, catalog: Option<(&Path, u64)>, warmup_ms: f64) -> serde_json::Value {
     let mut epochs: Vec<&String> = loc.epoch_mosaics.keys().collect();
     epochs.sort();
+    let (path, tiles) = catalog.unwrap_or((loc.gallery_path(), loc.index.len() as u64));
     json!({
         "version": env!("CARGO_PKG_VERSION"),
-        "gallery": {"path": loc.gallery_path(), "tiles": loc.index.len(), "zoom": loc.params.zoom,
+        "gallery": {"path": path, "tiles": tiles, "zoom": loc.params.zoom,
                     "spacing_m": loc.params.spacing_m, "epochs": epochs},
         "model": {"id": loc.index.model, "dim": loc.embedder.manifest.dim,
                   "warmup_ms": warmup_ms},
