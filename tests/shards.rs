@@ -725,10 +725,11 @@ fn fix_with(env: &Env, db: &Path, img: &Path, how: &[&str]) -> String {
     )
 }
 
-/// `locate` and `eval --strategy neighbor` read a catalog as the unsharded gallery: the
-/// shards within the radius of each prior, and each global search's top tiles over every
-/// shard, are assembled into one gallery, and the fixes and metrics are those of the
-/// unsharded build, on the shards' edges too. A fallback to a global search is refused.
+/// `locate` and `eval` read a catalog as the unsharded gallery: the shards within the
+/// radius of each prior, each global search's top tiles over every shard (or, for a global
+/// evaluation, every tile) are assembled into one gallery, and the fixes and metrics are
+/// those of the unsharded build, on the shards' edges too. A fallback to a global search
+/// is refused.
 #[test]
 fn locate_and_eval_through_the_catalog_equal_the_unsharded_gallery() {
     let (s, env, cat) = catalogued();
@@ -803,7 +804,7 @@ fn locate_and_eval_through_the_catalog_equal_the_unsharded_gallery() {
         "q",
         "--quiet",
     ]);
-    let eval = |db: &Path| {
+    let eval = |db: &Path, strategy: &str| {
         let mut v = env
             .json_lines(&[
                 "eval",
@@ -812,7 +813,7 @@ fn locate_and_eval_through_the_catalog_equal_the_unsharded_gallery() {
                 "--queries",
                 "q/queries.csv",
                 "--strategy",
-                "neighbor",
+                strategy,
                 "--radius-m",
                 "400",
                 "--footprint-m",
@@ -832,12 +833,10 @@ fn locate_and_eval_through_the_catalog_equal_the_unsharded_gallery() {
         let tiles = v["gallery_tiles"].clone();
         (rows, v["recall"].clone(), v["error_m"].clone(), tiles)
     };
-    let (got, want) = (eval(&cat), eval(&s.full));
-    assert_eq!(got, want);
-    let out = env.fails(&["eval", "--db", c, "--queries", "q/queries.csv"]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("neighbour searches only"), "{err}");
-    assert_eq!(err.lines().count(), 1, "{err}");
+    for strategy in ["neighbor", "global"] {
+        let (got, want) = (eval(&cat, strategy), eval(&s.full, strategy));
+        assert_eq!(got, want, "{strategy}");
+    }
     // A command that does not read a catalog: one line naming those that do.
     let out = env.fails(&["features", "--db", c]);
     let err = String::from_utf8_lossy(&out.stderr);

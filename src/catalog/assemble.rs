@@ -95,6 +95,19 @@ pub fn assemble(
     Ok(a)
 }
 
+/// Assembles every tile of `catalog` (each cell from its owner): what an evaluation that
+/// ranks the whole region needs.
+pub fn whole(catalog: &Path) -> Result<Assembled> {
+    let dir = unique_dir()?;
+    let mut a = Assembled {
+        path: dir.join("assembled.sqlite"),
+        dir,
+        tiles: 0,
+    };
+    a.tiles = from_catalog_where(catalog, |_| true, |_, _| true, &a.path)?.tiles;
+    Ok(a)
+}
+
 /// The tiles of `cat` that `searches` (vector, filter, depth) rank first, by shard index:
 /// each search's top tiles over the whole region (model `model_id`).
 pub fn top_tiles(

@@ -234,21 +234,6 @@ pub fn open_locator(db: &Path, epochs: &[String], model: Option<&Path>) -> Resul
     Ok(loc)
 }
 
-/// Refuses a global evaluation through a catalog (`eval --strategy global`).
-pub fn neighbour_only(catalog: &Path, strategy: Strategy) -> Result<()> {
-    if strategy == Strategy::Global {
-        return Err(Error::invalid(
-            "strategy",
-            "global",
-            format!(
-                "eval through a catalog ({}) runs neighbour searches only: --strategy neighbor, or evaluate a gallery cut with export --format gallery",
-                catalog.display()
-            ),
-        ));
-    }
-    Ok(())
-}
-
 /// Warns (on stderr) when the model searched has vectors for only part of the gallery's
 /// tiles: the others cannot be found until `skyfix embed` has run.
 pub fn warn_partial(store: &Store, index: &VectorIndex) -> Result<()> {

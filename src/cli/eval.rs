@@ -251,15 +251,15 @@ pub fn run(a: Args) -> Result<()> {
             eprintln!("warning: {}: {w}", f.display());
         }
     }
-    // A catalog: its shards around the queries' truths (the neighbour search's priors).
+    // A catalog: its shards around the queries' truths (the neighbour search's priors), or
+    // for a global evaluation (which ranks every tile) the whole region.
     let assembled = if skyfix::catalog::is_catalog(&a.db) {
-        if o.strategy != Strategy::Neighbor {
-            super::common::neighbour_only(&a.db, Strategy::Global)?;
-        }
-        let priors: Vec<(f64, f64)> = qs.iter().map(|q| (q.lat, q.lon)).collect();
-        Some(skyfix::catalog::assemble::around(
-            &a.db, &priors, o.radius_m,
-        )?)
+        Some(if o.strategy == Strategy::Neighbor {
+            let priors: Vec<(f64, f64)> = qs.iter().map(|q| (q.lat, q.lon)).collect();
+            skyfix::catalog::assemble::around(&a.db, &priors, o.radius_m)?
+        } else {
+            skyfix::catalog::assemble::whole(&a.db)?
+        })
     } else {
         None
     };
@@ -273,7 +273,7 @@ pub fn run(a: Args) -> Result<()> {
     if assembled.is_some() {
         loc.assembled_from = Some(skyfix::localize::Assembly {
             catalog: a.db.clone(),
-            global: false,
+            global: o.strategy != Strategy::Neighbor,
         });
     }
     let pb = super::progress_bar(a.quiet, "eval");

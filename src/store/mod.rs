@@ -132,7 +132,7 @@ fn probe(path: &Path) -> Result<Probe> {
             Some(rusqlite::ErrorCode::NotADatabase) if crate::catalog::is_catalog(path) => {
                 not_skyfix(
                     path,
-                    "is a catalog of shards, which this command does not read (give it one shard's gallery, or use info, near, search --image, locate, track, serve, eval --strategy neighbor, or export --format gallery to cut one gallery out of it)",
+                    "is a catalog of shards, which this command does not read (give it one shard's gallery, or use info, near, search --image, locate, track, serve, eval, or export --format gallery to cut one gallery out of it)",
                 )
             }
             Some(rusqlite::ErrorCode::NotADatabase) => {
