@@ -728,8 +728,8 @@ fn fix_with(env: &Env, db: &Path, img: &Path, how: &[&str]) -> String {
 /// `locate` and `eval` read a catalog as the unsharded gallery: the shards within the
 /// radius of each prior, each global search's top tiles over every shard (or, for a global
 /// evaluation, every tile) are assembled into one gallery, and the fixes and metrics are
-/// those of the unsharded build, on the shards' edges too. A fallback to a global search
-/// is refused.
+/// those of the unsharded build, on the shards' edges too, and when a neighbour search
+/// falls back to a global one.
 #[test]
 fn locate_and_eval_through_the_catalog_equal_the_unsharded_gallery() {
     let (s, env, cat) = catalogued();
@@ -776,17 +776,18 @@ fn locate_and_eval_through_the_catalog_equal_the_unsharded_gallery() {
             assert_eq!(fix_with(&env, &cat, &img, how), want, "tile {id}, {how:?}");
         }
     }
-    // A neighbour search that would fall back to a global one: refused, in one line.
+    // A neighbour search that falls back to a global one (nothing above --min-score in the
+    // window, or no tile near the prior): located again on the fallback's own tiles.
     let img = tile_image(&env, &s.full, "3");
     let near = format!("{},{}", edges[0].0, edges[0].1);
-    let how = ["--near", near.as_str(), "--min-score", "0.9999"];
-    assert!(fix_with(&env, &s.full, &img, &how).contains("global-fallback"));
-    let mut a = vec!["locate", "--db", c, img.to_str().unwrap()];
-    a.extend(how);
-    let out = env.fails(&a);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("fallback to a global search"), "{err}");
-    assert_eq!(err.lines().count(), 1, "{err}");
+    for how in [
+        &["--near", near.as_str(), "--min-score", "0.9999"][..],
+        &["--near", "0,0"][..],
+    ] {
+        let want = fix_with(&env, &s.full, &img, how);
+        assert!(want.contains("global-fallback"), "{want}");
+        assert_eq!(fix_with(&env, &cat, &img, how), want, "{how:?}");
+    }
     // eval around the queries' truths: the same report but for the database's name.
     env.ok(&[
         "cut-queries",

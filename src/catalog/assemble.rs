@@ -203,14 +203,44 @@ impl CatalogFrames {
             Some(pr) => (vec![(pr.lat, pr.lon)], pr.radius_m),
             None => (Vec::new(), o.radius_m),
         };
-        let a = assemble(&self.catalog, &priors, radius, &tiles)?;
+        let global = !tiles.is_empty();
+        match self.switch(loc, &priors, radius, &tiles, global) {
+            Ok(()) => {
+                let fix = loc.locate(path, prior, o);
+                if fix.is_ok() || !loc.fallback_refused.get() {
+                    return fix;
+                }
+            }
+            // No tile in the window: the search falls back to a global one.
+            Err(Error::NotFound(_)) if !global => {}
+            Err(e) => return Err(e),
+        }
+        // The neighbour search falls back to a global one: the window's tiles and that
+        // search's top tiles, and once more.
+        let searches = loc.global_searches(&p, o, 0)?;
+        let tiles = top_tiles(&self.cat, &searches, &loc.index.model)?;
+        self.switch(loc, &priors, radius, &tiles, true)?;
+        loc.locate(path, prior, o)
+    }
+
+    /// Moves `loc` to a new assembly of `priors`' windows and `tiles`.
+    fn switch(
+        &mut self,
+        loc: &mut Locator,
+        priors: &[(f64, f64)],
+        radius: f64,
+        tiles: &BTreeMap<usize, BTreeSet<i64>>,
+        fallback: bool,
+    ) -> Result<()> {
+        let a = assemble(&self.catalog, priors, radius, tiles)?;
         loc.switch_gallery(&Store::open_read(&a.path)?)?;
         loc.assembled_from = Some(Assembly {
             catalog: self.catalog.clone(),
             global: !tiles.is_empty(),
+            fallback,
         });
-        // The last frame's assembly goes, now that the locator has left it.
+        // The last assembly goes, now that the locator has left it.
         self.current = Some(a);
-        loc.locate(path, prior, o)
+        Ok(())
     }
 }

@@ -274,6 +274,7 @@ pub fn run(a: Args) -> Result<()> {
         loc.assembled_from = Some(skyfix::localize::Assembly {
             catalog: a.db.clone(),
             global: o.strategy != Strategy::Neighbor,
+            fallback: o.strategy != Strategy::Neighbor,
         });
     }
     let pb = super::progress_bar(a.quiet, "eval");

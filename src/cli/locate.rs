@@ -5,7 +5,7 @@ use super::common::{QueryArgs, SearchArgs};
 use super::output::{
     all_located, csv_row, feature, fix_json, write_collection, Format, CSV_HEADER,
 };
-use skyfix::catalog::assemble::{self, Assembled};
+use skyfix::catalog::assemble::{self, Assembled, CatalogFrames};
 use skyfix::catalog::Catalog;
 use skyfix::localize::{Assembly, LocateOptions, Locator, Strategy};
 use skyfix::Result;
@@ -68,8 +68,19 @@ pub fn run(a: Args) -> Result<()> {
         )?,
         _ => {}
     }
+    // Through a catalog, a photo whose neighbour search falls back to a global one is
+    // located again on an assembly of its own that holds that search's tiles.
+    let mut alone: Option<(CatalogFrames, Locator)> = None;
     for img in &a.images {
-        let located = loc.locate(img, None, &o);
+        let mut located = loc.locate(img, None, &o);
+        if located.is_err() && loc.fallback_refused.get() {
+            if alone.is_none() {
+                alone = Some(CatalogFrames::open(&a.q.db, a.q.model.as_deref())?);
+            }
+            let (fr, l) = alone.as_mut().expect("just opened");
+            located = fr.locate(l, img, None, &o);
+            loc.warnings.append(&mut l.warnings);
+        }
         for w in loc.warnings.drain(..).filter(|_| !a.quiet) {
             eprintln!("warning: {w}");
         }
@@ -133,29 +144,50 @@ fn catalog_locator(
             _ => global.push(img),
         }
     }
-    let mut tiles = Default::default();
-    if !global.is_empty() {
-        let first = cat.shards.first().expect("a catalog lists its shards");
-        let mut by = Locator::open(&cat.open(first)?, q.model.as_deref())?;
+    // A locator on the first shard embeds the photos searched globally (opened only then).
+    let mut on_first: Option<Locator> = None;
+    let mut tops = |imgs: &[&PathBuf]| -> Result<_> {
+        if on_first.is_none() {
+            let first = cat.shards.first().expect("a catalog lists its shards");
+            on_first = Some(Locator::open(&cat.open(first)?, q.model.as_deref())?);
+        }
+        let by = on_first.as_mut().expect("just opened");
         let mut searches = Vec::new();
         let mut failed = None;
-        for img in global {
+        for img in imgs {
             // A photo that cannot be prepared fails later, with its own error.
             match by.prepare_for(img, o) {
                 Ok(p) => searches.extend(by.global_searches(&p, o, 0)?),
                 Err(e) => failed = failed.or(Some(e)),
             }
         }
-        if let (true, Some(e)) = (searches.is_empty() && priors.is_empty(), failed) {
-            return Err(e);
+        match (searches.is_empty(), failed) {
+            (true, Some(e)) => Err(e),
+            _ => assemble::top_tiles(&cat, &searches, &by.index.model),
         }
-        tiles = assemble::top_tiles(&cat, &searches, &by.index.model)?;
-    }
-    let g = assemble::assemble(catalog, &priors, o.radius_m, &tiles)?;
+    };
+    let tiles = if global.is_empty() {
+        Default::default()
+    } else {
+        tops(&global)?
+    };
+    let (g, fallback) = match assemble::assemble(catalog, &priors, o.radius_m, &tiles) {
+        Ok(g) => (g, false),
+        // No tile near any prior: every photo's search falls back to a global one.
+        Err(skyfix::Error::NotFound(_)) if !priors.is_empty() => {
+            let all: Vec<&PathBuf> = images.iter().collect();
+            (
+                assemble::assemble(catalog, &[], o.radius_m, &tops(&all)?)?,
+                true,
+            )
+        }
+        Err(e) => return Err(e),
+    };
     let mut loc = super::common::open_locator(&g.path, &o.epochs, q.model.as_deref())?;
     loc.assembled_from = Some(Assembly {
         catalog: catalog.to_path_buf(),
         global: true,
+        fallback,
     });
     Ok((loc, g))
 }

@@ -74,6 +74,9 @@ pub struct Locator {
     /// top tiles. A search it was not assembled for (a fallback to a global one, a global
     /// one without `global`) is an error rather than a search of part of the region.
     pub assembled_from: Option<Assembly>,
+    /// The last [`Locator::locate`] was refused a fallback to a global search on an
+    /// assembly without its tiles (the caller may assemble them and locate again).
+    pub fallback_refused: std::cell::Cell<bool>,
 }
 
 /// Where an assembled gallery came from, and what it holds.
@@ -83,6 +86,9 @@ pub struct Assembly {
     /// It holds the top tiles of every global search its queries run
     /// ([`Locator::global_searches`]).
     pub global: bool,
+    /// It holds the top tiles of the global search its query's neighbour search falls
+    /// back to.
+    pub fallback: bool,
 }
 
 /// What locating a query found, before it becomes a [`Fix`].
@@ -186,6 +192,7 @@ impl Locator {
             extent: summary.footprint_bbox,
             warnings: Vec::new(),
             assembled_from: None,
+            fallback_refused: Default::default(),
         })
     }
 
@@ -236,6 +243,7 @@ impl Locator {
 
     /// Locates a photo. `prior` (the previous fix, for tracking) wins over `--near` and GPS.
     pub fn locate(&mut self, path: &Path, prior: Option<Prior>, o: &LocateOptions) -> Result<Fix> {
+        self.fallback_refused.set(false);
         let prepared = self.prepare_for(path, o)?;
         let at = path.display();
         let found = prepared.meta.warnings.iter().map(|w| format!("{at}: {w}"));
@@ -404,7 +412,10 @@ impl Locator {
                 region: Some(circle),
             })
         } else {
-            self.refuse_global(Some((top_score(&runs), o.min_score, pr.radius_m)))?;
+            if !self.assembled_from.as_ref().is_none_or(|a| a.fallback) {
+                self.fallback_refused.set(true);
+                self.refuse_global(Some((top_score(&runs), o.min_score, pr.radius_m)))?;
+            }
             global(Search::GlobalFallback)
         }
     }
