@@ -232,27 +232,36 @@ fn check_paths(a: &Args) -> Result<()> {
     skyfix::outfile::distinct(&outputs, &inputs)
 }
 
-pub fn run(a: Args) -> Result<()> {
-    check_paths(&a)?;
-    let o = options(&a)?;
-    let qs = queries::load(&a.queries)?;
-    if let Some(h) = &a.headings {
-        for w in queries::headings_mismatch(&qs, &o.headings) {
-            eprintln!("warning: {}: {w}", h.display());
+/// Warns about queries without their heading, footprint or look, and entries of no query.
+fn warn_mismatches(a: &Args, qs: &[queries::Query], o: &EvalOptions) {
+    let files = [
+        (
+            &a.headings,
+            queries::numbers_mismatch(qs, &o.headings, "heading"),
+        ),
+        (
+            &a.footprints,
+            queries::numbers_mismatch(qs, &o.footprints, "footprint"),
+        ),
+        (&a.looks, queries::numbers_mismatch(qs, &o.looks, "look")),
+    ];
+    for (file, warnings) in files {
+        if let Some(f) = file {
+            for w in warnings {
+                eprintln!("warning: {}: {w}", f.display());
+            }
         }
     }
-    if let Some(f) = &a.footprints {
-        for w in queries::numbers_mismatch(&qs, &o.footprints, "footprint") {
-            eprintln!("warning: {}: {w}", f.display());
-        }
-    }
-    if let Some(f) = &a.looks {
-        for w in queries::numbers_mismatch(&qs, &o.looks, "look") {
-            eprintln!("warning: {}: {w}", f.display());
-        }
-    }
-    // A catalog: its shards around the queries' truths (the neighbour search's priors), or
-    // for a global evaluation (which ranks every tile) the whole region.
+}
+
+/// The gallery evaluated and its locator; for a catalog, the assembly they are on: its
+/// shards around the queries' truths (the neighbour search's priors), or for a global
+/// evaluation (which ranks every tile) the whole region.
+fn open_gallery(
+    a: &Args,
+    qs: &[queries::Query],
+    o: &EvalOptions,
+) -> Result<(Store, Locator, Option<skyfix::catalog::assemble::Assembled>)> {
     let assembled = if skyfix::catalog::is_catalog(&a.db) {
         Some(if o.strategy == Strategy::Neighbor {
             let priors: Vec<(f64, f64)> = qs.iter().map(|q| (q.lat, q.lon)).collect();
@@ -271,12 +280,22 @@ pub fn run(a: Args) -> Result<()> {
     let mut loc = Locator::open(&store, a.model.as_deref())?;
     super::common::warn_partial(&store, &loc.index)?;
     if assembled.is_some() {
+        let whole = o.strategy != Strategy::Neighbor;
         loc.assembled_from = Some(skyfix::localize::Assembly {
             catalog: a.db.clone(),
-            global: o.strategy != Strategy::Neighbor,
-            fallback: o.strategy != Strategy::Neighbor,
+            global: whole,
+            fallback: whole,
         });
     }
+    Ok((store, loc, assembled))
+}
+
+pub fn run(a: Args) -> Result<()> {
+    check_paths(&a)?;
+    let o = options(&a)?;
+    let qs = queries::load(&a.queries)?;
+    warn_mismatches(&a, &qs, &o);
+    let (store, mut loc, assembled) = open_gallery(&a, &qs, &o)?;
     let pb = super::progress_bar(a.quiet, "eval");
     let mut r = run::evaluate(&mut loc, &store, &qs, &o, &pb)?;
     if assembled.is_some() {
