@@ -163,7 +163,8 @@ impl CatalogFrames {
             .shards
             .first()
             .ok_or_else(|| Error::input(catalog, "lists no shards"))?;
-        let loc = Locator::open(&cat.open(first)?, model)?;
+        let mut loc = Locator::open(&cat.open(first)?, model)?;
+        loc.scales = cat.gallery_scales()?;
         let frames = CatalogFrames {
             cat,
             catalog: catalog.to_path_buf(),
@@ -193,7 +194,7 @@ impl CatalogFrames {
             }
         }
         let p = loc.prepare_for(path, o)?;
-        let around = Locator::prior_for(&p, prior, o);
+        let around = Locator::prior_for(&p.meta, prior, o);
         let mut tiles = BTreeMap::new();
         if Locator::searches_globally(o, around.as_ref()) {
             let searches = loc.global_searches(&p, o, 0)?;

@@ -158,6 +158,31 @@ fn models_of(s: &Summary) -> Vec<CatalogModel> {
     m
 }
 
+impl Catalog {
+    /// The region's scales and their tile widths, as a gallery of every shard lists them
+    /// ([`crate::localize::gallery_scales`]): read from the first shards until each of the
+    /// catalog's scales is found (every shard normally holds them all).
+    pub fn gallery_scales(&self) -> Result<Vec<crate::localize::query::GalleryScale>> {
+        let mut found: Vec<crate::localize::query::GalleryScale> = Vec::new();
+        for s in &self.shards {
+            if self
+                .scales
+                .iter()
+                .all(|x| found.iter().any(|f| f.scale == *x))
+            {
+                break;
+            }
+            for g in crate::localize::gallery_scales(&self.open(s)?, &self.params)? {
+                if !found.iter().any(|f| f.scale == g.scale) {
+                    found.push(g);
+                }
+            }
+        }
+        found.sort_by(|a, b| a.scale.total_cmp(&b.scale));
+        Ok(found)
+    }
+}
+
 /// The first field where two values differ, as `name: a vs b` (None when equal).
 fn first_difference<T: Serialize>(a: &T, b: &T) -> Option<String> {
     let (a, b) = (serde_json::to_value(a).ok()?, serde_json::to_value(b).ok()?);

@@ -280,6 +280,8 @@ fn open_gallery(
     let mut loc = Locator::open(&store, a.model.as_deref())?;
     super::common::warn_partial(&store, &loc.index)?;
     if assembled.is_some() {
+        // The region's scales (an assembly around the truths may hold only some).
+        loc.scales = skyfix::catalog::Catalog::load(&a.db)?.gallery_scales()?;
         let whole = o.strategy != Strategy::Neighbor;
         loc.assembled_from = Some(skyfix::localize::Assembly {
             catalog: a.db.clone(),

@@ -7,7 +7,7 @@ use super::output::{
 };
 use skyfix::catalog::assemble::{self, Assembled, CatalogFrames};
 use skyfix::catalog::Catalog;
-use skyfix::localize::{Assembly, LocateOptions, Locator, Strategy};
+use skyfix::localize::{Assembly, LocateOptions, Locator};
 use skyfix::Result;
 
 /// `skyfix locate`
@@ -133,14 +133,10 @@ fn catalog_locator(
     let mut priors = Vec::new();
     let mut global = Vec::new();
     for img in images {
-        let gps = || {
-            o.gps_prior
-                .then(|| skyfix::localize::photo::read_meta_file(img).ok())
-                .flatten()
-                .and_then(|m| m.gps)
-        };
-        match o.near.or_else(gps) {
-            Some(p) if o.strategy != Strategy::Global => priors.push(p),
+        // A photo that cannot be read fails later, with its own error.
+        let meta = skyfix::localize::photo::read_meta_file(img).unwrap_or_default();
+        match Locator::prior_for(&meta, None, o) {
+            Some(p) if !Locator::searches_globally(o, Some(&p)) => priors.push((p.lat, p.lon)),
             _ => global.push(img),
         }
     }
@@ -184,6 +180,8 @@ fn catalog_locator(
         Err(e) => return Err(e),
     };
     let mut loc = super::common::open_locator(&g.path, &o.epochs, q.model.as_deref())?;
+    // The region's scales (the assembly may hold tiles of only some).
+    loc.scales = cat.gallery_scales()?;
     loc.assembled_from = Some(Assembly {
         catalog: catalog.to_path_buf(),
         global: true,

@@ -196,8 +196,9 @@ impl Locator {
         })
     }
 
-    /// Points this locator at `store`, another gallery of its model (an assembly from a
-    /// catalog's shards, [`crate::catalog::assemble`]), keeping its embedder: the vectors,
+    /// Points this locator at `store`, another gallery of its model and region (an assembly
+    /// from a catalog's shards, [`crate::catalog::assemble`]), keeping its embedder and its
+    /// scales (the region's: an assembly may hold tiles of only some of them): the vectors,
     /// parameters, mosaics and patch descriptors are the new gallery's, the refinement's
     /// windows start afresh.
     pub fn switch_gallery(&mut self, store: &Store) -> Result<()> {
@@ -211,7 +212,6 @@ impl Locator {
             Some(_) => Some(rerank::PatchCache::new(store.reopen_read()?, &row.id)),
             None => None,
         };
-        self.scales = gallery_scales(store, &params)?;
         self.map_sigma_m = store
             .map_accuracy()?
             .into_iter()
@@ -248,19 +248,23 @@ impl Locator {
         let at = path.display();
         let found = prepared.meta.warnings.iter().map(|w| format!("{at}: {w}"));
         self.warnings.extend(found);
-        let prior = Self::prior_for(&prepared, prior, o);
+        let prior = Self::prior_for(&prepared.meta, prior, o);
         if let Some(w) = prior.as_ref().and_then(|p| self.far_prior(p)) {
             self.warnings.push(format!("{at}: {w}"));
         }
         self.locate_prepared(&path.display().to_string(), &prepared, prior, o)
     }
 
-    /// The prior a photo is searched around: `prior` (a track's), else `--near`, else its
-    /// EXIF GPS (unless `o.gps_prior` is off).
-    pub fn prior_for(p: &Prepared, prior: Option<Prior>, o: &LocateOptions) -> Option<Prior> {
+    /// The prior a photo whose metadata says `meta` is searched around: `prior` (a
+    /// track's), else `--near`, else its EXIF GPS (unless `o.gps_prior` is off).
+    pub fn prior_for(
+        meta: &photo::PhotoMeta,
+        prior: Option<Prior>,
+        o: &LocateOptions,
+    ) -> Option<Prior> {
         let near = o.near.map(|(lat, lon)| (lat, lon, PriorSource::Near));
         let gps = || {
-            let g = p.meta.gps.filter(|_| o.gps_prior);
+            let g = meta.gps.filter(|_| o.gps_prior);
             g.map(|(lat, lon)| (lat, lon, PriorSource::Gps))
         };
         prior.or(near.or_else(gps).map(|(lat, lon, source)| Prior {
