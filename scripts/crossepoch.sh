@@ -213,9 +213,9 @@ runs += [("camera", h, "_camera") for h in headings]
 runs += [("camera", "known", "_camera")] if "random" in headings else []
 runs += [("looked", h, "_looked") for h in headings]
 runs += [("rectified", "known", "_rectified")]
-print("| queries | kind | heading | model | located | R@1 | R@10 | refined | within 5 m "
-      "| within 10 m | median fix error | p90 | within 2 sigma | ms/query |")
-print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+print("| queries | kind | heading | model | located | R@1 | R@10 | refined | by correlation "
+      "| within 5 m | within 10 m | median fix error | p90 | within 2 sigma | ms/query |")
+print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 for s, label in [(s, label) for s, label in sets if s in sets_on]:
     for kind, h, suffix in runs:
         if kind not in kinds:
@@ -230,11 +230,15 @@ for s, label in [(s, label) for s, label in sets if s in sets_on]:
             f = r["evaluated"] / r["queries"]
             cal = (r.get("calibration") or {}).get("all") or {}
             two = cal.get("within_2_sigma")
+            # Refined by orientation correlation (where SIFT found no fit, or a contest).
+            corr = sum((row.get("refinement") or {}).get("matcher") == "correlation"
+                       for row in r["rows"]) / r["queries"]
             print(f"| {label} | {kind} | {mode[h]} "
                   f"| {model if m == 'base' else model + ', ' + m.replace('-s', ', seed ')} "
                   f"| {r['evaluated']}/{r['queries']} "
                   f"| {100 * f * r['recall']['1']:.1f}% | {100 * f * r['recall']['10']:.1f}% "
-                  f"| {100 * f * r['refined_share']:.0f}% | {100 * f * ma['5']:.0f}% "
+                  f"| {100 * f * r['refined_share']:.0f}% | {100 * corr:.0f}% "
+                  f"| {100 * f * ma['5']:.0f}% "
                   f"| {100 * f * ma['10']:.0f}% "
                   f"| {e['median']:.1f} m | {e['p90']:.1f} m "
                   f"| {'-' if two is None else f'{100 * two:.0f}%'} | {r['ms_per_query']:.0f} |")

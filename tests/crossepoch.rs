@@ -449,6 +449,37 @@ fn assert_calibrated(reports: &[&serde_json::Value], within2: f64, within3: f64,
     assert!((g["within_3_sigma"].as_f64().unwrap() - w3).abs() < 1e-9);
 }
 
+/// Places a patch fit left open (its first place against a rival with nearly as many
+/// inliers) are decided by orientation correlation in `reports`: at least two such fixes,
+/// mostly at the right place (their median error within 5 m), each `suspect` as
+/// `contested` with a sigma that spans the open places (beyond 10 m).
+fn assert_contests_decided(reports: &[&serde_json::Value]) {
+    let won: Vec<&serde_json::Value> = reports
+        .iter()
+        .flat_map(|r| r["rows"].as_array().unwrap())
+        .filter(|r| r["refinement"]["contested"] == true)
+        .collect();
+    let errors: Vec<f64> = won.iter().map(|r| r["error_m"].as_f64().unwrap()).collect();
+    eprintln!("contested places decided: {errors:?}");
+    assert!(won
+        .iter()
+        .all(|r| r["refinement"]["matcher"] == "correlation"));
+    assert!(
+        errors.len() >= 2 && util::median(&errors) <= 5.0,
+        "{errors:?}"
+    );
+    for r in &won {
+        let a = &r["accuracy"];
+        let contested = a["suspect"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|s| s == "contested");
+        assert!(a["integrity"] == "suspect" && contested, "{a}");
+        assert!(r["checked"]["sigma_m"].as_f64().unwrap() > 10.0, "{a}");
+    }
+}
+
 /// Evaluates the set `dir` (its queries.csv and headings.csv) against `db` with `extra`.
 fn eval_set(env: &Env, db: &str, dir: &str, hit_m: &str, extra: &[&str]) -> serde_json::Value {
     let (q, h) = (format!("{dir}/queries.csv"), format!("{dir}/headings.csv"));
@@ -664,6 +695,7 @@ fn xbd_queries_from_another_sensor_and_year_are_found_after_adapt() {
     eprintln!("xbd 2011 random heading: R@1 {r1:.2}, median {med:.1} m");
     assert!(r1 >= 0.25, "R@1 {r1}");
     assert_calibrated(&[&north, &rot], 0.5, 0.8, 0.1);
+    assert_contests_decided(&[&north, &rot]);
     // Through the camera (the north-up set's places, tilted up to 10 degrees, footprint
     // told within 15%, photometric jitter): found about as often, the stated error honest.
     // The attitude the localizer may be told is off by up to a degree (drawn after all

@@ -69,6 +69,10 @@ pub enum Suspicion {
     Unverified,
     /// The fit has few inliers beyond what chance gives.
     Weak,
+    /// The place was chosen by orientation correlation between the two places an
+    /// unaccepted patch fit left open: on the cross-epoch sets 2 of 84 such choices picked
+    /// a wrong place (a street grid repeats at a block's pitch), far more than an ok fix may.
+    Contested,
     /// The track's gate rejected the fix.
     Innovation,
 }
@@ -79,6 +83,7 @@ crate::named_enum!(Suspicion {
     Edge => "edge",
     Unverified => "unverified",
     Weak => "weak",
+    Contested => "contested",
     Innovation => "innovation",
 });
 
@@ -277,7 +282,7 @@ fn anchor(
     spacing_m: f64,
 ) -> (f64, f64, f64) {
     match (verified, rerank.and_then(|s| s.top.as_ref())) {
-        (Some(v), _) => (v.lat, v.lon, calibrated(VERIFIED, v.sigma_m, v.patch_m)),
+        (Some(v), _) => (v.lat, v.lon, calibrated(VERIFIED, v.fit_sigma_m, v.patch_m)),
         (None, Some(v)) => (v.lat, v.lon, calibrated(UNACCEPTED, v.sigma_m, v.patch_m)),
         (None, None) => (
             retrieval.0,
@@ -307,6 +312,9 @@ fn refined_checks(
     }
     if r.corners_out >= EDGE_CORNERS {
         suspect.push(Suspicion::Edge);
+    }
+    if r.contested {
+        suspect.push(Suspicion::Contested);
     }
     let d = crate::geo::distance_m(r.lat, r.lon, lat, lon);
     if d > GATE_SIGMAS * fit.hypot(anchor_sigma) {
@@ -453,6 +461,7 @@ mod tests {
             lat: 0.0,
             lon: 0.0,
             sigma_m: 2.0,
+            fit_sigma_m: 2.0,
             heading_deg: 0.0,
             inliers,
             matches: 50,
@@ -468,6 +477,7 @@ mod tests {
             ms: 1.0,
             top: Some(v.clone()),
             best: Some(v),
+            rival: None,
         }
     }
 
@@ -520,6 +530,8 @@ mod tests {
             guided: true,
             corners_out: 0,
             rival_inliers: 0,
+            matcher: crate::localize::refine::Matcher::Sift,
+            contested: false,
         }
     }
 
@@ -553,5 +565,28 @@ mod tests {
             (tracked.suspect.clone(), tracked.widened.clone()),
             (vec![Suspicion::Innovation], vec![Suspicion::Weak])
         );
+    }
+
+    /// A refinement that won the contest between an unaccepted patch fit's place and the
+    /// rival's is suspect, its sigma spanning both places as the unaccepted fit's does.
+    #[test]
+    fn a_won_contest_is_suspect_and_spans_both_places() {
+        let mut s = verified(12, 10);
+        s.best = None;
+        let mut top = s.top.clone().unwrap();
+        top.sigma_m = 80.0; // widened to span the rival place
+        s.top = Some(top);
+        let mut won = refinement(40);
+        won.contested = true;
+        won.rival_inliers = 5;
+        let a = assess(&Evidence {
+            refined: Some(&won),
+            rerank: Some(&s),
+            retrieval: (0.0, 0.0, 40.0),
+            spacing_m: 20.0,
+            map_sigma_m: 0.0,
+        });
+        assert_eq!(a.suspect, vec![Suspicion::Contested]);
+        assert!(a.fit_sigma_m >= calibrated(UNACCEPTED, 80.0, 6.0), "{a:?}");
     }
 }

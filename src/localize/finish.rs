@@ -83,7 +83,8 @@ impl Locator {
     }
 
     /// The refinement of the candidates `hits`, guided by the verified place when there is
-    /// one; None with refinement off.
+    /// one, or contested between the unaccepted first fit and the rival place's; None with
+    /// refinement off.
     fn attempt(
         &mut self,
         p: &Prepared,
@@ -91,23 +92,45 @@ impl Locator {
         summary: Option<&rerank::RerankSummary>,
         o: &LocateOptions,
     ) -> Result<Option<refine::Attempt>> {
-        let guide = summary.and_then(|s| s.best.as_ref()).map(|b| {
-            let g = refine::Guide {
-                heading_deg: b.heading_deg,
-                radius_m: (GUIDE_SIGMAS * b.sigma_m).max(b.patch_m),
-            };
-            (b.lat, b.lon, g)
+        if !o.refine.enabled {
+            return Ok(None);
+        }
+        let Some(s) = summary else {
+            let top = &hits[..hits.len().min(o.refine.candidates)];
+            return self.refine(p, top, &o.refine, &[]).map(Some);
+        };
+        if let Some(b) = &s.best {
+            // The verified place's window first, matched where its fit puts the photo.
+            let top = &hits[..hits.len().min(o.refine.candidates)];
+            return self.refine(p, top, &o.refine, &[guide(b, false)]).map(Some);
+        }
+        // A model with patch descriptors refines only places it fitted: across years
+        // unguided SIFT matching finds nothing, and costs a second a photo. Unaccepted, the
+        // first fit's place and the rival's are each matched by orientation correlation,
+        // and a refinement counts when it stands out from the other place as an accepted
+        // patch fit must.
+        let places: Vec<refine::Placed> = [&s.top, &s.rival]
+            .into_iter()
+            .flatten()
+            .map(|v| guide(v, true))
+            .collect();
+        if places.is_empty() || p.gsd_m.is_none() {
+            return Ok(Some(refine::Attempt::skipped()));
+        }
+        let placed: Vec<Hit> = places
+            .iter()
+            .filter_map(|g| hits.iter().find(|h| self.index.hit(h.row).id == g.tile_id))
+            .copied()
+            .collect();
+        let mut a = self.refine(p, &placed, &o.refine, &places)?;
+        let distinct = a.result.as_ref().is_some_and(|r| {
+            r.inliers as f64 >= rerank::RIVAL_RATIO * r.rival_inliers.max(1) as f64
         });
-        Ok(match (o.refine.enabled, summary.is_some(), guide) {
-            (false, _, _) => None,
-            // A model with patch descriptors refines only what it verified: across years
-            // unguided SIFT matching finds nothing, and costs a second a photo.
-            (true, true, None) => Some(refine::Attempt::skipped()),
-            (true, _, guide) => {
-                let top = &hits[..hits.len().min(o.refine.candidates)];
-                Some(self.refine(p, top, &o.refine, guide)?)
-            }
-        })
+        match a.result.as_mut() {
+            Some(r) if distinct => r.contested = true,
+            _ => a.result = None,
+        }
+        Ok(Some(a))
     }
 
     /// Re-ranks the shortlist of every variant's ranking by patch verification: the new
@@ -244,36 +267,31 @@ impl Locator {
         }
     }
 
-    /// Geometric verification of `hits` (see [`refine`]).
+    /// Geometric verification of `hits` (see [`refine`]); each hit whose tile `placed`
+    /// names is centred where that fit puts the photo and matched as guided by it.
     fn refine(
         &mut self,
         p: &Prepared,
         hits: &[Hit],
         o: &refine::RefineOptions,
-        guide: Option<(f64, f64, refine::Guide)>,
+        placed: &[refine::Placed],
     ) -> Result<refine::Attempt> {
         let targets: Vec<refine::Target> = hits
             .iter()
-            .enumerate()
-            .map(|(i, h)| {
+            .map(|h| {
                 let t = self.index.hit(h.row);
-                // The first window is centred on the verified position, when there is one, and
-                // its features are matched where the verified fit puts them.
-                let (lat, lon, g) = match guide {
-                    Some((la, lo, g)) if i == 0 => (la, lo, Some(g)),
-                    _ => (t.lat, t.lon, None),
-                };
+                let g = placed.iter().find(|g| g.tile_id == t.id);
                 refine::Target {
                     id: t.id,
-                    lat,
-                    lon,
+                    lat: g.map_or(t.lat, |g| g.lat),
+                    lon: g.map_or(t.lon, |g| g.lon),
                     width_m: self
                         .scales
                         .iter()
                         .find(|g| g.scale == t.scale)
                         .map_or(refine::UNKNOWN_WIDTH_M, |g| g.width_m),
                     epoch: t.epoch.to_string(),
-                    guide: g,
+                    guide: g.map(|g| g.guide),
                 }
             })
             .collect();
@@ -341,4 +359,19 @@ fn heading(
         _ => None,
     };
     (deg, source)
+}
+
+/// A patch fit as the guide of a refinement window: centred where it puts the photo, each
+/// feature within `GUIDE_SIGMAS` of its own sigma (at least a patch) of where it predicts.
+fn guide(b: &rerank::Verified, contested: bool) -> refine::Placed {
+    refine::Placed {
+        tile_id: b.tile_id,
+        lat: b.lat,
+        lon: b.lon,
+        guide: refine::Guide {
+            contested,
+            heading_deg: b.heading_deg,
+            radius_m: (GUIDE_SIGMAS * b.fit_sigma_m).max(b.patch_m),
+        },
+    }
 }

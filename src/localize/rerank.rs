@@ -57,6 +57,9 @@ pub struct Verified {
     pub lon: f64,
     /// 1-sigma per axis, metres.
     pub sigma_m: f64,
+    /// The fit's own 1-sigma per axis, metres (`sigma_m` before an unaccepted fit's is
+    /// widened to span the rival place).
+    pub fit_sigma_m: f64,
     pub heading_deg: f64,
     pub inliers: usize,
     pub matches: usize,
@@ -85,6 +88,9 @@ pub struct RerankSummary {
     pub top: Option<Verified>,
     /// The same when accepted: beyond chance and distinct from every rival place.
     pub best: Option<Verified>,
+    /// The position the rival place's fit gives (the best candidate that does not overlap
+    /// the first), when it has one.
+    pub rival: Option<Verified>,
 }
 
 /// The shortlist: the best `n` distinct tiles over all variants' rankings.
@@ -263,11 +269,13 @@ pub fn rerank(
         .filter(|c| c.1.as_ref().is_some_and(Verification::verified))
         .count();
     nearest_first(&mut checked, query, headings, index, width_m);
-    let top = checked.first().and_then(|(c, v)| {
+    let fitted = |x: &(Candidate, Option<Verification>)| {
+        let (c, v) = x;
         let grid = query[c.variant].as_ref().map_or(1, |q| q.grid);
         let w = width_m(index.hit(c.hit.row).scale);
         v.map(|v| position(c, &v, headings[c.variant], index, w, grid))
-    });
+    };
+    let top = checked.first().and_then(fitted);
     let inliers = |x: &(Candidate, Option<Verification>)| x.1.map_or(0, |v| v.inliers);
     let top_inliers = checked.first().map_or(0, inliers);
     // The best candidate that does not overlap the first: a rival place.
@@ -281,9 +289,9 @@ pub fn rerank(
                 geo::distance_m(t.lat, t.lon, u.lat, u.lon) > away
             })
             .max_by_key(|c| inliers(c))
-            .map(|c| (inliers(c), index.hit(c.0.hit.row)))
+            .map(|c| (inliers(c), index.hit(c.0.hit.row), fitted(c)))
     });
-    let rival_inliers = rival.map_or(0, |r| r.0);
+    let rival_inliers = rival.as_ref().map_or(0, |r| r.0);
     let accepted = checked.first().and_then(|c| c.1).is_some_and(|v| {
         v.verified() && v.inliers as f64 >= RIVAL_RATIO * rival_inliers.max(1) as f64
     });
@@ -291,7 +299,7 @@ pub fn rerank(
     // An unaccepted fit is either this place or the rival: its uncertainty spans both.
     let top = top.map(|mut t| {
         if !accepted {
-            if let Some((_, r)) = rival {
+            if let Some((_, r, _)) = &rival {
                 let d = geo::distance_m(t.lat, t.lon, r.lat, r.lon);
                 t.sigma_m = (t.sigma_m.powi(2) + d * d / 2.0).sqrt();
             }
@@ -309,6 +317,7 @@ pub fn rerank(
             ms: t0.elapsed().as_secs_f64() * 1e3,
             top,
             best,
+            rival: rival.and_then(|r| r.2),
         },
     })
 }
@@ -358,11 +367,13 @@ fn position(
     let t = index.hit(c.hit.row);
     let pm = width_m / grid as f64;
     let (east, north) = (v.fit.tx * pm, -v.fit.ty * pm);
+    let sigma = pm * (v.rms * v.rms / v.inliers.max(1) as f64 + 1.0 / 12.0).sqrt();
     Verified {
         tile_id: t.id,
         lat: t.lat + north / geo::metres_per_deg_lat(t.lat),
         lon: t.lon + east / geo::metres_per_deg_lon(t.lat),
-        sigma_m: pm * (v.rms * v.rms / v.inliers.max(1) as f64 + 1.0 / 12.0).sqrt(),
+        sigma_m: sigma,
+        fit_sigma_m: sigma,
         heading_deg: crate::geo::wrap_deg(heading + v.fit.theta_deg),
         inliers: v.inliers,
         matches: v.matches,

@@ -46,6 +46,16 @@ pub(super) struct Features {
     pub(super) desc: Mat,
 }
 
+impl Features {
+    /// No features (a window matched by orientation correlation alone).
+    pub(super) fn none() -> Features {
+        Features {
+            kp: Vector::new(),
+            desc: Mat::default(),
+        }
+    }
+}
+
 impl Refiner {
     pub(super) fn features(&mut self, g: &GrayImage, mask: Option<&GrayImage>) -> Result<Features> {
         detect(&mut self.sift, g, mask)

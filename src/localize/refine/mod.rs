@@ -26,6 +26,11 @@
 //! footprint. Uncertainty, 1-sigma per axis: `res * (0.5 + 2 * rms / sqrt(inliers))`, with
 //! `rms` the inliers' reprojection residual in window pixels and `res` metres per pixel.
 //!
+//! Where guided SIFT finds no fit, the same window is matched by orientation correlation
+//! ([`correlate`]: blocks of the photo's edge field correlated with the window's, the pairs
+//! fitted and tested as above). A guide marked contested (two places an unaccepted patch fit
+//! left open) is matched by orientation correlation alone, so that the places compare.
+//!
 //! When no candidate's fit is accepted, the best weak one (at least `RECENTRE_FLOOR`
 //! inliers, a plausible scale, the photo's centre inside its window) gets one more window
 //! centred where it puts the photo, matched as guided by it where the footprint is known:
@@ -40,6 +45,7 @@ use serde::Serialize;
 
 use crate::error::Error;
 
+mod correlate;
 mod features;
 mod fit;
 mod pass;
@@ -101,12 +107,26 @@ pub struct Target {
     pub guide: Option<Guide>,
 }
 
+/// A window placed by a patch fit of candidate `tile_id`: centred at (`lat`, `lon`) and
+/// matched as `guide` says.
+#[derive(Debug, Clone, Copy)]
+pub struct Placed {
+    pub tile_id: i64,
+    pub lat: f64,
+    pub lon: f64,
+    pub guide: Guide,
+}
+
 /// A prior placement of the photo in a window: its centre at the window's centre, its top
 /// edge facing `heading_deg`, each feature within `radius_m` of its predicted place.
 #[derive(Debug, Clone, Copy)]
 pub struct Guide {
     pub heading_deg: f64,
     pub radius_m: f64,
+    /// The place is one of several a patch fit could not tell apart: only orientation
+    /// correlation matches it (guided SIFT fits repeated texture anywhere near as well), so
+    /// that the places' inliers compare.
+    pub contested: bool,
 }
 
 /// The outcome of a successful refinement.
@@ -137,7 +157,26 @@ pub struct Refinement {
     /// Most inliers of a fit in another window that puts the photo elsewhere (farther than
     /// `RIVAL_SIGMAS` of this fit's sigma and `RIVAL_PX` window pixels): a rival place.
     pub rival_inliers: usize,
+    /// What paired the photo with the window: SIFT features, or blocks of orientation
+    /// correlation (where guided SIFT found too few pairs).
+    pub matcher: Matcher,
+    /// Matched at each of the places an unaccepted patch fit left open (its first place and
+    /// the rival's), and won: `rival_inliers` are then the other place's.
+    pub contested: bool,
 }
+
+/// What paired the photo's points with the window's in a refinement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Matcher {
+    Sift,
+    /// Orientation correlation of blocks ([`correlate`]).
+    Correlation,
+}
+
+crate::named_enum!(Matcher {
+    Sift => "sift",
+    Correlation => "correlation",
+});
 
 /// The transform a refinement fits from photo to window pixels.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

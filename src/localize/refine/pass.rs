@@ -122,10 +122,11 @@ impl Pass {
     }
 
     /// Whether the pass is decided after target `t`: a guided window decides (the unguided
-    /// ones find nothing the guide missed), and so does a clear fit.
+    /// ones find nothing the guide missed) once no guided one is left (rival places), and so
+    /// does a clear fit.
     pub(super) fn decided(&mut self, t: &Target, o: &RefineOptions) -> bool {
         if t.guide.is_some() {
-            return true;
+            return self.list[self.next..].iter().all(|u| u.guide.is_none());
         }
         let clear = self
             .best
@@ -155,5 +156,44 @@ impl Pass {
             recentred: self.recentred,
             result: self.best,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::Guide;
+    use super::*;
+
+    fn target(id: i64, guide: Option<Guide>) -> Target {
+        Target {
+            id,
+            lat: 0.0,
+            lon: 0.0,
+            width_m: 100.0,
+            epoch: "2009".into(),
+            guide,
+        }
+    }
+
+    /// A guided window decides the pass, unless another place is guided after it (the
+    /// places of a contest are each tried).
+    #[test]
+    fn a_guided_window_decides_once_no_guided_one_is_left() {
+        let o = RefineOptions::default();
+        let g = Some(Guide {
+            heading_deg: 0.0,
+            radius_m: 10.0,
+            contested: true,
+        });
+        let contest = [target(1, g), target(2, g)];
+        let mut pass = Pass::new(&contest, &o);
+        let i = pass.next_index().unwrap();
+        assert!(!pass.decided(&contest[i], &o));
+        let i = pass.next_index().unwrap();
+        assert!(pass.decided(&contest[i], &o));
+        let verified = [target(1, g), target(2, None), target(3, None)];
+        let mut pass = Pass::new(&verified, &o);
+        let i = pass.next_index().unwrap();
+        assert!(pass.decided(&verified[i], &o));
     }
 }

@@ -12,7 +12,7 @@ use super::features::{
     SIFT_LAYERS, SIFT_SIGMA,
 };
 use super::pass::Pass;
-use super::window::{window_side, CachedWindow, Sources, WindowKey};
+use super::window::{window_side, CachedWindow, Sources, WindowKey, WindowUse};
 use super::window_fit::Placement;
 use super::{cv, Attempt, RefineOptions, Refinement, StoredFeatures, Target};
 use crate::error::{Error, Result};
@@ -209,7 +209,12 @@ impl Refiner {
             pass.trying(i, t.lat, t.lon, side_m);
             // Guided matching needs the footprint (it predicts where features go).
             let guided = t.guide.zip(q.gsd);
-            let source = self.window_features(&t, side_m, zoom, o, tile_image, guided.is_some())?;
+            let purpose = match guided {
+                None => WindowUse::Sparse,
+                Some((g, _)) if g.contested => WindowUse::Correlation,
+                Some(_) => WindowUse::Dense,
+            };
+            let source = self.window_features(&t, side_m, zoom, o, tile_image, purpose)?;
             let wf = self.match_window(&mut q, &t, guided, p, o)?;
             pass.record(i, source, wf, started);
             if pass.decided(&t, o) {

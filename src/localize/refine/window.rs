@@ -26,13 +26,26 @@ const WINDOW_STEP: f64 = 1.1;
 pub(super) struct CachedWindow {
     pub(super) win: Win,
     pub(super) features: Features,
+    /// The window's grey image and data mask, when it was cut for guided matching (dense
+    /// features): what orientation correlation matches against.
+    pub(super) image: Option<(GrayImage, GrayImage)>,
+}
+
+/// What a window is cut for: unguided matching (sparse SIFT), guided matching (dense SIFT,
+/// and the image for orientation correlation where SIFT fails), or a contested place
+/// (orientation correlation alone: the image, no features).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum WindowUse {
+    Sparse,
+    Dense,
+    Correlation,
 }
 
 /// Key of a cached window: tile, centre (latitude and longitude in 1e-7 degrees, about a
-/// centimetre), side in centimetres, dense features. A guided window is centred on its
+/// centimetre), side in centimetres, what it is for. A guided window is centred on its
 /// guide's position, not the tile's, and guided matching predicts where features lie from
 /// the window's centre: a window cut for one guide is no window for another on the same tile.
-pub(super) type WindowKey = (i64, i64, i64, i64, bool);
+pub(super) type WindowKey = (i64, i64, i64, i64, u8);
 
 /// An epoch's mosaics, their colour bands and (coarsest) ground resolution, m/px.
 pub(super) type Sources = (Vec<PathBuf>, [usize; 3], f64);
@@ -142,15 +155,16 @@ impl Refiner {
         zoom: u8,
         o: &RefineOptions,
         tile_image: &mut dyn FnMut(i64) -> Result<RgbImage>,
-        dense: bool,
+        purpose: WindowUse,
     ) -> Result<WindowSource> {
         let key = (
             t.id,
             (t.lat * 1e7).round() as i64,
             (t.lon * 1e7).round() as i64,
             (side_m * 100.0).round() as i64,
-            dense,
+            purpose as u8,
         );
+        let dense = purpose != WindowUse::Sparse;
         if let Some(i) = self.cache.iter().position(|(k, _)| *k == key) {
             let e = self.cache.remove(i).expect("found");
             self.cache.push_back(e);
@@ -164,10 +178,10 @@ impl Refiner {
             }
             _ => false,
         };
-        let (win, features, source) = match self.stored.as_mut().filter(|_| use_stored) {
+        let (win, features, source, image) = match self.stored.as_mut().filter(|_| use_stored) {
             Some(s) => {
                 let (win, f) = s.window(&t.epoch, t.lat, t.lon, side_m, dense)?;
-                (win, f, WindowSource::Stored)
+                (win, f, WindowSource::Stored, None)
             }
             None => {
                 let (win, gray, mask) = self.window(t, side_m, zoom, o, tile_image)?;
@@ -176,13 +190,24 @@ impl Refiner {
                 } else {
                     &mut self.sift
                 };
-                (win, detect(sift, &gray, Some(&mask))?, WindowSource::Cut)
+                let f = match purpose {
+                    WindowUse::Correlation => Features::none(),
+                    _ => detect(sift, &gray, Some(&mask))?,
+                };
+                (win, f, WindowSource::Cut, dense.then_some((gray, mask)))
             }
         };
         if self.cache.len() == WINDOW_CACHE {
             self.cache.pop_front();
         }
-        self.cache.push_back((key, CachedWindow { win, features }));
+        self.cache.push_back((
+            key,
+            CachedWindow {
+                win,
+                features,
+                image,
+            },
+        ));
         Ok(source)
     }
 
@@ -274,6 +299,7 @@ mod tests {
             width_m: 26.1,
             epoch: "2016".into(),
             guide: Some(Guide {
+                contested: false,
                 heading_deg: 0.0,
                 radius_m: 5.0,
             }),
@@ -285,7 +311,7 @@ mod tests {
             |id: i64| -> Result<RgbImage> { panic!("tile {id} read: the mosaic is there") };
         let mut cut = |r: &mut Refiner, t: &Target| {
             let hit = r
-                .window_features(t, 60.0, 20, &o, &mut no_tiles, true)
+                .window_features(t, 60.0, 20, &o, &mut no_tiles, WindowUse::Dense)
                 .unwrap()
                 == WindowSource::Cache;
             let m = r.cache.back().unwrap().1.win.merc;

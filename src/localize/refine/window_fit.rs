@@ -1,11 +1,12 @@
 //! Matching the photo against one window, unguided or guided, and judging the fit.
 
+use super::correlate::{self, WindowField};
 use super::features::{detect, guided_pairs};
 use super::fit::{fit, Fit, RANSAC_PX};
 use super::plane_pose::{plane_pose, PlanePose};
 use super::refiner::{PhotoSide, Refiner};
 use super::window::{CachedWindow, Win};
-use super::{FitModel, Guide, RefineOptions, Refinement, Target};
+use super::{FitModel, Guide, Matcher, RefineOptions, Refinement, Target};
 use crate::error::Result;
 use crate::geo;
 use crate::localize::query::Prepared;
@@ -36,6 +37,10 @@ const TILT_GAIN_MIN: usize = 6;
 /// Largest tilt a camera pose is taken from (beyond, the photo centre's position stays).
 const MAX_POSE_TILT_DEG: f64 = 70.0;
 
+/// Fewest inlier blocks of an orientation-correlation fit (a similarity's residuals say
+/// little with fewer).
+const CORRELATION_MIN_INLIERS: usize = 8;
+
 /// A guided fit's inliers must exceed the chance level by this many standard deviations.
 const GUIDED_SIGMAS: f64 = 3.0;
 
@@ -53,7 +58,8 @@ impl Refiner {
     ) -> Result<WindowFit> {
         // Each set of photo features is made for the first window that matches with it: a
         // guided window decides alone, so a guided refinement never needs the sparse set.
-        if guided.is_some() && q.dense.is_none() {
+        let contested = guided.is_some_and(|(g, _)| g.contested);
+        if guided.is_some() && !contested && q.dense.is_none() {
             let d = detect(&mut self.sift_dense, &q.gray, q.mask.as_ref())?;
             q.dense = Some(q.derotated(d)?);
         }
@@ -62,10 +68,26 @@ impl Refiner {
             q.features = Some(q.derotated(f)?);
         }
         let c = &self.cache.back().expect("just used").1;
-        match guided {
-            Some((g, gsd)) => self.verify_guided(q, c, gsd, t, p, o, g),
-            None => self.verify(q, c, t, p, o),
+        let Some((g, gsd)) = guided else {
+            return self.verify(q, c, t, p, o);
+        };
+        if g.contested {
+            return self.verify_correlated(q, c, gsd, t, p, o, g);
         }
+        let sift = self.verify_guided(q, c, gsd, t, p, o, g)?;
+        // Where guided SIFT pairs too little (another season or sensor), the window's edges
+        // may still match the photo's.
+        if sift.refinement.is_some() || c.image.is_none() {
+            return Ok(sift);
+        }
+        let dense = self.verify_correlated(q, c, gsd, t, p, o, g)?;
+        Ok(
+            if dense.refinement.is_some() || dense.inliers > sift.inliers {
+                dense
+            } else {
+                sift
+            },
+        )
     }
 
     /// Matches the photo against one window; the fit and its refinement when the fit is
@@ -136,6 +158,7 @@ impl Refiner {
             let corner_m =
                 f64::from(q.gray.width()).hypot(f64::from(q.gray.height())) / 2.0 * g / q.f;
             Guide {
+                contested: false,
                 heading_deg,
                 radius_m: RECENTRE_SIGMAS * fit_sigma_m(win, fit)
                     + (fit.scale / expected - 1.0).abs() * corner_m,
@@ -183,6 +206,8 @@ impl Refiner {
             guided,
             corners_out: corners_out(q, win, &fit),
             rival_inliers: 0,
+            matcher: Matcher::Sift,
+            contested: false,
         };
         (fit.inliers, Some(r))
     }
@@ -248,6 +273,163 @@ impl Refiner {
             at,
         })
     }
+}
+
+impl Refiner {
+    /// Guided matching by orientation correlation ([`correlate`]): the photo placed as the
+    /// guide says (at each of the footprint's scales), its blocks correlated with the window
+    /// within the guide's radius, a RANSAC fit of the block pairs held to an a contrario test
+    /// ([`beyond_chance`]), then sharpened by a second round placed by that fit over
+    /// [`correlate::SHARPEN_PX`].
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn verify_correlated(
+        &self,
+        q: &PhotoSide,
+        cw: &CachedWindow,
+        gsd: f64,
+        t: &Target,
+        p: &Prepared,
+        o: &RefineOptions,
+        g: Guide,
+    ) -> Result<WindowFit> {
+        let Some((gray, mask)) = cw.image.as_ref() else {
+            return Ok(WindowFit::none());
+        };
+        let win = &cw.win;
+        let field = WindowField::new(gray, mask)?;
+        let Some((first, fit1)) = first_round(q, win, &field, gsd, g)? else {
+            return Ok(WindowFit::none());
+        };
+        let at = Some({
+            let (lat, lon, _) = pose(q, win, &fit1.0);
+            (lat, lon)
+        });
+        if !fit1.1 {
+            return Ok(WindowFit {
+                inliers: fit1.0.inliers,
+                refinement: None,
+                placement: None,
+                at,
+            });
+        }
+        let second = correlate::pairs(
+            &q.gray,
+            q.mask.as_ref(),
+            q.derotate.as_ref(),
+            &fit1.0.h,
+            &field,
+            correlate::SHARPEN_PX,
+        )?;
+        let (fit, used) = match beyond_chance(&second, q.nadir, 1)? {
+            Some((f, true)) => (f, &second),
+            _ => (fit1.0, &first),
+        };
+        // A camera whose attitude is unknown: the pose the blocks show, as for SIFT pairs.
+        let fit = perspective(q, &used.src, &used.dst, fit)?;
+        let n = used.src.len();
+        // The blocks' own floor, not SIFT's (a photo holds a few dozen blocks).
+        let blocks = RefineOptions {
+            min_inliers: CORRELATION_MIN_INLIERS,
+            ..o.clone()
+        };
+        let (inliers, mut refinement) = self.accept(q, win, t, p, &blocks, fit, n, true);
+        if let Some(r) = refinement.as_mut() {
+            r.matcher = Matcher::Correlation;
+        }
+        Ok(WindowFit {
+            inliers,
+            refinement,
+            placement: None,
+            at,
+        })
+    }
+}
+
+/// The first round of orientation correlation: the told footprint may be off (a barometric
+/// altitude), so each of the scales it may be off by is tried and the one whose fit holds
+/// the most inliers kept, with its pairs and whether it is beyond chance.
+fn first_round(
+    q: &PhotoSide,
+    win: &Win,
+    field: &WindowField,
+    gsd: f64,
+    g: Guide,
+) -> Result<Option<(correlate::Pairs, (Fit, bool))>> {
+    let mut first: Option<(correlate::Pairs, (Fit, bool))> = None;
+    for f in correlate::FOOTPRINT_SCALES {
+        let place = guide_placement(q, win, gsd * f, g);
+        let pr = correlate::pairs(
+            &q.gray,
+            q.mask.as_ref(),
+            q.derotate.as_ref(),
+            &place,
+            field,
+            g.radius_m / win.res_m,
+        )?;
+        if let Some(fit) = beyond_chance(&pr, q.nadir, correlate::FOOTPRINT_SCALES.len())? {
+            if first
+                .as_ref()
+                .is_none_or(|b| fit.0.inliers > b.1 .0.inliers)
+            {
+                first = Some((pr, fit));
+            }
+        }
+    }
+    Ok(first)
+}
+
+/// The RANSAC fit of block pairs and whether it is beyond chance: as for patch
+/// verification ([`crate::localize::verify`]), a wrong pair lands within the RANSAC
+/// threshold `t` of a prediction with probability `p = pi t^2 / (2 r + 1)^2` (its peak
+/// anywhere in the searched square), and the number of false alarms over the two-pair
+/// samples and the `tries` placements must stay below 1. None without a fit or with fewer
+/// than [`CORRELATION_MIN_INLIERS`] pairs.
+fn beyond_chance(
+    pairs: &correlate::Pairs,
+    nadir: bool,
+    tries: usize,
+) -> Result<Option<(Fit, bool)>> {
+    let m = pairs.src.len();
+    if m < CORRELATION_MIN_INLIERS {
+        return Ok(None);
+    }
+    let Some(f) = fit(&pairs.src, &pairs.dst, nadir)? else {
+        return Ok(None);
+    };
+    let side = 2.0 * pairs.radius_px + 1.0;
+    let p = (std::f64::consts::PI * RANSAC_PX * RANSAC_PX / (side * side)).min(1.0);
+    let samples = (m * (m - 1) / 2 * tries) as f64;
+    let log_nfa = samples.log10()
+        + crate::localize::verify::log10_binomial_tail(m - 2, f.inliers.saturating_sub(2), p);
+    let ok = f.inliers >= CORRELATION_MIN_INLIERS && log_nfa < 0.0;
+    Ok(Some((f, ok)))
+}
+
+/// The guide's placement of the photo in a window centred on it: photo fit coordinates to
+/// window pixels (3x3), the photo's centre at the window's, its top edge towards the guide's
+/// heading, at the footprint's scale.
+fn guide_placement(
+    q: &PhotoSide,
+    win: &Win,
+    gsd: f64,
+    g: Guide,
+) -> crate::localize::look::Homography {
+    let scale = gsd / q.f / win.res_m;
+    let (s, c) = g.heading_deg.to_radians().sin_cos();
+    let (wc, hc) = (f64::from(win.px.0) / 2.0, f64::from(win.px.1) / 2.0);
+    let (cx, cy) = q.centre_fit;
+    let (a, b) = (c * scale, s * scale);
+    [
+        a,
+        -b,
+        wc - a * cx + b * cy,
+        b,
+        a,
+        hc - b * cx - a * cy,
+        0.0,
+        0.0,
+        1.0,
+    ]
 }
 
 /// What matching the photo against one window found: the fit's inliers (0 without one),
