@@ -18,7 +18,7 @@ use opencv::prelude::*;
 
 use super::cv;
 use crate::error::Result;
-use crate::localize::look::Homography;
+use crate::localize::look::{self, Homography};
 
 /// Blocks across the photo's long side.
 const BLOCKS_ACROSS: f64 = 7.0;
@@ -86,18 +86,18 @@ pub(super) fn pairs(
         Some(d) => mul(place, d),
         None => *place,
     };
-    let (warped, valid) = warp(photo, mask, &m, win.w, win.h)?;
-    let tf = field(&warped, &valid)?;
-    let inv = invert(place);
     let (mut src, mut dst) = (Vector::new(), Vector::new());
-    let bbox = data_box(&valid);
-    let Some((x0, y0, x1, y1)) = bbox else {
+    let (warped, valid) = warp(photo, mask, &m, win.w, win.h)?;
+    // A singular placement, or a photo placed outside the window: no pairs.
+    let placed = super::plane_pose::inverse(place).zip(data_box(&valid));
+    let Some((inv, (x0, y0, x1, y1))) = placed else {
         return Ok(Pairs {
             src,
             dst,
             radius_px: f64::from(r),
         });
     };
+    let tf = field(&warped, &valid)?;
     let long = f64::from((x1 - x0).max(y1 - y0));
     let b = ((long / BLOCKS_ACROSS).floor() as i32).clamp(BLOCK_PX.0, BLOCK_PX.1);
     let mut by = y0;
@@ -109,7 +109,7 @@ pub(super) fn pairs(
                     f64::from(bx) + f64::from(b) / 2.0,
                     f64::from(by) + f64::from(b) / 2.0,
                 );
-                if let Some((sx, sy)) = apply(&inv, cx, cy) {
+                if let Some((sx, sy)) = look::apply(&inv, cx, cy) {
                     src.push(Point2f::new(sx as f32, sy as f32));
                     dst.push(Point2f::new((cx + dx) as f32, (cy + dy) as f32));
                 }
@@ -206,7 +206,7 @@ fn block_peak(
 /// gradient where it is at least the median of the gradients in `mask` (255), else 0.
 fn field(gray: &GrayImage, mask: &GrayImage) -> Result<Mat> {
     let (w, h) = (gray.width() as i32, gray.height() as i32);
-    let src = Mat::new_rows_cols_with_data(h, w, gray.as_raw()).map_err(cv)?;
+    let src = super::features::gray_mat(gray)?;
     let mut f = Mat::default();
     src.convert_to(&mut f, core::CV_32F, 1.0, 0.0).map_err(cv)?;
     let mut s = Mat::default();
@@ -290,9 +290,7 @@ fn warp(
         (photo, opencv::imgproc::INTER_LINEAR),
         (mask, opencv::imgproc::INTER_NEAREST),
     ] {
-        let src =
-            Mat::new_rows_cols_with_data(img.height() as i32, img.width() as i32, img.as_raw())
-                .map_err(cv)?;
+        let src = super::features::gray_mat(img)?;
         let mut dst = Mat::default();
         opencv::imgproc::warp_perspective(
             &src,
@@ -335,37 +333,6 @@ pub(super) fn mul(a: &Homography, b: &Homography) -> Homography {
         }
     }
     o
-}
-
-/// The inverse of a 3x3 (row-major; a singular one gives non-finite values).
-fn invert(m: &Homography) -> Homography {
-    let c = |r0: usize, c0: usize, r1: usize, c1: usize| {
-        m[r0 * 3 + c0] * m[r1 * 3 + c1] - m[r0 * 3 + c1] * m[r1 * 3 + c0]
-    };
-    let adj = [
-        c(1, 1, 2, 2),
-        -c(0, 1, 2, 2),
-        c(0, 1, 1, 2),
-        -c(1, 0, 2, 2),
-        c(0, 0, 2, 2),
-        -c(0, 0, 1, 2),
-        c(1, 0, 2, 1),
-        -c(0, 0, 2, 1),
-        c(0, 0, 1, 1),
-    ];
-    let det = m[0] * adj[0] + m[1] * adj[3] + m[2] * adj[6];
-    adj.map(|v| v / det)
-}
-
-/// A point mapped by a 3x3; None at or behind the horizon.
-fn apply(m: &Homography, x: f64, y: f64) -> Option<(f64, f64)> {
-    let w = m[6] * x + m[7] * y + m[8];
-    (w.abs() > 1e-12 && w.is_finite()).then(|| {
-        (
-            (m[0] * x + m[1] * y + m[2]) / w,
-            (m[3] * x + m[4] * y + m[5]) / w,
-        )
-    })
 }
 
 #[cfg(test)]
@@ -460,9 +427,9 @@ mod tests {
     }
 
     #[test]
-    fn inverse_and_product_undo_each_other() {
+    fn a_product_with_the_inverse_is_the_identity() {
         let a = [1.1, 0.2, 3.0, -0.1, 0.9, 4.0, 0.001, 0.0005, 1.0];
-        let p = mul(&a, &invert(&a));
+        let p = mul(&a, &super::super::plane_pose::inverse(&a).unwrap());
         for (i, v) in p.iter().enumerate() {
             let want = if i % 4 == 0 { 1.0 } else { 0.0 };
             assert!((v - want).abs() < 1e-12, "{p:?}");

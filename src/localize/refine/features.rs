@@ -35,7 +35,7 @@ pub(super) const GUIDED_CONTRAST: f64 = 0.01;
 /// the whole window, so a looser ratio keeps the same reliability).
 const GUIDED_RATIO: f32 = 0.9;
 
-fn gray_mat(g: &GrayImage) -> Result<Mat> {
+pub(super) fn gray_mat(g: &GrayImage) -> Result<Mat> {
     let m = Mat::new_rows_cols_with_data(g.height() as i32, g.width() as i32, g.as_raw())
         .map_err(cv)?;
     m.try_clone().map_err(cv)
