@@ -240,6 +240,14 @@ fn least_squares(pairs: &[PointPair]) -> Option<Similarity> {
     Some(s)
 }
 
+/// log10 of the number of false alarms of a fit from two-match samples: `samples`
+/// hypotheses tried, `k` of `m` matches its inliers (the two that made it among them), each
+/// other match an inlier by chance with probability `p`.
+pub fn log_nfa(samples: usize, m: usize, k: usize, p: f64) -> f64 {
+    (samples.max(1) as f64).log10()
+        + log10_binomial_tail(m.saturating_sub(2), k.saturating_sub(2), p)
+}
+
 /// log10 of the binomial tail `P[X >= k]` for `X ~ Binomial(m, p)`.
 pub fn log10_binomial_tail(m: usize, k: usize, p: f64) -> f64 {
     if k == 0 {
@@ -336,8 +344,7 @@ pub fn verify(q: &Prepared, c: &Patches, o: &VerifyOptions) -> Option<Verificati
         .sqrt();
     let g = c.grid as f64;
     let p = (std::f64::consts::PI * TOLERANCE * TOLERANCE / (g * g)).min(1.0);
-    let log_nfa = (all_pairs.max(1) as f64).log10()
-        + log10_binomial_tail(m - 2, inl.len().saturating_sub(2), p);
+    let log_nfa = log_nfa(all_pairs, m, inl.len(), p);
     Some(Verification {
         matches: m,
         inliers: inl.len(),

@@ -70,6 +70,15 @@ pub(super) struct Pairs {
     pub(super) radius_px: f64,
 }
 
+impl Pairs {
+    /// The probability that a wrong pair's peak, anywhere in its searched square, lands
+    /// within `t` pixels of a predicted point.
+    pub(super) fn chance(&self, t: f64) -> f64 {
+        let side = 2.0 * self.radius_px + 1.0;
+        (std::f64::consts::PI * t * t / (side * side)).min(1.0)
+    }
+}
+
 /// The photo (grey, its data mask) matched block by block against `win`, placed by `place`
 /// (photo fit coordinates to window pixels, 3x3 row-major) after `derotate` (scaled photo
 /// pixels to fit coordinates) within `radius_px` of where `place` puts each block.
@@ -416,10 +425,8 @@ mod tests {
             .max()
             .unwrap_or(0);
         let m = shifts.len();
-        let side = 2.0 * p.radius_px + 1.0;
-        let chance = std::f64::consts::PI * f64::from(t * t) / (side * side);
-        let log_nfa = ((m * (m - 1) / 2) as f64).log10()
-            + crate::localize::verify::log10_binomial_tail(m - 2, most.saturating_sub(2), chance);
+        let chance = p.chance(f64::from(t));
+        let log_nfa = crate::localize::verify::log_nfa(m * (m - 1) / 2, m, most, chance);
         assert!(
             m >= 10 && log_nfa >= 0.0,
             "{most} of {m} pairs agree: log NFA {log_nfa:.1}"

@@ -396,11 +396,9 @@ fn beyond_chance(
     let Some(f) = fit(&pairs.src, &pairs.dst, nadir)? else {
         return Ok(None);
     };
-    let side = 2.0 * pairs.radius_px + 1.0;
-    let p = (std::f64::consts::PI * RANSAC_PX * RANSAC_PX / (side * side)).min(1.0);
-    let samples = (m * (m - 1) / 2 * tries) as f64;
-    let log_nfa = samples.log10()
-        + crate::localize::verify::log10_binomial_tail(m - 2, f.inliers.saturating_sub(2), p);
+    let samples = m * (m - 1) / 2 * tries;
+    let p = pairs.chance(RANSAC_PX);
+    let log_nfa = crate::localize::verify::log_nfa(samples, m, f.inliers, p);
     let ok = f.inliers >= CORRELATION_MIN_INLIERS && log_nfa < 0.0;
     Ok(Some((f, ok)))
 }
