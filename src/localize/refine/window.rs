@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use image::{GrayImage, RgbImage};
 
+use super::correlate::WindowField;
 use super::features::{detect, Features};
 use super::refiner::Refiner;
 use super::{RefineOptions, Target};
@@ -29,6 +30,22 @@ pub(super) struct CachedWindow {
     /// The window's grey image and data mask, when it was cut for guided matching (dense
     /// features): what orientation correlation matches against.
     pub(super) image: Option<(GrayImage, GrayImage)>,
+    /// The image's orientation field, made the first time a photo is correlated with it
+    /// (the next frames of a track meet the same window).
+    pub(super) field: std::cell::OnceCell<WindowField>,
+}
+
+impl CachedWindow {
+    /// The window's orientation field; None without its image (stored features).
+    pub(super) fn field(&self) -> Result<Option<&WindowField>> {
+        let Some((gray, mask)) = self.image.as_ref() else {
+            return Ok(None);
+        };
+        if self.field.get().is_none() {
+            let _ = self.field.set(WindowField::new(gray, mask)?);
+        }
+        Ok(self.field.get())
+    }
 }
 
 /// What a window is cut for: unguided matching (sparse SIFT), guided matching (dense SIFT,
@@ -206,6 +223,7 @@ impl Refiner {
                 win,
                 features,
                 image,
+                field: std::cell::OnceCell::new(),
             },
         ));
         Ok(source)

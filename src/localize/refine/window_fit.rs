@@ -292,12 +292,11 @@ impl Refiner {
         o: &RefineOptions,
         g: Guide,
     ) -> Result<WindowFit> {
-        let Some((gray, mask)) = cw.image.as_ref() else {
+        let Some(field) = cw.field()? else {
             return Ok(WindowFit::none());
         };
         let win = &cw.win;
-        let field = WindowField::new(gray, mask)?;
-        let Some((first, fit1)) = first_round(q, win, &field, gsd, g)? else {
+        let Some((first, fit1)) = first_round(q, win, field, gsd, g)? else {
             return Ok(WindowFit::none());
         };
         let at = Some({
@@ -317,7 +316,7 @@ impl Refiner {
             q.mask.as_ref(),
             q.derotate.as_ref(),
             &fit1.0.h,
-            &field,
+            field,
             correlate::SHARPEN_PX,
         )?;
         let (fit, used) = match beyond_chance(&second, q.nadir, 1)? {
