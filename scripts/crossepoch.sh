@@ -21,9 +21,10 @@
 # a flight controller's attitude estimate is; `--look-sigma-deg` LOOK_ERROR / sqrt 3, the
 # error's standard deviation); rectified: the
 # camera's frames at random headings draped north-up with black no-data corners, evaluated
-# with heading 0 (also evaluated: the unrectified random-heading frames with their headings
-# known, "random, known", the pair the rectified frames compare with). The camera kinds
-# are evaluated on the adapted galleries only.
+# with heading 0 (also evaluated: the unrectified random-heading frames of camera and
+# looked with their headings known, "random, known": the pair the rectified frames compare
+# with, and a looked aircraft's compass). The camera kinds are evaluated on the adapted
+# galleries only.
 # SEEDS lists the `adapt --seed`s fitted on copies of each base gallery (1, adapt's default,
 # is <gallery>.adapted.sqlite, seed S <gallery>.adapted-sS.sqlite); NO_REFINE=1 evaluates
 # with --no-refine, REFINE_BUDGET_MS=0 refines without a time budget (fix errors that do
@@ -148,8 +149,9 @@ evaluate_camera() {
         for model in $(adapted_galleries); do
             eval_one "$O/${set}_${model}_${heading}_$kind.json" "$dir" "$O/$g.$model.sqlite" \
                 --footprints "$dir/footprints.csv" --hfov-deg "$HFOV" "${how[@]}" "${mode[@]}"
-            if [ "$heading" = random ] && [ "$kind" = camera ]; then
-                eval_one "$O/${set}_${model}_known_camera.json" "$dir" "$O/$g.$model.sqlite" \
+            # The same frames with their headings known (a compass, a gimbal's yaw).
+            if [ "$heading" = random ]; then
+                eval_one "$O/${set}_${model}_known_$kind.json" "$dir" "$O/$g.$model.sqlite" \
                     --footprints "$dir/footprints.csv" --hfov-deg "$HFOV" "${how[@]}" \
                     --known-headings
             fi
@@ -212,6 +214,7 @@ runs = [("plain", h, "") for h in headings]
 runs += [("camera", h, "_camera") for h in headings]
 runs += [("camera", "known", "_camera")] if "random" in headings else []
 runs += [("looked", h, "_looked") for h in headings]
+runs += [("looked", "known", "_looked")] if "random" in headings else []
 runs += [("rectified", "known", "_rectified")]
 print("| queries | kind | heading | model | located | R@1 | R@10 | refined | by correlation "
       "| within 5 m | within 10 m | median fix error | p90 | within 2 sigma | ms/query |")

@@ -280,8 +280,17 @@ fn stripped(p: &Path) -> Vec<u8> {
 fn frames_without_exif_take_the_autopilots_heading_and_height() {
     let env = Env::new();
     let db = util::brighton_gallery();
-    // The same photos with their EXIF, alone (no track, no GPS prior), as the reference.
-    let common = ["--no-track", "--no-gps-prior", "--hfov-deg", "83.97"];
+    // The same photos with their EXIF, alone (no track, no GPS prior), as the reference;
+    // both servers told the gimbal's look (the XMP's pitch, -89.9), which a bare frame
+    // lacks, so that the matches correct the same look in both.
+    let common = [
+        "--no-track",
+        "--no-gps-prior",
+        "--hfov-deg",
+        "83.97",
+        "--look-deg",
+        "0.1,0",
+    ];
     let srv = Server::start(&env, &db, &common);
     let flight = leg();
     let with_exif: Vec<Value> = flight.iter().map(|(p, _)| srv.locate(p, "").1).collect();

@@ -122,8 +122,9 @@ pub struct PrepArgs {
     /// Default: the photo's XMP gimbal pitch (+90 = FORWARD), else level.
     #[arg(long, value_name = "FORWARD,RIGHT", allow_hyphen_values = true)]
     pub look_deg: Option<String>,
-    /// The look's error, 1-sigma per axis, degrees (an attitude estimate's): what it moves
-    /// the nadir at the camera's height enters the fix's stated accuracy.
+    /// The look's error, 1-sigma per axis, degrees (an attitude estimate's): the prior of
+    /// the lean the refinement's matches correct it by, and what it moves the nadir at the
+    /// camera's height enters the fix's stated accuracy.
     #[arg(long, value_name = "DEG", default_value_t = skyfix::localize::query::DEFAULT_LOOK_SIGMA_DEG)]
     pub look_sigma_deg: f64,
 }

@@ -532,6 +532,7 @@ mod tests {
             rival_inliers: 0,
             matcher: crate::localize::refine::Matcher::Sift,
             contested: false,
+            look_correction_deg: None,
         }
     }
 

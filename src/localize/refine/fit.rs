@@ -26,6 +26,11 @@ pub struct Fit {
     /// nadir beside a similarity's photo centre) lies from this fit's: what the camera's
     /// unknown attitude leaves open (0 when no other model was fitted).
     pub attitude_spread_px: f64,
+    /// The position's 1-sigma per axis (window pixels) when the fit estimated it with the
+    /// camera's lean ([`super::attitude`]: the posterior's), replacing the residual's.
+    pub sigma_px: Option<f64>,
+    /// What the fit corrected a told look by, degrees forward and right.
+    pub look_correction_deg: Option<[f64; 2]>,
 }
 
 impl Fit {
@@ -105,7 +110,7 @@ pub fn fit(src: &Vector<Point2f>, dst: &Vector<Point2f>, similarity: bool) -> Re
 
 /// The fit `h` (photo to window) with its inliers (indices into `src` and `dst`) counted and
 /// their RMS residual, window pixels; None without inliers or with a non-finite matrix.
-fn tally(
+pub(super) fn tally(
     h: [f64; 9],
     homography: bool,
     src: &Vector<Point2f>,
@@ -119,6 +124,8 @@ fn tally(
         scale: ((h[0] * h[4] - h[1] * h[3]).abs()).sqrt(),
         homography,
         attitude_spread_px: 0.0,
+        sigma_px: None,
+        look_correction_deg: None,
     };
     if inliers.is_empty() || !f.h.iter().all(|v| v.is_finite()) {
         return Ok(None);

@@ -16,7 +16,9 @@
 //! RANSAC PnP on the ground plane when the focal length is known (`solvePnPRansac`, the pose
 //! as a homography, [`plane_pose`] reading the nadir back), else a homography, taken when it
 //! holds 20% (and at least 6) more inliers than the similarity at a tilt within the maximum;
-//! the position is then the camera's nadir rather than the photo centre's ground.
+//! the position is then the camera's nadir rather than the photo centre's ground. A photo
+//! turned to nadir by its told look gets the lean left in it fitted with the similarity, the
+//! look's error the prior ([`attitude`]).
 //! SIFT features keep 8 px away from the photo's no-data ([`crate::localize::nodata`]).
 //!
 //! The candidate with the most inliers wins when it has at least `min_inliers` and a
@@ -39,12 +41,14 @@
 //! Layout: the options, targets and outcomes (here); the [`Refiner`] and its loop over the
 //! candidates (`refiner`); matching the photo against one window and judging the fit
 //! (`window_fit`); the windows, cut, cached or taken from the stored features (`window`,
-//! `stored`); SIFT features and their matching (`features`); the RANSAC fit (`fit`).
+//! `stored`); SIFT features and their matching (`features`); the RANSAC fit (`fit`); the
+//! told look corrected by the matches (`attitude`).
 
 use serde::Serialize;
 
 use crate::error::Error;
 
+mod attitude;
 mod correlate;
 mod features;
 mod fit;
@@ -163,6 +167,10 @@ pub struct Refinement {
     /// Matched at each of the places an unaccepted patch fit left open (its first place and
     /// the rival's), and won: `rival_inliers` are then the other place's.
     pub contested: bool,
+    /// What the matches corrected the told look by (`--look-deg`, `--looks`, a gimbal's or
+    /// the autopilot's attitude), degrees forward and right; null without a told look or
+    /// where too few matches fitted it.
+    pub look_correction_deg: Option<[f64; 2]>,
 }
 
 /// What paired the photo's points with the window's in a refinement.

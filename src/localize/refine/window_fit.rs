@@ -21,7 +21,7 @@ const SCALE_RANGE_UNKNOWN: std::ops::RangeInclusive<f64> = 0.05..=20.0;
 /// sqrt(inliers))`: half a pixel of quantisation plus the residual's standard error, with a
 /// gain for the residual's correlation across neighbouring matches.
 const SIGMA_FLOOR_PX: f64 = 0.5;
-const SIGMA_RMS_GAIN: f64 = 2.0;
+pub(super) const SIGMA_RMS_GAIN: f64 = 2.0;
 
 /// A fit below `min_inliers` with at least this many inliers places the photo well enough
 /// to centre one more window on when no candidate's window gave a good fit (chance fits
@@ -208,6 +208,7 @@ impl Refiner {
             rival_inliers: 0,
             matcher: Matcher::Sift,
             contested: false,
+            look_correction_deg: fit.look_correction_deg,
         };
         (fit.inliers, Some(r))
     }
@@ -501,6 +502,12 @@ fn perspective(
     dst: &opencv::core::Vector<opencv::core::Point2f>,
     sim: Fit,
 ) -> Result<Fit> {
+    // A photo turned to nadir by its told look: the matches sharpen the look.
+    if let (Some(t), Some(f)) = (q.look_sigma, q.focal_px) {
+        if !sim.homography {
+            return super::attitude::refine((f, q.centre), src, dst, sim, t);
+        }
+    }
     // A photo whose gimbal says nadir, or whose camera is level, is nadir: its attitude is
     // known better than a fit on a few dozen matches can tell.
     let Some(max_tilt) = q.tilt_search.filter(|_| !sim.homography && src.len() >= 12) else {
@@ -558,6 +565,9 @@ fn near_affine(q: &PhotoSide, fit: &Fit) -> bool {
 /// nadir at the camera's height; and with the attitude unknown, the distance to where the
 /// model not taken puts the camera (per axis: over sqrt 2).
 fn pose_sigma_m(q: &PhotoSide, win: &Win, fit: &Fit) -> f64 {
+    if let Some(s) = fit.sigma_px {
+        return win.res_m * (SIGMA_FLOOR_PX + s);
+    }
     let mut base = fit_sigma_m(win, fit).hypot(fit.attitude_spread_px * win.res_m / SQRT_2);
     if let (Some(t), Some(f)) = (q.look_sigma, q.focal_px) {
         // The nadir camera's height, window pixels: its focal length at the fit's scale.
