@@ -492,10 +492,11 @@ fn camera_pose(q: &PhotoSide, fit: &Fit) -> Option<PlanePose> {
     plane_pose(&fit.h, q.focal_px?, q.centre).filter(|p| p.tilt_deg <= MAX_POSE_TILT_DEG)
 }
 
-/// A similarity fit of a photo whose camera may lean unknown to it (`tilt_search`) is
-/// replaced by the camera pose (or, without intrinsics, a homography) when the latter
-/// explains clearly more matches (`TILT_GAIN`: the residuals show perspective) and, with
-/// the intrinsics known, puts the camera within the tilt searched.
+/// A similarity fit of a photo turned to nadir by its told look gets the lean left in it
+/// fitted ([`super::attitude`]); one of a photo whose camera may lean unknown to it
+/// (`tilt_search`) is replaced by the camera pose (or, without intrinsics, a homography)
+/// when the latter explains clearly more matches (`TILT_GAIN`: the residuals show
+/// perspective) and, with the intrinsics known, puts the camera within the tilt searched.
 fn perspective(
     q: &PhotoSide,
     src: &opencv::core::Vector<opencv::core::Point2f>,
@@ -558,12 +559,12 @@ fn near_affine(q: &PhotoSide, fit: &Fit) -> bool {
         .all(|&(x, y)| (0.5..2.0).contains(&d(x, y)))
 }
 
-/// The position's uncertainty, 1-sigma per axis, metres: the fit's; for a photo turned to
+/// The position's uncertainty, 1-sigma per axis, metres: a fit with its lean fitted gives
+/// its posterior's (plus the quantisation floor); else the fit's; for a photo turned to
 /// nadir by its known look, what the look's error moves the nadir at the camera's height;
-/// for a camera pose what
-/// the tilt's standard error (the residual over the focal length and the inliers) moves the
-/// nadir at the camera's height; and with the attitude unknown, the distance to where the
-/// model not taken puts the camera (per axis: over sqrt 2).
+/// for a camera pose what the tilt's standard error (the residual over the focal length and
+/// the inliers) moves the nadir at the camera's height; and with the attitude unknown, the
+/// distance to where the model not taken puts the camera (per axis: over sqrt 2).
 fn pose_sigma_m(q: &PhotoSide, win: &Win, fit: &Fit) -> f64 {
     if let Some(s) = fit.sigma_px {
         return win.res_m * (SIGMA_FLOOR_PX + s);
