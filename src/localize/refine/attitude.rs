@@ -110,10 +110,6 @@ impl Cam {
         });
         m.map(|v| v / m[8])
     }
-
-    fn map(&self, p: &Params, x: f64, y: f64) -> Option<(f64, f64)> {
-        look::apply(&self.homography(p), x, y)
-    }
 }
 
 /// A match: turned photo pixel and window pixel.
@@ -143,11 +139,11 @@ fn inliers(pts: &[Pair], map: impl Fn(f64, f64) -> Option<(f64, f64)>) -> Vec<us
 
 /// The RMS residual of the matches `pts` under `p`, window pixels.
 fn rms(cam: &Cam, p: &Params, pts: &[Pair]) -> f64 {
+    let h = cam.homography(p);
     let sq: f64 = pts
         .iter()
         .filter_map(|&((x, y), (u, v))| {
-            cam.map(p, x, y)
-                .map(|(mu, mv)| (mu - u).powi(2) + (mv - v).powi(2))
+            look::apply(&h, x, y).map(|(mu, mv)| (mu - u).powi(2) + (mv - v).powi(2))
         })
         .sum();
     (sq / pts.len().max(1) as f64).sqrt()
