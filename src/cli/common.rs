@@ -110,9 +110,10 @@ pub struct PrepArgs {
     #[arg(long, allow_hyphen_values = true)]
     pub heading_deg: Option<f64>,
     /// How far the camera may lean from nadir without knowing it, degrees: above 0, a photo
-    /// without a gimbal pitch gets the camera's pose fitted when its matches show tilt (the
-    /// fix is then the camera's nadir) and an error that covers the tilt left open. 0 (the
-    /// default): the camera is level, as a gimbal holds it.
+    /// without a gimbal pitch gets the camera's pose fitted to its matches (the fix is then
+    /// the camera's nadir, with the pose's error), or, where they hold none, an error that
+    /// covers the lean left open. 0 (the default): the camera is level, as a gimbal holds
+    /// it.
     #[arg(long, default_value_t = 0.0, value_name = "DEG")]
     pub max_tilt_deg: f64,
     /// Where the camera looks, when its attitude is known: the optical axis leans FORWARD

@@ -316,7 +316,9 @@ fn refined_checks(
     if r.contested {
         suspect.push(Suspicion::Contested);
     }
-    let d = crate::geo::distance_m(r.lat, r.lon, lat, lon);
+    // The verification measured the photo's centre: a camera pose's nadir is elsewhere.
+    let (clat, clon) = r.centre.unwrap_or((r.lat, r.lon));
+    let d = crate::geo::distance_m(clat, clon, lat, lon);
     if d > GATE_SIGMAS * fit.hypot(anchor_sigma) {
         suspect.push(Suspicion::Disagreement);
     }
@@ -391,6 +393,19 @@ impl Accuracy {
             fit_sigma_m,
             self.map_sigma_m,
             suspect,
+            self.widened.clone(),
+        )
+    }
+
+    /// The same fix with `m` metres (per axis) more uncertainty in its fit, in quadrature.
+    pub fn widened_by(&self, m: f64) -> Accuracy {
+        finish(
+            self.source,
+            self.raw_sigma_m,
+            self.res_m,
+            self.fit_sigma_m.hypot(m),
+            self.map_sigma_m,
+            self.suspect.clone(),
             self.widened.clone(),
         )
     }
@@ -533,6 +548,8 @@ mod tests {
             matcher: crate::localize::refine::Matcher::Sift,
             contested: false,
             look_correction_deg: None,
+            tilt_deg: None,
+            centre: None,
         }
     }
 
@@ -589,5 +606,32 @@ mod tests {
         });
         assert_eq!(a.suspect, vec![Suspicion::Contested]);
         assert!(a.fit_sigma_m >= calibrated(UNACCEPTED, 80.0, 6.0), "{a:?}");
+    }
+
+    /// A camera pose's fix is its nadir, 100 m from the photo's centre that the patch fit
+    /// measured: the gate compares the fit's photo centre with it, so the pose is not a
+    /// disagreement; the same nadir without its centre is one.
+    #[test]
+    fn a_poses_nadir_is_gated_by_its_photo_centre() {
+        let summary = verified(40, 5);
+        let mut pose = refinement(40);
+        pose.lat = 0.0009; // about 100 m north of the patch fit at (0, 0)
+        pose.centre = Some((0.00001, 0.0));
+        let assess_with = |r: &Refinement| {
+            assess(&Evidence {
+                refined: Some(r),
+                rerank: Some(&summary),
+                retrieval: (0.0, 0.0, 40.0),
+                spacing_m: 20.0,
+                map_sigma_m: 0.0,
+            })
+        };
+        let a = assess_with(&pose);
+        assert!(a.trusted() && a.suspect.is_empty(), "{a:?}");
+        assert!(a.fit_sigma_m < 5.0, "{}", a.fit_sigma_m);
+        pose.centre = None;
+        let b = assess_with(&pose);
+        assert_eq!(b.suspect, vec![Suspicion::Disagreement]);
+        assert!(b.fit_sigma_m > 90.0);
     }
 }

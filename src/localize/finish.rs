@@ -210,13 +210,16 @@ impl Locator {
             .and_then(|id| hits.iter().find(|h| h.id == id))
             .unwrap_or(&hits[0]);
         let map_sigma_m = self.map_sigma(self.index.hit(epoch.row).epoch);
-        let accuracy = accuracy::assess(&accuracy::Evidence {
+        let mut accuracy = accuracy::assess(&accuracy::Evidence {
             refined: refined.as_ref(),
             rerank: out.rerank.as_ref(),
             retrieval: (fused.lat, fused.lon, fused.sigma_m),
             spacing_m: self.params.spacing_m,
             map_sigma_m,
         });
+        if let Some(m) = unknown_lean_m(p, refined.as_ref()) {
+            accuracy = accuracy.widened_by(m);
+        }
         let retrieval_sigma = accuracy::retrieval_sigma(fused.sigma_m, self.params.spacing_m);
         Fix {
             image: name.to_string(),
@@ -328,6 +331,21 @@ fn centre_to_nadir(p: &Prepared, heading_deg: f64, lat: f64, lon: f64) -> (f64, 
         }
         _ => (lat, lon),
     }
+}
+
+/// What a camera whose attitude is unknown (`--max-tilt-deg`, no look told) leaves open of
+/// where it is when the fix is not its pose but its photo's centre (a similarity, a patch
+/// fit, the retrieval): the nadir lies `height tan(lean)` away, and a lean anywhere in the
+/// disc of the tilt searched is `max / 2` per axis at 1 sigma. None where the fix is the
+/// camera's pose, no tilt is searched, or the height is unknown (no field of view or
+/// footprint).
+fn unknown_lean_m(p: &Prepared, refined: Option<&refine::Refinement>) -> Option<f64> {
+    if p.max_tilt_deg <= 0.0 || p.look.is_some() || refined.is_some_and(|r| r.tilt_deg.is_some()) {
+        return None;
+    }
+    let footprint = refined.map(|r| r.footprint_m).or(p.footprint_m)?;
+    let height = footprint / 2.0 / (p.hfov_deg?.to_radians() / 2.0).tan();
+    Some(height * (p.max_tilt_deg / 2.0).to_radians().tan())
 }
 
 /// The fix's heading and where it came from: the refined fit's, the one given or in the

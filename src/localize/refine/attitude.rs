@@ -30,8 +30,9 @@ use crate::localize::look::{self, Look};
 /// Fewest inliers the lean is fitted on (below, the similarity and the told look stand).
 const MIN_INLIERS: usize = 8;
 /// Gauss-Newton steps in each of the two rounds (the model is nearly linear in a lean of a
-/// few degrees: it converges in two or three).
-const STEPS: usize = 6;
+/// few degrees: it converges in two or three; from a similarity to a lean of 20 degrees,
+/// in five or six).
+const STEPS: usize = 10;
 
 /// Parameters: `a, b` (the similarity's scale times the cosine and sine of its turn), the
 /// shift `tx, ty` (window pixels), the residual lean forward and right (radians).
@@ -58,6 +59,26 @@ pub(super) fn refine(
     if inl.len() < MIN_INLIERS.max(sim.inliers / 2) {
         return Ok(sim);
     }
+    let Some(mut out) = map_pose((f, c), src, dst, &inl, &sim, t)? else {
+        return Ok(sim);
+    };
+    out.inliers = sim.inliers;
+    Ok(out)
+}
+
+/// The maximum a posteriori pose of a camera (focal length `f`, principal point `c`) seen
+/// through the matches `inl` of `src -> dst`, from the similarity `sim` and no lean, with
+/// the lean's prior `t` (tangent of its 1-sigma): the pose as a homography fit over those
+/// matches, its position's posterior sigma and its lean; None when it does not converge.
+pub(super) fn map_pose(
+    (f, c): (f64, (f64, f64)),
+    src: &Vector<Point2f>,
+    dst: &Vector<Point2f>,
+    inl: &[usize],
+    sim: &Fit,
+    t: f64,
+) -> Result<Option<Fit>> {
+    let pts = points(src, dst)?;
     let used: Vec<_> = inl.iter().map(|&i| pts[i]).collect();
     let cam = Cam { f, c };
     let mut p: Params = [sim.h[0], sim.h[3], sim.h[2], sim.h[5], 0.0, 0.0];
@@ -66,22 +87,21 @@ pub(super) fn refine(
     // bend), then from the fit's own.
     for _ in 0..2 {
         let Some(next) = solve(&cam, &used, p, s, t) else {
-            return Ok(sim);
+            return Ok(None);
         };
         p = next;
         s = ERROR_FLOOR_PX.max(SIGMA_RMS_GAIN * rms(&cam, &p, &used));
     }
     let Some(cov) = normal(&cam, &used, &p, s, t).and_then(|(a, _)| invert(a)) else {
-        return Ok(sim);
+        return Ok(None);
     };
-    let Some(mut out) = super::fit::tally(cam.homography(&p), true, src, dst, &inl)? else {
-        return Ok(sim);
+    let Some(mut out) = super::fit::tally(cam.homography(&p), true, src, dst, inl)? else {
+        return Ok(None);
     };
-    out.inliers = sim.inliers;
     out.scale = p[0].hypot(p[1]);
     out.sigma_px = Some(position_sigma(&cam, &cov));
     out.look_correction_deg = Some([p[4].to_degrees(), p[5].to_degrees()]);
-    Ok(out)
+    Ok(Some(out))
 }
 
 /// The matches' error per axis never counts as below this (window pixels): a quantised

@@ -56,6 +56,7 @@ mod pass;
 pub mod plane_pose;
 mod refiner;
 mod stored;
+mod tilt;
 mod window;
 mod window_fit;
 
@@ -171,6 +172,14 @@ pub struct Refinement {
     /// the autopilot's attitude), degrees forward and right; null without a told look or
     /// where too few matches fitted it.
     pub look_correction_deg: Option<[f64; 2]>,
+    /// The camera's tilt from the vertical, degrees, where the fit is its pose (a told look
+    /// corrected, or the pose found with the attitude unknown); null otherwise.
+    pub tilt_deg: Option<f64>,
+    /// Where the fit puts the photo's centre (latitude, longitude) when the fix is elsewhere
+    /// (a camera's pose: its nadir): the point the patch verification measured, which the
+    /// integrity gate compares with it.
+    #[serde(skip)]
+    pub centre: Option<(f64, f64)>,
 }
 
 /// What paired the photo's points with the window's in a refinement.

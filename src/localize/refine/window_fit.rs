@@ -10,6 +10,7 @@ use super::{FitModel, Guide, Matcher, RefineOptions, Refinement, Target};
 use crate::error::Result;
 use crate::geo;
 use crate::localize::query::Prepared;
+use opencv::core::{Point2f, Vector};
 use std::f64::consts::SQRT_2;
 
 /// A fit's scale may differ from the footprint's prediction by this factor.
@@ -112,7 +113,7 @@ impl Refiner {
         let Some(fit) = fit(&src, &dst, q.nadir)? else {
             return Ok(WindowFit::none());
         };
-        let fit = perspective(q, &src, &dst, fit)?;
+        let fit = perspective(q, &src, &dst, fit, None)?;
         let (lat, lon, _) = pose(q, win, &fit);
         let at = Some((lat, lon));
         if fit.inliers < o.min_inliers {
@@ -209,6 +210,11 @@ impl Refiner {
             matcher: Matcher::Sift,
             contested: false,
             look_correction_deg: fit.look_correction_deg,
+            tilt_deg: camera_pose(q, &fit).map(|p| p.tilt_deg),
+            centre: camera_pose(q, &fit).map(|_| {
+                let (lat, lon, _) = centre_pose(q, win, &fit);
+                (lat, lon)
+            }),
         };
         (fit.inliers, Some(r))
     }
@@ -250,7 +256,7 @@ impl Refiner {
         let Some(fit) = fit(&src, &dst, q.nadir)? else {
             return Ok(WindowFit::none());
         };
-        let fit = perspective(q, &src, &dst, fit)?;
+        let fit = perspective(q, &src, &dst, fit, blocks(q, cw, true)?)?;
         let (lat, lon, _) = pose(q, win, &fit);
         let at = Some((lat, lon));
         // A wrong pair lies within the RANSAC threshold of the fit by chance with
@@ -325,7 +331,7 @@ impl Refiner {
             _ => (fit1.0, &first),
         };
         // A camera whose attitude is unknown: the pose the blocks show, as for SIFT pairs.
-        let fit = perspective(q, &used.src, &used.dst, fit)?;
+        let fit = perspective(q, &used.src, &used.dst, fit, blocks(q, cw, false)?)?;
         let n = used.src.len();
         // The blocks' own floor, not SIFT's (a photo holds a few dozen blocks).
         let blocks = RefineOptions {
@@ -492,18 +498,64 @@ fn camera_pose(q: &PhotoSide, fit: &Fit) -> Option<PlanePose> {
     plane_pose(&fit.h, q.focal_px?, q.centre).filter(|p| p.tilt_deg <= MAX_POSE_TILT_DEG)
 }
 
+/// The window's blocks a camera's pose may be found by ([`super::tilt`]), and whether the
+/// pairs the similarity was fitted to are SIFT's (they then join the pose's fit; block
+/// pairs would count twice).
+struct Blocks<'a> {
+    field: &'a WindowField,
+    sift: bool,
+}
+
+/// [`Blocks`] of the window where a camera's lean is to be fitted (a told look or the tilt
+/// searched) and its intrinsics are known.
+fn blocks<'a>(q: &PhotoSide, cw: &'a CachedWindow, sift: bool) -> Result<Option<Blocks<'a>>> {
+    if (q.tilt_search.is_none() && q.look_sigma.is_none()) || q.focal_px.is_none() {
+        return Ok(None);
+    }
+    Ok(cw.field()?.map(|field| Blocks { field, sift }))
+}
+
 /// A similarity fit of a photo turned to nadir by its told look gets the lean left in it
-/// fitted ([`super::attitude`]); one of a photo whose camera may lean unknown to it
-/// (`tilt_search`) is replaced by the camera pose (or, without intrinsics, a homography)
-/// when the latter explains clearly more matches (`TILT_GAIN`: the residuals show
-/// perspective) and, with the intrinsics known, puts the camera within the tilt searched.
+/// fitted ([`super::attitude`]). One of a photo whose camera may lean unknown to it
+/// (`tilt_search`) is replaced by the camera's pose the window's blocks of orientation
+/// correlation hold ([`super::tilt`], with `field` and the intrinsics; the inliers that
+/// accept the fit stay the similarity's); else by the pose fitted to the same matches (or,
+/// without intrinsics, a homography) when the latter explains clearly more of them
+/// (`TILT_GAIN`: the residuals show perspective) and, with the intrinsics known, puts the
+/// camera within the tilt searched.
 fn perspective(
     q: &PhotoSide,
-    src: &opencv::core::Vector<opencv::core::Point2f>,
-    dst: &opencv::core::Vector<opencv::core::Point2f>,
+    src: &Vector<Point2f>,
+    dst: &Vector<Point2f>,
     sim: Fit,
+    blocks: Option<Blocks>,
 ) -> Result<Fit> {
-    // A photo turned to nadir by its told look: the matches sharpen the look.
+    // The blocks of the window's orientation field, where it was cut: a lean told or not.
+    let lean = match (q.look_sigma, q.tilt_search) {
+        (Some(t), _) => Some(super::tilt::Lean::told(t)),
+        (None, Some(max)) => Some(super::tilt::Lean::unknown(max)),
+        (None, None) => None,
+    };
+    if let (Some(lean), Some(f), Some(blocks), false) = (lean, q.focal_px, blocks, sim.homography) {
+        let none = Vector::new();
+        let matches = if blocks.sift {
+            (src, dst)
+        } else {
+            (&none, &none)
+        };
+        let cam = super::tilt::Camera {
+            gray: &q.gray,
+            mask: q.mask.as_ref(),
+            derotate: q.derotate.as_ref(),
+            f,
+            c: q.centre,
+        };
+        if let Some(mut p) = super::tilt::pose(&cam, blocks.field, &sim, lean, matches)? {
+            p.inliers = sim.inliers;
+            return Ok(p);
+        }
+    }
+    // A photo turned to nadir by its told look: its matches sharpen the look.
     if let (Some(t), Some(f)) = (q.look_sigma, q.focal_px) {
         if !sim.homography {
             return super::attitude::refine((f, q.centre), src, dst, sim, t);
