@@ -207,103 +207,70 @@ mod tests {
         (photo, h)
     }
 
+    /// A similarity of scale 1 and no turn shifting the photo by `(tx, ty)`.
+    fn shift(tx: f64, ty: f64) -> Fit {
+        Fit {
+            h: [1.0, 0.0, tx, 0.0, 1.0, ty, 0.0, 0.0, 1.0],
+            inliers: 30,
+            rms_px: 2.0,
+            scale: 1.0,
+            homography: false,
+            attitude_spread_px: 0.0,
+            sigma_px: None,
+            look_correction_deg: None,
+        }
+    }
+
+    /// [`pose`] of the 256 px `photo` (focal length 180 px) over `win`, from `sim`, the
+    /// attitude unknown within 20 degrees.
+    fn pose_over(photo: &GrayImage, win: &GrayImage, sim: &Fit) -> Option<Fit> {
+        let mask = GrayImage::from_pixel(win.width(), win.height(), image::Luma([255]));
+        let field = WindowField::new(win, &mask).unwrap();
+        let cam = Camera {
+            gray: photo,
+            mask: None,
+            derotate: None,
+            f: 180.0,
+            c: (128.0, 128.0),
+        };
+        let none = Vector::new();
+        pose(&cam, &field, sim, Lean::unknown(20.0), (&none, &none)).unwrap()
+    }
+
     /// A camera leaning 8 degrees, placed by the similarity of its photo's centre (its
     /// nadir then 25 px off): the blocks find its pose, its nadir within a pixel and a
     /// sigma that covers the error.
     #[test]
     fn blocks_find_the_pose_of_a_leaning_camera() {
         let win = ground(600, 600, 3);
-        let f = 180.0;
         let lean = Look {
             forward_deg: 6.0,
             right_deg: -5.3,
         };
-        let (photo, truth) = shot(&win, lean, f);
+        let (photo, truth) = shot(&win, lean, 180.0);
         let (cu, cv) = look::apply(&truth, 128.0, 128.0).unwrap();
-        let sim = Fit {
-            h: [1.0, 0.0, cu - 128.0, 0.0, 1.0, cv - 128.0, 0.0, 0.0, 1.0],
-            inliers: 30,
-            rms_px: 2.0,
-            scale: 1.0,
-            homography: false,
-            attitude_spread_px: 0.0,
-            sigma_px: None,
-            look_correction_deg: None,
-        };
-        let mask = GrayImage::from_pixel(600, 600, image::Luma([255]));
-        let field = WindowField::new(&win, &mask).unwrap();
-        let cam = Camera {
-            gray: &photo,
-            mask: None,
-            derotate: None,
-            f,
-            c: (128.0, 128.0),
-        };
         assert!((cu - 300.0).hypot(cv - 300.0) > 20.0);
-        let p = pose(
-            &cam,
-            &field,
-            &sim,
-            Lean::unknown(20.0),
-            (&Vector::new(), &Vector::new()),
-        )
-        .unwrap()
-        .expect("a pose");
-        let got = plane_pose(&p.h, f, (128.0, 128.0)).unwrap();
+        let p = pose_over(&photo, &win, &shift(cu - 128.0, cv - 128.0)).expect("a pose");
+        let got = plane_pose(&p.h, 180.0, (128.0, 128.0)).unwrap();
         let err = (got.nadir.0 - 300.0).hypot(got.nadir.1 - 300.0);
         assert!(err < 1.0, "nadir {:?}", got.nadir);
-        assert!(
-            (got.tilt_deg - lean.tilt_deg()).abs() < 0.3,
-            "{}",
-            got.tilt_deg
-        );
+        let tilt_err = (got.tilt_deg - lean.tilt_deg()).abs();
+        assert!(tilt_err < 0.3, "{}", got.tilt_deg);
         let sigma = p.sigma_px.unwrap();
-        assert!(
-            sigma < 2.0 && err < 3.0 * sigma.max(0.3),
-            "{err} px, sigma {sigma}"
-        );
+        let covered = sigma < 2.0 && err < 3.0 * sigma.max(0.3);
+        assert!(covered, "{err} px, sigma {sigma}");
     }
 
     /// An unrelated window holds no pose.
     #[test]
     fn an_unrelated_window_holds_no_pose() {
         let win = ground(600, 600, 3);
+        let level = Look {
+            forward_deg: 0.0,
+            right_deg: 0.0,
+        };
+        let (photo, _) = shot(&win, level, 180.0);
         let other = ground(600, 600, 4);
-        let (photo, _) = shot(
-            &win,
-            Look {
-                forward_deg: 0.0,
-                right_deg: 0.0,
-            },
-            180.0,
-        );
-        let sim = Fit {
-            h: [1.0, 0.0, 172.0, 0.0, 1.0, 172.0, 0.0, 0.0, 1.0],
-            inliers: 30,
-            rms_px: 2.0,
-            scale: 1.0,
-            homography: false,
-            attitude_spread_px: 0.0,
-            sigma_px: None,
-            look_correction_deg: None,
-        };
-        let mask = GrayImage::from_pixel(600, 600, image::Luma([255]));
-        let field = WindowField::new(&other, &mask).unwrap();
-        let cam = Camera {
-            gray: &photo,
-            mask: None,
-            derotate: None,
-            f: 180.0,
-            c: (128.0, 128.0),
-        };
-        assert!(pose(
-            &cam,
-            &field,
-            &sim,
-            Lean::unknown(20.0),
-            (&Vector::new(), &Vector::new())
-        )
-        .unwrap()
-        .is_none());
+        assert!(pose_over(&photo, &other, &shift(172.0, 172.0)).is_none());
     }
 }
