@@ -27,8 +27,8 @@ const WINDOW_STEP: f64 = 1.1;
 pub(super) struct CachedWindow {
     pub(super) win: Win,
     pub(super) features: Features,
-    /// The window's grey image and data mask, when it was cut for guided matching (dense
-    /// features): what orientation correlation matches against.
+    /// The window's grey image and data mask, when it was cut (from the mosaic or the stored
+    /// tile, not stored features): what orientation correlation matches against.
     pub(super) image: Option<(GrayImage, GrayImage)>,
     /// The image's orientation field, made the first time a photo is correlated with it
     /// (the next frames of a track meet the same window).
@@ -211,7 +211,7 @@ impl Refiner {
                     WindowUse::Correlation => Features::none(),
                     _ => detect(sift, &gray, Some(&mask))?,
                 };
-                (win, f, WindowSource::Cut, dense.then_some((gray, mask)))
+                (win, f, WindowSource::Cut, Some((gray, mask)))
             }
         };
         if self.cache.len() == WINDOW_CACHE {

@@ -113,7 +113,12 @@ impl Refiner {
         let Some(fit) = fit(&src, &dst, q.nadir)? else {
             return Ok(WindowFit::none());
         };
-        let fit = perspective(q, &src, &dst, fit, None)?;
+        // The blocks' pose only for a fit that may be accepted (each window's field costs).
+        let blocks = match fit.inliers >= o.min_inliers {
+            true => blocks(q, c, true)?,
+            false => None,
+        };
+        let fit = perspective(q, &src, &dst, fit, blocks)?;
         let (lat, lon, _) = pose(q, win, &fit);
         let at = Some((lat, lon));
         if fit.inliers < o.min_inliers {
