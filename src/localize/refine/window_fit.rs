@@ -114,9 +114,10 @@ impl Refiner {
             return Ok(WindowFit::none());
         };
         // The blocks' pose only for a fit that may be accepted (each window's field costs).
-        let blocks = match fit.inliers >= o.min_inliers {
-            true => blocks(q, c, true)?,
-            false => None,
+        let blocks = if fit.inliers >= o.min_inliers {
+            blocks(q, c, true)?
+        } else {
+            None
         };
         let fit = perspective(q, &src, &dst, fit, blocks)?;
         let (lat, lon, _) = pose(q, win, &fit);
@@ -215,7 +216,7 @@ impl Refiner {
             matcher: Matcher::Sift,
             contested: false,
             look_correction_deg: fit.look_correction_deg,
-            tilt_deg: camera_pose(q, &fit).map(|p| p.tilt_deg),
+            tilt_deg: tilt_deg(q, &fit),
             centre: camera_pose(q, &fit).map(|_| {
                 let (lat, lon, _) = centre_pose(q, win, &fit);
                 (lat, lon)
@@ -503,6 +504,17 @@ fn camera_pose(q: &PhotoSide, fit: &Fit) -> Option<PlanePose> {
     plane_pose(&fit.h, q.focal_px?, q.centre).filter(|p| p.tilt_deg <= MAX_POSE_TILT_DEG)
 }
 
+/// The camera's tilt from the vertical, degrees, where the fit is its pose: that of the fit
+/// after the told look's turn (the fit maps turned pixels), so the look and its correction.
+fn tilt_deg(q: &PhotoSide, fit: &Fit) -> Option<f64> {
+    camera_pose(q, fit)?;
+    let h = match q.derotate.as_ref() {
+        Some(d) => correlate::mul(&fit.h, d),
+        None => fit.h,
+    };
+    plane_pose(&h, q.focal_px?, q.centre).map(|p| p.tilt_deg)
+}
+
 /// The window's blocks a camera's pose may be found by ([`super::tilt`]), and whether the
 /// pairs the similarity was fitted to are SIFT's (they then join the pose's fit; block
 /// pairs would count twice).
@@ -521,13 +533,14 @@ fn blocks<'a>(q: &PhotoSide, cw: &'a CachedWindow, sift: bool) -> Result<Option<
 }
 
 /// A similarity fit of a photo turned to nadir by its told look gets the lean left in it
-/// fitted ([`super::attitude`]). One of a photo whose camera may lean unknown to it
-/// (`tilt_search`) is replaced by the camera's pose the window's blocks of orientation
-/// correlation hold ([`super::tilt`], with `field` and the intrinsics; the inliers that
-/// accept the fit stay the similarity's); else by the pose fitted to the same matches (or,
-/// without intrinsics, a homography) when the latter explains clearly more of them
-/// (`TILT_GAIN`: the residuals show perspective) and, with the intrinsics known, puts the
-/// camera within the tilt searched.
+/// fitted, and one of a photo whose camera may lean unknown to it (`tilt_search`) gets the
+/// camera's pose: first the pose the window's blocks of orientation correlation hold
+/// ([`super::tilt`], with `blocks` and the intrinsics; the inliers that accept the fit stay
+/// the similarity's). Where they hold none, a told look is corrected by the similarity's
+/// inliers ([`super::attitude`]), and an unknown attitude's pose is fitted to the same
+/// matches (or, without intrinsics, a homography) and taken when it explains clearly more
+/// of them (`TILT_GAIN`: the residuals show perspective) and, with the intrinsics known,
+/// puts the camera within the tilt searched.
 fn perspective(
     q: &PhotoSide,
     src: &Vector<Point2f>,
