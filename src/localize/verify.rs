@@ -244,8 +244,13 @@ fn least_squares(pairs: &[PointPair]) -> Option<Similarity> {
 /// hypotheses tried, `k` of `m` matches its inliers (the two that made it among them), each
 /// other match an inlier by chance with probability `p`.
 pub fn log_nfa(samples: usize, m: usize, k: usize, p: f64) -> f64 {
+    log_nfa_of(2, samples, m, k, p)
+}
+
+/// [`log_nfa`] of a model fitted to samples of `size` matches (a camera's pose: 3).
+pub fn log_nfa_of(size: usize, samples: usize, m: usize, k: usize, p: f64) -> f64 {
     (samples.max(1) as f64).log10()
-        + log10_binomial_tail(m.saturating_sub(2), k.saturating_sub(2), p)
+        + log10_binomial_tail(m.saturating_sub(size), k.saturating_sub(size), p)
 }
 
 /// log10 of the binomial tail `P[X >= k]` for `X ~ Binomial(m, p)`.

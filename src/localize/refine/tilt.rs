@@ -1,6 +1,6 @@
-//! A camera whose attitude is unknown (`--max-tilt-deg`): its pose over the ground from
-//! blocks of orientation correlation ([`correlate`]), each round placed by the pose the
-//! round before found.
+//! A camera's lean, unknown within `--max-tilt-deg` or left by a told look's error: its
+//! pose over the ground from blocks of orientation correlation ([`correlate`]), each round
+//! placed by the pose the round before found.
 //!
 //! A lean `e` moves the nadir `h tan e` from the photo's centre (105 m at 600 m and 10
 //! degrees) and bends the matches away from a similarity by about `e x^2 / f` at `x` pixels
@@ -13,7 +13,7 @@
 //! when its inliers are beyond chance (an a contrario test, as for a similarity of blocks)
 //! and its tilt within the one searched; its position and sigma are the maximum a
 //! posteriori pose's on those inliers ([`super::attitude::map_pose`]), the lean's prior a
-//! disc of the tilt searched.
+//! disc of the tilt searched (or the told look's error).
 
 use super::correlate::{self, WindowField};
 use super::fit::{fit_pose, Fit, RANSAC_PX};
@@ -145,12 +145,9 @@ fn first_radius(cam: &Camera, scale: f64, max_tilt_deg: f64) -> f64 {
 /// below 1.
 fn beyond_chance(pr: &correlate::Pairs, k: usize) -> bool {
     let m = pr.src.len();
-    if k < MIN_BLOCKS || m < 3 {
-        return false;
-    }
-    let samples = (m * (m - 1) * (m - 2) / 6) as f64;
-    let tail = crate::localize::verify::log10_binomial_tail(m - 3, k - 3, pr.chance(RANSAC_PX));
-    samples.log10() + tail < 0.0
+    let samples = m * m.saturating_sub(1) * m.saturating_sub(2) / 6;
+    let p = pr.chance(RANSAC_PX);
+    k >= MIN_BLOCKS && crate::localize::verify::log_nfa_of(3, samples, m, k, p) < 0.0
 }
 
 /// The pairs within the RANSAC threshold of the pose `p`.
