@@ -336,7 +336,7 @@ impl Refiner {
             Some((f, true)) => (f, &second),
             _ => (fit1.0, &first),
         };
-        // A camera whose attitude is unknown: the pose the blocks show, as for SIFT pairs.
+        // A camera's lean, told or not: the pose the blocks show, as for SIFT pairs.
         let fit = perspective(q, &used.src, &used.dst, fit, blocks(q, cw, false)?)?;
         let n = used.src.len();
         // The blocks' own floor, not SIFT's (a photo holds a few dozen blocks).
@@ -523,13 +523,23 @@ struct Blocks<'a> {
     sift: bool,
 }
 
-/// [`Blocks`] of the window where a camera's lean is to be fitted (a told look or the tilt
-/// searched) and its intrinsics are known.
+/// [`Blocks`] of the window where a camera's lean is to be fitted ([`lean`]) and its
+/// intrinsics are known.
 fn blocks<'a>(q: &PhotoSide, cw: &'a CachedWindow, sift: bool) -> Result<Option<Blocks<'a>>> {
-    if (q.tilt_search.is_none() && q.look_sigma.is_none()) || q.focal_px.is_none() {
+    if lean(q).is_none() || q.focal_px.is_none() {
         return Ok(None);
     }
     Ok(cw.field()?.map(|field| Blocks { field, sift }))
+}
+
+/// What is known of the camera's lean where one is to be fitted: a told look's error, or
+/// the tilt searched with the attitude unknown.
+fn lean(q: &PhotoSide) -> Option<super::tilt::Lean> {
+    match (q.look_sigma, q.tilt_search) {
+        (Some(t), _) => Some(super::tilt::Lean::told(t)),
+        (None, Some(max)) => Some(super::tilt::Lean::unknown(max)),
+        (None, None) => None,
+    }
 }
 
 /// A similarity fit of a photo turned to nadir by its told look gets the lean left in it
@@ -549,12 +559,9 @@ fn perspective(
     blocks: Option<Blocks>,
 ) -> Result<Fit> {
     // The blocks of the window's orientation field, where it was cut: a lean told or not.
-    let lean = match (q.look_sigma, q.tilt_search) {
-        (Some(t), _) => Some(super::tilt::Lean::told(t)),
-        (None, Some(max)) => Some(super::tilt::Lean::unknown(max)),
-        (None, None) => None,
-    };
-    if let (Some(lean), Some(f), Some(blocks), false) = (lean, q.focal_px, blocks, sim.homography) {
+    if let (Some(lean), Some(f), Some(blocks), false) =
+        (lean(q), q.focal_px, blocks, sim.homography)
+    {
         let none = Vector::new();
         let matches = if blocks.sift {
             (src, dst)
